@@ -1,0 +1,64 @@
+"""`companion` command line: a thin dispatcher over one module per subcommand.
+
+Each module named below provides `add_arguments(parser)` and `run(args) -> int`.
+"""
+from __future__ import annotations
+
+import argparse
+import importlib
+import logging
+import sys
+
+from companion import __version__
+
+COMMANDS: dict[str, tuple[str, str]] = {
+    "run": ("companion.daemon", "run the navigation daemon (live sensors, --replay DIR or --sim PRESET)"),
+    "demo": ("companion.demo", "daemon on a short built-in simulated mission against an emulated autopilot"),
+    "sim": ("companion.sim.cli", "generate a simulated coastal mission recording"),
+    "replay": ("companion.replay", "run an estimator offline over a recording"),
+    "record": ("companion.tools.record", "record live sensors into a recording directory"),
+    "inspect": ("companion.tools.inspect", "summarise a recording, pcap or sbgECom file"),
+    "eval": ("companion.tools.eval", "evaluate a TUM trajectory against a reference"),
+    "eval-seg": ("companion.vision.eval_seg", "evaluate water/sky/land segmentation on labelled images"),
+    "map": ("companion.tools.map", "build or show coastline maps"),
+    "config": ("companion.tools.config_check", "validate a config file"),
+    "service": ("companion.tools.service", "install the systemd service"),
+}
+
+
+def _available(module: str) -> bool:
+    try:
+        return importlib.util.find_spec(module) is not None
+    except ModuleNotFoundError:
+        return False
+
+
+def build_parser() -> argparse.ArgumentParser:
+    parser = argparse.ArgumentParser(prog="companion", description=__doc__.splitlines()[0])
+    parser.add_argument("--version", action="version", version=f"coastal-companion {__version__}")
+    parser.add_argument("-v", "--verbose", action="store_true", help="debug logging")
+    sub = parser.add_subparsers(dest="command", required=True, metavar="COMMAND")
+    for name, (module_name, help_text) in COMMANDS.items():
+        if not _available(module_name):
+            continue
+        module = importlib.import_module(module_name)
+        sub_parser = sub.add_parser(name, help=help_text, description=help_text)
+        module.add_arguments(sub_parser)
+        sub_parser.set_defaults(_run=module.run)
+    return parser
+
+
+def main(argv: list[str] | None = None) -> int:
+    args = build_parser().parse_args(argv)
+    logging.basicConfig(
+        level=logging.DEBUG if args.verbose else logging.INFO,
+        format="%(asctime)s %(levelname)s %(name)s: %(message)s",
+    )
+    try:
+        return int(args._run(args) or 0)
+    except KeyboardInterrupt:
+        return 130
+
+
+if __name__ == "__main__":
+    sys.exit(main())

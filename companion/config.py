@@ -1,0 +1,184 @@
+"""config.yaml as pydantic models: validated at start-up, unknown keys are errors.
+
+Each section is a model of its own so estimators and drivers take only their part
+(`get_*(config.section)` factories). `load_config` turns a validation failure into a `ConfigError`
+that names the key path, the value and what is allowed.
+"""
+from __future__ import annotations
+
+from pathlib import Path
+from typing import Any, Literal
+
+import yaml
+from pydantic import BaseModel, ConfigDict, Field, ValidationError, field_validator
+
+
+class Section(BaseModel):
+    model_config = ConfigDict(extra="forbid", validate_assignment=True)
+
+
+class ConfigError(ValueError):
+    """A config file that does not validate; str() lists one line per problem."""
+
+
+# ----- shared pieces ------------------------------------------------------------------------------
+
+class Extrinsics(Section):
+    """T_vehicle_sensor: the sensor's pose in the vehicle frame (FLU), translation then RPY."""
+
+    xyz_m: tuple[float, float, float] = (0.0, 0.0, 0.0)
+    rpy_deg: tuple[float, float, float] = (0.0, 0.0, 0.0)
+
+    def matrix(self):
+        import numpy as np
+
+        from companion.frames import T_from_xyz_rpy
+
+        return T_from_xyz_rpy(*self.xyz_m, *np.radians(self.rpy_deg))
+
+
+class Origin(Section):
+    """WGS84 origin of the local ENU map frame."""
+
+    lat_deg: float = Field(21.5975, ge=-90, le=90)
+    lon_deg: float = Field(-158.104, ge=-180, le=180)
+    alt_m: float = 0.0
+
+
+# ----- sensors ------------------------------------------------------------------------------------
+
+class LidarSensor(Section):
+    enabled: bool = True
+    hostname: str = "os-122201000000.local"
+    udp_port_lidar: int = Field(7502, ge=1, le=65535)
+    udp_port_imu: int = Field(7503, ge=1, le=65535)
+    metadata: Path | None = None  # read from the sensor when absent
+    lidar_mode: Literal["512x10", "1024x10", "2048x10", "512x20", "1024x20"] = "1024x10"
+    timestamp_mode: Literal["TIME_FROM_INTERNAL_OSC", "TIME_FROM_SYNC_PULSE_IN", "TIME_FROM_PTP_1588"] = (
+        "TIME_FROM_PTP_1588"
+    )
+    T_vehicle_sensor: Extrinsics = Extrinsics(xyz_m=(0.0, 0.0, 1.6))
+
+
+class ImuSensor(Section):
+    enabled: bool = True
+    port: str = "/dev/ttyUSB0"
+    baud: int = Field(921600, gt=0)
+    configure_outputs: bool = False  # send sbgECom commands that set the output rates at start
+    imu_rate_hz: float = Field(200.0, gt=0, le=1000)
+    T_vehicle_sensor: Extrinsics = Extrinsics(xyz_m=(0.0, 0.0, 0.5), rpy_deg=(180.0, 0.0, 0.0))
+
+
+class CameraSensor(Section):
+    name: str
+    device: str  # /dev/videoN, a GStreamer pipeline string, or a video file
+    width: int = Field(960, gt=0)
+    height: int = Field(600, gt=0)
+    fps: float = Field(15.0, gt=0)
+    camchain: Path | None = None  # Kalibr camchain YAML with intrinsics and distortion
+    camchain_key: str = "cam0"
+    T_vehicle_sensor: Extrinsics = Extrinsics(xyz_m=(0.3, 0.0, 1.2))
+
+
+class Sensors(Section):
+    lidar: LidarSensor = LidarSensor()
+    imu: ImuSensor = ImuSensor()
+    cameras: list[CameraSensor] = []
+
+
+# ----- map ----------------------------------------------------------------------------------------
+
+class MapConfig(Section):
+    path: Path | None = None  # GeoTIFF raster or GeoJSON/shapefile land polygons; None = sim's map
+    resolution_m: float = Field(1.0, gt=0, le=1.0)
+    registration_window_m: float = Field(200.0, gt=10)
+
+
+# ----- MAVLink output -----------------------------------------------------------------------------
+
+class Signing(Section):
+    key_file: Path | None = None  # 32-byte secret; hex or raw
+    link_id: int = Field(0, ge=0, le=255)
+    require_signed: bool = False
+
+
+class InitialPose(Section):
+    source: Literal["autopilot", "config"] = "autopilot"
+    lat_deg: float | None = Field(None, ge=-90, le=90)
+    lon_deg: float | None = Field(None, ge=-180, le=180)
+    heading_deg: float | None = Field(None, ge=-360, le=360)
+
+
+class MavlinkConfig(Section):
+    endpoint: str = "udpout:127.0.0.1:14550"  # serial:/dev/ttyAMA0:921600, udpout:H:P, tcp:H:P
+    source_system: int = Field(1, ge=1, le=255)
+    source_component: int = Field(197, ge=1, le=255)  # MAV_COMP_ID_VISUAL_INERTIAL_ODOMETRY
+    message: Literal["odometry", "vision_position"] = "odometry"
+    rate_hz: float = Field(20.0, ge=10.0, le=30.0)
+    reset_jump_m: float = Field(2.0, gt=0)
+    ekf_source: Literal["switch", "always"] = "switch"
+    ekf_source_set_external: int = Field(2, ge=1, le=3)
+    ekf_source_set_gps: int = Field(1, ge=1, le=3)
+    signing: Signing = Signing()
+    initial_pose: InitialPose = InitialPose()
+
+
+class EstimatorConfig(Section):
+    primary: Literal["coastal-kiss", "visual"] = "coastal-kiss"
+    fallback: Literal["coastal-kiss", "visual", "none"] = "none"
+
+
+class LoggingConfig(Section):
+    level: Literal["DEBUG", "INFO", "WARNING", "ERROR"] = "INFO"
+
+
+class Config(Section):
+    origin: Origin = Origin()
+    map: MapConfig = MapConfig()
+    sensors: Sensors = Sensors()
+    estimator: EstimatorConfig = EstimatorConfig()
+    mavlink: MavlinkConfig = MavlinkConfig()
+    logging: LoggingConfig = LoggingConfig()
+
+    @field_validator("sensors")
+    @classmethod
+    def _unique_camera_names(cls, sensors: Sensors) -> Sensors:
+        names = [c.name for c in sensors.cameras]
+        if len(names) != len(set(names)):
+            raise ValueError(f"camera names must be unique, got {names}")
+        return sensors
+
+
+def _format_error(err: dict[str, Any]) -> str:
+    key = ".".join(str(part) for part in err["loc"]) or "<root>"
+    if err["type"] == "extra_forbidden":
+        return f"{key}: unknown key (value {err['input']!r}); remove it or check its spelling"
+    if err["type"] == "missing":
+        return f"{key}: required key is missing"
+    return f"{key} = {err['input']!r}: {err['msg']}"
+
+
+def config_from_dict(data: dict[str, Any] | None, source: str = "config") -> Config:
+    try:
+        return Config.model_validate(data or {})
+    except ValidationError as exc:
+        lines = "\n".join(f"  {_format_error(e)}" for e in exc.errors())
+        raise ConfigError(f"{source}: invalid configuration:\n{lines}") from None
+
+
+def load_config(path: str | Path | None) -> Config:
+    """Read and validate config.yaml; None gives the built-in defaults."""
+    if path is None:
+        return Config()
+    path = Path(path)
+    try:
+        data = yaml.safe_load(path.read_text())
+    except (OSError, yaml.YAMLError) as exc:
+        raise ConfigError(f"{path}: cannot read configuration: {exc}") from None
+    if data is not None and not isinstance(data, dict):
+        raise ConfigError(f"{path}: the top level must be a mapping of sections, got {type(data).__name__}")
+    return config_from_dict(data, str(path))
+
+
+def dump_config(config: Config) -> str:
+    return yaml.safe_dump(config.model_dump(mode="json"), sort_keys=False)

@@ -1,0 +1,1 @@
+"""Command implementations: I/O, plots and tables around the pure core library."""

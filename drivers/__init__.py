@@ -1,0 +1,1 @@
+"""Sensor I/O: bytes in, typed measurements (companion.types) out, nothing else."""
