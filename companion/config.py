@@ -128,6 +128,72 @@ class EstimatorConfig(Section):
     fallback: Literal["coastal-kiss", "visual", "none"] = "none"
 
 
+# ----- vision front-end (owner: vision) -----------------------------------------------------------
+
+class CpuSegmenterConfig(Section):
+    """Colour/texture statistics + column-wise sky/land/water layering (no weights)."""
+
+    work_width_px: int = Field(160, ge=32, le=640)  # internal resolution; boundaries refined at full res
+    em_iterations: int = Field(3, ge=1, le=10)  # class-model re-estimations per frame (cold start)
+    warm_em_iterations: int = Field(1, ge=1, le=10)  # per frame when warm-started from the last frame
+    warm_start: bool = True  # start each frame from the previous frame's class models
+    refine_boundaries: bool = True  # change-point search of each boundary on the full-res column
+    max_water_b: float = 14.0  # Lab b* above which a 'water' region is rejected as sand/vegetation
+    min_water_separation: float = Field(1.0, ge=0)  # Mahalanobis distance water vs land model, below: no water
+
+
+class GroundedSam2Config(Section):
+    """Grounding DINO prompts -> SAM 2 video tracking (Hugging Face transformers, local weights only)."""
+
+    grounding_dino_dir: Path | None = None  # save_pretrained() directory of a GroundingDino model
+    sam2_dir: Path | None = None  # save_pretrained() directory of a Sam2Video model
+    device: Literal["auto", "cpu", "cuda"] = "auto"
+    prompts: dict[Literal["water", "sky"], str] = {"water": "water", "sky": "sky"}
+    box_threshold: float = Field(0.3, ge=0, le=1)
+    text_threshold: float = Field(0.25, ge=0, le=1)
+    frame_stride: int = Field(4, ge=1)  # process one frame in N of the camera stream
+    reinit_every: int = Field(100, ge=1)  # processed frames between Grounding DINO re-initialisations
+    min_mask_fraction: float = Field(0.002, ge=0, le=1)  # a tracked mask below this image fraction is lost
+    mask_threshold: float = 0.0  # SAM 2 logit threshold
+
+
+class SegmenterConfig(Section):
+    backend: Literal["cpu", "grounded-sam2"] = "cpu"
+    strip_max_px: int = Field(3, ge=0)  # unlabelled water/sky gaps up to this height stay background
+    cpu: CpuSegmenterConfig = CpuSegmenterConfig()
+    grounded_sam2: GroundedSam2Config = GroundedSam2Config()
+
+
+class HorizonConfig(Section):
+    """RANSAC line fit of undistorted water-sky boundary points -> camera roll and pitch."""
+
+    ransac_threshold_px: float = Field(2.0, gt=0)
+    ransac_iterations: int = Field(200, ge=10)
+    min_inliers: int = Field(30, ge=2)
+    min_inlier_fraction: float = Field(0.6, ge=0, le=1)
+    min_span_fraction: float = Field(0.4, ge=0, le=1)  # inliers must span this fraction of the width
+    max_rms_px: float = Field(1.5, gt=0)  # inlier RMS residual above this: poor fit
+    max_sagitta_px: float = Field(3.0, gt=0)  # quadratic bow over the inlier span above this: curved
+    pixel_sigma_px: float = Field(0.5, gt=0)  # floor of the boundary point noise
+    use_coastline_points: bool = False  # also fit water-land points (distant shores as horizon)
+
+
+class ShorelineConfig(Section):
+    """Coastline pixels -> water-plane points in the vehicle frame."""
+
+    camera_height_m: float | None = None  # above the water; None: the camera's T_vehicle_sensor z
+    camera_height_sigma_m: float = Field(0.05, ge=0)
+    pixel_sigma_px: float = Field(1.0, gt=0)
+    min_depression_deg: float = Field(0.1, gt=0)  # rays flatter than this are dropped (too far)
+    max_range_m: float = Field(1000.0, gt=0)
+
+
+class VisionConfig(Section):
+    segmenter: SegmenterConfig = SegmenterConfig()
+    horizon: HorizonConfig = HorizonConfig()
+    shoreline: ShorelineConfig = ShorelineConfig()
+
+
 class LoggingConfig(Section):
     level: Literal["DEBUG", "INFO", "WARNING", "ERROR"] = "INFO"
 
@@ -139,6 +205,7 @@ class Config(Section):
     estimator: EstimatorConfig = EstimatorConfig()
     mavlink: MavlinkConfig = MavlinkConfig()
     logging: LoggingConfig = LoggingConfig()
+    vision: VisionConfig = VisionConfig()
 
     @field_validator("sensors")
     @classmethod

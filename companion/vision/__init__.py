@@ -1,0 +1,1 @@
+"""Vision front-end: water/sky/land segmentation, boundary extraction, horizon attitude, shoreline points."""
