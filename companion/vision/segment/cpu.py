@@ -1,0 +1,241 @@
+"""CPU segmenter without weights: Gaussian colour/texture class models + column-wise layering.
+
+Every image column is modelled as sky on top, then land, then water at the bottom (each layer may be
+empty). At a reduced working resolution, per-pixel log-likelihoods of the three class models
+(Lab colour and local texture) are summed down each column and the two layer boundaries that
+maximise the column's likelihood are found exactly by dynamic programming over prefix sums. The
+class models are re-estimated from that labelling (EM-like; warm-started from the previous frame).
+Each boundary is then refined on the full-resolution column by a change-point search over the
+class log-likelihood ratio in a window around it, so the output boundary is precise to a pixel
+or two although the statistics are computed at ~1/6 resolution.
+"""
+from __future__ import annotations
+
+import logging
+from dataclasses import dataclass
+
+import cv2
+import numpy as np
+
+from companion.config import CpuSegmenterConfig
+from companion.vision.segment.base import SKY, WATER, Segmenter, labels_from_water_sky
+
+log = logging.getLogger(__name__)
+
+# layer order in a column, top to bottom
+_SKY, _LAND, _WATER = 0, 1, 2
+_COLOUR = slice(0, 3)  # Lab dims of the feature vector (texture is dim 3)
+
+
+@dataclass
+class Gaussian:
+    """A class model: features given the normalised pixel position q = (y, x) (y 0 top .. 1 bottom,
+    x -0.5 left .. 0.5 right) are Gaussian with a mean linear in q (sky and water brighten towards
+    the horizon and the sun) and a constant covariance."""
+
+    coef: np.ndarray  # (3, D): mean(q) = coef[0] + q @ coef[1:]
+    cov: np.ndarray  # (D, D)
+
+    @classmethod
+    def fit(cls, x: np.ndarray, q: np.ndarray, var_floor: np.ndarray, ridge: float = 1.0) -> Gaussian:
+        """Ridge regression of x (N, D) on [1, q - mean(q)]: slopes shrink where q spans little."""
+        q_mean, x_mean = q.mean(axis=0), x.mean(axis=0)
+        dq = q - q_mean
+        slope = np.linalg.solve(dq.T @ dq + ridge * np.eye(q.shape[1]), dq.T @ (x - x_mean))
+        coef = np.vstack([x_mean - q_mean @ slope, slope])
+        resid = x - cls._predict(coef, q)
+        cov = resid.T @ resid / max(1, len(x) - 1) + np.diag(var_floor)
+        return cls(coef, cov)
+
+    @staticmethod
+    def _predict(coef: np.ndarray, q: np.ndarray) -> np.ndarray:
+        return coef[0] + q @ coef[1:]
+
+    def mean(self, q: np.ndarray) -> np.ndarray:
+        """Mean feature vector(s) at positions q (..., 2)."""
+        return self._predict(self.coef, np.asarray(q, dtype=float))
+
+    def log_likelihood(self, x: np.ndarray, q: np.ndarray, dims: slice = slice(None)) -> np.ndarray:
+        """log N(x; mean(q), cov) up to the shared constant, of x (N, d) on the feature dims `dims`."""
+        chol = np.linalg.cholesky(self.cov[dims, dims])
+        z = np.linalg.solve(chol, (x - self.mean(q)[:, dims]).T)
+        return -0.5 * np.einsum("ij,ij->j", z, z) - np.log(np.diag(chol)).sum()
+
+
+# variance floors: Lab units^2 and texture (log) units^2
+_VAR_FLOOR = np.array([4.0, 1.0, 1.0, 0.01])
+
+
+def features(image_bgr: np.ndarray, work_size: tuple[int, int]) -> np.ndarray:
+    """(h, w, 4) float32 features at the working size (w, h): L*, a*, b* and log local contrast."""
+    small = cv2.resize(image_bgr, work_size, interpolation=cv2.INTER_AREA)
+    lab = cv2.cvtColor(small.astype(np.float32) / 255.0, cv2.COLOR_BGR2Lab)
+    mid = (work_size[0] * 2, work_size[1] * 2)
+    gray = cv2.cvtColor(cv2.resize(image_bgr, mid, interpolation=cv2.INTER_AREA), cv2.COLOR_BGR2GRAY)
+    contrast = np.abs(cv2.Laplacian(gray.astype(np.float32), cv2.CV_32F, ksize=3))
+    texture = np.log1p(cv2.resize(contrast, work_size, interpolation=cv2.INTER_AREA))
+    return np.dstack([lab, texture])
+
+
+def positions(rows: np.ndarray, cols: np.ndarray, height: int, width: int) -> np.ndarray:
+    """(len(rows) * len(cols), 2) normalised (y, x) of the grid rows x cols, row-major."""
+    yy, xx = np.meshgrid((rows + 0.5) / height, (cols + 0.5) / width - 0.5, indexing="ij")
+    return np.column_stack([yy.ravel(), xx.ravel()])
+
+
+def column_layers(ll: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Exact per-column maximum-likelihood split into sky [0, s), land [s, w), water [w, h).
+
+    ll: (3, h, w) log-likelihoods in layer order sky, land, water. Returns s, w (w,) int, s <= w.
+    """
+    _, h, width = ll.shape
+    prefix = np.zeros((3, h + 1, width))
+    np.cumsum(ll, axis=1, out=prefix[:, 1:])
+    a = prefix[_SKY] - prefix[_LAND]  # (h+1, w): gain of sky over land above row s
+    best_a = np.maximum.accumulate(a, axis=0)
+    total = best_a + prefix[_LAND] + prefix[_WATER][-1] - prefix[_WATER]
+    w = np.argmax(total, axis=0)
+    rows = np.arange(h + 1)[:, None]
+    s = np.argmax(np.where(rows <= w, a, -np.inf), axis=0)
+    return s, w
+
+
+def layer_masks(s: np.ndarray, w: np.ndarray, height: int) -> tuple[np.ndarray, np.ndarray]:
+    """(sky, water) (height, len(s)) bool masks of per-column boundaries (rows, may be fractional)."""
+    rows = np.arange(height)[:, None] + 0.5
+    return rows < s[None, :], rows >= w[None, :]
+
+
+def changepoint(score: np.ndarray) -> np.ndarray:
+    """Per row of `score` (n, k): the split b in [0, k] maximising sum(score[b:]) - sum(score[:b])."""
+    prefix = np.concatenate([np.zeros((score.shape[0], 1)), np.cumsum(score, axis=1)], axis=1)
+    return np.argmin(prefix, axis=1)
+
+
+class CpuSegmenter(Segmenter):
+    name = "cpu"
+
+    def __init__(self, config: CpuSegmenterConfig, strip_max_px: int = 3):
+        self.config = config
+        self.strip_max_px = strip_max_px
+        self.models: list[Gaussian] | None = None
+        self.water_found = False
+        self.counters = {"frames": 0, "no_water": 0, "bad_input": 0}
+
+    def reset(self) -> None:
+        self.models = None
+
+    def segment(self, image_bgr: np.ndarray) -> np.ndarray:
+        if image_bgr.ndim != 3 or image_bgr.shape[2] != 3 or image_bgr.dtype != np.uint8:
+            raise ValueError(f"expected (H, W, 3) uint8 BGR, got {image_bgr.shape} {image_bgr.dtype}")
+        self.counters["frames"] += 1
+        height, width = image_bgr.shape[:2]
+        work_w = min(self.config.work_width_px, width)
+        work_h = max(8, round(height * work_w / width))
+        feats = features(image_bgr, (work_w, work_h))
+        x = feats.reshape(-1, feats.shape[2]).astype(np.float64)
+        if not np.isfinite(x).all():
+            self.counters["bad_input"] += 1
+            x = np.nan_to_num(x)
+        y = positions(np.arange(work_h), np.arange(work_w), work_h, work_w)
+        warm = self.config.warm_start and self.models is not None
+        models = self.models if warm else self._initial_models(x, y, work_h)
+        iterations = self.config.warm_em_iterations if warm else self.config.em_iterations
+        water_ok = True
+        for _ in range(iterations):
+            s, w = column_layers(self._log_likelihoods(models, x, y, (work_h, work_w), water_ok))
+            models = self._refit(models, x, y, s, w, work_h)
+            water_ok = water_ok and self._water_plausible(models, (w < work_h).mean())
+        if not water_ok:
+            s, w = column_layers(self._log_likelihoods(models, x, y, (work_h, work_w), water_ok))
+            self.counters["no_water"] += 1
+        self.water_found = water_ok
+        self.models = models if water_ok else None
+        s_full, w_full = self._upsample(s, w, work_h, height, width)
+        if self.config.refine_boundaries:
+            half = int(np.ceil(1.5 * height / work_h))
+            s_full, w_full = self._refine(image_bgr, models, s_full, w_full, half)
+        sky, water = layer_masks(s_full, w_full, height)
+        return labels_from_water_sky(water, sky, self.strip_max_px)
+
+    # ----- class models ---------------------------------------------------------------------------
+
+    @staticmethod
+    def _initial_models(x, y, work_h) -> list[Gaussian]:
+        """Sky from the top rows, water from the bottom rows, land a broad model of the whole image."""
+        top = y[:, 0] < max(2, work_h // 12) / work_h
+        bottom = y[:, 0] > 1.0 - max(2, work_h // 8) / work_h
+        land = Gaussian.fit(x, y, _VAR_FLOOR)
+        land.cov *= 2.0
+        return [Gaussian.fit(x[top], y[top], _VAR_FLOOR), land, Gaussian.fit(x[bottom], y[bottom], _VAR_FLOOR)]
+
+    @staticmethod
+    def _log_likelihoods(models, x, y, shape, water_ok: bool) -> np.ndarray:
+        ll = np.stack([m.log_likelihood(x, y).reshape(shape) for m in models])
+        ll = np.maximum(ll, -50.0)  # outliers (sparkles, masts) cost a bounded amount
+        for k in range(3):
+            ll[k] = cv2.blur(ll[k], (3, 3))
+        if not water_ok:
+            ll[_WATER] = -1e6
+        return ll
+
+    @staticmethod
+    def _refit(models, x, y, s, w, h) -> list[Gaussian]:
+        """Re-estimate each class from the pixels of its layer, one row away from the boundaries."""
+        rows = np.arange(h)[:, None]
+        masks = [rows < s - 1, (rows >= s + 1) & (rows < w - 1), rows >= w + 1]
+        refit = []
+        for model, mask in zip(models, masks):
+            keep = mask.ravel()
+            refit.append(Gaussian.fit(x[keep], y[keep], _VAR_FLOOR) if keep.sum() >= 20 else model)
+        return refit
+
+    def _water_plausible(self, models, water_fraction: float) -> bool:
+        """Water must exist, not be sand/vegetation coloured, and differ from the land model."""
+        water, land = models[_WATER], models[_LAND]
+        y_water = np.array([0.9, 0.0])
+        if water_fraction == 0.0 or water.mean(y_water)[2] > self.config.max_water_b:
+            return False
+        diff = water.mean(y_water) - land.mean(y_water)
+        separation = float(np.sqrt(diff @ np.linalg.solve(0.5 * (water.cov + land.cov), diff)))
+        return separation >= self.config.min_water_separation
+
+    # ----- full-resolution boundaries -------------------------------------------------------------
+
+    @staticmethod
+    def _upsample(s, w, work_h, height, width) -> tuple[np.ndarray, np.ndarray]:
+        """Boundary rows at full resolution for every full-res column (linear between work columns)."""
+        work_w = len(s)
+        centres = (np.arange(work_w) + 0.5) * width / work_w - 0.5
+        cols = np.arange(width)
+        scale = height / work_h
+        return np.interp(cols, centres, s * scale), np.interp(cols, centres, w * scale)
+
+    def _refine(self, image_bgr, models, s_full, w_full, half) -> tuple[np.ndarray, np.ndarray]:
+        """Move each boundary to the best change point of the class log-likelihood ratio nearby."""
+        height = image_bgr.shape[0]
+        land_band = (w_full - s_full) > 0.5
+        upper = np.where(land_band, _LAND, _SKY)
+        w_ref = self._refine_one(image_bgr, models, w_full, upper, _WATER, half, w_full < height - 0.5)
+        s_ref = self._refine_one(image_bgr, models, s_full, _SKY, _LAND, half, land_band & (s_full > 0.5))
+        return np.minimum(s_ref, w_ref), w_ref
+
+    @staticmethod
+    def _refine_one(image_bgr, models, boundary, upper, lower, half, valid) -> np.ndarray:
+        height, width = image_bgr.shape[:2]
+        cols = np.nonzero(valid)[0]
+        if len(cols) == 0:
+            return boundary
+        start = np.clip(np.round(boundary[cols]).astype(int) - half, 0, max(0, height - 2 * half))
+        rows = np.minimum(start[:, None] + np.arange(2 * half)[None, :], height - 1)
+        band = image_bgr[rows, cols[:, None]]  # (n, k, 3)
+        lab = cv2.cvtColor(band.astype(np.float32) / 255.0, cv2.COLOR_BGR2Lab).reshape(-1, 3)
+        y = np.column_stack([(rows.ravel() + 0.5) / height, np.repeat((cols + 0.5) / width - 0.5, rows.shape[1])])
+        ll = np.stack([m.log_likelihood(lab.astype(np.float64), y, _COLOUR) for m in models])
+        ll = ll.reshape(3, len(cols), -1)
+        upper_is_land = np.broadcast_to(upper, (width,))[cols, None] == _LAND
+        ll_upper = np.where(upper_is_land, ll[_LAND], ll[_SKY])
+        score = np.clip(ll[lower] - ll_upper, -8.0, 8.0)
+        refined = boundary.copy()
+        refined[cols] = start + changepoint(score)
+        return refined
