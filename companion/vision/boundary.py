@@ -1,0 +1,55 @@
+"""Upper edge of the water mask, one point per image column, labelled coastline or horizon."""
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+from companion.vision.segment.base import LAND, SKY, WATER
+
+COASTLINE, HORIZON = 0, 1  # Boundary.kind: water-land, water-sky
+
+
+@dataclass(frozen=True)
+class Boundary:
+    """Boundary points in pixel coordinates (u = column, v = row, pixel centres at integers)."""
+
+    cols: np.ndarray  # (N,) int
+    rows: np.ndarray  # (N,) float; between two pixels it is the half-integer edge row
+    kind: np.ndarray  # (N,) uint8 COASTLINE / HORIZON
+    width: int
+    height: int
+
+    @property
+    def uv(self) -> np.ndarray:
+        return np.column_stack([self.cols.astype(float), self.rows])
+
+    def select(self, kind: int) -> Boundary:
+        keep = self.kind == kind
+        return Boundary(self.cols[keep], self.rows[keep], self.kind[keep], self.width, self.height)
+
+    def rows_by_column(self) -> np.ndarray:
+        """(width,) boundary row per column, NaN where the column has none."""
+        out = np.full(self.width, np.nan)
+        out[self.cols] = self.rows
+        return out
+
+
+def extract_boundary(labels: np.ndarray) -> Boundary:
+    """Column-wise bottom-up search: from the lowest water pixel up to the first land or sky pixel;
+    the boundary point is the midpoint between the top of that water run and the bottom of the
+    land/sky above (background pixels in between are skipped). Columns without water, or whose water
+    reaches the top, have no point."""
+    height, width = labels.shape
+    rows = np.arange(height)[:, None]
+    water = labels == WATER
+    other = (labels == LAND) | (labels == SKY)
+    lowest_water = np.where(water, rows, -1).max(axis=0)
+    other_above = np.where(other & (rows < lowest_water), rows, -1).max(axis=0)
+    top_water = np.where(water & (rows > other_above), rows, height).min(axis=0)
+    valid = (lowest_water >= 0) & (other_above >= 0)
+    cols = np.nonzero(valid)[0]
+    above = labels[other_above[cols], cols]
+    kind = np.where(above == SKY, HORIZON, COASTLINE).astype(np.uint8)
+    boundary_rows = 0.5 * (top_water[cols] + other_above[cols])
+    return Boundary(cols, boundary_rows.astype(float), kind, width, height)
