@@ -1,0 +1,240 @@
+"""Vision front-end: segmentation, boundary, horizon attitude and shoreline range on images with
+known geometry (rendered here from a pinhole camera), and the horizon on the real photographs."""
+from __future__ import annotations
+
+import json
+import time
+
+import cv2
+import numpy as np
+import pytest
+
+from companion.config import CpuSegmenterConfig, HorizonConfig, SegmenterConfig, ShorelineConfig, VisionConfig
+from companion.frames import T_from_xyz_rpy, rot_from_rpy
+from companion.vision import eval_seg
+from companion.vision.boundary import COASTLINE, HORIZON, extract_boundary
+from companion.vision.camera_model import R_FLU_OPTICAL, PinholeCamera
+from companion.vision.horizon import HorizonEstimator, fit_line_ransac, horizon_dip_rad
+from companion.vision.seg_metrics import SegScores, horizon_rows_from_mask
+from companion.vision.segment.base import BACKGROUND, LAND, SKY, WATER, get_segmenter, labels_from_water_sky
+from companion.vision.shoreline import ShorelineProjector, vehicle_attitude_from_camera
+
+CAMERA = PinholeCamera(620.0, 620.0, 479.5, 299.5, 960, 600, dist=(-0.12, 0.03, 0.0005, -0.0003))
+SKY_BGR, WATER_BGR, LAND_BGR = np.array([235, 200, 160]), np.array([110, 80, 40]), np.array([40, 110, 60])
+
+
+def level_rays(camera: PinholeCamera, roll_rad: float, pitch_rad: float) -> np.ndarray:
+    """(H, W, 3) ray of every (distorted) pixel in the gravity-aligned frame (x ahead, z up)."""
+    v, u = np.mgrid[0 : camera.height, 0 : camera.width]
+    xy = camera.undistort_normalized(np.column_stack([u.ravel(), v.ravel()]))
+    rays = np.column_stack([xy, np.ones(len(xy))]) @ (rot_from_rpy(roll_rad, pitch_rad, 0.0) @ R_FLU_OPTICAL).T
+    return rays.reshape(camera.height, camera.width, 3)
+
+
+def render(camera, roll_rad, pitch_rad, height_m, wall_x_m=None, wall_top_m=15.0, seed=0):
+    """Sky (gradient), textured water and optionally a land wall at x = wall_x_m ahead of the
+    camera; the sea horizon at the dip angle. Returns (image BGR uint8, labels)."""
+    rng = np.random.default_rng(seed)
+    rays = level_rays(camera, roll_rad, pitch_rad)
+    elevation = np.arctan2(rays[..., 2], np.hypot(rays[..., 0], rays[..., 1]))
+    labels = np.where(elevation > -horizon_dip_rad(height_m), SKY, WATER).astype(np.uint8)
+    if wall_x_m is not None:
+        with np.errstate(divide="ignore", invalid="ignore"):
+            z_at_wall = height_m + wall_x_m * rays[..., 2] / rays[..., 0]  # ray height at the wall
+        labels[(rays[..., 0] > 0) & (z_at_wall >= 0) & (z_at_wall <= wall_top_m)] = LAND
+    rows = np.linspace(0, 1, camera.height)[:, None, None]
+    sky = SKY_BGR * (0.85 + 0.15 * rows)
+    water = WATER_BGR + rng.normal(0, 12, (camera.height, camera.width, 1)) * np.array([1.0, 1.0, 0.8])
+    land = LAND_BGR + rng.normal(0, 25, (camera.height, camera.width, 3))
+    image = np.select([labels[..., None] == SKY, labels[..., None] == WATER], [sky, water], land)
+    image = cv2.GaussianBlur(np.clip(image, 0, 255).astype(np.uint8), (3, 3), 0.7)
+    return image, labels
+
+
+# ----- labels and boundary ------------------------------------------------------------------------
+
+def test_background_strip_rule_keeps_thin_water_sky_gaps_only():
+    water = np.zeros((20, 3), bool)
+    sky = np.zeros((20, 3), bool)
+    sky[:8], water[10:] = True, True  # column gap of 2 rows between sky and water
+    water[:, 2], sky[:, 2] = False, False
+    sky[:5, 2], water[12:, 2] = True, True  # gap of 7 rows: land
+    labels = labels_from_water_sky(water, sky, strip_max_px=3)
+    assert (labels[8:10, :2] == BACKGROUND).all()
+    assert (labels[5:12, 2] == LAND).all()
+    assert (labels[:8, 0] == SKY).all() and (labels[10:, 0] == WATER).all()
+
+
+def test_boundary_is_midpoint_and_labelled_coast_or_horizon():
+    labels = np.full((10, 4), WATER, np.uint8)
+    labels[:4, 0] = SKY  # direct water-sky edge below row 3 -> 3.5, horizon
+    labels[:2, 1], labels[2:5, 1] = SKY, LAND  # water-land below row 4 -> 4.5, coastline
+    labels[:3, 2], labels[3:5, 2] = SKY, BACKGROUND  # strip: midpoint of sky bottom 2 and water top 5
+    labels[:, 3] = LAND  # no water: no point
+    b = extract_boundary(labels)
+    assert b.cols.tolist() == [0, 1, 2]
+    assert b.rows.tolist() == [3.5, 4.5, 3.5]
+    assert b.kind.tolist() == [HORIZON, COASTLINE, HORIZON]
+
+
+# ----- horizon attitude ---------------------------------------------------------------------------
+
+@pytest.mark.parametrize("roll_deg, pitch_deg", [(4.0, -2.0), (-7.5, 3.0)])
+def test_horizon_gives_known_roll_and_pitch(roll_deg, pitch_deg):
+    height_m = 2.5
+    image, truth = render(CAMERA, np.radians(roll_deg), np.radians(pitch_deg), height_m)
+    labels = get_segmenter(SegmenterConfig()).segment(image)
+    assert np.mean(labels == truth) > 0.995
+    est = HorizonEstimator(HorizonConfig(), CAMERA, height_m).estimate(extract_boundary(labels))
+    assert est.valid, est.reason
+    sigma_deg = np.degrees(np.sqrt(np.diag(est.cov_rp_rad2)))
+    assert abs(np.degrees(est.roll_rad) - roll_deg) < 0.1
+    assert abs(np.degrees(est.pitch_rad) - pitch_deg) < 0.1
+    assert (sigma_deg > 0).all() and (sigma_deg < 0.1).all()
+
+
+def test_horizon_from_exact_points_includes_the_dip():
+    height_m = 30.0  # dip 0.176 deg, well above the fit noise
+    _, truth = render(CAMERA, np.radians(1.0), np.radians(0.5), height_m)
+    est = HorizonEstimator(HorizonConfig(), CAMERA, height_m).estimate(extract_boundary(truth))
+    assert est.valid
+    assert abs(np.degrees(est.pitch_rad) - 0.5) < 0.02
+    wrong = HorizonEstimator(HorizonConfig(), CAMERA, 0.0).estimate(extract_boundary(truth))
+    assert abs(np.degrees(wrong.pitch_rad) - 0.5 + np.degrees(horizon_dip_rad(height_m))) < 0.02
+
+
+def test_curved_or_sparse_boundary_is_rejected():
+    cols = np.arange(960.0)
+    bowed = np.column_stack([cols, 300 + 2e-4 * (cols - 480) ** 2])  # 46 px sagitta
+    fit = fit_line_ransac(bowed, 2.0, 200)
+    from companion.vision.horizon import check_fit
+
+    assert check_fit(fit, len(bowed), 960, HorizonConfig()) != ""
+    labels = np.full((600, 960), LAND, np.uint8)
+    labels[500:, :100] = WATER  # a corner of water: far too little horizon
+    labels[:50] = SKY
+    est = HorizonEstimator(HorizonConfig(), CAMERA, 2.0).estimate(extract_boundary(labels))
+    assert not est.valid and est.reason
+
+
+# ----- shoreline ------------------------------------------------------------------------------------
+
+def test_shoreline_range_of_exact_coast_pixels():
+    height_m, wall_x_m = 2.0, 60.0
+    roll, pitch = np.radians(2.0), np.radians(1.5)
+    _, truth = render(CAMERA, roll, pitch, height_m, wall_x_m=wall_x_m)
+    coast = extract_boundary(truth).select(COASTLINE)
+    projector = ShorelineProjector(ShorelineConfig(), CAMERA, T_from_xyz_rpy(0, 0, height_m, 0, 0, 0))
+    pts = projector.project(coast.uv, roll, pitch)
+    assert len(pts) > 900
+    # the half-pixel boundary sits on the wall foot within the range change of half a pixel
+    assert np.median(np.abs(pts.p_level_m[:, 0] - wall_x_m)) < 0.02 * wall_x_m
+    assert np.all(pts.range_sigma_m > 0)
+
+
+def test_shoreline_pipeline_range_within_uncertainty_and_sigma_grows_with_range():
+    height_m, wall_x_m = 2.0, 40.0
+    image, _ = render(CAMERA, 0.0, np.radians(2.0), height_m, wall_x_m=wall_x_m)
+    labels = get_segmenter(SegmenterConfig()).segment(image)
+    coast = extract_boundary(labels).select(COASTLINE)
+    # camera pitched 2 deg down on a level vehicle: the mount carries the pitch
+    T_vehicle_camera = T_from_xyz_rpy(0.3, 0, height_m, 0, np.radians(2.0), 0)
+    pts = ShorelineProjector(ShorelineConfig(), CAMERA, T_vehicle_camera).project(coast.uv, 0.0, 0.0)
+    x_err = pts.p_level_m[:, 0] - 0.3 - wall_x_m
+    assert len(pts) > 900
+    assert abs(np.median(x_err)) < 2 * np.median(pts.range_sigma_m)
+    near = ShorelineProjector(ShorelineConfig(), CAMERA, T_vehicle_camera).project(np.array([[480.0, 500.0]]), 0, 0)
+    far = ShorelineProjector(ShorelineConfig(), CAMERA, T_vehicle_camera).project(np.array([[480.0, 305.0]]), 0, 0)
+    ratio = far.range_m[0] / near.range_m[0]
+    assert ratio > 5 and far.range_sigma_m[0] / near.range_sigma_m[0] > 1.5 * ratio  # faster than range
+
+
+def test_vehicle_attitude_from_a_pitched_camera_mount():
+    R_vc = rot_from_rpy(0.0, np.radians(5.0), 0.0)
+    roll, pitch = vehicle_attitude_from_camera(np.radians(1.0), np.radians(7.0), R_vc)
+    assert abs(np.degrees(pitch) - 2.0) < 0.05 and abs(np.degrees(roll) - 1.0) < 0.05
+
+
+# ----- failures -----------------------------------------------------------------------------------
+
+def test_image_without_water_is_a_failure_not_a_crash():
+    rng = np.random.default_rng(1)
+    image = np.empty((600, 960, 3), np.uint8)
+    image[:200] = SKY_BGR
+    image[200:] = np.clip(LAND_BGR + rng.normal(0, 25, (400, 960, 3)) + np.array([0, 20, 40]), 0, 255)
+    segmenter = get_segmenter(SegmenterConfig())
+    labels = segmenter.segment(image)
+    assert not (labels == WATER).any()
+    boundary = extract_boundary(labels)
+    assert len(boundary.cols) == 0
+    assert not HorizonEstimator(HorizonConfig(), CAMERA, 2.0).estimate(boundary).valid
+    assert len(ShorelineProjector(ShorelineConfig(), CAMERA, np.eye(4), 2.0).project(boundary.uv, 0, 0)) == 0
+    scores = SegScores()
+    scores.add(labels, 0.01)
+    assert scores.summary()["failure_rate"] == 1.0
+
+
+def test_wrong_input_is_a_clear_error():
+    with pytest.raises(ValueError, match="uint8"):
+        get_segmenter(SegmenterConfig()).segment(np.zeros((10, 10, 3), np.float32))
+
+
+# ----- evaluation command ----------------------------------------------------------------------------
+
+def test_eval_seg_on_rendered_frames(tmp_path, capsys):
+    (tmp_path / "images").mkdir()
+    (tmp_path / "labels").mkdir()
+    for i, (roll, wall) in enumerate([(3.0, 80.0), (-2.0, None)]):
+        image, truth = render(CAMERA, np.radians(roll), np.radians(1.0), 2.0, wall_x_m=wall, seed=i)
+        truth[truth == BACKGROUND] = 255
+        cv2.imwrite(str(tmp_path / "images" / f"f{i}.png"), image)
+        cv2.imwrite(str(tmp_path / "labels" / f"f{i}.png"), truth)
+    parser = __import__("argparse").ArgumentParser()
+    eval_seg.add_arguments(parser)
+    assert eval_seg.run(parser.parse_args([str(tmp_path), "--json"])) == 0
+    summary = json.loads(capsys.readouterr().out)["summary"]
+    assert summary["images"] == 2 and summary["failure_rate"] == 0.0
+    assert summary["miou"] > 0.95 and summary["shoreline_p95_px"] < 3.0
+
+
+# ----- real photographs ---------------------------------------------------------------------------
+
+def test_cpu_horizon_on_real_photographs(shared_data):
+    """The IMU horizon of the ViCoS photos against the water's upper edge: where the far edge is a
+    distant straight shore (example_03) it must meet the targets (row p95 <= 5 px, roll <= 1 deg);
+    the harbour front (example_01, jagged reflections, 13 px below the IMU horizon on the left) and
+    the canal (example_05, walls) are not horizons and must be rejected, not reported wrong."""
+    summary, rows = eval_seg.evaluate_dir(shared_data / "maritime", get_segmenter(SegmenterConfig()), HorizonConfig())
+    assert summary["failure_rate"] == 0.0
+    assert rows["example_03.jpg"]["horizon_row_p95_px"] <= 5.0
+    assert rows["example_03.jpg"]["horizon_roll_err_deg"] <= 1.0
+    for name in ("example_01.jpg", "example_05.jpg"):
+        assert rows[name]["horizon"].startswith("rejected"), rows[name]
+
+
+def test_horizon_mask_rows():
+    mask = np.zeros((10, 5), np.uint8)
+    mask[6:, :] = 1
+    mask[:, 4] = 0
+    rows = horizon_rows_from_mask(mask)
+    assert rows[:4].tolist() == [5.5] * 4 and np.isnan(rows[4])
+
+
+def test_cpu_frame_rate_960x600():
+    """Throughput on one core; the >= 15 FPS target is measured in bench/bench_vision.py, here only a
+    floor that a loaded 2-core CI machine still clears."""
+    image, _ = render(CAMERA, 0.0, 0.0, 2.0, wall_x_m=100.0)
+    segmenter = get_segmenter(SegmenterConfig())
+    segmenter.segment(image)
+    start = time.perf_counter()
+    for _ in range(5):
+        segmenter.segment(image)
+    fps = 5 / (time.perf_counter() - start)
+    assert fps > 5.0, fps
+
+
+def test_vision_config_defaults_validate():
+    config = VisionConfig.model_validate({"segmenter": {"backend": "cpu", "cpu": {"work_width_px": 128}}})
+    assert isinstance(config.segmenter.cpu, CpuSegmenterConfig)
+    with pytest.raises(Exception):
+        VisionConfig.model_validate({"segmenter": {"backend": "yolo"}})
