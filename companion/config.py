@@ -140,6 +140,7 @@ class CpuSegmenterConfig(Section):
     refine_boundaries: bool = True  # change-point search of each boundary on the full-res column
     max_water_b: float = 14.0  # Lab b* above which a 'water' region is rejected as sand/vegetation
     min_water_separation: float = Field(1.0, ge=0)  # Mahalanobis distance water vs land model, below: no water
+    max_sky_texture: float = 2.5  # log local contrast above which the top layer is land, not sky
 
 
 class GroundedSam2Config(Section):

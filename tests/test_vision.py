@@ -13,42 +13,15 @@ from companion.config import CpuSegmenterConfig, HorizonConfig, SegmenterConfig,
 from companion.frames import T_from_xyz_rpy, rot_from_rpy
 from companion.vision import eval_seg
 from companion.vision.boundary import COASTLINE, HORIZON, extract_boundary
-from companion.vision.camera_model import R_FLU_OPTICAL, PinholeCamera
-from companion.vision.horizon import HorizonEstimator, fit_line_ransac, horizon_dip_rad
+from companion.vision.camera_model import PinholeCamera
+from companion.vision.horizon import HorizonEstimator, check_fit, fit_line_ransac, horizon_dip_rad
 from companion.vision.seg_metrics import SegScores, horizon_rows_from_mask
 from companion.vision.segment.base import BACKGROUND, LAND, SKY, WATER, get_segmenter, labels_from_water_sky
 from companion.vision.shoreline import ShorelineProjector, vehicle_attitude_from_camera
+from companion.vision.synthetic import LAND_BGR, SKY_BGR, render_scene
 
 CAMERA = PinholeCamera(620.0, 620.0, 479.5, 299.5, 960, 600, dist=(-0.12, 0.03, 0.0005, -0.0003))
-SKY_BGR, WATER_BGR, LAND_BGR = np.array([235, 200, 160]), np.array([110, 80, 40]), np.array([40, 110, 60])
-
-
-def level_rays(camera: PinholeCamera, roll_rad: float, pitch_rad: float) -> np.ndarray:
-    """(H, W, 3) ray of every (distorted) pixel in the gravity-aligned frame (x ahead, z up)."""
-    v, u = np.mgrid[0 : camera.height, 0 : camera.width]
-    xy = camera.undistort_normalized(np.column_stack([u.ravel(), v.ravel()]))
-    rays = np.column_stack([xy, np.ones(len(xy))]) @ (rot_from_rpy(roll_rad, pitch_rad, 0.0) @ R_FLU_OPTICAL).T
-    return rays.reshape(camera.height, camera.width, 3)
-
-
-def render(camera, roll_rad, pitch_rad, height_m, wall_x_m=None, wall_top_m=15.0, seed=0):
-    """Sky (gradient), textured water and optionally a land wall at x = wall_x_m ahead of the
-    camera; the sea horizon at the dip angle. Returns (image BGR uint8, labels)."""
-    rng = np.random.default_rng(seed)
-    rays = level_rays(camera, roll_rad, pitch_rad)
-    elevation = np.arctan2(rays[..., 2], np.hypot(rays[..., 0], rays[..., 1]))
-    labels = np.where(elevation > -horizon_dip_rad(height_m), SKY, WATER).astype(np.uint8)
-    if wall_x_m is not None:
-        with np.errstate(divide="ignore", invalid="ignore"):
-            z_at_wall = height_m + wall_x_m * rays[..., 2] / rays[..., 0]  # ray height at the wall
-        labels[(rays[..., 0] > 0) & (z_at_wall >= 0) & (z_at_wall <= wall_top_m)] = LAND
-    rows = np.linspace(0, 1, camera.height)[:, None, None]
-    sky = SKY_BGR * (0.85 + 0.15 * rows)
-    water = WATER_BGR + rng.normal(0, 12, (camera.height, camera.width, 1)) * np.array([1.0, 1.0, 0.8])
-    land = LAND_BGR + rng.normal(0, 25, (camera.height, camera.width, 3))
-    image = np.select([labels[..., None] == SKY, labels[..., None] == WATER], [sky, water], land)
-    image = cv2.GaussianBlur(np.clip(image, 0, 255).astype(np.uint8), (3, 3), 0.7)
-    return image, labels
+render = render_scene
 
 
 # ----- labels and boundary ------------------------------------------------------------------------
@@ -107,7 +80,6 @@ def test_curved_or_sparse_boundary_is_rejected():
     cols = np.arange(960.0)
     bowed = np.column_stack([cols, 300 + 2e-4 * (cols - 480) ** 2])  # 46 px sagitta
     fit = fit_line_ransac(bowed, 2.0, 200)
-    from companion.vision.horizon import check_fit
 
     assert check_fit(fit, len(bowed), 960, HorizonConfig()) != ""
     labels = np.full((600, 960), LAND, np.uint8)

@@ -31,27 +31,26 @@ class Segmenter(ABC):
 
 def labels_from_water_sky(water: np.ndarray, sky: np.ndarray, strip_max_px: int) -> np.ndarray:
     """Compose a label image from water and sky masks (H, W) bool: every other pixel is land, except
-    vertical gaps of at most `strip_max_px` rows with sky directly above and water directly below,
-    which stay BACKGROUND (the unlabelled strip a segmenter leaves along a water-sky horizon)."""
+    vertical runs of at most `strip_max_px` such pixels with sky directly above and water directly
+    below, which stay BACKGROUND (the unlabelled strip a segmenter leaves along a water-sky horizon)."""
     labels = np.full(water.shape, LAND, np.uint8)
     labels[sky] = SKY
     labels[water] = WATER  # water wins where masks overlap
     if strip_max_px <= 0:
         return labels
-    neither = labels == LAND
+    neither = np.pad(labels.T == LAND, ((0, 0), (1, 1)))  # column-major, padded rows
+    edges = np.diff(neither.astype(np.int8), axis=1)
+    col_s, start = np.nonzero(edges == 1)  # run [start, end) in image rows; same order as ends
+    _, end = np.nonzero(edges == -1)
+    length = end - start
     height = labels.shape[0]
-    for gap in range(1, strip_max_px + 1):
-        if gap + 1 >= height:
-            break
-        # rows r..r+gap-1 neither, row r-1 sky, row r+gap water
-        above = labels[: height - gap - 1] == SKY
-        below = labels[gap + 1 :] == WATER
-        run = np.ones_like(above)
-        for k in range(gap):
-            run &= neither[1 + k : height - gap + k]
-        starts = np.nonzero(above & below & run)
-        for k in range(gap):
-            labels[starts[0] + 1 + k, starts[1]] = BACKGROUND
+    inner = (length <= strip_max_px) & (start > 0) & (end < height)
+    col, start, length = col_s[inner], start[inner], length[inner]
+    thin = (labels[start - 1, col] == SKY) & (labels[start + length, col] == WATER)
+    col, start, length = col[thin], start[thin], length[thin]
+    for k in range(strip_max_px):
+        run = length > k
+        labels[start[run] + k, col[run]] = BACKGROUND
     return labels
 
 

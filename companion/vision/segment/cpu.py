@@ -5,9 +5,9 @@ empty). At a reduced working resolution, per-pixel log-likelihoods of the three 
 (Lab colour and local texture) are summed down each column and the two layer boundaries that
 maximise the column's likelihood are found exactly by dynamic programming over prefix sums. The
 class models are re-estimated from that labelling (EM-like; warm-started from the previous frame).
-Each boundary is then refined on the full-resolution column by a change-point search over the
-class log-likelihood ratio in a window around it, so the output boundary is precise to a pixel
-or two although the statistics are computed at ~1/6 resolution.
+Each boundary is then refined on the full-resolution column by a least-squares colour change-point
+search in a window around it, so the output boundary is precise to a pixel or so although the
+statistics are computed at ~1/6 resolution.
 """
 from __future__ import annotations
 
@@ -16,6 +16,7 @@ from dataclasses import dataclass
 
 import cv2
 import numpy as np
+from scipy.ndimage import uniform_filter1d
 
 from companion.config import CpuSegmenterConfig
 from companion.vision.segment.base import SKY, WATER, Segmenter, labels_from_water_sky
@@ -24,7 +25,6 @@ log = logging.getLogger(__name__)
 
 # layer order in a column, top to bottom
 _SKY, _LAND, _WATER = 0, 1, 2
-_COLOUR = slice(0, 3)  # Lab dims of the feature vector (texture is dim 3)
 
 
 @dataclass
@@ -55,11 +55,11 @@ class Gaussian:
         """Mean feature vector(s) at positions q (..., 2)."""
         return self._predict(self.coef, np.asarray(q, dtype=float))
 
-    def log_likelihood(self, x: np.ndarray, q: np.ndarray, dims: slice = slice(None)) -> np.ndarray:
-        """log N(x; mean(q), cov) up to the shared constant, of x (N, d) on the feature dims `dims`."""
-        chol = np.linalg.cholesky(self.cov[dims, dims])
-        z = np.linalg.solve(chol, (x - self.mean(q)[:, dims]).T)
-        return -0.5 * np.einsum("ij,ij->j", z, z) - np.log(np.diag(chol)).sum()
+    def log_likelihood(self, x: np.ndarray, q: np.ndarray) -> np.ndarray:
+        """log N(x; mean(q), cov) up to the shared constant, of x (N, D) at positions q (N, 2)."""
+        chol = np.linalg.cholesky(self.cov)
+        z = (x - self.mean(q)) @ np.linalg.inv(chol).T
+        return -0.5 * np.einsum("ij,ij->i", z, z) - np.log(np.diag(chol)).sum()
 
 
 # variance floors: Lab units^2 and texture (log) units^2
@@ -106,10 +106,15 @@ def layer_masks(s: np.ndarray, w: np.ndarray, height: int) -> tuple[np.ndarray, 
     return rows < s[None, :], rows >= w[None, :]
 
 
-def changepoint(score: np.ndarray) -> np.ndarray:
-    """Per row of `score` (n, k): the split b in [0, k] maximising sum(score[b:]) - sum(score[:b])."""
-    prefix = np.concatenate([np.zeros((score.shape[0], 1)), np.cumsum(score, axis=1)], axis=1)
-    return np.argmin(prefix, axis=1)
+def changepoint(x: np.ndarray) -> np.ndarray:
+    """Per row of x (n, k, c): the split b in [1, k-1] of the k samples into two segments of constant
+    mean with the least squared error, i.e. maximising |S_b|^2 / b + |S_k - S_b|^2 / (k - b)."""
+    k = x.shape[1]
+    prefix = np.cumsum(x, axis=1)[:, :-1]  # S_b for b = 1..k-1
+    total = prefix[:, -1:] + x[:, -1:]
+    b = np.arange(1, k)[None, :]
+    gain = (prefix**2).sum(axis=2) / b + ((total - prefix) ** 2).sum(axis=2) / (k - b)
+    return np.argmax(gain, axis=1) + 1
 
 
 class CpuSegmenter(Segmenter):
@@ -120,7 +125,7 @@ class CpuSegmenter(Segmenter):
         self.strip_max_px = strip_max_px
         self.models: list[Gaussian] | None = None
         self.water_found = False
-        self.counters = {"frames": 0, "no_water": 0, "bad_input": 0}
+        self.counters = {"frames": 0, "no_water": 0, "no_sky": 0, "bad_input": 0}
 
     def reset(self) -> None:
         self.models = None
@@ -141,20 +146,22 @@ class CpuSegmenter(Segmenter):
         warm = self.config.warm_start and self.models is not None
         models = self.models if warm else self._initial_models(x, y, work_h)
         iterations = self.config.warm_em_iterations if warm else self.config.em_iterations
-        water_ok = True
+        water_ok = sky_ok = True
         for _ in range(iterations):
-            s, w = column_layers(self._log_likelihoods(models, x, y, (work_h, work_w), water_ok))
+            s, w = column_layers(self._log_likelihoods(models, x, y, (work_h, work_w), water_ok, sky_ok))
             models = self._refit(models, x, y, s, w, work_h)
             water_ok = water_ok and self._water_plausible(models, (w < work_h).mean())
-        if not water_ok:
-            s, w = column_layers(self._log_likelihoods(models, x, y, (work_h, work_w), water_ok))
-            self.counters["no_water"] += 1
+            sky_ok = sky_ok and self._sky_plausible(models, (s > 0).mean())
+        if not (water_ok and sky_ok):
+            s, w = column_layers(self._log_likelihoods(models, x, y, (work_h, work_w), water_ok, sky_ok))
+            self.counters["no_water"] += not water_ok
+            self.counters["no_sky"] += not sky_ok
         self.water_found = water_ok
-        self.models = models if water_ok else None
+        self.models = models if water_ok and sky_ok else None
         s_full, w_full = self._upsample(s, w, work_h, height, width)
         if self.config.refine_boundaries:
-            half = int(np.ceil(1.5 * height / work_h))
-            s_full, w_full = self._refine(image_bgr, models, s_full, w_full, half)
+            half = int(np.ceil(3.0 * height / work_h))
+            s_full, w_full = self._refine(image_bgr, s_full, w_full, half)
         sky, water = layer_masks(s_full, w_full, height)
         return labels_from_water_sky(water, sky, self.strip_max_px)
 
@@ -170,13 +177,15 @@ class CpuSegmenter(Segmenter):
         return [Gaussian.fit(x[top], y[top], _VAR_FLOOR), land, Gaussian.fit(x[bottom], y[bottom], _VAR_FLOOR)]
 
     @staticmethod
-    def _log_likelihoods(models, x, y, shape, water_ok: bool) -> np.ndarray:
+    def _log_likelihoods(models, x, y, shape, water_ok: bool, sky_ok: bool) -> np.ndarray:
         ll = np.stack([m.log_likelihood(x, y).reshape(shape) for m in models])
         ll = np.maximum(ll, -50.0)  # outliers (sparkles, masts) cost a bounded amount
         for k in range(3):
             ll[k] = cv2.blur(ll[k], (3, 3))
         if not water_ok:
             ll[_WATER] = -1e6
+        if not sky_ok:
+            ll[_SKY] = -1e6
         return ll
 
     @staticmethod
@@ -200,6 +209,10 @@ class CpuSegmenter(Segmenter):
         separation = float(np.sqrt(diff @ np.linalg.solve(0.5 * (water.cov + land.cov), diff)))
         return separation >= self.config.min_water_separation
 
+    def _sky_plausible(self, models, sky_fraction: float) -> bool:
+        """Sky is smooth: a textured 'sky' layer is land filling the top of the view (near a cliff)."""
+        return sky_fraction > 0.0 and models[_SKY].mean(np.array([0.1, 0.0]))[3] <= self.config.max_sky_texture
+
     # ----- full-resolution boundaries -------------------------------------------------------------
 
     @staticmethod
@@ -211,31 +224,35 @@ class CpuSegmenter(Segmenter):
         scale = height / work_h
         return np.interp(cols, centres, s * scale), np.interp(cols, centres, w * scale)
 
-    def _refine(self, image_bgr, models, s_full, w_full, half) -> tuple[np.ndarray, np.ndarray]:
-        """Move each boundary to the best change point of the class log-likelihood ratio nearby."""
+    def _refine(self, image_bgr, s_full, w_full, half) -> tuple[np.ndarray, np.ndarray]:
+        """Move each boundary to the best colour change point nearby on the full-res column, the
+        water boundary's window kept below the sky and the sky boundary's above the water; where the
+        column has no land layer the sky ends where the water begins."""
         height = image_bgr.shape[0]
         land_band = (w_full - s_full) > 0.5
-        upper = np.where(land_band, _LAND, _SKY)
-        w_ref = self._refine_one(image_bgr, models, w_full, upper, _WATER, half, w_full < height - 0.5)
-        s_ref = self._refine_one(image_bgr, models, s_full, _SKY, _LAND, half, land_band & (s_full > 0.5))
-        return np.minimum(s_ref, w_ref), w_ref
+        w_ref = self._refine_one(image_bgr, w_full, half, w_full < height - 0.5,
+                                 lowest_row=np.where(land_band, np.ceil(s_full), 0))
+        s_ref = self._refine_one(image_bgr, s_full, half, land_band & (s_full > 0.5), highest_row=w_ref - 1)
+        s_ref = np.where(land_band, np.minimum(s_ref, w_ref), w_ref)
+        return s_ref, w_ref
 
     @staticmethod
-    def _refine_one(image_bgr, models, boundary, upper, lower, half, valid) -> np.ndarray:
-        height, width = image_bgr.shape[:2]
+    def _refine_one(image_bgr, boundary, half, valid, lowest_row=None, highest_row=None) -> np.ndarray:
+        """Two-segment least-squares change point of the Lab colour in a window of 2*half rows around
+        `boundary` in each valid column (colours averaged over 5 neighbouring columns); window rows
+        outside [lowest_row, highest_row] repeat the edge row, so another boundary cannot win."""
+        height = image_bgr.shape[0]
         cols = np.nonzero(valid)[0]
-        if len(cols) == 0:
+        if len(cols) == 0 or height <= 2 * half:
             return boundary
-        start = np.clip(np.round(boundary[cols]).astype(int) - half, 0, max(0, height - 2 * half))
-        rows = np.minimum(start[:, None] + np.arange(2 * half)[None, :], height - 1)
+        start = np.clip(np.round(boundary[cols]).astype(int) - half, 0, height - 2 * half)
+        rows = start[:, None] + np.arange(2 * half)[None, :]
+        lo = 0 if lowest_row is None else np.asarray(lowest_row)[cols, None].astype(int)
+        hi = height - 1 if highest_row is None else np.asarray(highest_row)[cols, None].astype(int)
+        rows = np.clip(rows, lo, np.maximum(lo, hi))
         band = image_bgr[rows, cols[:, None]]  # (n, k, 3)
-        lab = cv2.cvtColor(band.astype(np.float32) / 255.0, cv2.COLOR_BGR2Lab).reshape(-1, 3)
-        y = np.column_stack([(rows.ravel() + 0.5) / height, np.repeat((cols + 0.5) / width - 0.5, rows.shape[1])])
-        ll = np.stack([m.log_likelihood(lab.astype(np.float64), y, _COLOUR) for m in models])
-        ll = ll.reshape(3, len(cols), -1)
-        upper_is_land = np.broadcast_to(upper, (width,))[cols, None] == _LAND
-        ll_upper = np.where(upper_is_land, ll[_LAND], ll[_SKY])
-        score = np.clip(ll[lower] - ll_upper, -8.0, 8.0)
+        lab = cv2.cvtColor(band.astype(np.float32) / 255.0, cv2.COLOR_BGR2Lab)
+        lab = uniform_filter1d(lab, size=5, axis=0, mode="nearest")
         refined = boundary.copy()
-        refined[cols] = start + changepoint(score)
+        refined[cols] = start + changepoint(lab)
         return refined

@@ -1,0 +1,141 @@
+"""Vision front-end benchmark: the paper's segmentation table and the geometry accuracy.
+
+  PYTHONPATH=. python bench/bench_vision.py [--sim DIR ...] [--backend cpu|grounded-sam2] [--config C]
+
+Sections (printed as tables, all written to bench/results/vision.json):
+- maritime: the real ViCoS photographs (../shared/data/maritime): horizon row / roll error
+  against the boat's IMU horizon, failures, FPS at their 512x384;
+- sim: every folder given with --sim (images/ + labels/, e.g. simulator frames of the three presets):
+  mIoU, water/sky/land IoU, shoreline p95, failure rate, FPS;
+- fps_960x600: the CPU backend at 960x600 on ONE core (OpenCV and BLAS limited to one thread),
+  cold (state reset every frame) and warm (a frame sequence), by wall clock and by the process's
+  CPU time (the fair one-core number on a shared machine);
+- horizon_attitude: roll/pitch error of segmentation -> boundary -> RANSAC horizon on rendered
+  scenes of known attitude (synthetic.render_scene, radtan camera);
+- shoreline_range: range error of the reconstructed coastline against a wall at known distance,
+  with the predicted 1-sigma, as a function of range.
+"""
+from __future__ import annotations
+
+import os
+
+os.environ.setdefault("OMP_NUM_THREADS", "1")
+os.environ.setdefault("OPENBLAS_NUM_THREADS", "1")
+
+import argparse  # noqa: E402
+import json  # noqa: E402
+import time  # noqa: E402
+from pathlib import Path  # noqa: E402
+
+import cv2  # noqa: E402
+import numpy as np  # noqa: E402
+
+from companion.config import load_config  # noqa: E402
+from companion.frames import T_from_xyz_rpy  # noqa: E402
+from companion.vision.boundary import COASTLINE, extract_boundary  # noqa: E402
+from companion.vision.camera_model import PinholeCamera  # noqa: E402
+from companion.vision.eval_seg import evaluate_dir, format_table  # noqa: E402
+from companion.vision.horizon import HorizonEstimator  # noqa: E402
+from companion.vision.segment.base import get_segmenter  # noqa: E402
+from companion.vision.shoreline import ShorelineProjector  # noqa: E402
+from companion.vision.synthetic import render_scene  # noqa: E402
+
+ROOT = Path(__file__).resolve().parents[1]
+MARITIME = ROOT.parent / "shared" / "data" / "maritime"
+CAMERA = PinholeCamera(620.0, 620.0, 479.5, 299.5, 960, 600, dist=(-0.12, 0.03, 0.0005, -0.0003))
+
+
+def bench_fps(vision, frames: int = 30) -> dict:
+    """CPU segmenter frame rate at 960x600 on one core, cold and warm."""
+    cv2.setNumThreads(1)
+    images = [cv2.resize(cv2.imread(str(p)), (960, 600)) for p in sorted((MARITIME / "images").glob("*.jpg"))]
+    images += [render_scene(CAMERA, 0.02, 0.01, 2.0, wall_x_m=150.0)[0]]
+    seg = get_segmenter(vision.segmenter.model_copy(update={"backend": "cpu"}))
+    out = {}
+    for mode in ("cold", "warm"):
+        seg.reset()
+        seg.segment(images[0])
+        start, start_cpu = time.perf_counter(), time.process_time()
+        for i in range(frames):
+            if mode == "cold":
+                seg.reset()
+            seg.segment(images[i % len(images)])
+        out[f"{mode}_fps_wall"] = frames / (time.perf_counter() - start)
+        out[f"{mode}_fps_cpu_time"] = frames / (time.process_time() - start_cpu)  # immune to other load
+    return out
+
+
+def bench_horizon(vision, n: int = 16, seed: int = 7) -> dict:
+    rng = np.random.default_rng(seed)
+    seg = get_segmenter(vision.segmenter)
+    errors, rejected = [], 0
+    for i in range(n):
+        roll, pitch, height = np.radians(rng.uniform(-10, 10)), np.radians(rng.uniform(-5, 5)), rng.uniform(1.0, 4.0)
+        image, _ = render_scene(CAMERA, roll, pitch, height, seed=i)
+        seg.reset()
+        est = HorizonEstimator(vision.horizon, CAMERA, height).estimate(extract_boundary(seg.segment(image)))
+        if not est.valid:
+            rejected += 1
+            continue
+        errors.append([est.roll_rad - roll, est.pitch_rad - pitch, *np.sqrt(np.diag(est.cov_rp_rad2))])
+    e = np.degrees(np.array(errors))
+    return {"frames": n, "rejected": rejected, "roll_err_std_deg": float(e[:, 0].std()),
+            "pitch_err_std_deg": float(e[:, 1].std()), "roll_err_max_deg": float(np.abs(e[:, 0]).max()),
+            "pitch_err_max_deg": float(np.abs(e[:, 1]).max()), "roll_sigma_mean_deg": float(e[:, 2].mean()),
+            "pitch_sigma_mean_deg": float(e[:, 3].mean())}
+
+
+def bench_shoreline(vision, ranges_m=(15.0, 30.0, 60.0, 120.0, 240.0), height_m: float = 2.0) -> list[dict]:
+    seg = get_segmenter(vision.segmenter)
+    projector = ShorelineProjector(vision.shoreline, CAMERA, T_from_xyz_rpy(0, 0, height_m, 0, 0, 0))
+    rows = []
+    for i, wall_x in enumerate(ranges_m):
+        image, _ = render_scene(CAMERA, 0.0, np.radians(1.0), height_m, wall_x_m=wall_x, seed=i)
+        seg.reset()
+        coast = extract_boundary(seg.segment(image)).select(COASTLINE)
+        pts = projector.project(coast.uv, 0.0, np.radians(1.0))
+        err = pts.p_level_m[:, 0] - wall_x
+        rows.append({"range_m": wall_x, "points": len(pts), "median_err_m": float(np.median(err)) if len(err) else None,
+                     "p95_abs_err_m": float(np.percentile(np.abs(err), 95)) if len(err) else None,
+                     "predicted_sigma_m": float(np.median(pts.range_sigma_m)) if len(err) else None})
+    return rows
+
+
+def main() -> int:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--sim", type=Path, nargs="*", default=[], help="labelled frame folders (images/, labels/)")
+    parser.add_argument("--backend", choices=["cpu", "grounded-sam2"], default=None)
+    parser.add_argument("--config", type=Path)
+    parser.add_argument("--out", type=Path, default=ROOT / "bench" / "results" / "vision.json")
+    args = parser.parse_args()
+    vision = load_config(args.config).vision
+    if args.backend:
+        vision.segmenter.backend = args.backend
+    results: dict = {"backend": vision.segmenter.backend, "machine_load_1min": os.getloadavg()[0]}
+    seg = get_segmenter(vision.segmenter)
+    if MARITIME.is_dir():
+        summary, per_image = evaluate_dir(MARITIME, seg, vision.horizon)
+        results["maritime"] = {"summary": summary, "images": per_image}
+        print(format_table("real photographs (ViCoS, IMU horizon)", summary))
+        for name, row in per_image.items():
+            print(f"  {name}: {row}")
+    for folder in args.sim:
+        summary, _ = evaluate_dir(folder, seg, vision.horizon, sequence=True)
+        results.setdefault("sim", {})[folder.name] = summary
+        print(format_table(f"simulator frames {folder}", summary))
+    results["fps_960x600_one_core"] = bench_fps(vision)
+    print("CPU 960x600 one core:", {k: round(v, 1) for k, v in results["fps_960x600_one_core"].items()})
+    results["horizon_attitude"] = bench_horizon(vision)
+    print("horizon attitude (rendered):", {k: round(v, 3) for k, v in results["horizon_attitude"].items()})
+    results["shoreline_range"] = bench_shoreline(vision)
+    print("shoreline range vs distance (rendered wall, h = 2 m):")
+    for row in results["shoreline_range"]:
+        print("  " + ", ".join(f"{k}={v:.3g}" if isinstance(v, float) else f"{k}={v}" for k, v in row.items()))
+    args.out.parent.mkdir(parents=True, exist_ok=True)
+    args.out.write_text(json.dumps(results, indent=2))
+    print(f"wrote {args.out}")
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
