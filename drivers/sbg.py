@@ -13,6 +13,7 @@ from __future__ import annotations
 import asyncio
 import collections
 import contextlib
+import itertools
 import logging
 import os
 import time
@@ -44,8 +45,8 @@ class DeviceClock:
     `DeviceClock.fixed(offset_s, scale)` is the recording's map. `DeviceClock.online()` estimates
     offset and drift from (device time, host arrival time) pairs: arrival = true time + latency with
     latency >= 0, so it keeps the minimum of (arrival - device) in each `bin_s` of device time (the
-    minimum-latency envelope) and least-squares fits a line to the last `history_bins` minima. The line
-    is refitted when a bin opens, so mapped times move by at most the fit's change once per bin.
+    minimum-latency envelope) and least-squares fits a line to the minima of the last `history_bins`
+    closed bins, refitted when a bin closes (before `min_span_s` of closed bins: offset only, scale 1).
     A device time that steps back by more than `reset_s`, or arrives more than `reset_s` before the line
     predicts (a reboot that looks like a wrap), restarts the estimate (counted as `resets`).
     """
@@ -62,6 +63,7 @@ class DeviceClock:
         self._wraps = 0
         self._last_raw_us: int | None = None
         self._utc_minus_device_s: float | None = None
+        self._fitted = False
         self.resets = 0
 
     @classmethod
@@ -109,18 +111,20 @@ class DeviceClock:
             if lag_s >= self._bins[-1][2]:
                 return
             self._bins[-1] = (b, device_s, lag_s)
-            if len(self._bins) > 2:
+            if self._fitted:  # the line uses closed bins only; the open one changes nothing yet
                 return
         else:
             self._bins.append((b, device_s, lag_s))
         self._fit()
 
     def _fit(self) -> None:
-        t = np.array([x[1] for x in self._bins])
-        lag = np.array([x[2] for x in self._bins])
-        if len(t) < 3 or t[-1] - t[0] < self._min_span_s:
-            self.scale, self.offset_s = 1.0, float(lag.min())
+        closed = list(self._bins)[:-1]
+        self._fitted = len(closed) >= 3 and closed[-1][1] - closed[0][1] >= self._min_span_s
+        if not self._fitted:  # warm-up: offset only, from every sample so far
+            self.scale, self.offset_s = 1.0, min(x[2] for x in self._bins)
             return
+        t = np.array([x[1] for x in closed])
+        lag = np.array([x[2] for x in closed])
         slope, intercept = np.polyfit(t - t[0], lag, 1)
         self.scale = 1.0 + float(slope)
         self.offset_s = float(intercept - slope * t[0])
@@ -128,6 +132,7 @@ class DeviceClock:
     def _restart(self, why: str) -> None:
         log.warning("SBG device clock: %s; restarting the offset/drift estimate", why)
         self._bins.clear()
+        self._fitted = False
         self.resets += 1
 
     def observe_utc(self, utc: UtcTime, device_us: int) -> bool:
@@ -236,14 +241,13 @@ class SbgSerialSource:
                 self.healthy = False
 
     async def _open(self) -> serial.Serial:
-        while True:
+        for attempt in itertools.count():
             try:
                 port = serial.Serial(self.config.port, self.config.baud, timeout=0)
             except (serial.SerialException, OSError, ValueError) as exc:
                 self.counters["open_failures"] += 1
-                if self.counters["open_failures"] == 1 or self.counters["opens"]:
-                    log.warning("%s: cannot open (%s); retrying every %.1f s", self.config.port, exc,
-                                self._reconnect_s)
+                (log.debug if attempt else log.warning)(
+                    "%s: cannot open (%s); retrying every %g s", self.config.port, exc, self._reconnect_s)
                 await asyncio.sleep(self._reconnect_s)
                 continue
             self.counters["opens"] += 1
