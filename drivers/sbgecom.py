@@ -70,7 +70,7 @@ def crc16_kermit(data: bytes | bytearray) -> int:
     """CRC-16/KERMIT, computed in C: KERMIT is bit-reflected XMODEM, and binascii.crc_hqx is XMODEM.
 
     Reflecting every input byte, running the MSB-first CRC and reflecting the 16-bit result gives the
-    LSB-first CRC; about 50x faster than the Python loop in `crc16_kermit_table`.
+    LSB-first CRC; about 15x faster than the Python loop in `crc16_kermit_table` (bench_sbg_decoder).
     """
     crc = binascii.crc_hqx(data.translate(_REVERSE8), 0)
     return (_REVERSE8[crc & 0xFF] << 8) | _REVERSE8[crc >> 8]
