@@ -311,3 +311,8 @@ class SbgSerialSource:
             log.warning("%s: dropped input so far: %s", self.config.port,
                         ", ".join(f"{k}={self.counters[k]}" for k in DROP_COUNTERS if self.counters[k]))
             self._dropped_logged, self._last_drop_log_s = dropped, now
+
+
+def get_sbg_source(config: ImuSensor, clock: DeviceClock | None = None) -> SbgSerialSource:
+    """The live SBG source for the `sensors.imu` config section (online clock unless given)."""
+    return SbgSerialSource(config, clock)

@@ -35,7 +35,6 @@ LARGE_HEADER = 5  # tx id u8, page index u16, page count u16
 CLASS_LOG_ECOM_0 = 0x00
 CLASS_LOG_ECOM_1 = 0x01
 CLASS_CMD_0 = 0x10
-CMD_ACK = 0x00
 CMD_INFO = 0x04
 
 NAN = float("nan")
@@ -482,11 +481,6 @@ class Status:
 Log = Union[ImuShort, ImuData, FastImuData, EkfEuler, EkfQuat, Mag, UtcTime, Status]
 LOG_TYPES: tuple[type, ...] = (ImuShort, ImuData, FastImuData, EkfEuler, EkfQuat, Mag, UtcTime, Status)
 _BY_KEY = {(t.MSG_CLASS, t.MSG_ID): t for t in LOG_TYPES}
-
-
-def encode_payload(log: Log) -> bytes:
-    """The log's current (longest) payload layout."""
-    return log.to_payload()
 
 
 def encode_log(log: Log) -> bytes:

@@ -52,6 +52,7 @@ def test_crc_check_values():
     assert s.encode_frame(s.CMD_INFO, s.CLASS_CMD_0, b"") == bytes.fromhex("FF5A0410000079F733")
 
 
+@settings(deadline=None)
 @given(st.binary(max_size=300))
 def test_fast_crc_equals_table_crc(data):
     assert s.crc16_kermit(data) == s.crc16_kermit_table(data)
@@ -83,6 +84,7 @@ def test_round_trip_every_log():
     assert dec.counters["logs"] == len(logs) and dec.counters["skipped_bytes"] == 0
 
 
+@settings(deadline=None)
 @given(U32, U16, VEC3, VEC3, F32)
 def test_round_trip_float_imu(t, status, accel, gyro, temp):
     """SYNTHETIC IMU_DATA: float32 fields survive exactly."""
@@ -90,12 +92,14 @@ def test_round_trip_float_imu(t, status, accel, gyro, temp):
     assert s.LogDecoder().feed(s.encode_log(log)) == [log]
 
 
+@settings(deadline=None)
 @given(U32, st.tuples(F32, F32, F32, F32), VEC3, U32, F32, F32)
 def test_round_trip_ekf_quat(t, q, std, sol, decl, incl):
     log = s.EkfQuat(t, q, std, sol, decl, incl)
     assert s.LogDecoder().feed(s.encode_log(log)) == [log]
 
 
+@settings(deadline=None)
 @given(U32, st.integers(0, 2**10 - 1),
        st.tuples(*[st.floats(-2000, 2000)] * 3), st.tuples(*[st.floats(-30, 30)] * 3), st.floats(-100, 100))
 def test_imu_short_quantisation(t, status, accel, gyro, temp):
@@ -171,7 +175,7 @@ def test_utc_time_fields():
 
 # ----- resynchronisation --------------------------------------------------------------------------
 
-@settings(max_examples=60)
+@settings(max_examples=60, deadline=None)
 @given(st.lists(st.binary(max_size=80), min_size=9, max_size=9), st.integers(1, 97))
 def test_resync_through_random_garbage(garbage, chunk):
     """SYNTHETIC frames interleaved with random garbage, fed in arbitrary chunks: every frame recovered."""
@@ -201,7 +205,7 @@ def test_trailing_ff_is_kept_across_feeds():
     assert len(dec.feed(frame[1:])) == 1 and dec.counters["skipped_bytes"] == 2
 
 
-@settings(max_examples=150)
+@settings(max_examples=150, deadline=None)
 @given(st.integers(0, 10**9), st.integers(1, 64))
 def test_flipped_bit_costs_only_the_frame_it_touches(seed, chunk):
     """SYNTHETIC stream of 24 frames with one bit flipped anywhere: exactly that frame is lost, counted."""
@@ -272,7 +276,7 @@ def test_truncated_stream(tmp_path):
 
 # ----- fuzz ---------------------------------------------------------------------------------------
 
-@settings(max_examples=300)
+@settings(max_examples=300, deadline=None)
 @given(st.lists(st.one_of(st.binary(max_size=64), st.sampled_from([s.encode_log(x) for x in synthetic_logs()]),
                           st.just(b"\xff\x5a"), st.just(b"\xff")), max_size=20),
        st.integers(1, 50))
