@@ -6,22 +6,30 @@ The stream is SYNTHETIC (written by drivers.sbgecom's encoder; no real capture e
 device time IMU_SHORT 200 Hz, MAG 50 Hz, EKF_EULER 50 Hz, STATUS and UTC_TIME 1 Hz (302 frames/s).
 It is fed in serial-read-sized chunks. Reported: frames/s (FrameDecoder), logs/s (LogDecoder),
 measurements/s (LogDecoder + conversion to companion.types with the online device clock), CRC
-throughput, and the CPU share of one core at the real rate. The fuzz run feeds random and mutated
-streams in random chunks and checks that nothing raises and every byte is accounted for.
+throughput, the CPU share of one core at the real rate, and the CPU share of the whole serial driver
+(SbgSerialSource on a pseudo-terminal fed at the real rate, every 2 ms, by a separate writer process)
+beside the floor of the same wake-ups with a bare asyncio reader. The fuzz run feeds random and
+mutated streams in random chunks and checks that nothing raises and every byte is accounted for.
 """
 from __future__ import annotations
 
 import argparse
+import asyncio
 import json
+import os
 import random
+import subprocess
 import sys
+import tempfile
 import time
+import tty
 from pathlib import Path
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
+from companion.config import ImuSensor  # noqa: E402
 from drivers import sbgecom as s  # noqa: E402
-from drivers.sbg import DeviceClock, SbgConverter  # noqa: E402
+from drivers.sbg import DeviceClock, SbgConverter, SbgSerialSource  # noqa: E402
 
 RATES_HZ = {"IMU_SHORT": 200, "MAG": 50, "EKF_EULER": 50, "STATUS": 1, "UTC_TIME": 1}
 FRAMES_PER_S = sum(RATES_HZ.values())
@@ -150,11 +158,88 @@ def fuzz(stream: bytes, n_inputs: int, rng: random.Random) -> dict:
             "persistent_counters": dict(c), "wall_s": time.perf_counter() - wall}
 
 
+_PACED_WRITER = """
+import os, sys, time
+fd, rate = int(sys.argv[1]), float(sys.argv[3])
+data = open(sys.argv[2], "rb").read()
+t0, sent = time.monotonic(), 0
+while sent < len(data):
+    due = min(len(data), int((time.monotonic() - t0) * rate))
+    while sent < due:
+        sent += os.write(fd, data[sent:due])
+    time.sleep(0.002)
+"""
+
+
+def _paced_writer(master: int, path: str, bytes_per_s: float) -> subprocess.Popen:
+    return subprocess.Popen([sys.executable, "-c", _PACED_WRITER, str(master), path, str(bytes_per_s)],
+                            pass_fds=(master,))
+
+
+def live_cpu_share(stream: bytes, stream_seconds: int, live_seconds: float) -> dict:
+    """CPU of this process while SbgSerialSource reads a pty fed at the real rate by another process,
+    and the same for a bare reader (add_reader + os.read only): the floor of the wake-ups alone."""
+    data = stream[: int(len(stream) * live_seconds / stream_seconds)]
+    rate = len(stream) / stream_seconds
+    expected = sum(not isinstance(x, (s.Status, s.UtcTime)) for x in s.LogDecoder().feed(data))
+    master, slave = os.openpty()
+    tty.setraw(slave)
+    source = SbgSerialSource(ImuSensor(port=os.ttyname(slave), baud=921600), reconnect_s=0.05)
+
+    async def consume() -> int:
+        n = 0
+        async for _ in source:
+            n += 1
+            if n == expected:
+                return n
+
+    async def driver(path: str) -> dict:
+        task = asyncio.create_task(consume())
+        while not source.counters["opens"]:  # open() flushes the input: start writing after it
+            await asyncio.sleep(0.01)
+        wall, cpu = time.perf_counter(), time.process_time()
+        writer = _paced_writer(master, path, rate)
+        n = await asyncio.wait_for(task, live_seconds + 30)
+        wall, cpu = time.perf_counter() - wall, time.process_time() - cpu
+        writer.wait()
+        return {"seconds": wall, "measurements": n, "cpu_s": cpu, "cpu_share_pct": 100.0 * cpu / wall,
+                "reads": source.counters["reads"], "counters": dict(source.counters)}
+
+    async def bare(path: str) -> dict:
+        loop = asyncio.get_running_loop()
+        reads = [0, 0]
+
+        def on_readable() -> None:
+            reads[0] += 1
+            reads[1] += len(os.read(slave, 65536))
+
+        loop.add_reader(slave, on_readable)
+        wall, cpu = time.perf_counter(), time.process_time()
+        writer = _paced_writer(master, path, rate)
+        while reads[1] < len(data):
+            await asyncio.sleep(0.05)
+        wall, cpu = time.perf_counter() - wall, time.process_time() - cpu
+        loop.remove_reader(slave)
+        writer.wait()
+        return {"seconds": wall, "cpu_s": cpu, "cpu_share_pct": 100.0 * cpu / wall, "reads": reads[0]}
+
+    with tempfile.NamedTemporaryFile(suffix=".sbg") as f:
+        f.write(data)
+        f.flush()
+        result = asyncio.run(driver(f.name))
+        result["bare_reader"] = asyncio.run(bare(f.name))
+    os.close(master)
+    os.close(slave)
+    return result
+
+
 def main(argv: list[str] | None = None) -> int:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--seconds", type=int, default=600, help="device seconds of synthetic output")
     parser.add_argument("--chunk-bytes", type=int, default=512, help="bytes per feed() (one serial read)")
     parser.add_argument("--fuzz-inputs", type=int, default=100_000)
+    parser.add_argument("--live-seconds", type=float, default=10.0,
+                        help="seconds of real-rate streaming through a pty for the driver's CPU share (0: skip)")
     parser.add_argument("--seed", type=int, default=1)
     parser.add_argument("--out", type=Path, default=Path(__file__).parent / "results" / "sbg_decoder.json")
     args = parser.parse_args(argv)
@@ -164,6 +249,7 @@ def main(argv: list[str] | None = None) -> int:
     rows = throughput(stream, args.chunk_bytes)
     crc = crc_throughput(stream)
     fuzz_result = fuzz(stream, args.fuzz_inputs, rng)
+    live = live_cpu_share(stream, args.seconds, args.live_seconds) if args.live_seconds > 0 else None
 
     print(f"synthetic stream: {args.seconds} s of device time, {len(stream)} bytes, {FRAMES_PER_S} frames/s "
           f"({', '.join(f'{k} {v} Hz' for k, v in RATES_HZ.items())}), fed in {args.chunk_bytes}-byte chunks")
@@ -176,6 +262,11 @@ def main(argv: list[str] | None = None) -> int:
               f"{r['cpu_share_at_real_rate_pct']:>10.3f}%")
     for name, r in crc.items():
         print(f"{name:<30}{r['MB_per_s']:>10.2f} MB/s")
+    if live:
+        floor = live["bare_reader"]
+        print(f"SbgSerialSource on a pty at the real rate: {live['measurements']} measurements, {live['reads']} reads"
+              f" in {live['seconds']:.1f} s, CPU {live['cpu_s']:.3f} s = {live['cpu_share_pct']:.2f}% of one core"
+              f" (bare asyncio reader, {floor['reads']} reads: {floor['cpu_share_pct']:.2f}%)")
     f = fuzz_result
     print(f"fuzz: {f['inputs']} inputs in {f['wall_s']:.1f} s, exceptions {f['exceptions']}, "
           f"accounting violations {f['accounting_violations']}, persistent decoder consistent "
@@ -183,7 +274,7 @@ def main(argv: list[str] | None = None) -> int:
 
     result = {"stream": {"seconds": args.seconds, "bytes": len(stream), "frames_per_s": FRAMES_PER_S,
                          "rates_hz": RATES_HZ, "chunk_bytes": args.chunk_bytes, "synthetic": True},
-              "throughput": rows, "crc": crc, "fuzz": fuzz_result,
+              "throughput": rows, "crc": crc, "fuzz": fuzz_result, "live_serial": live,
               "python": sys.version.split()[0], "seed": args.seed}
     args.out.parent.mkdir(parents=True, exist_ok=True)
     args.out.write_text(json.dumps(result, indent=2) + "\n")

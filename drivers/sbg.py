@@ -270,16 +270,16 @@ class SbgSerialSource:
                 loop.remove_reader(fd)
                 chunks.put_nowait((None, reason))
             else:
+                self.counters["reads"] += 1
+                self.counters["read_bytes"] += len(data)
                 chunks.put_nowait((self._monotonic(), data))
 
         loop.add_reader(fd, on_readable)
+        self._last_log_s = self._monotonic()
+        self._watchdog = loop.call_later(self._silence_s, self._check_silence)
         try:
             while True:
-                try:
-                    arrival_s, data = await asyncio.wait_for(chunks.get(), self._silence_s)
-                except asyncio.TimeoutError:
-                    self._mark_silent()
-                    continue
+                arrival_s, data = await chunks.get()
                 if arrival_s is None:
                     self.counters["disconnects"] += 1
                     log.warning("%s: port lost (%s); reconnecting", self.config.port, data)
@@ -287,22 +287,30 @@ class SbgSerialSource:
                 for measurement in self._convert(data, arrival_s):
                     yield measurement
         finally:
+            self._watchdog.cancel()
             loop.remove_reader(fd)
 
     def _convert(self, data: bytes, arrival_s: float) -> list[Measurement]:
         logs = self.decoder.feed(data)
         self._log_drops()
-        if logs and not self.healthy:
-            log.info("%s: receiving sbgECom logs", self.config.port)
-            self.healthy = True
+        if logs:
+            self._last_log_s = arrival_s
+            if not self.healthy:
+                log.info("%s: receiving sbgECom logs", self.config.port)
+                self.healthy = True
         out = [self.converter.convert(entry, arrival_s) for entry in logs]
         return [m for m in out if m is not None]
 
-    def _mark_silent(self) -> None:
-        if self.healthy:
-            self.counters["silences"] += 1
-            log.warning("%s: no sbgECom log for %.1f s; stream unhealthy", self.config.port, self._silence_s)
-        self.healthy = False
+    def _check_silence(self) -> None:
+        """Timer callback: mark the stream unhealthy after silence_s without a log, then re-arm."""
+        remaining_s = self._last_log_s + self._silence_s - self._monotonic()
+        if remaining_s <= 0:
+            if self.healthy:
+                self.counters["silences"] += 1
+                log.warning("%s: no sbgECom log for %.1f s; stream unhealthy", self.config.port, self._silence_s)
+            self.healthy = False
+            remaining_s = self._silence_s
+        self._watchdog = asyncio.get_running_loop().call_later(remaining_s, self._check_silence)
 
     def _log_drops(self) -> None:
         dropped = sum(self.counters[k] for k in DROP_COUNTERS)
