@@ -94,6 +94,10 @@ class DeviceClock:
     def host_s(self, device_us: int) -> float:
         return self.offset_s + self.scale * device_us * 1e-6
 
+    def device_us(self, host_s: float) -> int:
+        """Inverse of host_s: the unwrapped device time [us] (the wire carries it modulo 2^32)."""
+        return round((host_s - self.offset_s) / self.scale * 1e6)
+
     def update(self, raw_us: int, host_arrival_s: float | None = None) -> tuple[int, float]:
         """(unwrapped device us, host s) of a device timestamp, learning from its arrival time if online."""
         device_us = self.unwrap(raw_us)

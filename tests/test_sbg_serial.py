@@ -304,3 +304,12 @@ def test_read_sbg_measurements_uses_the_recording_clock(tmp_path):
     assert [m.t_source_us for m in out] == [start + 5000 * i for i in range(6)]
     assert [m.t_s for m in out] == pytest.approx([10.0 + 1.0001 * (start + 5000 * i) * 1e-6 for i in range(6)])
     assert decoder.counters["skipped_bytes"] == 3 and decoder.counters["truncated_bytes"] == 30
+
+
+def test_fixed_clock_inverse_for_writers():
+    """The simulator's direction: host time -> device us on the wire, read back to the same host time."""
+    clock = DeviceClock.fixed(offset_s=-3.0, scale=1.00002)
+    host = list(np.arange(0.0, 9000.0, 100.0))  # crosses the 2^32 us wrap twice
+    raw = [clock.device_us(t) % WRAP for t in host]
+    reader = DeviceClock.fixed(offset_s=-3.0, scale=1.00002)
+    assert [reader.update(r)[1] for r in raw] == pytest.approx(host, abs=1e-6)
