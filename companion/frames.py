@@ -135,11 +135,12 @@ class LocalFrame:
 
     @cached_property
     def _to_enu(self) -> Transformer:
-        o = self.origin
+        # float(): numpy 2 scalars repr as "np.float64(...)", which PROJ silently reads as 0.
+        lat, lon, alt = (float(v) for v in (self.origin.lat_deg, self.origin.lon_deg, self.origin.alt_m))
         pipeline = (
             "+proj=pipeline +step +proj=unitconvert +xy_in=deg +xy_out=rad "
             "+step +proj=cart +ellps=WGS84 "
-            f"+step +proj=topocentric +ellps=WGS84 +lat_0={o.lat_deg!r} +lon_0={o.lon_deg!r} +h_0={o.alt_m!r}"
+            f"+step +proj=topocentric +ellps=WGS84 +lat_0={lat!r} +lon_0={lon!r} +h_0={alt!r}"
         )
         return Transformer.from_pipeline(pipeline)
 
