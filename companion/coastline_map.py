@@ -340,12 +340,12 @@ def _resample_to_enu(land: np.ndarray, crs: CRS, transform: Affine, origin: Geod
     to_src = Transformer.from_crs("OGC:CRS84", crs, always_xy=True)
     to_lonlat = Transformer.from_crs(crs, "OGC:CRS84", always_xy=True)
     if origin is None:
-        lon, lat = to_lonlat.transform(*(transform * (cols / 2.0, rows / 2.0)))
+        lon, lat = to_lonlat.transform(*(transform @ (cols / 2.0, rows / 2.0)))
         origin = GeodeticOrigin(float(lat), float(lon), 0.0)
     frame = LocalFrame(origin)
 
     def pixel_to_enu(col, row) -> np.ndarray:
-        lon, lat = to_lonlat.transform(*(transform * (np.asarray(col, float), np.asarray(row, float))))
+        lon, lat = to_lonlat.transform(*(transform @ (np.asarray(col, float), np.asarray(row, float))))
         return frame.geodetic_to_enu(lat, lon, 0.0)[..., :2]
 
     if resolution_m is None:  # ground size of the centre pixel, the finer axis
@@ -363,7 +363,7 @@ def _resample_to_enu(land: np.ndarray, crs: CRS, transform: Affine, origin: Geod
         idx = np.arange(start, min(start + _CHUNK_CELLS, flat.size))
         rc = np.stack(np.divmod(idx, grid.land.shape[1]), axis=-1)
         lat_lon = frame.enu_to_geodetic(np.column_stack([grid.cell_to_world(rc), np.zeros(len(idx))]))
-        col, row = inverse * to_src.transform(lat_lon[:, 1], lat_lon[:, 0])
+        col, row = inverse @ to_src.transform(lat_lon[:, 1], lat_lon[:, 0])
         col, row = np.floor(col).astype(np.int64), np.floor(row).astype(np.int64)
         ok = (row >= 0) & (row < rows) & (col >= 0) & (col < cols)
         flat[idx[ok]] = land[row[ok], col[ok]]
