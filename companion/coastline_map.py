@@ -131,6 +131,8 @@ class CoastlineMap:
         centre) with `resolution_m` (default: the source pixel's ground size).
         """
         with rasterio.open(path) as src:
+            if src.crs is None:
+                raise ValueError(f"{path}: the raster has no CRS (not georeferenced)")
             data = src.read(1)
             land = (data != 0) if src.nodata is None else (data != 0) & (data != src.nodata)
             crs, transform = CRS.from_wkt(src.crs.to_wkt()), src.transform
@@ -350,7 +352,7 @@ def _resample_to_enu(land: np.ndarray, crs: CRS, transform: Affine, origin: Geod
 
     if resolution_m is None:  # ground size of the centre pixel, the finer axis
         c = pixel_to_enu([cols / 2, cols / 2 + 1, cols / 2], [rows / 2, rows / 2, rows / 2 + 1])
-        resolution_m = float(min(np.linalg.norm(c[1] - c[0]), np.linalg.norm(c[2] - c[0])))
+        resolution_m = round(float(min(np.linalg.norm(c[1] - c[0]), np.linalg.norm(c[2] - c[0]))), 6)
     edge = np.linspace(0.0, 1.0, 65)
     ring_c = np.concatenate([edge * cols, np.full(65, cols), edge[::-1] * cols, np.zeros(65)])
     ring_r = np.concatenate([np.zeros(65), edge * rows, np.full(65, rows), edge[::-1] * rows])
@@ -368,3 +370,21 @@ def _resample_to_enu(land: np.ndarray, crs: CRS, transform: Affine, origin: Geod
         ok = (row >= 0) & (row < rows) & (col >= 0) & (col < cols)
         flat[idx[ok]] = land[row[ok], col[ok]]
     return grid
+
+
+def load_coastline_map(path, origin: GeodeticOrigin, resolution_m: float = 1.0,
+                       bounds_enu=None, margin_m: float = 200.0) -> CoastlineMap:
+    """A map from a GeoTIFF land mask or GeoJSON land polygons, chosen by file suffix.
+
+    A GeoTIFF loads at its own resolution (resampled onto `origin`'s ENU grid unless already on
+    it); resolution_m, bounds_enu and margin_m apply to GeoJSON. Shapefiles are not read (no vector I/O library in the
+    dependencies): convert with `ogr2ogr -f GeoJSON land.geojson land.shp`.
+    """
+    suffix = pathlib.Path(path).suffix.lower()
+    if suffix in (".tif", ".tiff"):
+        return CoastlineMap.from_geotiff(path, origin)
+    if suffix in (".geojson", ".json"):
+        return CoastlineMap.from_geojson(path, origin, resolution_m, bounds_enu, margin_m)
+    if suffix == ".shp":
+        raise ValueError(f"{path}: shapefiles are not supported; convert: ogr2ogr -f GeoJSON out.geojson {path}")
+    raise ValueError(f"{path}: unknown map format {suffix!r} (GeoTIFF .tif or GeoJSON .geojson)")

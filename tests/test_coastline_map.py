@@ -10,7 +10,7 @@ import shapely
 from pyproj import Transformer
 from rasterio.transform import Affine
 
-from companion.coastline_map import CoastlineMap, read_land_polygons_enu
+from companion.coastline_map import CoastlineMap, load_coastline_map, read_land_polygons_enu
 from companion.frames import GeodeticOrigin, LocalFrame
 
 ORIGIN = GeodeticOrigin(21.5975, -158.1040, 3.0)
@@ -201,3 +201,29 @@ def test_haleiwa_inland_is_land(haleiwa):
     assert haleiwa.signed_distance_at(inland)[0] < -400.0
     w = haleiwa.window((0.0, 0.0), 200.0)
     assert w.shape == (200, 200) and 0.0 < w.land.mean() < 1.0 and len(w.coastline_points_m()) > 100
+
+
+def test_load_by_suffix(tmp_path):
+    m = disc_map()
+    m.to_geotiff(tmp_path / "m.tif")
+    moved = GeodeticOrigin(ORIGIN.lat_deg + 0.0005, ORIGIN.lon_deg, ORIGIN.alt_m)  # ~55 m north
+    again = load_coastline_map(tmp_path / "m.tif", moved)
+    assert again.origin == moved and again.resolution_m == pytest.approx(0.5)
+    shift = LocalFrame(moved).geodetic_to_enu(ORIGIN.lat_deg, ORIGIN.lon_deg)[:2]  # old origin, new frame
+    assert again.is_land([shift])[0] and again.distance_to_coast_m([shift + [80.0, 0.0]])[0] == pytest.approx(30.0, abs=0.5)
+    with pytest.raises(ValueError, match="ogr2ogr"):
+        load_coastline_map(tmp_path / "land.shp", ORIGIN)
+
+
+def test_cli_build_and_show(tmp_path, shared_data):
+    from companion.cli import main
+
+    tif, png, tum = tmp_path / "haleiwa.tif", tmp_path / "haleiwa.png", tmp_path / "track.tum"
+    tum.write_text("0 0 0 0 0 0 0 1\n10 -50 100 0 0 0 0 1\n")
+    assert main(["map", "build", str(shared_data / OAHU), "--out", str(tif), "--origin", "21.5975,-158.1040",
+                 "--bounds=-300,-300,300,300", "--margin", "100"]) == 0
+    m = CoastlineMap.from_geotiff(tif)
+    assert m.bounds_enu == (-400.0, -400.0, 400.0, 400.0) and m.resolution_m == 1.0
+    assert m.distance_to_coast_m([[0.0, 0.0]])[0] == pytest.approx(39.0, abs=2.0)
+    assert main(["map", "show", str(tif), "--out", str(png), "--trajectory", str(tum)]) == 0
+    assert png.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
