@@ -71,7 +71,7 @@ def _expand(bounds, margin_m: float) -> tuple[float, float, float, float]:
     return xmin - margin_m, ymin - margin_m, xmax + margin_m, ymax + margin_m
 
 
-@dataclass
+@dataclass(eq=False)
 class CoastlineMap:
     """Binary land mask on a regular grid in the local ENU map frame (water 0, land 1)."""
 
@@ -83,9 +83,11 @@ class CoastlineMap:
     _signed_distance_m: np.ndarray | None = field(default=None, repr=False, compare=False)
 
     def __post_init__(self) -> None:
-        self.land = np.ascontiguousarray(self.land, dtype=np.uint8)
+        self.land = (np.asarray(self.land) != 0).astype(np.uint8)
         if self.land.ndim != 2 or self.land.size == 0:
             raise ValueError(f"land mask must be a non-empty 2-D array, got shape {self.land.shape}")
+        if not self.resolution_m > 0:
+            raise ValueError(f"resolution must be positive, got {self.resolution_m}")
 
     # ----- construction ------------------------------------------------------------------------
 
@@ -101,10 +103,11 @@ class CoastlineMap:
         if not isinstance(geometry, shapely.Geometry):
             geometry = shapely.union_all(list(geometry))
         geometry = shapely.clip_by_rect(geometry, x0, y1 - rows * resolution_m, x0 + cols * resolution_m, y1)
+        polygons = [(g, 1) for g in shapely.get_parts(geometry) if g.geom_type in ("Polygon", "MultiPolygon")]
         land = np.zeros((rows, cols), dtype=np.uint8)
-        if not geometry.is_empty:
+        if polygons:
             rasterio.features.rasterize(
-                [(geometry, 1)], out=land,
+                polygons, out=land,
                 transform=Affine(resolution_m, 0.0, x0, 0.0, -resolution_m, y1),
             )
         return cls(land, float(resolution_m), x0, y1, origin)
@@ -295,7 +298,7 @@ def read_land_polygons_enu(path, frame: LocalFrame) -> shapely.Geometry:
     doc = json.loads(pathlib.Path(path).read_text())
     features = doc.get("features", [doc] if doc.get("type") == "Feature" else [{"geometry": doc}])
     geometries = [shapely.geometry.shape(f["geometry"]) for f in features if f.get("geometry")]
-    polygons = [g for g in geometries if g.geom_type in ("Polygon", "MultiPolygon")]
+    polygons = [shapely.make_valid(g) for g in geometries if g.geom_type in ("Polygon", "MultiPolygon")]
     if len(polygons) < len(geometries):
         log.info("%s: ignored %d non-polygon features (only polygons define land)",
                  path, len(geometries) - len(polygons))
@@ -388,3 +391,12 @@ def load_coastline_map(path, origin: GeodeticOrigin, resolution_m: float = 1.0,
     if suffix == ".shp":
         raise ValueError(f"{path}: shapefiles are not supported; convert: ogr2ogr -f GeoJSON out.geojson {path}")
     raise ValueError(f"{path}: unknown map format {suffix!r} (GeoTIFF .tif or GeoJSON .geojson)")
+
+
+def get_coastline_map(config, bounds_enu=None) -> CoastlineMap | None:
+    """The map named by a companion Config (`map.path` at `origin`); None when no path is set."""
+    if config.map.path is None:
+        return None
+    o = config.origin
+    return load_coastline_map(config.map.path, GeodeticOrigin(o.lat_deg, o.lon_deg, o.alt_m),
+                              config.map.resolution_m, bounds_enu)

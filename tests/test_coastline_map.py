@@ -10,7 +10,7 @@ import shapely
 from pyproj import Transformer
 from rasterio.transform import Affine
 
-from companion.coastline_map import CoastlineMap, load_coastline_map, read_land_polygons_enu
+from companion.coastline_map import CoastlineMap, get_coastline_map, load_coastline_map, read_land_polygons_enu
 from companion.frames import GeodeticOrigin, LocalFrame
 
 ORIGIN = GeodeticOrigin(21.5975, -158.1040, 3.0)
@@ -227,3 +227,36 @@ def test_cli_build_and_show(tmp_path, shared_data):
     assert m.distance_to_coast_m([[0.0, 0.0]])[0] == pytest.approx(39.0, abs=2.0)
     assert main(["map", "show", str(tif), "--out", str(png), "--trajectory", str(tum)]) == 0
     assert png.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
+
+
+def test_get_coastline_map_from_config(tmp_path):
+    from companion.config import Config
+
+    assert get_coastline_map(Config()) is None
+    disc_map().to_geotiff(tmp_path / "m.tif")
+    config = Config.model_validate({"origin": {"lat_deg": ORIGIN.lat_deg, "lon_deg": ORIGIN.lon_deg,
+                                               "alt_m": ORIGIN.alt_m}, "map": {"path": str(tmp_path / "m.tif")}})
+    m = get_coastline_map(config)
+    assert m.origin == ORIGIN and m.resolution_m == 0.5 and m.is_land([[0.0, 0.0]])[0]
+
+
+def test_land_values_normalised():
+    m = CoastlineMap(np.array([[0, 255], [7, 0]]), 1.0, 0.0, 2.0, ORIGIN)
+    np.testing.assert_array_equal(m.land, [[0, 1], [1, 0]])
+    with pytest.raises(ValueError):
+        CoastlineMap(np.zeros((2, 2)), 0.0, 0.0, 0.0, ORIGIN)
+
+
+def test_geojson_self_intersecting_polygon_is_repaired(tmp_path):
+    frame = LocalFrame(ORIGIN)
+    bowtie_enu = np.array([(0, 0), (100, 100), (100, 0), (0, 100), (0, 0)], dtype=float)
+    lla = frame.enu_to_geodetic(np.column_stack([bowtie_enu, np.zeros(5)]))
+    path = tmp_path / "bowtie.geojson"
+    box_enu = np.array([(-50, 40), (20, 40), (20, 60), (-50, 60), (-50, 40)], dtype=float)  # overlaps it
+    box = frame.enu_to_geodetic(np.column_stack([box_enu, np.zeros(5)]))
+    path.write_text(json.dumps({"type": "FeatureCollection", "features": [
+        {"type": "Feature", "geometry": {"type": "Polygon", "coordinates": [ring[:, [1, 0]].tolist()]}}
+        for ring in (lla, box)]}))
+    m = CoastlineMap.from_geojson(path, ORIGIN, margin_m=10.0)
+    np.testing.assert_array_equal(m.is_land([[10.0, 50.0], [90.0, 50.0], [50.0, 10.0], [50.0, 90.0], [-40, 50]]),
+                                  [True, True, False, False, True])
