@@ -181,11 +181,13 @@ class CoastlineMap:
         return LocalFrame(self.origin)
 
     def world_to_cell(self, xy_m: np.ndarray) -> np.ndarray:
-        """(N, 2) int (row, col) of the cells containing ENU points (N, 2); may lie off the grid."""
+        """(N, 2) int (row, col) of the cells containing ENU points (N, 2); may lie off the grid
+        (non-finite points map to (-1, -1))."""
         xy = np.asarray(xy_m, dtype=float).reshape(-1, 2)
         col = np.floor((xy[:, 0] - self.x0_m) / self.resolution_m)
         row = np.floor((self.y1_m - xy[:, 1]) / self.resolution_m)
-        return np.stack([row, col], axis=-1).astype(np.int64)
+        rc = np.stack([row, col], axis=-1)
+        return np.where(np.isfinite(rc), np.clip(rc, -(2.0**62), 2.0**62), -1.0).astype(np.int64)
 
     def cell_to_world(self, rc: np.ndarray) -> np.ndarray:
         """(N, 2) ENU (x, y) of cell centres; fractional (row, col) are continuous pixel positions."""

@@ -62,6 +62,8 @@ def test_is_land_and_off_grid():
     off = np.array([[500.0, 0.0], [0.0, -200.5]])
     assert not m.is_land(off).any() and not m.contains(off).any()
     assert np.isnan(m.distance_to_coast_m(off)).all()
+    bad = np.array([[np.nan, 0.0], [np.inf, 0.0], [0.0, -1e300]])  # bad input: off the grid, no crash
+    assert not m.is_land(bad).any() and np.isnan(m.distance_to_coast_m(bad)).all()
 
 
 def test_uniform_maps_have_infinite_distance():
