@@ -1,0 +1,64 @@
+# coastal-companion configuration. Validated at start-up (`companion config check config.yaml`
+# prints it with every default filled in); unknown keys are errors. Units are in the key names or
+# the comments; extrinsics are T_vehicle_sensor: the sensor's pose in the vehicle frame
+# (x forward, y left, z up, origin on the waterline under the IMU), translation [m] then
+# roll/pitch/yaw [deg] (R = Rz(yaw) Ry(pitch) Rx(roll)).
+
+# WGS84 origin of the local ENU map frame every estimate is expressed in.
+origin:
+  lat_deg: 21.5975
+  lon_deg: -158.104
+  alt_m: 0.0
+
+# Coastline map (maps/README.md): a GeoTIFF land raster (water 0, land 1, <= 1 m/px) or GeoJSON /
+# shapefile land polygons. null = the map of the simulated mission (demo, --sim).
+map:
+  path: null
+  resolution_m: 1.0            # grid used when rasterising vector maps
+  registration_window_m: 200.0 # side of the map window registrations search in
+
+sensors:
+  lidar:                       # Ouster OS1
+    enabled: true
+    hostname: os-122201000000.local
+    udp_port_lidar: 7502
+    udp_port_imu: 7503
+    metadata: null             # sensor metadata JSON; null = fetch it from the sensor
+    lidar_mode: 1024x10
+    timestamp_mode: TIME_FROM_PTP_1588
+    T_vehicle_sensor: {xyz_m: [0.0, 0.0, 1.6], rpy_deg: [0.0, 0.0, 0.0]}
+  imu:                         # SBG Ellipse over a serial port (sbgECom binary protocol)
+    enabled: true
+    port: /dev/ttyUSB0
+    baud: 921600
+    configure_outputs: false   # leave the unit's output configuration as it is
+    imu_rate_hz: 200.0
+    T_vehicle_sensor: {xyz_m: [0.0, 0.0, 0.5], rpy_deg: [180.0, 0.0, 0.0]}  # FRD unit, upright
+  cameras: []                  # e.g. - {name: cam0, device: /dev/video0, camchain: camchain.yaml}
+
+estimator:
+  primary: coastal-kiss        # coastal-kiss | visual
+  fallback: none               # used while the primary is unhealthy: coastal-kiss | visual | none
+
+mavlink:
+  endpoint: udpout:127.0.0.1:14550   # serial:/dev/ttyAMA0:921600 | udpout:HOST:PORT | tcp:HOST:PORT
+  source_system: 1
+  source_component: 197        # MAV_COMP_ID_VISUAL_INERTIAL_ODOMETRY
+  message: odometry            # odometry (ODOMETRY) | vision_position (VISION_POSITION/SPEED_ESTIMATE)
+  rate_hz: 20.0                # steady output rate, 10..30 Hz (EKF3 drops samples < 20 ms apart)
+  reset_jump_m: 2.0            # a correction larger than this increments reset_counter
+  ekf_source: switch           # switch: go to external nav when GPS is lost | always: stay on it
+  ekf_source_set_external: 2   # EK3_SRCn set that uses ExternalNav
+  ekf_source_set_gps: 1
+  signing:
+    key_file: null             # 32-byte MAVLink 2 signing secret (raw or hex); null = unsigned
+    link_id: 0
+    require_signed: false      # refuse unsigned incoming traffic
+  initial_pose:
+    source: autopilot          # autopilot: GPS position and heading at start | config: below
+    lat_deg: null
+    lon_deg: null
+    heading_deg: null
+
+logging:
+  level: INFO
