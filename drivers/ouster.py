@@ -413,3 +413,114 @@ class ScanWriter:
             self._pcap = None
         elif self.fmt == "osf" and not self._osf.is_closed():
             self._osf.close()
+
+
+# ----- live sensor --------------------------------------------------------------------------------
+
+class OusterUdpSource:
+    """Async iterator of LidarScans from a live sensor over UDP, through ouster-sdk's sensor source.
+
+    With `config.metadata` the sensor is not contacted: packets on the configured ports are read
+    with that metadata (the sensor must already stream there). Without it the SDK configures the
+    sensor (lidar mode, timestamp mode, UDP ports) and fetches its metadata over HTTP.
+    Scan times are on the host-monotonic clock: the sensor clock plus the smallest
+    (arrival - column time) offset seen over the last 50 scans. `latency_s` holds the
+    packet-to-scan latency of the last scan (arrival of the completing packet to scan ready).
+    """
+
+    def __init__(self, config, silence_timeout_s: float = 1.0, config_timeout_s: float = 40.0):
+        self.config = config
+        self.name = f"ouster {config.hostname}"
+        self.silence_timeout_s = silence_timeout_s
+        self.config_timeout_s = config_timeout_s
+        self.counters: collections.Counter = collections.Counter()
+        self.healthy = False
+        self.info: core.SensorInfo | None = None
+        self.latency_s = float("nan")
+        self._queue: asyncio.Queue | None = None
+        self._stop = threading.Event()
+        self._thread: threading.Thread | None = None
+
+    def _open(self) -> SensorPacketSource:
+        cfg = self.config
+        sensor_config = core.SensorConfig()
+        sensor_config.udp_port_lidar, sensor_config.udp_port_imu = cfg.udp_port_lidar, cfg.udp_port_imu
+        if cfg.metadata is not None:
+            info = load_sensor_info(cfg.metadata)
+            info.config.udp_port_lidar, info.config.udp_port_imu = cfg.udp_port_lidar, cfg.udp_port_imu
+            return SensorPacketSource([Sensor(cfg.hostname, sensor_config)], [info],
+                                      config_timeout=self.config_timeout_s)
+        sensor_config.lidar_mode = core.LidarMode(cfg.lidar_mode)
+        sensor_config.timestamp_mode = getattr(core.TimestampMode, cfg.timestamp_mode)
+        return SensorPacketSource([Sensor(cfg.hostname, sensor_config)], config_timeout=self.config_timeout_s)
+
+    def __aiter__(self) -> AsyncIterator[LidarScan]:
+        return self
+
+    async def __anext__(self) -> LidarScan:
+        if self._thread is None:
+            self._start(asyncio.get_running_loop())
+        scan = await self._queue.get()
+        if scan is None:
+            raise StopAsyncIteration
+        return scan
+
+    def _start(self, loop: asyncio.AbstractEventLoop) -> None:
+        self._queue = asyncio.Queue()
+        emit = lambda item: loop.call_soon_threadsafe(self._queue.put_nowait, item)  # noqa: E731
+        self._thread = threading.Thread(target=self._run, args=(emit,), name=self.name, daemon=True)
+        self._thread.start()
+
+    def _run(self, emit) -> None:
+        try:
+            source = self._open()
+        except (RuntimeError, OSError, ValueError) as exc:
+            self.counters["open_errors"] += 1
+            log.error("%s: cannot open the sensor source: %s", self.name, exc)
+            emit(None)
+            return
+        self.info = source.sensor_info[0]
+        log.info("%s: reading %s %dx%d on UDP port %d", self.name, self.info.format.udp_profile_lidar,
+                 self.info.h, self.info.w, self.config.udp_port_lidar)
+        try:
+            self._read(source, emit)
+        finally:
+            source.close()
+            emit(None)
+
+    def _read(self, source: SensorPacketSource, emit) -> None:
+        assembler = FrameAssembler(self.info, self.counters, self.name)
+        converter = ScanConverter(self.info, self.counters, self.name)
+        clock = _ClockMap()
+        last_packet_s = time.monotonic()
+        while not self._stop.is_set():
+            event = source.get_packet(0.1)
+            now_s = time.monotonic()
+            packet = event.packet() if event.type == ClientEventType.Packet else None
+            if isinstance(packet, core.LidarPacket):
+                arrival_s = packet.host_timestamp * 1e-9 + (now_s - time.time())  # wall -> monotonic
+                last_packet_s = now_s
+                if not self.healthy:
+                    log.info("%s: receiving lidar packets", self.name)
+                    self.healthy = True
+                clock.observe(arrival_s, _last_column_time_ns(packet) * 1e-9)
+                frame = assembler.add(packet)
+                scan = converter.convert(frame, clock.end_scan()) if frame is not None else None
+                if scan is not None:
+                    self.latency_s = time.monotonic() - arrival_s
+                    emit(scan)
+            elif packet is not None:
+                self.counters["imu_packets"] += 1
+            elif event.type == ClientEventType.Error:
+                self.counters["read_errors"] += 1
+                log.error("%s: client error", self.name)
+            if now_s - last_packet_s > self.silence_timeout_s and (self.healthy or not self.counters["silences"]):
+                self.counters["silences"] += 1
+                self.healthy = False
+                log.warning("%s: no lidar packets for %.1f s", self.name, now_s - last_packet_s)
+        self.counters["dropped_by_client"] = source.dropped_packets
+
+    def close(self) -> None:
+        self._stop.set()
+        if self._thread is not None:
+            self._thread.join(timeout=2.0)

@@ -1,16 +1,20 @@
 """Ouster reader on real captures, bad input, and the simulator's writer round trip."""
 from __future__ import annotations
 
+import asyncio
 import collections
 import logging
 import shutil
+import socket
 
 import numpy as np
 import pytest
 from ouster.sdk import core, pcap
 
+from companion.config import LidarSensor
 from drivers.ouster import (
     FrameAssembler,
+    OusterUdpSource,
     ScanConverter,
     ScanReader,
     ScanWriter,
@@ -203,3 +207,66 @@ def test_low_bandwidth_profile_quantises_to_8_mm(tmp_path):
     write_metadata(info, tmp_path / "lidar.json")
     (scan,) = read_scans(path)
     assert np.abs(scan.range_m - range_m).max() <= 0.004 + 1e-5
+
+
+# ----- live UDP source (loopback replay of a real capture) ---------------------------------------
+
+def _free_udp_ports(n=2):
+    socks = [socket.socket(socket.AF_INET, socket.SOCK_DGRAM) for _ in range(n)]
+    for s in socks:
+        s.bind(("127.0.0.1", 0))
+    ports = [s.getsockname()[1] for s in socks]
+    for s in socks:
+        s.close()
+    return ports
+
+
+def test_udp_source_replays_capture_over_loopback(shared_data):
+    pcap_path, meta_path = _paths(shared_data, OS128)
+    packets = [(bytes(p.buf), isinstance(p, core.LidarPacket))
+               for _, p in pcap.PcapPacketSource(str(pcap_path), meta=[str(meta_path)])]
+    lidar_port, imu_port = _free_udp_ports()
+    config = LidarSensor(hostname="127.0.0.1", udp_port_lidar=lidar_port, udp_port_imu=imu_port,
+                         metadata=meta_path)
+    lidar_index = [i for i, (_, is_lidar) in enumerate(packets) if is_lidar]
+    dropped = {lidar_index[70], lidar_index[71]}  # two packets of the second sweep
+
+    async def replay():
+        source = OusterUdpSource(config, silence_timeout_s=0.3)
+        stream = source.__aiter__()
+        first = asyncio.ensure_future(stream.__anext__())
+        await asyncio.sleep(0.5)
+        assert not source.healthy and source.counters["silences"] == 1  # nothing sent yet
+        with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as sock:
+            for i, (buf, is_lidar) in enumerate(packets):
+                if i not in dropped:
+                    sock.sendto(buf, ("127.0.0.1", lidar_port if is_lidar else imu_port))
+                if i % 4 == 0:  # paced: the loopback socket buffer holds ~25 packets
+                    await asyncio.sleep(0.001)
+        scans = [await asyncio.wait_for(first, 5)]
+        scans += [await asyncio.wait_for(stream.__anext__(), 5) for _ in range(2)]
+        healthy_while_streaming = source.healthy
+        await asyncio.sleep(0.5)
+        source.close()
+        return source, scans, healthy_while_streaming
+
+    source, scans, healthy_while_streaming = asyncio.run(replay())
+    assert healthy_while_streaming and not source.healthy and source.counters["silences"] == 2
+    assert [s.complete for s in scans] == [True, False, True]
+    assert [s.range_m.shape for s in scans] == [(128, 1024)] * 3
+    assert (scans[0].range_m > 0).sum() == 107_647  # the same sweep as read from the pcap
+    assert source.counters["partial_scans"] == 1 and source.counters["dropped_packets"] == 2
+    assert np.all(np.diff([s.t_s for s in scans]) > 0)
+    assert 0 < source.latency_s < 0.5
+
+
+def test_udp_source_with_unreadable_metadata_ends(tmp_path, caplog):
+    source = OusterUdpSource(LidarSensor(hostname="127.0.0.1", metadata=tmp_path / "missing.json"))
+
+    async def drain():
+        return [scan async for scan in source]
+
+    with caplog.at_level(logging.ERROR):
+        assert asyncio.run(drain()) == []
+    assert source.counters["open_errors"] == 1 and not source.healthy
+    assert "cannot open the sensor source" in caplog.text
