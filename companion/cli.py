@@ -34,7 +34,9 @@ def _available(module: str) -> bool:
 
 
 def build_parser() -> argparse.ArgumentParser:
-    parser = argparse.ArgumentParser(prog="companion", description=__doc__.splitlines()[0])
+    parser = argparse.ArgumentParser(
+        prog="companion", description="GPS-free coastline navigation companion for surface vessels"
+    )
     parser.add_argument("--version", action="version", version=f"coastal-companion {__version__}")
     parser.add_argument("-v", "--verbose", action="store_true", help="debug logging")
     sub = parser.add_subparsers(dest="command", required=True, metavar="COMMAND")
