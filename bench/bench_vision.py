@@ -33,7 +33,7 @@ import numpy as np  # noqa: E402
 from companion.config import load_config  # noqa: E402
 from companion.frames import T_from_xyz_rpy  # noqa: E402
 from companion.vision.boundary import COASTLINE, extract_boundary  # noqa: E402
-from companion.vision.camera_model import PinholeCamera  # noqa: E402
+from companion.vision.camera_model import pinhole_camera  # noqa: E402
 from companion.vision.eval_seg import evaluate_dir, format_table  # noqa: E402
 from companion.vision.horizon import HorizonEstimator  # noqa: E402
 from companion.vision.segment.base import get_segmenter  # noqa: E402
@@ -42,7 +42,7 @@ from companion.vision.synthetic import render_scene  # noqa: E402
 
 ROOT = Path(__file__).resolve().parents[1]
 MARITIME = ROOT.parent / "shared" / "data" / "maritime"
-CAMERA = PinholeCamera(620.0, 620.0, 479.5, 299.5, 960, 600, dist=(-0.12, 0.03, 0.0005, -0.0003))
+CAMERA = pinhole_camera(960, 600, 620.0, dist=(-0.12, 0.03, 0.0005, -0.0003))
 
 
 def bench_fps(vision, frames: int = 30) -> dict:

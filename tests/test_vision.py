@@ -13,14 +13,14 @@ from companion.config import CpuSegmenterConfig, HorizonConfig, SegmenterConfig,
 from companion.frames import T_from_xyz_rpy, rot_from_rpy
 from companion.vision import eval_seg
 from companion.vision.boundary import COASTLINE, HORIZON, extract_boundary
-from companion.vision.camera_model import PinholeCamera
+from companion.vision.camera_model import pinhole_camera
 from companion.vision.horizon import HorizonEstimator, check_fit, fit_line_ransac, horizon_dip_rad
 from companion.vision.seg_metrics import SegScores, horizon_rows_from_mask
 from companion.vision.segment.base import BACKGROUND, LAND, SKY, WATER, get_segmenter, labels_from_water_sky
 from companion.vision.shoreline import ShorelineProjector, vehicle_attitude_from_camera
 from companion.vision.synthetic import LAND_BGR, SKY_BGR, render_scene
 
-CAMERA = PinholeCamera(620.0, 620.0, 479.5, 299.5, 960, 600, dist=(-0.12, 0.03, 0.0005, -0.0003))
+CAMERA = pinhole_camera(960, 600, 620.0, dist=(-0.12, 0.03, 0.0005, -0.0003))
 render = render_scene
 
 

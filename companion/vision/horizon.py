@@ -13,7 +13,8 @@ import numpy as np
 
 from companion.config import HorizonConfig
 from companion.vision.boundary import COASTLINE, HORIZON, Boundary
-from companion.vision.camera_model import R_FLU_OPTICAL, PinholeCamera
+from companion.vision.camera_model import R_FLU_OPTICAL, undistort_pixels
+from drivers.camera import CameraModel
 
 EARTH_RADIUS_M = 6_371_000.0
 
@@ -118,7 +119,7 @@ class HorizonEstimate:
     n_points: int = 0
 
 
-def attitude_from_line(normal: np.ndarray, rho: float, camera: PinholeCamera, dip_rad: float) -> tuple[float, float]:
+def attitude_from_line(normal: np.ndarray, rho: float, camera: CameraModel, dip_rad: float) -> tuple[float, float]:
     """(roll, pitch) of the camera from the horizon line n . p = rho in ideal pixel coordinates."""
     line_px = np.array([normal[0], normal[1], -rho])
     up_optical = camera.K.T @ line_px  # plane normal through the camera centre and the line
@@ -132,7 +133,7 @@ def attitude_from_line(normal: np.ndarray, rho: float, camera: PinholeCamera, di
 class HorizonEstimator:
     """Boundary points -> camera roll/pitch with a covariance, or a rejection with its reason."""
 
-    def __init__(self, config: HorizonConfig, camera: PinholeCamera, camera_height_m: float):
+    def __init__(self, config: HorizonConfig, camera: CameraModel, camera_height_m: float):
         self.config = config
         self.camera = camera
         self.dip_rad = horizon_dip_rad(camera_height_m)
@@ -142,12 +143,12 @@ class HorizonEstimator:
         keep = boundary.kind == HORIZON
         if self.config.use_coastline_points:
             keep |= boundary.kind == COASTLINE
-        uv = self.camera.undistort_pixels(boundary.uv[keep])
+        uv = undistort_pixels(self.camera, boundary.uv[keep])
         if len(uv) < 2:
             return self._reject(f"{len(uv)} horizon points", len(uv))
         cfg = self.config
         fit = fit_line_ransac(uv, cfg.ransac_threshold_px, cfg.ransac_iterations)
-        reason = check_fit(fit, len(uv), self.camera.width, cfg)
+        reason = check_fit(fit, len(uv), self.camera.size[0], cfg)
         if reason:
             return self._reject(reason, len(uv), fit)
         roll, pitch = attitude_from_line(fit.normal, fit.rho, self.camera, self.dip_rad)

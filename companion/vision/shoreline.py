@@ -13,7 +13,8 @@ import numpy as np
 
 from companion.config import ShorelineConfig
 from companion.frames import rot_from_rpy, rpy_from_rot
-from companion.vision.camera_model import R_FLU_OPTICAL, PinholeCamera
+from companion.vision.camera_model import R_FLU_OPTICAL, undistort_normalized
+from drivers.camera import CameraModel
 
 
 @dataclass(frozen=True)
@@ -36,7 +37,7 @@ def vehicle_attitude_from_camera(roll_cam_rad: float, pitch_cam_rad: float, R_ve
 
 
 class ShorelineProjector:
-    def __init__(self, config: ShorelineConfig, camera: PinholeCamera, T_vehicle_camera: np.ndarray,
+    def __init__(self, config: ShorelineConfig, camera: CameraModel, T_vehicle_camera: np.ndarray,
                  camera_height_m: float | None = None):
         self.config = config
         self.camera = camera
@@ -51,7 +52,7 @@ class ShorelineProjector:
         """Pixels (N, 2) with the vehicle's roll/pitch (frames.rot_from_rpy convention) -> water-plane
         points; rays above the horizon, flatter than min_depression_deg or beyond max_range_m are dropped."""
         uv = np.asarray(uv, dtype=float).reshape(-1, 2)
-        xy = self.camera.undistort_normalized(uv)
+        xy = undistort_normalized(self.camera, uv)
         rays_optical = np.column_stack([xy, np.ones(len(xy))])
         R_level_vehicle = rot_from_rpy(roll_rad, pitch_rad, 0.0)
         rays = rays_optical @ (R_level_vehicle @ self.R_vehicle_optical).T
@@ -65,7 +66,7 @@ class ShorelineProjector:
         scale = h / -rays[:, 2]
         p_level3 = (R_level_vehicle @ self.t_vehicle_camera)[None, :] + scale[:, None] * rays
         p_vehicle = p_level3 @ R_level_vehicle  # R^T applied to each row
-        f = 0.5 * (self.camera.fx + self.camera.fy)
+        f = 0.5 * (self.camera.K[0, 0] + self.camera.K[1, 1])
         var_eps = (self.config.pixel_sigma_px / f) ** 2 + attitude_sigma_rad**2
         sigma = np.sqrt((h / np.sin(depression) ** 2) ** 2 * var_eps
                         + (self.config.camera_height_sigma_m / np.tan(depression)) ** 2)
