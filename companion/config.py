@@ -140,7 +140,10 @@ class CpuSegmenterConfig(Section):
     refine_boundaries: bool = True  # change-point search of each boundary on the full-res column
     max_water_b: float = 14.0  # Lab b* above which a 'water' region is rejected as sand/vegetation
     min_water_separation: float = Field(1.0, ge=0)  # Mahalanobis distance water vs land model, below: no water
-    max_sky_texture: float = 2.5  # log local contrast above which the top layer is land, not sky
+    max_sky_texture: float = 3.5  # log local contrast above which the top layer is land, not sky
+    max_sky_b: float = 8.0  # Lab b* above which the top layer is land (vegetation, sand), not sky
+    min_land_warmth: float = 2.0  # land must exceed sky and water in Lab b* by this, else no land layer
+    geometry_margin: float = Field(0.1, ge=0, le=0.4)  # no water in the top, no sky in the bottom fraction
 
 
 class GroundedSam2Config(Section):

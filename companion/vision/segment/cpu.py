@@ -35,6 +35,7 @@ class Gaussian:
 
     coef: np.ndarray  # (3, D): mean(q) = coef[0] + q @ coef[1:]
     cov: np.ndarray  # (D, D)
+    pixel_mean: np.ndarray  # (D,) plain mean of the pixels it was fitted to
 
     @classmethod
     def fit(cls, x: np.ndarray, q: np.ndarray, var_floor: np.ndarray, ridge: float = 1.0) -> Gaussian:
@@ -45,7 +46,7 @@ class Gaussian:
         coef = np.vstack([x_mean - q_mean @ slope, slope])
         resid = x - cls._predict(coef, q)
         cov = resid.T @ resid / max(1, len(x) - 1) + np.diag(var_floor)
-        return cls(coef, cov)
+        return cls(coef, cov, x_mean)
 
     @staticmethod
     def _predict(coef: np.ndarray, q: np.ndarray) -> np.ndarray:
@@ -125,7 +126,7 @@ class CpuSegmenter(Segmenter):
         self.strip_max_px = strip_max_px
         self.models: list[Gaussian] | None = None
         self.water_found = False
-        self.counters = {"frames": 0, "no_water": 0, "no_sky": 0, "bad_input": 0}
+        self.counters = {"frames": 0, "no_water": 0, "no_sky": 0, "no_land": 0, "bad_input": 0}
 
     def reset(self) -> None:
         self.models = None
@@ -146,18 +147,19 @@ class CpuSegmenter(Segmenter):
         warm = self.config.warm_start and self.models is not None
         models = self.models if warm else self._initial_models(x, y, work_h)
         iterations = self.config.warm_em_iterations if warm else self.config.em_iterations
-        water_ok = sky_ok = True
+        present = {_SKY: True, _LAND: True, _WATER: True}
         for _ in range(iterations):
-            s, w = column_layers(self._log_likelihoods(models, x, y, (work_h, work_w), water_ok, sky_ok))
+            s, w = column_layers(self._log_likelihoods(models, x, y, (work_h, work_w), present))
             models = self._refit(models, x, y, s, w, work_h)
-            water_ok = water_ok and self._water_plausible(models, (w < work_h).mean())
-            sky_ok = sky_ok and self._sky_plausible(models, (s > 0).mean())
-        if not (water_ok and sky_ok):
-            s, w = column_layers(self._log_likelihoods(models, x, y, (work_h, work_w), water_ok, sky_ok))
-            self.counters["no_water"] += not water_ok
-            self.counters["no_sky"] += not sky_ok
-        self.water_found = water_ok
-        self.models = models if water_ok and sky_ok else None
+        present = self._plausible(models, s, w, work_h)
+        if not all(present.values()):  # drop the implausible layers and settle the others once more
+            s, w = column_layers(self._log_likelihoods(models, x, y, (work_h, work_w), present))
+            models = self._refit(models, x, y, s, w, work_h)
+            s, w = column_layers(self._log_likelihoods(models, x, y, (work_h, work_w), present))
+        for layer, name in ((_WATER, "no_water"), (_SKY, "no_sky"), (_LAND, "no_land")):
+            self.counters[name] += not present[layer]
+        self.water_found = present[_WATER]
+        self.models = models if all(present.values()) else None
         s_full, w_full = self._upsample(s, w, work_h, height, width)
         if self.config.refine_boundaries:
             half = int(np.ceil(3.0 * height / work_h))
@@ -167,25 +169,34 @@ class CpuSegmenter(Segmenter):
 
     # ----- class models ---------------------------------------------------------------------------
 
-    @staticmethod
-    def _initial_models(x, y, work_h) -> list[Gaussian]:
-        """Sky from the top rows, water from the bottom rows, land a broad model of the whole image."""
+    def _initial_models(self, x, y, work_h) -> list[Gaussian]:
+        """Sky from the top rows, water from the bottom rows (the pixels of both that look like sky /
+        water where there are enough), land from the warmest (highest Lab b*: vegetation, sand, rock
+        in daylight against blue-grey sky and water) pixels in between."""
+        cfg = self.config
         top = y[:, 0] < max(2, work_h // 12) / work_h
         bottom = y[:, 0] > 1.0 - max(2, work_h // 8) / work_h
-        land = Gaussian.fit(x, y, _VAR_FLOOR)
+        between = ~top & ~bottom
+        sky_like = (y[:, 0] < 0.5) & (x[:, 2] <= cfg.max_sky_b) & (x[:, 3] <= cfg.max_sky_texture)
+        top = top & sky_like if (top & sky_like).sum() >= 30 else (sky_like if sky_like.sum() >= 30 else top)
+        water_like = bottom & (x[:, 2] <= cfg.max_water_b)
+        bottom = water_like if water_like.sum() >= 30 else bottom
+        warm = between & (x[:, 2] >= np.percentile(x[between, 2], 85))
+        land = Gaussian.fit(x[warm], y[warm], _VAR_FLOOR)
         land.cov *= 2.0
         return [Gaussian.fit(x[top], y[top], _VAR_FLOOR), land, Gaussian.fit(x[bottom], y[bottom], _VAR_FLOOR)]
 
-    @staticmethod
-    def _log_likelihoods(models, x, y, shape, water_ok: bool, sky_ok: bool) -> np.ndarray:
+    def _log_likelihoods(self, models, x, y, shape, present: dict[int, bool]) -> np.ndarray:
         ll = np.stack([m.log_likelihood(x, y).reshape(shape) for m in models])
         ll = np.maximum(ll, -50.0)  # outliers (sparkles, masts) cost a bounded amount
         for k in range(3):
             ll[k] = cv2.blur(ll[k], (3, 3))
-        if not water_ok:
-            ll[_WATER] = -1e6
-        if not sky_ok:
-            ll[_SKY] = -1e6
+        margin = int(round(self.config.geometry_margin * shape[0]))
+        ll[_WATER, :margin] = -1e6  # the top of the view is above the horizon, the bottom below it
+        ll[_SKY, shape[0] - margin :] = -1e6
+        for layer, ok in present.items():
+            if not ok:
+                ll[layer] = -1e6
         return ll
 
     @staticmethod
@@ -199,19 +210,21 @@ class CpuSegmenter(Segmenter):
             refit.append(Gaussian.fit(x[keep], y[keep], _VAR_FLOOR) if keep.sum() >= 20 else model)
         return refit
 
-    def _water_plausible(self, models, water_fraction: float) -> bool:
-        """Water must exist, not be sand/vegetation coloured, and differ from the land model."""
-        water, land = models[_WATER], models[_LAND]
-        y_water = np.array([0.9, 0.0])
-        if water_fraction == 0.0 or water.mean(y_water)[2] > self.config.max_water_b:
-            return False
-        diff = water.mean(y_water) - land.mean(y_water)
-        separation = float(np.sqrt(diff @ np.linalg.solve(0.5 * (water.cov + land.cov), diff)))
-        return separation >= self.config.min_water_separation
-
-    def _sky_plausible(self, models, sky_fraction: float) -> bool:
-        """Sky is smooth: a textured 'sky' layer is land filling the top of the view (near a cliff)."""
-        return sky_fraction > 0.0 and models[_SKY].mean(np.array([0.1, 0.0]))[3] <= self.config.max_sky_texture
+    def _plausible(self, models, s, w, work_h) -> dict[int, bool]:
+        """Which layers the frame really has:
+        water not sand/vegetation coloured and distinct from land; daylight sky smooth and blue to
+        white (else it is land filling the top of the view); land warmer (Lab b*) than sky and water
+        (else the 'land' layer is a band of far water or haze on an open horizon)."""
+        cfg = self.config
+        sky, land, water = models
+        b = 2
+        water_ok = (w < work_h).any() and water.pixel_mean[b] <= cfg.max_water_b
+        if water_ok and ((w - s) > 0).any():
+            diff = water.pixel_mean - land.pixel_mean
+            water_ok = float(np.sqrt(diff @ np.linalg.solve(0.5 * (water.cov + land.cov), diff))) >= cfg.min_water_separation
+        sky_ok = (s > 0).any() and sky.pixel_mean[3] <= cfg.max_sky_texture and sky.pixel_mean[b] <= cfg.max_sky_b
+        land_ok = land.pixel_mean[b] - max(sky.pixel_mean[b], water.pixel_mean[b]) >= cfg.min_land_warmth
+        return {_SKY: bool(sky_ok), _LAND: bool(land_ok), _WATER: bool(water_ok)}
 
     # ----- full-resolution boundaries -------------------------------------------------------------
 
