@@ -33,7 +33,7 @@ import numpy as np  # noqa: E402
 from companion.config import load_config  # noqa: E402
 from companion.frames import T_from_xyz_rpy  # noqa: E402
 from companion.vision.boundary import COASTLINE, extract_boundary  # noqa: E402
-from companion.vision.camera_model import pinhole_camera  # noqa: E402
+from companion.vision.camera_model import T_vehicle_optical_from_body, pinhole_camera  # noqa: E402
 from companion.vision.eval_seg import evaluate_dir, format_table  # noqa: E402
 from companion.vision.horizon import HorizonEstimator  # noqa: E402
 from companion.vision.segment.base import get_segmenter  # noqa: E402
@@ -87,7 +87,7 @@ def bench_horizon(vision, n: int = 16, seed: int = 7) -> dict:
 
 def bench_shoreline(vision, ranges_m=(15.0, 30.0, 60.0, 120.0, 240.0), height_m: float = 2.0) -> list[dict]:
     seg = get_segmenter(vision.segmenter)
-    projector = ShorelineProjector(vision.shoreline, CAMERA, T_from_xyz_rpy(0, 0, height_m, 0, 0, 0))
+    projector = ShorelineProjector(vision.shoreline, CAMERA, T_vehicle_optical_from_body(T_from_xyz_rpy(0, 0, height_m, 0, 0, 0)))
     rows = []
     for i, wall_x in enumerate(ranges_m):
         image, _ = render_scene(CAMERA, 0.0, np.radians(1.0), height_m, wall_x_m=wall_x, seed=i)

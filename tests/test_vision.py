@@ -13,7 +13,7 @@ from companion.config import CpuSegmenterConfig, HorizonConfig, SegmenterConfig,
 from companion.frames import T_from_xyz_rpy, rot_from_rpy
 from companion.vision import eval_seg
 from companion.vision.boundary import COASTLINE, HORIZON, extract_boundary
-from companion.vision.camera_model import pinhole_camera
+from companion.vision.camera_model import R_FLU_OPTICAL, T_vehicle_optical_from_body, pinhole_camera
 from companion.vision.horizon import HorizonEstimator, check_fit, fit_line_ransac, horizon_dip_rad
 from companion.vision.seg_metrics import SegScores, horizon_rows_from_mask
 from companion.vision.segment.base import BACKGROUND, LAND, SKY, WATER, get_segmenter, labels_from_water_sky
@@ -96,7 +96,7 @@ def test_shoreline_range_of_exact_coast_pixels():
     roll, pitch = np.radians(2.0), np.radians(1.5)
     _, truth = render(CAMERA, roll, pitch, height_m, wall_x_m=wall_x_m)
     coast = extract_boundary(truth).select(COASTLINE)
-    projector = ShorelineProjector(ShorelineConfig(), CAMERA, T_from_xyz_rpy(0, 0, height_m, 0, 0, 0))
+    projector = ShorelineProjector(ShorelineConfig(), CAMERA, T_vehicle_optical_from_body(T_from_xyz_rpy(0, 0, height_m, 0, 0, 0)))
     pts = projector.project(coast.uv, roll, pitch)
     assert len(pts) > 900
     # the half-pixel boundary sits on the wall foot within the range change of half a pixel
@@ -110,7 +110,7 @@ def test_shoreline_pipeline_range_within_uncertainty_and_sigma_grows_with_range(
     labels = get_segmenter(SegmenterConfig()).segment(image)
     coast = extract_boundary(labels).select(COASTLINE)
     # camera pitched 2 deg down on a level vehicle: the mount carries the pitch
-    T_vehicle_camera = T_from_xyz_rpy(0.3, 0, height_m, 0, np.radians(2.0), 0)
+    T_vehicle_camera = T_vehicle_optical_from_body(T_from_xyz_rpy(0.3, 0, height_m, 0, np.radians(2.0), 0))
     pts = ShorelineProjector(ShorelineConfig(), CAMERA, T_vehicle_camera).project(coast.uv, 0.0, 0.0)
     x_err = pts.p_level_m[:, 0] - 0.3 - wall_x_m
     assert len(pts) > 900
@@ -122,8 +122,8 @@ def test_shoreline_pipeline_range_within_uncertainty_and_sigma_grows_with_range(
 
 
 def test_vehicle_attitude_from_a_pitched_camera_mount():
-    R_vc = rot_from_rpy(0.0, np.radians(5.0), 0.0)
-    roll, pitch = vehicle_attitude_from_camera(np.radians(1.0), np.radians(7.0), R_vc)
+    R_vehicle_optical = rot_from_rpy(0.0, np.radians(5.0), 0.0) @ R_FLU_OPTICAL
+    roll, pitch = vehicle_attitude_from_camera(np.radians(1.0), np.radians(7.0), R_vehicle_optical)
     assert abs(np.degrees(pitch) - 2.0) < 0.05 and abs(np.degrees(roll) - 1.0) < 0.05
 
 
@@ -140,7 +140,8 @@ def test_image_without_water_is_a_failure_not_a_crash():
     boundary = extract_boundary(labels)
     assert len(boundary.cols) == 0
     assert not HorizonEstimator(HorizonConfig(), CAMERA, 2.0).estimate(boundary).valid
-    assert len(ShorelineProjector(ShorelineConfig(), CAMERA, np.eye(4), 2.0).project(boundary.uv, 0, 0)) == 0
+    projector = ShorelineProjector(ShorelineConfig(), CAMERA, T_vehicle_optical_from_body(np.eye(4)), 2.0)
+    assert len(projector.project(boundary.uv, 0, 0)) == 0
     scores = SegScores()
     scores.add(labels, 0.01)
     assert scores.summary()["failure_rate"] == 1.0

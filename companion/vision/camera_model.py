@@ -9,6 +9,14 @@ from drivers.camera import CameraModel
 R_FLU_OPTICAL = np.array([[0.0, 0.0, 1.0], [-1.0, 0.0, 0.0], [0.0, -1.0, 0.0]])
 
 
+def T_vehicle_optical_from_body(T_vehicle_body: np.ndarray) -> np.ndarray:
+    """Pose of the optical frame from the pose of the camera's FLU body (both in the vehicle frame);
+    recordings and Kalibr camchains give the optical one."""
+    T = np.array(T_vehicle_body, dtype=float)
+    T[:3, :3] = T[:3, :3] @ R_FLU_OPTICAL
+    return T
+
+
 def pinhole_camera(width: int, height: int, fx: float, dist=(0.0, 0.0, 0.0, 0.0), name: str = "cam0") -> CameraModel:
     """Square-pixel radtan camera with the principal point at the image centre."""
     K = np.array([[fx, 0.0, (width - 1) / 2.0], [0.0, fx, (height - 1) / 2.0], [0.0, 0.0, 1.0]])

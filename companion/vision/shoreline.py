@@ -29,20 +29,26 @@ class ShorelinePoints:
         return len(self.range_m)
 
 
-def vehicle_attitude_from_camera(roll_cam_rad: float, pitch_cam_rad: float, R_vehicle_camera: np.ndarray) -> tuple[float, float]:
-    """Vehicle (roll, pitch) from the camera's horizon attitude and its mounting rotation."""
-    R_level_vehicle = rot_from_rpy(roll_cam_rad, pitch_cam_rad, 0.0) @ np.asarray(R_vehicle_camera).T
+def vehicle_attitude_from_camera(roll_cam_rad: float, pitch_cam_rad: float, R_vehicle_optical: np.ndarray) -> tuple[float, float]:
+    """Vehicle (roll, pitch) from the camera body's horizon attitude (horizon.py convention) and the
+    rotation of the camera's optical frame in the vehicle frame."""
+    R_vehicle_body = np.asarray(R_vehicle_optical) @ R_FLU_OPTICAL.T
+    R_level_vehicle = rot_from_rpy(roll_cam_rad, pitch_cam_rad, 0.0) @ R_vehicle_body.T
     roll, pitch, _ = rpy_from_rot(R_level_vehicle)
     return float(roll), float(pitch)
 
 
 class ShorelineProjector:
-    def __init__(self, config: ShorelineConfig, camera: CameraModel, T_vehicle_camera: np.ndarray,
+    """T_vehicle_optical: pose of the camera's optical frame (x right, y down, z ahead) in the vehicle
+    frame, as recordings (T_vehicle_sensor) and Kalibr give it; camera_height_m: of the camera centre
+    above the water (default: config, else the translation's z, i.e. vehicle origin at the waterline)."""
+
+    def __init__(self, config: ShorelineConfig, camera: CameraModel, T_vehicle_optical: np.ndarray,
                  camera_height_m: float | None = None):
         self.config = config
         self.camera = camera
-        self.R_vehicle_optical = np.asarray(T_vehicle_camera)[:3, :3] @ R_FLU_OPTICAL
-        self.t_vehicle_camera = np.asarray(T_vehicle_camera)[:3, 3]
+        self.R_vehicle_optical = np.asarray(T_vehicle_optical, dtype=float)[:3, :3]
+        self.t_vehicle_camera = np.asarray(T_vehicle_optical, dtype=float)[:3, 3]
         height = camera_height_m if camera_height_m is not None else config.camera_height_m
         self.camera_height_m = float(height if height is not None else self.t_vehicle_camera[2])
         if self.camera_height_m <= 0:
