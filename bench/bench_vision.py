@@ -5,8 +5,10 @@
 Sections (printed as tables, all written to bench/results/vision.json):
 - maritime: the real ViCoS photographs (../shared/data/maritime): horizon row / roll error
   against the boat's IMU horizon, failures, FPS at their 512x384;
-- sim: every folder given with --sim (images/ + labels/, e.g. simulator frames of the three presets):
-  mIoU, water/sky/land IoU, shoreline p95, failure rate, FPS;
+- sim: frames rendered here by the simulator (companion.sim, when installed) for the three presets,
+  and every folder given with --sim (images/ + labels/): mIoU, water/sky/land IoU, shoreline p95,
+  failure rate, FPS; on the rendered frames also the horizon roll/pitch error against the true camera
+  attitude and the shoreline range error against the true waterline range, binned by range;
 - fps_960x600: the CPU backend at 960x600 on ONE core (OpenCV and BLAS limited to one thread),
   cold (state reset every frame) and warm (a frame sequence), by wall clock and by the process's
   CPU time (the fair one-core number on a shared machine);
@@ -101,12 +103,119 @@ def bench_shoreline(vision, ranges_m=(15.0, 30.0, 60.0, 120.0, 240.0), height_m:
     return rows
 
 
+SIM_PRESETS = ("makalii-short", "kaneohe-short", "anahulu-short")
+RANGE_BINS_M = (0.0, 25.0, 50.0, 100.0, 200.0, 400.0, np.inf)
+
+
+def render_sim(out: Path, preset: str, frames: int) -> list[dict]:
+    """Render `frames` instants (all cameras) of a preset into out/images|labels; returns per image the
+    truth needed for attitude and range: camera model, T_map_optical, hit range image."""
+    from companion.sim.camera import CameraRig, default_cameras, get_render_style
+    from companion.sim.config import load_sim_config
+    from companion.sim.mission import build_mission
+    from drivers.camera import CameraModel
+
+    config = load_sim_config(preset)
+    mission = build_mission(config)
+    rig = CameraRig(mission.world, default_cameras(3), get_render_style(config.preset), seed=config.seed)
+    (out / "images").mkdir(parents=True, exist_ok=True)
+    (out / "labels").mkdir(exist_ok=True)
+    truth = []
+    span_s = min(60.0, config.duration_s - 10.0)
+    for k in range(frames):
+        t_s = config.t0_s + 5.0 + k * span_s / frames
+        T_map_vehicle = mission.vessel.pose_at(t_s)
+        for i, frame in enumerate(rig.render(t_s, T_map_vehicle)):
+            name = f"{k:03d}_cam{i}"
+            cv2.imwrite(str(out / "images" / f"{name}.png"), frame.image_bgr)
+            cv2.imwrite(str(out / "labels" / f"{name}.png"), frame.labels)
+            lens = rig.cameras[i].spec.model
+            camera = CameraModel(name=name, K=lens.K(), dist=np.asarray(lens.distortion_coeffs, float),
+                                 size=(lens.width, lens.height))
+            truth.append({"name": name, "camera": camera, "T_map_optical": T_map_vehicle @ rig.cameras[i].T_vehicle_cam,
+                          "range_m": frame.range_m, "labels": frame.labels})
+    return truth
+
+
+def sim_geometry(vision, folder: Path, truth: list[dict]) -> dict:
+    """Horizon attitude error (frames with a water-sky horizon) and shoreline range error by range,
+    both with the true camera attitude and height (the range error isolates segmentation+geometry)."""
+    from companion.frames import rpy_from_rot
+    from companion.vision.camera_model import R_FLU_OPTICAL
+
+    seg = get_segmenter(vision.segmenter)
+    attitude_err, rejected, range_rows = [], 0, []
+    for item in truth:
+        image = cv2.imread(str(folder / "images" / f"{item['name']}.png"))
+        seg.reset()
+        boundary = extract_boundary(seg.segment(image))
+        T = item["T_map_optical"]
+        height_m = float(T[2, 3])
+        roll, pitch, _ = rpy_from_rot(T[:3, :3] @ R_FLU_OPTICAL.T)
+        est = HorizonEstimator(vision.horizon, item["camera"], height_m).estimate(boundary)
+        if (extract_boundary(item["labels"]).kind == 1).sum() > 0.4 * image.shape[1]:
+            if est.valid:
+                attitude_err.append([est.roll_rad - roll, est.pitch_rad - pitch])
+            else:
+                rejected += 1
+        coast = boundary.select(COASTLINE)
+        projector = ShorelineProjector(vision.shoreline, item["camera"], T_vehicle_optical_from_body(np.eye(4)), height_m)
+        pts = projector.project(coast.uv, roll, pitch)
+        gt = extract_boundary(item["labels"]).select(COASTLINE)
+        gt_rows = gt.rows_by_column()
+        for (u, _), d in zip(pts.uv.astype(int), pts.range_m):
+            if np.isfinite(gt_rows[u]):
+                r_true = item["range_m"][int(gt_rows[u] + 0.5), u]
+                if np.isfinite(r_true) and r_true > height_m:
+                    range_rows.append((np.sqrt(r_true**2 - height_m**2), d))
+    out = {"horizon_frames": len(attitude_err) + rejected, "horizon_rejected": rejected}
+    if attitude_err:
+        e = np.degrees(np.array(attitude_err))
+        out.update({"roll_err_std_deg": float(e[:, 0].std()), "pitch_err_std_deg": float(e[:, 1].std()),
+                    "roll_err_mean_deg": float(e[:, 0].mean()), "pitch_err_mean_deg": float(e[:, 1].mean())})
+    rows = np.array(range_rows).reshape(-1, 2)
+    out["shoreline_range"] = []
+    for lo, hi in zip(RANGE_BINS_M[:-1], RANGE_BINS_M[1:]):
+        sel = (rows[:, 0] >= lo) & (rows[:, 0] < hi)
+        if sel.any():
+            err = rows[sel, 1] - rows[sel, 0]
+            out["shoreline_range"].append({"range_m": f"{lo:.0f}-{hi:.0f}", "points": int(sel.sum()),
+                                           "median_err_m": float(np.median(err)),
+                                           "p90_abs_err_m": float(np.percentile(np.abs(err), 90))})
+    return out
+
+
+def bench_sim(vision, seg, frames: int) -> dict:
+    import tempfile
+
+    try:
+        import companion.sim.camera  # noqa: F401
+        import companion.sim.mission  # noqa: F401
+    except ImportError as exc:
+        print(f"simulator frames: skipped, the simulator is not available ({exc})")
+        return {"skipped": str(exc)}
+    results = {}
+    with tempfile.TemporaryDirectory() as tmp:
+        for preset in SIM_PRESETS:
+            folder = Path(tmp) / preset
+            truth = render_sim(folder, preset, frames)
+            summary, _ = evaluate_dir(folder, seg, vision.horizon)
+            results[preset] = {"summary": summary, **sim_geometry(vision, folder, truth)}
+            print(format_table(f"simulator {preset} ({frames} instants x 3 cameras)", summary))
+            geo = {k: v for k, v in results[preset].items() if k not in ("summary", "shoreline_range")}
+            print("  horizon attitude:", {k: round(v, 3) if isinstance(v, float) else v for k, v in geo.items()})
+            for row in results[preset]["shoreline_range"]:
+                print("  shoreline range", row)
+    return results
+
+
 def main() -> int:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--sim", type=Path, nargs="*", default=[], help="labelled frame folders (images/, labels/)")
     parser.add_argument("--backend", choices=["cpu", "grounded-sam2"], default=None)
     parser.add_argument("--config", type=Path)
     parser.add_argument("--out", type=Path, default=ROOT / "bench" / "results" / "vision.json")
+    parser.add_argument("--sim-frames", type=int, default=4, help="rendered instants per preset (0: none)")
     args = parser.parse_args()
     vision = load_config(args.config).vision
     if args.backend:
@@ -119,6 +228,8 @@ def main() -> int:
         print(format_table("real photographs (ViCoS, IMU horizon)", summary))
         for name, row in per_image.items():
             print(f"  {name}: {row}")
+    if args.sim_frames > 0:
+        results["sim_rendered"] = bench_sim(vision, seg, args.sim_frames)
     for folder in args.sim:
         summary, _ = evaluate_dir(folder, seg, vision.horizon, sequence=True)
         results.setdefault("sim", {})[folder.name] = summary

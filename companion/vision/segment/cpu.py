@@ -16,7 +16,7 @@ from dataclasses import dataclass
 
 import cv2
 import numpy as np
-from scipy.ndimage import uniform_filter1d
+from scipy.ndimage import median_filter, uniform_filter1d
 
 from companion.config import CpuSegmenterConfig
 from companion.vision.segment.base import SKY, WATER, Segmenter, labels_from_water_sky
@@ -107,15 +107,21 @@ def layer_masks(s: np.ndarray, w: np.ndarray, height: int) -> tuple[np.ndarray, 
     return rows < s[None, :], rows >= w[None, :]
 
 
-def changepoint(x: np.ndarray) -> np.ndarray:
-    """Per row of x (n, k, c): the split b in [1, k-1] of the k samples into two segments of constant
-    mean with the least squared error, i.e. maximising |S_b|^2 / b + |S_k - S_b|^2 / (k - b)."""
+def changepoint(x: np.ndarray, var_floor: float = 1.0) -> np.ndarray:
+    """Per row of x (n, k, c): the split b in [2, k-2] of the k samples into two segments, each
+    Gaussian with its own mean and (per channel) variance, of the highest likelihood: it finds a step
+    in colour as well as a change of texture (smooth sky over rippled water)."""
     k = x.shape[1]
-    prefix = np.cumsum(x, axis=1)[:, :-1]  # S_b for b = 1..k-1
-    total = prefix[:, -1:] + x[:, -1:]
-    b = np.arange(1, k)[None, :]
-    gain = (prefix**2).sum(axis=2) / b + ((total - prefix) ** 2).sum(axis=2) / (k - b)
-    return np.argmax(gain, axis=1) + 1
+    s1 = np.cumsum(x, axis=1)
+    s2 = np.cumsum(x**2, axis=1)
+    b = np.arange(2, k - 1)  # samples above the split
+    n_up, n_dn = b[None, :, None], (k - b)[None, :, None]
+    up1, up2 = s1[:, b - 1], s2[:, b - 1]
+    dn1, dn2 = s1[:, -1:] - up1, s2[:, -1:] - up2
+    var_up = np.maximum(up2 / n_up - (up1 / n_up) ** 2, var_floor)
+    var_dn = np.maximum(dn2 / n_dn - (dn1 / n_dn) ** 2, var_floor)
+    cost = (n_up * np.log(var_up) + n_dn * np.log(var_dn)).sum(axis=2)
+    return b[np.argmin(cost, axis=1)]
 
 
 class CpuSegmenter(Segmenter):
@@ -243,15 +249,21 @@ class CpuSegmenter(Segmenter):
         column has no land layer the sky ends where the water begins."""
         height = image_bgr.shape[0]
         land_band = (w_full - s_full) > 0.5
-        w_ref = self._refine_one(image_bgr, w_full, half, w_full < height - 0.5,
-                                 lowest_row=np.where(land_band, np.ceil(s_full), 0))
+        has_water = w_full < height - 0.5
+        w_ref = self._refine_one(image_bgr, w_full, half, has_water & land_band, lowest_row=np.ceil(s_full))
+        # a sky-water horizon: bright far water looks like sky, so the layer split tends to lie below
+        # the horizon; search from `horizon_search` of the height above it to 3 % below it
+        up, down = self.config.horizon_search * height, 0.03 * height
+        shifted = self._refine_one(image_bgr, w_ref - 0.5 * (up - down), int(0.5 * (up + down)), has_water & ~land_band)
+        horizon = has_water & ~land_band
+        w_ref = np.where(horizon, median_filter(shifted, size=15, mode="nearest"), w_ref)  # no cloud spikes
         s_ref = self._refine_one(image_bgr, s_full, half, land_band & (s_full > 0.5), highest_row=w_ref - 1)
         s_ref = np.where(land_band, np.minimum(s_ref, w_ref), w_ref)
         return s_ref, w_ref
 
     @staticmethod
     def _refine_one(image_bgr, boundary, half, valid, lowest_row=None, highest_row=None) -> np.ndarray:
-        """Two-segment least-squares change point of the Lab colour in a window of 2*half rows around
+        """Two-segment Gaussian change point of the Lab colour in a window of 2*half rows around
         `boundary` in each valid column (colours averaged over 5 neighbouring columns); window rows
         outside [lowest_row, highest_row] repeat the edge row, so another boundary cannot win."""
         height = image_bgr.shape[0]
