@@ -161,7 +161,10 @@ class CpuSegmenter(Segmenter):
         if not all(present.values()):  # drop the implausible layers and settle the others once more
             s, w = column_layers(self._log_likelihoods(models, x, y, (work_h, work_w), present))
             models = self._refit(models, x, y, s, w, work_h)
-            s, w = column_layers(self._log_likelihoods(models, x, y, (work_h, work_w), present))
+        ll = self._log_likelihoods(models, x, y, (work_h, work_w), present)
+        s, w = column_layers(ll)
+        if all(present.values()):
+            s, w = self._drop_cool_land(ll, x[:, 2].reshape(work_h, work_w), s, w, models)
         for layer, name in ((_WATER, "no_water"), (_SKY, "no_sky"), (_LAND, "no_land")):
             self.counters[name] += not present[layer]
         self.water_found = present[_WATER]
@@ -216,6 +219,22 @@ class CpuSegmenter(Segmenter):
             refit.append(Gaussian.fit(x[keep], y[keep], _VAR_FLOOR) if keep.sum() >= 20 else model)
         return refit
 
+    def _drop_cool_land(self, ll, b_star, s, w, models) -> tuple[np.ndarray, np.ndarray]:
+        """Columns whose land layer is not warmer (Lab b*) than sky and water hold a band of far
+        water or haze, not land: split them again into sky and water only."""
+        rows = np.arange(ll.shape[1])[:, None]
+        band = (rows >= s) & (rows < w)
+        n = band.sum(axis=0)
+        mean_b = (b_star * band).sum(axis=0) / np.maximum(n, 1)
+        reference = max(models[_SKY].pixel_mean[2], models[_WATER].pixel_mean[2])
+        cool = (n > 0) & (mean_b < reference + self.config.min_land_warmth)
+        if cool.any():
+            no_land = ll[:, :, cool].copy()
+            no_land[_LAND] = -1e6
+            s, w = s.copy(), w.copy()
+            s[cool], w[cool] = column_layers(no_land)
+        return s, w
+
     def _plausible(self, models, s, w, work_h) -> dict[int, bool]:
         """Which layers the frame really has:
         water not sand/vegetation coloured and distinct from land; daylight sky smooth and blue to
@@ -256,10 +275,35 @@ class CpuSegmenter(Segmenter):
         up, down = self.config.horizon_search * height, 0.03 * height
         shifted = self._refine_one(image_bgr, w_ref - 0.5 * (up - down), int(0.5 * (up + down)), has_water & ~land_band)
         horizon = has_water & ~land_band
-        w_ref = np.where(horizon, median_filter(shifted, size=15, mode="nearest"), w_ref)  # no cloud spikes
+        w_ref = np.where(horizon, self._smooth_horizon(image_bgr, shifted, horizon, half), w_ref)
         s_ref = self._refine_one(image_bgr, s_full, half, land_band & (s_full > 0.5), highest_row=w_ref - 1)
         s_ref = np.where(land_band, np.minimum(s_ref, w_ref), w_ref)
         return s_ref, w_ref
+
+    def _smooth_horizon(self, image_bgr, rows, horizon, half) -> np.ndarray:
+        """The sea horizon is one smooth curve (a line bent by the lens): a RANSAC quadratic through
+        the per-column change points replaces the outliers (cloud edges, wave crests), then each
+        column is refined again close to the curve."""
+        cols = np.nonzero(horizon)[0]
+        if len(cols) < 20:
+            return rows
+        rng = np.random.default_rng(0)
+        u = (cols - cols.mean()) / max(1.0, cols.std())
+        samples = np.stack([rng.choice(len(cols), 3, replace=False) for _ in range(100)])
+        best, best_count = None, 0
+        for idx in samples:
+            if np.ptp(u[idx]) < 1e-6:
+                continue
+            coef = np.polyfit(u[idx], rows[cols][idx], 2)
+            count = int((np.abs(np.polyval(coef, u) - rows[cols]) < 3.0).sum())
+            if count > best_count:
+                best, best_count = coef, count
+        if best is None or best_count < 0.3 * len(cols):
+            return median_filter(rows, size=15, mode="nearest")
+        inliers = np.abs(np.polyval(best, u) - rows[cols]) < 3.0
+        curve = rows.copy()
+        curve[cols] = np.polyval(np.polyfit(u[inliers], rows[cols][inliers], 2), u)
+        return self._refine_one(image_bgr, curve, max(2, half // 3), horizon)
 
     @staticmethod
     def _refine_one(image_bgr, boundary, half, valid, lowest_row=None, highest_row=None) -> np.ndarray:
