@@ -524,3 +524,8 @@ class OusterUdpSource:
         self._stop.set()
         if self._thread is not None:
             self._thread.join(timeout=2.0)
+
+
+def get_lidar_source(config) -> OusterUdpSource:
+    """The live source for a `companion.config.LidarSensor` section."""
+    return OusterUdpSource(config)

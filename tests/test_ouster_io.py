@@ -9,7 +9,7 @@ import socket
 
 import numpy as np
 import pytest
-from ouster.sdk import core, pcap
+from ouster.sdk import core, open_source, pcap
 
 from companion.config import LidarSensor
 from drivers.ouster import (
@@ -117,6 +117,16 @@ def test_missing_pcap_ends_cleanly(tmp_path):
     assert list(reader) == [] and reader.counters["open_errors"] == 1 and not reader.healthy
 
 
+def test_capture_clock_maps_scans_onto_pcap_time(shared_data):
+    pcap_path, meta_path = _paths(shared_data, OS128)
+    sensor = list(ScanReader(pcap_path, meta_path))
+    capture = list(ScanReader(pcap_path, meta_path, clock="capture"))
+    first_capture_s = 1650410295.350216  # pcap record time of the first packet
+    assert capture[0].t_s == pytest.approx(first_capture_s, abs=0.01)
+    assert np.allclose(np.diff([s.t_s for s in capture]), np.diff([s.t_s for s in sensor]), atol=2e-3)
+    assert [s.t_source_ns for s in capture] == [s.t_source_ns for s in sensor]
+
+
 def test_default_metadata_path_beside_pcap(shared_data, tmp_path):
     pcap_path, meta_path = _paths(shared_data, OS32)
     shutil.copy(pcap_path, tmp_path / "lidar.pcap")
@@ -170,6 +180,11 @@ def test_writer_round_trip(tmp_path, fmt):
         assert scan.t_source_ns == column_t_ns[0]
         expected_xyz = np.where(scan.range_m[..., None] > 0, origin_m + scan.range_m[..., None] * direction, 0)
         assert np.abs(scan.xyz_lidar_m - expected_xyz).max() < 1e-3
+    # and ouster-sdk's own reader sees 128 x 1024 LidarFrames with our column timestamps
+    frame_sets = list(open_source(str(path), meta=[str(tmp_path / "lidar.json")]) if fmt == "pcap"
+                      else open_source(str(path)))
+    assert len(frame_sets) == 3 and (frame_sets[0][0].h, frame_sets[0][0].w) == (128, 1024)
+    assert np.array_equal(frame_sets[2][0].timestamp, written[2][1])
 
 
 def test_ray_lut_unit_directions_and_geometry():

@@ -8,14 +8,12 @@ from __future__ import annotations
 
 import argparse
 import json
-import logging
 import sys
 from pathlib import Path
 
 import numpy as np
 import yaml
 
-log = logging.getLogger(__name__)
 
 LIDAR_SUFFIXES = {".pcap", ".osf"}
 SBG_SUFFIXES = {".sbg", ".bin"}
