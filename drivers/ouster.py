@@ -156,10 +156,11 @@ class FrameAssembler:
             skipped = (frame_id - self._last_frame_id - 1) % (self.packet_format.max_frame_id + 1)
             if 0 < skipped < 1000:
                 packets_per_frame = self.info.w // self.packet_format.columns_per_packet
+                self.counters["frame_gaps"] += 1
                 self.counters["dropped_frames"] += skipped
                 self.counters["dropped_packets"] += skipped * packets_per_frame
-                _warn_every(self.counters["dropped_frames"], "%s: %d whole frames missing before frame %d",
-                            self.name, skipped, frame_id)
+                _warn_every(self.counters["frame_gaps"], "%s: %d whole frames missing before frame %d "
+                            "(%d gaps so far)", self.name, skipped, frame_id, self.counters["frame_gaps"])
         self._last_frame_id = frame_id
 
 
@@ -237,7 +238,7 @@ class ScanReader:
     """Iterate the LidarScans of a pcap (+ metadata JSON) or an OSF file.
 
     `counters` (collections.Counter): scans, partial_scans, cut_off_scans, empty_frames,
-    lidar_packets, dropped_packets, dropped_frames, bad_packets, crc_errors, open_errors,
+    lidar_packets, dropped_packets, dropped_frames, frame_gaps, bad_packets, crc_errors, open_errors,
     read_errors, metadata_mismatch. `healthy` is False after a problem that lost data.
     `clock="sensor"` gives times from the column timestamps (the simulator writes the recording's
     clock there); `clock="capture"` maps them onto the pcap capture (host) clock.
@@ -437,6 +438,7 @@ class OusterUdpSource:
         self.healthy = False
         self.info: core.SensorInfo | None = None
         self.latency_s = float("nan")
+        self.clock_offset_s = float("nan")  # host-monotonic minus sensor clock
         self._queue: asyncio.Queue | None = None
         self._stop = threading.Event()
         self._thread: threading.Thread | None = None
@@ -505,7 +507,9 @@ class OusterUdpSource:
                     self.healthy = True
                 clock.observe(arrival_s, _last_column_time_ns(packet) * 1e-9)
                 frame = assembler.add(packet)
-                scan = converter.convert(frame, clock.end_scan()) if frame is not None else None
+                if frame is not None:
+                    self.clock_offset_s = clock.end_scan()
+                scan = converter.convert(frame, self.clock_offset_s) if frame is not None else None
                 if scan is not None:
                     self.latency_s = time.monotonic() - arrival_s
                     emit(scan)

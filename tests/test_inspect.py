@@ -70,7 +70,7 @@ def test_inspect_recording_directory(tmp_path):
     assert set(streams) == {"lidar", "cam0", "truth"}
     scans = streams["lidar"]["messages"]["scan"]
     assert scans["count"] == 4 and scans["gaps"] == 1 and scans["max_gap_s"] == pytest.approx(0.2)
-    assert streams["lidar"]["errors"] == {"dropped_packets": 64, "dropped_frames": 1}
+    assert streams["lidar"]["errors"] == {"dropped_packets": 64, "dropped_frames": 1, "frame_gaps": 1}
     assert streams["cam0"]["messages"]["frame"]["count"] == 30
     assert streams["cam0"]["messages"]["frame"]["rate_hz"] == pytest.approx(15.0, abs=0.01)
     assert streams["truth"]["messages"]["pose"]["rate_hz"] == pytest.approx(50.0)

@@ -3,6 +3,7 @@ from __future__ import annotations
 
 import asyncio
 import collections
+import json
 import logging
 import shutil
 import socket
@@ -101,6 +102,19 @@ def test_mismatched_metadata_is_reported(shared_data, caplog):
     assert scans == [] and not reader.healthy
     assert reader.counters["metadata_mismatch"] == 1 and reader.counters["bad_packets"] == 64
     assert "does not match the packets" in caplog.text and "RNG15_RFL8_NIR8 128x1024" in caplog.text
+
+
+def test_metadata_of_another_sensor_is_reported(tmp_path):
+    info = simulated_sensor_info()
+    with ScanWriter(tmp_path / "lidar.pcap", info) as writer:
+        for range_m, column_t_ns, refl in _synthetic_scans(info, n=2):
+            writer.write(range_m, column_t_ns, refl)
+    other = json.loads(info.to_json_string())
+    other["sensor_info"]["initialization_id"] = 77  # same model and profile, another unit
+    (tmp_path / "other.json").write_text(json.dumps(other))
+    reader = ScanReader(tmp_path / "lidar.pcap", tmp_path / "other.json")
+    assert list(reader) == [] and reader.counters["metadata_mismatch"] == 1
+    assert reader.counters["bad_packets"] == 128  # every lidar packet, by init_id
 
 
 @pytest.mark.parametrize("meta_name", ["missing.json", "LICENSE.ouster-sdk"])

@@ -19,7 +19,7 @@ LIDAR_SUFFIXES = {".pcap", ".osf"}
 SBG_SUFFIXES = {".sbg", ".bin"}
 VIDEO_SUFFIXES = {".mp4", ".avi", ".mkv", ".mov"}
 _SBG_TIME_WRAP_US = 1 << 32
-_LIDAR_ERRORS = ("partial_scans", "dropped_packets", "dropped_frames", "bad_packets", "crc_errors",
+_LIDAR_ERRORS = ("partial_scans", "dropped_packets", "dropped_frames", "frame_gaps", "bad_packets", "crc_errors",
                  "metadata_mismatch", "open_errors", "read_errors", "empty_frames")
 _SBG_ERRORS = ("bad_crc", "bad_etx", "bad_length", "skipped_bytes", "short_payload", "unknown_logs",
                "truncated_bytes")
