@@ -10,6 +10,10 @@ Partial scans (missing columns from dropped packets, or a capture that ends mid-
 detected from the column status, counted, and passed on with complete=False, never as whole.
 Bad input (missing file, truncated capture, metadata that does not match the packets) ends the
 stream with a log line and a counter; nothing here raises on bad data.
+
+Two ouster-sdk 1.0.1 binding modules are used directly: the pcap record handle (pcap.record only
+takes a finite iterable, the writer streams scan by scan) and the sensor client's Sensor and
+ClientEventType (no public alias).
 """
 from __future__ import annotations
 
@@ -247,6 +251,8 @@ class ScanReader:
     def __init__(self, path: str | Path, metadata_path: str | Path | None = None, clock: str = "sensor"):
         self.path = Path(path)
         self.metadata_path = Path(metadata_path) if metadata_path else self.path.with_suffix(".json")
+        if clock not in ("sensor", "capture"):
+            raise ValueError(f"clock must be 'sensor' or 'capture', got {clock!r}")
         self.clock = clock
         self.counters: collections.Counter = collections.Counter()
         self.info: core.SensorInfo | None = None
@@ -336,9 +342,10 @@ class ScanReader:
         source.close()
 
 
-def read_scans(path: str | Path, metadata_path: str | Path | None = None) -> Iterator[LidarScan]:
+def read_scans(path: str | Path, metadata_path: str | Path | None = None,
+               clock: str = "sensor") -> Iterator[LidarScan]:
     """The LidarScans of a pcap (metadata defaults to PATH.json) or an OSF file; see ScanReader."""
-    return iter(ScanReader(path, metadata_path))
+    return iter(ScanReader(path, metadata_path, clock))
 
 
 def _last_column_time_ns(packet: core.LidarPacket) -> int:

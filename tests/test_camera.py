@@ -11,7 +11,7 @@ import pytest
 import yaml
 
 from companion.config import CameraSensor
-from drivers.camera import CameraSource, get_camera_source, load_camchain
+from drivers.camera import CameraSource, _has_gstreamer, get_camera_source, load_camchain
 
 T_CAM_IMU = [[0.0, -1.0, 0.0, 0.05], [0.0, 0.0, -1.0, 0.10], [1.0, 0.0, 0.0, -0.02], [0.0, 0.0, 0.0, 1.0]]
 CAMCHAIN = {
@@ -163,3 +163,14 @@ def test_live_gaps_count_dropped_frames_and_silence_is_unhealthy(caplog):
     assert frames[3].t_source_s == pytest.approx(1000e-3 + 5 * period_ms * 1e-3)
     assert not source.healthy and source.counters["read_failures"] == 5
     assert "reads in a row returned no frame" in caplog.text
+
+
+def test_gstreamer_pipeline(caplog):
+    source = CameraSource(CameraSensor(name="gst", device="videotestsrc num-buffers=3 ! videoconvert ! appsink"))
+    with caplog.at_level(logging.ERROR):
+        frames = list(source)
+    if _has_gstreamer():
+        assert len(frames) == 3 and source.counters["frames"] == 3
+    else:  # the opencv-python-headless wheel here is built without GStreamer
+        assert frames == [] and source.counters["open_errors"] == 1
+        assert "no GStreamer support" in caplog.text
