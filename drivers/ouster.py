@@ -470,7 +470,8 @@ class OusterUdpSource:
         if self._thread is None:
             self._start(asyncio.get_running_loop())
         scan = await self._queue.get()
-        if scan is None:
+        if scan is None:  # the reader thread has ended
+            self._join()
             raise StopAsyncIteration
         return scan
 
@@ -532,9 +533,16 @@ class OusterUdpSource:
         self.counters["dropped_by_client"] = source.dropped_packets
 
     def close(self) -> None:
+        """Stop reading; returns once the reader thread has closed the sensor source."""
         self._stop.set()
+        self._join()
+
+    def _join(self, timeout_s: float = 10.0) -> None:
+        # A daemon thread still inside the SDK at interpreter exit aborts the process: always join.
         if self._thread is not None:
-            self._thread.join(timeout=2.0)
+            self._thread.join(timeout_s)
+            if self._thread.is_alive():
+                log.error("%s: reader thread did not stop within %.0f s", self.name, timeout_s)
 
 
 def get_lidar_source(config) -> OusterUdpSource:

@@ -260,23 +260,30 @@ def test_udp_source_replays_capture_over_loopback(shared_data):
     lidar_index = [i for i, (_, is_lidar) in enumerate(packets) if is_lidar]
     dropped = {lidar_index[70], lidar_index[71]}  # two packets of the second sweep
 
+    async def until(condition, timeout_s=5.0):
+        for _ in range(int(timeout_s / 0.05)):
+            if condition():
+                return
+            await asyncio.sleep(0.05)
+
     async def replay():
         source = OusterUdpSource(config, silence_timeout_s=0.3)
-        stream = source.__aiter__()
-        first = asyncio.ensure_future(stream.__anext__())
-        await asyncio.sleep(0.5)
-        assert not source.healthy and source.counters["silences"] == 1  # nothing sent yet
-        with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as sock:
-            for i, (buf, is_lidar) in enumerate(packets):
-                if i not in dropped:
-                    sock.sendto(buf, ("127.0.0.1", lidar_port if is_lidar else imu_port))
-                if i % 4 == 0:  # paced: the loopback socket buffer holds ~25 packets
-                    await asyncio.sleep(0.001)
-        scans = [await asyncio.wait_for(first, 5)]
-        scans += [await asyncio.wait_for(stream.__anext__(), 5) for _ in range(2)]
-        healthy_while_streaming = source.healthy
-        await asyncio.sleep(0.5)
-        source.close()
+        try:
+            stream = source.__aiter__()
+            first = asyncio.ensure_future(stream.__anext__())
+            await until(lambda: source.counters["silences"] == 1)
+            assert not source.healthy  # nothing sent yet
+            with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as sock:
+                for i, (buf, is_lidar) in enumerate(packets):
+                    if i not in dropped:
+                        sock.sendto(buf, ("127.0.0.1", lidar_port if is_lidar else imu_port))
+                    await asyncio.sleep(0.001)  # paced: the loopback socket buffer holds ~25 packets
+            scans = [await asyncio.wait_for(first, 5)]
+            scans += [await asyncio.wait_for(stream.__anext__(), 5) for _ in range(2)]
+            healthy_while_streaming = source.healthy
+            await until(lambda: source.counters["silences"] == 2)
+        finally:
+            source.close()
         return source, scans, healthy_while_streaming
 
     source, scans, healthy_while_streaming = asyncio.run(replay())
