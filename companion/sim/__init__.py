@@ -1,0 +1,1 @@
+"""Coastal mission simulator: world (terrain, canopy, waves), vessel motion, sensor models, recordings."""

@@ -1,0 +1,3 @@
+# makalii, 90 s: for tests and quick looks.
+base: makalii
+duration_s: 90
