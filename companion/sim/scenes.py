@@ -38,6 +38,7 @@ def get_scene(config: SimConfig) -> Scene:
     make = {"coast": _coast, "bay": _bay, "river": _river}[config.map.kind]
     length_m = min(config.route.length_m, config.route.speed_mps * config.duration_s) * 1.1 + 100.0
     land, route = make(length_m, rng)
+    route = _trim_length(route, length_m)
     xmin, ymin = route.min(axis=0) - MARGIN_M
     xmax, ymax = route.max(axis=0) + MARGIN_M
     bounds = tuple(float(v) for v in (np.floor(xmin), np.floor(ymin), np.ceil(xmax), np.ceil(ymax)))
@@ -63,7 +64,7 @@ def _shore_and_offset(x, f, mean_offset_m):
 
 
 def _coast(length_m: float, rng):
-    x = np.arange(-MARGIN_M, 1.25 * length_m + MARGIN_M, 2.0)
+    x = np.arange(-3 * MARGIN_M, 1.3 * length_m + 3 * MARGIN_M, 2.0)
     f = _sines(x, rng, (1100.0, 520.0, 260.0, 90.0), (70.0, 35.0, 14.0, 3.0))
     for x_h in rng.uniform(0.1, 0.95, 3) * length_m:  # headlands reaching seaward
         f -= rng.uniform(60.0, 110.0) * np.exp(-(((x - x_h) / rng.uniform(110.0, 160.0)) ** 2))
@@ -72,7 +73,7 @@ def _coast(length_m: float, rng):
 
 
 def _bay(length_m: float, rng):
-    x = np.arange(-MARGIN_M, 1.2 * length_m + MARGIN_M, 2.0)
+    x = np.arange(-3 * MARGIN_M, 1.3 * length_m + 3 * MARGIN_M, 2.0)
     arc = 160.0 * ((x - 0.5 * length_m) / length_m) ** 2  # the bay curves round the route
     f = arc + _sines(x, rng, (400.0, 150.0, 60.0), (15.0, 6.0, 2.0))
     land, route = _shore_and_offset(x, f, 40.0)
@@ -80,7 +81,7 @@ def _bay(length_m: float, rng):
 
 
 def _river(length_m: float, rng):
-    x = np.arange(-MARGIN_M, 1.1 * length_m + MARGIN_M, 2.0)
+    x = np.arange(-3 * MARGIN_M, 1.3 * length_m + 3 * MARGIN_M, 2.0)
     centre = np.stack([x, _sines(x, rng, (420.0, 230.0, 110.0), (45.0, 15.0, 4.0))], 1)
     width = np.clip(30.0 + _sines(x, rng, (300.0, 130.0, 45.0), (6.0, 4.0, 1.5)), 20.0, 40.0)
     tangent = np.gradient(centre, axis=0)
@@ -93,6 +94,11 @@ def _river(length_m: float, rng):
 
 def _trim_from(route_xy: np.ndarray, x_start_m: float) -> np.ndarray:
     return route_xy[route_xy[:, 0] >= x_start_m]
+
+
+def _trim_length(route_xy: np.ndarray, length_m: float) -> np.ndarray:
+    s = np.concatenate([[0.0], np.cumsum(np.linalg.norm(np.diff(route_xy, axis=0), axis=1))])
+    return route_xy[s <= length_m]
 
 
 def _file_scene(config: SimConfig, origin: GeodeticOrigin) -> Scene:
