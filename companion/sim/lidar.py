@@ -18,6 +18,7 @@ from __future__ import annotations
 
 from dataclasses import dataclass
 
+import numba
 import numpy as np
 from ouster.sdk import core
 from scipy import ndimage
@@ -34,8 +35,7 @@ _REFLECTIVITY_LUT = np.array([REFLECTIVITY_PCT[m] for m in range(5)])
 FOAM_REFLECTIVITY_PCT = 12.0
 FINE_STEP_M = 0.5
 BLOCK_M = 8.0
-CREST_FRACTION_HS = 0.35
-DEBUG = False  # a crest is where eta > this * Hs
+CREST_FRACTION_HS = 0.35  # a crest is where eta > this * Hs
 
 
 @dataclass(frozen=True)
@@ -115,7 +115,15 @@ class LidarSimulator:
             t_water_max = np.where(down, (o[:, 2] + a_bound) / depth_rate, np.inf)
             t_water_min = np.where(down, np.maximum(o[:, 2] - a_bound, 0.0) / depth_rate, np.inf)
             t_flat = np.where(down, o[:, 2] / depth_rate, np.inf)
-        reach_t = np.full(len(d), cfg.max_range_m) if cfg.specular else np.minimum(t_water_max, cfg.max_range_m)
+        # nothing returns from beyond the detection range of the brightest material (noise included)
+        detect_t = cfg.max_range_m * np.sqrt(min(1.0, 1.45 * _REFLECTIVITY_LUT.max() / 80.0))
+        if cfg.specular:  # mirror images: only a share returns, weakened by Fresnel
+            mirror_t = detect_t * np.sqrt(_schlick(np.abs(d[:, 2])))
+            marched = rng.random(len(d)) < cfg.specular_return_prob
+            reach_t = np.where(down, np.minimum(t_flat, detect_t), detect_t)
+            reach_t = np.where(down & marched, np.maximum(reach_t, mirror_t), reach_t)
+        else:
+            reach_t = np.minimum(t_water_max, detect_t)
         entry_h = g.column_entry_m(o.reshape(H, W, 3), d.reshape(H, W, 3), cfg.max_range_m).ravel()
         cand = np.nonzero(reach_t * dh >= entry_h)[0]
         if cand.size == 0:
@@ -137,11 +145,9 @@ class LidarSimulator:
         mat = np.where(surface == CANOPY, VEGETATION, g.ground_material(p[:, :2]))
         r = _REFLECTIVITY_LUT[mat]
         depth = np.where(surface == CANOPY, rng.exponential(cfg.canopy_penetration_m + 1e-9, len(idx)), 0.0)
-        keep = ~mirrored | (rng.random(len(idx)) < cfg.specular_return_prob)
         rng_m[idx] = t_hit + depth
         refl[idx] = np.where(mirrored, r * _schlick(np.abs(d[idx, 2])), r)
         kind[idx] = np.where(mirrored, MIRROR, surface)
-        kind[idx[~keep]] = NONE
         # surf: white water where the ray meets the sea within surf_width of the waterline
         if cfg.surf_width_m > 0 and cfg.surf_return_prob > 0:
             sel = cand[(kind[cand] == NONE) & down[cand] & (t_flat[cand] < cfg.max_range_m)]
@@ -242,25 +248,6 @@ class _Grid:
         r, c, _ = self._rc(xy)
         return self.shore.take(self._flat(r, c), mode="clip")
 
-    def ground_bilinear(self, r, c):
-        rf, cf = np.clip(r - 0.5, 0, self.rows - 1.001), np.clip(c - 0.5, 0, self.cols - 1.001)
-        r0, c0 = rf.astype(np.int64), cf.astype(np.int64)
-        fr, fc = rf - r0, cf - c0
-        i = r0 * self.cols + c0
-        g = self.ground
-        return (g[i] * (1 - fr) * (1 - fc) + g[i + 1] * (1 - fr) * fc
-                + g[i + self.cols] * fr * (1 - fc) + g[i + self.cols + 1] * fr * fc)
-
-    def _solid(self, o, d, t, t_w, specular):
-        """(hit, surface kind) of points o + t d (z mirrored about the water beyond t_w)."""
-        p = o + t[:, None] * d
-        z = np.where(specular & (t > t_w), -p[:, 2], p[:, 2])
-        r, c, _ = self._rc(p[:, :2])
-        i = self._flat(r, c)
-        ground = self.ground_bilinear(r, c)
-        in_canopy = (z >= self.cb.take(i, mode="clip")) & (z <= self.ct.take(i, mode="clip"))
-        return (z <= ground) | in_canopy, np.where(z <= ground, GROUND, CANOPY)
-
     def column_entry_m(self, o, d, max_range_m: float, margin_m: float = 0.3) -> np.ndarray:
         """(H, W) horizontal distance each ray of a column can travel before any solid cell may be
         near: conservative 2-D sphere tracing of the column's mean direction, widened by the
@@ -286,50 +273,69 @@ class _Grid:
         entry[active] = t[active]  # slow convergence: start there, conservatively
         return np.broadcast_to(entry, d.shape[:2])
 
-    def march(self, o, d, dh, t_start, t_w, t_end, specular: bool, top_max_m: float, max_iterations: int = 160):
+    def march(self, o, d, dh, t_start, t_w, t_end, specular: bool, top_max_m: float, max_iterations: int = 400):
         """First hit range of each ray with terrain/canopy in [t_start, t_end] (inf if none) and its
         kind; beyond t_w (specular) the ray continues mirrored about the water plane z = 0."""
         n = len(o)
-        t_lo, t_hi = np.full(n, np.nan), np.full(n, np.nan)
-        active = np.arange(n)
-        t = t_start.astype(float).copy()
-        dh = np.maximum(dh, 1e-3)
-        for it in range(max_iterations):
-            if active.size == 0:
-                break
-            a = active
-            ta = t[a]
-            p = o[a] + ta[:, None] * d[a]
-            z, dz = p[:, 2], d[a, 2]
-            if specular:
-                beyond = ta > t_w[a]
-                z, dz = np.where(beyond, -z, z), np.where(beyond, -dz, dz)
-            r, c, inside = self._rc(p[:, :2])
-            i = self._flat(r, c)
-            clear = self.df.take(i, mode="clip")
-            above = z > self.block_max.take(i, mode="clip")
-            hit = (clear <= 0) & ~above & ((z <= self.ground.take(i, mode="clip"))
-                                           | ((z >= self.cb.take(i, mode="clip")) & (z <= self.ct.take(i, mode="clip"))))
-            fine = FINE_STEP_M * (1.0 + max(0, it - 60) / 20.0)  # long grazing paths: coarser late
-            step = np.where(clear > 0, clear, np.where(above, BLOCK_M, fine)) / dh[a]
-            t_lo[a[hit]], t_hi[a[hit]] = ta[hit] - fine / dh[a[hit]], ta[hit]
-            t[a] = ta + step
-            done = hit | ~inside | (t[a] > t_end[a]) | ((z > top_max_m) & (dz >= 0))
-            active = a[~done]
-        hits = np.nonzero(np.isfinite(t_hi))[0]
         t_hit = np.full(n, np.inf)
         surface = np.zeros(n, np.uint8)
-        if hits.size:
-            t_lo_h = np.maximum(t_lo[hits], t_start[hits])
-            t_hit[hits], surface[hits] = self._refine(o[hits], d[hits], t_lo_h, t_hi[hits], t_w[hits], specular)
+        _march_rays(np.ascontiguousarray(o), np.ascontiguousarray(d), np.maximum(dh, 1e-3), t_start, t_w, t_end,
+                    bool(specular), float(top_max_m), self.df, self.ground, self.cb, self.ct, self.block_max,
+                    self.rows, self.cols, self.x0, self.y1, self.res, max_iterations, t_hit, surface)
         return t_hit, surface
 
-    def _refine(self, o, d, t_lo, t_hi, t_w, specular, iterations: int = 5):
-        """Bisection of [t_lo, t_hi] (last free, first solid step) on bilinear ground."""
-        _, kinds = self._solid(o, d, t_hi, t_w, specular)
-        for _ in range(iterations):
-            mid = 0.5 * (t_lo + t_hi)
-            h, k = self._solid(o, d, mid, t_w, specular)
-            t_hi, t_lo = np.where(h, mid, t_hi), np.where(h, t_lo, mid)
-            kinds = np.where(h, k, kinds)
-        return t_hi, kinds
+
+@numba.njit(cache=True, parallel=True)
+def _march_rays(o, d, dh, t_start, t_w, t_end, specular, top_max, df, ground, cb, ct, block_max,
+                rows, cols, x0, y1, res, max_iterations, t_hit, surface):  # pragma: no cover (compiled)
+    """Per ray: sphere-trace the clearance field, step 8 m blocks while above their maximum height,
+    0.5 m otherwise with a height test; bisect the first hit on bilinear ground."""
+    for n in numba.prange(len(o)):
+        t = t_start[n]
+        for _ in range(max_iterations):
+            z, dz, clear, above, hit, kind = _probe(o, d, n, t, t_w[n], specular, df, ground, cb, ct, block_max,
+                                                    rows, cols, x0, y1, res)
+            if clear < 0.0:  # off the map
+                break
+            if hit:
+                lo, hi = max(t - FINE_STEP_M / dh[n], t_start[n]), t
+                for _ in range(6):
+                    mid = 0.5 * (lo + hi)
+                    h = _probe(o, d, n, mid, t_w[n], specular, df, ground, cb, ct, block_max, rows, cols, x0, y1, res)
+                    if h[4]:
+                        hi, kind = mid, h[5]
+                    else:
+                        lo = mid
+                t_hit[n], surface[n] = hi, kind
+                break
+            step = clear if clear > 0.0 else (BLOCK_M if above else FINE_STEP_M)
+            t += step / dh[n]
+            if t > t_end[n] or (z > top_max and dz >= 0.0):
+                break
+
+
+@numba.njit(cache=True, inline="always")
+def _probe(o, d, n, t, t_w, specular, df, ground, cb, ct, block_max, rows, cols, x0, y1, res):
+    """(z, dz, clearance (-1 off the map), above block max, solid hit, kind) at range t of ray n."""
+    px, py, z, dz = o[n, 0] + t * d[n, 0], o[n, 1] + t * d[n, 1], o[n, 2] + t * d[n, 2], d[n, 2]
+    if specular and t > t_w:
+        z, dz = -z, -dz
+    c, r = (px - x0) / res, (y1 - py) / res
+    if c < 0.0 or r < 0.0 or c >= cols or r >= rows:
+        return z, dz, -1.0, False, False, 0
+    i = int(r) * cols + int(c)
+    clear = df[i]
+    above = z > block_max[i]
+    if clear > 0.0 or above:
+        return z, dz, clear, above, False, 0
+    rf, cf = min(max(r - 0.5, 0.0), rows - 1.001), min(max(c - 0.5, 0.0), cols - 1.001)
+    r0, c0 = int(rf), int(cf)
+    fr, fc = rf - r0, cf - c0
+    j = r0 * cols + c0
+    g = (ground[j] * (1 - fr) * (1 - fc) + ground[j + 1] * (1 - fr) * fc
+         + ground[j + cols] * fr * (1 - fc) + ground[j + cols + 1] * fr * fc)
+    if z <= g:
+        return z, dz, clear, above, True, GROUND
+    if cb[i] <= z <= ct[i]:
+        return z, dz, clear, above, True, CANOPY
+    return z, dz, clear, above, False, 0

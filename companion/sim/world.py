@@ -12,10 +12,6 @@ from dataclasses import dataclass, field
 from functools import cached_property
 
 import numpy as np
-import rasterio.features
-import shapely
-import shapely.geometry
-from rasterio.transform import from_origin
 from scipy import ndimage
 
 from companion.coastline_map import CoastlineMap
@@ -216,11 +212,5 @@ def _canopy(s, ground, weights, terrain: TerrainConfig, res: float, rng):
 
 
 def _map_like(template: CoastlineMap, land: np.ndarray) -> CoastlineMap:
-    """A CoastlineMap on the template's grid with another land mask (polygonised, re-rasterised)."""
-    res = template.resolution_m
-    transform = from_origin(template.x0_m, template.y1_m, res, res)
-    polygons = [shapely.geometry.shape(geom) for geom, value in
-                rasterio.features.shapes(land.astype(np.uint8), mask=land, transform=transform) if value == 1]
-    rows, cols = land.shape
-    bounds = (template.x0_m, template.y1_m - rows * res, template.x0_m + cols * res, template.y1_m)
-    return CoastlineMap.from_polygons(shapely.union_all(polygons), bounds, res, template.origin)
+    """A CoastlineMap on the template's grid with another land mask."""
+    return CoastlineMap(land.astype(np.uint8), template.resolution_m, template.x0_m, template.y1_m, template.origin)
