@@ -41,7 +41,7 @@ CREST_FRACTION_HS = 0.35  # a crest is where eta > this * Hs
 @dataclass(frozen=True)
 class LidarFrame:
     frame_id: int
-    column_t_s: np.ndarray  # (W,) mission time of each measurement column
+    column_t_s: np.ndarray  # (W,) host time of each measurement column
     range_m: np.ndarray  # (H, W) destaggered, 0 = no return
     reflectivity: np.ndarray  # (H, W) uint8, calibrated percent
     kind: np.ndarray  # (H, W) uint8, NONE .. SURF (ground truth of what was hit)
@@ -66,8 +66,9 @@ class LidarSimulator:
         self._grid = _Grid(world)
 
     def column_times_s(self, frame_id: int) -> np.ndarray:
+        """(W,) host times of the measurement columns of a sweep (frame 0 starts at the mission start)."""
         W = self.shape[1]
-        return (frame_id + np.arange(W) / W) / self.config.fps
+        return self.vessel.t0_s + (frame_id + np.arange(W) / W) / self.config.fps
 
     def scan(self, frame_id: int) -> LidarFrame:
         cfg, H, W = self.config, *self.shape

@@ -1,6 +1,6 @@
 """A WAM-V-like catamaran: a smooth route roughly parallel to the shore and wave-driven motion.
 
-Time `t_s` here is mission time (seconds since the recording's t0). The state is analytic (sums of
+Times `t_s` are host (recording) seconds; the mission starts at t0_s. The state is analytic (sums of
 sinusoids on a smoothing spline), so velocity, angular rate and specific force are exact
 derivatives of the pose:
 - route: the nominal polyline pushed along the distance-field gradient until its distance to the
@@ -86,7 +86,7 @@ def _distance_and_gradient(cmap: CoastlineMap, xy: np.ndarray, h_m: float = 2.0)
 class VesselState:
     """Arrays over N times: the vehicle frame (FLU) in the map frame (ENU) and its derivatives."""
 
-    t_s: np.ndarray  # (N,) mission time
+    t_s: np.ndarray  # (N,) host time
     T_map_vehicle: np.ndarray  # (N, 4, 4)
     velocity_map_mps: np.ndarray  # (N, 3)
     accel_map_mps2: np.ndarray  # (N, 3)
@@ -104,8 +104,9 @@ class Vessel:
     """Ground-truth motion of the boat along a route through a wave field."""
 
     def __init__(self, route: Route, waves: WaveField, motion: MotionConfig, speed_mps: float, seed: int,
-                 duration_s: float):
+                 duration_s: float, t0_s: float = 0.0):
         rng = np.random.default_rng([seed, 0xB0A7])
+        self.t0_s = t0_s
         self.route, self.waves, self.motion, self.speed_mps = route, waves, motion, speed_mps
         self._surge = [(motion.surge_fraction * speed_mps / np.sqrt(2), 2 * np.pi / period, rng.uniform(0, 2 * np.pi))
                        for period in rng.uniform([45.0, 17.0], [80.0, 30.0])]
@@ -121,7 +122,7 @@ class Vessel:
         self._yaw_phase = rng.uniform(0, 2 * np.pi, len(w))
         self._gains = np.ones(3)
         t = np.arange(0.0, max(duration_s, 60.0), 0.25)
-        raw = self._attitude(t)[0]
+        raw = self._attitude(t)[0]  # mission time
         target = np.radians([motion.roll_std_deg, motion.pitch_std_deg, motion.yaw_wave_std_deg])
         self._gains = np.where(raw.std(axis=1) > 1e-12, target / np.maximum(raw.std(axis=1), 1e-12), 0.0)
 
@@ -142,6 +143,7 @@ class Vessel:
         return p, vel, acc, heading, heading_rate
 
     def _wave_phase(self, t, p, vel, acc):
+        """Phases at mission times t (the wave field's own time origin is the same t0)."""
         phase = p @ self.waves.k_radpm.T - t[:, None] * self.waves.omega_radps + self.waves.phase_rad
         return phase, vel @ self.waves.k_radpm.T - self.waves.omega_radps, acc @ self.waves.k_radpm.T
 
@@ -164,7 +166,9 @@ class Vessel:
         return np.stack([roll, pitch, yaw]), np.stack([droll, dpitch, dyaw]), (p, vel, acc, psi, dpsi, ph, dph)
 
     def state(self, t_s) -> VesselState:
-        t = np.atleast_1d(np.asarray(t_s, dtype=float))
+        """The state at host times t_s (scalar or (N,))."""
+        t_host = np.atleast_1d(np.asarray(t_s, dtype=float))
+        t = t_host - self.t0_s
         ang, dang, (p, vel, acc, psi, dpsi, ph, dph) = self._attitude(t)
         ang, dang = ang * self._gains[:, None], dang * self._gains[:, None]
         _, _, ddph = self._wave_phase(t, p, vel, acc)
@@ -181,7 +185,7 @@ class Vessel:
         T[:, :2, 3], T[:, 2, 3] = p, z
         sr, cr, sp, cp = np.sin(roll), np.cos(roll), np.sin(pitch), np.cos(pitch)
         omega = np.stack([droll - dyaw * sp, dpitch * cr + dyaw * sr * cp, -dpitch * sr + dyaw * cr * cp], 1)
-        return VesselState(t, T, np.column_stack([vel, dz]), np.column_stack([acc, ddz]), omega,
+        return VesselState(t_host, T, np.column_stack([vel, dz]), np.column_stack([acc, ddz]), omega,
                            np.stack([roll, pitch, yaw], 1))
 
     def pose_at(self, t_s) -> np.ndarray:

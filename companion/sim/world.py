@@ -26,20 +26,24 @@ _GROUND_MATERIAL = {"sand": SAND, "rock": ROCK, "cliff": CLIFF, "bank": SAND}
 
 @dataclass(frozen=True)
 class WaveField:
-    """Linear deep-water waves: eta(x, t) = sum_i a_i cos(k_i . x - w_i t + phi_i), mean level 0."""
+    """Linear deep-water waves: eta(x, t) = sum_i a_i cos(k_i . x - w_i (t - t0) + phi_i), mean level 0.
+
+    Times are host (recording) seconds; t0_s is the mission start.
+    """
 
     amplitude_m: np.ndarray  # (K,)
     k_radpm: np.ndarray  # (K, 2) wave vectors in the map frame
     omega_radps: np.ndarray  # (K,)
     phase_rad: np.ndarray  # (K,)
+    t0_s: float = 0.0
 
     @classmethod
-    def from_config(cls, config: WaveConfig, seed: int) -> WaveField:
+    def from_config(cls, config: WaveConfig, seed: int, t0_s: float = 0.0) -> WaveField:
         rng = np.random.default_rng([seed, 0x3A7E])
         parts = [_jonswap_components(s, config.components_per_system, rng) for s in config.systems if s.hs_m > 0]
         if not parts:
-            return cls(*(np.zeros((0,) + shape) for shape in ((), (2,), (), ())))
-        return cls(*(np.concatenate(p) for p in zip(*parts)))
+            return cls(*(np.zeros((0,) + shape) for shape in ((), (2,), (), ())), t0_s=t0_s)
+        return cls(*(np.concatenate(p) for p in zip(*parts)), t0_s=t0_s)
 
     @property
     def hs_m(self) -> float:
@@ -53,7 +57,7 @@ class WaveField:
 
     def _phase(self, xy_m: np.ndarray, t_s) -> np.ndarray:
         xy = np.asarray(xy_m, dtype=float).reshape(-1, 2)
-        t = np.asarray(t_s, dtype=float).reshape(-1, 1)
+        t = np.asarray(t_s, dtype=float).reshape(-1, 1) - self.t0_s
         return xy @ self.k_radpm.T - t * self.omega_radps + self.phase_rad
 
     def eta_m(self, xy_m: np.ndarray, t_s) -> np.ndarray:
@@ -137,8 +141,10 @@ class World:
         return float(max(np.nanmax(self.ground_m), np.nanmax(np.nan_to_num(self.canopy_top_m, nan=-1e9))))
 
 
-def build_world(waterline_map: CoastlineMap, terrain: TerrainConfig, waves: WaveConfig, seed: int) -> World:
-    """Terrain, canopy and waves around a true-waterline map (deterministic for a seed)."""
+def build_world(waterline_map: CoastlineMap, terrain: TerrainConfig, waves: WaveConfig, seed: int,
+                t0_s: float = 0.0) -> World:
+    """Terrain, canopy and waves (times: host seconds, mission start t0_s) around a true-waterline
+    map; deterministic for a seed."""
     rng = np.random.default_rng([seed, 0x7E22])
     res = waterline_map.resolution_m
     land = waterline_map.land.astype(bool)
@@ -157,7 +163,7 @@ def build_world(waterline_map: CoastlineMap, terrain: TerrainConfig, waves: Wave
     return World(map=overhead, waterline_map=waterline_map, ground_m=ground.astype(np.float32),
                  canopy_bottom_m=bottom.astype(np.float32), canopy_top_m=top.astype(np.float32),
                  material=material, ground_material=ground_material, shore_distance_m=s,
-                 waves=WaveField.from_config(waves, seed))
+                 waves=WaveField.from_config(waves, seed, t0_s))
 
 
 def _smooth_noise(rng: np.random.Generator, shape, scale_cells: float) -> np.ndarray:
