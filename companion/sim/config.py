@@ -95,6 +95,7 @@ class LidarModel(Section):
     enabled: bool = True
     columns: int = 1024
     fps: int = 10
+    profile: Literal["RNG15_RFL8_NIR8", "RNG19_RFL8_SIG16_NIR16"] = "RNG15_RFL8_NIR8"  # low bandwidth: 1/3 size
     max_range_m: float = Field(120.0, gt=1.0)  # at 80 % reflectivity; shorter for darker targets
     min_range_m: float = Field(0.5, ge=0.0)
     range_noise_m: float = Field(0.03, ge=0.0)

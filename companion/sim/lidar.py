@@ -50,7 +50,7 @@ class LidarFrame:
 class LidarSimulator:
     def __init__(self, world: World, vessel: Vessel, config: LidarModel, seed: int):
         self.world, self.vessel, self.config, self.seed = world, vessel, config, seed
-        self.info = simulated_sensor_info(columns=config.columns, fps=config.fps)
+        self.info = simulated_sensor_info(columns=config.columns, fps=config.fps, profile=config.profile)
         origins, dirs = ray_lut(self.info)
         H, W = dirs.shape[:2]
         self.shape = (H, W)

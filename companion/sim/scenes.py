@@ -36,7 +36,7 @@ def get_scene(config: SimConfig) -> Scene:
     if config.map.kind == "file":
         return _file_scene(config, origin)
     make = {"coast": _coast, "bay": _bay, "river": _river}[config.map.kind]
-    length_m = min(config.route.length_m, config.route.speed_mps * config.duration_s) * 1.1 + 100.0
+    length_m = min(config.route.length_m, config.route.speed_mps * config.duration_s) * 1.1 + 300.0
     land, route = make(length_m, rng)
     route = _trim_length(route, length_m)
     xmin, ymin = route.min(axis=0) - MARGIN_M

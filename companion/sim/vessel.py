@@ -41,13 +41,15 @@ class Route:
 def plan_route(waterline_map: CoastlineMap, nominal_xy_m: np.ndarray, config: RouteConfig, needed_m: float,
                seed: int) -> Route:
     """Route of `needed_m` metres whose distance to the waterline follows the configured profile."""
-    xy = _resample(nominal_xy_m, ROUTE_STEP_M)[: int(needed_m / ROUTE_STEP_M) + 40]
-    target = _standoff_profile(len(xy), config, np.random.default_rng([seed, 0x4077]))
+    xy = _resample(nominal_xy_m, ROUTE_STEP_M)
+    if len(xy) * ROUTE_STEP_M < needed_m:
+        raise ValueError(f"the scene's route is {len(xy) * ROUTE_STEP_M:.0f} m long, the mission needs {needed_m:.0f} m")
+    profile = _standoff_profile(len(xy), config, np.random.default_rng([seed, 0x4077]))
     for _ in range(12):
+        target = profile[np.minimum(np.arange(len(xy)), len(profile) - 1)]
         dist, grad = _distance_and_gradient(waterline_map, xy)
-        xy = xy + np.clip(target - dist, -4.0, 4.0)[:, None] * grad
+        xy = xy + np.clip(np.nan_to_num(target - dist), -4.0, 4.0)[:, None] * grad
         xy = _resample(gaussian_filter1d(xy, 6.0, axis=0, mode="nearest"), ROUTE_STEP_M)
-        target = target[: len(xy)] if len(target) >= len(xy) else np.pad(target, (0, len(xy) - len(target)), "edge")
     s = np.arange(len(xy)) * ROUTE_STEP_M
     spline = make_interp_spline(s, xy, k=5)
     return Route(spline, float(s[-1]), waterline_map.distance_to_coast_m(xy))

@@ -1,0 +1,47 @@
+"""`companion sim PRESET_OR_YAML --out DIR`: generate a simulated coastal mission recording."""
+from __future__ import annotations
+
+import argparse
+import logging
+from pathlib import Path
+
+from tqdm import tqdm
+
+from companion.sim.config import load_sim_config, preset_names
+
+log = logging.getLogger(__name__)
+
+
+def add_arguments(parser: argparse.ArgumentParser) -> None:
+    parser.add_argument("preset", help=f"a preset ({', '.join(preset_names())}) or a SimConfig YAML file")
+    parser.add_argument("--out", type=Path, required=True, help="recording directory to write")
+    parser.add_argument("--seed", type=int, default=None, help="random seed (default: the preset's)")
+    parser.add_argument("--duration", type=float, default=None, help="mission length [s] (default: the preset's)")
+    parser.add_argument("--lidar-format", choices=("pcap", "osf"), default=None, help="LiDAR file format")
+    parser.add_argument("--no-cameras", action="store_true", help="skip the camera renderer")
+    parser.add_argument("--workers", type=int, default=1, help="processes rendering LiDAR scans")
+
+
+def run(args: argparse.Namespace) -> int:
+    from companion.sim.recording import write_recording
+
+    try:
+        config = load_sim_config(args.preset, seed=args.seed, duration_s=args.duration,
+                                 lidar_format=args.lidar_format, cameras=False if args.no_cameras else None)
+    except (ValueError, OSError) as exc:
+        log.error("%s", exc)
+        return 2
+    total = int(config.duration_s * config.lidar.fps) if config.lidar.enabled else 0
+    with tqdm(total=total, unit="scan", desc=f"sim {config.preset}") as bar:
+        def progress(n: int, stream: str) -> None:
+            if stream == "lidar":
+                bar.update(n)
+            else:
+                bar.set_postfix_str(stream)
+
+        meta = write_recording(config, args.out, workers=args.workers, progress=progress)
+    s = meta.stats
+    log.info("wrote %s: %.0f s, %.0f m at %.2f m/s, shore %.1f m mean / %.1f m max, roll %.1f deg, Hs %.2f m",
+             args.out, meta.duration_s, s["length_m"], s["speed_mps"], s["shore_distance_mean_m"],
+             s["shore_distance_max_m"], s["roll_std_deg"], s["hs_m"])
+    return 0

@@ -1,0 +1,125 @@
+"""Write a simulated mission as a recording directory (drivers/recording.py describes the layout).
+
+Deterministic for a seed: every random draw comes from generators seeded by (seed, stream, index),
+times come from the simulated clocks, and nothing reads the wall clock.
+"""
+from __future__ import annotations
+
+import importlib.util
+import logging
+import multiprocessing
+from pathlib import Path
+from typing import Callable
+
+import numpy as np
+
+from companion.eval.trajectory import Trajectory, write_tum
+from companion.sim.config import SimConfig
+from companion.sim.imu import simulate_imu, write_sbg
+from companion.sim.lidar import LidarSimulator
+from companion.sim.mission import Mission, build_mission
+from drivers.ouster import ScanWriter, write_metadata
+from drivers.recording import RecordingMeta
+
+log = logging.getLogger(__name__)
+TRUTH_RATE_HZ = 50.0
+_WORKER: LidarSimulator | None = None
+
+
+def write_recording(config: SimConfig, out_dir: str | Path, workers: int = 1,
+                    progress: Callable[[int, str], None] | None = None) -> RecordingMeta:
+    """Generate the mission of `config` into out_dir; returns the metadata it wrote.
+
+    `progress(n, stream)` is called as LiDAR scans / camera frames are done. `workers` > 1 renders
+    LiDAR scans in forked processes (same bytes as one worker).
+    """
+    out = Path(out_dir)
+    out.mkdir(parents=True, exist_ok=True)
+    mission = build_mission(config)
+    world, vessel, t0 = mission.world, mission.vessel, config.t0_s
+    world.map.to_geotiff(out / "map.tif")
+    t_truth = t0 + np.arange(0.0, config.duration_s + 1e-9, 1.0 / TRUTH_RATE_HZ)
+    write_tum(out / "truth.tum", Trajectory(t_truth, vessel.pose_at(t_truth)))
+    streams: dict = {"cameras": []}
+    if config.imu.enabled:
+        logs, clock, _ = simulate_imu(vessel, config.imu, t0, config.duration_s, config.seed)
+        write_sbg(out / "imu.sbg", logs)
+        streams["imu"] = {"file": "imu.sbg", "format": "sbgecom", "clock": {"offset_s": clock.offset_s, "scale": clock.scale},
+                          "T_vehicle_sensor": config.imu.T_vehicle_sensor.matrix().tolist()}
+    if config.lidar.enabled:
+        streams["lidar"] = _write_lidar(mission, out, workers, progress)
+    if config.cameras and importlib.util.find_spec("companion.sim.camera") is not None:
+        streams["cameras"] = _write_cameras(mission, out, progress)
+    meta = RecordingMeta(
+        seed=config.seed, preset=config.preset, origin=config.origin.model_dump(),
+        map={"path": "map.tif", "resolution_m": world.map.resolution_m}, duration_s=config.duration_s,
+        t0_s=t0, streams=streams, stats=mission_stats(mission))
+    meta.save(out)
+    return meta
+
+
+def _write_lidar(mission: Mission, out: Path, workers: int, progress) -> dict:
+    global _WORKER
+    config = mission.config
+    sim = LidarSimulator(mission.world, mission.vessel, config.lidar, config.seed)
+    n_scans = int(np.floor(config.duration_s * config.lidar.fps + 1e-9))
+    fmt = config.lidar_format
+    name = f"lidar.{fmt}"
+    if fmt == "pcap":
+        write_metadata(sim.info, out / "lidar.json")
+    _WORKER = sim
+    with ScanWriter(out / name, sim.info, fmt=fmt) as writer:
+        for frame in _scans(range(n_scans), workers):
+            writer.write(frame.range_m, np.rint(frame.column_t_s * 1e9).astype(np.int64), frame.reflectivity,
+                         frame_id=frame.frame_id)
+            if progress:
+                progress(1, "lidar")
+    _WORKER = None
+    return {"file": name, "metadata": "lidar.json" if fmt == "pcap" else None, "format": fmt,
+            "T_vehicle_sensor": sim.T_vehicle_sensor.tolist()}
+
+
+def _scan(frame_id: int):
+    return _WORKER.scan(frame_id)
+
+
+def _init_worker() -> None:
+    import numba
+
+    numba.set_num_threads(1)
+
+
+def _scans(frame_ids, workers: int):
+    if workers <= 1:
+        yield from map(_scan, frame_ids)
+        return
+    with multiprocessing.get_context("fork").Pool(workers, initializer=_init_worker) as pool:
+        yield from pool.imap(_scan, frame_ids, chunksize=4)
+
+
+def _write_cameras(mission: Mission, out: Path, progress) -> list[dict]:
+    from companion.sim import camera
+
+    config = mission.config
+    rig = camera.CameraRig(mission.world, camera.default_cameras(), seed=config.seed)
+    return camera.record_cameras(rig, mission.vessel.pose_at, config.t0_s, config.duration_s, out,
+                                 config.imu.T_vehicle_sensor.matrix(),
+                                 progress=(lambda n: progress(n, "camera")) if progress else None)
+
+
+def mission_stats(mission: Mission) -> dict[str, float]:
+    """Route and motion summary over the mission (what the preset promised, as generated)."""
+    config, vessel = mission.config, mission.vessel
+    t = config.t0_s + np.arange(0.0, config.duration_s, 0.1)
+    state = vessel.state(t)
+    xy = state.T_map_vehicle[:, :2, 3]
+    shore = mission.world.waterline_map.distance_to_coast_m(xy)
+    rpy = np.degrees(state.rpy_rad)
+    return {
+        "length_m": float(np.sum(np.linalg.norm(np.diff(xy, axis=0), axis=1))),
+        "speed_mps": float(np.linalg.norm(state.velocity_map_mps[:, :2], axis=1).mean()),
+        "shore_distance_mean_m": float(np.nanmean(shore)), "shore_distance_max_m": float(np.nanmax(shore)),
+        "shore_distance_min_m": float(np.nanmin(shore)),
+        "roll_std_deg": float(rpy[:, 0].std()), "pitch_std_deg": float(rpy[:, 1].std()),
+        "heave_std_m": float(state.T_map_vehicle[:, 2, 3].std()), "hs_m": mission.world.waves.hs_m,
+    }

@@ -1,0 +1,193 @@
+"""Recording directories (simulated or recorded missions): recording.yaml and its streams.
+
+```
+recording.yaml   RecordingMeta
+lidar.pcap + lidar.json (or lidar.osf)   Ouster packets, column timestamps on the host clock
+imu.sbg          sbgECom byte stream; host_s = offset_s + scale * unwrapped(device_us) * 1e-6
+camN.mp4 + camN_times.txt, camchain.yaml, camN_labels/
+truth.tum        reference T_map_vehicle, host seconds (simulations)
+map.tif          the coastline map (overhead view) the mission uses
+```
+`open_recording(dir)` reads it through the real parsers (drivers.ouster, drivers.sbg).
+"""
+from __future__ import annotations
+
+import heapq
+import logging
+from pathlib import Path
+from typing import Annotated, Iterator, Literal
+
+import cv2
+import numpy as np
+import yaml
+from pydantic import AfterValidator, BaseModel, ConfigDict, Field
+
+from companion.frames import GeodeticOrigin
+from companion.types import CameraFrame
+
+log = logging.getLogger(__name__)
+RECORDING_VERSION = 1
+META_FILE = "recording.yaml"
+
+
+class _Model(BaseModel):
+    model_config = ConfigDict(extra="forbid")
+
+
+def _check_4x4(value):
+    T = np.asarray(value, dtype=float)
+    if T.shape != (4, 4) or not np.isfinite(T).all():
+        raise ValueError(f"T_vehicle_sensor must be a finite 4x4 matrix, got shape {T.shape}")
+    return value
+
+
+Matrix4 = Annotated[list[list[float]], AfterValidator(_check_4x4)]
+
+
+class ClockMap(_Model):
+    """host_s = offset_s + scale * device_us * 1e-6 (device time unwrapped, first sample = wrap 0)."""
+
+    offset_s: float
+    scale: float = Field(1.0, gt=0.5, lt=1.5)
+
+
+class LidarStream(_Model):
+    file: str
+    metadata: str | None = None
+    format: Literal["pcap", "osf"] = "pcap"
+    T_vehicle_sensor: Matrix4
+
+
+class ImuStream(_Model):
+    file: str
+    format: Literal["sbgecom"] = "sbgecom"
+    T_vehicle_sensor: Matrix4
+    clock: ClockMap
+
+
+class CameraStream(_Model):
+    model_config = ConfigDict(extra="allow")  # the renderer may add keys (times, label_every, ...)
+    name: str
+    file: str
+    camchain: str
+    labels_dir: str | None = None
+    T_vehicle_sensor: Matrix4
+
+
+class Streams(_Model):
+    lidar: LidarStream | None = None
+    imu: ImuStream | None = None
+    cameras: list[CameraStream] = []
+
+
+class OriginMeta(_Model):
+    lat_deg: float = Field(ge=-90, le=90)
+    lon_deg: float = Field(ge=-180, le=180)
+    alt_m: float = 0.0
+
+
+class MapMeta(_Model):
+    path: str  # relative to the recording, or 'builtin:<preset>'
+    resolution_m: float = Field(gt=0)
+
+
+class RecordingMeta(_Model):
+    version: int = RECORDING_VERSION
+    seed: int | None = None
+    preset: str | None = None
+    origin: OriginMeta
+    map: MapMeta
+    duration_s: float = Field(ge=0)
+    t0_s: float
+    truth: str | None = "truth.tum"
+    streams: Streams = Streams()
+    stats: dict[str, float] = {}  # generator's summary (route, motion), informative only
+
+    def save(self, directory: Path) -> None:
+        text = yaml.safe_dump(self.model_dump(mode="json"), sort_keys=False, default_flow_style=None)
+        (Path(directory) / META_FILE).write_text(text)
+
+
+class Recording:
+    """A recording directory; every stream accessor returns an iterator over typed measurements."""
+
+    def __init__(self, directory: str | Path, meta: RecordingMeta):
+        self.dir, self.meta = Path(directory), meta
+
+    def lidar_scans(self):
+        from drivers.ouster import read_scans
+
+        lidar = self.meta.streams.lidar
+        if lidar is None:
+            return iter(())
+        metadata = self.dir / lidar.metadata if lidar.metadata else None
+        return read_scans(self.dir / lidar.file, metadata)
+
+    def imu_samples(self):
+        """ImuSample / MagSample / AttitudeSample in host time, in file order."""
+        from drivers.sbg import DeviceClock, read_sbg_measurements
+
+        imu = self.meta.streams.imu
+        if imu is None:
+            return iter(())
+        return read_sbg_measurements(self.dir / imu.file, DeviceClock.fixed(imu.clock.offset_s, imu.clock.scale))
+
+    def camera_frames(self, name: str) -> Iterator[CameraFrame]:
+        cam = next((c for c in self.meta.streams.cameras if c.name == name), None)
+        if cam is None:
+            raise KeyError(f"no camera {name!r} in {self.dir}; cameras: {[c.name for c in self.meta.streams.cameras]}")
+        times = _camera_times(self.dir, cam)
+        capture = cv2.VideoCapture(str(self.dir / cam.file))
+        try:
+            for index, t_s in enumerate(times):
+                ok, image = capture.read()
+                if not ok:
+                    log.warning("%s: video ended after %d of %d frames", cam.file, index, len(times))
+                    return
+                yield CameraFrame(float(t_s), float(t_s), name, image, index)
+        finally:
+            capture.release()
+
+    def truth(self) -> tuple[np.ndarray, np.ndarray]:
+        """(t_s (N,), T_map_vehicle (N, 4, 4)) of the reference trajectory."""
+        from companion.eval.trajectory import read_tum
+
+        if not self.meta.truth:
+            raise FileNotFoundError(f"{self.dir} has no reference trajectory")
+        traj = read_tum(self.dir / self.meta.truth)
+        return traj.t_s, traj.T
+
+    def coastline_map(self):
+        """The recording's coastline map (overhead view); a builtin map is regenerated from its preset."""
+        from companion.coastline_map import CoastlineMap
+
+        ref = self.meta.map.path
+        if ref.startswith("builtin:"):
+            from companion.sim.config import load_sim_config
+            from companion.sim.mission import build_mission
+
+            config = load_sim_config(ref.split(":", 1)[1], seed=self.meta.seed)
+            return build_mission(config).world.map
+        origin = GeodeticOrigin(self.meta.origin.lat_deg, self.meta.origin.lon_deg, self.meta.origin.alt_m)
+        return CoastlineMap.from_geotiff(self.dir / ref, origin)
+
+    def measurements(self) -> Iterator:
+        """All streams merged in host-time order (LidarScan by its first column time)."""
+        streams = [self.lidar_scans(), self.imu_samples()]
+        streams += [self.camera_frames(c.name) for c in self.meta.streams.cameras]
+        return heapq.merge(*streams, key=lambda m: m.t_s)
+
+
+def _camera_times(directory: Path, cam: CameraStream) -> np.ndarray:
+    times_file = getattr(cam, "times", None) or f"{cam.name}_times.txt"
+    return np.loadtxt(directory / times_file, ndmin=1)
+
+
+def load_meta(directory: str | Path) -> RecordingMeta:
+    path = Path(directory) / META_FILE
+    return RecordingMeta.model_validate(yaml.safe_load(path.read_text()))
+
+
+def open_recording(directory: str | Path) -> Recording:
+    """Open a recording directory; raises FileNotFoundError / pydantic.ValidationError on a bad one."""
+    return Recording(directory, load_meta(directory))
