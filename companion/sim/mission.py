@@ -21,7 +21,7 @@ class Mission:
 def build_mission(config: SimConfig) -> Mission:
     scene = get_scene(config)
     world = build_world(scene.waterline_map, config.terrain, config.waves, config.seed, config.t0_s)
-    needed_m = config.route.speed_mps * config.duration_s * 1.1 + 20.0
+    needed_m = config.route.speed_mps * config.duration_s * 1.1 + 40.0
     route = plan_route(scene.waterline_map, scene.nominal_route_xy_m, config.route, needed_m, config.seed)
     vessel = Vessel(route, world.waves, config.motion, config.route.speed_mps, config.seed, config.duration_s,
                     config.t0_s)

@@ -130,7 +130,9 @@ class Vessel:
 
     # --- along-route motion ---
     def _along(self, t):
-        s, ds, dds = self.speed_mps * t, np.full_like(t, self.speed_mps), np.zeros_like(t)
+        """Route position s(t) [m] (starting past the surge excursion) and its derivatives."""
+        s0 = sum(b / w for b, w, _ in self._surge) + 1.0
+        s, ds, dds = s0 + self.speed_mps * t, np.full_like(t, self.speed_mps), np.zeros_like(t)
         for b, w, ph in self._surge:
             s, ds, dds = s + b / w * np.sin(w * t + ph), ds + b * np.cos(w * t + ph), dds - b * w * np.sin(w * t + ph)
         return s, ds, dds
