@@ -8,6 +8,7 @@ from __future__ import annotations
 import importlib.util
 import logging
 import multiprocessing
+import time
 from pathlib import Path
 from typing import Callable
 
@@ -27,29 +28,37 @@ _WORKER: LidarSimulator | None = None
 
 
 def write_recording(config: SimConfig, out_dir: str | Path, workers: int = 1,
-                    progress: Callable[[int, str], None] | None = None) -> RecordingMeta:
+                    progress: Callable[[int, str], None] | None = None,
+                    timings: dict[str, float] | None = None) -> RecordingMeta:
     """Generate the mission of `config` into out_dir; returns the metadata it wrote.
 
     `progress(n, stream)` is called as LiDAR scans / camera frames are done. `workers` > 1 renders
-    LiDAR scans in forked processes (same bytes as one worker).
+    LiDAR scans in forked processes (same bytes as one worker). `timings` (if given) receives the
+    wall-clock seconds of each stage (for benchmarks; nothing written depends on them).
     """
     out = Path(out_dir)
     out.mkdir(parents=True, exist_ok=True)
+    clock = _StageClock(timings)
     mission = build_mission(config)
+    clock.lap("world")
     world, vessel, t0 = mission.world, mission.vessel, config.t0_s
     world.map.to_geotiff(out / "map.tif")
     t_truth = t0 + np.arange(0.0, config.duration_s + 1e-9, 1.0 / TRUTH_RATE_HZ)
     write_tum(out / "truth.tum", Trajectory(t_truth, vessel.pose_at(t_truth)))
     streams: dict = {"cameras": []}
+    clock.lap("truth")
     if config.imu.enabled:
-        logs, clock, _ = simulate_imu(vessel, config.imu, t0, config.duration_s, config.seed)
+        logs, device, _ = simulate_imu(vessel, config.imu, t0, config.duration_s, config.seed)
         write_sbg(out / "imu.sbg", logs)
-        streams["imu"] = {"file": "imu.sbg", "format": "sbgecom", "clock": {"offset_s": clock.offset_s, "scale": clock.scale},
+        streams["imu"] = {"file": "imu.sbg", "format": "sbgecom",
+                          "clock": {"offset_s": device.offset_s, "scale": device.scale},
                           "T_vehicle_sensor": config.imu.T_vehicle_sensor.matrix().tolist()}
+        clock.lap("imu")
     if config.lidar.enabled:
-        streams["lidar"] = _write_lidar(mission, out, workers, progress)
+        streams["lidar"] = _write_lidar(mission, out, workers, progress, clock)
     if config.cameras and importlib.util.find_spec("companion.sim.camera") is not None:
         streams["cameras"] = _write_cameras(mission, out, progress)
+        clock.lap("cameras")
     meta = RecordingMeta(
         seed=config.seed, preset=config.preset, origin=config.origin.model_dump(),
         map={"path": "map.tif", "resolution_m": world.map.resolution_m}, duration_s=config.duration_s,
@@ -58,7 +67,20 @@ def write_recording(config: SimConfig, out_dir: str | Path, workers: int = 1,
     return meta
 
 
-def _write_lidar(mission: Mission, out: Path, workers: int, progress) -> dict:
+class _StageClock:
+    """Accumulates wall-clock seconds per stage into a dict (no-op without one)."""
+
+    def __init__(self, timings: dict[str, float] | None):
+        self.timings, self.last = timings, time.perf_counter()
+
+    def lap(self, stage: str) -> None:
+        now = time.perf_counter()
+        if self.timings is not None:
+            self.timings[stage] = self.timings.get(stage, 0.0) + now - self.last
+        self.last = now
+
+
+def _write_lidar(mission: Mission, out: Path, workers: int, progress, clock: _StageClock) -> dict:
     global _WORKER
     config = mission.config
     sim = LidarSimulator(mission.world, mission.vessel, config.lidar, config.seed)
@@ -69,9 +91,12 @@ def _write_lidar(mission: Mission, out: Path, workers: int, progress) -> dict:
         write_metadata(sim.info, out / "lidar.json")
     _WORKER = sim
     with ScanWriter(out / name, sim.info, fmt=fmt) as writer:
+        clock.lap("lidar_setup")
         for frame in _scans(range(n_scans), workers):
+            clock.lap("lidar_scans")
             writer.write(frame.range_m, np.rint(frame.column_t_s * 1e9).astype(np.int64), frame.reflectivity,
                          frame_id=frame.frame_id)
+            clock.lap("lidar_encode")
             if progress:
                 progress(1, "lidar")
     _WORKER = None
