@@ -91,15 +91,14 @@ class LidarSimulator:
         self._water_returns(o, d, t_pix, state, rng_m, refl, kind, rng)
 
         # --- sensor: noise, detection range by reflectivity, dropout ---
-        hit = kind != NONE
-        noise = rng.standard_normal(n) * cfg.range_noise_m
-        rng_m = np.where(hit, rng_m + noise, 0.0)
-        refl = np.where(hit, refl * (1.0 + 0.15 * rng.standard_normal(n)), 0.0).clip(0.0, 255.0)
-        detect_range = cfg.max_range_m * np.sqrt(np.clip(refl, 1e-3, None) / 80.0).clip(None, 1.0)
-        lost = (rng_m > detect_range) | (rng_m < cfg.min_range_m) | (rng.random(n) < cfg.dropout)
-        rng_m[lost] = 0.0
-        kind[lost] = NONE
-        refl[lost] = 0.0
+        hit = np.nonzero(kind != NONE)[0]
+        r_hit = rng_m[hit] + rng.standard_normal(len(hit)) * cfg.range_noise_m
+        refl_hit = (refl[hit] * (1.0 + 0.15 * rng.standard_normal(len(hit)))).clip(0.0, 255.0)
+        detect_range = cfg.max_range_m * np.sqrt(np.clip(refl_hit, 1e-3, None) / 80.0).clip(None, 1.0)
+        lost = (r_hit > detect_range) | (r_hit < cfg.min_range_m) | (rng.random(len(hit)) < cfg.dropout)
+        r_hit[lost], refl_hit[lost] = 0.0, 0.0
+        kind[hit[lost]] = NONE
+        rng_m[hit], refl[hit] = r_hit, refl_hit
         return LidarFrame(frame_id, t_col, rng_m.reshape(H, W).astype(np.float32),
                           np.rint(refl).astype(np.uint8).reshape(H, W), kind.reshape(H, W))
 
@@ -136,7 +135,8 @@ class LidarSimulator:
         idx, t_hit, surface = cand[ok], t_hit[ok], surface[ok]
         mirrored = cfg.specular & (t_hit > t_flat[idx])
         if not cfg.specular:  # waves may cover what the flat water would not: exact surface check
-            check = np.nonzero(t_hit > t_water_min[idx])[0]
+            z_hit = o[idx, 2] + t_hit * d[idx, 2]  # a downward ray above the highest crest at its hit
+            check = np.nonzero((t_hit > t_water_min[idx]) & (z_hit < a_bound))[0]  # never crossed water
             if check.size:
                 t_w = _water_hit_t(waves, o[idx[check]], d[idx[check]], t_pix[idx[check]])
                 visible = np.ones(len(idx), bool)
@@ -195,13 +195,27 @@ class LidarSimulator:
 
 
 def _water_hit_t(waves, o, d, t_s, iterations: int = 3) -> np.ndarray:
-    """Range where rays (going down) meet the wave surface: fixed point of z(t) = eta(xy(t))."""
-    down = np.maximum(-d[:, 2], 1e-6)
-    t = o[:, 2] / down
-    for _ in range(iterations):
-        eta = waves.eta_m(o[:, :2] + t[:, None] * d[:, :2], t_s)
-        t = 0.5 * t + 0.5 * np.maximum((o[:, 2] - eta) / down, 0.0)
-    return t
+    """Range where rays (going down) meet the wave surface: damped fixed point of z(t) = eta(xy(t))."""
+    t_s = np.broadcast_to(np.asarray(t_s, dtype=float), (len(o),))
+    return _wave_hit_kernel(np.ascontiguousarray(o), np.ascontiguousarray(d), np.ascontiguousarray(t_s - waves.t0_s),
+                            waves.amplitude_m, np.ascontiguousarray(waves.k_radpm[:, 0]),
+                            np.ascontiguousarray(waves.k_radpm[:, 1]), waves.omega_radps, waves.phase_rad, iterations)
+
+
+@numba.njit(cache=True, parallel=True)
+def _wave_hit_kernel(o, d, t_rel, amp, kx, ky, omega, phase, iterations):  # pragma: no cover (compiled)
+    out = np.empty(len(o))
+    for n in numba.prange(len(o)):
+        down = max(-d[n, 2], 1e-6)
+        t = o[n, 2] / down
+        for _ in range(iterations):
+            x, y = o[n, 0] + t * d[n, 0], o[n, 1] + t * d[n, 1]
+            eta = 0.0
+            for k in range(len(amp)):
+                eta += amp[k] * np.cos(kx[k] * x + ky[k] * y - omega[k] * t_rel[n] + phase[k])
+            t = 0.5 * t + 0.5 * max((o[n, 2] - eta) / down, 0.0)
+        out[n] = t
+    return out
 
 
 def _schlick(cos_incidence: np.ndarray, r0: float = 0.02) -> np.ndarray:
@@ -253,12 +267,18 @@ class _Grid:
         """(H, W) horizontal distance each ray of a column can travel before any solid cell may be
         near: conservative 2-D sphere tracing of the column's mean direction, widened by the
         angular spread of its rays (inf where the column meets nothing within max_range_m)."""
-        u = d[..., :2] / np.maximum(np.linalg.norm(d[..., :2], axis=-1, keepdims=True), 1e-9)
-        u_c = u.mean(axis=0)
-        u_c /= np.linalg.norm(u_c, axis=-1, keepdims=True)
-        spread = np.linalg.norm(u - u_c, axis=-1).max(axis=0)
-        o_c = o[..., :2].mean(axis=0)
-        margin = margin_m + np.linalg.norm(o[..., :2] - o_c, axis=-1).max(axis=0)
+        H = d.shape[0]
+        rows = np.r_[0:4, H // 2 - 2:H // 2 + 2, H - 4:H]  # extreme elevations bound the spread
+        dx, dy = d[rows, :, 0], d[rows, :, 1]
+        dh = np.maximum(np.hypot(dx, dy), 1e-9)
+        ux, uy = dx / dh, dy / dh
+        cx, cy = ux.mean(axis=0), uy.mean(axis=0)
+        norm = np.hypot(cx, cy)
+        cx, cy = cx / norm, cy / norm
+        u_c = np.stack([cx, cy], 1)
+        spread = 1.05 * np.hypot(ux - cx, uy - cy).max(axis=0) + 2e-3
+        o_c = o[rows, :, :2].mean(axis=0)
+        margin = margin_m + np.hypot(*(o[rows, :, :2] - o_c).transpose(2, 0, 1)).max(axis=0)
         t = np.zeros(len(u_c))
         active = np.arange(len(u_c))
         entry = np.full(len(u_c), np.inf)
