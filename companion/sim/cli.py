@@ -32,14 +32,18 @@ def run(args: argparse.Namespace) -> int:
         log.error("%s", exc)
         return 2
     total = int(config.duration_s * config.lidar.fps) if config.lidar.enabled else 0
-    with tqdm(total=total, unit="scan", desc=f"sim {config.preset}") as bar:
+    bars: dict[str, tqdm] = {}
+    try:
         def progress(n: int, stream: str) -> None:
-            if stream == "lidar":
-                bar.update(n)
-            else:
-                bar.set_postfix_str(stream)
+            if stream not in bars:
+                bars[stream] = tqdm(total=total if stream == "lidar" else None, unit="scan" if stream == "lidar" else "frame",
+                                    desc=f"sim {config.preset} {stream}")
+            bars[stream].update(n)
 
         meta = write_recording(config, args.out, workers=args.workers, progress=progress)
+    finally:
+        for bar in bars.values():
+            bar.close()
     s = meta.stats
     log.info("wrote %s: %.0f s, %.0f m at %.2f m/s, shore %.1f m mean / %.1f m max, roll %.1f deg, Hs %.2f m",
              args.out, meta.duration_s, s["length_m"], s["speed_mps"], s["shore_distance_mean_m"],
