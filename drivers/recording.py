@@ -166,7 +166,7 @@ class Recording:
             from companion.sim.config import load_sim_config
             from companion.sim.mission import build_mission
 
-            config = load_sim_config(ref.split(":", 1)[1], seed=self.meta.seed)
+            config = load_sim_config(ref.split(":", 1)[1], seed=self.meta.seed, duration_s=self.meta.duration_s)
             return build_mission(config).world.map
         origin = GeodeticOrigin(self.meta.origin.lat_deg, self.meta.origin.lon_deg, self.meta.origin.alt_m)
         return CoastlineMap.from_geotiff(self.dir / ref, origin)

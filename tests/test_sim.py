@@ -195,3 +195,19 @@ def test_world_overhead_map_differs_from_the_waterline_by_the_canopy_overhang(ma
     assert np.all(np.isfinite(w.canopy_top_m[over_water]))  # only canopy makes the satellite coast differ
     assert np.all(w.ground_m[over_water] < 0) and np.all(w.canopy_bottom_m[over_water] > 0.2)
     assert np.all((w.ground_m > 0) == (w.waterline_map.land == 1))
+
+
+def test_damaged_recording_degrades_gracefully(makalii, tmp_path):
+    out, config, _ = makalii
+    for name in ("recording.yaml", "lidar.pcap", "lidar.json", "truth.tum", "map.tif"):
+        (tmp_path / name).write_bytes((out / name).read_bytes())
+    data = (out / "imu.sbg").read_bytes()
+    (tmp_path / "imu.sbg").write_bytes(data[: len(data) // 2] + b"\x00garbage" * 50 + data[len(data) // 2 + 7:])
+    rec = open_recording(tmp_path)
+    imu = [s for s in rec.imu_samples() if isinstance(s, ImuSample)]
+    assert 0.9 * DURATION_S * 200 < len(imu) < DURATION_S * 200  # one damaged frame lost, the rest read
+    with pytest.raises(KeyError, match="no camera"):
+        next(rec.camera_frames("cam7"))
+    (tmp_path / "recording.yaml").write_text((out / "recording.yaml").read_text().replace("format: pcap", "format: mp3"))
+    with pytest.raises(ValueError, match="format"):
+        open_recording(tmp_path)
