@@ -3,13 +3,14 @@ from __future__ import annotations
 
 import asyncio
 import collections
+import json
 import logging
 import shutil
 import socket
 
 import numpy as np
 import pytest
-from ouster.sdk import core, pcap
+from ouster.sdk import core, open_source, pcap
 
 from companion.config import LidarSensor
 from drivers.ouster import (
@@ -103,6 +104,19 @@ def test_mismatched_metadata_is_reported(shared_data, caplog):
     assert "does not match the packets" in caplog.text and "RNG15_RFL8_NIR8 128x1024" in caplog.text
 
 
+def test_metadata_of_another_sensor_is_reported(tmp_path):
+    info = simulated_sensor_info()
+    with ScanWriter(tmp_path / "lidar.pcap", info) as writer:
+        for range_m, column_t_ns, refl in _synthetic_scans(info, n=2):
+            writer.write(range_m, column_t_ns, refl)
+    other = json.loads(info.to_json_string())
+    other["sensor_info"]["initialization_id"] = 77  # same model and profile, another unit
+    (tmp_path / "other.json").write_text(json.dumps(other))
+    reader = ScanReader(tmp_path / "lidar.pcap", tmp_path / "other.json")
+    assert list(reader) == [] and reader.counters["metadata_mismatch"] == 1
+    assert reader.counters["bad_packets"] == 128  # every lidar packet, by init_id
+
+
 @pytest.mark.parametrize("meta_name", ["missing.json", "LICENSE.ouster-sdk"])
 def test_missing_or_corrupt_metadata_ends_cleanly(shared_data, meta_name, caplog):
     pcap_path, _ = _paths(shared_data, OS32)
@@ -115,6 +129,16 @@ def test_missing_or_corrupt_metadata_ends_cleanly(shared_data, meta_name, caplog
 def test_missing_pcap_ends_cleanly(tmp_path):
     reader = ScanReader(tmp_path / "none.pcap")
     assert list(reader) == [] and reader.counters["open_errors"] == 1 and not reader.healthy
+
+
+def test_capture_clock_maps_scans_onto_pcap_time(shared_data):
+    pcap_path, meta_path = _paths(shared_data, OS128)
+    sensor = list(ScanReader(pcap_path, meta_path))
+    capture = list(ScanReader(pcap_path, meta_path, clock="capture"))
+    first_capture_s = 1650410295.350216  # pcap record time of the first packet
+    assert capture[0].t_s == pytest.approx(first_capture_s, abs=0.01)
+    assert np.allclose(np.diff([s.t_s for s in capture]), np.diff([s.t_s for s in sensor]), atol=2e-3)
+    assert [s.t_source_ns for s in capture] == [s.t_source_ns for s in sensor]
 
 
 def test_default_metadata_path_beside_pcap(shared_data, tmp_path):
@@ -170,6 +194,11 @@ def test_writer_round_trip(tmp_path, fmt):
         assert scan.t_source_ns == column_t_ns[0]
         expected_xyz = np.where(scan.range_m[..., None] > 0, origin_m + scan.range_m[..., None] * direction, 0)
         assert np.abs(scan.xyz_lidar_m - expected_xyz).max() < 1e-3
+    # and ouster-sdk's own reader sees 128 x 1024 LidarFrames with our column timestamps
+    frame_sets = list(open_source(str(path), meta=[str(tmp_path / "lidar.json")]) if fmt == "pcap"
+                      else open_source(str(path)))
+    assert len(frame_sets) == 3 and (frame_sets[0][0].h, frame_sets[0][0].w) == (128, 1024)
+    assert np.array_equal(frame_sets[2][0].timestamp, written[2][1])
 
 
 def test_ray_lut_unit_directions_and_geometry():
@@ -231,23 +260,30 @@ def test_udp_source_replays_capture_over_loopback(shared_data):
     lidar_index = [i for i, (_, is_lidar) in enumerate(packets) if is_lidar]
     dropped = {lidar_index[70], lidar_index[71]}  # two packets of the second sweep
 
+    async def until(condition, timeout_s=5.0):
+        for _ in range(int(timeout_s / 0.05)):
+            if condition():
+                return
+            await asyncio.sleep(0.05)
+
     async def replay():
         source = OusterUdpSource(config, silence_timeout_s=0.3)
-        stream = source.__aiter__()
-        first = asyncio.ensure_future(stream.__anext__())
-        await asyncio.sleep(0.5)
-        assert not source.healthy and source.counters["silences"] == 1  # nothing sent yet
-        with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as sock:
-            for i, (buf, is_lidar) in enumerate(packets):
-                if i not in dropped:
-                    sock.sendto(buf, ("127.0.0.1", lidar_port if is_lidar else imu_port))
-                if i % 4 == 0:  # paced: the loopback socket buffer holds ~25 packets
-                    await asyncio.sleep(0.001)
-        scans = [await asyncio.wait_for(first, 5)]
-        scans += [await asyncio.wait_for(stream.__anext__(), 5) for _ in range(2)]
-        healthy_while_streaming = source.healthy
-        await asyncio.sleep(0.5)
-        source.close()
+        try:
+            stream = source.__aiter__()
+            first = asyncio.ensure_future(stream.__anext__())
+            await until(lambda: source.counters["silences"] == 1)
+            assert not source.healthy  # nothing sent yet
+            with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as sock:
+                for i, (buf, is_lidar) in enumerate(packets):
+                    if i not in dropped:
+                        sock.sendto(buf, ("127.0.0.1", lidar_port if is_lidar else imu_port))
+                    await asyncio.sleep(0.001)  # paced: the loopback socket buffer holds ~25 packets
+            scans = [await asyncio.wait_for(first, 5)]
+            scans += [await asyncio.wait_for(stream.__anext__(), 5) for _ in range(2)]
+            healthy_while_streaming = source.healthy
+            await until(lambda: source.counters["silences"] == 2)
+        finally:
+            source.close()
         return source, scans, healthy_while_streaming
 
     source, scans, healthy_while_streaming = asyncio.run(replay())
