@@ -248,7 +248,8 @@ class CpuSegmenter(Segmenter):
             diff = water.pixel_mean - land.pixel_mean
             water_ok = float(np.sqrt(diff @ np.linalg.solve(0.5 * (water.cov + land.cov), diff))) >= cfg.min_water_separation
         sky_ok = (s > 0).any() and sky.pixel_mean[3] <= cfg.max_sky_texture and sky.pixel_mean[b] <= cfg.max_sky_b
-        land_ok = land.pixel_mean[b] - max(sky.pixel_mean[b], water.pixel_mean[b]) >= cfg.min_land_warmth
+        cool = [m.pixel_mean[b] for m, ok in ((sky, sky_ok), (water, water_ok)) if ok]
+        land_ok = not cool or land.pixel_mean[b] - max(cool) >= cfg.min_land_warmth
         return {_SKY: bool(sky_ok), _LAND: bool(land_ok), _WATER: bool(water_ok)}
 
     # ----- full-resolution boundaries -------------------------------------------------------------
