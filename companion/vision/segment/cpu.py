@@ -162,6 +162,8 @@ class CpuSegmenter(Segmenter):
             s, w = column_layers(self._log_likelihoods(models, x, y, (work_h, work_w), present))
             models = self._refit(models, x, y, s, w, work_h)
         ll = self._log_likelihoods(models, x, y, (work_h, work_w), present)
+        if all(present.values()):
+            ll[_LAND] += self._warmth_prior(x[:, 2].reshape(work_h, work_w), models)
         s, w = column_layers(ll)
         if all(present.values()):
             s, w = self._drop_cool_land(ll, x[:, 2].reshape(work_h, work_w), s, w, models)
@@ -218,6 +220,12 @@ class CpuSegmenter(Segmenter):
             keep = mask.ravel()
             refit.append(Gaussian.fit(x[keep], y[keep], _VAR_FLOOR) if keep.sum() >= 20 else model)
         return refit
+
+    def _warmth_prior(self, b_star, models) -> np.ndarray:
+        """Log prior of land per pixel: land is warmer (Lab b*) than sky and water; pixels that are
+        not (bright far water, haze) pay a Gaussian penalty (1.5 b* units per sigma)."""
+        reference = max(models[_SKY].pixel_mean[2], models[_WATER].pixel_mean[2]) + self.config.min_land_warmth
+        return -0.5 * (np.maximum(0.0, reference - b_star) / 1.5) ** 2
 
     def _drop_cool_land(self, ll, b_star, s, w, models) -> tuple[np.ndarray, np.ndarray]:
         """Columns whose land layer is not warmer (Lab b*) than sky and water hold a band of far
