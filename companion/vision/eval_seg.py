@@ -23,6 +23,7 @@ IMAGE_SUFFIXES = (".jpg", ".jpeg", ".png")
 COLUMNS = [
     ("miou", "mIoU", "{:.3f}"), ("water_iou", "water", "{:.3f}"), ("sky_iou", "sky", "{:.3f}"),
     ("land_iou", "land", "{:.3f}"), ("shoreline_p95_px", "shore p95 px", "{:.1f}"),
+    ("shoreline_median_px", "shore med px", "{:.1f}"),
     ("failure_rate", "fail %", "{:.0%}"), ("fps", "FPS", "{:.1f}"),
     ("horizon_row_p95_px", "hz row p95 px", "{:.1f}"), ("horizon_roll_err_max_deg", "hz roll max deg", "{:.2f}"),
     ("horizon_rejected", "hz rejected", "{}"),

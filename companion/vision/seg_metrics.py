@@ -115,6 +115,7 @@ class SegScores:
                 "miou": float(np.mean(scored)) if scored else None,
                 **{f"{k}_iou": v for k, v in iou.items()},
                 "shoreline_p95_px": float(np.percentile(err, 95)) if len(err) else None,
+                "shoreline_median_px": float(np.median(err)) if len(err) else None,
                 "shoreline_coverage": len(err) / self.shoreline_gt_columns if self.shoreline_gt_columns else None,
             })
         if self.horizon_images:

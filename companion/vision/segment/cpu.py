@@ -1,13 +1,19 @@
-"""CPU segmenter without weights: Gaussian colour/texture class models + column-wise layering.
+"""CPU segmenter without weights: colour/texture class models + column-wise layering.
 
 Every image column is modelled as sky on top, then land, then water at the bottom (each layer may be
-empty). At a reduced working resolution, per-pixel log-likelihoods of the three class models
-(Lab colour and local texture) are summed down each column and the two layer boundaries that
-maximise the column's likelihood are found exactly by dynamic programming over prefix sums. The
-class models are re-estimated from that labelling (EM-like; warm-started from the previous frame).
-Each boundary is then refined on the full-resolution column by a least-squares colour change-point
-search in a window around it, so the output boundary is precise to a pixel or so although the
-statistics are computed at ~1/6 resolution.
+empty). At a reduced working resolution (160 px wide), pixels carry Lab colour and local contrast;
+each class is a Gaussian whose mean is linear in the pixel position (sky and water brighten towards
+the horizon and the sun). The two layer boundaries per column that maximise the column's likelihood
+are found exactly by dynamic programming over prefix sums, and the class models are re-estimated from
+that split (EM-like; warm-started from the previous frame). Daylight colour priors seed and check the
+layers: sky and water are initialised from sky-/water-like pixels at the top / bottom, land from the
+warmest (Lab b*) pixels; a textured or yellow/green 'sky', a sand-coloured 'water' and a land layer no
+warmer than sky and water are dropped (near a cliff, with no water in view, on an open horizon), and
+land pays a soft prior for cool pixels (bright far water, haze). No water lies in the top and no sky in
+the bottom `geometry_margin` of the view. Each boundary is then refined on the full-resolution column
+by a two-segment Gaussian change point of the colour (mean and variance) in a window around it; sea
+horizons (sky directly on water) are searched well above the layer split (far water looks like sky)
+and made one smooth curve by a RANSAC quadratic.
 """
 from __future__ import annotations
 
@@ -131,7 +137,6 @@ class CpuSegmenter(Segmenter):
         self.config = config
         self.strip_max_px = strip_max_px
         self.models: list[Gaussian] | None = None
-        self.water_found = False
         self.counters = {"frames": 0, "no_water": 0, "no_sky": 0, "no_land": 0, "bad_input": 0}
 
     def reset(self) -> None:
@@ -149,28 +154,7 @@ class CpuSegmenter(Segmenter):
         if not np.isfinite(x).all():
             self.counters["bad_input"] += 1
             x = np.nan_to_num(x)
-        y = positions(np.arange(work_h), np.arange(work_w), work_h, work_w)
-        warm = self.config.warm_start and self.models is not None
-        models = self.models if warm else self._initial_models(x, y, work_h)
-        iterations = self.config.warm_em_iterations if warm else self.config.em_iterations
-        present = {_SKY: True, _LAND: True, _WATER: True}
-        for _ in range(iterations):
-            s, w = column_layers(self._log_likelihoods(models, x, y, (work_h, work_w), present))
-            models = self._refit(models, x, y, s, w, work_h)
-        present = self._plausible(models, s, w, work_h)
-        if not all(present.values()):  # drop the implausible layers and settle the others once more
-            s, w = column_layers(self._log_likelihoods(models, x, y, (work_h, work_w), present))
-            models = self._refit(models, x, y, s, w, work_h)
-        ll = self._log_likelihoods(models, x, y, (work_h, work_w), present)
-        if all(present.values()):
-            ll[_LAND] += self._warmth_prior(x[:, 2].reshape(work_h, work_w), models)
-        s, w = column_layers(ll)
-        if all(present.values()):
-            s, w = self._drop_cool_land(ll, x[:, 2].reshape(work_h, work_w), s, w, models)
-        for layer, name in ((_WATER, "no_water"), (_SKY, "no_sky"), (_LAND, "no_land")):
-            self.counters[name] += not present[layer]
-        self.water_found = present[_WATER]
-        self.models = models if all(present.values()) else None
+        s, w = self._layers(x, positions(np.arange(work_h), np.arange(work_w), work_h, work_w), (work_h, work_w))
         s_full, w_full = self._upsample(s, w, work_h, height, width)
         if self.config.refine_boundaries:
             half = int(np.ceil(3.0 * height / work_h))
@@ -178,7 +162,32 @@ class CpuSegmenter(Segmenter):
         sky, water = layer_masks(s_full, w_full, height)
         return labels_from_water_sky(water, sky, self.strip_max_px)
 
-    # ----- class models ---------------------------------------------------------------------------
+    # ----- class models and layers at the working resolution -------------------------------------
+
+    def _layers(self, x, y, shape) -> tuple[np.ndarray, np.ndarray]:
+        """Per work column the sky end s and water start w: EM over the layer split, then the layers
+        the frame really has, a land-warmth prior and the cool-band check."""
+        work_h, work_w = shape
+        warm = self.config.warm_start and self.models is not None
+        models = self.models if warm else self._initial_models(x, y, work_h)
+        iterations = self.config.warm_em_iterations if warm else self.config.em_iterations
+        present = {_SKY: True, _LAND: True, _WATER: True}
+        for _ in range(iterations):
+            s, w = column_layers(self._log_likelihoods(models, x, y, shape, present))
+            models = self._refit(models, x, y, s, w, work_h)
+        present = self._plausible(models, s, w, work_h)
+        if not all(present.values()):  # drop the implausible layers and settle the others once more
+            s, w = column_layers(self._log_likelihoods(models, x, y, shape, present))
+            models = self._refit(models, x, y, s, w, work_h)
+        for layer, name in ((_WATER, "no_water"), (_SKY, "no_sky"), (_LAND, "no_land")):
+            self.counters[name] += not present[layer]
+        self.models = models if all(present.values()) else None
+        ll = self._log_likelihoods(models, x, y, shape, present)
+        if not all(present.values()):
+            return column_layers(ll)
+        b_star = x[:, 2].reshape(shape)
+        ll[_LAND] += self._warmth_prior(b_star, models)
+        return self._drop_cool_land(ll, b_star, *column_layers(ll), models)
 
     def _initial_models(self, x, y, work_h) -> list[Gaussian]:
         """Sky from the top rows, water from the bottom rows (the pixels of both that look like sky /
