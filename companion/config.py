@@ -179,7 +179,8 @@ class HorizonConfig(Section):
     min_span_fraction: float = Field(0.4, ge=0, le=1)  # inliers must span this fraction of the width
     max_rms_px: float = Field(1.5, gt=0)  # inlier RMS residual above this: poor fit
     max_sagitta_px: float = Field(3.0, gt=0)  # quadratic bow over the inlier span above this: curved
-    pixel_sigma_px: float = Field(0.5, gt=0)  # floor of the boundary point noise
+    pixel_sigma_px: float = Field(1.0, gt=0)  # floor of the boundary point noise
+    correlation_px: float = Field(20.0, gt=0)  # boundary errors are correlated over this many columns
     use_coastline_points: bool = False  # also fit water-land points (distant shores as horizon)
 
 

@@ -164,7 +164,9 @@ class HorizonEstimator:
         p = uv[fit.inliers]
         sigma = max(fit.rms_px, self.config.pixel_sigma_px)
         t = (p - fit.centroid) @ np.array([fit.normal[1], -fit.normal[0]])
-        var = np.array([sigma**2 / max(t @ t, 1e-9), sigma**2 / len(p)])  # angle [rad^2], offset [px^2]
+        # boundary errors of neighbouring columns are correlated: count one point per correlation length
+        inflation = len(p) / max(2.0, min(len(p), fit.span_px / self.config.correlation_px))
+        var = inflation * np.array([sigma**2 / max(t @ t, 1e-9), sigma**2 / len(p)])  # angle [rad^2], offset [px^2]
         theta0 = np.arctan2(fit.normal[1], fit.normal[0])
 
         def rp(theta: float, offset: float) -> np.ndarray:
