@@ -90,8 +90,12 @@ def run(args: argparse.Namespace) -> int:
     config = load_config(args.config).vision
     if args.backend:
         config.segmenter.backend = args.backend
-    segmenter = get_segmenter(config.segmenter)
-    summary, rows = evaluate_dir(args.dir, segmenter, config.horizon, args.sequence, args.limit)
+    try:
+        segmenter = get_segmenter(config.segmenter)
+        summary, rows = evaluate_dir(args.dir, segmenter, config.horizon, args.sequence, args.limit)
+    except (FileNotFoundError, ImportError) as exc:
+        log.error("%s", exc)
+        return 2
     if args.json:
         print(json.dumps({"backend": segmenter.name, "summary": summary, "images": rows}, indent=2))
     else:
