@@ -147,9 +147,14 @@ def test_image_without_water_is_a_failure_not_a_crash():
     assert scores.summary()["failure_rate"] == 1.0
 
 
-def test_wrong_input_is_a_clear_error():
+def test_wrong_input_is_a_clear_error_and_a_tiny_image_is_background():
+    segmenter = get_segmenter(SegmenterConfig())
     with pytest.raises(ValueError, match="uint8"):
-        get_segmenter(SegmenterConfig()).segment(np.zeros((10, 10, 3), np.float32))
+        segmenter.segment(np.zeros((10, 10, 3), np.float32))
+    labels = segmenter.segment(np.zeros((0, 960, 3), np.uint8))
+    assert labels.shape == (0, 960) and segmenter.counters["bad_input"] == 1
+    assert len(extract_boundary(labels).cols) == 0
+    assert (segmenter.segment(np.zeros((8, 8, 3), np.uint8)) == BACKGROUND).all()
 
 
 # ----- evaluation command ----------------------------------------------------------------------------

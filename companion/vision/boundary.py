@@ -41,6 +41,8 @@ def extract_boundary(labels: np.ndarray) -> Boundary:
     land/sky above (background pixels in between are skipped). Columns without water, or whose water
     reaches the top, have no point."""
     height, width = labels.shape
+    if height == 0 or width == 0:
+        return Boundary(np.zeros(0, int), np.zeros(0), np.zeros(0, np.uint8), width, height)
     rows = np.arange(height)[:, None]
     water = labels == WATER
     other = (labels == LAND) | (labels == SKY)

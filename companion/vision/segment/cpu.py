@@ -25,7 +25,7 @@ import numpy as np
 from scipy.ndimage import median_filter, uniform_filter1d
 
 from companion.config import CpuSegmenterConfig
-from companion.vision.segment.base import SKY, WATER, Segmenter, labels_from_water_sky
+from companion.vision.segment.base import BACKGROUND, Segmenter, labels_from_water_sky
 
 log = logging.getLogger(__name__)
 
@@ -147,13 +147,13 @@ class CpuSegmenter(Segmenter):
             raise ValueError(f"expected (H, W, 3) uint8 BGR, got {image_bgr.shape} {image_bgr.dtype}")
         self.counters["frames"] += 1
         height, width = image_bgr.shape[:2]
+        if height < 32 or width < 32:
+            self.counters["bad_input"] += 1
+            log.warning("image of %dx%d px is too small to segment; labelled background", width, height)
+            return np.full((height, width), BACKGROUND, np.uint8)
         work_w = min(self.config.work_width_px, width)
         work_h = max(8, round(height * work_w / width))
-        feats = features(image_bgr, (work_w, work_h))
-        x = feats.reshape(-1, feats.shape[2]).astype(np.float64)
-        if not np.isfinite(x).all():
-            self.counters["bad_input"] += 1
-            x = np.nan_to_num(x)
+        x = features(image_bgr, (work_w, work_h)).reshape(work_h * work_w, -1).astype(np.float64)
         s, w = self._layers(x, positions(np.arange(work_h), np.arange(work_w), work_h, work_w), (work_h, work_w))
         s_full, w_full = self._upsample(s, w, work_h, height, width)
         if self.config.refine_boundaries:
