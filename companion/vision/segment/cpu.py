@@ -130,6 +130,28 @@ def changepoint(x: np.ndarray, var_floor: float = 1.0) -> np.ndarray:
     return b[np.argmin(cost, axis=1)]
 
 
+def sky_changepoint(x: np.ndarray, var_floor: float = 1.0) -> np.ndarray:
+    """Like `changepoint`, but the upper segment is a linear ramp (the sky brightens smoothly towards
+    the horizon) and the lower one Gaussian: the split where the smooth sky ends."""
+    n, k, _ = x.shape
+    t = np.arange(k, dtype=float)[None, :, None]
+    c = lambda a: np.cumsum(a, axis=1)  # noqa: E731
+    s_x, s_xt, s_xx = c(x), c(x * t), c(x**2)
+    s_t, s_tt = np.cumsum(t, axis=1), np.cumsum(t**2, axis=1)
+    b = np.arange(3, k - 2)  # rows above the split
+    i = b - 1
+    m = b[None, :, None].astype(float)
+    sxx_c = s_xx[:, i] - s_x[:, i] ** 2 / m
+    stt_c = s_tt[:, i] - s_t[:, i] ** 2 / m
+    sxt_c = s_xt[:, i] - s_t[:, i] * s_x[:, i] / m
+    var_up = np.maximum((sxx_c - sxt_c**2 / stt_c) / m, var_floor)
+    n_dn = (k - b)[None, :, None].astype(float)
+    dn1, dn2 = s_x[:, -1:] - s_x[:, i], s_xx[:, -1:] - s_xx[:, i]
+    var_dn = np.maximum(dn2 / n_dn - (dn1 / n_dn) ** 2, var_floor)
+    cost = (m * np.log(var_up) + n_dn * np.log(var_dn)).sum(axis=2)
+    return b[np.argmin(cost, axis=1)]
+
+
 class CpuSegmenter(Segmenter):
     name = "cpu"
 
@@ -291,7 +313,8 @@ class CpuSegmenter(Segmenter):
         # a sky-water horizon: bright far water looks like sky, so the layer split tends to lie below
         # the horizon; search from `horizon_search` of the height above it to 3 % below it
         up, down = self.config.horizon_search * height, 0.03 * height
-        shifted = self._refine_one(image_bgr, w_ref - 0.5 * (up - down), int(0.5 * (up + down)), has_water & ~land_band)
+        shifted = self._refine_one(image_bgr, w_ref - 0.5 * (up - down), int(0.5 * (up + down)), has_water & ~land_band,
+                                   split=sky_changepoint)
         horizon = has_water & ~land_band
         w_ref = np.where(horizon, self._smooth_horizon(image_bgr, shifted, horizon, half), w_ref)
         s_ref = self._refine_one(image_bgr, s_full, half, land_band & (s_full > 0.5), highest_row=w_ref - 1)
@@ -324,7 +347,7 @@ class CpuSegmenter(Segmenter):
         return self._refine_one(image_bgr, curve, max(2, half // 3), horizon)
 
     @staticmethod
-    def _refine_one(image_bgr, boundary, half, valid, lowest_row=None, highest_row=None) -> np.ndarray:
+    def _refine_one(image_bgr, boundary, half, valid, lowest_row=None, highest_row=None, split=changepoint) -> np.ndarray:
         """Two-segment Gaussian change point of the Lab colour in a window of 2*half rows around
         `boundary` in each valid column (colours averaged over 5 neighbouring columns); window rows
         outside [lowest_row, highest_row] repeat the edge row, so another boundary cannot win."""
@@ -341,5 +364,5 @@ class CpuSegmenter(Segmenter):
         lab = cv2.cvtColor(band.astype(np.float32) / 255.0, cv2.COLOR_BGR2Lab)
         lab = uniform_filter1d(lab, size=5, axis=0, mode="nearest")
         refined = boundary.copy()
-        refined[cols] = start + changepoint(lab)
+        refined[cols] = start + split(lab)
         return refined
