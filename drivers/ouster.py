@@ -18,6 +18,7 @@ ClientEventType (no public alias).
 from __future__ import annotations
 
 import asyncio
+import atexit
 import collections
 import json
 import logging
@@ -480,6 +481,7 @@ class OusterUdpSource:
         emit = lambda item: loop.call_soon_threadsafe(self._queue.put_nowait, item)  # noqa: E731
         self._thread = threading.Thread(target=self._run, args=(emit,), name=self.name, daemon=True)
         self._thread.start()
+        atexit.register(self.close)  # a daemon thread still inside the SDK at exit aborts the process
 
     def _run(self, emit) -> None:
         try:
@@ -536,9 +538,9 @@ class OusterUdpSource:
         """Stop reading; returns once the reader thread has closed the sensor source."""
         self._stop.set()
         self._join()
+        atexit.unregister(self.close)
 
     def _join(self, timeout_s: float = 10.0) -> None:
-        # A daemon thread still inside the SDK at interpreter exit aborts the process: always join.
         if self._thread is not None:
             self._thread.join(timeout_s)
             if self._thread.is_alive():

@@ -5,8 +5,12 @@ import asyncio
 import collections
 import json
 import logging
+import os
 import shutil
 import socket
+import subprocess
+import sys
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -306,3 +310,28 @@ def test_udp_source_with_unreadable_metadata_ends(tmp_path, caplog):
         assert asyncio.run(drain()) == []
     assert source.counters["open_errors"] == 1 and not source.healthy
     assert "cannot open the sensor source" in caplog.text
+
+
+def test_exit_without_close_does_not_abort(shared_data, tmp_path):
+    """A reader thread left inside the SDK at interpreter exit used to abort Python (SIGABRT)."""
+    _, meta_path = _paths(shared_data, OS128)
+    lidar_port, imu_port = _free_udp_ports()
+    script = tmp_path / "forget_close.py"
+    script.write_text(f"""
+import asyncio
+from companion.config import LidarSensor
+from drivers.ouster import OusterUdpSource
+
+async def main():
+    source = OusterUdpSource(LidarSensor(hostname="127.0.0.1", udp_port_lidar={lidar_port},
+                                         udp_port_imu={imu_port}, metadata={str(meta_path)!r}))
+    pending = asyncio.ensure_future(source.__aiter__().__anext__())
+    await asyncio.sleep(0.3)
+    pending.cancel()
+
+asyncio.run(main())
+""")
+    root = Path(__file__).resolve().parents[1]
+    done = subprocess.run([sys.executable, str(script)], cwd=root, env={**os.environ, "PYTHONPATH": str(root)},
+                          capture_output=True, timeout=60)
+    assert done.returncode == 0, done.stderr.decode()[-500:]
