@@ -68,7 +68,8 @@ def inspect_recording(directory: Path) -> dict:
     if not meta_path.is_file():
         return {p.name: inspect_file(p) for p in sorted(directory.iterdir())
                 if p.suffix.lower() in LIDAR_SUFFIXES | SBG_SUFFIXES | VIDEO_SUFFIXES}
-    streams_meta = (yaml.safe_load(meta_path.read_text()) or {}).get("streams", {})
+    meta = yaml.safe_load(meta_path.read_text()) or {}
+    streams_meta = meta.get("streams") or {}
     streams = {}
     if "lidar" in streams_meta:
         lidar = streams_meta["lidar"]
@@ -78,8 +79,9 @@ def inspect_recording(directory: Path) -> dict:
         streams["imu"] = inspect_sbg(directory / streams_meta["imu"]["file"])
     for camera in streams_meta.get("cameras") or []:
         streams[camera.get("name", camera["file"])] = inspect_video(directory / camera["file"])
-    if (directory / "truth.tum").is_file():
-        streams["truth"] = inspect_tum(directory / "truth.tum")
+    truth = directory / meta.get("truth", "truth.tum")
+    if truth.is_file():
+        streams["truth"] = inspect_tum(truth)
     return streams
 
 
