@@ -14,6 +14,7 @@ from __future__ import annotations
 import argparse
 import collections
 import json
+import os
 import sys
 import tempfile
 import time
@@ -113,7 +114,10 @@ def main() -> int:
     parser.add_argument("--scans", type=int, default=30)
     parser.add_argument("--out", default=str(Path(__file__).parent / "results" / "ouster_io.json"))
     args = parser.parse_args()
-    results: dict = {"synthetic_scans": args.scans}
+    results: dict = {"synthetic_scans": args.scans, "load_average_1min_at_start": os.getloadavg()[0],
+                     "cpus": os.cpu_count()}
+    print(f"load average {results['load_average_1min_at_start']:.1f} on {results['cpus']} CPUs "
+          "(a loaded machine inflates the times)")
     with tempfile.TemporaryDirectory() as tmp:
         written = write_files(Path(tmp), args.scans)
         results["return_fraction"] = written["return_fraction"]
