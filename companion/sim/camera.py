@@ -1,0 +1,649 @@
+"""Simulated cameras: pinhole + radtan (Kalibr) models rendering a World into images and labels.
+
+Geometry first: every pixel owns its exact distorted ray (the inverse of the radtan model, solved
+once per camera), rotated into the map frame with the ground-truth pose. Each ray is classified
+against the world by a 2.5-D march: the layers of the World (ground, canopy slab [bottom, top]) are
+sampled along fan of horizontal azimuths through the camera (half-pixel spacing) at geometrically
+growing distances, and a ray of slope s = dz/|dxy| hits the ground at the first sample where
+(ground - h)/d >= s (a running maximum, binary search), refined linearly between samples. Water is
+the sphere of mean sea level (z = 0 with Earth curvature), so the horizon lies exactly at the dip
+angle arccos(R / (R + h)) below the horizontal (no refraction), see `horizon_dip_rad`.
+
+Labels (0 water, 1 sky, 2 land, 3 background) come from the same ray hits as the colours.
+Shading: sky gradient, sun and clouds; water with wave normals from `world.waves`, Fresnel
+reflection of the sky (or, in calm mode, of the shore), sun glint and depth-limited breaking foam;
+land albedo by material with texture noise, Lambert lighting and haze; exposure drift, vignetting
+and sensor noise. Frames and units: map ENU, vehicle FLU, camera optical (x right, y down, z ahead).
+"""
+from __future__ import annotations
+
+import logging
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Callable, Iterable
+
+import cv2
+import numpy as np
+import yaml
+from pydantic import Field
+from scipy import ndimage
+
+from companion.config import Extrinsics, Section
+from companion.frames import invert_T, make_T
+
+log = logging.getLogger(__name__)
+
+EARTH_RADIUS_M = 6_371_000.0
+WATER, SKY, LAND, BACKGROUND = 0, 1, 2, 3
+# Columns: the optical axes (x right, y down, z ahead) in the camera's FLU body frame.
+R_BODY_OPTICAL = np.array([[0.0, 0.0, 1.0], [-1.0, 0.0, 0.0], [0.0, -1.0, 0.0]])
+# BGR albedo per World.material: 0 water, 1 sand, 2 rock, 3 vegetation, 4 cliff.
+MATERIAL_BGR = np.array(
+    [[0.35, 0.30, 0.20], [0.55, 0.72, 0.80], [0.38, 0.42, 0.45], [0.18, 0.42, 0.22], [0.30, 0.36, 0.45]],
+    dtype=np.float32,
+)
+CANOPY_BGR = np.array([0.12, 0.34, 0.16], dtype=np.float32)
+WATER_BGR = np.array([0.32, 0.24, 0.08], dtype=np.float32)
+HORIZON_BGR = np.array([0.93, 0.88, 0.82], dtype=np.float32)
+ZENITH_BGR = np.array([0.80, 0.52, 0.28], dtype=np.float32)
+BACKGROUND_BGR = np.array([0.30, 0.30, 0.32], dtype=np.float32)
+
+
+def horizon_dip_rad(height_m: float) -> float:
+    """Angle of the sea horizon below the horizontal for an eye `height_m` above mean sea level."""
+    h = max(float(height_m), 0.0)
+    return float(np.arccos(EARTH_RADIUS_M / (EARTH_RADIUS_M + h)))
+
+
+# ----- configuration ------------------------------------------------------------------------------
+
+class PinholeRadtan(Section):
+    """Kalibr `pinhole` + `radtan`: intrinsics [fu fv pu pv] px, distortion [k1 k2 p1 p2]."""
+
+    width: int = Field(960, gt=0)
+    height: int = Field(600, gt=0)
+    intrinsics: tuple[float, float, float, float] = (560.0, 560.0, 481.3, 297.8)
+    distortion_coeffs: tuple[float, float, float, float] = (-0.22, 0.05, 1.0e-4, -2.0e-4)
+
+    def K(self) -> np.ndarray:
+        fu, fv, pu, pv = self.intrinsics
+        return np.array([[fu, 0.0, pu], [0.0, fv, pv], [0.0, 0.0, 1.0]])
+
+    def project(self, p_cam: np.ndarray) -> np.ndarray:
+        """Pixel coordinates (N, 2) of points (N, 3) in the optical frame (z > 0), via OpenCV."""
+        p = np.asarray(p_cam, dtype=np.float64).reshape(-1, 1, 3)
+        uv, _ = cv2.projectPoints(p, np.zeros(3), np.zeros(3), self.K(), np.asarray(self.distortion_coeffs))
+        return uv.reshape(-1, 2)
+
+    def pixel_rays(self) -> np.ndarray:
+        """Unit rays (H, W, 3) in the optical frame whose projection is each pixel centre."""
+        u, v = np.meshgrid(np.arange(self.width, dtype=np.float64), np.arange(self.height, dtype=np.float64))
+        uv = np.stack([u.ravel(), v.ravel()], axis=-1).reshape(-1, 1, 2)
+        criteria = (cv2.TERM_CRITERIA_COUNT | cv2.TERM_CRITERIA_EPS, 100, 1e-12)
+        xy = cv2.undistortPoints(uv, self.K(), np.asarray(self.distortion_coeffs), R=None, P=None, criteria=criteria)
+        rays = np.concatenate([xy.reshape(-1, 2), np.ones((xy.shape[0], 1))], axis=1)
+        rays /= np.linalg.norm(rays, axis=1, keepdims=True)
+        return rays.reshape(self.height, self.width, 3)
+
+    def scaled(self, factor: float) -> PinholeRadtan:
+        """The same lens at another resolution (pixel centres at integer coordinates)."""
+        fu, fv, pu, pv = self.intrinsics
+        return self.model_copy(update=dict(
+            width=int(round(self.width * factor)), height=int(round(self.height * factor)),
+            intrinsics=(fu * factor, fv * factor, (pu + 0.5) * factor - 0.5, (pv + 0.5) * factor - 0.5)))
+
+
+class Box(Section):
+    """An axis-aligned box of the own boat in the vehicle frame (FLU) [m]; pixels seeing it are background."""
+
+    min_m: tuple[float, float, float]
+    max_m: tuple[float, float, float]
+
+
+class SimCamera(Section):
+    """One simulated camera: lens, mount (pose of the camera's FLU body in the vehicle frame), rate."""
+
+    name: str
+    model: PinholeRadtan = PinholeRadtan()
+    mount: Extrinsics = Extrinsics(xyz_m=(1.2, 0.0, 1.9), rpy_deg=(0.0, 3.0, 0.0))
+    fps: float = Field(15.0, gt=0)
+    own_boat: list[Box] = []
+
+    def T_vehicle_cam(self) -> np.ndarray:
+        """Pose of the OPTICAL frame (x right, y down, z ahead) in the vehicle frame."""
+        return self.mount.matrix() @ make_T(R_BODY_OPTICAL, np.zeros(3))
+
+
+class RenderStyle(Section):
+    """Scene appearance and renderer settings (colours BGR in 0..1)."""
+
+    sun_azimuth_enu_deg: float = 120.0  # from east, counter-clockwise
+    sun_elevation_deg: float = Field(35.0, gt=0, le=90)
+    cloud_cover: float = Field(0.35, ge=0, le=1)
+    visibility_m: float = Field(6000.0, gt=0)
+    ripple_slope: float = Field(0.06, ge=0)  # rms slope of unresolved capillary ripples
+    breaking_waves: bool = False  # white foam where the water depth is below ~1.3 Hs
+    significant_wave_height_m: float = Field(0.5, ge=0)  # used when world.waves has no hs_m
+    calm_mirror: bool = False  # trace reflections of the shore on the water
+    exposure_variation: float = Field(0.18, ge=0, le=1)  # amplitude of the log-gain drift
+    noise_dn: float = Field(1.5, ge=0)  # sensor noise std [8-bit counts]
+    range_max_m: float = Field(1500.0, gt=10)
+    step_ratio: float = Field(0.02, gt=0.001, le=0.2)  # sample spacing / distance along each ray
+    canopy_samples: int = Field(32, ge=2, le=256)  # samples a ray may pass under canopy before trunks stop it
+
+
+PRESET_STYLES: dict[str, dict] = {
+    "makalii": dict(breaking_waves=True, significant_wave_height_m=1.2, ripple_slope=0.09, cloud_cover=0.3),
+    "kaneohe": dict(breaking_waves=True, significant_wave_height_m=0.5, ripple_slope=0.06, cloud_cover=0.5),
+    "anahulu": dict(calm_mirror=True, significant_wave_height_m=0.05, ripple_slope=0.012, cloud_cover=0.6,
+                    sun_elevation_deg=50.0),
+}
+
+
+def get_render_style(preset: str | None = None, **overrides) -> RenderStyle:
+    """The appearance of a preset (its base name, e.g. 'makalii' for 'makalii-short')."""
+    base = next((dict(v) for k, v in PRESET_STYLES.items() if preset and preset.startswith(k)), {})
+    return RenderStyle(**{**base, **overrides})
+
+
+def default_cameras(count: int = 3, scale: float = 1.0, fps: float = 15.0) -> list[SimCamera]:
+    """Forward, port and starboard cameras on a 1.9 m mast, pitched 3 deg down."""
+    model = PinholeRadtan().scaled(scale) if scale != 1.0 else PinholeRadtan()
+    mounts = [((1.2, 0.0, 1.9), 0.0), ((0.2, 0.5, 1.9), 90.0), ((0.2, -0.5, 1.9), -90.0)]
+    return [SimCamera(name=f"cam{i}", model=model, fps=fps,
+                      mount=Extrinsics(xyz_m=xyz, rpy_deg=(0.0, 3.0, yaw)))
+            for i, (xyz, yaw) in enumerate(mounts[:count])]
+
+
+# ----- world rasters ------------------------------------------------------------------------------
+
+def _fractal_noise(rng: np.random.Generator, size: int, channels: int, beta: float = 1.8) -> np.ndarray:
+    """Tileable 1/f^beta noise (size, size, channels) float32 in [0, 1]."""
+    f = np.fft.fftfreq(size)
+    radius = np.hypot(f[:, None], f[None, :])
+    radius[0, 0] = 1.0
+    amp = radius ** (-beta / 2.0 - 0.5)
+    amp[0, 0] = 0.0
+    out = np.empty((size, size, channels), np.float32)
+    for c in range(channels):
+        field = np.fft.ifft2(np.fft.fft2(rng.standard_normal((size, size))) * amp).real
+        out[..., c] = (field - field.min()) / (field.max() - field.min())
+    return out
+
+
+def _remap(src: np.ndarray, col: np.ndarray, row: np.ndarray, border=cv2.BORDER_CONSTANT, value=0.0):
+    """Bilinear samples of src at float (col, row) of any shape; returns shape + src channels."""
+    shape, width = col.shape, 1024
+    c = np.ascontiguousarray(col, dtype=np.float32).ravel()
+    r = np.ascontiguousarray(row, dtype=np.float32).ravel()
+    split = c.size - c.size % width
+    parts = [(c[:split].reshape(-1, width), r[:split].reshape(-1, width)), (c[split:, None], r[split:, None])]
+    out = [cv2.remap(src, pc, pr, cv2.INTER_LINEAR, borderMode=border, borderValue=value)
+           .reshape(-1, *src.shape[2:]) for pc, pr in parts if pc.size]
+    return np.concatenate(out).reshape(*shape, *src.shape[2:]) if len(out) > 1 else out[0].reshape(
+        *shape, *src.shape[2:])
+
+
+class _Terrain:
+    """The World's layers as float32 rasters ready for bilinear sampling in map ENU metres."""
+
+    def __init__(self, world):
+        grid = world.map
+        self.x0_m, self.y1_m, self.res_m = float(grid.x0_m), float(grid.y1_m), float(grid.resolution_m)
+        ground = np.nan_to_num(np.asarray(world.ground_m, np.float32), nan=-10.0)
+        bottom = np.asarray(world.canopy_bottom_m, np.float32)
+        top = np.asarray(world.canopy_top_m, np.float32)
+        has = np.isfinite(bottom) & np.isfinite(top) & (top > bottom)
+        if has.any() and not has.all():  # fill holes with the nearest canopy so bilinear edges stay sane
+            idx = ndimage.distance_transform_edt(~has, return_distances=False, return_indices=True)
+            bottom, top = bottom[idx[0], idx[1]], top[idx[0], idx[1]]
+        elif not has.any():
+            bottom, top = np.full_like(ground, 1e4), np.full_like(ground, -1e4)
+        self.ground = np.ascontiguousarray(ground)
+        self.layers = np.ascontiguousarray(np.stack([ground, bottom, top, has.astype(np.float32)], axis=-1))
+        self.border = (-10.0, 1e4, -1e4, 0.0)
+        albedo = MATERIAL_BGR[np.clip(np.asarray(world.material), 0, len(MATERIAL_BGR) - 1)]
+        dz_drow, dz_dcol = np.gradient(ground, self.res_m)
+        normal = np.stack([-dz_dcol, dz_drow, np.ones_like(ground)], axis=-1)  # rows run south
+        normal /= np.linalg.norm(normal, axis=-1, keepdims=True)
+        self.albedo = np.ascontiguousarray(albedo, dtype=np.float32)
+        self.normal = np.ascontiguousarray(normal, dtype=np.float32)
+
+    def cell(self, x_m, y_m):
+        return (x_m - self.x0_m) / self.res_m - 0.5, (self.y1_m - y_m) / self.res_m - 0.5
+
+    def sample(self, src: np.ndarray, x_m, y_m, value=0.0) -> np.ndarray:
+        col, row = self.cell(x_m, y_m)
+        return _remap(src, col, row, value=value)
+
+
+# ----- ray marching -------------------------------------------------------------------------------
+
+@dataclass
+class _Profiles:
+    """Layers sampled along a fan of azimuths: heights (n_az, N) relative to the curved sea level."""
+
+    d_m: np.ndarray        # (N,) sample distances
+    solid_m: np.ndarray    # (n_az, N) ground, or canopy top where rays have gone past canopy_samples
+    slope_max: np.ndarray  # (n_az, N) running max of (solid - h) / d
+    from_canopy: np.ndarray  # (n_az, N) bool: solid_m there is canopy (trunks), not ground
+    can_j: np.ndarray      # (n_az, K) indices of the first K canopy samples (N = none)
+    can_lo: np.ndarray     # (n_az, K) slope of canopy bottom at them (+inf none)
+    can_hi: np.ndarray     # (n_az, K) slope of canopy top
+
+
+def _sample_distances(style: RenderStyle) -> np.ndarray:
+    n = int(np.ceil(np.log(style.range_max_m / 0.5) / np.log1p(style.step_ratio))) + 1
+    return (0.5 * (1.0 + style.step_ratio) ** np.arange(n)).astype(np.float64)
+
+
+def _profiles(terrain: _Terrain, c_m, h_m, az_rad, d_m, style, above_water_only=False) -> _Profiles:
+    x = c_m[0] + np.cos(az_rad)[:, None] * d_m[None, :]
+    y = c_m[1] + np.sin(az_rad)[:, None] * d_m[None, :]
+    lay = terrain.sample(terrain.layers, x, y, value=terrain.border)
+    drop = d_m ** 2 / (2.0 * EARTH_RADIUS_M)
+    ground, bottom, top = lay[..., 0] - drop, lay[..., 1] - drop, lay[..., 2] - drop
+    if above_water_only:
+        ground = np.where(lay[..., 0] > 0.0, ground, -1e3)
+    occ = lay[..., 3] >= 0.5
+    rank = np.cumsum(occ, axis=1)
+    K = style.canopy_samples
+    past = occ & (rank > K)
+    solid = np.where(past, np.maximum(ground, top), ground)
+    slope_max = np.maximum.accumulate((solid - h_m) / d_m, axis=1)
+    rows, cols = np.nonzero(occ & (rank <= K))
+    k = rank[rows, cols] - 1
+    can_j = np.full((len(az_rad), K), len(d_m), np.int64)
+    can_lo = np.full((len(az_rad), K), np.inf)
+    can_hi = np.full((len(az_rad), K), -np.inf)
+    can_j[rows, k] = cols
+    can_lo[rows, k] = (bottom[rows, cols] - h_m) / d_m[cols]
+    can_hi[rows, k] = (top[rows, cols] - h_m) / d_m[cols]
+    return _Profiles(d_m, solid, slope_max, past & (top > ground), can_j, can_lo, can_hi)
+
+
+def _first_hit(p: _Profiles, a: np.ndarray, s: np.ndarray, h_m: float, d_limit_m: np.ndarray, ratio: float):
+    """Distance [m] to the first land hit of rays (bin a, slope s) from height h (inf: none, or
+    beyond d_limit_m, e.g. where the ray meets the water) and whether it is canopy."""
+    n = len(p.d_m)
+    d_hit = np.full(s.shape, np.inf)
+    canopy = np.zeros(s.shape, bool)
+    flat = p.slope_max.ravel()
+    with np.errstate(divide="ignore", invalid="ignore"):
+        j_lim = np.ceil(np.log(np.maximum(d_limit_m, p.d_m[0]) / p.d_m[0]) / np.log1p(ratio))
+    j_lim = np.clip(np.nan_to_num(j_lim, nan=n - 1, posinf=n - 1), 0, n - 1).astype(np.int64)
+    cand = np.nonzero(s <= flat[a * n + j_lim])[0]
+    if cand.size:  # binary search for the first sample with slope_max >= s
+        ac, sc = a[cand] * n, s[cand]
+        lo, hi = np.zeros(cand.size, np.int64), np.full(cand.size, n - 1, np.int64)
+        while True:
+            open_ = lo < hi
+            if not open_.any():
+                break
+            mid = (lo + hi) // 2
+            up = flat[ac + mid] >= sc
+            hi = np.where(open_ & up, mid, hi)
+            lo = np.where(open_ & ~up, mid + 1, lo)
+        j = lo
+        jp = np.maximum(j - 1, 0)
+        solid = p.solid_m.ravel()
+        f1 = h_m + sc * p.d_m[j] - solid[ac + j]      # <= 0: ray at or below the surface
+        f0 = h_m + sc * p.d_m[jp] - solid[ac + jp]    # > 0 before it
+        t = np.where(j > 0, np.clip(f0 / np.maximum(f0 - f1, 1e-12), 0.0, 1.0), 0.0)
+        d_hit[cand] = p.d_m[jp] + t * (p.d_m[j] - p.d_m[jp])
+        canopy[cand] = p.from_canopy.ravel()[ac + j]
+    has_can = p.can_j[:, 0] < n
+    lo_min, hi_max = p.can_lo.min(axis=1), p.can_hi.max(axis=1)
+    cand = np.nonzero(has_can[a] & (p.can_j[a, 0] <= j_lim) & (s >= lo_min[a]) & (s <= hi_max[a]))[0]
+    if cand.size:
+        ac, sc = a[cand], s[cand]
+        best = np.full(cand.size, n, np.int64)
+        for k in range(p.can_j.shape[1]):
+            jk = p.can_j[ac, k]
+            inside = (best == n) & (p.can_lo[ac, k] <= sc) & (sc <= p.can_hi[ac, k])
+            best = np.where(inside, jk, best)
+        d_can = np.where(best < n, p.d_m[np.minimum(best, n - 1)], np.inf)
+        closer = d_can < d_hit[cand]
+        d_hit[cand] = np.where(closer, d_can, d_hit[cand])
+        canopy[cand] |= closer
+    return d_hit.astype(np.float32), canopy
+
+
+def _water_distance(s: np.ndarray, h_m: float) -> np.ndarray:
+    """Distance [m] at which rays of slope s from height h meet the sea sphere (inf: above horizon)."""
+    k = 2.0 * h_m / EARTH_RADIUS_M
+    disc = s * s - k
+    with np.errstate(invalid="ignore", divide="ignore"):
+        d = 2.0 * h_m / (-s + np.sqrt(disc))
+    return np.where((s < 0) & (disc >= 0), d, np.inf)
+
+
+def _box_hit(o: np.ndarray, dirs: np.ndarray, box: Box) -> np.ndarray:
+    """Rays (o + t dirs, t > 0) that hit an axis-aligned box (slab test)."""
+    with np.errstate(divide="ignore", invalid="ignore"):
+        t1 = (np.asarray(box.min_m) - o) / dirs
+        t2 = (np.asarray(box.max_m) - o) / dirs
+    t_near = np.nanmax(np.minimum(t1, t2), axis=1)
+    t_far = np.nanmin(np.maximum(t1, t2), axis=1)
+    return (t_far >= np.maximum(t_near, 0.0))
+
+
+@dataclass
+class RenderedFrame:
+    """One camera image: BGR uint8 (H, W, 3), labels uint8 (H, W) and the hit range [m] (inf: sky)."""
+
+    camera: str
+    t_s: float
+    frame_index: int
+    image_bgr: np.ndarray
+    labels: np.ndarray
+    range_m: np.ndarray
+
+
+@dataclass
+class _Rays:
+    dirs: np.ndarray  # (P, 3) unit, map frame
+    az: np.ndarray
+    s: np.ndarray     # dz / |dxy|
+    inv_rho: np.ndarray  # 1 / |dxy|: range along the ray per metre of horizontal distance
+
+
+class _Camera:
+    """Per-camera constants: rays, own-boat mask, vignetting, exposure phases."""
+
+    def __init__(self, spec: SimCamera, rng: np.random.Generator):
+        self.spec = spec
+        self.T_vehicle_cam = spec.T_vehicle_cam()
+        self.rays_cam = spec.model.pixel_rays().reshape(-1, 3).astype(np.float32)
+        self.shape = (spec.model.height, spec.model.width)
+        self.az_step = 0.5 / max(spec.model.intrinsics[0], 1.0)
+        rays_vehicle = self.rays_cam @ self.T_vehicle_cam[:3, :3].T
+        o = self.T_vehicle_cam[:3, 3]
+        self.own_boat = np.zeros(len(self.rays_cam), bool)
+        for box in spec.own_boat:
+            self.own_boat |= _box_hit(o, rays_vehicle, box)
+        self.vignette = (0.55 + 0.45 * self.rays_cam[:, 2] ** 4).astype(np.float32)
+        self.phases = rng.uniform(0, 2 * np.pi, 3)
+        self.noise_bank = rng.standard_normal(2 * self.rays_cam.size).astype(np.float32)
+
+
+class CameraRig:
+    """Renders a set of SimCameras from a World; deterministic for a seed.
+
+    `render(t_s, T_map_vehicle)` returns one RenderedFrame per camera. The frame index (used to seed the
+    sensor noise) defaults to round(t_s * fps).
+    """
+
+    def __init__(self, world, cameras: Iterable[SimCamera], style: RenderStyle | None = None, seed: int = 0):
+        self.world = world
+        self.style = style or RenderStyle()
+        self.seed = int(seed)
+        rng = np.random.default_rng([self.seed, 0x51CA])
+        self.cameras = [_Camera(spec, rng) for spec in cameras]
+        self.terrain = _Terrain(world)
+        self.noise = _fractal_noise(rng, 512, 4)
+        self.noise_grad = np.concatenate(
+            [np.gradient(self.noise[..., :2], axis=1), np.gradient(self.noise[..., :2], axis=0)], axis=-1)
+        self.noise_grad /= self.noise_grad.std()
+        self.d_m = _sample_distances(self.style)
+        az, el = np.radians([self.style.sun_azimuth_enu_deg, self.style.sun_elevation_deg])
+        self.sun = np.array([np.cos(el) * np.cos(az), np.cos(el) * np.sin(az), np.sin(el)], np.float32)
+        hs = getattr(getattr(world, "waves", None), "hs_m", None)
+        self.hs_m = float(hs) if hs is not None else self.style.significant_wave_height_m
+
+    # -- public API --------------------------------------------------------------------------------
+
+    def render(self, t_s: float, T_map_vehicle: np.ndarray, frame_index: int | None = None) -> list[RenderedFrame]:
+        return [self.render_camera(i, t_s, T_map_vehicle, frame_index) for i in range(len(self.cameras))]
+
+    def render_camera(self, index: int, t_s: float, T_map_vehicle: np.ndarray,
+                      frame_index: int | None = None) -> RenderedFrame:
+        cam = self.cameras[index]
+        if frame_index is None:
+            frame_index = int(round(t_s * cam.spec.fps))
+        T_map_cam = np.asarray(T_map_vehicle, float) @ cam.T_vehicle_cam
+        labels, range_m, colour = self._trace_and_shade(cam, T_map_cam, t_s)
+        rng = np.random.default_rng([self.seed, index, frame_index])
+        gain = self._exposure_gain(cam, t_s)
+        img = colour * (255.0 * gain) * cam.vignette[:, None]
+        offset = int(rng.integers(0, cam.rays_cam.size))
+        img += cam.noise_bank[offset:offset + img.size].reshape(img.shape) * np.float32(self.style.noise_dn)
+        image = np.clip(img, 0, 255).astype(np.uint8).reshape(*cam.shape, 3)
+        return RenderedFrame(cam.spec.name, float(t_s), frame_index, image,
+                             labels.reshape(cam.shape), range_m.reshape(cam.shape))
+
+    def write_camchain(self, path: str | Path, T_vehicle_imu: np.ndarray) -> None:
+        """Kalibr camchain.yaml: intrinsics, radtan distortion and T_cam_imu per camera."""
+        chain = {}
+        for i, cam in enumerate(self.cameras):
+            m = cam.spec.model
+            T_cam_imu = invert_T(cam.T_vehicle_cam) @ np.asarray(T_vehicle_imu, float)
+            chain[f"cam{i}"] = {
+                "camera_model": "pinhole",
+                "intrinsics": [float(v) for v in m.intrinsics],
+                "distortion_model": "radtan",
+                "distortion_coeffs": [float(v) for v in m.distortion_coeffs],
+                "resolution": [m.width, m.height],
+                "T_cam_imu": [[float(v) for v in row] for row in T_cam_imu],
+                "timeshift_cam_imu": 0.0,
+                "rostopic": f"/{cam.spec.name}/image_raw",
+                "cam_overlaps": [],
+            }
+        Path(path).write_text(yaml.safe_dump(chain, sort_keys=False, default_flow_style=None))
+
+    # -- geometry ----------------------------------------------------------------------------------
+
+    def _rays(self, cam: _Camera, R_map_cam: np.ndarray) -> _Rays:
+        dirs = cam.rays_cam @ R_map_cam.T.astype(np.float32)
+        rho = np.maximum(np.hypot(dirs[:, 0], dirs[:, 1]), np.float32(1e-9))
+        inv_rho = 1.0 / rho
+        return _Rays(dirs, np.arctan2(dirs[:, 1], dirs[:, 0]), np.clip(dirs[:, 2] * inv_rho, -1e4, 1e4), inv_rho)
+
+    def _fan(self, cam: _Camera, rays: _Rays, R_map_cam: np.ndarray):
+        """Azimuth bins (half a pixel apart) covering the rays, and each ray's bin."""
+        az0 = np.arctan2(R_map_cam[1, 2], R_map_cam[0, 2])
+        rel = (rays.az - az0 + np.pi) % (2 * np.pi) - np.pi
+        lo = rel.min()
+        a = np.rint((rel - lo) / cam.az_step).astype(np.int64)
+        return az0 + lo + np.arange(a.max() + 1) * cam.az_step, a
+
+    def _trace_and_shade(self, cam: _Camera, T_map_cam: np.ndarray, t_s: float):
+        c = T_map_cam[:3, 3]
+        h = max(float(c[2]), 0.05)
+        rays = self._rays(cam, T_map_cam[:3, :3])
+        bins, a = self._fan(cam, rays, T_map_cam[:3, :3])
+        prof = _profiles(self.terrain, c, h, bins, self.d_m, self.style)
+        d_water = _water_distance(rays.s, h)
+        d_land, canopy = _first_hit(prof, a, rays.s, h, d_water, self.style.step_ratio)
+        water = np.isfinite(d_water)
+        land = d_land < d_water
+        water &= ~land
+        labels = np.where(water, np.uint8(WATER), np.where(land, np.uint8(LAND), np.uint8(SKY)))
+        labels[cam.own_boat] = BACKGROUND
+        range_m = np.where(land, d_land, d_water) * rays.inv_rho  # along the ray
+        range_m[cam.own_boat] = np.nan
+        c = c.astype(np.float32)
+        colour = np.empty((len(rays.s), 3), np.float32)
+        sky = labels == SKY
+        colour[sky] = self._sky(rays.dirs[sky], c)
+        colour[land] = self._land(c, rays, land, d_land, canopy, h)
+        if water.any():
+            colour[water] = self._water(cam, c, h, rays, water, d_water, t_s, bins, a)
+        colour[cam.own_boat] = BACKGROUND_BGR
+        return labels, range_m.astype(np.float32), colour
+
+    # -- shading -----------------------------------------------------------------------------------
+
+    def _tex(self, u, v, src=None) -> np.ndarray:
+        src = self.noise if src is None else src
+        size = np.float32(src.shape[0])
+        return _remap(src, np.mod(u, size), np.mod(v, size), border=cv2.BORDER_WRAP)
+
+    def _sky(self, dirs: np.ndarray, c: np.ndarray, clouds: bool = True) -> np.ndarray:
+        """Gradient from a pale horizon to a blue zenith, sun disc and halo, clouds on a 1 km deck."""
+        t = np.sqrt(np.clip(dirs[:, 2], 0, 1))[:, None]
+        col = HORIZON_BGR + (ZENITH_BGR - HORIZON_BGR) * t
+        cos_sun = dirs @ self.sun
+        near = np.nonzero(cos_sun > 0.9)[0]
+        if near.size:
+            cs = cos_sun[near]
+            col[near] += (0.35 * np.exp((cs - 1) * 100) + 2.0 * (cs > 0.99998))[:, None]
+        if clouds and self.style.cloud_cover > 0:
+            up = np.maximum(dirs[:, 2], np.float32(0.02))
+            reach = (np.float32(1000.0) - c[2]) / up
+            n = self._tex((c[0] + dirs[:, 0] * reach) / 6, (c[1] + dirs[:, 1] * reach) / 6)
+            density = np.clip((n[:, 0] - (0.9 - 0.75 * self.style.cloud_cover)) * 5, 0, 1)
+            density *= np.sqrt(np.clip((dirs[:, 2] - 0.01) * 20, 0, 1))
+            cloud = np.float32(0.78) + np.float32(0.25) * n[:, 1:2]
+            col += (cloud - col) * density[:, None]
+        return col
+
+    def _haze(self, col: np.ndarray, dist_m: np.ndarray) -> np.ndarray:
+        k = (1.0 - np.exp(dist_m.astype(np.float32) * np.float32(-1.0 / self.style.visibility_m)))[:, None]
+        return col + (HORIZON_BGR - col) * k
+
+    def _land(self, c, rays: _Rays, mask, d_land, canopy, h) -> np.ndarray:
+        """Material albedo x texture x Lambert, canopy dark green with leaf noise, then haze."""
+        idx = np.nonzero(mask)[0]
+        if idx.size == 0:
+            return np.zeros((0, 3), np.float32)
+        d = d_land[idx].astype(np.float32)
+        az = rays.az[idx]
+        x, y, z = c[0] + d * np.cos(az), c[1] + d * np.sin(az), np.float32(h) + rays.s[idx] * d
+        albedo = self.terrain.sample(self.terrain.albedo, x, y, value=(0.3, 0.3, 0.3))
+        normal = self.terrain.sample(self.terrain.normal, x, y, value=(0.0, 0.0, 1.0))
+        n = self._tex(x / 0.35 + z / 0.5, y / 0.35 - z / 0.5)
+        coarse = 0.8 + 0.4 * self._tex(x / 4, y / 4)[:, 1:2]
+        is_can = canopy[idx]
+        albedo = np.where(is_can[:, None], CANOPY_BGR * (0.55 + 0.9 * n[:, 2:3]), albedo * (0.7 + 0.6 * n[:, 0:1]))
+        lambert = np.where(is_can, 0.35 + 0.65 * n[:, 3], np.clip(normal @ self.sun, 0, 1))
+        col = albedo * coarse * (0.45 + 0.75 * lambert[:, None])
+        return self._haze(col, d)
+
+    def _wave_slopes(self, cam: _Camera, xy: np.ndarray, d: np.ndarray, t_s: float) -> np.ndarray:
+        """Water surface slopes (P, 2) d(eta)/dx, d(eta)/dy from world.waves on a 4x4-pixel grid
+        (difference step growing with range as a footprint filter), upsampled bilinearly."""
+        H, W = cam.shape
+        p = xy.reshape(H, W, 2)[::4, ::4].reshape(-1, 2).astype(np.float64)
+        e = np.clip(d.reshape(H, W)[::4, ::4].ravel() * 0.004, 0.2, 5.0)[:, None]
+        waves = getattr(self.world, "waves", None)
+        slopes = np.zeros_like(p)
+        if waves is not None:
+            eta0 = waves.eta_m(p, t_s)
+            slopes[:, 0] = (waves.eta_m(p + e * [1.0, 0.0], t_s) - eta0) / e[:, 0]
+            slopes[:, 1] = (waves.eta_m(p + e * [0.0, 1.0], t_s) - eta0) / e[:, 0]
+        gh, gw = (H + 3) // 4, (W + 3) // 4
+        up = cv2.resize(slopes.reshape(gh, gw, 2).astype(np.float32), (gw * 4, gh * 4),
+                        interpolation=cv2.INTER_LINEAR)
+        return up[:H, :W].reshape(-1, 2)
+
+    def _water(self, cam, c, h, rays: _Rays, mask, d_water, t_s, bins, a) -> np.ndarray:
+        """Fresnel mix of the water body and the reflected sky (or shore), glint, foam, haze."""
+        d_all = np.minimum(d_water, self.style.range_max_m).astype(np.float32)
+        xy_all = np.stack([c[0] + d_all * np.cos(rays.az), c[1] + d_all * np.sin(rays.az)], axis=1)
+        idx = np.nonzero(mask)[0]
+        slopes = self._wave_slopes(cam, xy_all, d_all, t_s)[idx]
+        d, xy = d_all[idx], xy_all[idx]
+        ripple = self._tex(xy[:, 0] / 0.5 + 3 * t_s, xy[:, 1] / 0.5, self.noise_grad)[:, :2]
+        slopes += ripple * (self.style.ripple_slope * np.exp(d / -150))[:, None]
+        normal = np.concatenate([-slopes, np.ones((len(idx), 1), np.float32)], axis=1)
+        normal *= (1.0 / np.sqrt((normal * normal).sum(1)))[:, None]
+        v = rays.dirs[idx]
+        cos_i = np.clip(-(v * normal).sum(1), 0.02, 1.0)
+        fresnel = (0.02 + 0.98 * (1.0 - cos_i) ** 5)[:, None]
+        refl = v + 2.0 * cos_i[:, None] * normal
+        refl[:, 2] = np.abs(refl[:, 2])
+        refl *= (1.0 / np.sqrt((refl * refl).sum(1)))[:, None]
+        mirror = self._sky(refl, c, clouds=self.style.calm_mirror)
+        if self.style.calm_mirror:
+            mirror = self._mirror(c, h, refl, d, bins, a[idx], mirror)
+        depth = -self.terrain.sample(self.terrain.ground, xy[:, 0], xy[:, 1], value=-10.0)
+        shallow = np.exp(np.clip(depth, 0, None) / -2.5)[:, None]
+        body = WATER_BGR * (0.7 + 0.3 * self.sun[2]) * (1 - 0.6 * shallow) + (0.36 * shallow) * MATERIAL_BGR[1]
+        col = body + (mirror - body) * fresnel
+        glint = (refl @ self.sun - 1) * np.float32(4000)
+        hot = np.nonzero(glint > -12)[0]
+        col[hot] += 1.6 * np.exp(glint[hot])[:, None]
+        if self.style.breaking_waves and self.hs_m > 0:
+            col = self._foam(col, xy, depth, t_s)
+        return self._haze(col, d)
+
+    def _mirror(self, c, h, refl, d_water, bins, a, sky_col) -> np.ndarray:
+        """Calm water: trace the reflected rays from the mirror camera (height -h) against the shore."""
+        prof = _profiles(self.terrain, c, -h, bins, self.d_m, self.style, above_water_only=True)
+        inv_rho = 1.0 / np.maximum(np.hypot(refl[:, 0], refl[:, 1]), np.float32(1e-9))
+        rays = _Rays(refl, np.arctan2(refl[:, 1], refl[:, 0]), refl[:, 2] * inv_rho, inv_rho)
+        d_hit, canopy = _first_hit(prof, a, rays.s, -h, np.full(a.shape, np.inf), self.style.step_ratio)
+        hit = np.isfinite(d_hit) & (d_hit > d_water * 0.999)
+        if hit.any():
+            sky_col[hit] = self._land(c, rays, hit, d_hit, canopy, -h)
+        return sky_col
+
+    def _foam(self, col, xy, depth, t_s) -> np.ndarray:
+        """Depth-limited breakers: bands of white water where depth < 1.3 Hs, moving shoreward."""
+        zone = np.clip(1.0 - depth / (1.3 * self.hs_m), 0, 1) * (depth > -0.05)
+        idx = np.nonzero(zone > 0)[0]
+        if idx.size:
+            phase = (2 * np.pi) * (depth[idx] / max(self.hs_m, 0.1) * 0.8 + t_s / 8.0)
+            n = self._tex(xy[idx, 0] / 0.6, xy[idx, 1] / 0.6)[:, 2]
+            foam = np.clip(zone[idx] * (0.55 + 0.45 * np.sin(phase)) * (0.6 + 0.8 * n) * 1.6 - 0.3, 0, 1)
+            col[idx] += (np.float32(0.95) - col[idx]) * foam[:, None]
+        return col
+
+    def _exposure_gain(self, cam: _Camera, t_s: float) -> float:
+        p = cam.phases
+        wobble = 0.6 * np.sin(2 * np.pi * t_s / 23.0 + p[0]) + 0.4 * np.sin(2 * np.pi * t_s / 7.1 + p[1])
+        return float(np.exp(self.style.exposure_variation * wobble))
+
+
+# ----- recording ----------------------------------------------------------------------------------
+
+def frame_times_s(t0_s: float, duration_s: float, fps: float) -> np.ndarray:
+    """Frame timestamps of a camera running at fps from t0 for duration."""
+    return t0_s + np.arange(int(np.floor(duration_s * fps + 1e-9))) / fps
+
+
+def record_cameras(rig: CameraRig, T_map_vehicle_at: Callable[[float], np.ndarray], t0_s: float,
+                   duration_s: float, out_dir: str | Path, T_vehicle_imu: np.ndarray,
+                   video: str = "mp4", label_every: int = 1,
+                   progress: Callable[[int], None] | None = None) -> list[dict]:
+    """Render every camera of the rig over [t0, t0 + duration) into out_dir.
+
+    Writes camN.mp4 (mp4v; video='png' writes camN/NNNNNN.png instead), camN_labels/NNNNNN.png
+    (every label_every-th frame; NNNNNN is the frame index), camN_times.txt (one timestamp [s] per
+    frame, in frame order) and camchain.yaml. Returns the recording.yaml camera stream entries.
+    """
+    out = Path(out_dir)
+    out.mkdir(parents=True, exist_ok=True)
+    rig.write_camchain(out / "camchain.yaml", T_vehicle_imu)
+    entries = []
+    for i, cam in enumerate(rig.cameras):
+        name, (H, W) = cam.spec.name, cam.shape
+        times = frame_times_s(t0_s, duration_s, cam.spec.fps)
+        labels_dir = out / f"{name}_labels"
+        labels_dir.mkdir(exist_ok=True)
+        if video == "mp4":
+            file = f"{name}.mp4"
+            writer = cv2.VideoWriter(str(out / file), cv2.VideoWriter_fourcc(*"mp4v"), cam.spec.fps, (W, H))
+        else:
+            file = name
+            (out / file).mkdir(exist_ok=True)
+        for k, t in enumerate(times):
+            frame = rig.render_camera(i, float(t), T_map_vehicle_at(float(t)), frame_index=k)
+            if video == "mp4":
+                writer.write(frame.image_bgr)
+            else:
+                cv2.imwrite(str(out / file / f"{k:06d}.png"), frame.image_bgr)
+            if k % label_every == 0:
+                cv2.imwrite(str(labels_dir / f"{k:06d}.png"), frame.labels)
+            if progress:
+                progress(1)
+        if video == "mp4":
+            writer.release()
+        (out / f"{name}_times.txt").write_text("".join(f"{t:.6f}\n" for t in times))
+        entries.append({
+            "name": name, "file": file, "camchain": "camchain.yaml", "camchain_key": f"cam{i}",
+            "labels_dir": labels_dir.name, "times": f"{name}_times.txt", "label_every": label_every,
+            "T_vehicle_sensor": [[float(v) for v in row] for row in cam.T_vehicle_cam],
+        })
+    return entries

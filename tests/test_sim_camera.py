@@ -1,0 +1,258 @@
+"""Simulated cameras: geometry against analytic projections, labels, texture, determinism, writers."""
+from __future__ import annotations
+
+from types import SimpleNamespace
+
+import cv2
+import numpy as np
+import pytest
+import yaml
+
+from companion.frames import T_from_xyz_rpy, invert_T
+from companion.sim.camera import (
+    BACKGROUND, EARTH_RADIUS_M, LAND, SKY, WATER, Box, CameraRig, PinholeRadtan, SimCamera,
+    default_cameras, get_render_style, horizon_dip_rad, record_cameras,
+)
+from companion.config import Extrinsics
+
+
+class SineWaves:
+    """A small deterministic wave field with the World.waves interface."""
+
+    hs_m = 0.8
+
+    def eta_m(self, xy, t_s):
+        xy = np.asarray(xy, float)
+        out = np.zeros(len(xy))
+        for k, (amp, length, heading) in enumerate([(0.25, 35.0, 0.3), (0.12, 14.0, 1.1), (0.05, 5.0, -0.8)]):
+            kw = 2 * np.pi / length
+            omega = np.sqrt(9.81 * kw)
+            out += amp * np.sin(kw * (np.cos(heading) * xy[:, 0] + np.sin(heading) * xy[:, 1]) - omega * t_s + k)
+        return out
+
+
+def make_world(ground_fn, canopy_fn=None, x0=-300.0, y1=300.0, size=(600, 600), res=1.0):
+    """A World duck: layers on a grid whose top-left corner is (x0, y1), row 0 north."""
+    rows, cols = size
+    X, Y = np.meshgrid(x0 + (np.arange(cols) + 0.5) * res, y1 - (np.arange(rows) + 0.5) * res)
+    ground = ground_fn(X, Y)
+    bottom = np.full_like(ground, np.nan)
+    top = np.full_like(ground, np.nan)
+    if canopy_fn is not None:
+        mask, b, t = canopy_fn(X, Y)
+        bottom[mask], top[mask] = b, t
+    material = np.where(ground > 0, np.where(ground < 2, 1, 3), 0).astype(np.uint8)
+    grid = SimpleNamespace(x0_m=x0, y1_m=y1, resolution_m=res, land=(ground > 0).astype(np.uint8))
+    return SimpleNamespace(map=grid, ground_m=ground, canopy_bottom_m=bottom, canopy_top_m=top,
+                           material=material, waves=SineWaves())
+
+
+def open_sea():
+    return make_world(lambda X, Y: np.full_like(X, -20.0))
+
+
+def camera(rpy_deg=(0.0, 0.0, 0.0), **kw):
+    return SimCamera(name="cam0", mount=Extrinsics(xyz_m=(0.0, 0.0, 0.0), rpy_deg=rpy_deg), **kw)
+
+
+def project_map_points(spec: SimCamera, T_map_vehicle, p_map):
+    """Pixels of map points through the camera model, with a mask of those in front of it."""
+    T_cam_map = invert_T(T_map_vehicle @ spec.T_vehicle_cam())
+    p_cam = p_map @ T_cam_map[:3, :3].T + T_cam_map[:3, 3]
+    front = p_cam[:, 2] > 0.1
+    return spec.model.project(p_cam[front]), front
+
+
+def boundary_rows(labels, below: int, above: tuple[int, ...]):
+    """Per column, the sub-pixel row of the lowest transition from class `below` (bottom) to
+    `above` classes: midway between the last `below` pixel and the pixel above it; NaN if none."""
+    H, W = labels.shape
+    out = np.full(W, np.nan)
+    for u in range(W):
+        col = labels[:, u]
+        not_below = np.nonzero(col != below)[0]
+        if not_below.size == 0 or not_below[-1] == H - 1:
+            continue
+        v = not_below[-1]  # the first non-`below` pixel above the bottom run of `below`
+        if col[v] in above:
+            out[u] = v + 0.5
+    return out
+
+
+def analytic_curve_rows(uv, width):
+    """Rows of a projected curve at integer columns (linear interpolation along u)."""
+    order = np.argsort(uv[:, 0])
+    u, v = uv[order, 0], uv[order, 1]
+    cols = np.arange(width, dtype=float)
+    rows = np.interp(cols, u, v, left=np.nan, right=np.nan)
+    return rows
+
+
+@pytest.mark.parametrize("height_m, rpy_deg", [(2.0, (4.0, -2.0, 30.0)), (40.0, (-7.0, 18.0, -60.0))])
+def test_horizon_row_matches_analytic_dip_within_one_pixel(height_m, rpy_deg):
+    spec = camera(model=PinholeRadtan().scaled(0.5))
+    rig = CameraRig(open_sea(), [spec], get_render_style("makalii"), seed=3)
+    T = T_from_xyz_rpy(5.0, -3.0, height_m, *np.radians(rpy_deg))
+    frame = rig.render(0.0, T)[0]
+    assert set(np.unique(frame.labels)) == {WATER, SKY}
+
+    dip = horizon_dip_rad(height_m)
+    assert dip == pytest.approx(np.sqrt(2 * height_m / EARTH_RADIUS_M), rel=1e-4)
+    az = np.linspace(-np.pi, np.pi, 20001)
+    dirs = np.stack([np.cos(az) * np.cos(dip), np.sin(az) * np.cos(dip), -np.full_like(az, np.sin(dip))], 1)
+    uv, _ = project_map_points(spec, T, T[:3, 3] + 1e6 * dirs)
+    inside = (uv[:, 0] > -1) & (uv[:, 0] < spec.model.width) & (uv[:, 1] > 0) & (uv[:, 1] < spec.model.height)
+    expected = analytic_curve_rows(uv[inside], spec.model.width)
+    measured = boundary_rows(frame.labels, WATER, (SKY,))
+    ok = np.isfinite(expected) & np.isfinite(measured)
+    assert ok.sum() > 0.9 * spec.model.width
+    err = measured[ok] - expected[ok]
+    assert np.abs(err).max() <= 1.0, f"horizon off by up to {np.abs(err).max():.2f} px"
+    # the dip matters at 40 m (about 1.7 px at full resolution): a flat-sea horizon would be off
+    if height_m > 10:
+        flat = np.stack([np.cos(az), np.sin(az), np.zeros_like(az)], 1)
+        uv0, _ = project_map_points(spec, T, T[:3, 3] + 1e6 * flat)
+        ok0 = (uv0[:, 0] > -1) & (uv0[:, 0] < spec.model.width)
+        shift = np.nanmean(analytic_curve_rows(uv0[ok0], spec.model.width)[ok] - expected[ok])
+        assert abs(shift) > 0.6 and abs(np.mean(err)) < 0.3
+
+
+def shore_world(shore_x=20.0, overhang_m=4.0):
+    """Straight north-south shore at x = shore_x (slope 0.3 through the waterline, linear across it so
+    that the bilinear raster crosses z = 0 exactly there), canopy overhanging the water."""
+    def ground(X, Y):
+        return np.clip((X - shore_x) * 0.3, -6.0, 12.0)
+
+    def canopy(X, Y):
+        mask = (X > shore_x - overhang_m) & (X < shore_x + 40.0)
+        return mask, 4.5, 16.0 + 2.0 * np.sin(Y[mask] / 5.0)
+    return make_world(ground, canopy)
+
+
+def test_shoreline_under_overhanging_canopy_appears_at_the_waterline():
+    spec = camera(model=PinholeRadtan().scaled(0.5))
+    rig = CameraRig(shore_world(), [spec], get_render_style("kaneohe", breaking_waves=False), seed=1)
+    T = T_from_xyz_rpy(0.0, 0.0, 2.0, np.radians(6.0), np.radians(2.0), np.radians(8.0))
+    frame = rig.render(0.0, T)[0]
+    y = np.linspace(-200, 200, 40001)
+    for x_line, name in [(20.0, "waterline"), (16.0, "canopy edge")]:
+        d = np.hypot(x_line, y)
+        pts = np.stack([np.full_like(y, x_line), y, -d ** 2 / (2 * EARTH_RADIUS_M)], 1)
+        uv, _ = project_map_points(spec, T, pts)
+        rows = analytic_curve_rows(uv, spec.model.width)
+        if name == "waterline":
+            expected = rows
+        else:
+            canopy_rows = rows
+    measured = boundary_rows(frame.labels, WATER, (LAND,))
+    ok = np.isfinite(expected) & np.isfinite(measured)
+    assert ok.sum() > 0.9 * spec.model.width
+    err = measured[ok] - expected[ok]
+    assert np.abs(err).max() <= 1.0, f"shoreline off by up to {np.abs(err).max():.2f} px"
+    # the overhead (canopy) edge is nearer, so it would project several pixels lower: not where labels are
+    assert np.nanmean(canopy_rows - expected) > 4.0
+    # nothing but land above the waterline in the middle column (beach, then the canopy's face)
+    u = spec.model.width // 2
+    col = frame.labels[:, u]
+    assert (col[: int(measured[u])] == LAND).all()
+    assert np.isfinite(frame.range_m[frame.labels == LAND]).all()
+
+
+def test_image_has_texture_in_every_class_and_exposure_drifts():
+    spec = camera(model=PinholeRadtan().scaled(0.5))
+    rig = CameraRig(shore_world(60.0), [spec], get_render_style("makalii"), seed=2)
+    T = T_from_xyz_rpy(0.0, 0.0, 2.0, 0.0, 0.0, np.radians(20.0))
+    frame = rig.render(1.0, T)[0]
+    grey = cv2.cvtColor(frame.image_bgr, cv2.COLOR_BGR2GRAY).astype(float)
+    lab = frame.labels
+    for cls, min_std in [(WATER, 4.0), (SKY, 3.0), (LAND, 6.0)]:
+        assert (lab == cls).sum() > 1000
+        # local texture: std of the difference to a 9x9 box blur, inside the class
+        detail = grey - cv2.blur(grey, (9, 9))
+        inner = cv2.erode((lab == cls).astype(np.uint8), np.ones((9, 9), np.uint8)) > 0
+        assert detail[inner].std() > min_std / 3, cls
+        assert grey[inner].std() > min_std, cls
+    # water is darker than the sky just above the horizon, on average
+    assert grey[lab == WATER].mean() < grey[lab == SKY].mean()
+    means = [rig.render(t, T)[0].image_bgr.mean() for t in (0.0, 6.0, 12.0)]
+    assert np.ptp(means) > 3.0
+
+
+def test_same_seed_same_pixels_other_seed_other_noise():
+    world = shore_world()
+    T = T_from_xyz_rpy(0.0, 0.0, 2.0, 0.02, 0.01, 0.3)
+    cams = default_cameras(2, scale=0.25)
+    a = CameraRig(world, cams, get_render_style("anahulu"), seed=11).render(2.0, T)
+    b = CameraRig(world, cams, get_render_style("anahulu"), seed=11).render(2.0, T)
+    c = CameraRig(world, cams, get_render_style("anahulu"), seed=12).render(2.0, T)
+    for fa, fb, fc in zip(a, b, c):
+        assert np.array_equal(fa.image_bgr, fb.image_bgr)
+        assert np.array_equal(fa.labels, fc.labels)  # geometry does not depend on the seed
+        assert not np.array_equal(fa.image_bgr, fc.image_bgr)
+
+
+def test_pixel_rays_invert_the_radtan_projection():
+    model = PinholeRadtan()
+    rays = model.pixel_rays()
+    uv = model.project(rays.reshape(-1, 3))
+    u, v = np.meshgrid(np.arange(model.width), np.arange(model.height))
+    err = np.hypot(uv[:, 0] - u.ravel(), uv[:, 1] - v.ravel())
+    assert err.max() < 1e-6
+    # distortion is real: the corner ray differs from the pinhole ray by many pixels
+    fu, fv, pu, pv = model.intrinsics
+    pinhole = np.array([(0 - pu) / fu, (0 - pv) / fv])
+    assert np.hypot(*(rays[0, 0, :2] / rays[0, 0, 2] - pinhole)) * fu > 20
+    # scaled model keeps the field of view
+    half = model.scaled(0.5)
+    r2 = half.pixel_rays()
+    assert r2.shape == (300, 480, 3)
+    edge_full = np.degrees(np.arctan2(-rays[300, 0, 0], rays[300, 0, 2]))
+    edge_half = np.degrees(np.arctan2(-r2[150, 0, 0], r2[150, 0, 2]))
+    assert edge_half == pytest.approx(edge_full, abs=0.15)
+
+
+def test_own_boat_box_is_background():
+    spec = SimCamera(name="cam0", model=PinholeRadtan().scaled(0.25),
+                     mount=Extrinsics(xyz_m=(0.0, 0.0, 2.0), rpy_deg=(0.0, 25.0, 0.0)),
+                     own_boat=[Box(min_m=(0.5, -1.0, 0.0), max_m=(2.5, 1.0, 0.6))])
+    frame = CameraRig(open_sea(), [spec], seed=0).render(0.0, np.eye(4))[0]
+    bg = frame.labels == BACKGROUND
+    assert 0.02 < bg.mean() < 0.6
+    assert bg[-1, spec.model.width // 2] and not bg[0].any()
+
+
+def test_record_cameras_writes_video_labels_times_and_camchain(tmp_path):
+    world = shore_world()
+    cams = default_cameras(2, scale=0.25)
+    T_vehicle_imu = T_from_xyz_rpy(0.0, 0.0, 0.5, np.pi, 0.0, 0.0)
+
+    def pose(t):
+        return T_from_xyz_rpy(-5.0 + 1.5 * t, 0.0, 2.0, 0.03 * np.sin(t), 0.02, 0.1)
+
+    outs = []
+    for run in range(2):
+        out = tmp_path / f"run{run}"
+        entries = record_cameras(CameraRig(world, cams, get_render_style("makalii"), seed=5), pose, 0.0, 0.4,
+                                 out, T_vehicle_imu)
+        outs.append(out)
+    assert [e["name"] for e in entries] == ["cam0", "cam1"]
+    for e in entries:
+        assert (outs[0] / e["file"]).read_bytes() == (outs[1] / e["file"]).read_bytes()  # same seed, same bytes
+        cap = cv2.VideoCapture(str(outs[0] / e["file"]))
+        n = 0
+        while cap.read()[0]:
+            n += 1
+        assert n == 6
+        times = np.loadtxt(outs[0] / e["times"])
+        np.testing.assert_allclose(times, np.arange(6) / 15.0, atol=1e-6)
+        label = cv2.imread(str(outs[0] / e["labels_dir"] / "000003.png"), cv2.IMREAD_UNCHANGED)
+        ref = CameraRig(world, cams, get_render_style("makalii"), seed=5).render(times[3], pose(times[3]))
+        assert np.array_equal(label, ref[entries.index(e)].labels)
+    chain = yaml.safe_load((outs[0] / "camchain.yaml").read_text())
+    c1 = chain["cam1"]
+    assert c1["camera_model"] == "pinhole" and c1["distortion_model"] == "radtan"
+    assert c1["resolution"] == [240, 150]
+    np.testing.assert_allclose(c1["intrinsics"], cams[1].model.intrinsics)
+    np.testing.assert_allclose(c1["T_cam_imu"], invert_T(cams[1].T_vehicle_cam()) @ T_vehicle_imu, atol=1e-12)
+    # the port camera looks left: its optical axis is the vehicle's +y
+    np.testing.assert_allclose(np.asarray(entries[1]["T_vehicle_sensor"])[:3, 2], [0, 1, 0], atol=0.06)
