@@ -129,7 +129,7 @@ class RenderStyle(Section):
     noise_dn: float = Field(1.5, ge=0)  # sensor noise std [8-bit counts]
     range_max_m: float = Field(1500.0, gt=10)
     step_ratio: float = Field(0.02, gt=0.001, le=0.2)  # sample spacing / distance along each ray
-    canopy_samples: int = Field(32, ge=2, le=256)  # samples a ray may pass under canopy before trunks stop it
+    canopy_samples: int = Field(32, ge=2, le=256)  # canopy samples a ray may pass under before trunks (on land) stop it
 
 
 PRESET_STYLES: dict[str, dict] = {
@@ -174,6 +174,8 @@ def _fractal_noise(rng: np.random.Generator, size: int, channels: int, beta: flo
 def _remap(src: np.ndarray, col: np.ndarray, row: np.ndarray, border=cv2.BORDER_CONSTANT, value=0.0):
     """Bilinear samples of src at float (col, row) of any shape; returns shape + src channels."""
     shape, width = col.shape, 1024
+    if col.size == 0:
+        return np.zeros((*shape, *src.shape[2:]), src.dtype)
     c = np.ascontiguousarray(col, dtype=np.float32).ravel()
     r = np.ascontiguousarray(row, dtype=np.float32).ravel()
     split = c.size - c.size % width
@@ -202,7 +204,8 @@ class _Terrain:
         self.ground = np.ascontiguousarray(ground)
         self.layers = np.ascontiguousarray(np.stack([ground, bottom, top, has.astype(np.float32)], axis=-1))
         self.border = (-10.0, 1e4, -1e4, 0.0)
-        albedo = MATERIAL_BGR[np.clip(np.asarray(world.material), 0, len(MATERIAL_BGR) - 1)]
+        material = np.asarray(getattr(world, "ground_material", world.material))  # the ground, not its canopy
+        albedo = MATERIAL_BGR[np.clip(material, 0, len(MATERIAL_BGR) - 1)]
         dz_drow, dz_dcol = np.gradient(ground, self.res_m)
         normal = np.stack([-dz_dcol, dz_drow, np.ones_like(ground)], axis=-1)  # rows run south
         normal /= np.linalg.norm(normal, axis=-1, keepdims=True)
@@ -241,24 +244,26 @@ def _profiles(terrain: _Terrain, c_m, h_m, az_rad, d_m, style, above_water_only=
     x = c_m[0] + np.cos(az_rad)[:, None] * d_m[None, :]
     y = c_m[1] + np.sin(az_rad)[:, None] * d_m[None, :]
     lay = terrain.sample(terrain.layers, x, y, value=terrain.border)
-    drop = d_m ** 2 / (2.0 * EARTH_RADIUS_M)
+    d32 = d_m.astype(np.float32)
+    drop = d32 ** 2 / np.float32(2.0 * EARTH_RADIUS_M)
     ground, bottom, top = lay[..., 0] - drop, lay[..., 1] - drop, lay[..., 2] - drop
     if above_water_only:
         ground = np.where(lay[..., 0] > 0.0, ground, -1e3)
     occ = lay[..., 3] >= 0.5
     rank = np.cumsum(occ, axis=1)
     K = style.canopy_samples
-    past = occ & (rank > K)
+    past = occ & (rank > K) & (lay[..., 0] > 0.0)  # trunks stand on land: solid from there on
     solid = np.where(past, np.maximum(ground, top), ground)
-    slope_max = np.maximum.accumulate((solid - h_m) / d_m, axis=1)
+    h32 = np.float32(h_m)
+    slope_max = np.maximum.accumulate((solid - h32) / d32, axis=1)
     rows, cols = np.nonzero(occ & (rank <= K))
     k = rank[rows, cols] - 1
     can_j = np.full((len(az_rad), K), len(d_m), np.int64)
-    can_lo = np.full((len(az_rad), K), np.inf)
-    can_hi = np.full((len(az_rad), K), -np.inf)
+    can_lo = np.full((len(az_rad), K), np.inf, np.float32)
+    can_hi = np.full((len(az_rad), K), -np.inf, np.float32)
     can_j[rows, k] = cols
-    can_lo[rows, k] = (bottom[rows, cols] - h_m) / d_m[cols]
-    can_hi[rows, k] = (top[rows, cols] - h_m) / d_m[cols]
+    can_lo[rows, k] = (bottom[rows, cols] - h32) / d32[cols]
+    can_hi[rows, k] = (top[rows, cols] - h32) / d32[cols]
     return _Profiles(d_m, solid, slope_max, past & (top > ground), can_j, can_lo, can_hi)
 
 
@@ -266,47 +271,60 @@ def _first_hit(p: _Profiles, a: np.ndarray, s: np.ndarray, h_m: float, d_limit_m
     """Distance [m] to the first land hit of rays (bin a, slope s) from height h (inf: none, or
     beyond d_limit_m, e.g. where the ray meets the water) and whether it is canopy."""
     n = len(p.d_m)
-    d_hit = np.full(s.shape, np.inf)
-    canopy = np.zeros(s.shape, bool)
-    flat = p.slope_max.ravel()
     with np.errstate(divide="ignore", invalid="ignore"):
         j_lim = np.ceil(np.log(np.maximum(d_limit_m, p.d_m[0]) / p.d_m[0]) / np.log1p(ratio))
     j_lim = np.clip(np.nan_to_num(j_lim, nan=n - 1, posinf=n - 1), 0, n - 1).astype(np.int64)
-    cand = np.nonzero(s <= flat[a * n + j_lim])[0]
-    if cand.size:  # binary search for the first sample with slope_max >= s
-        ac, sc = a[cand] * n, s[cand]
-        lo, hi = np.zeros(cand.size, np.int64), np.full(cand.size, n - 1, np.int64)
-        while True:
-            open_ = lo < hi
-            if not open_.any():
-                break
-            mid = (lo + hi) // 2
-            up = flat[ac + mid] >= sc
-            hi = np.where(open_ & up, mid, hi)
-            lo = np.where(open_ & ~up, mid + 1, lo)
-        j = lo
-        jp = np.maximum(j - 1, 0)
-        solid = p.solid_m.ravel()
-        f1 = h_m + sc * p.d_m[j] - solid[ac + j]      # <= 0: ray at or below the surface
-        f0 = h_m + sc * p.d_m[jp] - solid[ac + jp]    # > 0 before it
-        t = np.where(j > 0, np.clip(f0 / np.maximum(f0 - f1, 1e-12), 0.0, 1.0), 0.0)
-        d_hit[cand] = p.d_m[jp] + t * (p.d_m[j] - p.d_m[jp])
-        canopy[cand] = p.from_canopy.ravel()[ac + j]
-    has_can = p.can_j[:, 0] < n
-    lo_min, hi_max = p.can_lo.min(axis=1), p.can_hi.max(axis=1)
-    cand = np.nonzero(has_can[a] & (p.can_j[a, 0] <= j_lim) & (s >= lo_min[a]) & (s <= hi_max[a]))[0]
-    if cand.size:
-        ac, sc = a[cand], s[cand]
-        best = np.full(cand.size, n, np.int64)
-        for k in range(p.can_j.shape[1]):
-            jk = p.can_j[ac, k]
-            inside = (best == n) & (p.can_lo[ac, k] <= sc) & (sc <= p.can_hi[ac, k])
-            best = np.where(inside, jk, best)
-        d_can = np.where(best < n, p.d_m[np.minimum(best, n - 1)], np.inf)
-        closer = d_can < d_hit[cand]
-        d_hit[cand] = np.where(closer, d_can, d_hit[cand])
-        canopy[cand] |= closer
+    d_hit, j_hit, canopy = _solid_hit(p, a, s, h_m, j_lim)
+    _canopy_hit(p, a, s, np.minimum(j_lim, j_hit), d_hit, canopy)
     return d_hit.astype(np.float32), canopy
+
+
+def _solid_hit(p: _Profiles, a, s, h_m, j_lim):
+    """First crossing below the solid surface at or before sample j_lim: binary search on the running
+    maximum of the slope, then linear refinement between samples. Returns (d_m, sample index, canopy)."""
+    n = len(p.d_m)
+    d_hit = np.full(s.shape, np.inf)
+    j_hit = np.full(s.shape, n, np.int64)
+    canopy = np.zeros(s.shape, bool)
+    flat = p.slope_max.ravel()
+    cand = np.nonzero(s <= flat[a * n + j_lim])[0]
+    if cand.size == 0:
+        return d_hit, j_hit, canopy
+    ac, sc = a[cand] * n, s[cand]
+    lo, hi = np.zeros(cand.size, np.int64), j_lim[cand]  # invariant: slope_max[hi] >= s
+    for _ in range(int(np.ceil(np.log2(n))) + 1):
+        mid = (lo + hi) >> 1
+        up = flat[ac + mid] >= sc
+        hi = np.where(up, mid, hi)
+        lo = np.where(up, lo, mid + 1)
+    j = hi
+    jp = np.maximum(j - 1, 0)
+    solid = p.solid_m.ravel()
+    f1 = h_m + sc * p.d_m[j] - solid[ac + j]      # <= 0: ray at or below the surface
+    f0 = h_m + sc * p.d_m[jp] - solid[ac + jp]    # > 0 before it
+    t = np.where(j > 0, np.clip(f0 / np.maximum(f0 - f1, 1e-12), 0.0, 1.0), 0.0)
+    d_hit[cand] = p.d_m[jp] + t * (p.d_m[j] - p.d_m[jp])
+    j_hit[cand] = j
+    canopy[cand] = p.from_canopy.ravel()[ac + j]
+    return d_hit, j_hit, canopy
+
+
+def _canopy_hit(p: _Profiles, a, s, j_before, d_hit, canopy) -> None:
+    """Rays that enter the canopy slab at a sample before j_before: updates d_hit, canopy in place."""
+    n, K = len(p.d_m), p.can_j.shape[1]
+    lo_min, hi_max = p.can_lo.min(axis=1), p.can_hi.max(axis=1)
+    rem = np.nonzero((p.can_j[a, 0] < j_before) & (s >= lo_min[a]) & (s <= hi_max[a]))[0]
+    for k in range(K):
+        if rem.size == 0:
+            break
+        ar, sr = a[rem], s[rem]
+        jk = p.can_j[ar, k]
+        valid = jk < j_before[rem]
+        inside = valid & (p.can_lo[ar, k] <= sr) & (sr <= p.can_hi[ar, k])
+        hit = rem[inside]
+        d_hit[hit] = p.d_m[jk[inside]]
+        canopy[hit] = True
+        rem = rem[valid & ~inside]
 
 
 def _water_distance(s: np.ndarray, h_m: float) -> np.ndarray:
@@ -355,8 +373,10 @@ class _Camera:
         self.spec = spec
         self.T_vehicle_cam = spec.T_vehicle_cam()
         self.rays_cam = spec.model.pixel_rays().reshape(-1, 3).astype(np.float32)
+        self.rays_cam_t = np.ascontiguousarray(self.rays_cam.T)  # (3, P) for a fast rotation
         self.shape = (spec.model.height, spec.model.width)
         self.az_step = 0.5 / max(spec.model.intrinsics[0], 1.0)
+        self.coarse = np.arange(self.rays_cam.shape[0]).reshape(self.shape)[::4, ::4].ravel()
         rays_vehicle = self.rays_cam @ self.T_vehicle_cam[:3, :3].T
         o = self.T_vehicle_cam[:3, 3]
         self.own_boat = np.zeros(len(self.rays_cam), bool)
@@ -382,6 +402,7 @@ class CameraRig:
         self.cameras = [_Camera(spec, rng) for spec in cameras]
         self.terrain = _Terrain(world)
         self.noise = _fractal_noise(rng, 512, 4)
+        self.detail = _fractal_noise(rng, 256, 4, beta=0.9)
         self.noise_grad = np.concatenate(
             [np.gradient(self.noise[..., :2], axis=1), np.gradient(self.noise[..., :2], axis=0)], axis=-1)
         self.noise_grad /= self.noise_grad.std()
@@ -434,7 +455,7 @@ class CameraRig:
     # -- geometry ----------------------------------------------------------------------------------
 
     def _rays(self, cam: _Camera, R_map_cam: np.ndarray) -> _Rays:
-        dirs = cam.rays_cam @ R_map_cam.T.astype(np.float32)
+        dirs = (R_map_cam.astype(np.float32) @ cam.rays_cam_t).T
         rho = np.maximum(np.hypot(dirs[:, 0], dirs[:, 1]), np.float32(1e-9))
         inv_rho = 1.0 / rho
         return _Rays(dirs, np.arctan2(dirs[:, 1], dirs[:, 0]), np.clip(dirs[:, 2] * inv_rho, -1e4, 1e4), inv_rho)
@@ -513,6 +534,8 @@ class CameraRig:
         albedo = self.terrain.sample(self.terrain.albedo, x, y, value=(0.3, 0.3, 0.3))
         normal = self.terrain.sample(self.terrain.normal, x, y, value=(0.0, 0.0, 1.0))
         n = self._tex(x / 0.35 + z / 0.5, y / 0.35 - z / 0.5)
+        fine = self._tex(x / 0.05 + z / 0.07, y / 0.05 - z / 0.07, self.detail)
+        n = 0.5 * n + 0.5 * fine
         coarse = 0.8 + 0.4 * self._tex(x / 4, y / 4)[:, 1:2]
         is_can = canopy[idx]
         albedo = np.where(is_can[:, None], CANOPY_BGR * (0.55 + 0.9 * n[:, 2:3]), albedo * (0.7 + 0.6 * n[:, 0:1]))
@@ -520,15 +543,19 @@ class CameraRig:
         col = albedo * coarse * (0.45 + 0.75 * lambert[:, None])
         return self._haze(col, d)
 
-    def _wave_slopes(self, cam: _Camera, xy: np.ndarray, d: np.ndarray, t_s: float) -> np.ndarray:
+    def _wave_slopes(self, cam: _Camera, c, rays: _Rays, d_water, t_s: float) -> np.ndarray:
         """Water surface slopes (P, 2) d(eta)/dx, d(eta)/dy from world.waves on a 4x4-pixel grid
         (difference step growing with range as a footprint filter), upsampled bilinearly."""
         H, W = cam.shape
-        p = xy.reshape(H, W, 2)[::4, ::4].reshape(-1, 2).astype(np.float64)
-        e = np.clip(d.reshape(H, W)[::4, ::4].ravel() * 0.004, 0.2, 5.0)[:, None]
+        d = np.minimum(d_water[cam.coarse], self.style.range_max_m).astype(np.float64)
+        az = rays.az[cam.coarse]
+        p = np.stack([c[0] + d * np.cos(az), c[1] + d * np.sin(az)], axis=1)
+        e = np.clip(d * 0.004, 0.2, 5.0)[:, None]
         waves = getattr(self.world, "waves", None)
         slopes = np.zeros_like(p)
-        if waves is not None:
+        if hasattr(waves, "gradient"):
+            slopes = np.asarray(waves.gradient(p, t_s), dtype=np.float64)
+        elif waves is not None:
             eta0 = waves.eta_m(p, t_s)
             slopes[:, 0] = (waves.eta_m(p + e * [1.0, 0.0], t_s) - eta0) / e[:, 0]
             slopes[:, 1] = (waves.eta_m(p + e * [0.0, 1.0], t_s) - eta0) / e[:, 0]
@@ -539,11 +566,11 @@ class CameraRig:
 
     def _water(self, cam, c, h, rays: _Rays, mask, d_water, t_s, bins, a) -> np.ndarray:
         """Fresnel mix of the water body and the reflected sky (or shore), glint, foam, haze."""
-        d_all = np.minimum(d_water, self.style.range_max_m).astype(np.float32)
-        xy_all = np.stack([c[0] + d_all * np.cos(rays.az), c[1] + d_all * np.sin(rays.az)], axis=1)
         idx = np.nonzero(mask)[0]
-        slopes = self._wave_slopes(cam, xy_all, d_all, t_s)[idx]
-        d, xy = d_all[idx], xy_all[idx]
+        d = np.minimum(d_water[idx], self.style.range_max_m).astype(np.float32)
+        az = rays.az[idx]
+        xy = np.stack([c[0] + d * np.cos(az), c[1] + d * np.sin(az)], axis=1)
+        slopes = self._wave_slopes(cam, c, rays, d_water, t_s)[idx]
         ripple = self._tex(xy[:, 0] / 0.5 + 3 * t_s, xy[:, 1] / 0.5, self.noise_grad)[:, :2]
         slopes += ripple * (self.style.ripple_slope * np.exp(d / -150))[:, None]
         normal = np.concatenate([-slopes, np.ones((len(idx), 1), np.float32)], axis=1)
