@@ -232,8 +232,8 @@ def test_record_cameras_writes_video_labels_times_and_camchain(tmp_path):
     outs = []
     for run in range(2):
         out = tmp_path / f"run{run}"
-        entries = record_cameras(CameraRig(world, cams, get_render_style("makalii"), seed=5), pose, 0.0, 0.4,
-                                 out, T_vehicle_imu)
+        entries = record_cameras(CameraRig(world, cams, get_render_style("makalii"), seed=5), pose, 0.4,
+                                 out, T_vehicle_imu, host_offset_s=1000.0)
         outs.append(out)
     assert [e["name"] for e in entries] == ["cam0", "cam1"]
     for e in entries:
@@ -243,10 +243,11 @@ def test_record_cameras_writes_video_labels_times_and_camchain(tmp_path):
         while cap.read()[0]:
             n += 1
         assert n == 6
-        times = np.loadtxt(outs[0] / e["times"])
-        np.testing.assert_allclose(times, np.arange(6) / 15.0, atol=1e-6)
+        times = np.loadtxt(outs[0] / e["times"]) - 1000.0
+        np.testing.assert_allclose(times, np.arange(6) / 15.0, atol=1e-5)
         label = cv2.imread(str(outs[0] / e["labels_dir"] / "000003.png"), cv2.IMREAD_UNCHANGED)
-        ref = CameraRig(world, cams, get_render_style("makalii"), seed=5).render(times[3], pose(times[3]))
+        t3 = 0.0 + 3 / 15.0  # the frame time record_cameras used
+        ref = CameraRig(world, cams, get_render_style("makalii"), seed=5).render(t3, pose(t3))
         assert np.array_equal(label, ref[entries.index(e)].labels)
     chain = yaml.safe_load((outs[0] / "camchain.yaml").read_text())
     c1 = chain["cam1"]

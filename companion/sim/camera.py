@@ -544,8 +544,8 @@ class CameraRig:
         return self._haze(col, d)
 
     def _wave_slopes(self, cam: _Camera, c, rays: _Rays, d_water, t_s: float) -> np.ndarray:
-        """Water surface slopes (P, 2) d(eta)/dx, d(eta)/dy from world.waves on a 4x4-pixel grid
-        (difference step growing with range as a footprint filter), upsampled bilinearly."""
+        """Water surface slopes (P, 2) d(eta)/dx, d(eta)/dy on a 4x4-pixel grid, upsampled bilinearly:
+        world.waves.gradient where it exists, else differences of eta_m with a step growing with range."""
         H, W = cam.shape
         d = np.minimum(d_water[cam.coarse], self.style.range_max_m).astype(np.float64)
         az = rays.az[cam.coarse]
@@ -583,7 +583,7 @@ class CameraRig:
         refl *= (1.0 / np.sqrt((refl * refl).sum(1)))[:, None]
         mirror = self._sky(refl, c, clouds=self.style.calm_mirror)
         if self.style.calm_mirror:
-            mirror = self._mirror(c, h, refl, d, bins, a[idx], mirror)
+            mirror = self._mirror(cam, c, h, idx, refl, d, bins, a[idx], mirror)
         depth = -self.terrain.sample(self.terrain.ground, xy[:, 0], xy[:, 1], value=-10.0)
         shallow = np.exp(np.clip(depth, 0, None) / -2.5)[:, None]
         body = WATER_BGR * (0.7 + 0.3 * self.sun[2]) * (1 - 0.6 * shallow) + (0.36 * shallow) * MATERIAL_BGR[1]
@@ -595,15 +595,25 @@ class CameraRig:
             col = self._foam(col, xy, depth, t_s)
         return self._haze(col, d)
 
-    def _mirror(self, c, h, refl, d_water, bins, a, sky_col) -> np.ndarray:
-        """Calm water: trace the reflected rays from the mirror camera (height -h) against the shore."""
+    def _mirror(self, cam, c, h, idx, refl, d_water, bins, a, sky_col) -> np.ndarray:
+        """Calm water: trace reflected rays from the mirror camera (height -h) against the shore, on
+        every other pixel and row (the reflection is ripple-blurred anyway), then spread 2x2."""
+        W = cam.shape[1]
+        row, col = np.divmod(idx, W)
+        sel = np.nonzero((row % 2 == 0) & (col % 2 == 0))[0]
+        r = refl[sel]
+        inv_rho = 1.0 / np.maximum(np.hypot(r[:, 0], r[:, 1]), np.float32(1e-9))
+        rays = _Rays(r, np.arctan2(r[:, 1], r[:, 0]), r[:, 2] * inv_rho, inv_rho)
         prof = _profiles(self.terrain, c, -h, bins, self.d_m, self.style, above_water_only=True)
-        inv_rho = 1.0 / np.maximum(np.hypot(refl[:, 0], refl[:, 1]), np.float32(1e-9))
-        rays = _Rays(refl, np.arctan2(refl[:, 1], refl[:, 0]), refl[:, 2] * inv_rho, inv_rho)
-        d_hit, canopy = _first_hit(prof, a, rays.s, -h, np.full(a.shape, np.inf), self.style.step_ratio)
-        hit = np.isfinite(d_hit) & (d_hit > d_water * 0.999)
-        if hit.any():
-            sky_col[hit] = self._land(c, rays, hit, d_hit, canopy, -h)
+        d_hit, canopy = _first_hit(prof, a[sel], rays.s, -h, np.full(sel.shape, np.inf), self.style.step_ratio)
+        hit = np.isfinite(d_hit) & (d_hit > d_water[sel] * 0.999)
+        if not hit.any():
+            return sky_col
+        shore = np.full((cam.rays_cam.shape[0], 3), np.nan, np.float32)
+        shore[idx[sel[hit]]] = self._land(c, rays, hit, d_hit, canopy, -h)
+        from_rep = shore[(row - row % 2) * W + (col - col % 2)]
+        got = np.isfinite(from_rep[:, 0])
+        sky_col[got] = from_rep[got]
         return sky_col
 
     def _foam(self, col, xy, depth, t_s) -> np.ndarray:
@@ -626,34 +636,37 @@ class CameraRig:
 # ----- recording ----------------------------------------------------------------------------------
 
 def frame_times_s(t0_s: float, duration_s: float, fps: float) -> np.ndarray:
-    """Frame timestamps of a camera running at fps from t0 for duration."""
+    """Frame timestamps of a camera running at fps from t0 for duration (t0 included, end excluded)."""
     return t0_s + np.arange(int(np.floor(duration_s * fps + 1e-9))) / fps
 
 
-def record_cameras(rig: CameraRig, T_map_vehicle_at: Callable[[float], np.ndarray], t0_s: float,
-                   duration_s: float, out_dir: str | Path, T_vehicle_imu: np.ndarray,
-                   video: str = "mp4", label_every: int = 1,
+def record_cameras(rig: CameraRig, T_map_vehicle_at: Callable[[float], np.ndarray], duration_s: float,
+                   out_dir: str | Path, T_vehicle_imu: np.ndarray, *, t_start_s: float = 0.0,
+                   host_offset_s: float = 0.0, video: str = "mp4", label_every: int = 1,
                    progress: Callable[[int], None] | None = None) -> list[dict]:
-    """Render every camera of the rig over [t0, t0 + duration) into out_dir.
+    """Render every camera of the rig over simulation times [t_start, t_start + duration) into out_dir.
 
-    Writes camN.mp4 (mp4v; video='png' writes camN/NNNNNN.png instead), camN_labels/NNNNNN.png
-    (every label_every-th frame; NNNNNN is the frame index), camN_times.txt (one timestamp [s] per
-    frame, in frame order) and camchain.yaml. Returns the recording.yaml camera stream entries.
+    Frame k of a camera is exposed (global shutter, no motion blur) at t = t_start + k / fps [s of
+    simulation time], posed with T_map_vehicle_at(t). Writes camchain.yaml and per camera camN.mp4
+    (mp4v; video='png' writes camN/NNNNNN.png instead), camN_labels/NNNNNN.png (frames k with
+    k % label_every == 0; NNNNNN = k) and camN_times.txt (host_offset_s + t per frame, in order).
+    Returns the recording.yaml camera stream entries.
     """
+    if video not in ("mp4", "png"):
+        raise ValueError(f"video must be 'mp4' or 'png', got {video!r}")
     out = Path(out_dir)
     out.mkdir(parents=True, exist_ok=True)
     rig.write_camchain(out / "camchain.yaml", T_vehicle_imu)
     entries = []
     for i, cam in enumerate(rig.cameras):
         name, (H, W) = cam.spec.name, cam.shape
-        times = frame_times_s(t0_s, duration_s, cam.spec.fps)
+        times = frame_times_s(t_start_s, duration_s, cam.spec.fps)
         labels_dir = out / f"{name}_labels"
         labels_dir.mkdir(exist_ok=True)
+        file = f"{name}.mp4" if video == "mp4" else name
         if video == "mp4":
-            file = f"{name}.mp4"
             writer = cv2.VideoWriter(str(out / file), cv2.VideoWriter_fourcc(*"mp4v"), cam.spec.fps, (W, H))
         else:
-            file = name
             (out / file).mkdir(exist_ok=True)
         for k, t in enumerate(times):
             frame = rig.render_camera(i, float(t), T_map_vehicle_at(float(t)), frame_index=k)
@@ -667,7 +680,7 @@ def record_cameras(rig: CameraRig, T_map_vehicle_at: Callable[[float], np.ndarra
                 progress(1)
         if video == "mp4":
             writer.release()
-        (out / f"{name}_times.txt").write_text("".join(f"{t:.6f}\n" for t in times))
+        (out / f"{name}_times.txt").write_text("".join(f"{host_offset_s + t:.6f}\n" for t in times))
         entries.append({
             "name": name, "file": file, "camchain": "camchain.yaml", "camchain_key": f"cam{i}",
             "labels_dir": labels_dir.name, "times": f"{name}_times.txt", "label_every": label_every,
