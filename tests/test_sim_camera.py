@@ -11,7 +11,7 @@ import yaml
 from companion.frames import T_from_xyz_rpy, invert_T
 from companion.sim.camera import (
     BACKGROUND, EARTH_RADIUS_M, LAND, SKY, WATER, Box, CameraRig, PinholeRadtan, SimCamera,
-    default_cameras, get_render_style, horizon_dip_rad, record_cameras,
+    default_cameras, get_render_style, horizon_dip_rad, horizon_pixels, record_cameras,
 )
 from companion.config import Extrinsics
 
@@ -108,6 +108,12 @@ def test_horizon_row_matches_analytic_dip_within_one_pixel(height_m, rpy_deg):
     assert ok.sum() > 0.9 * spec.model.width
     err = measured[ok] - expected[ok]
     assert np.abs(err).max() <= 1.0, f"horizon off by up to {np.abs(err).max():.2f} px"
+    # the module's helpers for the vision side agree: analytic horizon pixels and below-horizon mask
+    helper = analytic_curve_rows(horizon_pixels(spec, T), spec.model.width)
+    both = ok & np.isfinite(helper)
+    assert both.sum() > 0.9 * ok.sum()
+    np.testing.assert_allclose(helper[both], expected[both], atol=0.02)
+    assert np.array_equal(rig.below_horizon(0, T), frame.labels == WATER)
     # the dip matters at 40 m (about 1.7 px at full resolution): a flat-sea horizon would be off
     if height_m > 10:
         flat = np.stack([np.cos(az), np.sin(az), np.zeros_like(az)], 1)

@@ -155,6 +155,31 @@ def default_cameras(count: int = 3, scale: float = 1.0, fps: float = 15.0) -> li
             for i, (xyz, yaw) in enumerate(mounts[:count])]
 
 
+def project_map_points(camera: SimCamera, T_map_vehicle: np.ndarray, p_map: np.ndarray):
+    """Pixels (N, 2) of map points (N, 3) through the camera model and a mask (N,) of the points in
+    front of the camera (uv of the others is NaN)."""
+    T_cam_map = invert_T(np.asarray(T_map_vehicle, float) @ camera.T_vehicle_cam())
+    p_cam = np.asarray(p_map, float) @ T_cam_map[:3, :3].T + T_cam_map[:3, 3]
+    front = p_cam[:, 2] > 1e-6 * np.linalg.norm(p_cam, axis=1)
+    uv = np.full((len(p_cam), 2), np.nan)
+    if front.any():
+        uv[front] = camera.model.project(p_cam[front])
+    return uv, front
+
+
+def horizon_pixels(camera: SimCamera, T_map_vehicle: np.ndarray, count: int = 7200) -> np.ndarray:
+    """The analytic sea horizon (dip included, no refraction) as pixels (M, 2) inside the image."""
+    T = np.asarray(T_map_vehicle, float) @ camera.T_vehicle_cam()
+    dip = horizon_dip_rad(T[2, 3])
+    az = np.linspace(-np.pi, np.pi, count, endpoint=False)
+    dirs = np.stack([np.cos(az) * np.cos(dip), np.sin(az) * np.cos(dip), np.full_like(az, -np.sin(dip))], 1)
+    uv, front = project_map_points(camera, T_map_vehicle, T[:3, 3] + 1e7 * dirs)
+    m = camera.model
+    inside = front & (uv[:, 0] >= -0.5) & (uv[:, 0] <= m.width - 0.5) & (uv[:, 1] >= -0.5) & (
+        uv[:, 1] <= m.height - 0.5)
+    return uv[inside]
+
+
 # ----- world rasters ------------------------------------------------------------------------------
 
 def _fractal_noise(rng: np.random.Generator, size: int, channels: int, beta: float = 1.8) -> np.ndarray:
@@ -432,6 +457,13 @@ class CameraRig:
         image = np.clip(img, 0, 255).astype(np.uint8).reshape(*cam.shape, 3)
         return RenderedFrame(cam.spec.name, float(t_s), frame_index, image,
                              labels.reshape(cam.shape), range_m.reshape(cam.shape))
+
+    def below_horizon(self, index: int, T_map_vehicle: np.ndarray) -> np.ndarray:
+        """(H, W) bool: pixels whose ray meets the sea sphere (below the dip horizon), land ignored."""
+        cam = self.cameras[index]
+        T_map_cam = np.asarray(T_map_vehicle, float) @ cam.T_vehicle_cam
+        rays = self._rays(cam, T_map_cam[:3, :3])
+        return np.isfinite(_water_distance(rays.s, max(float(T_map_cam[2, 3]), 0.05))).reshape(cam.shape)
 
     def write_camchain(self, path: str | Path, T_vehicle_imu: np.ndarray) -> None:
         """Kalibr camchain.yaml: intrinsics, radtan distortion and T_cam_imu per camera."""
