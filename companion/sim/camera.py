@@ -47,6 +47,7 @@ WATER_BGR = np.array([0.32, 0.24, 0.08], dtype=np.float32)
 HORIZON_BGR = np.array([0.93, 0.88, 0.82], dtype=np.float32)
 ZENITH_BGR = np.array([0.80, 0.52, 0.28], dtype=np.float32)
 BACKGROUND_BGR = np.array([0.30, 0.30, 0.32], dtype=np.float32)
+WAVE_GRID_PX = 8  # wave slopes are evaluated every 8 pixels and interpolated
 
 
 def horizon_dip_rad(height_m: float) -> float:
@@ -401,7 +402,11 @@ class _Camera:
         self.rays_cam_t = np.ascontiguousarray(self.rays_cam.T)  # (3, P) for a fast rotation
         self.shape = (spec.model.height, spec.model.width)
         self.az_step = 0.5 / max(spec.model.intrinsics[0], 1.0)
-        self.coarse = np.arange(self.rays_cam.shape[0]).reshape(self.shape)[::4, ::4].ravel()
+        index = np.arange(self.rays_cam.shape[0]).reshape(self.shape)
+        self.coarse = index[::WAVE_GRID_PX, ::WAVE_GRID_PX].ravel()
+        # 2x2 lattice for the calm-water mirror: each pixel's representative, and the representatives
+        self.mirror_rep = index[::2, ::2].repeat(2, 0).repeat(2, 1)[: self.shape[0], : self.shape[1]].ravel()
+        self.is_mirror_rep = self.mirror_rep == index.ravel()
         rays_vehicle = self.rays_cam @ self.T_vehicle_cam[:3, :3].T
         o = self.T_vehicle_cam[:3, 3]
         self.own_boat = np.zeros(len(self.rays_cam), bool)
@@ -517,11 +522,11 @@ class CameraRig:
         range_m[cam.own_boat] = np.nan
         c = c.astype(np.float32)
         colour = np.empty((len(rays.s), 3), np.float32)
-        sky = labels == SKY
+        sky = np.nonzero(labels == SKY)[0]
         colour[sky] = self._sky(rays.dirs[sky], c)
-        colour[land] = self._land(c, rays, land, d_land, canopy, h)
+        colour[np.nonzero(land)[0]] = self._land(c, rays, land, d_land, canopy, h)
         if water.any():
-            colour[water] = self._water(cam, c, h, rays, water, d_water, t_s, bins, a)
+            colour[np.nonzero(water)[0]] = self._water(cam, c, h, rays, water, d_water, t_s, bins, a)
         colour[cam.own_boat] = BACKGROUND_BGR
         return labels, range_m.astype(np.float32), colour
 
@@ -576,7 +581,7 @@ class CameraRig:
         return self._haze(col, d)
 
     def _wave_slopes(self, cam: _Camera, c, rays: _Rays, d_water, t_s: float) -> np.ndarray:
-        """Water surface slopes (P, 2) d(eta)/dx, d(eta)/dy on a 4x4-pixel grid, upsampled bilinearly:
+        """Water surface slopes (P, 2) d(eta)/dx, d(eta)/dy on a coarse pixel grid, upsampled bilinearly:
         world.waves.gradient where it exists, else differences of eta_m with a step growing with range."""
         H, W = cam.shape
         d = np.minimum(d_water[cam.coarse], self.style.range_max_m).astype(np.float64)
@@ -591,8 +596,9 @@ class CameraRig:
             eta0 = waves.eta_m(p, t_s)
             slopes[:, 0] = (waves.eta_m(p + e * [1.0, 0.0], t_s) - eta0) / e[:, 0]
             slopes[:, 1] = (waves.eta_m(p + e * [0.0, 1.0], t_s) - eta0) / e[:, 0]
-        gh, gw = (H + 3) // 4, (W + 3) // 4
-        up = cv2.resize(slopes.reshape(gh, gw, 2).astype(np.float32), (gw * 4, gh * 4),
+        g = WAVE_GRID_PX
+        gh, gw = (H + g - 1) // g, (W + g - 1) // g
+        up = cv2.resize(slopes.reshape(gh, gw, 2).astype(np.float32), (gw * g, gh * g),
                         interpolation=cv2.INTER_LINEAR)
         return up[:H, :W].reshape(-1, 2)
 
@@ -630,22 +636,23 @@ class CameraRig:
     def _mirror(self, cam, c, h, idx, refl, d_water, bins, a, sky_col) -> np.ndarray:
         """Calm water: trace reflected rays from the mirror camera (height -h) against the shore, on
         every other pixel and row (the reflection is ripple-blurred anyway), then spread 2x2."""
-        W = cam.shape[1]
-        row, col = np.divmod(idx, W)
-        sel = np.nonzero((row % 2 == 0) & (col % 2 == 0))[0]
+        sel = np.nonzero(cam.is_mirror_rep[idx])[0]
         r = refl[sel]
         inv_rho = 1.0 / np.maximum(np.hypot(r[:, 0], r[:, 1]), np.float32(1e-9))
         rays = _Rays(r, np.arctan2(r[:, 1], r[:, 0]), r[:, 2] * inv_rho, inv_rho)
-        prof = _profiles(self.terrain, c, -h, bins, self.d_m, self.style, above_water_only=True)
-        d_hit, canopy = _first_hit(prof, a[sel], rays.s, -h, np.full(sel.shape, np.inf), self.style.step_ratio)
-        hit = np.isfinite(d_hit) & (d_hit > d_water[sel] * 0.999)
-        if not hit.any():
+        prof = _profiles(self.terrain, c, -h, bins[::2], self.d_m, self.style, above_water_only=True)
+        d_hit, canopy = _first_hit(prof, a[sel] // 2, rays.s, -h, np.full(sel.shape, np.inf), self.style.step_ratio)
+        hit = np.nonzero(np.isfinite(d_hit) & (d_hit > d_water[sel] * 0.999))[0]
+        if hit.size == 0:
             return sky_col
-        shore = np.full((cam.rays_cam.shape[0], 3), np.nan, np.float32)
-        shore[idx[sel[hit]]] = self._land(c, rays, hit, d_hit, canopy, -h)
-        from_rep = shore[(row - row % 2) * W + (col - col % 2)]
-        got = np.isfinite(from_rep[:, 0])
-        sky_col[got] = from_rep[got]
+        slot = np.full(cam.rays_cam.shape[0], -1, np.int64)  # pixel -> row of `shore`
+        slot[idx[sel[hit]]] = np.arange(hit.size)
+        mask = np.zeros(len(sel), bool)
+        mask[hit] = True
+        shore = self._land(c, rays, mask, d_hit, canopy, -h)
+        src = slot[cam.mirror_rep[idx]]
+        got = np.nonzero(src >= 0)[0]
+        sky_col[got] = shore[src[got]]
         return sky_col
 
     def _foam(self, col, xy, depth, t_s) -> np.ndarray:
