@@ -387,9 +387,13 @@ class RenderedFrame:
 @dataclass
 class _Rays:
     dirs: np.ndarray  # (P, 3) unit, map frame
-    az: np.ndarray
     s: np.ndarray     # dz / |dxy|
     inv_rho: np.ndarray  # 1 / |dxy|: range along the ray per metre of horizontal distance
+
+    def ground_xy(self, c_m: np.ndarray, idx: np.ndarray, d_m: np.ndarray):
+        """Map x, y [m] at horizontal distance d_m from c along the rays idx."""
+        k = d_m * self.inv_rho[idx]
+        return c_m[0] + k * self.dirs[idx, 0], c_m[1] + k * self.dirs[idx, 1]
 
 
 class _Camera:
@@ -495,12 +499,14 @@ class CameraRig:
         dirs = (R_map_cam.astype(np.float32) @ cam.rays_cam_t).T
         rho = np.maximum(np.hypot(dirs[:, 0], dirs[:, 1]), np.float32(1e-9))
         inv_rho = 1.0 / rho
-        return _Rays(dirs, np.arctan2(dirs[:, 1], dirs[:, 0]), np.clip(dirs[:, 2] * inv_rho, -1e4, 1e4), inv_rho)
+        return _Rays(dirs, np.clip(dirs[:, 2] * inv_rho, -1e4, 1e4), inv_rho)
 
     def _fan(self, cam: _Camera, rays: _Rays, R_map_cam: np.ndarray):
         """Azimuth bins (half a pixel apart) covering the rays, and each ray's bin."""
         az0 = np.arctan2(R_map_cam[1, 2], R_map_cam[0, 2])
-        rel = (rays.az - az0 + np.pi) % (2 * np.pi) - np.pi
+        c0, s0 = np.float32(np.cos(az0)), np.float32(np.sin(az0))
+        x, y = rays.dirs[:, 0], rays.dirs[:, 1]
+        rel = np.arctan2(c0 * y - s0 * x, c0 * x + s0 * y)  # azimuth from the optical axis'
         lo = rel.min()
         a = np.rint((rel - lo) / cam.az_step).astype(np.int64)
         return az0 + lo + np.arange(a.max() + 1) * cam.az_step, a
@@ -566,8 +572,8 @@ class CameraRig:
         if idx.size == 0:
             return np.zeros((0, 3), np.float32)
         d = d_land[idx].astype(np.float32)
-        az = rays.az[idx]
-        x, y, z = c[0] + d * np.cos(az), c[1] + d * np.sin(az), np.float32(h) + rays.s[idx] * d
+        x, y = rays.ground_xy(c, idx, d)
+        z = np.float32(h) + rays.s[idx] * d
         albedo = self.terrain.sample(self.terrain.albedo, x, y, value=(0.3, 0.3, 0.3))
         normal = self.terrain.sample(self.terrain.normal, x, y, value=(0.0, 0.0, 1.0))
         n = self._tex(x / 0.35 + z / 0.5, y / 0.35 - z / 0.5)
@@ -585,8 +591,7 @@ class CameraRig:
         world.waves.gradient where it exists, else differences of eta_m with a step growing with range."""
         H, W = cam.shape
         d = np.minimum(d_water[cam.coarse], self.style.range_max_m).astype(np.float64)
-        az = rays.az[cam.coarse]
-        p = np.stack([c[0] + d * np.cos(az), c[1] + d * np.sin(az)], axis=1)
+        p = np.stack(rays.ground_xy(c.astype(np.float64), cam.coarse, d), axis=1)
         e = np.clip(d * 0.004, 0.2, 5.0)[:, None]
         waves = getattr(self.world, "waves", None)
         slopes = np.zeros_like(p)
@@ -606,8 +611,7 @@ class CameraRig:
         """Fresnel mix of the water body and the reflected sky (or shore), glint, foam, haze."""
         idx = np.nonzero(mask)[0]
         d = np.minimum(d_water[idx], self.style.range_max_m).astype(np.float32)
-        az = rays.az[idx]
-        xy = np.stack([c[0] + d * np.cos(az), c[1] + d * np.sin(az)], axis=1)
+        xy = np.stack(rays.ground_xy(c, idx, d), axis=1)
         slopes = self._wave_slopes(cam, c, rays, d_water, t_s)[idx]
         ripple = self._tex(xy[:, 0] / 0.5 + 3 * t_s, xy[:, 1] / 0.5, self.noise_grad)[:, :2]
         slopes += ripple * (self.style.ripple_slope * np.exp(d / -150))[:, None]
@@ -639,7 +643,7 @@ class CameraRig:
         sel = np.nonzero(cam.is_mirror_rep[idx])[0]
         r = refl[sel]
         inv_rho = 1.0 / np.maximum(np.hypot(r[:, 0], r[:, 1]), np.float32(1e-9))
-        rays = _Rays(r, np.arctan2(r[:, 1], r[:, 0]), r[:, 2] * inv_rho, inv_rho)
+        rays = _Rays(r, r[:, 2] * inv_rho, inv_rho)
         prof = _profiles(self.terrain, c, -h, bins[::2], self.d_m, self.style, above_water_only=True)
         d_hit, canopy = _first_hit(prof, a[sel] // 2, rays.s, -h, np.full(sel.shape, np.inf), self.style.step_ratio)
         hit = np.nonzero(np.isfinite(d_hit) & (d_hit > d_water[sel] * 0.999))[0]
