@@ -123,7 +123,7 @@ class RenderStyle(Section):
     cloud_cover: float = Field(0.35, ge=0, le=1)
     visibility_m: float = Field(6000.0, gt=0)
     ripple_slope: float = Field(0.06, ge=0)  # rms slope of unresolved capillary ripples
-    breaking_waves: bool = False  # white foam where the water depth is below ~1.3 Hs
+    breaking_waves: bool = False  # white foam where the water depth is below Hs
     significant_wave_height_m: float = Field(0.5, ge=0)  # used when world.waves has no hs_m
     calm_mirror: bool = False  # trace reflections of the shore on the water
     exposure_variation: float = Field(0.18, ge=0, le=1)  # amplitude of the log-gain drift
@@ -660,14 +660,16 @@ class CameraRig:
         return sky_col
 
     def _foam(self, col, xy, depth, t_s) -> np.ndarray:
-        """Depth-limited breakers: bands of white water where depth < 1.3 Hs, moving shoreward."""
-        zone = np.clip(1.0 - depth / (1.3 * self.hs_m), 0, 1) * (depth > -0.05)
+        """Depth-limited breakers where depth < Hs: narrow white bands along the isobaths moving
+        shoreward (8 s period), broken up by streaky texture, plus residual foam behind them."""
+        zone = np.clip(1.0 - depth / self.hs_m, 0, 1) * (depth > -0.05)
         idx = np.nonzero(zone > 0)[0]
         if idx.size:
-            phase = (2 * np.pi) * (depth[idx] / max(self.hs_m, 0.1) * 0.8 + t_s / 8.0)
-            n = self._tex(xy[idx, 0] / 0.6, xy[idx, 1] / 0.6)[:, 2]
-            foam = np.clip(zone[idx] * (0.55 + 0.45 * np.sin(phase)) * (0.6 + 0.8 * n) * 1.6 - 0.3, 0, 1)
-            col[idx] += (np.float32(0.95) - col[idx]) * foam[:, None]
+            phase = (2 * np.pi) * (depth[idx] / (0.8 * self.hs_m) + t_s / 8.0)
+            crest = (0.5 + 0.5 * np.sin(phase)) ** 3
+            n = self._tex(xy[idx, 0] / 0.04, xy[idx, 1] / 0.12, self.detail)[:, 2]
+            foam = np.clip(zone[idx] ** 0.7 * (1.6 * crest + 0.25) * (0.4 + 1.2 * n) - 0.25, 0, 1)
+            col[idx] += (np.float32(0.95) - col[idx]) * foam[:, None].astype(np.float32)
         return col
 
     def _exposure_gain(self, cam: _Camera, t_s: float) -> float:
