@@ -529,7 +529,7 @@ class CameraRig:
         c = c.astype(np.float32)
         colour = np.empty((len(rays.s), 3), np.float32)
         sky = np.nonzero(labels == SKY)[0]
-        colour[sky] = self._sky(rays.dirs[sky], c)
+        colour[sky] = self._sky(rays.dirs[sky], c, t_s)
         colour[np.nonzero(land)[0]] = self._land(c, rays, land, d_land, canopy, h)
         if water.any():
             colour[np.nonzero(water)[0]] = self._water(cam, c, h, rays, water, d_water, t_s, bins, a)
@@ -543,8 +543,9 @@ class CameraRig:
         size = np.float32(src.shape[0])
         return _remap(src, np.mod(u, size), np.mod(v, size), border=cv2.BORDER_WRAP)
 
-    def _sky(self, dirs: np.ndarray, c: np.ndarray, clouds: bool = True) -> np.ndarray:
-        """Gradient from a pale horizon to a blue zenith, sun disc and halo, clouds on a 1 km deck."""
+    def _sky(self, dirs: np.ndarray, c: np.ndarray, t_s: float, clouds: bool = True) -> np.ndarray:
+        """Gradient from a pale horizon to a blue zenith, sun disc and halo, clouds on a 1 km deck
+        drifting at 5 m/s."""
         t = np.sqrt(np.clip(dirs[:, 2], 0, 1))[:, None]
         col = HORIZON_BGR + (ZENITH_BGR - HORIZON_BGR) * t
         cos_sun = dirs @ self.sun
@@ -555,7 +556,7 @@ class CameraRig:
         if clouds and self.style.cloud_cover > 0:
             up = np.maximum(dirs[:, 2], np.float32(0.02))
             reach = (np.float32(1000.0) - c[2]) / up
-            n = self._tex((c[0] + dirs[:, 0] * reach) / 6, (c[1] + dirs[:, 1] * reach) / 6)
+            n = self._tex((c[0] + dirs[:, 0] * reach + 4.0 * t_s) / 6, (c[1] + dirs[:, 1] * reach + 3.0 * t_s) / 6)
             density = np.clip((n[:, 0] - (0.9 - 0.75 * self.style.cloud_cover)) * 5, 0, 1)
             density *= np.sqrt(np.clip((dirs[:, 2] - 0.01) * 20, 0, 1))
             cloud = np.float32(0.78) + np.float32(0.25) * n[:, 1:2]
@@ -586,9 +587,11 @@ class CameraRig:
         col = albedo * coarse * (0.45 + 0.75 * lambert[:, None])
         return self._haze(col, d)
 
-    def _wave_slopes(self, cam: _Camera, c, rays: _Rays, d_water, t_s: float) -> np.ndarray:
+    def _wave_slopes(self, cam: _Camera, c, h, rays: _Rays, d_water, t_s: float) -> np.ndarray:
         """Water surface slopes (P, 2) d(eta)/dx, d(eta)/dy on a coarse pixel grid, upsampled bilinearly:
-        world.waves.gradient where it exists, else differences of eta_m with a step growing with range."""
+        world.waves.gradient where it exists, else differences of eta_m with a step growing with range.
+        Slopes are attenuated by 1 / (1 + footprint / 10 m), footprint = d^2 / (h fu) the range a pixel
+        row spans, as averaging over a pixel does (no aliased blotches near the horizon)."""
         H, W = cam.shape
         d = np.minimum(d_water[cam.coarse], self.style.range_max_m).astype(np.float64)
         p = np.stack(rays.ground_xy(c.astype(np.float64), cam.coarse, d), axis=1)
@@ -601,6 +604,8 @@ class CameraRig:
             eta0 = waves.eta_m(p, t_s)
             slopes[:, 0] = (waves.eta_m(p + e * [1.0, 0.0], t_s) - eta0) / e[:, 0]
             slopes[:, 1] = (waves.eta_m(p + e * [0.0, 1.0], t_s) - eta0) / e[:, 0]
+        footprint_m = d * d / (max(h, 0.1) * cam.spec.model.intrinsics[0])
+        slopes /= (1.0 + footprint_m / 10.0)[:, None]
         g = WAVE_GRID_PX
         gh, gw = (H + g - 1) // g, (W + g - 1) // g
         up = cv2.resize(slopes.reshape(gh, gw, 2).astype(np.float32), (gw * g, gh * g),
@@ -612,7 +617,7 @@ class CameraRig:
         idx = np.nonzero(mask)[0]
         d = np.minimum(d_water[idx], self.style.range_max_m).astype(np.float32)
         xy = np.stack(rays.ground_xy(c, idx, d), axis=1)
-        slopes = self._wave_slopes(cam, c, rays, d_water, t_s)[idx]
+        slopes = self._wave_slopes(cam, c, h, rays, d_water, t_s)[idx]
         ripple = self._tex(xy[:, 0] / 0.5 + 3 * t_s, xy[:, 1] / 0.5, self.noise_grad)[:, :2]
         slopes += ripple * (self.style.ripple_slope * np.exp(d / -150))[:, None]
         normal = np.concatenate([-slopes, np.ones((len(idx), 1), np.float32)], axis=1)
@@ -623,7 +628,7 @@ class CameraRig:
         refl = v + 2.0 * cos_i[:, None] * normal
         refl[:, 2] = np.abs(refl[:, 2])
         refl *= (1.0 / np.sqrt((refl * refl).sum(1)))[:, None]
-        mirror = self._sky(refl, c, clouds=self.style.calm_mirror)
+        mirror = self._sky(refl, c, t_s, clouds=self.style.calm_mirror)
         if self.style.calm_mirror:
             mirror = self._mirror(cam, c, h, idx, refl, d, bins, a[idx], mirror)
         depth = -self.terrain.sample(self.terrain.ground, xy[:, 0], xy[:, 1], value=-10.0)
