@@ -263,3 +263,14 @@ def test_record_cameras_writes_video_labels_times_and_camchain(tmp_path):
     np.testing.assert_allclose(c1["T_cam_imu"], invert_T(cams[1].T_vehicle_cam()) @ T_vehicle_imu, atol=1e-12)
     # the port camera looks left: its optical axis is the vehicle's +y
     np.testing.assert_allclose(np.asarray(entries[1]["T_vehicle_sensor"])[:3, 2], [0, 1, 0], atol=0.06)
+
+
+def test_non_finite_pose_gives_a_black_background_frame_and_a_count():
+    rig = CameraRig(open_sea(), default_cameras(1, scale=0.25), seed=0)
+    T = np.eye(4)
+    T[0, 3] = np.nan
+    frame = rig.render(0.0, T)[0]
+    assert rig.counters["bad_pose"] == 1
+    assert (frame.labels == BACKGROUND).all() and not frame.image_bgr.any()
+    good = rig.render(0.0, np.eye(4))[0]
+    assert set(np.unique(good.labels)) == {WATER, SKY}

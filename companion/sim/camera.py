@@ -18,6 +18,7 @@ and sensor noise. Frames and units: map ENU, vehicle FLU, camera optical (x righ
 from __future__ import annotations
 
 import logging
+from collections import Counter
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Callable, Iterable
@@ -432,6 +433,7 @@ class CameraRig:
         self.world = world
         self.style = style or RenderStyle()
         self.seed = int(seed)
+        self.counters: Counter = Counter()  # bad_pose: frames rendered black for a non-finite pose
         rng = np.random.default_rng([self.seed, 0x51CA])
         self.cameras = [_Camera(spec, rng) for spec in cameras]
         self.terrain = _Terrain(world)
@@ -456,6 +458,11 @@ class CameraRig:
         cam = self.cameras[index]
         if frame_index is None:
             frame_index = int(round(t_s * cam.spec.fps))
+        if not np.isfinite(np.asarray(T_map_vehicle, float)).all():
+            self.counters["bad_pose"] += 1
+            log.warning("camera %s: non-finite pose at t=%.3f s; writing a black frame", cam.spec.name, t_s)
+            return RenderedFrame(cam.spec.name, float(t_s), frame_index, np.zeros((*cam.shape, 3), np.uint8),
+                                 np.full(cam.shape, BACKGROUND, np.uint8), np.full(cam.shape, np.nan, np.float32))
         T_map_cam = np.asarray(T_map_vehicle, float) @ cam.T_vehicle_cam
         labels, range_m, colour = self._trace_and_shade(cam, T_map_cam, t_s)
         rng = np.random.default_rng([self.seed, index, frame_index])
