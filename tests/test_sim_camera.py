@@ -168,16 +168,17 @@ def test_image_has_texture_in_every_class_and_exposure_drifts():
     spec = camera(model=PinholeRadtan().scaled(0.5))
     rig = CameraRig(shore_world(60.0), [spec], get_render_style("makalii"), seed=2)
     T = T_from_xyz_rpy(0.0, 0.0, 2.0, 0.0, 0.0, np.radians(20.0))
-    frame = rig.render(1.0, T)[0]
-    grey = cv2.cvtColor(frame.image_bgr, cv2.COLOR_BGR2GRAY).astype(float)
-    lab = frame.labels
-    for cls, min_std in [(WATER, 4.0), (SKY, 3.0), (LAND, 6.0)]:
-        assert (lab == cls).sum() > 1000
-        # local texture: std of the difference to a 9x9 box blur, inside the class
-        detail = grey - cv2.blur(grey, (9, 9))
-        inner = cv2.erode((lab == cls).astype(np.uint8), np.ones((9, 9), np.uint8)) > 0
-        assert detail[inner].std() > min_std / 3, cls
-        assert grey[inner].std() > min_std, cls
+    for t_s in (1.0, 1_755_000_001.0):  # also at host-time magnitudes (float32 texture maths)
+        frame = rig.render(t_s, T)[0]
+        grey = cv2.cvtColor(frame.image_bgr, cv2.COLOR_BGR2GRAY).astype(float)
+        lab = frame.labels
+        for cls, min_std in [(WATER, 4.0), (SKY, 3.0), (LAND, 6.0)]:
+            assert (lab == cls).sum() > 1000
+            # local texture: std of the difference to a 9x9 box blur, inside the class
+            detail = grey - cv2.blur(grey, (9, 9))
+            inner = cv2.erode((lab == cls).astype(np.uint8), np.ones((9, 9), np.uint8)) > 0
+            assert detail[inner].std() > min_std / 3, (t_s, cls)
+            assert grey[inner].std() > min_std, (t_s, cls)
     # water is darker than the sky just above the horizon, on average
     assert grey[lab == WATER].mean() < grey[lab == SKY].mean()
     means = [rig.render(t, T)[0].image_bgr.mean() for t in (0.0, 6.0, 12.0)]
@@ -232,14 +233,16 @@ def test_record_cameras_writes_video_labels_times_and_camchain(tmp_path):
     cams = default_cameras(2, scale=0.25)
     T_vehicle_imu = T_from_xyz_rpy(0.0, 0.0, 0.5, np.pi, 0.0, 0.0)
 
+    t0 = 1_755_000_000.0  # host seconds, as the simulator's vessel and waves use
+
     def pose(t):
-        return T_from_xyz_rpy(-5.0 + 1.5 * t, 0.0, 2.0, 0.03 * np.sin(t), 0.02, 0.1)
+        return T_from_xyz_rpy(-5.0 + 1.5 * (t - t0), 0.0, 2.0, 0.03 * np.sin(t - t0), 0.02, 0.1)
 
     outs = []
     for run in range(2):
         out = tmp_path / f"run{run}"
-        entries = record_cameras(CameraRig(world, cams, get_render_style("makalii"), seed=5), pose, 0.4,
-                                 out, T_vehicle_imu, host_offset_s=1000.0)
+        entries = record_cameras(CameraRig(world, cams, get_render_style("makalii"), seed=5), pose, t0, 0.4,
+                                 out, T_vehicle_imu)
         outs.append(out)
     assert [e["name"] for e in entries] == ["cam0", "cam1"]
     for e in entries:
@@ -249,10 +252,10 @@ def test_record_cameras_writes_video_labels_times_and_camchain(tmp_path):
         while cap.read()[0]:
             n += 1
         assert n == 6
-        times = np.loadtxt(outs[0] / e["times"]) - 1000.0
-        np.testing.assert_allclose(times, np.arange(6) / 15.0, atol=1e-5)
+        times = np.loadtxt(outs[0] / e["times"], dtype=np.float64)
+        np.testing.assert_allclose(times - t0, np.arange(6) / 15.0, atol=2e-6)
         label = cv2.imread(str(outs[0] / e["labels_dir"] / "000003.png"), cv2.IMREAD_UNCHANGED)
-        t3 = 0.0 + 3 / 15.0  # the frame time record_cameras used
+        t3 = t0 + 3 / 15.0  # the frame time record_cameras used
         ref = CameraRig(world, cams, get_render_style("makalii"), seed=5).render(t3, pose(t3))
         assert np.array_equal(label, ref[entries.index(e)].labels)
     chain = yaml.safe_load((outs[0] / "camchain.yaml").read_text())

@@ -198,6 +198,11 @@ def _fractal_noise(rng: np.random.Generator, size: int, channels: int, beta: flo
     return out
 
 
+def _cycle(value: float, period: float) -> float:
+    """value mod period in float64: time offsets (host seconds ~1e9) stay exact in float32 maths."""
+    return float(np.mod(value, period))
+
+
 def _remap(src: np.ndarray, col: np.ndarray, row: np.ndarray, border=cv2.BORDER_CONSTANT, value=0.0):
     """Bilinear samples of src at float (col, row) of any shape; returns shape + src channels."""
     shape, width = col.shape, 1024
@@ -563,7 +568,8 @@ class CameraRig:
         if clouds and self.style.cloud_cover > 0:
             up = np.maximum(dirs[:, 2], np.float32(0.02))
             reach = (np.float32(1000.0) - c[2]) / up
-            n = self._tex((c[0] + dirs[:, 0] * reach + 4.0 * t_s) / 6, (c[1] + dirs[:, 1] * reach + 3.0 * t_s) / 6)
+            n = self._tex((c[0] + dirs[:, 0] * reach) / 6 + _cycle(4.0 * t_s / 6, 512),
+                          (c[1] + dirs[:, 1] * reach) / 6 + _cycle(3.0 * t_s / 6, 512))
             density = np.clip((n[:, 0] - (0.9 - 0.75 * self.style.cloud_cover)) * 5, 0, 1)
             density *= np.sqrt(np.clip((dirs[:, 2] - 0.01) * 20, 0, 1))
             cloud = np.float32(0.78) + np.float32(0.25) * n[:, 1:2]
@@ -625,7 +631,7 @@ class CameraRig:
         d = np.minimum(d_water[idx], self.style.range_max_m).astype(np.float32)
         xy = np.stack(rays.ground_xy(c, idx, d), axis=1)
         slopes = self._wave_slopes(cam, c, h, rays, d_water, t_s)[idx]
-        ripple = self._tex(xy[:, 0] / 0.5 + 3 * t_s, xy[:, 1] / 0.5, self.noise_grad)[:, :2]
+        ripple = self._tex(xy[:, 0] / 0.5 + _cycle(3.0 * t_s, 512), xy[:, 1] / 0.5, self.noise_grad)[:, :2]
         slopes += ripple * (self.style.ripple_slope * np.exp(d / -150))[:, None]
         normal = np.concatenate([-slopes, np.ones((len(idx), 1), np.float32)], axis=1)
         normal *= (1.0 / np.sqrt((normal * normal).sum(1)))[:, None]
@@ -677,7 +683,7 @@ class CameraRig:
         zone = np.clip(1.0 - depth / self.hs_m, 0, 1) * (depth > -0.05)
         idx = np.nonzero(zone > 0)[0]
         if idx.size:
-            phase = (2 * np.pi) * (depth[idx] / (0.8 * self.hs_m) + t_s / 8.0)
+            phase = (2 * np.pi) * (depth[idx] / (0.8 * self.hs_m) + _cycle(t_s / 8.0, 1.0))
             crest = (0.5 + 0.5 * np.sin(phase)) ** 3
             n = self._tex(xy[idx, 0] / 0.04, xy[idx, 1] / 0.12, self.detail)[:, 2]
             foam = np.clip(zone[idx] ** 0.7 * (1.6 * crest + 0.25) * (0.4 + 1.2 * n) - 0.25, 0, 1)
@@ -697,16 +703,15 @@ def frame_times_s(t0_s: float, duration_s: float, fps: float) -> np.ndarray:
     return t0_s + np.arange(int(np.floor(duration_s * fps + 1e-9))) / fps
 
 
-def record_cameras(rig: CameraRig, T_map_vehicle_at: Callable[[float], np.ndarray], duration_s: float,
-                   out_dir: str | Path, T_vehicle_imu: np.ndarray, *, t_start_s: float = 0.0,
-                   host_offset_s: float = 0.0, video: str = "mp4", label_every: int = 1,
-                   progress: Callable[[int], None] | None = None) -> list[dict]:
-    """Render every camera of the rig over simulation times [t_start, t_start + duration) into out_dir.
+def record_cameras(rig: CameraRig, T_map_vehicle_at: Callable[[float], np.ndarray], t0_s: float,
+                   duration_s: float, out_dir: str | Path, T_vehicle_imu: np.ndarray, *, video: str = "mp4",
+                   label_every: int = 1, progress: Callable[[int], None] | None = None) -> list[dict]:
+    """Render every camera of the rig over [t0, t0 + duration) into out_dir.
 
-    Frame k of a camera is exposed (global shutter, no motion blur) at t = t_start + k / fps [s of
-    simulation time], posed with T_map_vehicle_at(t). Writes camchain.yaml and per camera camN.mp4
-    (mp4v; video='png' writes camN/NNNNNN.png instead), camN_labels/NNNNNN.png (frames k with
-    k % label_every == 0; NNNNNN = k) and camN_times.txt (host_offset_s + t per frame, in order).
+    Frame k of a camera is exposed (global shutter, no motion blur) at t = t0 + k / fps, on the time
+    base of T_map_vehicle_at(t) and world.waves (the recording's host time). Writes camchain.yaml and
+    per camera camN.mp4 (mp4v; video='png' writes camN/NNNNNN.png instead), camN_labels/NNNNNN.png
+    (frames k with k % label_every == 0; NNNNNN = k) and camN_times.txt (t of each frame, in order).
     Returns the recording.yaml camera stream entries.
     """
     if video not in ("mp4", "png"):
@@ -717,7 +722,7 @@ def record_cameras(rig: CameraRig, T_map_vehicle_at: Callable[[float], np.ndarra
     entries = []
     for i, cam in enumerate(rig.cameras):
         name, (H, W) = cam.spec.name, cam.shape
-        times = frame_times_s(t_start_s, duration_s, cam.spec.fps)
+        times = frame_times_s(t0_s, duration_s, cam.spec.fps)
         labels_dir = out / f"{name}_labels"
         labels_dir.mkdir(exist_ok=True)
         file = f"{name}.mp4" if video == "mp4" else name
@@ -737,7 +742,7 @@ def record_cameras(rig: CameraRig, T_map_vehicle_at: Callable[[float], np.ndarra
                 progress(1)
         if video == "mp4":
             writer.release()
-        (out / f"{name}_times.txt").write_text("".join(f"{host_offset_s + t:.6f}\n" for t in times))
+        (out / f"{name}_times.txt").write_text("".join(f"{t:.6f}\n" for t in times))
         entries.append({
             "name": name, "file": file, "camchain": "camchain.yaml", "camchain_key": f"cam{i}",
             "labels_dir": labels_dir.name, "times": f"{name}_times.txt", "label_every": label_every,
