@@ -277,3 +277,23 @@ def test_non_finite_pose_gives_a_black_background_frame_and_a_count():
     assert (frame.labels == BACKGROUND).all() and not frame.image_bgr.any()
     good = rig.render(0.0, np.eye(4))[0]
     assert set(np.unique(good.labels)) == {WATER, SKY}
+
+
+def test_png_mode_is_lossless_and_opens_like_a_video(tmp_path):
+    world = shore_world()
+    cams = default_cameras(1, scale=0.25)
+    rig = CameraRig(world, cams, get_render_style("anahulu"), seed=9)
+    pose = lambda t: T_from_xyz_rpy(0.5 * t, 0.0, 2.0, 0.0, 0.0, 0.05)  # noqa: E731
+    entry = record_cameras(rig, pose, 0.0, 0.2, tmp_path, np.eye(4), video="png", label_every=2)[0]
+    assert entry["file"] == "cam0/%06d.png" and entry["label_every"] == 2
+    cap = cv2.VideoCapture(str(tmp_path / entry["file"]))
+    frames = []
+    while True:
+        ok, image = cap.read()
+        if not ok:
+            break
+        frames.append(image)
+    assert len(frames) == 3
+    again = CameraRig(world, cams, get_render_style("anahulu"), seed=9).render_camera(0, 2 / 15.0, pose(2 / 15.0), 2)
+    assert np.array_equal(frames[2], again.image_bgr)
+    assert sorted(p.name for p in (tmp_path / "cam0_labels").iterdir()) == ["000000.png", "000002.png"]

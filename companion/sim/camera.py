@@ -710,7 +710,8 @@ def record_cameras(rig: CameraRig, T_map_vehicle_at: Callable[[float], np.ndarra
 
     Frame k of a camera is exposed (global shutter, no motion blur) at t = t0 + k / fps, on the time
     base of T_map_vehicle_at(t) and world.waves (the recording's host time). Writes camchain.yaml and
-    per camera camN.mp4 (mp4v; video='png' writes camN/NNNNNN.png instead), camN_labels/NNNNNN.png
+    per camera camN.mp4 (mp4v; video='png' writes lossless camN/NNNNNN.png, entry file 'camN/%06d.png',
+    which cv2.VideoCapture opens as well), camN_labels/NNNNNN.png
     (frames k with k % label_every == 0; NNNNNN = k) and camN_times.txt (t of each frame, in order).
     Returns the recording.yaml camera stream entries.
     """
@@ -725,17 +726,17 @@ def record_cameras(rig: CameraRig, T_map_vehicle_at: Callable[[float], np.ndarra
         times = frame_times_s(t0_s, duration_s, cam.spec.fps)
         labels_dir = out / f"{name}_labels"
         labels_dir.mkdir(exist_ok=True)
-        file = f"{name}.mp4" if video == "mp4" else name
+        file = f"{name}.mp4" if video == "mp4" else f"{name}/%06d.png"  # both open with cv2.VideoCapture
         if video == "mp4":
             writer = cv2.VideoWriter(str(out / file), cv2.VideoWriter_fourcc(*"mp4v"), cam.spec.fps, (W, H))
         else:
-            (out / file).mkdir(exist_ok=True)
+            (out / name).mkdir(exist_ok=True)
         for k, t in enumerate(times):
             frame = rig.render_camera(i, float(t), T_map_vehicle_at(float(t)), frame_index=k)
             if video == "mp4":
                 writer.write(frame.image_bgr)
             else:
-                cv2.imwrite(str(out / file / f"{k:06d}.png"), frame.image_bgr)
+                cv2.imwrite(str(out / (file % k)), frame.image_bgr)
             if k % label_every == 0:
                 cv2.imwrite(str(labels_dir / f"{k:06d}.png"), frame.labels)
             if progress:
