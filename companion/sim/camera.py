@@ -204,18 +204,19 @@ def _cycle(value: float, period: float) -> float:
 
 
 def _remap(src: np.ndarray, col: np.ndarray, row: np.ndarray, border=cv2.BORDER_CONSTANT, value=0.0):
-    """Bilinear samples of src at float (col, row) of any shape; returns shape + src channels."""
-    shape, width = col.shape, 1024
-    if col.size == 0:
-        return np.zeros((*shape, *src.shape[2:]), src.dtype)
+    """Bilinear samples of src at float (col, row) of any shape; returns shape + src channels.
+    (cv2.remap wants 2-D maps under 32767 a side: the points are laid out 1024 a row, remainder apart.)"""
+    shape, width, ch = col.shape, 1024, src.shape[2:]
+    out = np.empty((col.size, *ch), src.dtype)
     c = np.ascontiguousarray(col, dtype=np.float32).ravel()
     r = np.ascontiguousarray(row, dtype=np.float32).ravel()
     split = c.size - c.size % width
-    parts = [(c[:split].reshape(-1, width), r[:split].reshape(-1, width)), (c[split:, None], r[split:, None])]
-    out = [cv2.remap(src, pc, pr, cv2.INTER_LINEAR, borderMode=border, borderValue=value)
-           .reshape(-1, *src.shape[2:]) for pc, pr in parts if pc.size]
-    return np.concatenate(out).reshape(*shape, *src.shape[2:]) if len(out) > 1 else out[0].reshape(
-        *shape, *src.shape[2:])
+    for sl, w in ((slice(0, split), width), (slice(split, c.size), 1)):
+        if sl.stop > sl.start:
+            dst = out[sl].reshape(-1, w, *ch)
+            cv2.remap(src, c[sl].reshape(-1, w), r[sl].reshape(-1, w), cv2.INTER_LINEAR, dst=dst,
+                      borderMode=border, borderValue=value)
+    return out.reshape(*shape, *ch)
 
 
 class _Terrain:
@@ -241,15 +242,14 @@ class _Terrain:
         dz_drow, dz_dcol = np.gradient(ground, self.res_m)
         normal = np.stack([-dz_dcol, dz_drow, np.ones_like(ground)], axis=-1)  # rows run south
         normal /= np.linalg.norm(normal, axis=-1, keepdims=True)
-        self.albedo = np.ascontiguousarray(albedo, dtype=np.float32)
-        self.normal = np.ascontiguousarray(normal, dtype=np.float32)
+        self.surface = np.ascontiguousarray(np.concatenate([albedo, normal], axis=-1), dtype=np.float32)
 
     def cell(self, x_m, y_m):
         return (x_m - self.x0_m) / self.res_m - 0.5, (self.y1_m - y_m) / self.res_m - 0.5
 
-    def sample(self, src: np.ndarray, x_m, y_m, value=0.0) -> np.ndarray:
+    def sample(self, src: np.ndarray, x_m, y_m, value=0.0, border=cv2.BORDER_CONSTANT) -> np.ndarray:
         col, row = self.cell(x_m, y_m)
-        return _remap(src, col, row, value=value)
+        return _remap(src, col, row, border=border, value=value)
 
 
 # ----- ray marching -------------------------------------------------------------------------------
@@ -272,10 +272,15 @@ def _sample_distances(style: RenderStyle) -> np.ndarray:
     return (0.5 * (1.0 + style.step_ratio) ** np.arange(n)).astype(np.float64)
 
 
-def _profiles(terrain: _Terrain, c_m, h_m, az_rad, d_m, style, above_water_only=False) -> _Profiles:
+def _fan_layers(terrain: _Terrain, c_m, az_rad, d_m) -> np.ndarray:
+    """(n_az, N, 4) ground, canopy bottom, canopy top, canopy occupancy along the fan from c."""
     x = c_m[0] + np.cos(az_rad)[:, None] * d_m[None, :]
     y = c_m[1] + np.sin(az_rad)[:, None] * d_m[None, :]
-    lay = terrain.sample(terrain.layers, x, y, value=terrain.border)
+    return terrain.sample(terrain.layers, x, y, value=terrain.border)
+
+
+def _profiles(lay: np.ndarray, h_m, d_m, style, above_water_only=False) -> _Profiles:
+    """Slope profiles of fan layers for an eye at height h (the mirror eye: h < 0, above water only)."""
     d32 = d_m.astype(np.float32)
     drop = d32 ** 2 / np.float32(2.0 * EARTH_RADIUS_M)
     ground, bottom, top = lay[..., 0] - drop, lay[..., 1] - drop, lay[..., 2] - drop
@@ -290,9 +295,9 @@ def _profiles(terrain: _Terrain, c_m, h_m, az_rad, d_m, style, above_water_only=
     slope_max = np.maximum.accumulate((solid - h32) / d32, axis=1)
     rows, cols = np.nonzero(occ & (rank <= K))
     k = rank[rows, cols] - 1
-    can_j = np.full((len(az_rad), K), len(d_m), np.int64)
-    can_lo = np.full((len(az_rad), K), np.inf, np.float32)
-    can_hi = np.full((len(az_rad), K), -np.inf, np.float32)
+    can_j = np.full((len(lay), K), len(d_m), np.int64)
+    can_lo = np.full((len(lay), K), np.inf, np.float32)
+    can_hi = np.full((len(lay), K), -np.inf, np.float32)
     can_j[rows, k] = cols
     can_lo[rows, k] = (bottom[rows, cols] - h32) / d32[cols]
     can_hi[rows, k] = (top[rows, cols] - h32) / d32[cols]
@@ -528,7 +533,8 @@ class CameraRig:
         h = max(float(c[2]), 0.05)
         rays = self._rays(cam, T_map_cam[:3, :3])
         bins, a = self._fan(cam, rays, T_map_cam[:3, :3])
-        prof = _profiles(self.terrain, c, h, bins, self.d_m, self.style)
+        lay = _fan_layers(self.terrain, c, bins, self.d_m)
+        prof = _profiles(lay, h, self.d_m, self.style)
         d_water = _water_distance(rays.s, h)
         d_land, canopy = _first_hit(prof, a, rays.s, h, d_water, self.style.step_ratio)
         water = np.isfinite(d_water)
@@ -544,7 +550,7 @@ class CameraRig:
         colour[sky] = self._sky(rays.dirs[sky], c, t_s)
         colour[np.nonzero(land)[0]] = self._land(c, rays, land, d_land, canopy, h)
         if water.any():
-            colour[np.nonzero(water)[0]] = self._water(cam, c, h, rays, water, d_water, t_s, bins, a)
+            colour[np.nonzero(water)[0]] = self._water(cam, c, h, rays, water, d_water, t_s, lay, a)
         colour[cam.own_boat] = BACKGROUND_BGR
         return labels, range_m.astype(np.float32), colour
 
@@ -588,8 +594,8 @@ class CameraRig:
         d = d_land[idx].astype(np.float32)
         x, y = rays.ground_xy(c, idx, d)
         z = np.float32(h) + rays.s[idx] * d
-        albedo = self.terrain.sample(self.terrain.albedo, x, y, value=(0.3, 0.3, 0.3))
-        normal = self.terrain.sample(self.terrain.normal, x, y, value=(0.0, 0.0, 1.0))
+        surface = self.terrain.sample(self.terrain.surface, x, y, border=cv2.BORDER_REPLICATE)
+        albedo, normal = surface[:, :3], surface[:, 3:]
         n = self._tex(x / 0.35 + z / 0.5, y / 0.35 - z / 0.5)
         fine = self._tex(x / 0.05 + z / 0.07, y / 0.05 - z / 0.07, self.detail)
         n = 0.5 * n + 0.5 * fine
@@ -625,7 +631,7 @@ class CameraRig:
                         interpolation=cv2.INTER_LINEAR)
         return up[:H, :W].reshape(-1, 2)
 
-    def _water(self, cam, c, h, rays: _Rays, mask, d_water, t_s, bins, a) -> np.ndarray:
+    def _water(self, cam, c, h, rays: _Rays, mask, d_water, t_s, lay, a) -> np.ndarray:
         """Fresnel mix of the water body and the reflected sky (or shore), glint, foam, haze."""
         idx = np.nonzero(mask)[0]
         d = np.minimum(d_water[idx], self.style.range_max_m).astype(np.float32)
@@ -643,7 +649,7 @@ class CameraRig:
         refl *= (1.0 / np.sqrt((refl * refl).sum(1)))[:, None]
         mirror = self._sky(refl, c, t_s, clouds=self.style.calm_mirror)
         if self.style.calm_mirror:
-            mirror = self._mirror(cam, c, h, idx, refl, d, bins, a[idx], mirror)
+            mirror = self._mirror(cam, c, h, idx, refl, d, lay, a[idx], mirror)
         depth = -self.terrain.sample(self.terrain.ground, xy[:, 0], xy[:, 1], value=-10.0)
         shallow = np.exp(np.clip(depth, 0, None) / -2.5)[:, None]
         body = WATER_BGR * (0.7 + 0.3 * self.sun[2]) * (1 - 0.6 * shallow) + (0.36 * shallow) * MATERIAL_BGR[1]
@@ -655,14 +661,14 @@ class CameraRig:
             col = self._foam(col, xy, depth, t_s)
         return self._haze(col, d)
 
-    def _mirror(self, cam, c, h, idx, refl, d_water, bins, a, sky_col) -> np.ndarray:
+    def _mirror(self, cam, c, h, idx, refl, d_water, lay, a, sky_col) -> np.ndarray:
         """Calm water: trace reflected rays from the mirror camera (height -h) against the shore, on
         every other pixel and row (the reflection is ripple-blurred anyway), then spread 2x2."""
         sel = np.nonzero(cam.is_mirror_rep[idx])[0]
         r = refl[sel]
         inv_rho = 1.0 / np.maximum(np.hypot(r[:, 0], r[:, 1]), np.float32(1e-9))
         rays = _Rays(r, r[:, 2] * inv_rho, inv_rho)
-        prof = _profiles(self.terrain, c, -h, bins[::2], self.d_m, self.style, above_water_only=True)
+        prof = _profiles(lay[::2], -h, self.d_m, self.style, above_water_only=True)
         d_hit, canopy = _first_hit(prof, a[sel] // 2, rays.s, -h, np.full(sel.shape, np.inf), self.style.step_ratio)
         hit = np.nonzero(np.isfinite(d_hit) & (d_hit > d_water[sel] * 0.999))[0]
         if hit.size == 0:
