@@ -27,7 +27,8 @@ class SineWaves:
         for k, (amp, length, heading) in enumerate([(0.25, 35.0, 0.3), (0.12, 14.0, 1.1), (0.05, 5.0, -0.8)]):
             kw = 2 * np.pi / length
             omega = np.sqrt(9.81 * kw)
-            out += amp * np.sin(kw * (np.cos(heading) * xy[:, 0] + np.sin(heading) * xy[:, 1]) - omega * t_s + k)
+            along = np.cos(heading) * xy[:, 0] + np.sin(heading) * xy[:, 1]
+            out += amp * np.sin(kw * along - omega * t_s + k)
         return out
 
 
@@ -246,7 +247,8 @@ def test_record_cameras_writes_video_labels_times_and_camchain(tmp_path):
         outs.append(out)
     assert [e["name"] for e in entries] == ["cam0", "cam1"]
     for e in entries:
-        assert (outs[0] / e["file"]).read_bytes() == (outs[1] / e["file"]).read_bytes()  # same seed, same bytes
+        # same seed, same bytes
+        assert (outs[0] / e["file"]).read_bytes() == (outs[1] / e["file"]).read_bytes()
         cap = cv2.VideoCapture(str(outs[0] / e["file"]))
         n = 0
         while cap.read()[0]:
@@ -294,6 +296,7 @@ def test_png_mode_is_lossless_and_opens_like_a_video(tmp_path):
             break
         frames.append(image)
     assert len(frames) == 3
-    again = CameraRig(world, cams, get_render_style("anahulu"), seed=9).render_camera(0, 2 / 15.0, pose(2 / 15.0), 2)
+    rig2 = CameraRig(world, cams, get_render_style("anahulu"), seed=9)
+    again = rig2.render_camera(0, 2 / 15.0, pose(2 / 15.0), frame_index=2)
     assert np.array_equal(frames[2], again.image_bgr)
     assert sorted(p.name for p in (tmp_path / "cam0_labels").iterdir()) == ["000000.png", "000002.png"]

@@ -3,7 +3,7 @@
 Geometry first: every pixel owns its exact distorted ray (the inverse of the radtan model, solved
 once per camera), rotated into the map frame with the ground-truth pose. Each ray is classified
 against the world by a 2.5-D march: the layers of the World (ground, canopy slab [bottom, top]) are
-sampled along fan of horizontal azimuths through the camera (half-pixel spacing) at geometrically
+sampled along a fan of horizontal azimuths through the camera (half-pixel spacing) at geometrically
 growing distances, and a ray of slope s = dz/|dxy| hits the ground at the first sample where
 (ground - h)/d >= s (a running maximum, binary search), refined linearly between samples. Water is
 the sphere of mean sea level (z = 0 with Earth curvature), so the horizon lies exactly at the dip
@@ -82,7 +82,8 @@ class PinholeRadtan(Section):
         u, v = np.meshgrid(np.arange(self.width, dtype=np.float64), np.arange(self.height, dtype=np.float64))
         uv = np.stack([u.ravel(), v.ravel()], axis=-1).reshape(-1, 1, 2)
         criteria = (cv2.TERM_CRITERIA_COUNT | cv2.TERM_CRITERIA_EPS, 100, 1e-12)
-        xy = cv2.undistortPoints(uv, self.K(), np.asarray(self.distortion_coeffs), R=None, P=None, criteria=criteria)
+        dist = np.asarray(self.distortion_coeffs)
+        xy = cv2.undistortPoints(uv, self.K(), dist, R=None, P=None, criteria=criteria)
         rays = np.concatenate([xy.reshape(-1, 2), np.ones((xy.shape[0], 1))], axis=1)
         rays /= np.linalg.norm(rays, axis=1, keepdims=True)
         return rays.reshape(self.height, self.width, 3)
@@ -131,7 +132,8 @@ class RenderStyle(Section):
     noise_dn: float = Field(1.5, ge=0)  # sensor noise std [8-bit counts]
     range_max_m: float = Field(1500.0, gt=10)
     step_ratio: float = Field(0.02, gt=0.001, le=0.2)  # sample spacing / distance along each ray
-    canopy_samples: int = Field(32, ge=2, le=256)  # canopy samples a ray may pass under before trunks (on land) stop it
+    # canopy samples a ray may pass under before trunks (on land) stop it
+    canopy_samples: int = Field(32, ge=2, le=256)
 
 
 PRESET_STYLES: dict[str, dict] = {
@@ -304,12 +306,12 @@ def _profiles(lay: np.ndarray, h_m, d_m, style, above_water_only=False) -> _Prof
     return _Profiles(d_m, solid, slope_max, past & (top > ground), can_j, can_lo, can_hi)
 
 
-def _first_hit(p: _Profiles, a: np.ndarray, s: np.ndarray, h_m: float, d_limit_m: np.ndarray, ratio: float):
+def _first_hit(p: _Profiles, a: np.ndarray, s: np.ndarray, h_m: float, d_limit_m: np.ndarray):
     """Distance [m] to the first land hit of rays (bin a, slope s) from height h (inf: none, or
     beyond d_limit_m, e.g. where the ray meets the water) and whether it is canopy."""
     n = len(p.d_m)
     with np.errstate(divide="ignore", invalid="ignore"):
-        j_lim = np.ceil(np.log(np.maximum(d_limit_m, p.d_m[0]) / p.d_m[0]) / np.log1p(ratio))
+        j_lim = np.ceil(np.log(np.maximum(d_limit_m, p.d_m[0]) / p.d_m[0]) / np.log(p.d_m[1] / p.d_m[0]))
     j_lim = np.clip(np.nan_to_num(j_lim, nan=n - 1, posinf=n - 1), 0, n - 1).astype(np.int64)
     d_hit, j_hit, canopy = _solid_hit(p, a, s, h_m, j_lim)
     _canopy_hit(p, a, s, np.minimum(j_lim, j_hit), d_hit, canopy)
@@ -449,9 +451,9 @@ class CameraRig:
         self.terrain = _Terrain(world)
         self.noise = _fractal_noise(rng, 512, 4)
         self.detail = _fractal_noise(rng, 256, 4, beta=0.9)
-        self.noise_grad = np.concatenate(
-            [np.gradient(self.noise[..., :2], axis=1), np.gradient(self.noise[..., :2], axis=0)], axis=-1)
-        self.noise_grad /= self.noise_grad.std()
+        n0 = self.noise[..., 0]  # its gradient (wrapping, so the texture stays tileable): ripple slopes
+        grad = np.stack([np.roll(n0, -1, 1) - np.roll(n0, 1, 1), np.roll(n0, 1, 0) - np.roll(n0, -1, 0)], -1)
+        self.noise_grad = np.ascontiguousarray(grad / grad.std(), dtype=np.float32)
         self.d_m = _sample_distances(self.style)
         az, el = np.radians([self.style.sun_azimuth_enu_deg, self.style.sun_elevation_deg])
         self.sun = np.array([np.cos(el) * np.cos(az), np.cos(el) * np.sin(az), np.sin(el)], np.float32)
@@ -460,7 +462,8 @@ class CameraRig:
 
     # -- public API --------------------------------------------------------------------------------
 
-    def render(self, t_s: float, T_map_vehicle: np.ndarray, frame_index: int | None = None) -> list[RenderedFrame]:
+    def render(self, t_s: float, T_map_vehicle: np.ndarray,
+               frame_index: int | None = None) -> list[RenderedFrame]:
         return [self.render_camera(i, t_s, T_map_vehicle, frame_index) for i in range(len(self.cameras))]
 
     def render_camera(self, index: int, t_s: float, T_map_vehicle: np.ndarray,
@@ -471,8 +474,9 @@ class CameraRig:
         if not np.isfinite(np.asarray(T_map_vehicle, float)).all():
             self.counters["bad_pose"] += 1
             log.warning("camera %s: non-finite pose at t=%.3f s; writing a black frame", cam.spec.name, t_s)
-            return RenderedFrame(cam.spec.name, float(t_s), frame_index, np.zeros((*cam.shape, 3), np.uint8),
-                                 np.full(cam.shape, BACKGROUND, np.uint8), np.full(cam.shape, np.nan, np.float32))
+            return RenderedFrame(cam.spec.name, float(t_s), frame_index,
+                                 np.zeros((*cam.shape, 3), np.uint8), np.full(cam.shape, BACKGROUND, np.uint8),
+                                 np.full(cam.shape, np.nan, np.float32))
         T_map_cam = np.asarray(T_map_vehicle, float) @ cam.T_vehicle_cam
         labels, range_m, colour = self._trace_and_shade(cam, T_map_cam, t_s)
         rng = np.random.default_rng([self.seed, index, frame_index])
@@ -536,7 +540,7 @@ class CameraRig:
         lay = _fan_layers(self.terrain, c, bins, self.d_m)
         prof = _profiles(lay, h, self.d_m, self.style)
         d_water = _water_distance(rays.s, h)
-        d_land, canopy = _first_hit(prof, a, rays.s, h, d_water, self.style.step_ratio)
+        d_land, canopy = _first_hit(prof, a, rays.s, h, d_water)
         water = np.isfinite(d_water)
         land = d_land < d_water
         water &= ~land
@@ -601,7 +605,8 @@ class CameraRig:
         n = 0.5 * n + 0.5 * fine
         coarse = 0.8 + 0.4 * self._tex(x / 4, y / 4)[:, 1:2]
         is_can = canopy[idx]
-        albedo = np.where(is_can[:, None], CANOPY_BGR * (0.55 + 0.9 * n[:, 2:3]), albedo * (0.7 + 0.6 * n[:, 0:1]))
+        albedo = np.where(is_can[:, None], CANOPY_BGR * (0.55 + 0.9 * n[:, 2:3]),
+                          albedo * (0.7 + 0.6 * n[:, 0:1]))
         lambert = np.where(is_can, 0.35 + 0.65 * n[:, 3], np.clip(normal @ self.sun, 0, 1))
         col = albedo * coarse * (0.45 + 0.75 * lambert[:, None])
         return self._haze(col, d)
@@ -637,7 +642,7 @@ class CameraRig:
         d = np.minimum(d_water[idx], self.style.range_max_m).astype(np.float32)
         xy = np.stack(rays.ground_xy(c, idx, d), axis=1)
         slopes = self._wave_slopes(cam, c, h, rays, d_water, t_s)[idx]
-        ripple = self._tex(xy[:, 0] / 0.5 + _cycle(3.0 * t_s, 512), xy[:, 1] / 0.5, self.noise_grad)[:, :2]
+        ripple = self._tex(xy[:, 0] / 0.3 + _cycle(5.0 * t_s, 512), xy[:, 1] / 0.3, self.noise_grad)
         slopes += ripple * (self.style.ripple_slope * np.exp(d / -150))[:, None]
         normal = np.concatenate([-slopes, np.ones((len(idx), 1), np.float32)], axis=1)
         normal *= (1.0 / np.sqrt((normal * normal).sum(1)))[:, None]
@@ -652,9 +657,10 @@ class CameraRig:
             mirror = self._mirror(cam, c, h, idx, refl, d, lay, a[idx], mirror)
         depth = -self.terrain.sample(self.terrain.ground, xy[:, 0], xy[:, 1], value=-10.0)
         shallow = np.exp(np.clip(depth, 0, None) / -2.5)[:, None]
-        body = WATER_BGR * (0.7 + 0.3 * self.sun[2]) * (1 - 0.6 * shallow) + (0.36 * shallow) * MATERIAL_BGR[1]
+        body = WATER_BGR * (0.7 + 0.3 * self.sun[2]) * (1 - 0.6 * shallow)
+        body += (0.36 * shallow) * MATERIAL_BGR[1]  # sand shows through shallow water
         col = body + (mirror - body) * fresnel
-        glint = (refl @ self.sun - 1) * np.float32(4000)
+        glint = (refl @ self.sun - 1) * np.float32(1500)  # a lobe of about 2 deg
         hot = np.nonzero(glint > -12)[0]
         col[hot] += 1.6 * np.exp(glint[hot])[:, None]
         if self.style.breaking_waves and self.hs_m > 0:
@@ -669,7 +675,8 @@ class CameraRig:
         inv_rho = 1.0 / np.maximum(np.hypot(r[:, 0], r[:, 1]), np.float32(1e-9))
         rays = _Rays(r, r[:, 2] * inv_rho, inv_rho)
         prof = _profiles(lay[::2], -h, self.d_m, self.style, above_water_only=True)
-        d_hit, canopy = _first_hit(prof, a[sel] // 2, rays.s, -h, np.full(sel.shape, np.inf), self.style.step_ratio)
+        no_limit = np.full(sel.shape, np.inf)
+        d_hit, canopy = _first_hit(prof, a[sel] // 2, rays.s, -h, no_limit)
         hit = np.nonzero(np.isfinite(d_hit) & (d_hit > d_water[sel] * 0.999))[0]
         if hit.size == 0:
             return sky_col
