@@ -11,7 +11,7 @@ import yaml
 from companion.frames import T_from_xyz_rpy, invert_T
 from companion.sim.camera import (
     BACKGROUND, EARTH_RADIUS_M, LAND, SKY, WATER, Box, CameraRig, PinholeRadtan, SimCamera,
-    default_cameras, get_render_style, horizon_dip_rad, horizon_pixels, record_cameras,
+    default_cameras, get_cameras, get_render_style, horizon_dip_rad, horizon_pixels, record_cameras,
 )
 from companion.config import Extrinsics
 
@@ -300,3 +300,13 @@ def test_png_mode_is_lossless_and_opens_like_a_video(tmp_path):
     again = rig2.render_camera(0, 2 / 15.0, pose(2 / 15.0), frame_index=2)
     assert np.array_equal(frames[2], again.image_bgr)
     assert sorted(p.name for p in (tmp_path / "cam0_labels").iterdir()) == ["000000.png", "000002.png"]
+
+
+def test_long_missions_get_the_reduced_rig():
+    short, long = get_cameras(120.0), get_cameras(18 * 60.0, count=1)
+    assert [c.name for c in short] == ["cam0", "cam1", "cam2"]
+    assert (short[0].model.width, short[0].model.height, short[0].fps) == (960, 600, 15.0)
+    assert len(long) == 1 and (long[0].model.width, long[0].model.height, long[0].fps) == (480, 300, 3.75)
+    # same lens: the principal ray and the horizontal field of view are kept
+    fu, _, pu, _ = long[0].model.intrinsics
+    assert fu == pytest.approx(280.0) and pu == pytest.approx((481.3 + 0.5) / 2 - 0.5)

@@ -159,6 +159,18 @@ def default_cameras(count: int = 3, scale: float = 1.0, fps: float = 15.0) -> li
             for i, (xyz, yaw) in enumerate(mounts[:count])]
 
 
+LONG_MISSION_S = 300.0  # missions longer than this get the reduced camera setting
+
+
+def get_cameras(duration_s: float, count: int = 3) -> list[SimCamera]:
+    """The rig for a mission: 960 x 600 at 15 Hz up to LONG_MISSION_S, else 480 x 300 at 3.75 Hz (one
+    frame in four of 15 Hz, the rate the paper's segmentation consumes), to keep 15-18 minute presets
+    within the generation budget."""
+    if duration_s <= LONG_MISSION_S:
+        return default_cameras(count)
+    return default_cameras(count, scale=0.5, fps=3.75)
+
+
 def project_map_points(camera: SimCamera, T_map_vehicle: np.ndarray, p_map: np.ndarray):
     """Pixels (N, 2) of map points (N, 3) through the camera model and a mask (N,) of the points in
     front of the camera (uv of the others is NaN)."""
