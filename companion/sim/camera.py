@@ -656,14 +656,13 @@ class CameraRig:
         slopes = self._wave_slopes(cam, c, h, rays, d_water, t_s)[idx]
         ripple = self._tex(xy[:, 0] / 0.3 + _cycle(5.0 * t_s, 512), xy[:, 1] / 0.3, self.noise_grad)
         slopes += ripple * (self.style.ripple_slope * np.exp(d / -150))[:, None]
-        normal = np.concatenate([-slopes, np.ones((len(idx), 1), np.float32)], axis=1)
-        normal *= (1.0 / np.sqrt((normal * normal).sum(1)))[:, None]
+        nz = 1.0 / np.sqrt(1.0 + slopes[:, 0] ** 2 + slopes[:, 1] ** 2)  # unit normal (-sx, -sy, 1) nz
+        nx, ny = -slopes[:, 0] * nz, -slopes[:, 1] * nz
         v = rays.dirs[idx]
-        cos_i = np.clip(-(v * normal).sum(1), 0.02, 1.0)
-        fresnel = (0.02 + 0.98 * (1.0 - cos_i) ** 5)[:, None]
-        refl = v + 2.0 * cos_i[:, None] * normal
-        refl[:, 2] = np.abs(refl[:, 2])
-        refl *= (1.0 / np.sqrt((refl * refl).sum(1)))[:, None]
+        cos_i = -(v[:, 0] * nx + v[:, 1] * ny + v[:, 2] * nz)
+        fresnel = (0.02 + 0.98 * (1.0 - np.clip(cos_i, 0.02, 1.0)) ** 5)[:, None]
+        two_cos = 2.0 * cos_i  # mirror reflection: a unit vector again
+        refl = np.stack([v[:, 0] + two_cos * nx, v[:, 1] + two_cos * ny, np.abs(v[:, 2] + two_cos * nz)], 1)
         mirror = self._sky(refl, c, t_s, clouds=self.style.calm_mirror)
         if self.style.calm_mirror:
             mirror = self._mirror(cam, c, h, idx, refl, d, lay, a[idx], mirror)
