@@ -154,7 +154,8 @@ class LidarSimulator:
             sel = cand[(kind[cand] == NONE) & down[cand] & (t_flat[cand] < cfg.max_range_m)]
             sel = sel[rng.random(len(sel)) < cfg.surf_return_prob]
             pw = o[sel, :2] + t_flat[sel, None] * d[sel, :2]
-            sel = sel[g.shore_distance_m(pw) > -cfg.surf_width_m]
+            s_shore = g.shore_distance_m(pw)
+            sel = sel[(s_shore > -cfg.surf_width_m) & (s_shore < 0.5)]  # on the water side of the waterline
             if sel.size:
                 t_w = _water_hit_t(waves, o[sel], d[sel], t_pix[sel])
                 rng_m[sel] = t_w - rng.exponential(0.1, len(sel))
