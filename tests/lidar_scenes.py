@@ -72,12 +72,24 @@ def make_scan(roll_rad, pitch_rad, height_m, walls, x_m=0.0, y_m=0.0, yaw_rad=0.
     )
 
 
-def shore_walls_curved(center=(0.0, 0.0), radius_m=70.0, top_m=12.0, arc_deg=(-100, 100), segments=40):
-    """A bay: a wall on an arc around `center` (ENU)."""
+def shore_walls_curved(radius_m=70.0, ripple_m=15.0, top_m=12.0, arc_deg=(-110, 110), segments=80):
+    """An irregular bay around the origin (ENU): a wall at radius r(a) = radius + ripple sin(3a)."""
     a = np.radians(np.linspace(*arc_deg, segments + 1))
-    pts = np.asarray(center) + radius_m * np.stack([np.cos(a), np.sin(a)], -1)
+    r = radius_m + ripple_m * np.sin(3 * a)
+    pts = r[:, None] * np.stack([np.cos(a), np.sin(a)], -1)
     return [(pts[i], pts[i + 1], top_m) for i in range(segments)]
 
 
 def transform_walls(walls, T2):
     return [(transform_points(T2, np.asarray(p0)), transform_points(T2, np.asarray(p1)), top) for p0, p1, top in walls]
+
+
+def raster_coastline_points(walls, cell_m=1.0):
+    """Cell centres (M,2) a 1 m land raster would give on the walls' trace (the map's coastline)."""
+    pts = []
+    for p0, p1, _ in walls:
+        p0, p1 = np.asarray(p0, float), np.asarray(p1, float)
+        n = int(np.ceil(np.linalg.norm(p1 - p0) / (0.25 * cell_m))) + 1
+        pts.append(p0 + np.linspace(0, 1, n)[:, None] * (p1 - p0))
+    cells = np.unique(np.floor(np.concatenate(pts) / cell_m).astype(int), axis=0)
+    return (cells + 0.5) * cell_m

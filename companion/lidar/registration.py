@@ -1,0 +1,124 @@
+"""2-D ICP (x, y, yaw) of simulated-satellite-view shoreline points against the coastline map.
+
+Point-to-line ICP against the map's coastline cells (normals from the local principal axes of the map
+points), correspondences by scipy cKDTree within a shrinking gate, Cauchy-weighted Gauss-Newton. The
+result carries a covariance sigma^2 (J^T W J)^-1 from the final residuals, so a straight shore (no
+information along it) comes out with a large along-shore variance; the eigenvalues of the 3x3
+information matrix give the degeneracy verdict.
+"""
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+from scipy.spatial import cKDTree
+
+from companion.frames import T2_from_se2, transform_points, wrap_angle_rad
+
+
+@dataclass(frozen=True)
+class RegistrationParams:
+    max_correspondence_m: tuple[float, ...] = (8.0, 4.0, 2.0, 2.0, 1.5, 1.5)  # one per iteration
+    cauchy_scale_m: float = 0.7
+    normal_neighbours: int = 7
+    min_points: int = 40
+    min_fitness: float = 0.5  # fraction of scan points with a map correspondence at the last gate
+    sigma_floor_m: float = 0.35  # 1 m map cells: residuals below this are quantisation, not precision
+    degenerate_ratio: float = 1e-3  # min/max information eigenvalue (scaled to metres) below: degenerate
+    max_step_m: float = 10.0  # a total correction beyond this from the prior is rejected
+
+
+@dataclass(frozen=True)
+class Registration:
+    """Pose of the level frame in the map: (x, y, yaw) with 3x3 covariance in that order."""
+
+    xy_yaw: np.ndarray
+    cov_3x3: np.ndarray
+    fitness: float
+    rmse_m: float
+    n_points: int
+    information_eigenvalues: np.ndarray
+    degenerate: bool
+    accepted: bool
+    reason: str = ""
+
+
+class CoastlineMatcher:
+    """Holds the map's coastline points, their normals and a KD-tree; registers scans against them."""
+
+    def __init__(self, params: RegistrationParams, coastline_points_m: np.ndarray):
+        self.params = params
+        self.map_xy = np.asarray(coastline_points_m, dtype=float).reshape(-1, 2)
+        self.tree = cKDTree(self.map_xy)
+        self.normals = self._normals()
+
+    def _normals(self) -> np.ndarray:
+        k = min(self.params.normal_neighbours, len(self.map_xy))
+        _, idx = self.tree.query(self.map_xy, k=k)
+        nb = self.map_xy[idx] - self.map_xy[idx].mean(axis=1, keepdims=True)
+        cov = np.einsum("nki,nkj->nij", nb, nb)
+        _, vecs = np.linalg.eigh(cov)
+        return vecs[:, :, 0]  # direction of least spread: the shore normal
+
+    def register(self, shore_level_m: np.ndarray, prior_xy_yaw: np.ndarray) -> Registration:
+        """Align level-frame shoreline points (N,2) to the map starting from prior (x, y, yaw)."""
+        p = self.params
+        x = np.asarray(prior_xy_yaw, dtype=float).copy()
+        pts = np.asarray(shore_level_m, dtype=float)
+        if len(pts) < p.min_points or len(self.map_xy) < p.normal_neighbours:
+            return self._rejected(x, len(pts), "too few shoreline points")
+        for gate in p.max_correspondence_m:
+            r, J, w, matched = self._linearise(pts, x, gate)
+            if matched.sum() < p.min_points:
+                return self._rejected(x, len(pts), "too few correspondences")
+            H = J.T @ (w[:, None] * J)
+            dx = np.linalg.lstsq(H, -J.T @ (w * r), rcond=1e-9)[0]
+            x = x + dx
+            x[2] = wrap_angle_rad(x[2])
+        return self._result(pts, x, np.asarray(prior_xy_yaw, dtype=float))
+
+    def _linearise(self, pts, x, gate_m):
+        """Point-to-line residuals, Jacobians wrt (x, y, yaw), Cauchy weights, matched mask."""
+        c, s = np.cos(x[2]), np.sin(x[2])
+        q = transform_points(T2_from_se2(*x), pts)
+        dist, idx = self.tree.query(q, distance_upper_bound=gate_m)
+        matched = np.isfinite(dist)
+        q, pl, idx = q[matched], pts[matched], idx[matched]
+        n = self.normals[idx]
+        r = np.einsum("ij,ij->i", q - self.map_xy[idx], n)
+        dq_dyaw = np.stack([-s * pl[:, 0] - c * pl[:, 1], c * pl[:, 0] - s * pl[:, 1]], axis=1)
+        J = np.column_stack([n[:, 0], n[:, 1], np.einsum("ij,ij->i", n, dq_dyaw)])
+        w = 1.0 / (1.0 + (r / self.params.cauchy_scale_m) ** 2)
+        return r, J, w, matched
+
+    def _result(self, pts, x, prior) -> Registration:
+        p = self.params
+        r, J, w, matched = self._linearise(pts, x, p.max_correspondence_m[-1])
+        fitness = float(matched.mean())
+        rmse = float(np.sqrt(np.mean(r**2))) if len(r) else np.inf
+        H = J.T @ (w[:, None] * J)
+        sigma2 = max(float(np.sum(w * r**2) / max(w.sum() - 3, 1.0)), p.sigma_floor_m**2)
+        # yaw in metres at the points' rms radius so that the eigenvalue ratio compares like with like
+        lever_m = float(np.sqrt(np.mean(np.sum(pts**2, axis=1))))
+        S = np.diag([1.0, 1.0, 1.0 / max(lever_m, 1.0)])
+        eig_scaled = np.linalg.eigvalsh(S @ H @ S)
+        degenerate = bool(eig_scaled[0] < p.degenerate_ratio * eig_scaled[-1])
+        cov = sigma2 * _safe_inverse(H, eig_floor=1e-9 * max(eig_scaled[-1], 1e-12))
+        step = float(np.hypot(*(x[:2] - prior[:2])))
+        reason = ""
+        if fitness < p.min_fitness:
+            reason = f"fitness {fitness:.2f} < {p.min_fitness}"
+        elif step > p.max_step_m:
+            reason = f"correction {step:.1f} m > {p.max_step_m} m"
+        return Registration(x, cov, fitness, rmse, int(matched.sum()), np.linalg.eigvalsh(H), degenerate,
+                            accepted=not reason, reason=reason)
+
+    def _rejected(self, x, n, reason) -> Registration:
+        return Registration(x, np.diag([1e6, 1e6, 1e2]), 0.0, np.inf, n, np.zeros(3), True, False, reason)
+
+
+def _safe_inverse(H: np.ndarray, eig_floor: float) -> np.ndarray:
+    """Inverse of a symmetric PSD matrix with its eigenvalues floored: unobserved directions get a
+    huge (finite) variance instead of an exception."""
+    vals, vecs = np.linalg.eigh(H)
+    return (vecs / np.maximum(vals, eig_floor)) @ vecs.T

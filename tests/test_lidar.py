@@ -1,0 +1,85 @@
+"""Coastal-KISS stages on synthetic scans (tests/lidar_scenes.py), and a short replay on a simulator
+recording where the simulator is available."""
+from __future__ import annotations
+
+import numpy as np
+import pytest
+from lidar_scenes import T_VEHICLE_LIDAR, make_scan, raster_coastline_points, shore_walls_curved
+
+from companion.lidar.registration import CoastlineMatcher, RegistrationParams
+from companion.lidar.satellite_view import SatelliteView, SatelliteViewParams
+from companion.lidar.water_plane import WaterPlane, WaterPlaneEstimator, WaterPlaneParams
+
+CURVED = shore_walls_curved()
+STRAIGHT = [((60.5, -150.0), (60.5, 150.0), 10.0)]
+
+
+@pytest.fixture(scope="module")
+def water_plane():
+    return WaterPlaneEstimator(WaterPlaneParams(), T_VEHICLE_LIDAR)
+
+
+@pytest.mark.parametrize("roll_deg, pitch_deg, height_m", [(0.0, 0.0, 0.0), (3.0, -2.0, 0.3), (-5.0, 4.0, -0.2)])
+def test_water_plane_recovers_roll_pitch_heave(water_plane, roll_deg, pitch_deg, height_m):
+    scan = make_scan(np.radians(roll_deg), np.radians(pitch_deg), height_m, CURVED, seed=int(10 * roll_deg) % 7)
+    plane = water_plane.estimate(scan)
+    assert plane is not None
+    assert abs(np.degrees(plane.roll_rad) - roll_deg) < 0.3
+    assert abs(np.degrees(plane.pitch_rad) - pitch_deg) < 0.3
+    assert abs(plane.height_m - height_m) < 0.05
+    assert plane.cov_3x3.shape == (3, 3) and np.all(np.linalg.eigvalsh(plane.cov_3x3) > 0)
+
+
+def test_water_plane_is_deterministic(water_plane):
+    scan = make_scan(0.05, -0.02, 0.1, CURVED, seed=3)
+    a, b = water_plane.estimate(scan), water_plane.estimate(scan)
+    assert (a.roll_rad, a.pitch_rad, a.height_m) == (b.roll_rad, b.pitch_rad, b.height_m)
+
+
+def test_water_plane_rejects_scan_without_water_returns(water_plane):
+    scan = make_scan(0.0, 0.0, 0.0, [], wake_radius_m=0.0)  # open sea, no wake, no shore: no returns
+    assert water_plane.estimate(scan) is None
+
+
+def test_mirror_returns_on_calm_water_rejected_with_previous_plane(water_plane):
+    roll, pitch, height = np.radians(2.0), np.radians(1.0), 0.1
+    scan = make_scan(roll, pitch, height, CURVED, calm=True, seed=1)
+    blind = water_plane.estimate(scan)
+    # without a prior the mirror image of the shore corrupts the plane (the paper's river failure)
+    assert blind is None or abs(blind.height_m - height) > 0.5 or abs(blind.pitch_rad - pitch) > np.radians(1)
+    prior = WaterPlane(roll + np.radians(1.0), pitch - np.radians(1.0), height + 0.15, np.eye(3), 0, 0, 0.0)
+    plane = water_plane.estimate(scan, prior)
+    assert abs(np.degrees(plane.roll_rad - roll)) < 0.3
+    assert abs(np.degrees(plane.pitch_rad - pitch)) < 0.3
+    assert abs(plane.height_m - height) < 0.05
+
+
+def _register(walls, x_m, y_m, yaw_rad):
+    scan = make_scan(np.radians(2.0), np.radians(-1.0), 0.1, walls, x_m=x_m, y_m=y_m, yaw_rad=yaw_rad, seed=5)
+    plane = WaterPlaneEstimator(WaterPlaneParams(), T_VEHICLE_LIDAR).estimate(scan)
+    shore = SatelliteView(SatelliteViewParams(), T_VEHICLE_LIDAR).shoreline_level_m(
+        scan.xyz_lidar_m, plane.roll_rad, plane.pitch_rad, plane.height_m)
+    matcher = CoastlineMatcher(RegistrationParams(), raster_coastline_points(walls))
+    return shore, matcher.register(shore, np.zeros(3))
+
+
+def test_satellite_view_points_lie_on_the_shore():
+    shore, _ = _register(CURVED, 0.0, 0.0, 0.0)
+    assert len(shore) > 100
+    d = np.min(np.linalg.norm(shore[:, None, :] - raster_coastline_points(CURVED)[None], axis=2), axis=1)
+    assert np.percentile(d, 90) < 1.5
+
+
+def test_registration_recovers_offset_on_curved_shore():
+    _, reg = _register(CURVED, 3.0, 2.0, np.radians(3.0))
+    assert reg.accepted and not reg.degenerate
+    assert np.hypot(reg.xy_yaw[0] - 3.0, reg.xy_yaw[1] - 2.0) < 0.3
+    assert abs(np.degrees(reg.xy_yaw[2]) - 3.0) < 0.5
+
+
+def test_registration_reports_degeneracy_on_straight_shore():
+    _, reg = _register(STRAIGHT, 3.0, 2.0, np.radians(3.0))
+    assert reg.degenerate
+    std_cross, std_along = np.sqrt(reg.cov_3x3[0, 0]), np.sqrt(reg.cov_3x3[1, 1])  # shore runs along y
+    assert abs(reg.xy_yaw[0] - 3.0) < 0.3 and std_cross < 0.5
+    assert std_along > 100 * std_cross
