@@ -123,9 +123,88 @@ class MavlinkConfig(Section):
     initial_pose: InitialPose = InitialPose()
 
 
+# ----- Coastal-KISS LiDAR estimator (owner: lidar) --------------------------------------------------
+
+class WaterPlaneConfig(Section):
+    min_range_m: float = 2.0  # hull / deck self-returns closer than this are ignored
+    max_range_m: float = 150.0
+    morph_kernel_px: int = 3  # opening of the return mask (odd, in pixels)
+    median_window_cols: int = 9  # 1-D median along the columns (odd)
+    max_boundary_jump_rows: int = 3  # a column whose raw boundary is further from the median is dropped
+    ransac_iterations: int = 120
+    ransac_threshold_m: float = 0.25
+    ransac_seed: int = 7
+    max_tilt_deg: float = 25.0  # candidate planes steeper than this (vehicle frame) are not water
+    min_inliers: int = 40
+    min_inlier_ratio: float = 0.3
+    mirror_margin_m: float = 0.6  # returns this far below the previous plane are mirror images
+    gauss_newton_iterations: int = 3
+
+
+class SatelliteViewConfig(Section):
+    cell_m: float = 1.0
+    wake_radius_m: float = 15.0  # returns closer than this (wake, spray, own hull) are dropped
+    max_range_m: float = 150.0
+    min_height_m: float = -0.5  # above the water plane; lower returns are water or mirror images
+    max_height_m: float = 40.0
+    close_px: int = 3  # dilate-then-erode kernel that fills gaps in sparse canopy
+    min_blob_cells: int = 4  # occupied components smaller than this are noise
+    ray_bins: int = 720  # radial rays (0.5 deg)
+    min_points: int = 30
+
+
+class ShoreRegistrationConfig(Section):
+    max_correspondence_m: tuple[float, ...] = (8.0, 4.0, 2.0, 2.0, 1.5, 1.5)  # one per iteration
+    cauchy_scale_m: float = 0.7
+    normal_neighbours: int = 7
+    min_points: int = 40
+    min_fitness: float = 0.5  # fraction of scan points with a map correspondence at the last gate
+    sigma_floor_m: float = 0.35  # 1 m map cells: residuals below this are quantisation, not precision
+    degenerate_ratio: float = 1e-3  # min/max information eigenvalue (scaled to metres) below: degenerate
+    max_step_m: float = 10.0  # a total correction beyond this from the prior is rejected
+
+
+class LidarOdometryConfig(Section):
+    min_range_m: float = 5.0  # drops the wake and hull returns, which move with the boat
+    max_range_m: float = 120.0
+    voxel_size_m: float = 1.0
+    max_points_per_voxel: int = 20
+    deskew: bool = True
+    max_threads: int = 2
+    max_iterations: int = 100
+    column_stride: int = 1  # >1 keeps every n-th column before KISS-ICP (a cheaper scan)
+
+
+class SmootherConfig(Section):
+    lag_s: float = 3.0
+    prior_sigmas: tuple[float, ...] = (0.01, 0.01, 0.01, 0.1, 0.1, 0.1)  # rot [rad], trans [m]
+    odom_sigmas: tuple[float, ...] = (0.002, 0.002, 0.004, 0.03, 0.03, 0.03)  # per scan, rot [rad], trans [m]
+    huber_k: float = 1.345
+    relinearize_threshold: float = 0.01
+
+
+class CoastalKissConfig(Section):
+    """Coastal-KISS (companion/lidar): KISS-ICP odometry fused with water-plane and shoreline factors."""
+
+    mode: Literal["kiss-icp", "water-plane", "coastal-kiss"] = "coastal-kiss"
+    pose_factor_every: int = Field(10, ge=1)  # scans between full SE(3) coastal pose factors
+    registration_min_sigmas: tuple[float, float, float] = (0.5, 0.5, 0.005)  # floor on x, y [m], yaw [rad]
+    water_min_sigmas: tuple[float, float, float] = (0.005, 0.005, 0.05)  # floor on roll, pitch [rad], z [m]
+    water_gate_sigma: float = Field(6.0, gt=0)  # a plane this many sigma off the prediction is dropped
+    water_prior_max_age_s: float = Field(1.0, gt=0)  # older predictions are not used for mirror rejection
+    water_plane: WaterPlaneConfig = WaterPlaneConfig()
+    satellite_view: SatelliteViewConfig = SatelliteViewConfig()
+    registration: ShoreRegistrationConfig = ShoreRegistrationConfig()
+    odometry: LidarOdometryConfig = LidarOdometryConfig()
+    smoother: SmootherConfig = SmootherConfig()
+
+# ----- end Coastal-KISS ---------------------------------------------------------------------------
+
+
 class EstimatorConfig(Section):
     primary: Literal["coastal-kiss", "visual"] = "coastal-kiss"
     fallback: Literal["coastal-kiss", "visual", "none"] = "none"
+    coastal_kiss: CoastalKissConfig = CoastalKissConfig()
 
 
 class LoggingConfig(Section):

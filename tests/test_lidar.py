@@ -6,9 +6,10 @@ import numpy as np
 import pytest
 from lidar_scenes import T_VEHICLE_LIDAR, make_scan, raster_coastline_points, shore_walls_curved
 
-from companion.lidar.registration import CoastlineMatcher, RegistrationParams
-from companion.lidar.satellite_view import SatelliteView, SatelliteViewParams
-from companion.lidar.water_plane import WaterPlane, WaterPlaneEstimator, WaterPlaneParams
+from companion.config import SatelliteViewConfig, ShoreRegistrationConfig, WaterPlaneConfig
+from companion.lidar.registration import CoastlineMatcher
+from companion.lidar.satellite_view import SatelliteView
+from companion.lidar.water_plane import WaterPlane, WaterPlaneEstimator
 
 CURVED = shore_walls_curved()
 STRAIGHT = [((60.5, -150.0), (60.5, 150.0), 10.0)]
@@ -16,7 +17,7 @@ STRAIGHT = [((60.5, -150.0), (60.5, 150.0), 10.0)]
 
 @pytest.fixture(scope="module")
 def water_plane():
-    return WaterPlaneEstimator(WaterPlaneParams(), T_VEHICLE_LIDAR)
+    return WaterPlaneEstimator(WaterPlaneConfig(), T_VEHICLE_LIDAR)
 
 
 @pytest.mark.parametrize("roll_deg, pitch_deg, height_m", [(0.0, 0.0, 0.0), (3.0, -2.0, 0.3), (-5.0, 4.0, -0.2)])
@@ -56,10 +57,10 @@ def test_mirror_returns_on_calm_water_rejected_with_previous_plane(water_plane):
 
 def _register(walls, x_m, y_m, yaw_rad):
     scan = make_scan(np.radians(2.0), np.radians(-1.0), 0.1, walls, x_m=x_m, y_m=y_m, yaw_rad=yaw_rad, seed=5)
-    plane = WaterPlaneEstimator(WaterPlaneParams(), T_VEHICLE_LIDAR).estimate(scan)
-    shore = SatelliteView(SatelliteViewParams(), T_VEHICLE_LIDAR).shoreline_level_m(
+    plane = WaterPlaneEstimator(WaterPlaneConfig(), T_VEHICLE_LIDAR).estimate(scan)
+    shore = SatelliteView(SatelliteViewConfig(), T_VEHICLE_LIDAR).shoreline_level_m(
         scan.xyz_lidar_m, plane.roll_rad, plane.pitch_rad, plane.height_m)
-    matcher = CoastlineMatcher(RegistrationParams(), raster_coastline_points(walls))
+    matcher = CoastlineMatcher(ShoreRegistrationConfig(), raster_coastline_points(walls))
     return shore, matcher.register(shore, np.zeros(3))
 
 

@@ -13,19 +13,8 @@ from dataclasses import dataclass
 import numpy as np
 from scipy.spatial import cKDTree
 
+from companion.config import ShoreRegistrationConfig
 from companion.frames import T2_from_se2, transform_points, wrap_angle_rad
-
-
-@dataclass(frozen=True)
-class RegistrationParams:
-    max_correspondence_m: tuple[float, ...] = (8.0, 4.0, 2.0, 2.0, 1.5, 1.5)  # one per iteration
-    cauchy_scale_m: float = 0.7
-    normal_neighbours: int = 7
-    min_points: int = 40
-    min_fitness: float = 0.5  # fraction of scan points with a map correspondence at the last gate
-    sigma_floor_m: float = 0.35  # 1 m map cells: residuals below this are quantisation, not precision
-    degenerate_ratio: float = 1e-3  # min/max information eigenvalue (scaled to metres) below: degenerate
-    max_step_m: float = 10.0  # a total correction beyond this from the prior is rejected
 
 
 @dataclass(frozen=True)
@@ -46,7 +35,7 @@ class Registration:
 class CoastlineMatcher:
     """Holds the map's coastline points, their normals and a KD-tree; registers scans against them."""
 
-    def __init__(self, params: RegistrationParams, coastline_points_m: np.ndarray):
+    def __init__(self, params: ShoreRegistrationConfig, coastline_points_m: np.ndarray):
         self.params = params
         self.map_xy = np.asarray(coastline_points_m, dtype=float).reshape(-1, 2)
         self.tree = cKDTree(self.map_xy)

@@ -9,25 +9,12 @@ cell is kept. Output: (N,2) shoreline points in the level frame [m].
 """
 from __future__ import annotations
 
-from dataclasses import dataclass
 
 import cv2
 import numpy as np
 
+from companion.config import SatelliteViewConfig
 from companion.frames import rot_from_rpy, transform_points
-
-
-@dataclass(frozen=True)
-class SatelliteViewParams:
-    cell_m: float = 1.0
-    wake_radius_m: float = 15.0  # returns closer than this (wake, spray, own hull) are dropped
-    max_range_m: float = 150.0
-    min_height_m: float = -0.5  # above the water plane; lower returns are water or mirror images
-    max_height_m: float = 40.0
-    close_px: int = 3  # dilate-then-erode kernel that fills gaps in sparse canopy
-    min_blob_cells: int = 4  # occupied components smaller than this are noise
-    ray_bins: int = 720  # radial rays (0.5 deg)
-    min_points: int = 30
 
 
 def level_points_m(xyz_vehicle_m: np.ndarray, roll_rad: float, pitch_rad: float, height_m: float) -> np.ndarray:
@@ -39,7 +26,7 @@ def level_points_m(xyz_vehicle_m: np.ndarray, roll_rad: float, pitch_rad: float,
 
 
 class SatelliteView:
-    def __init__(self, params: SatelliteViewParams, T_vehicle_lidar: np.ndarray):
+    def __init__(self, params: SatelliteViewConfig, T_vehicle_lidar: np.ndarray):
         self.params = params
         self.T_vehicle_lidar = np.asarray(T_vehicle_lidar, dtype=float)
         self._half_cells = int(np.ceil(params.max_range_m / params.cell_m))

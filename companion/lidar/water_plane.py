@@ -21,25 +21,9 @@ import cv2
 import numpy as np
 from scipy.ndimage import median_filter
 
+from companion.config import WaterPlaneConfig
 from companion.frames import transform_points
 from companion.types import LidarScan
-
-
-@dataclass(frozen=True)
-class WaterPlaneParams:
-    min_range_m: float = 2.0  # hull / deck self-returns closer than this are ignored
-    max_range_m: float = 150.0
-    morph_kernel_px: int = 3  # opening of the return mask (odd, in pixels)
-    median_window_cols: int = 9  # 1-D median along the columns (odd)
-    max_boundary_jump_rows: int = 3  # a column whose raw boundary is further from the median is dropped
-    ransac_iterations: int = 120
-    ransac_threshold_m: float = 0.25
-    ransac_seed: int = 7
-    max_tilt_deg: float = 25.0  # candidate planes steeper than this (vehicle frame) are not water
-    min_inliers: int = 40
-    min_inlier_ratio: float = 0.3
-    mirror_margin_m: float = 0.6  # returns this far below the previous plane are mirror images
-    gauss_newton_iterations: int = 3
 
 
 @dataclass(frozen=True)
@@ -72,7 +56,7 @@ def plane_normal(roll_rad: float, pitch_rad: float) -> np.ndarray:
 class WaterPlaneEstimator:
     """Per-scan water-plane fit; deterministic, no state besides its parameters."""
 
-    def __init__(self, params: WaterPlaneParams, T_vehicle_lidar: np.ndarray):
+    def __init__(self, params: WaterPlaneConfig, T_vehicle_lidar: np.ndarray):
         self.params = params
         self.T_vehicle_lidar = np.asarray(T_vehicle_lidar, dtype=float)
         self._kernel = np.ones((params.morph_kernel_px, params.morph_kernel_px), np.uint8)
