@@ -191,7 +191,6 @@ class CoastalKissConfig(Section):
     registration_min_sigmas: tuple[float, float, float] = (0.5, 0.5, 0.005)  # floor on x, y [m], yaw [rad]
     water_min_sigmas: tuple[float, float, float] = (0.005, 0.005, 0.05)  # floor on roll, pitch [rad], z [m]
     water_gate_sigma: float = Field(6.0, gt=0)  # a plane this many sigma off the prediction is dropped
-    water_prior_max_age_s: float = Field(1.0, gt=0)  # older predictions are not used for mirror rejection
     water_plane: WaterPlaneConfig = WaterPlaneConfig()
     satellite_view: SatelliteViewConfig = SatelliteViewConfig()
     registration: ShoreRegistrationConfig = ShoreRegistrationConfig()

@@ -1,0 +1,216 @@
+"""Coastal-KISS: KISS-ICP odometry bounded by the water plane and by shoreline-to-map registration.
+
+Modes (CoastalKissConfig.mode):
+- "kiss-icp": plain KISS-ICP odometry composed onto the initial pose (the baseline);
+- "water-plane": odometry between factors plus a roll/pitch/height factor every scan;
+- "coastal-kiss": additionally, every `pose_factor_every`-th scan, the water plane and the shoreline
+  registration form one full SE(3) pose factor (it replaces that scan's water factor).
+
+Poses are stamped at the end of each sweep (KISS-ICP deskews to the last column). Heights are above
+the local water surface, taken as map z = 0 (mean water level; tide is not modelled).
+time.perf_counter() is read only to fill stats["timing_ms"]; no result depends on it.
+"""
+from __future__ import annotations
+
+import logging
+import time
+from contextlib import contextmanager
+
+import numpy as np
+
+from companion.config import CoastalKissConfig
+from companion.frames import invert_T, rpy_from_rot, se2_from_T
+from companion.lidar.odometry import LidarOdometry
+from companion.lidar.registration import CoastlineMatcher, Registration
+from companion.lidar.satellite_view import SatelliteView
+from companion.lidar.smoother import PoseSmoother, xyz_rpy_from_T
+from companion.lidar.water_plane import WaterPlane, WaterPlaneEstimator
+from companion.types import ImuSample, LidarScan, PoseEstimate
+
+log = logging.getLogger(__name__)
+
+ODOM_DRIFT_PER_M = 0.03  # kiss-icp mode: horizontal 1-sigma grows by this fraction of the distance
+
+
+class CoastalKiss:
+    def __init__(self, config: CoastalKissConfig, coastline_map, T_vehicle_lidar: np.ndarray):
+        self.config = config
+        self.T_vehicle_lidar = np.asarray(T_vehicle_lidar, dtype=float)
+        self.odometry = LidarOdometry(config.odometry, self.T_vehicle_lidar)
+        self.water_plane = WaterPlaneEstimator(config.water_plane, self.T_vehicle_lidar)
+        self.satellite_view = SatelliteView(config.satellite_view, self.T_vehicle_lidar)
+        self.matcher = None
+        if config.mode == "coastal-kiss":
+            if coastline_map is None:
+                raise ValueError("mode 'coastal-kiss' needs a coastline map")
+            self.matcher = CoastlineMatcher(config.registration, coastline_map.coastline_points_m())
+        self.smoother = PoseSmoother(config.smoother)
+        self.stats: dict = {"timing_ms": {}}
+        self._count_keys = ("scans", "scans_bad", "scans_before_initialize", "imu", "water_fits", "water_missing", "water_gated",
+                            "registrations", "registrations_accepted", "registrations_degenerate")
+        self.stats.update(dict.fromkeys(self._count_keys, 0))
+        self.reset_counter = 0
+        self._initial: tuple[float, np.ndarray] | None = None
+        self._started = False
+        self._T_map_odom: np.ndarray | None = None
+        self._T_prev_odom: np.ndarray | None = None
+        self._last_output: tuple[float, np.ndarray] | None = None
+        self._distance_m = 0.0
+        self._n_scan = 0
+
+    # ----- contract F -------------------------------------------------------------------------------
+
+    def initialize(self, t_s: float, T_map_vehicle: np.ndarray) -> None:
+        """Initial pose of the vehicle (e.g. GPS at start), taken as the pose at the next scan."""
+        if self._initial is not None or self._started:
+            self.reset_counter += 1
+        self._initial = (float(t_s), np.asarray(T_map_vehicle, dtype=float).copy())
+
+    def add_imu(self, sample: ImuSample) -> None:
+        """Counted only: the LiDAR pipeline does not use the IMU."""
+        self.stats["imu"] += 1
+
+    def add_scan(self, scan: LidarScan) -> list[PoseEstimate]:
+        self.stats["timing_ms"] = {}
+        if not _scan_ok(scan):
+            self.stats["scans_bad"] += 1
+            log.warning("dropping scan at t=%.3f: incomplete or non-finite", scan.t_s)
+            return []
+        if self._initial is None and not self._started:
+            self.stats["scans_before_initialize"] += 1
+            return []
+        self._started = True
+        self.stats["scans"] += 1
+        t_s = float(scan.column_t_s[-1])
+        with self._timed("total"):
+            with self._timed("odometry"):
+                T_odom_vehicle = self.odometry.register(scan)
+            if self.config.mode == "kiss-icp":
+                T, cov = self._odometry_only(T_odom_vehicle)
+            else:
+                T, cov = self._fused(t_s, scan, T_odom_vehicle)
+        self._n_scan += 1
+        return [self._estimate(t_s, T, cov)]
+
+    # ----- modes ------------------------------------------------------------------------------------
+
+    def _odometry_only(self, T_odom_vehicle: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        if self._initial is not None:
+            self._T_map_odom = self._initial[1] @ invert_T(T_odom_vehicle)
+            self._initial = None
+        T = self._T_map_odom @ T_odom_vehicle
+        if self._last_output is not None:
+            self._distance_m += float(np.linalg.norm(T[:3, 3] - self._last_output[1][:3, 3]))
+        s = 0.1 + ODOM_DRIFT_PER_M * self._distance_m
+        return T, np.diag([s**2, s**2, s**2, 1e-4, 1e-4, (s / 100.0) ** 2])
+
+    def _fused(self, t_s: float, scan: LidarScan, T_odom_vehicle: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        sm = self.smoother
+        with self._timed("smoother"):
+            if self._initial is not None:
+                self.smoother = sm = PoseSmoother(self.config.smoother)
+                sm.start(t_s, self._initial[1])
+                self._initial = None
+                self._T_prev_odom = T_odom_vehicle
+            else:
+                sm.add_odometry(t_s, invert_T(self._T_prev_odom) @ T_odom_vehicle)
+                self._T_prev_odom = T_odom_vehicle
+        T_pred = sm.latest_pose().matrix()
+        with self._timed("water_plane"):
+            plane = self._water_plane(scan, T_pred)
+        registration = None
+        if self.matcher is not None and self._n_scan % self.config.pose_factor_every == 0:
+            registration = self._register(scan, plane, T_pred)
+        with self._timed("smoother"):
+            if registration is not None:
+                sm.add_pose(*self._pose_measurement(registration, plane, T_pred))
+            elif plane is not None:
+                sm.add_water(np.array([plane.roll_rad, plane.pitch_rad, plane.height_m]), self._water_cov(plane))
+            sm.update()
+            return sm.latest_pose().matrix(), sm.latest_cov_6x6()
+
+    # ----- stages -----------------------------------------------------------------------------------
+
+    def _water_plane(self, scan: LidarScan, T_pred: np.ndarray) -> WaterPlane | None:
+        """The scan's plane, with the smoother's prediction as the mirror-rejection prior and gate."""
+        roll, pitch, _ = rpy_from_rot(T_pred[:3, :3])
+        prior = WaterPlane(roll, pitch, float(T_pred[2, 3]), np.eye(3), 0, 0, 0.0)
+        plane = self.water_plane.estimate(scan, prior)
+        if plane is None:
+            self.stats["water_missing"] += 1
+            return None
+        dev = np.array([plane.roll_rad - roll, plane.pitch_rad - pitch, plane.height_m - T_pred[2, 3]])
+        sig = np.sqrt(np.diag(self._water_cov(plane)) + np.array([0.02, 0.02, 0.3]) ** 2)
+        if np.any(np.abs(dev) > self.config.water_gate_sigma * sig):
+            self.stats["water_gated"] += 1
+            return None
+        self.stats["water_fits"] += 1
+        return plane
+
+    def _register(self, scan: LidarScan, plane: WaterPlane | None, T_pred: np.ndarray) -> Registration | None:
+        roll, pitch, _ = rpy_from_rot(T_pred[:3, :3])
+        level = (plane.roll_rad, plane.pitch_rad, plane.height_m) if plane else (roll, pitch, T_pred[2, 3])
+        with self._timed("satellite_view"):
+            shore = self.satellite_view.shoreline_level_m(scan.xyz_lidar_m, *level)
+        with self._timed("registration"):
+            reg = self.matcher.register(shore, se2_from_T(T_pred))
+        self.stats["registrations"] += 1
+        self.stats["registrations_degenerate"] += int(reg.degenerate)
+        self.stats["last_registration"] = {"fitness": reg.fitness, "rmse_m": reg.rmse_m, "n": reg.n_points,
+                                           "degenerate": reg.degenerate, "reason": reg.reason}
+        if not reg.accepted:
+            return None
+        self.stats["registrations_accepted"] += 1
+        return reg
+
+    def _pose_measurement(self, reg: Registration, plane: WaterPlane | None, T_pred: np.ndarray):
+        """(x, y, z, roll, pitch, yaw) and its 6x6 covariance from a registration and a plane."""
+        x, y, yaw = reg.xy_yaw
+        floor = np.array(self.config.registration_min_sigmas) ** 2
+        cov = np.zeros((6, 6))
+        idx = [0, 1, 5]
+        cov[np.ix_(idx, idx)] = reg.cov_3x3 + np.diag(floor)
+        if plane is not None:
+            cov[np.ix_([3, 4, 2], [3, 4, 2])] = self._water_cov(plane)
+            roll, pitch, z = plane.roll_rad, plane.pitch_rad, plane.height_m
+        else:  # registration only: roll, pitch, z barely constrained
+            roll, pitch, _ = rpy_from_rot(T_pred[:3, :3])
+            z = T_pred[2, 3]
+            cov[np.ix_([3, 4, 2], [3, 4, 2])] = np.diag([1.0, 1.0, 100.0])
+        return np.array([x, y, z, roll, pitch, yaw]), cov
+
+    def _water_cov(self, plane: WaterPlane) -> np.ndarray:
+        return plane.cov_3x3 + np.diag(np.array(self.config.water_min_sigmas) ** 2)
+
+    # ----- output -----------------------------------------------------------------------------------
+
+    def _estimate(self, t_s: float, T: np.ndarray, cov: np.ndarray) -> PoseEstimate:
+        velocity = np.zeros(3)
+        if self._last_output is not None and t_s > self._last_output[0]:
+            velocity = (T[:3, 3] - self._last_output[1][:3, 3]) / (t_s - self._last_output[0])
+        self._last_output = (t_s, T)
+        sigma_xy = float(np.sqrt(np.max(np.linalg.eigvalsh(cov[:2, :2]))))
+        quality = int(np.clip(round(100.0 - 10.0 * sigma_xy), 0, 100))
+        return PoseEstimate(t_s=t_s, T_map_vehicle=T, velocity_map_mps=velocity, cov_6x6=cov, quality=quality,
+                            reset_counter=self.reset_counter, source=f"coastal-kiss/{self.config.mode}",
+                            diagnostics={"sigma_xy_m": sigma_xy})
+
+    @contextmanager
+    def _timed(self, stage: str):
+        t0 = time.perf_counter()
+        try:
+            yield
+        finally:
+            timing = self.stats["timing_ms"]
+            timing[stage] = timing.get(stage, 0.0) + 1e3 * (time.perf_counter() - t0)
+
+
+def _scan_ok(scan: LidarScan) -> bool:
+    r = scan.range_m
+    return (scan.complete and r.ndim == 2 and scan.xyz_lidar_m.shape == (*r.shape, 3)
+            and len(scan.column_t_s) == r.shape[1] and bool(np.isfinite(scan.column_t_s).all())
+            and bool(np.isfinite(r).all()))
+
+
+def get_estimator(config: CoastalKissConfig, coastline_map, T_vehicle_lidar: np.ndarray) -> CoastalKiss:
+    return CoastalKiss(config, coastline_map, T_vehicle_lidar)
