@@ -52,6 +52,7 @@ class CoastalKiss:
         self.reset_counter = 0
         self._initial: tuple[float, np.ndarray] | None = None
         self._started = False
+        self._plane: WaterPlane | None = None  # this scan's accepted water plane, for diagnostics
         self._T_map_odom: np.ndarray | None = None
         self._T_prev_odom: np.ndarray | None = None
         self._last_output: tuple[float, np.ndarray] | None = None
@@ -81,6 +82,7 @@ class CoastalKiss:
             return []
         self._started = True
         self.stats["scans"] += 1
+        self._plane = None
         t_s = float(scan.column_t_s[-1])
         with self._timed("total"):
             with self._timed("odometry"):
@@ -90,7 +92,12 @@ class CoastalKiss:
             else:
                 T, cov = self._fused(t_s, scan, T_odom_vehicle)
         self._n_scan += 1
-        return [self._estimate(t_s, T, cov)]
+        estimate = self._estimate(t_s, T, cov)
+        if self._plane is not None:
+            mid_s = 0.5 * float(scan.column_t_s[0] + scan.column_t_s[-1])
+            estimate.diagnostics["water_plane"] = {"t_s": mid_s, "roll_rad": self._plane.roll_rad,
+                                                   "pitch_rad": self._plane.pitch_rad, "height_m": self._plane.height_m}
+        return [estimate]
 
     # ----- modes ------------------------------------------------------------------------------------
 
@@ -117,7 +124,7 @@ class CoastalKiss:
                 self._T_prev_odom = T_odom_vehicle
         T_pred = sm.latest_pose().matrix()
         with self._timed("water_plane"):
-            plane = self._water_plane(scan, T_pred)
+            plane = self._plane = self._water_plane(scan, T_pred)
         registration = None
         if self.matcher is not None and self._n_scan % self.config.pose_factor_every == 0:
             registration = self._register(scan, plane, T_pred)

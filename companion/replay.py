@@ -1,0 +1,135 @@
+"""`companion replay RECORDING --estimator coastal-kiss|kiss-icp|water-plane --out est.tum`.
+
+Runs the Coastal-KISS estimator offline over a recording read through the real parsers
+(drivers/recording.py, ouster-sdk for the pcap). The estimator is initialised from the recording's
+first truth pose at the first scan (a real user gives the initial pose from GPS at the start). Writes
+the trajectory as TUM, a per-scan timing log `<out>.timing.csv` and a summary `<out>.summary.json`.
+"""
+from __future__ import annotations
+
+import argparse
+import csv
+import json
+import logging
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import numpy as np
+from scipy.spatial.transform import Rotation, Slerp
+from tqdm import tqdm
+
+from companion.config import CoastalKissConfig, load_config
+from companion.eval.trajectory import Trajectory, write_tum
+from companion.lidar.coastal_kiss import get_estimator
+from companion.types import PoseEstimate
+
+log = logging.getLogger(__name__)
+
+MODES = ("coastal-kiss", "kiss-icp", "water-plane")
+STAGES = ("total", "odometry", "water_plane", "satellite_view", "registration", "smoother")
+
+
+@dataclass
+class ReplayResult:
+    estimates: list[PoseEstimate]
+    timing_rows: list[dict]
+    stats: dict
+    truth: Trajectory
+    wall_s: float
+    span_s: float  # recording time covered by the scans replayed
+    meta: dict = field(default_factory=dict)
+
+    @property
+    def trajectory(self) -> Trajectory:
+        return Trajectory(np.array([e.t_s for e in self.estimates]),
+                          np.array([e.T_map_vehicle for e in self.estimates]).reshape(-1, 4, 4))
+
+
+def interpolate_pose(truth: Trajectory, t_s: float) -> np.ndarray:
+    """T at t_s from the truth samples: linear in translation, slerp in rotation (clamped to the ends)."""
+    t = float(np.clip(t_s, truth.t_s[0], truth.t_s[-1]))
+    i = int(np.clip(np.searchsorted(truth.t_s, t), 1, len(truth) - 1))
+    t0, t1 = truth.t_s[i - 1], truth.t_s[i]
+    a = 0.0 if t1 <= t0 else (t - t0) / (t1 - t0)
+    T = np.eye(4)
+    T[:3, 3] = (1 - a) * truth.T[i - 1, :3, 3] + a * truth.T[i, :3, 3]
+    T[:3, :3] = Slerp([0.0, 1.0], Rotation.from_matrix(truth.T[i - 1:i + 1, :3, :3]))(a).as_matrix()
+    return T
+
+
+def replay(recording_dir, config: CoastalKissConfig, duration_s: float | None = None,
+           progress: bool = True) -> ReplayResult:
+    """Run one estimator mode over a recording (the first duration_s seconds of scans when given)."""
+    from drivers.recording import open_recording
+
+    rec = open_recording(recording_dir)
+    T_vehicle_lidar = np.asarray(rec.meta.streams.lidar.T_vehicle_sensor, dtype=float)
+    coastline_map = rec.coastline_map() if config.mode == "coastal-kiss" else None
+    estimator = get_estimator(config, coastline_map, T_vehicle_lidar)
+    truth = Trajectory(*rec.truth())
+    estimates, rows = [], []
+    t_first = None
+    total = rec.meta.duration_s if duration_s is None else min(duration_s, rec.meta.duration_s)
+    bar = tqdm(total=round(total, 1), unit="s", disable=not progress, desc=config.mode)
+    wall0 = time.perf_counter()
+    for scan in rec.lidar_scans():
+        if t_first is None:
+            t_first = scan.t_s
+            t_init = float(scan.column_t_s[-1])
+            estimator.initialize(t_init, interpolate_pose(truth, t_init))
+        if duration_s is not None and scan.t_s - t_first > duration_s:
+            break
+        out = estimator.add_scan(scan)
+        estimates.extend(out)
+        timing = estimator.stats["timing_ms"]
+        rows.append({"t_s": scan.t_s, "n_points": estimator.odometry.last_n_points,
+                     "quality": out[-1].quality if out else 0,
+                     **{f"{s}_ms": round(timing.get(s, 0.0), 3) for s in STAGES}})
+        bar.update(round(min(scan.t_s - t_first, total) - bar.n, 1))
+    bar.close()
+    wall_s = time.perf_counter() - wall0
+    span_s = (rows[-1]["t_s"] - rows[0]["t_s"] + 0.1) if rows else 0.0
+    stats = {k: v for k, v in estimator.stats.items() if k != "timing_ms"}
+    return ReplayResult(estimates, rows, stats, truth, wall_s, span_s, {"preset": getattr(rec.meta, "preset", "")})
+
+
+def write_outputs(result: ReplayResult, out: Path) -> None:
+    out.parent.mkdir(parents=True, exist_ok=True)
+    write_tum(out, result.trajectory)
+    timing_path = out.with_suffix(".timing.csv")
+    with timing_path.open("w", newline="") as f:
+        if result.timing_rows:
+            writer = csv.DictWriter(f, fieldnames=list(result.timing_rows[0]))
+            writer.writeheader()
+            writer.writerows(result.timing_rows)
+    total = np.array([r["total_ms"] for r in result.timing_rows]) if result.timing_rows else np.zeros(1)
+    summary = {"scans": len(result.timing_rows), "wall_s": result.wall_s, "span_s": result.span_s,
+               "real_time_factor": result.span_s / result.wall_s if result.wall_s > 0 else None,
+               "total_ms_median": float(np.median(total)), "total_ms_p95": float(np.percentile(total, 95)),
+               "total_ms_max": float(total.max()), "stats": result.stats}
+    out.with_suffix(".summary.json").write_text(json.dumps(summary, indent=2, default=str))
+
+
+def add_arguments(parser: argparse.ArgumentParser) -> None:
+    parser.add_argument("recording", type=Path, help="recording directory (recording.yaml inside)")
+    parser.add_argument("--estimator", choices=MODES, default="coastal-kiss")
+    parser.add_argument("--out", type=Path, default=Path("est.tum"), help="TUM trajectory to write")
+    parser.add_argument("--config", type=Path, default=None, help="config.yaml (estimator.coastal_kiss)")
+    parser.add_argument("--duration", type=float, default=None, help="replay only the first N seconds")
+    parser.add_argument("--no-progress", action="store_true")
+
+
+def run(args: argparse.Namespace) -> int:
+    config = load_config(args.config).estimator.coastal_kiss.model_copy(update={"mode": args.estimator})
+    if not (args.recording / "recording.yaml").is_file():
+        log.error("%s is not a recording directory (no recording.yaml)", args.recording)
+        return 2
+    result = replay(args.recording, config, args.duration, progress=not args.no_progress)
+    if not result.estimates:
+        log.error("no pose estimates: the recording has no usable LiDAR scans")
+        return 1
+    write_outputs(result, args.out)
+    log.info("%d poses -> %s (timing: %s); initialised from the first truth pose", len(result.estimates),
+             args.out, args.out.with_suffix(".timing.csv"))
+    return 0
