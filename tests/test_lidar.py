@@ -84,3 +84,42 @@ def test_registration_reports_degeneracy_on_straight_shore():
     std_cross, std_along = np.sqrt(reg.cov_3x3[0, 0]), np.sqrt(reg.cov_3x3[1, 1])  # shore runs along y
     assert abs(reg.xy_yaw[0] - 3.0) < 0.3 and std_cross < 0.5
     assert std_along > 100 * std_cross
+
+
+def test_water_factor_jacobian_matches_numerical():
+    import gtsam
+
+    from companion.frames import T_from_xyz_rpy
+    from companion.lidar.smoother import water_error_and_jacobian
+
+    pose = gtsam.Pose3(T_from_xyz_rpy(3.0, -2.0, 0.4, 0.1, -0.05, 1.2))
+    measured = np.array([0.08, -0.04, 0.3])
+    e0, J = water_error_and_jacobian(pose, measured)
+    np.testing.assert_allclose(e0, [0.02, -0.01, 0.1], atol=1e-9)
+    J_num = np.zeros((3, 6))
+    for i in range(6):
+        d = np.zeros(6)
+        d[i] = 1e-7
+        J_num[:, i] = (water_error_and_jacobian(pose.retract(d), measured)[0] - e0) / 1e-7
+    np.testing.assert_allclose(J, J_num, atol=1e-5)
+
+
+def test_smoother_pulls_drifting_odometry_to_water_plane():
+    """Odometry that drifts 0.1 deg of roll and 2 cm of height per scan; water factors hold it."""
+    from companion.config import SmootherConfig
+    from companion.frames import T_from_xyz_rpy, rpy_from_rot
+    from companion.lidar.smoother import PoseSmoother
+
+    sm = PoseSmoother(SmootherConfig())
+    sm.start(0.0, np.eye(4))
+    drift = T_from_xyz_rpy(1.0, 0.0, 0.02, np.radians(0.1), 0.0, 0.0)
+    for k in range(1, 40):
+        sm.add_odometry(0.1 * k, drift)
+        sm.add_water(np.zeros(3), np.diag([1e-5, 1e-5, 1e-3]))
+        sm.update()
+    T = sm.latest_pose().matrix()
+    assert abs(np.degrees(rpy_from_rot(T[:3, :3])[0])) < 0.5  # odometry alone: 3.9 deg
+    assert abs(T[2, 3]) < 0.1  # odometry alone: 0.78 m
+    cov = sm.latest_cov_6x6()
+    assert cov.shape == (6, 6) and np.all(np.linalg.eigvalsh(cov) > 0)
+    assert cov[0, 0] > cov[2, 2]  # x unobserved by the water plane, z observed

@@ -87,9 +87,10 @@ class WaterPlaneEstimator:
         p = self.params
         valid = (scan.range_m > p.min_range_m) & (scan.range_m < p.max_range_m)
         if prior is not None:
-            xyz_v = transform_points(self.T_vehicle_lidar, scan.xyz_lidar_m.reshape(-1, 3).astype(float))
-            below = prior.signed_height_m(xyz_v).reshape(valid.shape) < -p.mirror_margin_m
-            valid &= ~(below & valid).any(axis=0, keepdims=True)
+            rows, cols = np.nonzero(valid)
+            xyz_v = transform_points(self.T_vehicle_lidar, scan.xyz_lidar_m[rows, cols].astype(float))
+            mirror_cols = np.unique(cols[prior.signed_height_m(xyz_v) < -p.mirror_margin_m])
+            valid[:, mirror_cols] = False
         opened = cv2.morphologyEx(valid.astype(np.uint8), cv2.MORPH_OPEN, self._kernel)
         return opened.astype(bool) & valid
 

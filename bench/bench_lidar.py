@@ -1,0 +1,159 @@
+"""The paper's LiDAR tables on the simulator presets: trajectory ATE, water-plane accuracy, latency.
+
+    PYTHONPATH=. python bench/bench_lidar.py --presets makalii kaneohe anahulu [--duration 300]
+        [--recordings DIR] [--out bench/results/lidar.json]
+
+For each preset the recording is generated once with `companion sim` (kept under --recordings), then
+replayed in the three modes (coastal-kiss, water-plane, kiss-icp) through companion.replay, one after
+the other on the same machine. Prints the tables and writes JSON.
+"""
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import platform
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+
+from companion.config import CoastalKissConfig
+from companion.eval.metrics import evaluate
+from companion.frames import rpy_from_rot
+from companion.replay import STAGES, ReplayResult, interpolate_pose, replay
+
+ROOT = Path(__file__).resolve().parents[1]
+MODES = ("coastal-kiss", "water-plane", "kiss-icp")
+PAPER = {  # Coastal-KISS w/ satellite T_xy, water plane T_xy, KISS-ICP T_xy [m]; roll std [deg]; heave std [m]
+    "makalii": {"T_xy_sat": 7.2, "T_xy_wp": 24.8, "T_xy_kiss": 40.3, "roll_std_deg": 0.86, "heave_std_m": 0.09},
+    "kaneohe": {"T_xy_sat": 8.1, "T_xy_wp": 20.4, "T_xy_kiss": 22.4, "roll_std_deg": 0.56, "heave_std_m": 0.06},
+    "anahulu": {"T_xy_sat": 4.5, "T_xy_wp": 16.5, "T_xy_kiss": 4.8, "roll_std_deg": 1.86, "heave_std_m": 0.39},
+}
+
+
+def ensure_recording(preset: str, recordings: Path, duration_s: float | None) -> Path:
+    tag = preset if duration_s is None else f"{preset}-{int(duration_s)}s"
+    out = recordings / tag
+    if not (out / "recording.yaml").is_file():
+        cmd = [sys.executable, "-m", "companion", "sim", preset, "--out", str(out)]
+        if duration_s is not None:
+            cmd += ["--duration", str(duration_s)]
+        print("generating:", " ".join(cmd), flush=True)
+        subprocess.run(cmd, check=True, cwd=ROOT)
+    return out
+
+
+def water_plane_errors(result: ReplayResult) -> dict:
+    """Per-scan roll, pitch [deg] and heave [m] errors of the accepted water planes against truth."""
+    err = []
+    for e in result.estimates:
+        wp = e.diagnostics.get("water_plane")
+        if wp is None:
+            continue
+        T = interpolate_pose(result.truth, wp["t_s"])
+        roll, pitch, _ = rpy_from_rot(T[:3, :3])
+        err.append([np.degrees(wp["roll_rad"] - roll), np.degrees(wp["pitch_rad"] - pitch), wp["height_m"] - T[2, 3]])
+    err = np.array(err).reshape(-1, 3)
+    out = {"n": len(err), "scans": len(result.estimates)}
+    for i, name in enumerate(("roll_deg", "pitch_deg", "heave_m")):
+        out[f"{name}_mean"] = float(err[:, i].mean()) if len(err) else None
+        out[f"{name}_std"] = float(err[:, i].std()) if len(err) else None
+    return out
+
+
+def latency(result: ReplayResult) -> dict:
+    out = {}
+    for stage in STAGES:
+        ms = np.array([r[f"{stage}_ms"] for r in result.timing_rows])
+        ran = ms[ms > 0]
+        out[stage] = {"median_ms": float(np.median(ran)) if len(ran) else 0.0,
+                      "p95_ms": float(np.percentile(ran, 95)) if len(ran) else 0.0,
+                      "max_ms": float(ran.max()) if len(ran) else 0.0, "runs": int(len(ran))}
+    out["real_time_factor"] = result.span_s / result.wall_s
+    return out
+
+
+def error_trend(result: ReplayResult) -> dict:
+    """Horizontal error in the first and last thirds of the run: bounded error shows no growth."""
+    est = result.trajectory
+    err = np.array([np.linalg.norm(T[:2, 3] - interpolate_pose(result.truth, t)[:2, 3]) for t, T in zip(est.t_s, est.T)])
+    n = len(err) // 3
+    return {"first_third_rms_m": float(np.sqrt(np.mean(err[:n] ** 2))),
+            "last_third_rms_m": float(np.sqrt(np.mean(err[-n:] ** 2))), "max_m": float(err.max())}
+
+
+def bench_preset(preset: str, recordings: Path, duration_s: float | None) -> dict:
+    rec = ensure_recording(preset, recordings, duration_s)
+    row = {"recording": str(rec), "duration_s": duration_s or "full"}
+    for mode in MODES:
+        t0 = time.perf_counter()
+        result = replay(rec, CoastalKissConfig(mode=mode), progress=sys.stderr.isatty())
+        metrics = evaluate(result.trajectory, result.truth, align=False)
+        row[mode] = {"ate": metrics, "latency": latency(result), "stats": result.stats, "span_s": result.span_s,
+                     "error_trend": error_trend(result), "wall_s": time.perf_counter() - t0}
+        if mode == "water-plane":
+            row["water_plane"] = water_plane_errors(result)
+        print(f"  {preset} {mode}: T_xy {metrics['T_xy_m']:.2f} m, T_z {metrics['T_z_m']:.2f} m, "
+              f"R {metrics['R_deg']:.2f} deg, {result.span_s:.0f} s in {result.wall_s:.0f} s", flush=True)
+    ck, kiss = row["coastal-kiss"]["latency"], row["kiss-icp"]["latency"]
+    row["cost_ratio_vs_kiss_icp"] = ck["total"]["median_ms"] / kiss["total"]["median_ms"]
+    row["cost_ratio_within_run"] = ck["total"]["median_ms"] / ck["odometry"]["median_ms"]
+    return row
+
+
+def print_tables(results: dict) -> None:
+    print("\nTrajectory ATE RMSE (no alignment; initialised from the first truth pose)")
+    print(f"{'preset':10s} | {'Coastal-KISS w/ sat':>22s} | {'water plane':>22s} | {'KISS-ICP':>22s} | paper T_xy sat/wp/kiss")
+    print(f"{'':10s} | {'T_xy   T_z    R':>22s} | {'T_xy   T_z    R':>22s} | {'T_xy   T_z    R':>22s} |")
+    for preset, row in results.items():
+        cells = [" ".join(f"{row[m]['ate'][k]:6.2f}" for k in ("T_xy_m", "T_z_m", "R_deg")) for m in MODES]
+        p = PAPER.get(preset, {})
+        print(f"{preset:10s} | {cells[0]:>22s} | {cells[1]:>22s} | {cells[2]:>22s} | "
+              f"{p.get('T_xy_sat')}/{p.get('T_xy_wp')}/{p.get('T_xy_kiss')}")
+    print("\nWater plane per scan (error mean +- std; accepted planes / scans)")
+    for preset, row in results.items():
+        w = row["water_plane"]
+        if not w["n"]:
+            print(f"{preset:10s} no accepted planes")
+            continue
+        print(f"{preset:10s} roll {w['roll_deg_mean']:+.2f} +- {w['roll_deg_std']:.2f} deg, pitch "
+              f"{w['pitch_deg_mean']:+.2f} +- {w['pitch_deg_std']:.2f} deg, heave {w['heave_m_mean']:+.3f} +- "
+              f"{w['heave_m_std']:.3f} m  ({w['n']}/{w['scans']}; paper roll std "
+              f"{PAPER.get(preset, {}).get('roll_std_deg')} deg)")
+    print("\nLatency per scan [ms] median / p95 / max (coastal-kiss run; kiss-icp run total for the ratio)")
+    for preset, row in results.items():
+        lat = row["coastal-kiss"]["latency"]
+        parts = [f"{s} {lat[s]['median_ms']:.1f}/{lat[s]['p95_ms']:.1f}/{lat[s]['max_ms']:.1f}" for s in STAGES]
+        kt = row["kiss-icp"]["latency"]["total"]
+        print(f"{preset:10s} " + ", ".join(parts))
+        print(f"{'':10s} kiss-icp alone {kt['median_ms']:.1f}/{kt['p95_ms']:.1f}/{kt['max_ms']:.1f}; ratio "
+              f"{row['cost_ratio_vs_kiss_icp']:.2f} (vs separate run), {row['cost_ratio_within_run']:.2f} (total/odometry "
+              f"in the same run); real-time factor {lat['real_time_factor']:.2f}")
+
+
+def main(argv: list[str] | None = None) -> int:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--presets", nargs="+", default=["makalii", "kaneohe", "anahulu"])
+    parser.add_argument("--duration", type=float, default=None, help="seconds per preset (default: full length)")
+    parser.add_argument("--recordings", type=Path, default=Path(os.environ.get("TMPDIR", "/tmp")) / "coastal-recordings",
+                        help="where generated recordings are kept (outside the repository)")
+    parser.add_argument("--out", type=Path, default=ROOT / "bench" / "results" / "lidar.json")
+    args = parser.parse_args(argv)
+    results = {}
+    for preset in args.presets:
+        results[preset] = bench_preset(preset, args.recordings, args.duration)
+    print_tables(results)
+    conditions = {"machine": platform.platform(), "cpus": os.cpu_count(), "python": platform.python_version(),
+                  "note": "shared 2-core machine, other jobs running; timings are indicative",
+                  "config": CoastalKissConfig().model_dump(mode="json")}
+    args.out.parent.mkdir(parents=True, exist_ok=True)
+    args.out.write_text(json.dumps({"conditions": conditions, "results": results}, indent=2, default=str))
+    print(f"\nwrote {args.out}")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
