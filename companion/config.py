@@ -139,11 +139,15 @@ class WaterPlaneConfig(Section):
     min_inlier_ratio: float = 0.3
     mirror_margin_m: float = 0.6  # returns this far below the previous plane are mirror images
     gauss_newton_iterations: int = 3
+    surface_sigma_m: float = 0.05  # water-surface / range noise of one boundary point
+    beam_step_deg: float = 0.354  # elevation step between beams (OS1-128: 45 deg / 127)
 
 
 class SatelliteViewConfig(Section):
     cell_m: float = 1.0
-    wake_radius_m: float = 15.0  # returns closer than this (wake, spray, own hull) are dropped
+    wake_radius_m: float = 5.0  # returns closer than this (spray, own hull) are dropped all round
+    wake_rear_radius_m: float = 25.0  # ... and closer than this astern, where the wake trails
+    wake_rear_half_angle_deg: float = 35.0
     max_range_m: float = 150.0
     min_height_m: float = -0.5  # above the water plane; lower returns are water or mirror images
     max_height_m: float = 40.0

@@ -41,7 +41,7 @@ def make_scan(roll_rad, pitch_rad, height_m, walls, x_m=0.0, y_m=0.0, yaw_rad=0.
               wake_radius_m=12.0, noise_m=0.02, seed=0, t_s=0.0, T_vehicle_lidar=T_VEHICLE_LIDAR):
     """Scan of vehicle pose (x, y, height, roll, pitch, yaw) in the map ENU; water at z = 0.
 
-    Water returns only in the wake (behind the vehicle, within wake_radius_m); with calm=True rays that
+    Water returns only in the wake (a V astern, within wake_radius_m); with calm=True rays that
     hit water elsewhere reflect specularly and may return from a wall (a mirror image below water)."""
     rng = np.random.default_rng(seed)
     T_map_lidar = T_from_xyz_rpy(x_m, y_m, height_m, roll_rad, pitch_rad, yaw_rad) @ T_vehicle_lidar
@@ -57,6 +57,7 @@ def make_scan(roll_rad, pitch_rad, height_m, walls, x_m=0.0, y_m=0.0, yaw_rad=0.
     R_v = T_from_xyz_rpy(0, 0, 0, 0, 0, yaw_rad)[:3, :3]
     rel = (np.where(np.isfinite(p_water), p_water, 1e9) - np.array([x_m, y_m, 0.0])) @ R_v
     in_wake = water_first & (np.hypot(rel[:, 0], rel[:, 1]) < wake_radius_m) & (rel[:, 0] < -1.0)
+    in_wake &= np.abs(rel[:, 1]) < 1.5 + 0.3 * np.abs(rel[:, 0])  # a V astern
     rng_m = np.where(in_wake, t_water, rng_m)
     if calm:
         u_m = u * np.array([1.0, 1.0, -1.0])

@@ -57,9 +57,11 @@ def test_mirror_returns_on_calm_water_rejected_with_previous_plane(water_plane):
 
 def _register(walls, x_m, y_m, yaw_rad):
     scan = make_scan(np.radians(2.0), np.radians(-1.0), 0.1, walls, x_m=x_m, y_m=y_m, yaw_rad=yaw_rad, seed=5)
-    plane = WaterPlaneEstimator(WaterPlaneConfig(), T_VEHICLE_LIDAR).estimate(scan)
+    water = WaterPlaneEstimator(WaterPlaneConfig(), T_VEHICLE_LIDAR)
+    returns = water.returns_mask(scan)
+    plane = water.estimate(scan, returns=returns)
     shore = SatelliteView(SatelliteViewConfig(), T_VEHICLE_LIDAR).shoreline_level_m(
-        scan.xyz_lidar_m, plane.roll_rad, plane.pitch_rad, plane.height_m)
+        scan.xyz_lidar_m[returns], plane.roll_rad, plane.pitch_rad, plane.height_m)
     matcher = CoastlineMatcher(ShoreRegistrationConfig(), raster_coastline_points(walls))
     return shore, matcher.register(shore, np.zeros(3))
 

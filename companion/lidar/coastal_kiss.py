@@ -124,10 +124,11 @@ class CoastalKiss:
                 self._T_prev_odom = T_odom_vehicle
         T_pred = sm.latest_pose().matrix()
         with self._timed("water_plane"):
-            plane = self._plane = self._water_plane(scan, T_pred)
+            returns = self.water_plane.returns_mask(scan)
+            plane = self._plane = self._water_plane(scan, returns, T_pred)
         registration = None
         if self.matcher is not None and self._n_scan % self.config.pose_factor_every == 0:
-            registration = self._register(scan, plane, T_pred)
+            registration = self._register(scan.xyz_lidar_m[returns], plane, T_pred)
         with self._timed("smoother"):
             if registration is not None:
                 sm.add_pose(*self._pose_measurement(registration, plane, T_pred))
@@ -138,11 +139,11 @@ class CoastalKiss:
 
     # ----- stages -----------------------------------------------------------------------------------
 
-    def _water_plane(self, scan: LidarScan, T_pred: np.ndarray) -> WaterPlane | None:
+    def _water_plane(self, scan: LidarScan, returns: np.ndarray, T_pred: np.ndarray) -> WaterPlane | None:
         """The scan's plane, with the smoother's prediction as the mirror-rejection prior and gate."""
         roll, pitch, _ = rpy_from_rot(T_pred[:3, :3])
         prior = WaterPlane(roll, pitch, float(T_pred[2, 3]), np.eye(3), 0, 0, 0.0)
-        plane = self.water_plane.estimate(scan, prior)
+        plane = self.water_plane.estimate(scan, prior, returns)
         if plane is None:
             self.stats["water_missing"] += 1
             return None
@@ -154,11 +155,12 @@ class CoastalKiss:
         self.stats["water_fits"] += 1
         return plane
 
-    def _register(self, scan: LidarScan, plane: WaterPlane | None, T_pred: np.ndarray) -> Registration | None:
+    def _register(self, xyz_lidar_m: np.ndarray, plane: WaterPlane | None, T_pred: np.ndarray) -> Registration | None:
+        """Shoreline registration of the scan's (opened) returns, levelled by the plane or prediction."""
         roll, pitch, _ = rpy_from_rot(T_pred[:3, :3])
         level = (plane.roll_rad, plane.pitch_rad, plane.height_m) if plane else (roll, pitch, T_pred[2, 3])
         with self._timed("satellite_view"):
-            shore = self.satellite_view.shoreline_level_m(scan.xyz_lidar_m, *level)
+            shore = self.satellite_view.shoreline_level_m(xyz_lidar_m, *level)
         with self._timed("registration"):
             reg = self.matcher.register(shore, se2_from_T(T_pred))
         self.stats["registrations"] += 1

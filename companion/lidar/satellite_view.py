@@ -1,7 +1,8 @@
 """Simulated satellite view: the shoreline a satellite would see, from one gravity-rectified scan.
 
 The cloud is rotated by the water plane's roll/pitch into the LEVEL frame (vehicle-centred, z up,
-x along the vehicle's heading), collapsed to a 1 m occupancy grid, the wake is gated out by radius,
+x along the vehicle's heading), collapsed to a 1 m occupancy grid, the wake is gated out by radius
+(a small radius all round, a longer one in a sector astern where the wake trails),
 gaps in sparse canopy are closed (dilate then erode) and specks removed by connected-component area
 (an erosion of a 1 m grid would delete the one-cell-thick trace of a distant shore), the exterior
 contours are traced (cv2.findContours) and along radial rays from the sensor only the first contour
@@ -34,7 +35,8 @@ class SatelliteView:
 
     def shoreline_level_m(self, xyz_lidar_m: np.ndarray, roll_rad: float, pitch_rad: float,
                           height_m: float) -> np.ndarray:
-        """(N,2) first-hit shoreline points [m] in the level frame from sensor points (..., 3)."""
+        """(N,2) first-hit shoreline points [m] in the level frame from sensor-frame returns (..., 3)
+        (best the water-plane stage's opened returns mask: isolated crest and spray hits removed)."""
         pts = xyz_lidar_m.reshape(-1, 3).astype(float)
         pts = pts[np.any(pts != 0.0, axis=1)]
         level = level_points_m(transform_points(self.T_vehicle_lidar, pts), roll_rad, pitch_rad, height_m)
@@ -45,7 +47,8 @@ class SatelliteView:
         """Square uint8 grid centred on the vehicle, row = +x cells, col = +y cells (index half = 0)."""
         p = self.params
         r = np.hypot(level_m[:, 0], level_m[:, 1])
-        keep = (r > p.wake_radius_m) & (r < p.max_range_m)
+        astern = np.abs(np.arctan2(level_m[:, 1], -level_m[:, 0])) < np.radians(p.wake_rear_half_angle_deg)
+        keep = (r > p.wake_radius_m) & (r < p.max_range_m) & ~(astern & (r < p.wake_rear_radius_m))
         keep &= (level_m[:, 2] > p.min_height_m) & (level_m[:, 2] < p.max_height_m)
         n = 2 * self._half_cells + 1
         ij = np.floor(level_m[keep, :2] / p.cell_m + 0.5).astype(int) + self._half_cells

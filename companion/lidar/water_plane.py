@@ -61,13 +61,18 @@ class WaterPlaneEstimator:
         self.T_vehicle_lidar = np.asarray(T_vehicle_lidar, dtype=float)
         self._kernel = np.ones((params.morph_kernel_px, params.morph_kernel_px), np.uint8)
 
-    def estimate(self, scan: LidarScan, prior: WaterPlane | None = None) -> WaterPlane | None:
+    def estimate(self, scan: LidarScan, prior: WaterPlane | None = None,
+                 returns: np.ndarray | None = None) -> WaterPlane | None:
         """The plane of this scan, or None when too few consistent water/shore returns are found.
 
-        With a prior (the previous plane or the smoother's prediction), a column holding returns more
-        than mirror_margin_m below it sees specular mirror images of the shore off calm water: its
-        waterline cannot be told from its mirror image, so the whole column is dropped."""
-        candidates = self.boundary_points_vehicle(scan, prior)
+        returns: the scan's returns_mask() when the caller already has it. With a prior (the previous
+        plane or the smoother's prediction), a column holding returns more than mirror_margin_m below
+        it sees specular mirror images of the shore off calm water: its waterline cannot be told from
+        its mirror image, so the whole column is dropped."""
+        mask = self.returns_mask(scan) if returns is None else returns.copy()
+        if prior is not None:
+            mask[:, self.mirror_columns(scan, mask, prior)] = False
+        candidates = self.boundary_points_vehicle(scan, mask)
         p = self.params
         if len(candidates) < p.min_inliers:
             return None
@@ -82,17 +87,19 @@ class WaterPlaneEstimator:
 
     # ----- stages ---------------------------------------------------------------------------------
 
-    def valid_mask(self, scan: LidarScan, prior: WaterPlane | None = None) -> np.ndarray:
-        """(H,W) bool: returns in range, opened, and (with a prior) not in a column with mirror returns."""
+    def returns_mask(self, scan: LidarScan) -> np.ndarray:
+        """(H,W) bool: returns in range, after the morphological opening that deletes isolated returns
+        (spray, single breaking-crest hits)."""
         p = self.params
         valid = (scan.range_m > p.min_range_m) & (scan.range_m < p.max_range_m)
-        if prior is not None:
-            rows, cols = np.nonzero(valid)
-            xyz_v = transform_points(self.T_vehicle_lidar, scan.xyz_lidar_m[rows, cols].astype(float))
-            mirror_cols = np.unique(cols[prior.signed_height_m(xyz_v) < -p.mirror_margin_m])
-            valid[:, mirror_cols] = False
         opened = cv2.morphologyEx(valid.astype(np.uint8), cv2.MORPH_OPEN, self._kernel)
         return opened.astype(bool) & valid
+
+    def mirror_columns(self, scan: LidarScan, mask: np.ndarray, prior: WaterPlane) -> np.ndarray:
+        """Columns holding a return more than mirror_margin_m below the prior plane."""
+        rows, cols = np.nonzero(mask)
+        xyz_v = transform_points(self.T_vehicle_lidar, scan.xyz_lidar_m[rows, cols].astype(float))
+        return np.unique(cols[prior.signed_height_m(xyz_v) < -self.params.mirror_margin_m])
 
     def boundary_rows(self, valid: np.ndarray) -> np.ndarray:
         """(W,) row of the bottom-most valid return per column (-1 where the column has none),
@@ -104,9 +111,9 @@ class WaterPlaneEstimator:
         keep = any_valid & (np.abs(raw - smooth) <= self.params.max_boundary_jump_rows)
         return np.where(keep, raw, -1)
 
-    def boundary_points_vehicle(self, scan: LidarScan, prior: WaterPlane | None = None) -> np.ndarray:
-        """(N,3) vehicle-frame points of the filtered first-return boundary."""
-        rows = self.boundary_rows(self.valid_mask(scan, prior))
+    def boundary_points_vehicle(self, scan: LidarScan, mask: np.ndarray) -> np.ndarray:
+        """(N,3) vehicle-frame points of the filtered first-return boundary of a returns mask."""
+        rows = self.boundary_rows(mask)
         cols = np.flatnonzero(rows >= 0)
         xyz_l = scan.xyz_lidar_m[rows[cols], cols].astype(float)
         return transform_points(self.T_vehicle_lidar, xyz_l)
@@ -115,7 +122,7 @@ class WaterPlaneEstimator:
         """Best (unit up normal, height) of random 3-point planes; a fixed seed makes it repeatable."""
         p = self.params
         rng = np.random.default_rng(p.ransac_seed)
-        idx = np.stack([rng.choice(len(pts), 3, replace=False) for _ in range(p.ransac_iterations)])
+        idx = rng.integers(0, len(pts), size=(p.ransac_iterations, 3))  # repeats give a null normal: dropped
         a, b, c = pts[idx[:, 0]], pts[idx[:, 1]], pts[idx[:, 2]]
         n = np.cross(b - a, c - a)
         norm = np.linalg.norm(n, axis=1)
@@ -133,17 +140,24 @@ class WaterPlaneEstimator:
         return n[best], float(h[best])
 
     def _refine(self, pts: np.ndarray, n: np.ndarray, h: float, n_candidates: int) -> WaterPlane:
-        """Gauss-Newton on r_i = n(roll, pitch) . p_i + h; covariance sigma^2 (J^T J)^-1."""
+        """Weighted Gauss-Newton on r_i = n(roll, pitch) . p_i + h; covariance s^2 (J^T W J)^-1.
+
+        A first return lies somewhere within one beam step above the waterline, so a point at
+        distance r carries a quantisation variance (r * beam_step)^2 / 12 on top of the surface noise:
+        near water returns (wake) weigh more than the far shore's."""
+        p = self.params
+        dist = np.hypot(pts[:, 0], pts[:, 1])
+        w = 1.0 / (p.surface_sigma_m**2 + (dist * np.radians(p.beam_step_deg)) ** 2 / 12.0)
         x = np.array([np.arctan2(n[1], n[2]), np.arcsin(np.clip(-n[0], -1, 1)), h])
-        for _ in range(self.params.gauss_newton_iterations):
+        for _ in range(p.gauss_newton_iterations):
             r, J = _residuals_and_jacobian(pts, x)
-            x = x - np.linalg.solve(J.T @ J, J.T @ r)
+            x = x - np.linalg.solve(J.T @ (w[:, None] * J), J.T @ (w * r))
         r, J = _residuals_and_jacobian(pts, x)
         dof = max(len(pts) - 3, 1)
-        sigma2 = float(r @ r) / dof
-        cov = sigma2 * np.linalg.inv(J.T @ J)
+        scale2 = float(np.sum(w * r**2)) / dof  # about 1 when the noise model fits
+        cov = max(scale2, 1.0) * np.linalg.inv(J.T @ (w[:, None] * J))
         return WaterPlane(float(x[0]), float(x[1]), float(x[2]), cov, len(pts), n_candidates,
-                          float(np.sqrt(sigma2)))
+                          float(np.sqrt(np.mean(r**2))))
 
 
 def _residuals_and_jacobian(pts: np.ndarray, x: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
