@@ -98,8 +98,10 @@ class WaterPlaneEstimator:
     def mirror_columns(self, scan: LidarScan, mask: np.ndarray, prior: WaterPlane) -> np.ndarray:
         """Columns holding a return more than mirror_margin_m below the prior plane."""
         rows, cols = np.nonzero(mask)
-        xyz_v = transform_points(self.T_vehicle_lidar, scan.xyz_lidar_m[rows, cols].astype(float))
-        return np.unique(cols[prior.signed_height_m(xyz_v) < -self.params.mirror_margin_m])
+        n_v = prior.normal_vehicle  # height above the plane = p_v . n_v + h, with p_v = R p_l + t
+        R, t = self.T_vehicle_lidar[:3, :3], self.T_vehicle_lidar[:3, 3]
+        height = scan.xyz_lidar_m[rows, cols] @ (R.T @ n_v) + (t @ n_v + prior.height_m)
+        return np.unique(cols[height < -self.params.mirror_margin_m])
 
     def boundary_rows(self, valid: np.ndarray) -> np.ndarray:
         """(W,) row of the bottom-most valid return per column (-1 where the column has none),
