@@ -2,6 +2,8 @@
 recording where the simulator is available."""
 from __future__ import annotations
 
+import dataclasses
+
 import numpy as np
 import pytest
 from lidar_scenes import T_VEHICLE_LIDAR, make_scan, raster_coastline_points, shore_walls_curved
@@ -125,3 +127,52 @@ def test_smoother_pulls_drifting_odometry_to_water_plane():
     cov = sm.latest_cov_6x6()
     assert cov.shape == (6, 6) and np.all(np.linalg.eigvalsh(cov) > 0)
     assert cov[0, 0] > cov[2, 2]  # x unobserved by the water plane, z observed
+
+
+class _MapOf:
+    """The slice of CoastlineMap that the estimator uses."""
+
+    def __init__(self, walls):
+        self._points = raster_coastline_points(walls)
+
+    def coastline_points_m(self):
+        return self._points
+
+
+@pytest.fixture(scope="module")
+def drive():
+    """12 scans (1.2 s) of a boat rolling past the curved shore, with its true poses."""
+    from companion.frames import T_from_xyz_rpy
+
+    scans, truth = [], []
+    for k in range(12):
+        t = 0.1 * k
+        x, y, yaw = -20.0 + 3.0 * t, -10.0 + t, 0.3
+        roll, pitch, z = np.radians(3 * np.sin(1.3 * t)), np.radians(2 * np.sin(0.9 * t + 1)), 0.2 * np.sin(0.7 * t)
+        scans.append(make_scan(roll, pitch, z, CURVED, x_m=x, y_m=y, yaw_rad=yaw, seed=k, t_s=t))
+        truth.append(T_from_xyz_rpy(x, y, z, roll, pitch, yaw))
+    return scans, truth
+
+
+def test_coastal_kiss_estimates_with_bad_input(drive):
+    from companion.config import CoastalKissConfig
+    from companion.lidar.coastal_kiss import get_estimator
+
+    scans, truth = drive
+    est = get_estimator(CoastalKissConfig(pose_factor_every=5), _MapOf(CURVED), T_VEHICLE_LIDAR)
+    assert est.add_scan(scans[0]) == [] and est.stats["scans_before_initialize"] == 1
+    est.initialize(scans[0].t_s, truth[0])
+    broken = dataclasses.replace(scans[1], range_m=np.full_like(scans[1].range_m, np.nan))
+    outputs = []
+    for k, scan in enumerate(scans):
+        outputs += est.add_scan(scan)
+        if k == 1:
+            assert est.add_scan(broken) == []
+    assert est.stats["scans_bad"] == 1 and len(outputs) == len(scans)
+    assert est.stats["registrations_accepted"] >= 2 and est.stats["water_fits"] >= 10
+    for e, T in zip(outputs, truth):
+        assert np.linalg.norm(e.T_map_vehicle[:3, 3] - T[:3, 3]) < 0.5
+        assert abs(e.T_map_vehicle[2, 3] - T[2, 3]) < 0.1
+        assert e.cov_6x6.shape == (6, 6) and np.all(np.linalg.eigvalsh(e.cov_6x6) > 0)
+        assert 0 <= e.quality <= 100
+    assert set(est.stats["timing_ms"]) >= {"total", "odometry", "water_plane", "smoother"}
