@@ -4,8 +4,9 @@
         [--recordings DIR] [--out bench/results/lidar.json]
 
 For each preset the recording is generated once with `companion sim` (kept under --recordings), then
-replayed in the three modes (coastal-kiss, water-plane, kiss-icp) through companion.replay, one after
-the other on the same machine. Prints the tables and writes JSON.
+replayed once through companion.replay.run_estimators: Coastal-KISS, the water-plane mode beside it on
+the same KISS-ICP output, and plain KISS-ICP as that odometry alone, so all three and their latencies
+come from one pass on the same machine load. Prints the tables and writes JSON.
 """
 from __future__ import annotations
 
@@ -15,7 +16,6 @@ import os
 import platform
 import subprocess
 import sys
-import time
 from pathlib import Path
 
 import numpy as np
@@ -23,7 +23,10 @@ import numpy as np
 from companion.config import CoastalKissConfig
 from companion.eval.metrics import evaluate
 from companion.frames import rpy_from_rot
-from companion.replay import STAGES, ReplayResult, interpolate_pose, replay
+from companion.eval.trajectory import Trajectory
+from companion.lidar.coastal_kiss import get_estimator
+from companion.lidar.odometry import SharedOdometry
+from companion.replay import STAGES, ReplayResult, T_vehicle_lidar, interpolate_pose, run_estimators
 
 ROOT = Path(__file__).resolve().parents[1]
 MODES = ("coastal-kiss", "water-plane", "kiss-icp")
@@ -65,6 +68,7 @@ def water_plane_errors(result: ReplayResult) -> dict:
 
 
 def latency(result: ReplayResult) -> dict:
+    """median / p95 / max per stage over the scans where the stage ran, KISS-ICP's share, real-time factor."""
     out = {}
     for stage in STAGES:
         ms = np.array([r[f"{stage}_ms"] for r in result.timing_rows])
@@ -72,35 +76,49 @@ def latency(result: ReplayResult) -> dict:
         out[stage] = {"median_ms": float(np.median(ran)) if len(ran) else 0.0,
                       "p95_ms": float(np.percentile(ran, 95)) if len(ran) else 0.0,
                       "max_ms": float(ran.max()) if len(ran) else 0.0, "runs": int(len(ran))}
-    out["real_time_factor"] = result.span_s / result.wall_s
+    total = np.array([r["total_ms"] for r in result.timing_rows])
+    odom = np.array([r["odometry_ms"] for r in result.timing_rows])
+    out["ratio_to_kiss_icp_median"] = float(np.median(total) / np.median(odom))
+    out["ratio_to_kiss_icp_sum"] = float(total.sum() / odom.sum())
+    out["real_time_factor"] = float(result.span_s / (1e-3 * total.sum()))
     return out
 
 
-def error_trend(result: ReplayResult) -> dict:
+def error_trend(est: Trajectory, truth: Trajectory) -> dict:
     """Horizontal error in the first and last thirds of the run: bounded error shows no growth."""
-    est = result.trajectory
-    err = np.array([np.linalg.norm(T[:2, 3] - interpolate_pose(result.truth, t)[:2, 3]) for t, T in zip(est.t_s, est.T)])
-    n = len(err) // 3
+    err = np.array([np.linalg.norm(T[:2, 3] - interpolate_pose(truth, t)[:2, 3]) for t, T in zip(est.t_s, est.T)])
+    n = max(len(err) // 3, 1)
     return {"first_third_rms_m": float(np.sqrt(np.mean(err[:n] ** 2))),
             "last_third_rms_m": float(np.sqrt(np.mean(err[-n:] ** 2))), "max_m": float(err.max())}
 
 
 def bench_preset(preset: str, recordings: Path, duration_s: float | None) -> dict:
-    rec = ensure_recording(preset, recordings, duration_s)
-    row = {"recording": str(rec), "duration_s": duration_s or "full"}
-    for mode in MODES:
-        t0 = time.perf_counter()
-        result = replay(rec, CoastalKissConfig(mode=mode), progress=sys.stderr.isatty())
-        metrics = evaluate(result.trajectory, result.truth, align=False)
-        row[mode] = {"ate": metrics, "latency": latency(result), "stats": result.stats, "span_s": result.span_s,
-                     "error_trend": error_trend(result), "wall_s": time.perf_counter() - t0}
-        if mode == "water-plane":
-            row["water_plane"] = water_plane_errors(result)
+    """One pass over the recording: Coastal-KISS, and beside it the water-plane mode on the same
+    KISS-ICP output (SharedOdometry); plain KISS-ICP is that odometry composed onto the initial pose."""
+    from drivers.recording import open_recording
+
+    rec = open_recording(ensure_recording(preset, recordings, duration_s))
+    T_vl = T_vehicle_lidar(rec)
+    full = get_estimator(CoastalKissConfig(mode="coastal-kiss"), rec.coastline_map(), T_vl)
+    water = get_estimator(CoastalKissConfig(mode="water-plane"), None, T_vl)
+    water.odometry = SharedOdometry(full.odometry)
+    results = run_estimators(rec, {"coastal-kiss": full, "water-plane": water}, duration_s, sys.stderr.isatty())
+    ck = results["coastal-kiss"]
+    trajectories = {
+        "coastal-kiss": ck.trajectory,
+        "water-plane": results["water-plane"].trajectory,
+        "kiss-icp": Trajectory(ck.trajectory.t_s, np.array([e.diagnostics["T_map_vehicle_odometry"] for e in ck.estimates])),
+    }
+    row = {"recording": str(ensure_recording(preset, recordings, duration_s)),
+           "replayed_s": ck.span_s, "scans": len(ck.estimates), "wall_s": ck.wall_s}
+    for mode, traj in trajectories.items():
+        metrics = evaluate(traj, ck.truth, align=False)
+        row[mode] = {"ate": metrics, "error_trend": error_trend(traj, ck.truth)}
         print(f"  {preset} {mode}: T_xy {metrics['T_xy_m']:.2f} m, T_z {metrics['T_z_m']:.2f} m, "
-              f"R {metrics['R_deg']:.2f} deg, {result.span_s:.0f} s in {result.wall_s:.0f} s", flush=True)
-    ck, kiss = row["coastal-kiss"]["latency"], row["kiss-icp"]["latency"]
-    row["cost_ratio_vs_kiss_icp"] = ck["total"]["median_ms"] / kiss["total"]["median_ms"]
-    row["cost_ratio_within_run"] = ck["total"]["median_ms"] / ck["odometry"]["median_ms"]
+              f"R {metrics['R_deg']:.2f} deg", flush=True)
+    row["latency"] = latency(ck)
+    row["stats"] = {"coastal-kiss": ck.stats, "water-plane": results["water-plane"].stats}
+    row["water_plane"] = water_plane_errors(results["water-plane"])
     return row
 
 
@@ -123,15 +141,14 @@ def print_tables(results: dict) -> None:
               f"{w['pitch_deg_mean']:+.2f} +- {w['pitch_deg_std']:.2f} deg, heave {w['heave_m_mean']:+.3f} +- "
               f"{w['heave_m_std']:.3f} m  ({w['n']}/{w['scans']}; paper roll std "
               f"{PAPER.get(preset, {}).get('roll_std_deg')} deg)")
-    print("\nLatency per scan [ms] median / p95 / max (coastal-kiss run; kiss-icp run total for the ratio)")
+    print("\nLatency per scan [ms] median / p95 / max (KISS-ICP alone = the odometry stage of the same run)")
     for preset, row in results.items():
-        lat = row["coastal-kiss"]["latency"]
-        parts = [f"{s} {lat[s]['median_ms']:.1f}/{lat[s]['p95_ms']:.1f}/{lat[s]['max_ms']:.1f}" for s in STAGES]
-        kt = row["kiss-icp"]["latency"]["total"]
-        print(f"{preset:10s} " + ", ".join(parts))
-        print(f"{'':10s} kiss-icp alone {kt['median_ms']:.1f}/{kt['p95_ms']:.1f}/{kt['max_ms']:.1f}; ratio "
-              f"{row['cost_ratio_vs_kiss_icp']:.2f} (vs separate run), {row['cost_ratio_within_run']:.2f} (total/odometry "
-              f"in the same run); real-time factor {lat['real_time_factor']:.2f}")
+        lat = row["latency"]
+        print(f"{preset:10s} " + ", ".join(
+            f"{s} {lat[s]['median_ms']:.1f}/{lat[s]['p95_ms']:.1f}/{lat[s]['max_ms']:.1f}" for s in STAGES))
+        print(f"{'':10s} total / KISS-ICP: {lat['ratio_to_kiss_icp_median']:.2f} (medians), "
+              f"{lat['ratio_to_kiss_icp_sum']:.2f} (sums); real-time factor {lat['real_time_factor']:.2f}; "
+              f"{row['scans']} scans, {row['replayed_s']:.0f} s replayed")
 
 
 def main(argv: list[str] | None = None) -> int:

@@ -128,7 +128,7 @@ class MavlinkConfig(Section):
 class WaterPlaneConfig(Section):
     min_range_m: float = 2.0  # hull / deck self-returns closer than this are ignored
     max_range_m: float = 150.0
-    morph_kernel_px: int = 3  # opening of the return mask (odd, in pixels)
+    min_neighbours: int = Field(2, ge=0, le=8)  # a return with fewer returns around it is isolated noise
     median_window_cols: int = 9  # 1-D median along the columns (odd)
     max_boundary_jump_rows: int = 3  # a column whose raw boundary is further from the median is dropped
     ransac_iterations: int = 120

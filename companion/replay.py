@@ -36,7 +36,7 @@ class ReplayResult:
     timing_rows: list[dict]
     stats: dict
     truth: Trajectory
-    wall_s: float
+    wall_s: float  # the whole pass: reading the recording and every estimator run beside this one
     span_s: float  # recording time covered by the scans replayed
     meta: dict = field(default_factory=dict)
 
@@ -61,37 +61,54 @@ def interpolate_pose(truth: Trajectory, t_s: float) -> np.ndarray:
 def replay(recording_dir, config: CoastalKissConfig, duration_s: float | None = None,
            progress: bool = True) -> ReplayResult:
     """Run one estimator mode over a recording (the first duration_s seconds of scans when given)."""
-    from drivers.recording import open_recording
+    from drivers.recording import open_recording  # imported here: `companion --help` works without it
 
     rec = open_recording(recording_dir)
-    T_vehicle_lidar = np.asarray(rec.meta.streams.lidar.T_vehicle_sensor, dtype=float)
-    coastline_map = rec.coastline_map() if config.mode == "coastal-kiss" else None
-    estimator = get_estimator(config, coastline_map, T_vehicle_lidar)
+    estimator = get_estimator(config, rec.coastline_map() if config.mode == "coastal-kiss" else None,
+                              T_vehicle_lidar(rec))
+    return run_estimators(rec, {config.mode: estimator}, duration_s, progress)[config.mode]
+
+
+def T_vehicle_lidar(rec) -> np.ndarray:
+    return np.asarray(rec.meta.streams.lidar.T_vehicle_sensor, dtype=float)
+
+
+def run_estimators(rec, estimators: dict, duration_s: float | None = None,
+                   progress: bool = True) -> dict[str, ReplayResult]:
+    """Feed every scan of an open recording to each estimator in turn (dict order), all initialised
+    from the truth pose at the first scan; per-estimator results with per-scan timing rows."""
     truth = Trajectory(*rec.truth())
-    estimates, rows = [], []
+    estimates = {name: [] for name in estimators}
+    rows = {name: [] for name in estimators}
     t_first = None
     total = rec.meta.duration_s if duration_s is None else min(duration_s, rec.meta.duration_s)
-    bar = tqdm(total=round(total, 1), unit="s", disable=not progress, desc=config.mode)
+    bar = tqdm(total=round(total, 1), unit="s", disable=not progress, desc="+".join(estimators))
     wall0 = time.perf_counter()
     for scan in rec.lidar_scans():
         if t_first is None:
-            t_first = scan.t_s
-            t_init = float(scan.column_t_s[-1])
-            estimator.initialize(t_init, interpolate_pose(truth, t_init))
+            t_first, t_init = scan.t_s, float(scan.column_t_s[-1])
+            for estimator in estimators.values():
+                estimator.initialize(t_init, interpolate_pose(truth, t_init))
         if duration_s is not None and scan.t_s - t_first > duration_s:
             break
-        out = estimator.add_scan(scan)
-        estimates.extend(out)
-        timing = estimator.stats["timing_ms"]
-        rows.append({"t_s": scan.t_s, "n_points": estimator.odometry.last_n_points,
-                     "quality": out[-1].quality if out else 0,
-                     **{f"{s}_ms": round(timing.get(s, 0.0), 3) for s in STAGES}})
+        for name, estimator in estimators.items():
+            out = estimator.add_scan(scan)
+            estimates[name].extend(out)
+            timing = estimator.stats["timing_ms"]
+            rows[name].append({"t_s": scan.t_s, "n_points": estimator.odometry.last_n_points,
+                               "quality": out[-1].quality if out else 0,
+                               **{f"{s}_ms": round(timing.get(s, 0.0), 3) for s in STAGES}})
         bar.update(round(min(scan.t_s - t_first, total) - bar.n, 1))
     bar.close()
     wall_s = time.perf_counter() - wall0
-    span_s = (rows[-1]["t_s"] - rows[0]["t_s"] + 0.1) if rows else 0.0
-    stats = {k: v for k, v in estimator.stats.items() if k != "timing_ms"}
-    return ReplayResult(estimates, rows, stats, truth, wall_s, span_s, {"preset": getattr(rec.meta, "preset", "")})
+    results = {}
+    for name, estimator in estimators.items():
+        r = rows[name]
+        span_s = (r[-1]["t_s"] - r[0]["t_s"] + 0.1) if r else 0.0
+        stats = {k: v for k, v in estimator.stats.items() if k != "timing_ms"}
+        results[name] = ReplayResult(estimates[name], r, stats, truth, wall_s, span_s,
+                                     {"preset": getattr(rec.meta, "preset", "")})
+    return results
 
 
 def write_outputs(result: ReplayResult, out: Path) -> None:

@@ -87,12 +87,17 @@ class CoastalKiss:
         with self._timed("total"):
             with self._timed("odometry"):
                 T_odom_vehicle = self.odometry.register(scan)
+            if self._initial is not None:
+                self._T_map_odom = self._initial[1] @ invert_T(T_odom_vehicle)
+            T_odometry = self._T_map_odom @ T_odom_vehicle
             if self.config.mode == "kiss-icp":
-                T, cov = self._odometry_only(T_odom_vehicle)
+                self._initial = None
+                T, cov = T_odometry, self._odometry_cov(T_odometry)
             else:
                 T, cov = self._fused(t_s, scan, T_odom_vehicle)
         self._n_scan += 1
         estimate = self._estimate(t_s, T, cov)
+        estimate.diagnostics["T_map_vehicle_odometry"] = T_odometry  # KISS-ICP alone, same run
         if self._plane is not None:
             mid_s = 0.5 * float(scan.column_t_s[0] + scan.column_t_s[-1])
             estimate.diagnostics["water_plane"] = {"t_s": mid_s, "roll_rad": self._plane.roll_rad,
@@ -101,15 +106,12 @@ class CoastalKiss:
 
     # ----- modes ------------------------------------------------------------------------------------
 
-    def _odometry_only(self, T_odom_vehicle: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-        if self._initial is not None:
-            self._T_map_odom = self._initial[1] @ invert_T(T_odom_vehicle)
-            self._initial = None
-        T = self._T_map_odom @ T_odom_vehicle
+    def _odometry_cov(self, T: np.ndarray) -> np.ndarray:
+        """kiss-icp mode: a horizontal sigma that grows with the distance travelled."""
         if self._last_output is not None:
             self._distance_m += float(np.linalg.norm(T[:3, 3] - self._last_output[1][:3, 3]))
         s = 0.1 + ODOM_DRIFT_PER_M * self._distance_m
-        return T, np.diag([s**2, s**2, s**2, 1e-4, 1e-4, (s / 100.0) ** 2])
+        return np.diag([s**2, s**2, s**2, 1e-4, 1e-4, (s / 100.0) ** 2])
 
     def _fused(self, t_s: float, scan: LidarScan, T_odom_vehicle: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         sm = self.smoother

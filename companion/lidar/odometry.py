@@ -57,3 +57,19 @@ def kiss_config(params: LidarOdometryConfig) -> KISSConfig:
         registration=RegistrationConfig(max_num_iterations=params.max_iterations, max_num_threads=params.max_threads),
         adaptive_threshold=AdaptiveThresholdConfig(),
     )
+
+
+class SharedOdometry:
+    """Another LidarOdometry's result for the same scan, registered once: lets a second fusion mode
+    run beside the first over a single KISS-ICP (benchmarks compare modes in one pass). The owner
+    must register each scan before this one is asked."""
+
+    def __init__(self, owner: LidarOdometry):
+        self.owner = owner
+
+    @property
+    def last_n_points(self) -> int:
+        return self.owner.last_n_points
+
+    def register(self, scan: LidarScan) -> np.ndarray:
+        return self.owner.T_vehicle_lidar @ self.owner.kiss.last_pose @ self.owner._T_lidar_vehicle

@@ -1,8 +1,8 @@
 """Water-plane estimation from one Ouster range image: the vehicle's roll, pitch and height above water.
 
-Pipeline (paper, LiDAR ground plane on water): optional rejection of specular mirror returns below the
-previous water plane; morphological filtering of the return mask (erosion then dilation: an opening of
-the valid-return mask, i.e. a closing of the no-return mask, which deletes small isolated returns);
+Pipeline (paper, LiDAR ground plane on water): morphological filtering of the return mask that deletes
+small isolated returns (a neighbour-count erosion: a plain 3x3 opening would also erase the sparse
+wake); with a previous plane, rejection of the columns that hold specular mirror returns below it;
 bottom-up first valid return per column; 1-D circular median filter of that boundary along the
 columns; back-projection through the scan's xyz; RANSAC plane fit (deterministic) and a Gauss-Newton
 refinement in (roll, pitch, height) whose covariance comes from the inlier residuals.
@@ -59,7 +59,7 @@ class WaterPlaneEstimator:
     def __init__(self, params: WaterPlaneConfig, T_vehicle_lidar: np.ndarray):
         self.params = params
         self.T_vehicle_lidar = np.asarray(T_vehicle_lidar, dtype=float)
-        self._kernel = np.ones((params.morph_kernel_px, params.morph_kernel_px), np.uint8)
+        self._kernel = np.ones((3, 3), np.int16)
 
     def estimate(self, scan: LidarScan, prior: WaterPlane | None = None,
                  returns: np.ndarray | None = None) -> WaterPlane | None:
@@ -88,12 +88,14 @@ class WaterPlaneEstimator:
     # ----- stages ---------------------------------------------------------------------------------
 
     def returns_mask(self, scan: LidarScan) -> np.ndarray:
-        """(H,W) bool: returns in range, after the morphological opening that deletes isolated returns
-        (spray, single breaking-crest hits)."""
+        """(H,W) bool: returns in range with at least min_neighbours returns among their 8 neighbours
+        in the range image: isolated returns (spray, single crest hits) go, while the sparse but
+        contiguous wake and the shore stay (a full opening would erase a wake of 50 % returns)."""
         p = self.params
         valid = (scan.range_m > p.min_range_m) & (scan.range_m < p.max_range_m)
-        opened = cv2.morphologyEx(valid.astype(np.uint8), cv2.MORPH_OPEN, self._kernel)
-        return opened.astype(bool) & valid
+        v = valid.astype(np.uint8)
+        neighbours = cv2.filter2D(v, cv2.CV_16S, self._kernel, borderType=cv2.BORDER_CONSTANT) - v
+        return valid & (neighbours >= p.min_neighbours)
 
     def mirror_columns(self, scan: LidarScan, mask: np.ndarray, prior: WaterPlane) -> np.ndarray:
         """Columns holding a return more than mirror_margin_m below the prior plane."""
