@@ -10,6 +10,10 @@ Partial scans (missing columns from dropped packets, or a capture that ends mid-
 detected from the column status, counted, and passed on with complete=False, never as whole.
 Bad input (missing file, truncated capture, metadata that does not match the packets) ends the
 stream with a log line and a counter; nothing here raises on bad data.
+
+Two ouster-sdk 1.0.1 binding modules are used directly: the pcap record handle (pcap.record only
+takes a finite iterable, the writer streams scan by scan) and the sensor client's Sensor and
+ClientEventType (no public alias).
 """
 from __future__ import annotations
 
@@ -156,10 +160,11 @@ class FrameAssembler:
             skipped = (frame_id - self._last_frame_id - 1) % (self.packet_format.max_frame_id + 1)
             if 0 < skipped < 1000:
                 packets_per_frame = self.info.w // self.packet_format.columns_per_packet
+                self.counters["frame_gaps"] += 1
                 self.counters["dropped_frames"] += skipped
                 self.counters["dropped_packets"] += skipped * packets_per_frame
-                _warn_every(self.counters["dropped_frames"], "%s: %d whole frames missing before frame %d",
-                            self.name, skipped, frame_id)
+                _warn_every(self.counters["frame_gaps"], "%s: %d whole frames missing before frame %d "
+                            "(%d gaps so far)", self.name, skipped, frame_id, self.counters["frame_gaps"])
         self._last_frame_id = frame_id
 
 
@@ -237,7 +242,7 @@ class ScanReader:
     """Iterate the LidarScans of a pcap (+ metadata JSON) or an OSF file.
 
     `counters` (collections.Counter): scans, partial_scans, cut_off_scans, empty_frames,
-    lidar_packets, dropped_packets, dropped_frames, bad_packets, crc_errors, open_errors,
+    lidar_packets, dropped_packets, dropped_frames, frame_gaps, bad_packets, crc_errors, open_errors,
     read_errors, metadata_mismatch. `healthy` is False after a problem that lost data.
     `clock="sensor"` gives times from the column timestamps (the simulator writes the recording's
     clock there); `clock="capture"` maps them onto the pcap capture (host) clock.
@@ -246,6 +251,8 @@ class ScanReader:
     def __init__(self, path: str | Path, metadata_path: str | Path | None = None, clock: str = "sensor"):
         self.path = Path(path)
         self.metadata_path = Path(metadata_path) if metadata_path else self.path.with_suffix(".json")
+        if clock not in ("sensor", "capture"):
+            raise ValueError(f"clock must be 'sensor' or 'capture', got {clock!r}")
         self.clock = clock
         self.counters: collections.Counter = collections.Counter()
         self.info: core.SensorInfo | None = None
@@ -335,9 +342,10 @@ class ScanReader:
         source.close()
 
 
-def read_scans(path: str | Path, metadata_path: str | Path | None = None) -> Iterator[LidarScan]:
+def read_scans(path: str | Path, metadata_path: str | Path | None = None,
+               clock: str = "sensor") -> Iterator[LidarScan]:
     """The LidarScans of a pcap (metadata defaults to PATH.json) or an OSF file; see ScanReader."""
-    return iter(ScanReader(path, metadata_path))
+    return iter(ScanReader(path, metadata_path, clock))
 
 
 def _last_column_time_ns(packet: core.LidarPacket) -> int:
@@ -437,6 +445,7 @@ class OusterUdpSource:
         self.healthy = False
         self.info: core.SensorInfo | None = None
         self.latency_s = float("nan")
+        self.clock_offset_s = float("nan")  # host-monotonic minus sensor clock
         self._queue: asyncio.Queue | None = None
         self._stop = threading.Event()
         self._thread: threading.Thread | None = None
@@ -461,7 +470,8 @@ class OusterUdpSource:
         if self._thread is None:
             self._start(asyncio.get_running_loop())
         scan = await self._queue.get()
-        if scan is None:
+        if scan is None:  # the reader thread has ended
+            self._join()
             raise StopAsyncIteration
         return scan
 
@@ -505,7 +515,9 @@ class OusterUdpSource:
                     self.healthy = True
                 clock.observe(arrival_s, _last_column_time_ns(packet) * 1e-9)
                 frame = assembler.add(packet)
-                scan = converter.convert(frame, clock.end_scan()) if frame is not None else None
+                if frame is not None:
+                    self.clock_offset_s = clock.end_scan()
+                scan = converter.convert(frame, self.clock_offset_s) if frame is not None else None
                 if scan is not None:
                     self.latency_s = time.monotonic() - arrival_s
                     emit(scan)
@@ -521,6 +533,18 @@ class OusterUdpSource:
         self.counters["dropped_by_client"] = source.dropped_packets
 
     def close(self) -> None:
+        """Stop reading; returns once the reader thread has closed the sensor source."""
         self._stop.set()
+        self._join()
+
+    def _join(self, timeout_s: float = 10.0) -> None:
+        # A daemon thread still inside the SDK at interpreter exit aborts the process: always join.
         if self._thread is not None:
-            self._thread.join(timeout=2.0)
+            self._thread.join(timeout_s)
+            if self._thread.is_alive():
+                log.error("%s: reader thread did not stop within %.0f s", self.name, timeout_s)
+
+
+def get_lidar_source(config) -> OusterUdpSource:
+    """The live source for a `companion.config.LidarSensor` section."""
+    return OusterUdpSource(config)
