@@ -121,6 +121,20 @@ class MavlinkConfig(Section):
     ekf_source_set_gps: int = Field(1, ge=1, le=3)
     signing: Signing = Signing()
     initial_pose: InitialPose = InitialPose()
+    # daemon/output additions (helper "daemon"):
+    lost_action: Literal["stop", "quality"] = "stop"  # estimator lost: stop sending, or send quality -1
+    max_propagation_s: float = Field(1.0, gt=0, le=5.0)  # output stops this long after the last estimate
+    origin_wait_gps_s: float = Field(5.0, ge=0)  # with GPS, give the autopilot this long to set its own origin
+    gps_recover_s: float = Field(3.0, ge=0)  # GPS must stay good this long before switching back to it
+
+
+class DaemonConfig(Section):
+    """The asyncio shell around drivers, estimators and the MAVLink output (helper "daemon")."""
+
+    status_interval_s: float = Field(5.0, gt=0)
+    estimator_timeout_s: float = Field(2.0, gt=0)  # no estimate this long: the estimator is unhealthy
+    max_restarts: int = Field(5, ge=0)  # a task that crashes more often than this is given up
+    recordings_dir: Path = Path("/var/lib/coastal-companion/recordings")
 
 
 class EstimatorConfig(Section):
@@ -138,6 +152,7 @@ class Config(Section):
     sensors: Sensors = Sensors()
     estimator: EstimatorConfig = EstimatorConfig()
     mavlink: MavlinkConfig = MavlinkConfig()
+    daemon: DaemonConfig = DaemonConfig()
     logging: LoggingConfig = LoggingConfig()
 
     @field_validator("sensors")

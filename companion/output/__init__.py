@@ -1,0 +1,1 @@
+"""The autopilot side: steady-rate pose propagation and MAVLink external-navigation output."""
