@@ -1,0 +1,1 @@
+"""Autopilot emulator and ArduPilot SITL support for tests and `companion demo`."""
