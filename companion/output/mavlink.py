@@ -22,6 +22,7 @@ from pathlib import Path
 from typing import Callable
 
 import numpy as np
+from scipy.spatial.transform import Rotation
 
 os.environ.setdefault("MAVLINK20", "1")  # before mavutil picks its dialect
 from pymavlink import mavutil  # noqa: E402
@@ -39,6 +40,7 @@ from companion.frames import (  # noqa: E402
     heading_ned_to_yaw_enu,
     make_T,
     rot_from_rpy,
+    rpy_from_rot,
 )
 from companion.output.propagate import PropagatedPose  # noqa: E402
 
@@ -91,8 +93,6 @@ def pose_covariance_urt(cov_6x6_map_flu: np.ndarray) -> list[float]:
 
 def quaternion_wxyz(R: np.ndarray) -> list[float]:
     """Unit quaternion (w, x, y, z) of a rotation matrix."""
-    from scipy.spatial.transform import Rotation
-
     x, y, z, w = Rotation.from_matrix(R).as_quat()
     return [float(w), float(x), float(y), float(z)]
 
@@ -410,8 +410,6 @@ class MavlinkOutput:
                 usec, MAV_FRAME_LOCAL_FRD, MAV_FRAME_BODY_FRD, *map(float, p_ned), quaternion_wxyz(R_ned_frd),
                 *map(float, v_frd), *map(float, w_frd), cov, vel_cov, pose.reset_counter,
                 mavlink.MAV_ESTIMATOR_TYPE_LIDAR, quality)]
-        from companion.frames import rpy_from_rot
-
         roll, pitch, yaw = rpy_from_rot(R_ned_frd)
         v_ned = enu_to_ned(pose.velocity_map_mps)
         return [

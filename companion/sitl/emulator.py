@@ -27,6 +27,7 @@ from dataclasses import dataclass, field
 from typing import Callable
 
 import numpy as np
+from scipy.spatial.transform import Rotation
 
 os.environ.setdefault("MAVLINK20", "1")
 from pymavlink import mavutil  # noqa: E402
@@ -72,8 +73,6 @@ class ExternalNavSample:
 
 
 def _rotation_from_q(q_wxyz) -> np.ndarray:
-    from scipy.spatial.transform import Rotation
-
     w, x, y, z = q_wxyz
     return Rotation.from_quat([x, y, z, w]).as_matrix()
 
@@ -154,7 +153,8 @@ class AutopilotRules:
             out.append(mavlink.MAVLink_statustext_message(mavlink.MAV_SEVERITY_INFO, EKF3_READY_TEXT.encode()))
             truth = self.truth(now_s) if self.truth else None
             if self.gps_enabled and truth is not None:
-                self._accept_origin(GeodeticOrigin(truth.lat_deg, truth.lon_deg, truth.alt_m), now_s, "gps")
+                origin = GeodeticOrigin(float(truth.lat_deg), float(truth.lon_deg), float(truth.alt_m))
+                self._accept_origin(origin, now_s, "gps")
         if self._every("heartbeat", now_s, 1.0):
             out.append(mavlink.MAVLink_heartbeat_message(
                 mavlink.MAV_TYPE_SURFACE_BOAT, mavlink.MAV_AUTOPILOT_ARDUPILOTMEGA, 0, 0, mavlink.MAV_STATE_STANDBY, 3))
@@ -219,8 +219,6 @@ class AutopilotRules:
             np.array([msg.vx, msg.vy, msg.vz]), msg.reset_counter, msg.quality, msg.pose_covariance[0]), now_s)
 
     def _on_vision_position(self, msg, now_s: float) -> None:
-        from scipy.spatial.transform import Rotation
-
         x, y, z, w = Rotation.from_euler("ZYX", [msg.yaw, msg.pitch, msg.roll]).as_quat()
         self._accept_sample(ExternalNavSample(
             now_s, msg.usec, np.array([msg.x, msg.y, msg.z]), np.array([w, x, y, z]), np.zeros(3),
@@ -340,8 +338,13 @@ class AutopilotEmulator:
                         self.rejected[str(getattr(msg, "reason", "bad"))] += 1
                     else:
                         self.rules.handle(msg, time.monotonic())
-            with self._lock:
-                out = self.rules.tick(time.monotonic())
+            try:
+                with self._lock:
+                    out = self.rules.tick(time.monotonic())
+            except Exception:  # a faulty truth callable must not kill the autopilot
+                log.exception("emulator tick failed")
+                self.rejected["tick_error"] += 1
+                out = []
             for m in out:
                 if self.conn.clients:
                     self.conn.mav.send(m)
