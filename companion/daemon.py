@@ -143,21 +143,20 @@ def sim_inputs(preset: str, config: Config) -> Inputs:
 
 
 def live_inputs(config: Config) -> Inputs:
-    """Live sensors: the SBG IMU through drivers.sbg; the Ouster through drivers.ouster's live source."""
+    """Live sensors: the SBG IMU (drivers.sbg) and the Ouster over UDP (drivers.ouster)."""
+    from companion.coastline_map import get_coastline_map
+
     sources = []
     if config.sensors.imu.enabled:
-        from drivers.sbg import SbgSerialSource
+        from drivers.sbg import get_sbg_source
 
-        sources.append(lambda: SbgSerialSource(config.sensors.imu))
+        sources.append(lambda: get_sbg_source(config.sensors.imu))
     if config.sensors.lidar.enabled:
-        try:
-            from drivers.ouster import LiveScanSource  # provided by the drivers part
-        except ImportError:
-            log.error("no live Ouster source in drivers.ouster: running without LiDAR (output stays lost)")
-        else:
-            sources.append(lambda: LiveScanSource(config.sensors.lidar))
+        from drivers.ouster import OusterUdpSource
+
+        sources.append(lambda: OusterUdpSource(config.sensors.lidar))
     return Inputs(measurements=lambda: merge_async([make() for make in sources]), paced=False, finite=False,
-                  coastline_map=_load_map(config), T_vehicle_lidar=config.sensors.lidar.T_vehicle_sensor.matrix(),
+                  coastline_map=get_coastline_map(config), T_vehicle_lidar=config.sensors.lidar.T_vehicle_sensor.matrix(),
                   T_vehicle_imu=config.sensors.imu.T_vehicle_sensor.matrix())
 
 
@@ -184,19 +183,6 @@ async def merge_async(sources: list) -> AsyncIterator:
     finally:
         for t in tasks:
             t.cancel()
-
-
-def _load_map(config: Config):
-    path = config.map.path
-    if path is None:
-        return None
-    from companion.coastline_map import CoastlineMap
-
-    o = config.origin
-    origin = GeodeticOrigin(o.lat_deg, o.lon_deg, o.alt_m)
-    if path.suffix.lower() in (".tif", ".tiff"):
-        return CoastlineMap.from_geotiff(path, origin)
-    return CoastlineMap.from_geojson(path, origin, resolution_m=config.map.resolution_m)
 
 
 def _truth_lookup(t_s: np.ndarray, T: np.ndarray) -> Callable[[float], np.ndarray | None]:
@@ -261,7 +247,8 @@ class EstimatorWorker:
             except Exception as exc:
                 result, error = None, exc
             self.compute_s.append(time.perf_counter() - t0)
-            loop.call_soon_threadsafe(self._done, future, result, error)
+            with contextlib.suppress(RuntimeError):  # the loop closed while this job ran (shutdown)
+                loop.call_soon_threadsafe(self._done, future, result, error)
 
     def _done(self, future: asyncio.Future, result, error) -> None:
         self.busy = False
