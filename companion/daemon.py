@@ -78,42 +78,50 @@ class Inputs:
     T_vehicle_imu: np.ndarray | None = None
     truth: Callable[[float], np.ndarray | None] | None = None  # data time -> T_map_vehicle (sim/replay)
     origin: GeodeticOrigin | None = None  # map origin when the data brings its own
-    close: Callable[[], None] = lambda: None
 
 
 async def iterate_in_thread(iterable: Iterable, maxsize: int = 64) -> AsyncIterator:
-    """Run a blocking iterator (file decoding, simulation) in a daemon thread, yield its items here."""
+    """Run a blocking iterator (file decoding, simulation) in a thread, yield its items here.
+
+    Closing this generator (cancellation, shutdown) stops the thread, which closes the iterator
+    (and with it the recording's files) after the item it is decoding, waited for up to 0.5 s.
+    """
     loop = asyncio.get_running_loop()
-    items: asyncio.Queue = asyncio.Queue(maxsize)
+    items: asyncio.Queue = asyncio.Queue()
+    room = threading.Semaphore(maxsize)  # backpressure without the producer waiting on the loop
     stop = threading.Event()
     end = object()
 
     def produce():
         iterator = iter(iterable)
+        result = end
         try:
             for item in iterator:
+                while not room.acquire(timeout=0.1):
+                    if stop.is_set():
+                        return
                 if stop.is_set():
-                    break
-                asyncio.run_coroutine_threadsafe(items.put(item), loop).result()
-            result = end
+                    return
+                loop.call_soon_threadsafe(items.put_nowait, item)
         except Exception as exc:  # handed to the consumer, which raises it in its task
             result = exc
         finally:
             with contextlib.suppress(Exception):
                 getattr(iterator, "close", lambda: None)()  # closes the recording's files
-        if not stop.is_set():
-            asyncio.run_coroutine_threadsafe(items.put(result), loop)
+        with contextlib.suppress(RuntimeError):
+            loop.call_soon_threadsafe(items.put_nowait, result)
 
-    threading.Thread(target=produce, name="source-reader", daemon=True).start()
+    thread = threading.Thread(target=produce, name="source-reader", daemon=True)
+    thread.start()
     try:
         while (item := await items.get()) is not end:
             if isinstance(item, Exception):
                 raise item
+            room.release()
             yield item
     finally:
         stop.set()
-        while not items.empty():  # unblock a producer waiting on a full queue
-            items.get_nowait()
+        thread.join(timeout=0.5)
 
 
 def replay_inputs(path: Path, config: Config) -> Inputs:
@@ -122,24 +130,30 @@ def replay_inputs(path: Path, config: Config) -> Inputs:
 
     rec = open_recording(path)
     truth = _truth_lookup(*rec.truth()) if (Path(path) / "truth.tum").exists() else None
-    streams = rec.meta.streams
-    o = rec.meta.origin
+    streams, o = rec.meta.streams, rec.meta.origin
     return Inputs(
         measurements=lambda: iterate_in_thread(rec.measurements()), paced=True, finite=True,
-        coastline_map=rec.coastline_map(), T_vehicle_lidar=np.array(streams.lidar.T_vehicle_sensor),
+        coastline_map=rec.coastline_map(),
+        T_vehicle_lidar=np.array(streams.lidar.T_vehicle_sensor) if streams.lidar else np.eye(4),
         T_vehicle_imu=np.array(streams.imu.T_vehicle_sensor) if streams.imu else None, truth=truth,
-        origin=GeodeticOrigin(o.lat_deg, o.lon_deg, o.alt_m), close=getattr(rec, "close", lambda: None))
+        origin=GeodeticOrigin(float(o.lat_deg), float(o.lon_deg), float(o.alt_m)))
 
 
-def sim_inputs(preset: str, config: Config) -> Inputs:
-    """The simulator generating a preset mission on the fly (companion.sim, owner: sim)."""
-    from companion.sim import live  # the simulator's on-the-fly generator
+def sim_inputs(preset: str, config: Config, out_dir: Path | None = None, duration_s: float | None = None) -> Inputs:
+    """A simulated preset mission (companion.sim), rendered into out_dir (a temporary directory when
+    None) ahead of the run and then replayed at real time like a recording."""
+    from companion.sim.config import load_sim_config
+    from companion.sim.recording import write_recording
 
-    mission = live.mission(preset)
-    return Inputs(
-        measurements=lambda: iterate_in_thread(mission.measurements()), paced=True, finite=True,
-        coastline_map=mission.coastline_map(), T_vehicle_lidar=mission.T_vehicle_lidar,
-        T_vehicle_imu=mission.T_vehicle_imu, truth=mission.T_map_vehicle_at, origin=mission.origin)
+    overrides = {} if duration_s is None else {"duration_s": duration_s}
+    sim_config = load_sim_config(preset, **overrides)
+    if out_dir is None:
+        import tempfile
+
+        out_dir = Path(tempfile.mkdtemp(prefix=f"companion-sim-{preset}-"))
+    log.info("simulating %s (%.0f s) into %s", preset, sim_config.duration_s, out_dir)
+    write_recording(sim_config, out_dir, workers=max(1, (os.cpu_count() or 1) - 1))
+    return replay_inputs(out_dir, config)
 
 
 def live_inputs(config: Config) -> Inputs:
@@ -368,8 +382,6 @@ class Daemon:
         await asyncio.wait(tasks.values(), timeout=1.0)
         for worker in self.workers.values():
             worker.stop()
-        with contextlib.suppress(Exception):
-            self.inputs.close()
         if self.link is not None:
             self.link.close()
         log.info("stopped: %s", self._status_line())
@@ -432,16 +444,20 @@ class Daemon:
     # ----- tasks ----------------------------------------------------------------------------------
 
     async def _source_task(self) -> None:
-        async for m in self.inputs.measurements():
+        async with contextlib.aclosing(self.inputs.measurements()) as measurements:
+            await self._consume(measurements)
+        if self.inputs.finite:
+            log.info("end of data")
+            self.finished.set()
+
+    async def _consume(self, measurements: AsyncIterator) -> None:
+        async for m in measurements:
             if self.inputs.paced:
                 self._set_offset(m.t_s)
                 delay = m.t_s + self.clock_offset_s - time.monotonic()
                 if delay > 0:
                     await asyncio.sleep(delay)
             self._dispatch(m)
-        if self.inputs.finite:
-            log.info("end of data")
-            self.finished.set()
 
     def _dispatch(self, m) -> None:
         self._last_data_mono_s = time.monotonic()

@@ -10,6 +10,7 @@ import socket
 import subprocess
 import sys
 import textwrap
+import threading
 import time
 from pathlib import Path
 
@@ -17,7 +18,7 @@ import numpy as np
 import pytest
 
 from companion.config import Config
-from companion.daemon import Daemon, Inputs, SdNotify
+from companion.daemon import Daemon, Inputs, SdNotify, iterate_in_thread
 from companion.frames import GeodeticOrigin, LocalFrame
 from companion.sitl.emulator import AutopilotEmulator, AutopilotRules
 from companion.sitl.synthetic import T_VEHICLE_IMU, Arc
@@ -198,3 +199,38 @@ def test_systemd_unit_is_the_installers_output():
                  "StandardOutput=journal",
                  "ExecStart=/opt/coastal-companion/.venv/bin/companion run --config /etc/coastal-companion/config.yaml"):
         assert line in unit.splitlines()
+
+
+def test_stopping_closes_a_replayed_source():
+    closed = threading.Event()
+
+    def recording():  # a blocking reader (as drivers.recording's) that must be closed on shutdown
+        try:
+            yield from ARC.measurements(3600.0)
+        finally:
+            closed.set()
+
+    async def main():
+        config = Config()
+        config.mavlink.endpoint = "udpout:127.0.0.1:9"
+        inp = Inputs(measurements=lambda: iterate_in_thread(recording()), paced=True, finite=True, origin=HOME)
+        daemon = Daemon(config, inp, estimator_factory=lambda name: TruthEstimator(ARC), notifier=SdNotify(""))
+        stop = asyncio.Event()
+        asyncio.get_running_loop().call_later(1.0, stop.set)
+        t0 = time.monotonic()
+        await daemon.run(stop)
+        return time.monotonic() - t0, daemon
+
+    elapsed, daemon = asyncio.run(main())
+    assert closed.is_set() and elapsed < 3.0
+    assert daemon.counters["ImuSample"] > 50  # it really was replaying at real time
+
+
+def test_demo_synthetic_prints_the_table_and_writes_the_png(tmp_path, capsys):
+    from companion.cli import main
+
+    assert main(["demo", "--synthetic", "--duration", "5", "--out", str(tmp_path)]) == 0
+    out = capsys.readouterr().out
+    assert "demo (MAVLink output)" in out and "autopilot rule violations: none" in out
+    assert (tmp_path / "trajectory.png").stat().st_size > 10_000
+    assert len((tmp_path / "companion.tum").read_text().splitlines()) > 40

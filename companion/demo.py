@@ -1,0 +1,150 @@
+"""`companion demo`: the daemon on a short built-in simulated mission against the emulated autopilot.
+
+Nothing to download or prepare: the simulator renders the preset mission (companion.sim), the daemon
+replays it at real time through the configured estimator (Coastal-KISS), and streams ODOMETRY over
+loopback UDP to the autopilot emulator (companion.sitl.emulator), whose GPS reads the truth and is
+switched off halfway so the EKF source set goes to external navigation. A status line shows the
+estimate, its error against the truth and the message rate; at the end come the accuracy table
+(companion.eval) and a PNG of the trajectory over the coastline.
+
+Without the simulator or the estimator installed (`--synthetic`, or automatically), the demo runs the
+synthetic arc mission with a truth stand-in estimator instead, which exercises everything but the
+estimator, and says so.
+"""
+from __future__ import annotations
+
+import argparse
+import asyncio
+import importlib.util
+import logging
+import math
+import time
+from pathlib import Path
+
+import numpy as np
+
+from companion.config import Config
+from companion.daemon import Daemon, Inputs, sim_inputs
+from companion.frames import GeodeticOrigin, LocalFrame
+from companion.sitl.emulator import AutopilotEmulator, AutopilotRules, Truth
+
+log = logging.getLogger("companion.demo")
+
+
+def add_arguments(parser: argparse.ArgumentParser) -> None:
+    parser.add_argument("--preset", default="kaneohe-short", help="simulator preset (default kaneohe-short)")
+    parser.add_argument("--duration", type=float, default=60.0, help="mission length [s] (default 60)")
+    parser.add_argument("--out", type=Path, default=Path("demo-output"), help="where the results go")
+    parser.add_argument("--gps-off-at", type=float, default=0.5, help="fraction of the mission when GPS is lost")
+    parser.add_argument("--synthetic", action="store_true", help="synthetic mission + truth stand-in estimator")
+
+
+def _have(*modules: str) -> bool:
+    try:
+        return all(importlib.util.find_spec(m) is not None for m in modules)
+    except ModuleNotFoundError:
+        return False
+
+
+def _inputs(args, config: Config) -> tuple[Inputs, object | None, str]:
+    """(inputs, estimator override or None, description)."""
+    if not args.synthetic and _have("companion.sim.recording", "companion.lidar.coastal_kiss"):
+        inputs = sim_inputs(args.preset, config, out_dir=args.out / "recording", duration_s=args.duration)
+        return inputs, None, f"simulated '{args.preset}' with {config.estimator.primary}"
+    if not args.synthetic:
+        log.warning("simulator or Coastal-KISS not installed: running the synthetic mission with a truth "
+                    "stand-in estimator (this shows the daemon and MAVLink output, not estimator accuracy)")
+    from companion.sitl.synthetic import T_VEHICLE_IMU, Arc, TruthEstimator
+
+    arc = Arc()
+
+    async def measurements():
+        for m in arc.measurements(args.duration):
+            yield m
+
+    o = config.origin
+    inputs = Inputs(measurements=measurements, paced=True, finite=True, T_vehicle_imu=T_VEHICLE_IMU,
+                    truth=arc.T_map_vehicle, origin=GeodeticOrigin(o.lat_deg, o.lon_deg, o.alt_m))
+    return inputs, TruthEstimator(arc, sigma_m=0.5), "synthetic arc with a truth stand-in estimator"
+
+
+def _gps_truth(daemon_ref: dict, inputs: Inputs, origin: GeodeticOrigin):
+    frame = LocalFrame(origin)
+
+    def at(now_s: float) -> Truth | None:
+        d = daemon_ref.get("d")
+        if d is None or d.clock_offset_s is None:
+            return None
+        T = inputs.truth(now_s - d.clock_offset_s)
+        if T is None:
+            return None
+        lat, lon, _ = frame.enu_to_geodetic(T[:3, 3])
+        heading = math.degrees(math.pi / 2 - math.atan2(T[1, 0], T[0, 0])) % 360.0
+        return Truth(float(lat), float(lon), 0.0, heading_deg=heading)
+
+    return at
+
+
+async def _gps_switch(emu: AutopilotEmulator, daemon: Daemon, at_s: float) -> None:
+    while daemon.clock_offset_s is None:
+        await asyncio.sleep(0.1)
+    await asyncio.sleep(max(0.0, daemon.clock_offset_s + at_s - time.monotonic()))
+    log.info("demo: GPS switched off")
+    emu.set_gps(False)
+
+
+async def _mission(config: Config, inputs: Inputs, estimator, gps_off_s: float) -> tuple[Daemon, AutopilotRules]:
+    ref: dict = {}
+    origin = inputs.origin
+    rules = AutopilotRules(home=origin, truth=_gps_truth(ref, inputs, origin), ekf_init_s=2.0)
+    with AutopilotEmulator(rules) as emu:
+        config.mavlink.endpoint = emu.endpoint
+        factory = None if estimator is None else (lambda name: estimator)
+        daemon = Daemon(config, inputs, estimator_factory=factory, record_output=True)
+        ref["d"] = daemon
+        switch = asyncio.create_task(_gps_switch(emu, daemon, gps_off_s))
+        await daemon.run()
+        switch.cancel()
+    return daemon, rules
+
+
+def _report(daemon: Daemon, rules: AutopilotRules, inputs: Inputs, out: Path, label: str) -> int:
+    from companion.eval.metrics import evaluate
+    from companion.eval.trajectory import Trajectory, write_tum
+    from companion.tools.eval import HEADER, table_row
+    from companion.tools.map import save_map_figure
+
+    rows = [(t, T) for t, T, q in daemon.output_log or [] if q > 0]
+    if len(rows) < 10 or inputs.truth is None:
+        log.error("demo: too few trusted poses were sent (%d); see the log above", len(rows))
+        return 1
+    est = Trajectory(np.array([t for t, _ in rows]), np.array([T for _, T in rows]))
+    truth = [(t, inputs.truth(t)) for t in est.t_s]
+    ref = Trajectory(np.array([t for t, T in truth if T is not None]), np.array([T for _, T in truth if T is not None]))
+    out.mkdir(parents=True, exist_ok=True)
+    write_tum(out / "companion.tum", est)
+    write_tum(out / "truth.tum", ref)
+    result = evaluate(est, ref)
+    stats = daemon.stats()
+    save_map_figure(out / "trajectory.png", inputs.coastline_map,
+                    {"truth": ref.positions_m, "companion (sent to the autopilot)": est.positions_m},
+                    title=f"{label}: T_xy {result['T_xy_m']:.2f} m ATE RMSE over {result['n']} poses")
+    print()
+    print(HEADER)
+    print(table_row("demo (MAVLink output)", result))
+    lat, iv = stats["latency_input_to_write"], stats["interval"]
+    print(f"MAVLink: {rules.counters['rx_ODOMETRY']} ODOMETRY at median interval {iv['median_ms']:.1f} ms "
+          f"(p99 {iv['p99_ms']:.1f}), capture->write latency median {lat['median_ms']:.1f} ms / p99 "
+          f"{lat['p99_ms']:.1f} ms; autopilot rule violations: {dict(rules.violations) or 'none'}; "
+          f"source set now {rules.source_set}; resets accepted {rules.resets_accepted}")
+    print(f"wrote {out / 'trajectory.png'}, {out / 'companion.tum'}, {out / 'truth.tum'}")
+    return 0
+
+
+def run(args: argparse.Namespace) -> int:
+    config = Config()
+    config.daemon.status_interval_s = 2.0
+    inputs, estimator, label = _inputs(args, config)
+    log.info("demo: %s, %.0f s, GPS off at %.0f s", label, args.duration, args.gps_off_at * args.duration)
+    daemon, rules = asyncio.run(_mission(config, inputs, estimator, args.gps_off_at * args.duration))
+    return _report(daemon, rules, inputs, args.out, label)
