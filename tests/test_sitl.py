@@ -1,0 +1,48 @@
+"""Closed loop against ArduPilot Rover SITL (opt-in): ARDUPILOT_SITL names an `ardurover` binary built
+outside this repository (../shared/docs/ardupilot-external-nav.md says how); ARDUPILOT_DEFAULTS
+optionally names its default parameter files (comma-separated, e.g. rover.parm,motorboat.parm), loaded
+before companion/sitl/external_nav.parm. Runs in a private network namespace on loopback only."""
+from __future__ import annotations
+
+import json
+import os
+import shutil
+import subprocess
+import sys
+from pathlib import Path
+
+import pytest
+
+ROOT = Path(__file__).resolve().parents[1]
+pytestmark = pytest.mark.sitl
+
+
+def _sitl_binary() -> str:
+    binary = os.environ.get("ARDUPILOT_SITL")
+    if not binary:
+        pytest.skip("ARDUPILOT_SITL is not set (the path of an ardurover SITL binary built outside the repo)")
+    if not os.access(binary, os.X_OK):
+        pytest.skip(f"ARDUPILOT_SITL={binary} is not an executable")
+    if shutil.which("unshare") is None or shutil.which("ip") is None:
+        pytest.skip("unshare/ip not available for a private network namespace")
+    probe = subprocess.run(["unshare", "-n", "true"], capture_output=True)
+    if probe.returncode != 0:
+        pytest.skip(f"cannot create a network namespace: {probe.stderr.decode().strip()}")
+    return binary
+
+
+def test_gps_denied_mission_keeps_absolute_position(tmp_path):
+    binary = _sitl_binary()
+    out = tmp_path / "sitl.json"
+    harness = (f"ip link set lo up && exec {sys.executable} -m companion.sitl.harness --ardurover {binary} "
+               f"--defaults '{os.environ.get('ARDUPILOT_DEFAULTS', '')}' --out {out}")
+    env = {**os.environ, "PYTHONPATH": str(ROOT)}
+    proc = subprocess.run(["unshare", "-n", "sh", "-c", harness], env=env, capture_output=True, text=True,
+                          timeout=900)
+    assert proc.returncode == 0, proc.stderr[-4000:]
+    r = json.loads(out.read_text())
+    assert r["gps_off_s"] is not None, "the mission never reached the GPS-off point"
+    assert r["waypoints_reached"] == r["waypoints"], r["statustexts"]
+    assert r["ekf_abs_position_kept"], r["statustexts"]
+    assert r["failsafe_texts"] == [] and not r["hold_after_gps_off"]
+    assert r["ekf_error_after_gps_off_rms_m"] <= 1.5 * r["estimator_error_after_gps_off_rms_m"], r
