@@ -77,7 +77,7 @@ async def run_daemon(endpoint: str, duration_s: float, compute_s: float, window_
     config.daemon.status_interval_s = 60.0
     inputs = Inputs(measurements=lambda: _aiter(ARC.measurements(duration_s, imu_rate_hz=200)), paced=True,
                     finite=True, T_vehicle_imu=T_VEHICLE_IMU, truth=ARC.T_map_vehicle, origin=HOME)
-    estimator = TruthEstimator(ARC, compute_s=compute_s)
+    estimator = TruthEstimator(ARC.T_map_vehicle, compute_s=compute_s)
     daemon = Daemon(config, inputs, estimator_factory=lambda name: estimator, notifier=SdNotify(""))
     kept = {"latency": [], "age": [], "interval": []}
     usage = []

@@ -304,6 +304,7 @@ class Daemon:
         o = inputs.origin or GeodeticOrigin(config.origin.lat_deg, config.origin.lon_deg, config.origin.alt_m)
         self.map_origin = o
         self.clock_offset_s = None if inputs.paced else 0.0
+        self.t_first_s: float | None = None  # data time of the first measurement (paced inputs)
         self.propagator = PosePropagator(inputs.T_vehicle_imu, reset_jump_m=config.mavlink.reset_jump_m,
                                          max_age_s=config.mavlink.max_propagation_s)
         self.output = MavlinkOutput(config.mavlink, o, self.propagator.sample, clock_offset_s=0.0)
@@ -334,6 +335,7 @@ class Daemon:
 
     def _set_offset(self, t_s: float) -> None:
         if self.clock_offset_s is None:
+            self.t_first_s = t_s
             self.clock_offset_s = time.monotonic() - t_s
             self.output.clock_offset_s = self.clock_offset_s
 
@@ -434,8 +436,8 @@ class Daemon:
         if name not in self.workers:
             try:
                 self.workers[name] = EstimatorWorker(name, self.estimator_factory(name))
-            except Exception:
-                log.exception("estimator %s unavailable", name)
+            except Exception as exc:
+                log.error("estimator %s unavailable: %r", name, exc)
                 self.counters[f"estimator_unavailable_{name}"] += 1
                 return
         self.workers[name].initialized = False
@@ -523,7 +525,7 @@ class Daemon:
             self._last_good_estimate_s = estimate.t_s
 
     async def _mavlink_task(self) -> None:
-        while True:
+        while not self.finished.is_set():  # after the end of finite data nothing new is worth sending
             now = time.monotonic()
             self._last_link_tick_s = now
             self.output.set_estimator_healthy(self.estimator_healthy())

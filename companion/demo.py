@@ -7,9 +7,9 @@ switched off halfway so the EKF source set goes to external navigation. A status
 estimate, its error against the truth and the message rate; at the end come the accuracy table
 (companion.eval) and a PNG of the trajectory over the coastline.
 
-Without the simulator or the estimator installed (`--synthetic`, or automatically), the demo runs the
-synthetic arc mission with a truth stand-in estimator instead, which exercises everything but the
-estimator, and says so.
+Without the estimator installed, a stand-in (the simulator's truth plus 0.5 m correlated noise) takes
+its place; without the simulator (or with `--synthetic`), a synthetic arc mission with a truth
+stand-in. Both exercise everything but the estimator, and say so.
 """
 from __future__ import annotations
 
@@ -33,7 +33,8 @@ log = logging.getLogger("companion.demo")
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--preset", default="kaneohe-short", help="simulator preset (default kaneohe-short)")
-    parser.add_argument("--duration", type=float, default=60.0, help="mission length [s] (default 60)")
+    parser.add_argument("--duration", type=float, default=30.0,
+                        help="mission length [s] (default 30; the simulator renders it first, ~5x real time)")
     parser.add_argument("--out", type=Path, default=Path("demo-output"), help="where the results go")
     parser.add_argument("--gps-off-at", type=float, default=0.5, help="fraction of the mission when GPS is lost")
     parser.add_argument("--synthetic", action="store_true", help="synthetic mission + truth stand-in estimator")
@@ -47,15 +48,19 @@ def _have(*modules: str) -> bool:
 
 
 def _inputs(args, config: Config) -> tuple[Inputs, object | None, str]:
-    """(inputs, estimator override or None, description)."""
-    if not args.synthetic and _have("companion.sim.recording", "companion.lidar.coastal_kiss"):
-        inputs = sim_inputs(args.preset, config, out_dir=args.out / "recording", duration_s=args.duration)
-        return inputs, None, f"simulated '{args.preset}' with {config.estimator.primary}"
-    if not args.synthetic:
-        log.warning("simulator or Coastal-KISS not installed: running the synthetic mission with a truth "
-                    "stand-in estimator (this shows the daemon and MAVLink output, not estimator accuracy)")
+    """(inputs, estimator override or None for the configured one, description)."""
     from companion.sitl.synthetic import T_VEHICLE_IMU, Arc, TruthEstimator
 
+    if not args.synthetic and _have("companion.sim.recording"):
+        inputs = sim_inputs(args.preset, config, out_dir=args.out / "recording", duration_s=args.duration)
+        if _have("companion.lidar.coastal_kiss"):
+            return inputs, None, f"simulated '{args.preset}' with {config.estimator.primary}"
+        log.warning("Coastal-KISS is not installed: the simulated mission runs with a stand-in estimator "
+                    "(truth + 0.5 m correlated noise); the table shows the output layer, not the estimator")
+        stand_in = TruthEstimator(inputs.truth, noise_m=0.5)
+        return inputs, stand_in, f"simulated '{args.preset}', stand-in estimator (truth + 0.5 m noise)"
+    if not args.synthetic:
+        log.warning("simulator not installed: running the synthetic mission with a truth stand-in estimator")
     arc = Arc()
 
     async def measurements():
@@ -65,7 +70,7 @@ def _inputs(args, config: Config) -> tuple[Inputs, object | None, str]:
     o = config.origin
     inputs = Inputs(measurements=measurements, paced=True, finite=True, T_vehicle_imu=T_VEHICLE_IMU,
                     truth=arc.T_map_vehicle, origin=GeodeticOrigin(o.lat_deg, o.lon_deg, o.alt_m))
-    return inputs, TruthEstimator(arc, sigma_m=0.5), "synthetic arc with a truth stand-in estimator"
+    return inputs, TruthEstimator(arc.T_map_vehicle), "synthetic arc with a truth stand-in estimator"
 
 
 def _gps_truth(daemon_ref: dict, inputs: Inputs, origin: GeodeticOrigin):
@@ -88,7 +93,7 @@ def _gps_truth(daemon_ref: dict, inputs: Inputs, origin: GeodeticOrigin):
 async def _gps_switch(emu: AutopilotEmulator, daemon: Daemon, at_s: float) -> None:
     while daemon.clock_offset_s is None:
         await asyncio.sleep(0.1)
-    await asyncio.sleep(max(0.0, daemon.clock_offset_s + at_s - time.monotonic()))
+    await asyncio.sleep(max(0.0, daemon.clock_offset_s + daemon.t_first_s + at_s - time.monotonic()))
     log.info("demo: GPS switched off")
     emu.set_gps(False)
 
@@ -128,7 +133,7 @@ def _report(daemon: Daemon, rules: AutopilotRules, inputs: Inputs, out: Path, la
     stats = daemon.stats()
     save_map_figure(out / "trajectory.png", inputs.coastline_map,
                     {"truth": ref.positions_m, "companion (sent to the autopilot)": est.positions_m},
-                    title=f"{label}: T_xy {result['T_xy_m']:.2f} m ATE RMSE over {result['n']} poses")
+                    title=f"{label}\nT_xy {result['T_xy_m']:.2f} m ATE RMSE over {result['n']} poses")
     print()
     print(HEADER)
     print(table_row("demo (MAVLink output)", result))

@@ -73,7 +73,7 @@ def test_daemon_streams_truthful_odometry_at_a_steady_rate(tmp_path):
     listener = socket.socket(socket.AF_UNIX, socket.SOCK_DGRAM)
     listener.bind(sock_path)
     listener.setblocking(False)
-    est = TruthEstimator(ARC)
+    est = TruthEstimator(ARC.T_map_vehicle)
     code, daemon, rules = run_daemon(5.0, {"coastal-kiss": est}, notify_address=sock_path)
     datagrams = []
     with contextlib_suppress():
@@ -115,7 +115,8 @@ class contextlib_suppress:
 
 
 def test_slow_estimator_never_blocks_the_output():
-    code, daemon, rules = run_daemon(4.0, {"coastal-kiss": TruthEstimator(ARC, compute_s=0.25)}, gps=False)
+    slow = TruthEstimator(ARC.T_map_vehicle, compute_s=0.25)
+    code, daemon, rules = run_daemon(4.0, {"coastal-kiss": slow}, gps=False)
     assert code == 0 and rules.violations == {}
     assert daemon.counters["scan_dropped_busy"] > 10
     arrivals = np.array([s.arrival_s for s in rules.samples])
@@ -126,8 +127,8 @@ def test_slow_estimator_never_blocks_the_output():
 
 
 def test_lost_estimator_stops_output_and_fallback_resets():
-    primary = TruthEstimator(ARC, lost_from_s=2.0)
-    fallback = TruthEstimator(ARC, name="visual", jump_at_s=0.0, jump_m=5.0)  # its frame is 5 m off
+    primary = TruthEstimator(ARC.T_map_vehicle, lost_from_s=2.0)
+    fallback = TruthEstimator(ARC.T_map_vehicle, name="visual", jump_at_s=0.0, jump_m=5.0)  # frame 5 m off
     code, daemon, rules = run_daemon(6.0, {"coastal-kiss": primary, "visual": fallback},
                                      config_changes={"estimator": {"fallback": "visual"}}, gps=False)
     assert code == 0
@@ -147,7 +148,7 @@ def test_estimator_crash_is_counted_and_output_degrades_to_lost():
                 raise RuntimeError("boom")
             return super().add_scan(scan)
 
-    code, daemon, rules = run_daemon(4.5, {"coastal-kiss": Crashing(ARC)}, gps=False)
+    code, daemon, rules = run_daemon(4.5, {"coastal-kiss": Crashing(ARC.T_map_vehicle)}, gps=False)
     assert daemon.counters["estimator_errors"] > 5
     assert daemon.output.state.value == "estimator lost"
     last = rules.samples[-1].arrival_s
@@ -214,7 +215,8 @@ def test_stopping_closes_a_replayed_source():
         config = Config()
         config.mavlink.endpoint = "udpout:127.0.0.1:9"
         inp = Inputs(measurements=lambda: iterate_in_thread(recording()), paced=True, finite=True, origin=HOME)
-        daemon = Daemon(config, inp, estimator_factory=lambda name: TruthEstimator(ARC), notifier=SdNotify(""))
+        estimator = TruthEstimator(ARC.T_map_vehicle)
+        daemon = Daemon(config, inp, estimator_factory=lambda name: estimator, notifier=SdNotify(""))
         stop = asyncio.Event()
         asyncio.get_running_loop().call_later(1.0, stop.set)
         t0 = time.monotonic()

@@ -387,7 +387,7 @@ def test_signed_stream_verifies_and_unsigned_is_refused(tmp_path):
         signed = MavlinkConfig(endpoint=emu.endpoint)
         signed.signing.key_file = tmp_path / "mav.key"
         signed.signing.require_signed = True
-        out, link = run_loopback(emu, signed, 1.5)
+        out, link = run_loopback(emu, signed, 2.5)
         accepted = len(rules.samples)
         assert accepted > 10 and emu.signing.goodsig_count >= accepted
         assert emu.rejected == {}

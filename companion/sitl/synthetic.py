@@ -11,7 +11,7 @@ from __future__ import annotations
 import math
 import time
 from dataclasses import dataclass
-from typing import Iterator
+from typing import Callable, Iterator
 
 import numpy as np
 
@@ -68,15 +68,19 @@ class Arc:
 
 
 class TruthEstimator:
-    """Answers each scan with the true pose after `compute_s`; quality 0 in [lost_from_s, lost_to_s);
+    """Answers each scan with the true pose (`T_map_vehicle_at(t_s)`) after `compute_s`, plus
+    time-correlated position noise of `noise_m` (AR(1), 5 s); quality 0 in [lost_from_s, lost_to_s);
     its frame is shifted by jump_m east from jump_at_s."""
 
-    def __init__(self, arc: Arc, name: str = "coastal-kiss", compute_s: float = 0.03,
-                 lost_from_s: float = math.inf, lost_to_s: float = math.inf,
-                 jump_at_s: float = math.inf, jump_m: float = 0.0, sigma_m: float = 0.5):
-        self.arc, self.name, self.compute_s = arc, name, compute_s
+    def __init__(self, T_map_vehicle_at: Callable[[float], np.ndarray | None], name: str = "coastal-kiss",
+                 compute_s: float = 0.03, lost_from_s: float = math.inf, lost_to_s: float = math.inf,
+                 jump_at_s: float = math.inf, jump_m: float = 0.0, sigma_m: float = 0.5, noise_m: float = 0.0,
+                 seed: int = 0):
+        self.truth, self.name, self.compute_s = T_map_vehicle_at, name, compute_s
         self.lost = (lost_from_s, lost_to_s)
-        self.jump_at_s, self.jump_m, self.sigma_m = jump_at_s, jump_m, sigma_m
+        self.jump_at_s, self.jump_m, self.sigma_m, self.noise_m = jump_at_s, jump_m, sigma_m, noise_m
+        self.rng = np.random.default_rng(seed)
+        self.noise = np.zeros(2)
         self.initialized_at: tuple[float, np.ndarray] | None = None
         self.imu_seen = 0
 
@@ -88,9 +92,16 @@ class TruthEstimator:
 
     def add_scan(self, scan: LidarScan) -> list[PoseEstimate]:
         time.sleep(self.compute_s)
-        T = self.arc.T_map_vehicle(scan.t_s)
+        T, before, after = (self.truth(scan.t_s + dt) for dt in (0.0, -0.05, 0.05))
+        if T is None or before is None or after is None:
+            return []
+        T = np.array(T, dtype=float, copy=True)
+        velocity = (after[:3, 3] - before[:3, 3]) / 0.1
+        a = math.exp(-0.1 / 5.0)
+        self.noise = a * self.noise + math.sqrt(1 - a * a) * self.noise_m * self.rng.standard_normal(2)
+        T[:2, 3] += self.noise
         if scan.t_s >= self.jump_at_s:
             T[0, 3] += self.jump_m
         quality = 0 if self.lost[0] <= scan.t_s < self.lost[1] else 70
         cov = np.diag([self.sigma_m ** 2, self.sigma_m ** 2, 1.0, 1e-3, 1e-3, 1e-2])
-        return [PoseEstimate(scan.t_s, T, self.arc.velocity_map_mps(scan.t_s), cov, quality, 0, self.name)]
+        return [PoseEstimate(scan.t_s, T, velocity, cov, quality, 0, self.name)]
