@@ -236,3 +236,26 @@ def test_demo_synthetic_prints_the_table_and_writes_the_png(tmp_path, capsys):
     assert "demo (MAVLink output)" in out and "autopilot rule violations: none" in out
     assert (tmp_path / "trajectory.png").stat().st_size > 10_000
     assert len((tmp_path / "companion.tum").read_text().splitlines()) > 40
+
+
+def test_crashed_source_task_is_restarted():
+    calls = {"n": 0}
+
+    async def flaky():
+        calls["n"] += 1
+        for i, m in enumerate(ARC.measurements(2.0)):
+            if calls["n"] == 1 and i == 50:
+                raise OSError("device unplugged")
+            yield m
+
+    async def main():
+        config = Config()
+        config.mavlink.endpoint = "udpout:127.0.0.1:9"
+        inp = Inputs(measurements=flaky, paced=True, finite=True, origin=HOME)
+        daemon = Daemon(config, inp, estimator_factory=lambda name: TruthEstimator(ARC.T_map_vehicle),
+                        notifier=SdNotify(""))
+        return await asyncio.wait_for(daemon.run(), 20), daemon
+
+    code, daemon = asyncio.run(main())
+    assert calls["n"] == 2 and daemon.restarts == {"source": 1} and code == 0
+    assert daemon.counters["ImuSample"] > 200  # the second run delivered the data

@@ -396,3 +396,14 @@ def test_signed_stream_verifies_and_unsigned_is_refused(tmp_path):
         run_loopback(emu, MavlinkConfig(endpoint=emu.endpoint), 1.0)  # an unsigned sender
         assert len(rules.samples) == accepted and rules.counters["rx_HEARTBEAT"] == n_before
         assert emu.rejected["Invalid signature"] >= 5
+
+
+def test_endpoint_strings():
+    from companion.output.mavlink import connection_url
+
+    assert connection_url("serial:/dev/ttyAMA0:921600") == ("/dev/ttyAMA0", {"baud": 921600})
+    assert connection_url("udpout:127.0.0.1:14550") == ("udpout:127.0.0.1:14550", {})
+    assert connection_url("tcp:10.0.0.2:5760") == ("tcp:10.0.0.2:5760", {})
+    for bad in ("serial:/dev/ttyAMA0", "http://x", "udp2:1:2"):
+        with pytest.raises(ValueError):
+            connection_url(bad)
