@@ -23,6 +23,7 @@ import os
 import queue
 import signal
 import socket
+import sys
 import threading
 import time
 from dataclasses import dataclass, field
@@ -33,9 +34,9 @@ import numpy as np
 
 from companion.config import Config, ConfigError, load_config
 from companion.frames import GeodeticOrigin
-from companion.output.mavlink import LinkState, MavlinkLink, MavlinkOutput, exchange
+from companion.output.mavlink import MavlinkLink, MavlinkOutput, exchange
 from companion.output.propagate import PosePropagator
-from companion.types import CameraFrame, ImuSample, LidarScan, PoseEstimate
+from companion.types import ImuSample, LidarScan, PoseEstimate
 
 log = logging.getLogger("companion.daemon")
 
@@ -470,8 +471,7 @@ class Daemon:
             self._imu_pending.append(m)
         elif isinstance(m, LidarScan):
             self._on_scan(m)
-        elif isinstance(m, CameraFrame):
-            pass  # the visual estimator's input; not wired while no visual estimator exists
+        # camera frames and the IMU's own attitude are counted; no estimator here consumes them yet
 
     def _on_scan(self, scan: LidarScan) -> None:
         worker = self.workers.get(self.active)
@@ -626,4 +626,13 @@ def run(args) -> int:
     except (ImportError, OSError, ValueError) as exc:
         log.error("cannot open the inputs: %s", exc)
         return 2
-    return asyncio.run(Daemon(config, inputs).run())
+    exit_now(asyncio.run(Daemon(config, inputs).run()))
+
+
+def exit_now(code: int) -> None:
+    """Leave without the interpreter's module teardown (over a second with gtsam/scipy/numba loaded):
+    everything the daemon owns is closed by then, and SIGTERM must end the process within 2 s."""
+    logging.shutdown()
+    sys.stdout.flush()
+    sys.stderr.flush()
+    os._exit(code)

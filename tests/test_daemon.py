@@ -3,7 +3,7 @@ estimator that reports the truth after a compute delay, the MAVLink output and t
 from __future__ import annotations
 
 import asyncio
-import math
+import contextlib
 import os
 import signal
 import socket
@@ -21,8 +21,7 @@ from companion.config import Config
 from companion.daemon import Daemon, Inputs, SdNotify, iterate_in_thread
 from companion.frames import GeodeticOrigin, LocalFrame
 from companion.sitl.emulator import AutopilotEmulator, AutopilotRules
-from companion.sitl.synthetic import T_VEHICLE_IMU, Arc
-from companion.sitl.synthetic import TruthEstimator
+from companion.sitl.synthetic import T_VEHICLE_IMU, Arc, TruthEstimator
 from companion.tools.service import render_unit
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -76,7 +75,7 @@ def test_daemon_streams_truthful_odometry_at_a_steady_rate(tmp_path):
     est = TruthEstimator(ARC.T_map_vehicle)
     code, daemon, rules = run_daemon(5.0, {"coastal-kiss": est}, notify_address=sock_path)
     datagrams = []
-    with contextlib_suppress():
+    with contextlib.suppress(BlockingIOError):
         while True:
             datagrams.append(listener.recv(4096).decode())
     listener.close()
@@ -104,14 +103,6 @@ def test_daemon_streams_truthful_odometry_at_a_steady_rate(tmp_path):
     assert datagrams.index(next(d for d in datagrams if "READY=1" in d)) < \
         datagrams.index(next(d for d in datagrams if "WATCHDOG=1" in d))
     assert daemon.output.gps_error_m is not None and daemon.output.gps_error_m < 0.5
-
-
-class contextlib_suppress:
-    def __enter__(self):
-        return self
-
-    def __exit__(self, exc_type, *rest):
-        return exc_type is not None and issubclass(exc_type, (BlockingIOError, OSError))
 
 
 def test_slow_estimator_never_blocks_the_output():
@@ -160,7 +151,7 @@ CHILD = textwrap.dedent("""
     sys.path.insert(0, {tests!r})
     import test_daemon as t
     from companion.config import Config
-    from companion.daemon import Daemon, Inputs
+    from companion.daemon import Daemon, exit_now
     config = Config()
     config.mavlink.endpoint = "udpout:127.0.0.1:9"
     class Never:
@@ -169,7 +160,7 @@ CHILD = textwrap.dedent("""
             import time; time.sleep(30)  # a scan stuck in the estimator must not hold up shutdown
     d = Daemon(config, t.inputs(3600.0), estimator_factory=lambda name: Never())
     print("started", flush=True)
-    sys.exit(asyncio.run(d.run()))
+    exit_now(asyncio.run(d.run()))
 """)
 
 

@@ -33,7 +33,7 @@ os.environ.setdefault("MAVLINK20", "1")
 from pymavlink import mavutil  # noqa: E402
 from pymavlink.dialects.v20 import ardupilotmega as mavlink  # noqa: E402
 
-from companion.frames import GeodeticOrigin, LocalFrame, R_NED_ENU  # noqa: E402
+from companion.frames import GeodeticOrigin, LocalFrame  # noqa: E402
 from companion.output.mavlink import (  # noqa: E402
     EKF3_READY_TEXT,
     MAV_CMD_DO_SET_GLOBAL_ORIGIN,
