@@ -171,7 +171,8 @@ def live_inputs(config: Config) -> Inputs:
 
         sources.append(lambda: OusterUdpSource(config.sensors.lidar))
     return Inputs(measurements=lambda: merge_async([make() for make in sources]), paced=False, finite=False,
-                  coastline_map=get_coastline_map(config), T_vehicle_lidar=config.sensors.lidar.T_vehicle_sensor.matrix(),
+                  coastline_map=get_coastline_map(config),
+                  T_vehicle_lidar=config.sensors.lidar.T_vehicle_sensor.matrix(),
                   T_vehicle_imu=config.sensors.imu.T_vehicle_sensor.matrix())
 
 

@@ -250,3 +250,30 @@ def test_crashed_source_task_is_restarted():
     code, daemon = asyncio.run(main())
     assert calls["n"] == 2 and daemon.restarts == {"source": 1} and code == 0
     assert daemon.counters["ImuSample"] > 200  # the second run delivered the data
+
+
+def test_replays_a_simulated_recording_through_the_output(tmp_path):
+    """drivers.recording -> daemon (the simulated IMU drives the propagation) -> ODOMETRY on the truth."""
+    pytest.importorskip("companion.sim.recording")
+    from companion.daemon import replay_inputs
+    from companion.sim.config import load_sim_config
+    from companion.sim.recording import write_recording
+
+    write_recording(load_sim_config("kaneohe-short", duration_s=3.0, cameras=False), tmp_path / "rec")
+    config = Config()
+    inp = replay_inputs(tmp_path / "rec", config)
+    assert inp.coastline_map is not None and inp.T_vehicle_imu is not None
+    rules = AutopilotRules(home=inp.origin, truth=None, ekf_init_s=0.3, gps_enabled=False)
+    with AutopilotEmulator(rules) as emu:
+        config.mavlink.endpoint = emu.endpoint
+        init = config.mavlink.initial_pose
+        init.source, init.lat_deg, init.lon_deg = "config", inp.origin.lat_deg, inp.origin.lon_deg
+        init.heading_deg = 0.0
+        estimator = TruthEstimator(inp.truth)
+        daemon = Daemon(config, inp, estimator_factory=lambda name: estimator, notifier=SdNotify(""),
+                        record_output=True)
+        asyncio.run(asyncio.wait_for(daemon.run(), 30))
+    assert rules.violations == {} and len(rules.samples) > 20
+    assert daemon.counters["ImuSample"] > 400 and daemon.counters["LidarScan"] >= 25
+    errs = [np.linalg.norm(T[:2, 3] - inp.truth(t)[:2, 3]) for t, T, q in daemon.output_log if inp.truth(t) is not None]
+    assert len(errs) > 20 and max(errs) < 0.3  # simulated IMU between exact 10 Hz estimates

@@ -94,7 +94,8 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--user", default="companion", help="the dedicated service user (default companion)")
     parser.add_argument("--prefix", type=Path, default=Path(sys.prefix),
                         help="installation prefix holding bin/companion (default: this Python's prefix)")
-    parser.add_argument("--config", type=Path, default=DEFAULT_CONFIG, help=f"config.yaml path (default {DEFAULT_CONFIG})")
+    parser.add_argument("--config", type=Path, default=DEFAULT_CONFIG,
+                        help=f"config.yaml path (default {DEFAULT_CONFIG})")
     parser.add_argument("--unit-dir", type=Path, default=Path("/etc/systemd/system"))
     parser.add_argument("--print", action="store_true", help="print the unit instead of writing it")
 
