@@ -604,7 +604,7 @@ def add_arguments(parser) -> None:
     parser.add_argument("--config", type=Path, default=None, help="config.yaml (defaults when omitted)")
     source = parser.add_mutually_exclusive_group()
     source.add_argument("--replay", type=Path, metavar="DIR", help="replay a recording directory at real time")
-    source.add_argument("--sim", metavar="PRESET", help="simulate a preset mission on the fly")
+    source.add_argument("--sim", metavar="PRESET", help="simulate a preset mission (rendered first, then replayed at real time)")
 
 
 def get_inputs(config: Config, replay: Path | None = None, sim: str | None = None) -> Inputs:
