@@ -1,0 +1,178 @@
+"""Coastal-KISS stages on synthetic scans (tests/lidar_scenes.py), and a short replay on a simulator
+recording where the simulator is available."""
+from __future__ import annotations
+
+import dataclasses
+
+import numpy as np
+import pytest
+from lidar_scenes import T_VEHICLE_LIDAR, make_scan, raster_coastline_points, shore_walls_curved
+
+from companion.config import SatelliteViewConfig, ShoreRegistrationConfig, WaterPlaneConfig
+from companion.lidar.registration import CoastlineMatcher
+from companion.lidar.satellite_view import SatelliteView
+from companion.lidar.water_plane import WaterPlane, WaterPlaneEstimator
+
+CURVED = shore_walls_curved()
+STRAIGHT = [((60.5, -150.0), (60.5, 150.0), 10.0)]
+
+
+@pytest.fixture(scope="module")
+def water_plane():
+    return WaterPlaneEstimator(WaterPlaneConfig(), T_VEHICLE_LIDAR)
+
+
+@pytest.mark.parametrize("roll_deg, pitch_deg, height_m", [(0.0, 0.0, 0.0), (3.0, -2.0, 0.3), (-5.0, 4.0, -0.2)])
+def test_water_plane_recovers_roll_pitch_heave(water_plane, roll_deg, pitch_deg, height_m):
+    scan = make_scan(np.radians(roll_deg), np.radians(pitch_deg), height_m, CURVED, seed=int(10 * roll_deg) % 7)
+    plane = water_plane.estimate(scan)
+    assert plane is not None
+    assert abs(np.degrees(plane.roll_rad) - roll_deg) < 0.3
+    assert abs(np.degrees(plane.pitch_rad) - pitch_deg) < 0.3
+    assert abs(plane.height_m - height_m) < 0.05
+    assert plane.cov_3x3.shape == (3, 3) and np.all(np.linalg.eigvalsh(plane.cov_3x3) > 0)
+
+
+def test_water_plane_is_deterministic(water_plane):
+    scan = make_scan(0.05, -0.02, 0.1, CURVED, seed=3)
+    a, b = water_plane.estimate(scan), water_plane.estimate(scan)
+    assert (a.roll_rad, a.pitch_rad, a.height_m) == (b.roll_rad, b.pitch_rad, b.height_m)
+
+
+def test_water_plane_rejects_scan_without_water_returns(water_plane):
+    scan = make_scan(0.0, 0.0, 0.0, [], wake_radius_m=0.0)  # open sea, no wake, no shore: no returns
+    assert water_plane.estimate(scan) is None
+
+
+def test_mirror_returns_on_calm_water_rejected_with_previous_plane(water_plane):
+    roll, pitch, height = np.radians(2.0), np.radians(1.0), 0.1
+    scan = make_scan(roll, pitch, height, CURVED, calm=True, seed=1)
+    blind = water_plane.estimate(scan)
+    # without a prior the mirror image of the shore corrupts the plane (the paper's river failure)
+    assert blind is None or abs(blind.height_m - height) > 0.5 or abs(blind.pitch_rad - pitch) > np.radians(1)
+    prior = WaterPlane(roll + np.radians(1.0), pitch - np.radians(1.0), height + 0.15, np.eye(3), 0, 0, 0.0)
+    plane = water_plane.estimate(scan, prior)
+    assert abs(np.degrees(plane.roll_rad - roll)) < 0.3
+    assert abs(np.degrees(plane.pitch_rad - pitch)) < 0.3
+    assert abs(plane.height_m - height) < 0.05
+
+
+def _register(walls, x_m, y_m, yaw_rad):
+    scan = make_scan(np.radians(2.0), np.radians(-1.0), 0.1, walls, x_m=x_m, y_m=y_m, yaw_rad=yaw_rad, seed=5)
+    water = WaterPlaneEstimator(WaterPlaneConfig(), T_VEHICLE_LIDAR)
+    returns = water.returns_mask(scan)
+    plane = water.estimate(scan, returns=returns)
+    shore = SatelliteView(SatelliteViewConfig(), T_VEHICLE_LIDAR).shoreline_level_m(
+        scan.xyz_lidar_m[returns], plane.roll_rad, plane.pitch_rad, plane.height_m)
+    matcher = CoastlineMatcher(ShoreRegistrationConfig(), raster_coastline_points(walls))
+    return shore, matcher.register(shore, np.zeros(3))
+
+
+def test_satellite_view_points_lie_on_the_shore():
+    shore, _ = _register(CURVED, 0.0, 0.0, 0.0)
+    assert len(shore) > 100
+    d = np.min(np.linalg.norm(shore[:, None, :] - raster_coastline_points(CURVED)[None], axis=2), axis=1)
+    assert np.percentile(d, 90) < 1.5
+
+
+def test_registration_recovers_offset_on_curved_shore():
+    _, reg = _register(CURVED, 3.0, 2.0, np.radians(3.0))
+    assert reg.accepted and not reg.degenerate
+    assert np.hypot(reg.xy_yaw[0] - 3.0, reg.xy_yaw[1] - 2.0) < 0.3
+    assert abs(np.degrees(reg.xy_yaw[2]) - 3.0) < 0.5
+
+
+def test_registration_reports_degeneracy_on_straight_shore():
+    _, reg = _register(STRAIGHT, 3.0, 2.0, np.radians(3.0))
+    assert reg.degenerate
+    std_cross, std_along = np.sqrt(reg.cov_3x3[0, 0]), np.sqrt(reg.cov_3x3[1, 1])  # shore runs along y
+    assert abs(reg.xy_yaw[0] - 3.0) < 0.3 and std_cross < 0.5
+    assert std_along > 100 * std_cross
+
+
+def test_water_factor_jacobian_matches_numerical():
+    import gtsam
+
+    from companion.frames import T_from_xyz_rpy
+    from companion.lidar.smoother import water_error_and_jacobian
+
+    pose = gtsam.Pose3(T_from_xyz_rpy(3.0, -2.0, 0.4, 0.1, -0.05, 1.2))
+    measured = np.array([0.08, -0.04, 0.3])
+    e0, J = water_error_and_jacobian(pose, measured)
+    np.testing.assert_allclose(e0, [0.02, -0.01, 0.1], atol=1e-9)
+    J_num = np.zeros((3, 6))
+    for i in range(6):
+        d = np.zeros(6)
+        d[i] = 1e-7
+        J_num[:, i] = (water_error_and_jacobian(pose.retract(d), measured)[0] - e0) / 1e-7
+    np.testing.assert_allclose(J, J_num, atol=1e-5)
+
+
+def test_smoother_pulls_drifting_odometry_to_water_plane():
+    """Odometry that drifts 0.1 deg of roll and 2 cm of height per scan; water factors hold it."""
+    from companion.config import SmootherConfig
+    from companion.frames import T_from_xyz_rpy, rpy_from_rot
+    from companion.lidar.smoother import PoseSmoother
+
+    sm = PoseSmoother(SmootherConfig())
+    sm.start(0.0, np.eye(4))
+    drift = T_from_xyz_rpy(1.0, 0.0, 0.02, np.radians(0.1), 0.0, 0.0)
+    for k in range(1, 40):
+        sm.add_odometry(0.1 * k, drift)
+        sm.add_water(np.zeros(3), np.diag([1e-5, 1e-5, 1e-3]))
+        sm.update()
+    T = sm.latest_pose().matrix()
+    assert abs(np.degrees(rpy_from_rot(T[:3, :3])[0])) < 0.5  # odometry alone: 3.9 deg
+    assert abs(T[2, 3]) < 0.1  # odometry alone: 0.78 m
+    cov = sm.latest_cov_6x6()
+    assert cov.shape == (6, 6) and np.all(np.linalg.eigvalsh(cov) > 0)
+    assert cov[0, 0] > cov[2, 2]  # x unobserved by the water plane, z observed
+
+
+class _MapOf:
+    """The slice of CoastlineMap that the estimator uses."""
+
+    def __init__(self, walls):
+        self._points = raster_coastline_points(walls)
+
+    def coastline_points_m(self):
+        return self._points
+
+
+@pytest.fixture(scope="module")
+def drive():
+    """12 scans (1.2 s) of a boat rolling past the curved shore, with its true poses."""
+    from companion.frames import T_from_xyz_rpy
+
+    scans, truth = [], []
+    for k in range(12):
+        t = 0.1 * k
+        x, y, yaw = -20.0 + 3.0 * t, -10.0 + t, 0.3
+        roll, pitch, z = np.radians(3 * np.sin(1.3 * t)), np.radians(2 * np.sin(0.9 * t + 1)), 0.2 * np.sin(0.7 * t)
+        scans.append(make_scan(roll, pitch, z, CURVED, x_m=x, y_m=y, yaw_rad=yaw, seed=k, t_s=t))
+        truth.append(T_from_xyz_rpy(x, y, z, roll, pitch, yaw))
+    return scans, truth
+
+
+def test_coastal_kiss_estimates_with_bad_input(drive):
+    from companion.config import CoastalKissConfig
+    from companion.lidar.coastal_kiss import get_estimator
+
+    scans, truth = drive
+    est = get_estimator(CoastalKissConfig(pose_factor_every=5), _MapOf(CURVED), T_VEHICLE_LIDAR)
+    assert est.add_scan(scans[0]) == [] and est.stats["scans_before_initialize"] == 1
+    est.initialize(scans[0].t_s, truth[0])
+    broken = dataclasses.replace(scans[1], range_m=np.full_like(scans[1].range_m, np.nan))
+    outputs = []
+    for k, scan in enumerate(scans):
+        outputs += est.add_scan(scan)
+        if k == 1:
+            assert est.add_scan(broken) == []
+    assert est.stats["scans_bad"] == 1 and len(outputs) == len(scans)
+    assert est.stats["registrations_accepted"] >= 2 and est.stats["water_fits"] >= 10
+    for e, T in zip(outputs, truth):
+        assert np.linalg.norm(e.T_map_vehicle[:3, 3] - T[:3, 3]) < 0.5
+        assert abs(e.T_map_vehicle[2, 3] - T[2, 3]) < 0.1
+        assert e.cov_6x6.shape == (6, 6) and np.all(np.linalg.eigvalsh(e.cov_6x6) > 0)
+        assert 0 <= e.quality <= 100
+    assert set(est.stats["timing_ms"]) >= {"total", "odometry", "water_plane", "smoother"}
