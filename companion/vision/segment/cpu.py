@@ -313,21 +313,22 @@ class CpuSegmenter(Segmenter):
         # a sky-water horizon: bright far water looks like sky, so the layer split tends to lie below
         # the horizon; search from `horizon_search` of the height above it to 3 % below it
         up, down = self.config.horizon_search * height, 0.03 * height
-        shifted = self._refine_one(image_bgr, w_ref - 0.5 * (up - down), int(0.5 * (up + down)), has_water & ~land_band,
-                                   split=sky_changepoint)
         horizon = has_water & ~land_band
-        w_ref = np.where(horizon, self._smooth_horizon(image_bgr, shifted, horizon, half), w_ref)
+        sampled = horizon & (np.arange(len(w_ref)) % 4 == 0)  # the curve fit below fills the others in
+        shifted = self._refine_one(image_bgr, w_ref - 0.5 * (up - down), int(0.5 * (up + down)), sampled,
+                                   split=sky_changepoint)
+        w_ref = np.where(horizon, self._smooth_horizon(image_bgr, shifted, sampled, horizon, half), w_ref)
         s_ref = self._refine_one(image_bgr, s_full, half, land_band & (s_full > 0.5), highest_row=w_ref - 1)
         s_ref = np.where(land_band, np.minimum(s_ref, w_ref), w_ref)
         return s_ref, w_ref
 
-    def _smooth_horizon(self, image_bgr, rows, horizon, half) -> np.ndarray:
+    def _smooth_horizon(self, image_bgr, rows, sampled, horizon, half) -> np.ndarray:
         """The sea horizon is one smooth curve (a line bent by the lens): a RANSAC quadratic through
-        the per-column change points replaces the outliers (cloud edges, wave crests), then each
-        column is refined again close to the curve."""
-        cols = np.nonzero(horizon)[0]
-        if len(cols) < 20:
-            return rows
+        the change points of the sampled columns replaces the outliers (cloud edges, wave crests),
+        then every horizon column is refined again close to the curve."""
+        cols = np.nonzero(sampled)[0]
+        if len(cols) < 8:
+            return np.interp(np.arange(len(rows)), cols, rows[cols]) if len(cols) else rows
         rng = np.random.default_rng(0)
         u = (cols - cols.mean()) / max(1.0, cols.std())
         samples = np.stack([rng.choice(len(cols), 3, replace=False) for _ in range(100)])
@@ -339,11 +340,12 @@ class CpuSegmenter(Segmenter):
             count = int((np.abs(np.polyval(coef, u) - rows[cols]) < 3.0).sum())
             if count > best_count:
                 best, best_count = coef, count
+        all_cols = np.arange(len(rows))
         if best is None or best_count < 0.3 * len(cols):
-            return median_filter(rows, size=15, mode="nearest")
+            return np.interp(all_cols, cols, median_filter(rows[cols], size=5, mode="nearest"))
         inliers = np.abs(np.polyval(best, u) - rows[cols]) < 3.0
-        curve = rows.copy()
-        curve[cols] = np.polyval(np.polyfit(u[inliers], rows[cols][inliers], 2), u)
+        coef = np.polyfit(u[inliers], rows[cols][inliers], 2)
+        curve = np.polyval(coef, (all_cols - cols.mean()) / max(1.0, cols.std()))
         return self._refine_one(image_bgr, curve, max(2, half // 3), horizon)
 
     @staticmethod
