@@ -199,16 +199,21 @@ def test_horizon_mask_rows():
 
 
 def test_cpu_frame_rate_960x600():
-    """Throughput on one core; the >= 15 FPS target is measured in bench/bench_vision.py, here only a
-    floor that a loaded 2-core CI machine still clears."""
+    """Throughput on one core by the process's CPU time (other processes on a shared machine do not
+    count); the >= 15 FPS target is measured in bench/bench_vision.py, here a floor with margin."""
     image, _ = render(CAMERA, 0.0, 0.0, 2.0, wall_x_m=100.0)
     segmenter = get_segmenter(SegmenterConfig())
     segmenter.segment(image)
-    start = time.perf_counter()
-    for _ in range(5):
-        segmenter.segment(image)
-    fps = 5 / (time.perf_counter() - start)
-    assert fps > 5.0, fps
+    threads = cv2.getNumThreads()
+    cv2.setNumThreads(1)
+    try:
+        start = time.process_time()
+        for _ in range(5):
+            segmenter.segment(image)
+        fps = 5 / (time.process_time() - start)
+    finally:
+        cv2.setNumThreads(threads)
+    assert fps > 10.0, fps
 
 
 def test_vision_config_defaults_validate():
