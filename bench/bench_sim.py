@@ -24,18 +24,18 @@ DEFAULT_RUNS = [("makalii-short", None, "pcap"), ("kaneohe-short", None, "pcap")
                 ("anahulu", "full", "pcap")]
 
 
-def run_one(preset: str, duration_s: float | None, fmt: str, workers: int, scratch: Path) -> dict:
+def run_one(preset: str, duration_s: float | None, fmt: str, scratch: Path) -> dict:
     config = load_sim_config(preset, duration_s=duration_s, lidar_format=fmt, cameras=False)
     out = scratch / f"{preset}-{fmt}"
     timings: dict[str, float] = {}
     wall0, cpu0 = time.perf_counter(), time.process_time()
-    write_recording(config, out, workers=workers, timings=timings)
+    write_recording(config, out, timings=timings)
     wall, cpu = time.perf_counter() - wall0, time.process_time() - cpu0
     sizes = {p.name: p.stat().st_size for p in out.iterdir() if p.is_file()}
     shutil.rmtree(out)
     scans = int(config.duration_s * config.lidar.fps)
     scan_s = timings.get("lidar_scans", 0.0) + timings.get("lidar_encode", 0.0)
-    return {"preset": preset, "format": fmt, "workers": workers, "duration_s": config.duration_s, "scans": scans,
+    return {"preset": preset, "format": fmt, "duration_s": config.duration_s, "scans": scans,
             "wall_s": round(wall, 2), "cpu_s": round(cpu, 2), "scans_per_s_wall": round(scans / max(scan_s, 1e-9), 2),
             "stages_s": {k: round(v, 2) for k, v in timings.items()}, "bytes": sizes,
             "lidar_mb_per_s": round(sum(v for k, v in sizes.items() if k.startswith("lidar.")) / 1e6 / config.duration_s, 2)}
@@ -53,7 +53,6 @@ def extrapolate(partial: dict, full_duration_s: float) -> dict:
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--full-seconds", type=float, default=30.0)
-    parser.add_argument("--workers", type=int, default=1)
     parser.add_argument("--only", nargs="*", help="preset names to run (default: all)")
     args = parser.parse_args()
     rows = []
@@ -62,7 +61,7 @@ def main() -> None:
             if args.only and preset not in args.only:
                 continue
             full = duration == "full"
-            row = run_one(preset, args.full_seconds if full else duration, fmt, args.workers, Path(tmp))
+            row = run_one(preset, args.full_seconds if full else duration, fmt, Path(tmp))
             if full:
                 row["full_mission"] = extrapolate(row, load_sim_config(preset).duration_s)
             rows.append(row)

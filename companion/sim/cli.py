@@ -19,7 +19,6 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--duration", type=float, default=None, help="mission length [s] (default: the preset's)")
     parser.add_argument("--lidar-format", choices=("pcap", "osf"), default=None, help="LiDAR file format")
     parser.add_argument("--no-cameras", action="store_true", help="skip the camera renderer")
-    parser.add_argument("--workers", type=int, default=1, help="processes rendering LiDAR scans")
 
 
 def run(args: argparse.Namespace) -> int:
@@ -40,7 +39,7 @@ def run(args: argparse.Namespace) -> int:
                                     desc=f"sim {config.preset} {stream}")
             bars[stream].update(n)
 
-        meta = write_recording(config, args.out, workers=args.workers, progress=progress)
+        meta = write_recording(config, args.out, progress=progress)
     finally:
         for bar in bars.values():
             bar.close()

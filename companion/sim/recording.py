@@ -7,7 +7,6 @@ from __future__ import annotations
 
 import importlib.util
 import logging
-import multiprocessing
 import time
 from pathlib import Path
 from typing import Callable
@@ -24,16 +23,14 @@ from drivers.recording import RecordingMeta
 
 log = logging.getLogger(__name__)
 TRUTH_RATE_HZ = 50.0
-_WORKER: LidarSimulator | None = None
 
 
-def write_recording(config: SimConfig, out_dir: str | Path, workers: int = 1,
+def write_recording(config: SimConfig, out_dir: str | Path,
                     progress: Callable[[int, str], None] | None = None,
                     timings: dict[str, float] | None = None) -> RecordingMeta:
     """Generate the mission of `config` into out_dir; returns the metadata it wrote.
 
-    `progress(n, stream)` is called as LiDAR scans / camera frames are done. `workers` > 1 renders
-    LiDAR scans in forked processes (same bytes as one worker). `timings` (if given) receives the
+    `progress(n, stream)` is called as LiDAR scans / camera frames are done. `timings` (if given) receives the
     wall-clock seconds of each stage (for benchmarks; nothing written depends on them).
     """
     out = Path(out_dir)
@@ -55,7 +52,7 @@ def write_recording(config: SimConfig, out_dir: str | Path, workers: int = 1,
                           "T_vehicle_sensor": config.imu.T_vehicle_sensor.matrix().tolist()}
         clock.lap("imu")
     if config.lidar.enabled:
-        streams["lidar"] = _write_lidar(mission, out, workers, progress, clock)
+        streams["lidar"] = _write_lidar(mission, out, progress, clock)
     if config.cameras and importlib.util.find_spec("companion.sim.camera") is not None:
         streams["cameras"] = _write_cameras(mission, out, progress)
         clock.lap("cameras")
@@ -80,8 +77,7 @@ class _StageClock:
         self.last = now
 
 
-def _write_lidar(mission: Mission, out: Path, workers: int, progress, clock: _StageClock) -> dict:
-    global _WORKER
+def _write_lidar(mission: Mission, out: Path, progress, clock: _StageClock) -> dict:
     config = mission.config
     sim = LidarSimulator(mission.world, mission.vessel, config.lidar, config.seed)
     n_scans = int(np.floor(config.duration_s * config.lidar.fps + 1e-9))
@@ -89,37 +85,17 @@ def _write_lidar(mission: Mission, out: Path, workers: int, progress, clock: _St
     name = f"lidar.{fmt}"
     if fmt == "pcap":
         write_metadata(sim.info, out / "lidar.json")
-    _WORKER = sim
     with ScanWriter(out / name, sim.info, fmt=fmt) as writer:
         clock.lap("lidar_setup")
-        for frame in _scans(range(n_scans), workers):
+        for frame in map(sim.scan, range(n_scans)):
             clock.lap("lidar_scans")
             writer.write(frame.range_m, np.rint(frame.column_t_s * 1e9).astype(np.int64), frame.reflectivity,
                          frame_id=frame.frame_id)
             clock.lap("lidar_encode")
             if progress:
                 progress(1, "lidar")
-    _WORKER = None
     return {"file": name, "metadata": "lidar.json" if fmt == "pcap" else None, "format": fmt,
             "T_vehicle_sensor": sim.T_vehicle_sensor.tolist()}
-
-
-def _scan(frame_id: int):
-    return _WORKER.scan(frame_id)
-
-
-def _init_worker() -> None:
-    import numba
-
-    numba.set_num_threads(1)
-
-
-def _scans(frame_ids, workers: int):
-    if workers <= 1:
-        yield from map(_scan, frame_ids)
-        return
-    with multiprocessing.get_context("fork").Pool(workers, initializer=_init_worker) as pool:
-        yield from pool.imap(_scan, frame_ids, chunksize=4)
 
 
 def _write_cameras(mission: Mission, out: Path, progress) -> list[dict]:
