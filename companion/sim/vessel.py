@@ -50,6 +50,10 @@ def plan_route(waterline_map: CoastlineMap, nominal_xy_m: np.ndarray, config: Ro
         dist, grad = _distance_and_gradient(waterline_map, xy)
         xy = xy + np.clip(np.nan_to_num(target - dist), -4.0, 4.0)[:, None] * grad
         xy = _resample(gaussian_filter1d(xy, 6.0, axis=0, mode="nearest"), ROUTE_STEP_M)
+    for _ in range(6):  # smoothing cuts bends: push those points back out to the minimum stand-off
+        dist, grad = _distance_and_gradient(waterline_map, xy)
+        xy = xy + np.clip(np.nan_to_num(config.min_shore_distance_m - dist), 0.0, 4.0)[:, None] * grad
+        xy = _resample(gaussian_filter1d(xy, 2.0, axis=0, mode="nearest"), ROUTE_STEP_M)
     s = np.arange(len(xy)) * ROUTE_STEP_M
     spline = make_interp_spline(s, xy, k=5)
     return Route(spline, float(s[-1]), waterline_map.distance_to_coast_m(xy))
