@@ -102,9 +102,11 @@ def _write_cameras(mission: Mission, out: Path, progress) -> list[dict]:
     from companion.sim import camera
 
     config = mission.config
-    rig = camera.CameraRig(mission.world, camera.default_cameras(), seed=config.seed)
+    rig = camera.CameraRig(mission.world, camera.get_cameras(config.duration_s),
+                           camera.get_render_style(config.preset), seed=config.seed)
+    long_mission = config.duration_s > camera.LONG_MISSION_S
     return camera.record_cameras(rig, mission.vessel.pose_at, config.t0_s, config.duration_s, out,
-                                 config.imu.T_vehicle_sensor.matrix(),
+                                 config.imu.T_vehicle_sensor.matrix(), label_every=4 if long_mission else 1,
                                  progress=(lambda n: progress(n, "camera")) if progress else None)
 
 
