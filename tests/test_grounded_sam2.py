@@ -3,6 +3,7 @@ through the real loading code): loading, prompting, tracking schedule and label 
 is not tested here (random weights); the real checkpoints run through bench/bench_vision.py."""
 from __future__ import annotations
 
+import contextlib
 import subprocess
 import sys
 
@@ -37,7 +38,9 @@ def model_dirs(tmp_path_factory):
     """Tiny Grounding DINO (Swin + BERT) and SAM 2 video (Hiera) models with their processors."""
     root = tmp_path_factory.mktemp("models")
     torch.manual_seed(0)
-    tokenizer = transformers.BertTokenizerFast(vocab={w: i for i, w in enumerate(VOCAB)})
+    vocab_file = root / "vocab.txt"
+    vocab_file.write_text("\n".join(VOCAB) + "\n")
+    tokenizer = transformers.BertTokenizerFast(str(vocab_file))  # 4.x: vocab_file, 5.x: vocab path
     detector_config = transformers.GroundingDinoConfig(
         backbone_config=dict(model_type="swin", embed_dim=16, depths=[1, 1, 1, 1], num_heads=[1, 1, 2, 2],
                              window_size=4, image_size=64, out_features=["stage2", "stage3", "stage4"]),
@@ -48,7 +51,7 @@ def model_dirs(tmp_path_factory):
         decoder_n_points=2, max_text_len=16)
     transformers.GroundingDinoForObjectDetection(detector_config).save_pretrained(root / "gdino")
     transformers.GroundingDinoProcessor(
-        image_processor=transformers.GroundingDinoImageProcessorPil(size={"shortest_edge": 64, "longest_edge": 96}),
+        image_processor=transformers.GroundingDinoImageProcessor(size={"shortest_edge": 64, "longest_edge": 96}),
         tokenizer=tokenizer).save_pretrained(root / "gdino")
     hidden = 128  # >= 2 x the 64-channel memory (transformers' pointer split needs hidden > mem_dim)
     tracker_config = transformers.Sam2VideoConfig(
@@ -153,3 +156,34 @@ def test_lost_mask_triggers_reinitialisation(loaded):
     seg.reset()
     seg.segment(frames(1)[0])
     assert seg.counters["detector_runs"] == 4  # a reset starts with a detection
+
+
+
+
+@contextlib.contextmanager
+def object_scores(seg, logit):
+    """SAM 2's object-score head gives every object this logit (> 0: present, < 0: absent)."""
+    head = seg.tracker.mask_decoder.pred_obj_score_head
+    original = head.proj_out
+    head.proj_out = torch.nn.Linear(original.in_features, 1)
+    torch.nn.init.zeros_(head.proj_out.weight)
+    torch.nn.init.constant_(head.proj_out.bias, logit)
+    try:
+        yield
+    finally:
+        head.proj_out = original
+
+
+def test_objects_sam2_scores_absent_have_empty_masks_and_are_reinitialised(loaded, monkeypatch):
+    seg = configured(loaded, frame_stride=1, reinit_every=100, min_mask_fraction=0.01)
+    monkeypatch.setattr(seg.config, "mask_threshold", -100.0)  # below any mask logit of a present object
+    image = frames(1)[0]
+    with object_scores(seg, 50.0):
+        seg.segment(image)
+    assert all(m.all() for m in seg.last_masks.values())
+    configured(seg)
+    with object_scores(seg, -50.0):
+        labels = seg.segment(image)
+        assert not any(m.any() for m in seg.last_masks.values()) and (labels == LAND).all()
+        seg.segment(image)
+    assert seg.counters["reinit_lost"] == 1 and seg.counters["detector_runs"] == 2

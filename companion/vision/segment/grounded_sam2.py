@@ -159,16 +159,19 @@ class GroundedSam2Segmenter(Segmenter):
         return self._track(pixels, (height, width))
 
     def _track(self, pixels, shape: tuple[int, int]) -> dict[str, np.ndarray]:
-        """Propagate the session to this frame: boolean masks at the image size per prompt."""
+        """Propagate the session to this frame: boolean masks at the image size per prompt.
+
+        The masks come in the session's object order; SAM 2 itself fills the mask logits of an object
+        it scores absent with -1024, so an absent object's mask is empty.
+        """
         torch = self._torch
         with torch.inference_mode():
             out = self.tracker(inference_session=self.session, frame=pixels)
             logits = torch.nn.functional.interpolate(out.pred_masks.float(), size=shape, mode="bilinear",
                                                      align_corners=False)[:, 0]
-            present = (out.object_score_logits.reshape(-1) > 0).cpu().numpy()
             masks = (logits > self.config.mask_threshold).cpu().numpy()
         self._since_init += 1
-        by_id = {obj_id: masks[i] & present[i] for i, obj_id in enumerate(out.object_ids)}
+        by_id = dict(zip(self.session.obj_ids, masks))
         return {name: by_id.get(obj_id, np.zeros(shape, bool)) for name, obj_id in OBJECT_IDS.items()}
 
     def _tracker_pixels(self, rgb: np.ndarray):
