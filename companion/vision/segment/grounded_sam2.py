@@ -11,6 +11,9 @@ nothing is downloaded. torch and transformers (the `models` extra) are imported 
 is built, so the rest of the package works without them. The SAM 2 frames are preprocessed here
 (resize to the model's square input, ImageNet normalisation) because transformers' SAM 2 image
 processors need torchvision, which the CPU torch build does not pair with.
+
+Written for transformers 4.56-4.57 (the `models` extra: transformers 5 needs a click that ouster-sdk
+excludes); the same code runs on 5.x.
 """
 from __future__ import annotations
 
