@@ -51,3 +51,203 @@ def test_skew_monitor_shared_epoch_disagreement_decimation_and_bad_input():
     assert monitor.summary()["clock_imu_lidar_ms"] == pytest.approx(-3.1, abs=1e-3)
     assert monitor.stream("cam0") is None and math.isnan(monitor.skew_s("imu", "cam0"))
     assert SkewMonitor().summary_line() == "no measurements yet"
+
+
+# ----- companion record on loopback sources -------------------------------------------------------
+
+import asyncio  # noqa: E402
+import errno  # noqa: E402
+import os  # noqa: E402
+import threading  # noqa: E402
+import time  # noqa: E402
+import tty  # noqa: E402
+
+from companion.config import Config, ImuSensor, LidarSensor, Sensors  # noqa: E402
+from companion.types import AttitudeSample, ImuSample  # noqa: E402
+from companion.tools import record as rec  # noqa: E402
+from drivers import sbgecom as s  # noqa: E402
+from drivers.recording import open_recording  # noqa: E402
+from tests.udp_replay import capture_packets, free_udp_ports, send_packets  # noqa: E402
+
+OS128 = ("OS-1-128_v2.3.0_1024x10_lb_n3.pcap", "OS-1-128_v2.3.0_1024x10.json")
+DEVICE_T0_US = 4_000_000_000  # 4.9 min before the u32 wrap: the recording crosses no wrap
+
+
+class Pty:
+    """A pseudo-terminal standing in for the Ellipse's serial port (SYNTHETIC bytes only)."""
+
+    def __init__(self):
+        self.master, self.slave = os.openpty()
+        tty.setraw(self.slave)
+        self.port = os.ttyname(self.slave)
+
+    def write(self, data: bytes) -> None:
+        view = memoryview(data)
+        while view:
+            view = view[os.write(self.master, view):]
+
+    def close(self) -> None:
+        os.close(self.master)
+        os.close(self.slave)
+
+
+def sbg_logs(i: int) -> list:
+    """Sample i of a SYNTHETIC 200 Hz IMU_SHORT stream (values exact in fixed point), EKF_EULER at 50 Hz."""
+    t_us = DEVICE_T0_US + 5000 * i
+    logs = [s.ImuShort(t_us, 0x3FF, (i / 64, -9.8125, 0.5), (0.001953125 * (i % 100), -0.25, 0.125), 21.5)]
+    if i % 4 == 0:
+        logs.append(s.EkfEuler(t_us, (0.01, -0.02, 0.5 + i * 1e-4), (0.001, 0.001, 0.01), 0x4))
+    return logs
+
+
+def feed_sbg(pty: Pty, n: int, stop: threading.Event | None = None) -> list[float]:
+    """Write n samples in real time (two per 10 ms); returns each sample's host send time."""
+    sent_s, start_s = [], time.monotonic()
+    for i in range(0, n, 2):
+        if stop is not None and stop.is_set():
+            break
+        delay_s = start_s + i * 0.005 - time.monotonic()
+        if delay_s > 0:
+            time.sleep(delay_s)
+        pty.write(b"".join(s.encode_log(entry) for k in (i, i + 1) for entry in sbg_logs(k)))
+        sent_s += [time.monotonic()] * 2
+    return sent_s
+
+
+async def until(condition, timeout_s: float = 5.0) -> None:
+    for _ in range(int(timeout_s / 0.01)):
+        if condition():
+            return
+        await asyncio.sleep(0.01)
+    raise TimeoutError(f"condition not reached: {condition.__doc__ or ''}")
+
+
+def test_record_sbg_pty_and_ouster_udp_replays_through_open_recording(shared_data, tmp_path):
+    pcap_path, meta_path = (shared_data / "ouster" / name for name in OS128)
+    packets = capture_packets(pcap_path, meta_path)
+    lidar_port, imu_port = free_udp_ports()
+    pty = Pty()
+    config = Config(sensors=Sensors(
+        lidar=LidarSensor(hostname="127.0.0.1", udp_port_lidar=lidar_port, udp_port_imu=imu_port, metadata=meta_path),
+        imu=ImuSensor(port=pty.port), cameras=[]))
+    recorder = rec.Recorder(config, tmp_path / "rec", sbg_options={"reconnect_s": 0.02},
+                            lidar_options={"silence_timeout_s": 0.3})
+    n_imu = 300  # 1.5 s at 200 Hz
+
+    async def scenario():
+        task = asyncio.ensure_future(recorder.run())
+        await until(lambda: recorder.lidar is not None and recorder.lidar.counters["silences"] >= 1)
+        await until(lambda: recorder.imu is not None and recorder.imu.counters["opens"] == 1)
+        feeder = asyncio.ensure_future(asyncio.to_thread(feed_sbg, pty, n_imu))
+        sent_lidar_s = time.monotonic()
+        await send_packets(packets, lidar_port, imu_port)
+        sent_imu_s = await feeder
+        await until(lambda: recorder.spans["imu"].n == n_imu * 5 // 4 and recorder.spans["lidar"].n == 3)
+        recorder.stop("test done")
+        return await task, sent_imu_s, sent_lidar_s
+
+    try:
+        result, sent_imu_s, sent_lidar_s = asyncio.run(asyncio.wait_for(scenario(), 30))
+    finally:
+        pty.close()
+    assert result.error is None and result.stop_reason == "test done"
+    recording = open_recording(tmp_path / "rec")
+    # SBG: the byte stream exactly as written to the port
+    assert (tmp_path / "rec" / "imu.sbg").read_bytes() == b"".join(
+        s.encode_log(entry) for i in range(n_imu) for entry in sbg_logs(i))
+    imu = [m for m in recording.imu_samples() if isinstance(m, ImuSample)]
+    attitude = [m for m in recording.imu_samples() if isinstance(m, AttitudeSample)]
+    assert len(imu) == n_imu and len(attitude) == n_imu // 4
+    assert [m.t_source_us for m in imu] == [DEVICE_T0_US + 5000 * i for i in range(n_imu)]
+    assert imu[37].accel_frd_mps2.tolist() == [37 / 64, -9.8125, 0.5] and attitude[10].yaw_ned_rad == pytest.approx(0.504)
+    # device -> host map of the recording (minimum-latency envelope): never after a sample was sent,
+    # mostly within a few ms of it (the feeder thread is late now and then on a loaded machine)
+    t_imu = np.array([m.t_s for m in imu])
+    late_s = np.array(sent_imu_s) - t_imu
+    assert late_s.min() > -0.005 and np.median(late_s) < 0.01 and late_s.max() < 0.2
+    assert np.diff(t_imu) == pytest.approx(0.005, abs=1e-6)
+    # LiDAR: the same three sweeps as the capture, now on the host clock
+    scans = list(recording.lidar_scans())
+    assert [sc.complete for sc in scans] == [True, True, True]
+    assert (scans[0].range_m > 0).sum() == 107_647  # as read from the original pcap
+    assert all(-0.01 < sc.t_s - sent_lidar_s < 1.0 for sc in scans)  # first columns fire before a packet leaves
+    live = recorder.spans["lidar"]
+    assert scans[0].t_s == pytest.approx(live.first_s, abs=2e-3) and scans[-1].t_s == pytest.approx(live.last_s, abs=5e-2)
+    assert np.diff([sc.t_s for sc in scans]) == pytest.approx(0.1, abs=2e-3)
+    original = list(read_original(pcap_path, meta_path))
+    for mine, theirs in zip(scans, original):
+        assert np.array_equal(mine.range_m, theirs.range_m)
+        assert np.allclose(np.diff(mine.column_t_s), np.diff(theirs.column_t_s), atol=1e-9)
+    # recording.yaml: both streams, the skew between them measured
+    meta = recording.meta
+    assert meta.streams.imu.clock.scale == 1.0 and meta.truth is None
+    assert meta.stats["imu_count"] == n_imu * 5 // 4 and meta.stats["lidar_count"] == 3
+    assert 0 <= meta.stats["imu_latency_min_ms"] < 30 and "skew_imu_lidar_ms" in meta.stats
+    assert meta.t0_s == pytest.approx(min(t_imu[0], scans[0].t_s), abs=3e-3)  # live lidar times
+    assert meta.t0_s + meta.duration_s == pytest.approx(max(t_imu[-1], scans[-1].t_s), abs=0.05)
+
+
+def read_original(pcap_path, meta_path):
+    from drivers.ouster import read_scans
+
+    return read_scans(pcap_path, meta_path)
+
+
+class FailingFile:
+    """A file system that fills up: writes raise ENOSPC once `capacity` bytes are written."""
+
+    def __init__(self, path, capacity: int):
+        self._file, self.capacity = open(path, "wb"), capacity
+        self.closed = False
+
+    def write(self, data: bytes) -> int:
+        room = self.capacity - self._file.tell()
+        if len(data) > room:
+            self._file.write(data[:max(room, 0)])
+            raise OSError(errno.ENOSPC, os.strerror(errno.ENOSPC))
+        return self._file.write(data)
+
+    def flush(self) -> None:
+        self._file.flush()
+
+    def close(self) -> None:
+        self._file.close()
+        self.closed = True
+
+
+def test_disk_full_stops_cleanly_with_a_readable_partial_recording(tmp_path, monkeypatch, capsys):
+    capacity = 20_000  # about 1.9 s of the stream (10.6 kB/s)
+    monkeypatch.setattr(rec, "open_output", lambda path: FailingFile(path, capacity))
+    pty = Pty()
+    (tmp_path / "config.yaml").write_text(f"sensors:\n  lidar: {{enabled: false}}\n  imu: {{port: {pty.port}}}\n")
+    stop = threading.Event()
+    feeder = threading.Thread(target=feed_sbg, args=(pty, 1000, stop))
+    feeder.start()
+    try:
+        from companion.cli import main
+
+        status = main(["record", "--config", str(tmp_path / "config.yaml"), "--out", str(tmp_path / "rec"),
+                       "--duration", "6"])
+    finally:
+        stop.set()
+        feeder.join()
+        pty.close()
+    err = capsys.readouterr().err
+    assert status == 1
+    assert f"cannot write {tmp_path / 'rec' / 'imu.sbg'}: [Errno 28] No space left on device" in err
+    assert (tmp_path / "rec" / "imu.sbg").stat().st_size == capacity
+    recording = open_recording(tmp_path / "rec")  # recording.yaml written after the failure
+    imu = [m for m in recording.imu_samples() if isinstance(m, ImuSample)]
+    # the port is opened (and its input flushed) while the feeder already runs: the file is a
+    # contiguous slice of the sent stream, cut at the capacity; every whole frame in it reads back
+    logs = [e for i in range(1000) for e in sbg_logs(i)]
+    sent = b"".join(s.encode_log(e) for e in logs)
+    start = sent.find((tmp_path / "rec" / "imu.sbg").read_bytes())
+    assert start >= 0
+    ends = np.cumsum([len(s.encode_log(e)) for e in logs])
+    whole = [e for e, end in zip(logs, ends) if end - len(s.encode_log(e)) >= start and end <= start + capacity]
+    expected_us = [e.time_stamp_us for e in whole if isinstance(e, s.ImuShort)]
+    assert [m.t_source_us for m in imu] == expected_us and len(imu) > 300
+    i = (imu[5].t_source_us - DEVICE_T0_US) // 5000
+    assert imu[5].accel_frd_mps2.tolist() == [i / 64, -9.8125, 0.5]
+    assert recording.meta.streams.lidar is None and recording.meta.duration_s < 2.0
