@@ -251,3 +251,93 @@ def test_disk_full_stops_cleanly_with_a_readable_partial_recording(tmp_path, mon
     i = (imu[5].t_source_us - DEVICE_T0_US) // 5000
     assert imu[5].accel_frd_mps2.tolist() == [i / 64, -9.8125, 0.5]
     assert recording.meta.streams.lidar is None and recording.meta.duration_s < 2.0
+
+
+def test_lidar_write_error_stops_cleanly_and_the_partial_pcap_reads(shared_data, tmp_path, monkeypatch):
+    pcap_path, meta_path = (shared_data / "ouster" / name for name in OS128)
+    packets = capture_packets(pcap_path, meta_path)
+    record_packet = rec.LidarPcapWriter._record
+    written = []
+
+    def fill_up(self, buf, port, capture_s):
+        if len(written) == 100:  # the 101st packet finds the disk full
+            raise OSError(errno.ENOSPC, os.strerror(errno.ENOSPC))
+        written.append(port)
+        record_packet(self, buf, port, capture_s)
+
+    monkeypatch.setattr(rec.LidarPcapWriter, "_record", fill_up)
+    lidar_port, imu_port = free_udp_ports()
+    config = Config(sensors=Sensors(
+        lidar=LidarSensor(hostname="127.0.0.1", udp_port_lidar=lidar_port, udp_port_imu=imu_port, metadata=meta_path),
+        imu=ImuSensor(enabled=False), cameras=[]))
+    recorder = rec.Recorder(config, tmp_path / "rec", lidar_options={"silence_timeout_s": 0.3})
+
+    async def scenario():
+        task = asyncio.ensure_future(recorder.run())
+        await until(lambda: recorder.lidar is not None and recorder.lidar.counters["silences"] >= 1)
+        sender = asyncio.ensure_future(send_packets(packets, lidar_port, imu_port))
+        result = await asyncio.wait_for(task, 10)  # stops by itself
+        sender.cancel()
+        return result
+
+    result = asyncio.run(scenario())
+    assert result.stop_reason == "write error" and result.error.path == tmp_path / "rec" / "lidar.pcap"
+    assert "No space left on device" in str(result.error)
+    recording = open_recording(tmp_path / "rec")
+    assert recording.meta.streams.lidar is not None and 64 < written.count(lidar_port) < 128
+    scans = list(recording.lidar_scans())  # 64 packets a sweep: one whole sweep, then the cut-off one
+    assert [sc.complete for sc in scans] == [True, False]
+    assert (scans[0].range_m > 0).sum() == 107_647
+
+
+def test_sigterm_stops_cleanly(tmp_path):
+    import signal
+
+    pty = Pty()
+    config = Config(sensors=Sensors(lidar=LidarSensor(enabled=False), imu=ImuSensor(port=pty.port), cameras=[]))
+    recorder = rec.Recorder(config, tmp_path / "rec", sbg_options={"reconnect_s": 0.02})
+
+    async def scenario():
+        task = asyncio.ensure_future(recorder.run())
+        await until(lambda: recorder.imu is not None and recorder.imu.counters["opens"] == 1)
+        await asyncio.to_thread(feed_sbg, pty, 40)
+        await until(lambda: recorder.spans["imu"].n == 50)
+        os.kill(os.getpid(), signal.SIGTERM)
+        return await asyncio.wait_for(task, 5)
+
+    try:
+        result = asyncio.run(scenario())
+    finally:
+        pty.close()
+    assert result.stop_reason == "SIGTERM" and result.error is None
+    imu = [m for m in open_recording(tmp_path / "rec").imu_samples() if isinstance(m, ImuSample)]
+    assert [m.t_source_us for m in imu] == [DEVICE_T0_US + 5000 * i for i in range(40)]
+
+
+def test_camera_recorded_as_video_times_and_camchain(tmp_path):
+    import cv2
+    import yaml
+
+    from companion.config import CameraSensor
+    from drivers.camera import load_camchain
+
+    video = tmp_path / "in.avi"
+    writer = cv2.VideoWriter(str(video), cv2.VideoWriter_fourcc(*"MJPG"), 15, (64, 48))
+    for k in range(20):
+        writer.write(np.full((48, 64, 3), 10 * k, np.uint8))
+    writer.release()
+    camchain = tmp_path / "kalibr.yaml"
+    camchain.write_text(yaml.safe_dump({"cam3": {
+        "camera_model": "pinhole", "distortion_model": "radtan", "distortion_coeffs": [0.1, -0.05, 0.0, 0.0],
+        "intrinsics": [50.0, 51.0, 32.0, 24.0], "resolution": [64, 48]}}))
+    config = Config(sensors=Sensors(lidar=LidarSensor(enabled=False), imu=ImuSensor(enabled=False), cameras=[
+        CameraSensor(name="bow", device=str(video), camchain=camchain, camchain_key="cam3")]))
+    result = rec.record(config, tmp_path / "rec")
+    assert result.stop_reason == "every stream ended" and result.error is None
+    recording = open_recording(tmp_path / "rec")
+    frames = list(recording.camera_frames("bow"))
+    assert len(frames) == 20 and np.all(np.diff([f.t_s for f in frames]) > 0)
+    assert [round(float(f.image_bgr.mean()) / 10) for f in frames] == list(range(20))
+    (cam,) = recording.meta.streams.cameras
+    model = load_camchain(tmp_path / "rec" / cam.camchain)[cam.camchain_key]
+    assert model.K[0, 0] == 50.0 and model.K[1, 2] == 24.0 and model.dist[0] == 0.1
