@@ -121,11 +121,179 @@ class MavlinkConfig(Section):
     ekf_source_set_gps: int = Field(1, ge=1, le=3)
     signing: Signing = Signing()
     initial_pose: InitialPose = InitialPose()
+    # daemon/output additions (helper "daemon"):
+    lost_action: Literal["stop", "quality"] = "stop"  # estimator lost: stop sending, or send quality -1
+    max_propagation_s: float = Field(1.0, gt=0, le=5.0)  # output stops this long after the last estimate
+    origin_wait_gps_s: float = Field(5.0, ge=0)  # with GPS, give the autopilot this long to set its own origin
+    gps_recover_s: float = Field(3.0, ge=0)  # GPS must stay good this long before switching back to it
+
+
+class DaemonConfig(Section):
+    """The asyncio shell around drivers, estimators and the MAVLink output (helper "daemon")."""
+
+    status_interval_s: float = Field(5.0, gt=0)
+    estimator_timeout_s: float = Field(2.0, gt=0)  # no estimate this long: the estimator is unhealthy
+    max_restarts: int = Field(5, ge=0)  # a task that crashes more often than this is given up
+    recordings_dir: Path = Path("/var/lib/coastal-companion/recordings")
+
+
+# ----- Coastal-KISS LiDAR estimator (owner: lidar) --------------------------------------------------
+
+class WaterPlaneConfig(Section):
+    min_range_m: float = 2.0  # hull / deck self-returns closer than this are ignored
+    max_range_m: float = 150.0
+    min_neighbours: int = Field(2, ge=0, le=8)  # a return with fewer returns around it is isolated noise
+    median_window_cols: int = 9  # 1-D median along the columns (odd)
+    max_boundary_jump_rows: int = 3  # a column whose raw boundary is further from the median is dropped
+    ransac_iterations: int = 120
+    ransac_threshold_m: float = 0.25
+    ransac_seed: int = 7
+    max_tilt_deg: float = 25.0  # candidate planes steeper than this (vehicle frame) are not water
+    min_inliers: int = 40
+    min_inlier_ratio: float = 0.3
+    mirror_margin_m: float = 0.6  # returns this far below the previous plane are mirror images
+    gauss_newton_iterations: int = 3
+    surface_sigma_m: float = 0.05  # water-surface / range noise of one boundary point
+    beam_step_deg: float = 0.354  # elevation step between beams (OS1-128: 45 deg / 127)
+
+
+class SatelliteViewConfig(Section):
+    cell_m: float = 1.0
+    wake_radius_m: float = 5.0  # returns closer than this (spray, own hull) are dropped all round
+    wake_rear_radius_m: float = 25.0  # ... and closer than this astern, where the wake trails
+    wake_rear_half_angle_deg: float = 35.0
+    max_range_m: float = 150.0
+    min_height_m: float = -0.5  # above the water plane; lower returns are water or mirror images
+    max_height_m: float = 40.0
+    close_px: int = 3  # dilate-then-erode kernel that fills gaps in sparse canopy
+    min_blob_cells: int = 4  # occupied components smaller than this are noise
+    ray_bins: int = 720  # radial rays (0.5 deg)
+    min_points: int = 30
+
+
+class ShoreRegistrationConfig(Section):
+    max_correspondence_m: tuple[float, ...] = (8.0, 4.0, 2.0, 2.0, 1.5, 1.5)  # one per iteration
+    cauchy_scale_m: float = 0.7
+    normal_neighbours: int = 7
+    min_points: int = 40
+    min_fitness: float = 0.5  # fraction of scan points with a map correspondence at the last gate
+    sigma_floor_m: float = 0.35  # 1 m map cells: residuals below this are quantisation, not precision
+    degenerate_ratio: float = 1e-3  # min/max information eigenvalue (scaled to metres) below: degenerate
+    max_step_m: float = 10.0  # a total correction beyond this from the prior is rejected
+
+
+class LidarOdometryConfig(Section):
+    min_range_m: float = 5.0  # drops the wake and hull returns, which move with the boat
+    max_range_m: float = 120.0
+    voxel_size_m: float = 1.0
+    max_points_per_voxel: int = 20
+    deskew: bool = True
+    max_threads: int = 2
+    max_iterations: int = 100
+    column_stride: int = 1  # >1 keeps every n-th column before KISS-ICP (a cheaper scan)
+
+
+class SmootherConfig(Section):
+    lag_s: float = 3.0
+    prior_sigmas: tuple[float, ...] = (0.01, 0.01, 0.01, 0.1, 0.1, 0.1)  # rot [rad], trans [m]
+    odom_sigmas: tuple[float, ...] = (0.002, 0.002, 0.004, 0.03, 0.03, 0.03)  # per scan, rot [rad], trans [m]
+    huber_k: float = 1.345
+    relinearize_threshold: float = 0.01
+
+
+class CoastalKissConfig(Section):
+    """Coastal-KISS (companion/lidar): KISS-ICP odometry fused with water-plane and shoreline factors."""
+
+    mode: Literal["kiss-icp", "water-plane", "coastal-kiss"] = "coastal-kiss"
+    pose_factor_every: int = Field(10, ge=1)  # scans between full SE(3) coastal pose factors
+    registration_min_sigmas: tuple[float, float, float] = (0.5, 0.5, 0.005)  # floor on x, y [m], yaw [rad]
+    water_min_sigmas: tuple[float, float, float] = (0.005, 0.005, 0.05)  # floor on roll, pitch [rad], z [m]
+    water_gate_sigma: float = Field(6.0, gt=0)  # a plane this many sigma off the prediction is dropped
+    water_plane: WaterPlaneConfig = WaterPlaneConfig()
+    satellite_view: SatelliteViewConfig = SatelliteViewConfig()
+    registration: ShoreRegistrationConfig = ShoreRegistrationConfig()
+    odometry: LidarOdometryConfig = LidarOdometryConfig()
+    smoother: SmootherConfig = SmootherConfig()
+
+# ----- end Coastal-KISS ---------------------------------------------------------------------------
 
 
 class EstimatorConfig(Section):
     primary: Literal["coastal-kiss", "visual"] = "coastal-kiss"
     fallback: Literal["coastal-kiss", "visual", "none"] = "none"
+    coastal_kiss: CoastalKissConfig = CoastalKissConfig()
+
+
+# ----- vision front-end (owner: vision) -----------------------------------------------------------
+
+class CpuSegmenterConfig(Section):
+    """Colour/texture statistics + column-wise sky/land/water layering (no weights)."""
+
+    work_width_px: int = Field(160, ge=32, le=640)  # internal resolution; boundaries refined at full res
+    em_iterations: int = Field(3, ge=1, le=10)  # class-model re-estimations per frame (cold start)
+    warm_em_iterations: int = Field(1, ge=1, le=10)  # per frame when warm-started from the last frame
+    warm_start: bool = True  # start each frame from the previous frame's class models
+    refine_boundaries: bool = True  # change-point search of each boundary on the full-res column
+    max_water_b: float = 14.0  # Lab b* above which a 'water' region is rejected as sand/vegetation
+    min_water_separation: float = Field(1.0, ge=0)  # Mahalanobis distance water vs land model, below: no water
+    max_sky_texture: float = 3.5  # log local contrast above which the top layer is land, not sky
+    max_sky_b: float = 8.0  # Lab b* above which the top layer is land (vegetation, sand), not sky
+    min_land_warmth: float = 2.0  # land must exceed sky and water in Lab b* by this, else no land layer
+    geometry_margin: float = Field(0.1, ge=0, le=0.4)  # no water in the top, no sky in the bottom fraction
+    horizon_search: float = Field(0.35, ge=0, le=0.5)  # height fraction above the layer split searched for a horizon
+
+
+class GroundedSam2Config(Section):
+    """Grounding DINO prompts -> SAM 2 video tracking (Hugging Face transformers, local weights only)."""
+
+    grounding_dino_dir: Path | None = None  # save_pretrained() directory of a GroundingDino model
+    sam2_dir: Path | None = None  # save_pretrained() directory of a Sam2Video model
+    device: Literal["auto", "cpu", "cuda"] = "auto"
+    prompts: dict[Literal["water", "sky"], str] = {"water": "water", "sky": "sky"}
+    box_threshold: float = Field(0.3, ge=0, le=1)
+    text_threshold: float = Field(0.25, ge=0, le=1)
+    frame_stride: int = Field(4, ge=1)  # process one frame in N of the camera stream
+    reinit_every: int = Field(100, ge=1)  # processed frames between Grounding DINO re-initialisations
+    min_mask_fraction: float = Field(0.002, ge=0, le=1)  # a tracked mask below this image fraction is lost
+    mask_threshold: float = 0.0  # SAM 2 logit threshold
+
+
+class SegmenterConfig(Section):
+    backend: Literal["cpu", "grounded-sam2"] = "cpu"
+    strip_max_px: int = Field(3, ge=0)  # unlabelled water/sky gaps up to this height stay background
+    cpu: CpuSegmenterConfig = CpuSegmenterConfig()
+    grounded_sam2: GroundedSam2Config = GroundedSam2Config()
+
+
+class HorizonConfig(Section):
+    """RANSAC line fit of undistorted water-sky boundary points -> camera roll and pitch."""
+
+    ransac_threshold_px: float = Field(2.0, gt=0)
+    ransac_iterations: int = Field(200, ge=10)
+    min_inliers: int = Field(30, ge=2)
+    min_inlier_fraction: float = Field(0.6, ge=0, le=1)
+    min_span_fraction: float = Field(0.4, ge=0, le=1)  # inliers must span this fraction of the width
+    max_rms_px: float = Field(1.5, gt=0)  # inlier RMS residual above this: poor fit
+    max_sagitta_px: float = Field(3.0, gt=0)  # quadratic bow over the inlier span above this: curved
+    pixel_sigma_px: float = Field(1.0, gt=0)  # floor of the boundary point noise
+    correlation_px: float = Field(20.0, gt=0)  # boundary errors are correlated over this many columns
+    use_coastline_points: bool = False  # also fit water-land points (distant shores as horizon)
+
+
+class ShorelineConfig(Section):
+    """Coastline pixels -> water-plane points in the vehicle frame."""
+
+    camera_height_m: float | None = None  # above the water; None: the camera's T_vehicle_sensor z
+    camera_height_sigma_m: float = Field(0.05, ge=0)
+    pixel_sigma_px: float = Field(1.0, gt=0)
+    min_depression_deg: float = Field(0.1, gt=0)  # rays flatter than this are dropped (too far)
+    max_range_m: float = Field(1000.0, gt=0)
+
+
+class VisionConfig(Section):
+    segmenter: SegmenterConfig = SegmenterConfig()
+    horizon: HorizonConfig = HorizonConfig()
+    shoreline: ShorelineConfig = ShorelineConfig()
 
 
 class LoggingConfig(Section):
@@ -138,7 +306,9 @@ class Config(Section):
     sensors: Sensors = Sensors()
     estimator: EstimatorConfig = EstimatorConfig()
     mavlink: MavlinkConfig = MavlinkConfig()
+    daemon: DaemonConfig = DaemonConfig()
     logging: LoggingConfig = LoggingConfig()
+    vision: VisionConfig = VisionConfig()
 
     @field_validator("sensors")
     @classmethod

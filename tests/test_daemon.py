@@ -1,0 +1,279 @@
+"""The asyncio daemon end to end on loopback: a synthetic paced mission (IMU + scan markers), a stand-in
+estimator that reports the truth after a compute delay, the MAVLink output and the emulated autopilot."""
+from __future__ import annotations
+
+import asyncio
+import contextlib
+import os
+import signal
+import socket
+import subprocess
+import sys
+import textwrap
+import threading
+import time
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from companion.config import Config
+from companion.daemon import Daemon, Inputs, SdNotify, iterate_in_thread
+from companion.frames import GeodeticOrigin, LocalFrame
+from companion.sitl.emulator import AutopilotEmulator, AutopilotRules
+from companion.sitl.synthetic import T_VEHICLE_IMU, Arc, TruthEstimator
+from companion.tools.service import render_unit
+
+ROOT = Path(__file__).resolve().parents[1]
+HOME = GeodeticOrigin(21.5975, -158.104, 0.0)
+ARC = Arc()
+
+
+def inputs(duration_s: float) -> Inputs:
+    return Inputs(measurements=lambda: _aiter(ARC.measurements(duration_s)), paced=True, finite=True,
+                  T_vehicle_imu=T_VEHICLE_IMU, truth=ARC.T_map_vehicle, origin=HOME)
+
+
+async def _aiter(it):
+    for item in it:
+        yield item
+
+
+def run_daemon(duration_s, estimators, config_changes=None, gps=True, notify_address=None, ekf_init_s=0.5):
+    config = Config()
+    for section, changes in (config_changes or {}).items():
+        for key, value in changes.items():
+            setattr(getattr(config, section), key, value)
+    holder = {}
+
+    def data_time(now_s):
+        d = holder.get("d")
+        return now_s - d.clock_offset_s if d is not None and d.clock_offset_s is not None else 0.0
+
+    rules = AutopilotRules(home=HOME, truth=ARC.gps(HOME, data_time),
+                           ekf_init_s=ekf_init_s, gps_enabled=gps)
+    with AutopilotEmulator(rules) as emu:
+        config.mavlink.endpoint = emu.endpoint
+        if not gps:
+            config.mavlink.initial_pose.source = "config"
+            lat, lon, _ = LocalFrame(HOME).enu_to_geodetic(ARC.T_map_vehicle(0.0)[:3, 3])
+            config.mavlink.initial_pose.lat_deg, config.mavlink.initial_pose.lon_deg = lat, lon
+            config.mavlink.initial_pose.heading_deg = 90.0
+        config.daemon.status_interval_s = 1.0
+        daemon = Daemon(config, inputs(duration_s), estimator_factory=lambda name: estimators[name],
+                        notifier=SdNotify(notify_address or ""), record_output=True)
+        holder["d"] = daemon
+        code = asyncio.run(asyncio.wait_for(daemon.run(), duration_s + 10))
+    return code, daemon, rules
+
+
+def test_daemon_streams_truthful_odometry_at_a_steady_rate(tmp_path):
+    sock_path = str(tmp_path / "notify.sock")
+    listener = socket.socket(socket.AF_UNIX, socket.SOCK_DGRAM)
+    listener.bind(sock_path)
+    listener.setblocking(False)
+    est = TruthEstimator(ARC.T_map_vehicle)
+    code, daemon, rules = run_daemon(5.0, {"coastal-kiss": est}, notify_address=sock_path)
+    datagrams = []
+    with contextlib.suppress(BlockingIOError):
+        while True:
+            datagrams.append(listener.recv(4096).decode())
+    listener.close()
+    assert code == 0 and rules.violations == {}
+    # initialised from the autopilot's GPS fix and heading
+    t0, T0 = est.initialized_at
+    np.testing.assert_allclose(T0[:2, 3], ARC.T_map_vehicle(t0)[:2, 3], atol=0.5)
+    assert est.imu_seen > 300  # the IMU reaches the estimator too
+    # positions NED from the EKF origin (set by the emulated GPS, not our map origin)
+    ekf_frame = LocalFrame(rules.origin)
+    errs = []
+    for s in rules.samples:
+        t = s.usec * 1e-6 - daemon.clock_offset_s
+        lat, lon, alt = LocalFrame(HOME).enu_to_geodetic(ARC.T_map_vehicle(t)[:3, 3])
+        errs.append(np.linalg.norm((s.p_ned_m - ekf_frame.geodetic_to_ned(lat, lon, alt))[:2]))
+    assert len(errs) > 60 and max(errs) < 0.1  # IMU propagation between 10 Hz estimates keeps up
+    usec = np.array([s.usec for s in rules.samples]) * 1e-6
+    assert np.diff(usec).min() >= 0.02 and np.diff(usec).max() < 0.3
+    assert np.median(np.diff(usec)) == pytest.approx(0.05, abs=0.004)
+    stats = daemon.stats()
+    # generous bounds: CI machines are shared; bench/bench_daemon.py measures the real figures
+    assert stats["latency_input_to_write"]["median_ms"] < 20 and stats["latency_input_to_write"]["p99_ms"] < 150
+    assert 30 <= stats["latency_estimate_capture_to_write"]["median_ms"] < 200  # includes 30 ms compute
+    assert any("READY=1" in d for d in datagrams) and sum("WATCHDOG=1" in d for d in datagrams) >= 3
+    assert datagrams.index(next(d for d in datagrams if "READY=1" in d)) < \
+        datagrams.index(next(d for d in datagrams if "WATCHDOG=1" in d))
+    assert daemon.output.gps_error_m is not None and daemon.output.gps_error_m < 0.5
+
+
+def test_slow_estimator_never_blocks_the_output():
+    slow = TruthEstimator(ARC.T_map_vehicle, compute_s=0.25)
+    code, daemon, rules = run_daemon(4.0, {"coastal-kiss": slow}, gps=False)
+    assert code == 0 and rules.violations == {}
+    assert daemon.counters["scan_dropped_busy"] > 10
+    arrivals = np.array([s.arrival_s for s in rules.samples])
+    # a blocking estimator would stall the output 250 ms per scan; this one never reaches the 300 ms rule
+    assert len(arrivals) > 40 and np.diff(arrivals).max() < 0.3
+    assert np.median(np.diff(arrivals)) == pytest.approx(0.05, abs=0.005)
+    assert daemon.stats()["latency_input_to_write"]["median_ms"] < 20
+
+
+def test_lost_estimator_stops_output_and_fallback_resets():
+    primary = TruthEstimator(ARC.T_map_vehicle, lost_from_s=2.0)
+    fallback = TruthEstimator(ARC.T_map_vehicle, name="visual", jump_at_s=0.0, jump_m=5.0)  # frame 5 m off
+    code, daemon, rules = run_daemon(6.0, {"coastal-kiss": primary, "visual": fallback},
+                                     config_changes={"estimator": {"fallback": "visual"}}, gps=False)
+    assert code == 0
+    texts = [t for _, t in rules.statustexts]
+    assert "CC estimator lost" in texts and texts[-1] == "CC tracking"
+    gaps = [(a, b) for a, b in rules.close_gaps() if b is not None]
+    assert gaps, "output must pause while no estimator is trusted"
+    assert daemon.active == "visual" and fallback.initialized_at is not None
+    assert rules.resets_accepted >= 1 and rules.violations == {}  # the 5 m change came with a reset
+    assert rules.samples[-1].reset_counter >= 1
+
+
+def test_estimator_crash_is_counted_and_output_degrades_to_lost():
+    class Crashing(TruthEstimator):
+        def add_scan(self, scan):
+            if scan.t_s > 1.5:
+                raise RuntimeError("boom")
+            return super().add_scan(scan)
+
+    code, daemon, rules = run_daemon(4.5, {"coastal-kiss": Crashing(ARC.T_map_vehicle)}, gps=False)
+    assert daemon.counters["estimator_errors"] > 5
+    assert daemon.output.state.value == "estimator lost"
+    last = rules.samples[-1].arrival_s
+    assert rules.close_gaps()[-1][1] is None and last < time.monotonic()  # stopped sending, for good
+
+
+CHILD = textwrap.dedent("""
+    import asyncio, sys
+    sys.path.insert(0, {tests!r})
+    import test_daemon as t
+    from companion.config import Config
+    from companion.daemon import Daemon, exit_now
+    config = Config()
+    config.mavlink.endpoint = "udpout:127.0.0.1:9"
+    class Never:
+        def initialize(self, *a): pass
+        def add_scan(self, scan):
+            import time; time.sleep(30)  # a scan stuck in the estimator must not hold up shutdown
+    d = Daemon(config, t.inputs(3600.0), estimator_factory=lambda name: Never())
+    print("started", flush=True)
+    exit_now(asyncio.run(d.run()))
+""")
+
+
+def test_sigterm_shuts_down_within_two_seconds():
+    env = {**os.environ, "PYTHONPATH": str(ROOT)}
+    proc = subprocess.Popen([sys.executable, "-c", CHILD.format(tests=str(ROOT / "tests"))], env=env,
+                            stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    try:
+        assert proc.stdout.readline().strip() == "started"
+        time.sleep(1.5)
+        assert proc.poll() is None
+        t0 = time.monotonic()
+        proc.send_signal(signal.SIGTERM)
+        code = proc.wait(timeout=5)
+        elapsed = time.monotonic() - t0
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+    assert code == 0, proc.stderr.read()
+    assert elapsed < 2.0
+
+
+def test_systemd_unit_is_the_installers_output():
+    unit = (ROOT / "systemd" / "coastal-companion.service").read_text()
+    assert unit == render_unit(Path("/opt/coastal-companion/.venv"))
+    for line in ("Type=notify", "WatchdogSec=5", "Restart=on-failure", "SupplementaryGroups=dialout video",
+                 "NoNewPrivileges=yes", "ProtectSystem=strict", "ReadWritePaths=/var/lib/coastal-companion/recordings",
+                 "StandardOutput=journal",
+                 "ExecStart=/opt/coastal-companion/.venv/bin/companion run --config /etc/coastal-companion/config.yaml"):
+        assert line in unit.splitlines()
+
+
+def test_stopping_closes_a_replayed_source():
+    closed = threading.Event()
+
+    def recording():  # a blocking reader (as drivers.recording's) that must be closed on shutdown
+        try:
+            yield from ARC.measurements(3600.0)
+        finally:
+            closed.set()
+
+    async def main():
+        config = Config()
+        config.mavlink.endpoint = "udpout:127.0.0.1:9"
+        inp = Inputs(measurements=lambda: iterate_in_thread(recording()), paced=True, finite=True, origin=HOME)
+        estimator = TruthEstimator(ARC.T_map_vehicle)
+        daemon = Daemon(config, inp, estimator_factory=lambda name: estimator, notifier=SdNotify(""))
+        stop = asyncio.Event()
+        asyncio.get_running_loop().call_later(1.0, stop.set)
+        t0 = time.monotonic()
+        await daemon.run(stop)
+        return time.monotonic() - t0, daemon
+
+    elapsed, daemon = asyncio.run(main())
+    assert closed.is_set() and elapsed < 3.0
+    assert daemon.counters["ImuSample"] > 50  # it really was replaying at real time
+
+
+def test_demo_synthetic_prints_the_table_and_writes_the_png(tmp_path, capsys):
+    from companion.cli import main
+
+    assert main(["demo", "--synthetic", "--duration", "5", "--out", str(tmp_path)]) == 0
+    out = capsys.readouterr().out
+    assert "demo (MAVLink output)" in out and "autopilot rule violations: none" in out
+    assert (tmp_path / "trajectory.png").stat().st_size > 10_000
+    assert len((tmp_path / "companion.tum").read_text().splitlines()) > 40
+
+
+def test_crashed_source_task_is_restarted():
+    calls = {"n": 0}
+
+    async def flaky():
+        calls["n"] += 1
+        for i, m in enumerate(ARC.measurements(2.0)):
+            if calls["n"] == 1 and i == 50:
+                raise OSError("device unplugged")
+            yield m
+
+    async def main():
+        config = Config()
+        config.mavlink.endpoint = "udpout:127.0.0.1:9"
+        inp = Inputs(measurements=flaky, paced=True, finite=True, origin=HOME)
+        daemon = Daemon(config, inp, estimator_factory=lambda name: TruthEstimator(ARC.T_map_vehicle),
+                        notifier=SdNotify(""))
+        return await asyncio.wait_for(daemon.run(), 20), daemon
+
+    code, daemon = asyncio.run(main())
+    assert calls["n"] == 2 and daemon.restarts == {"source": 1} and code == 0
+    assert daemon.counters["ImuSample"] > 200  # the second run delivered the data
+
+
+def test_replays_a_simulated_recording_through_the_output(tmp_path):
+    """drivers.recording -> daemon (the simulated IMU drives the propagation) -> ODOMETRY on the truth."""
+    pytest.importorskip("companion.sim.recording")
+    from companion.daemon import replay_inputs
+    from companion.sim.config import load_sim_config
+    from companion.sim.recording import write_recording
+
+    write_recording(load_sim_config("kaneohe-short", duration_s=3.0, cameras=False), tmp_path / "rec")
+    config = Config()
+    inp = replay_inputs(tmp_path / "rec", config)
+    assert inp.coastline_map is not None and inp.T_vehicle_imu is not None
+    rules = AutopilotRules(home=inp.origin, truth=None, ekf_init_s=0.3, gps_enabled=False)
+    with AutopilotEmulator(rules) as emu:
+        config.mavlink.endpoint = emu.endpoint
+        init = config.mavlink.initial_pose
+        init.source, init.lat_deg, init.lon_deg = "config", inp.origin.lat_deg, inp.origin.lon_deg
+        init.heading_deg = 0.0
+        estimator = TruthEstimator(inp.truth)
+        daemon = Daemon(config, inp, estimator_factory=lambda name: estimator, notifier=SdNotify(""),
+                        record_output=True)
+        asyncio.run(asyncio.wait_for(daemon.run(), 30))
+    assert rules.violations == {} and len(rules.samples) > 20
+    assert daemon.counters["ImuSample"] > 400 and daemon.counters["LidarScan"] >= 25
+    errs = [np.linalg.norm(T[:2, 3] - inp.truth(t)[:2, 3]) for t, T, q in daemon.output_log if inp.truth(t) is not None]
+    assert len(errs) > 20 and max(errs) < 0.3  # simulated IMU between exact 10 Hz estimates
