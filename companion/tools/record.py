@@ -138,12 +138,15 @@ class LidarPcapWriter:
     def start(self, info: core.SensorInfo) -> None:
         self._format = core.PacketFormat.from_info(info)
         self._crc = core.Version.from_string(info.fw_rev).major >= _FIRST_FW_WITH_CRC
-        try:
-            write_metadata(info, self.metadata_path)
-            self._handle = _pcap_io.record_initialize(str(self.path), _PCAP_SNAPLEN, False)
-        except (OSError, RuntimeError) as exc:
-            self._fail(self.metadata_path if self._handle is None and not self.metadata_path.exists()
-                       else self.path, exc)
+        for path, open_file in ((self.metadata_path, lambda: write_metadata(info, self.metadata_path)),
+                                (self.path, self._open_pcap)):
+            try:
+                open_file()
+            except (OSError, RuntimeError) as exc:
+                return self._fail(path, exc)
+
+    def _open_pcap(self) -> None:
+        self._handle = _pcap_io.record_initialize(str(self.path), _PCAP_SNAPLEN, False)
 
     def write(self, packet: core.Packet, arrival_s: float, offset_s: float) -> None:
         """One packet that arrived at host-monotonic `arrival_s`; `offset_s` = host - sensor clock [s]."""
@@ -366,11 +369,14 @@ class Recorder:
             if free < self.min_free_bytes:
                 return self._fail(RecordWriteError(self.out, OSError(
                     errno.ENOSPC, f"only {free / 1e6:.0f} MB free (reserve {self.min_free_bytes / 1e6:.0f} MB)")))
+            if self.imu_sink is not None:
+                try:
+                    self.imu_sink.flush()  # at most 0.2 s of the byte stream lost if the process dies
+                except RecordWriteError as exc:
+                    return self._fail(exc)
             if now_s - last_log_s >= self.skew_log_s:
                 log.info("clock skew: %s", self.skew.summary_line())
                 last_log_s = now_s
-                if self.imu_sink is not None:
-                    self.imu_sink.flush()
 
     async def _close(self, streams: list[asyncio.Task], cameras: list[asyncio.Task]) -> None:
         for task in streams:
@@ -411,7 +417,11 @@ class Recorder:
                               time.monotonic())
 
     async def _record_camera(self, config: CameraSensor) -> None:
-        source = get_camera_source(config)
+        try:
+            source = get_camera_source(config)
+        except (OSError, ValueError, KeyError, yaml.YAMLError) as exc:
+            log.error("camera %s: cannot load camchain %s: %s; not recorded", config.name, config.camchain, exc)
+            return
         video = VideoSink(self.out, config)
         self.videos.append(video)
         try:
@@ -542,7 +552,7 @@ def run(args: argparse.Namespace) -> int:
         print(f"companion record: {exc}", file=sys.stderr)
         return 2
     out = Path(args.out)
-    if out.exists() and any(out.iterdir()):
+    if out.exists() and (not out.is_dir() or any(out.iterdir())):
         print(f"companion record: {out} exists and is not empty; choose a new directory", file=sys.stderr)
         return 2
     result = record(config, out, args.duration, min_free_mb=args.min_free_mb)
