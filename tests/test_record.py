@@ -171,8 +171,11 @@ def test_record_sbg_pty_and_ouster_udp_replays_through_open_recording(shared_dat
     assert [sc.complete for sc in scans] == [True, True, True]
     assert (scans[0].range_m > 0).sum() == 107_647  # as read from the original pcap
     assert all(-0.01 < sc.t_s - sent_lidar_s < 1.0 for sc in scans)  # first columns fire before a packet leaves
+    # the replayed times are the live ones up to the packet latency jitter (first sweep: mapped with its
+    # first packet's offset) and the offset updates the live source makes per sweep (a sweep goes with
+    # the offset of the sweep before; this replay runs 1.5x faster than the sensor, ~30 ms a sweep)
     live = recorder.spans["lidar"]
-    assert scans[0].t_s == pytest.approx(live.first_s, abs=2e-3) and scans[-1].t_s == pytest.approx(live.last_s, abs=5e-2)
+    assert scans[0].t_s == pytest.approx(live.first_s, abs=0.01) and scans[-1].t_s == pytest.approx(live.last_s, abs=0.05)
     assert np.diff([sc.t_s for sc in scans]) == pytest.approx(0.1, abs=2e-3)
     original = list(read_original(pcap_path, meta_path))
     for mine, theirs in zip(scans, original):
