@@ -169,6 +169,7 @@ def run_lidar_case(capture: tuple[Path, Path], record_dir: Path | None, seconds:
         result = await _measure(recorder.run, seconds, lambda: recorder.spans["lidar"].n)
         counts.update(recorder.lidar.counters)
         counts["pcap_bytes"] = recorder.lidar.writer.counters["bytes"]
+        result["skew"] = recorder.skew.summary()
         return result
 
     try:
@@ -213,6 +214,8 @@ def run_sbg_case(record_dir: Path | None, seconds: float) -> dict:
         result = await _measure(consume, seconds, logs)
         await starter
         counts.update((source if record_dir is None else recorder.imu).counters)
+        if record_dir is not None:
+            result["skew"] = recorder.skew.summary()
         return result
 
     try:
