@@ -101,10 +101,11 @@ def feed_sbg(seconds: float) -> None:
     os.set_blocking(master, False)  # a reader that stops must not block the feeder
     print(os.ttyname(slave), flush=True)
     sys.stdin.readline()  # the measured process has opened the port
-    chunks = sbg_second(0)
     start = time.monotonic()
     k = 0
     while time.monotonic() - start < seconds:
+        if k % 100 == 0:
+            chunks = sbg_second(2 * k)  # device time runs on (the encoder's cost stays in this process)
         delay = start + k * 0.01 - time.monotonic()
         if delay > 0:
             time.sleep(delay)

@@ -67,7 +67,7 @@ from companion.types import AttitudeSample, ImuSample  # noqa: E402
 from companion.tools import record as rec  # noqa: E402
 from drivers import sbgecom as s  # noqa: E402
 from drivers.recording import open_recording  # noqa: E402
-from tests.udp_replay import capture_packets, free_udp_ports, send_packets  # noqa: E402
+from udp_replay import capture_packets, free_udp_ports, send_packets  # noqa: E402
 
 OS128 = ("OS-1-128_v2.3.0_1024x10_lb_n3.pcap", "OS-1-128_v2.3.0_1024x10.json")
 DEVICE_T0_US = 4_000_000_000  # 4.9 min before the u32 wrap: the recording crosses no wrap
@@ -140,7 +140,7 @@ def test_record_sbg_pty_and_ouster_udp_replays_through_open_recording(shared_dat
         await until(lambda: recorder.imu is not None and recorder.imu.counters["opens"] == 1)
         feeder = asyncio.ensure_future(asyncio.to_thread(feed_sbg, pty, n_imu))
         sent_lidar_s = time.monotonic()
-        await send_packets(packets, lidar_port, imu_port)
+        await send_packets(packets, lidar_port, imu_port, pace_s=0.3 / len(packets))  # 3 sweeps at 10 Hz
         sent_imu_s = await feeder
         await until(lambda: recorder.spans["imu"].n == n_imu * 5 // 4 and recorder.spans["lidar"].n == 3)
         recorder.stop("test done")
@@ -171,12 +171,11 @@ def test_record_sbg_pty_and_ouster_udp_replays_through_open_recording(shared_dat
     assert [sc.complete for sc in scans] == [True, True, True]
     assert (scans[0].range_m > 0).sum() == 107_647  # as read from the original pcap
     assert all(-0.01 < sc.t_s - sent_lidar_s < 1.0 for sc in scans)  # first columns fire before a packet leaves
-    # the replayed times are the live ones up to the packet latency jitter (first sweep: mapped with its
-    # first packet's offset) and the offset updates the live source makes per sweep (a sweep goes with
-    # the offset of the sweep before; this replay runs 1.5x faster than the sensor, ~30 ms a sweep)
+    # the replayed times are the live ones up to the packet latency jitter: the first sweep is mapped with
+    # its first packet's offset, later sweeps with the live source's offset after the sweep before
     live = recorder.spans["lidar"]
-    assert scans[0].t_s == pytest.approx(live.first_s, abs=0.01) and scans[-1].t_s == pytest.approx(live.last_s, abs=0.05)
-    assert np.diff([sc.t_s for sc in scans]) == pytest.approx(0.1, abs=2e-3)
+    assert scans[0].t_s == pytest.approx(live.first_s, abs=0.01) and scans[-1].t_s == pytest.approx(live.last_s, abs=0.01)
+    assert np.diff([sc.t_s for sc in scans]) == pytest.approx(0.1, abs=0.01)
     original = list(read_original(pcap_path, meta_path))
     for mine, theirs in zip(scans, original):
         assert np.array_equal(mine.range_m, theirs.range_m)

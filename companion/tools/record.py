@@ -394,9 +394,9 @@ class Recorder:
 
     # -- streams --
     async def _record_imu(self, config: ImuSensor) -> None:
-        self.imu_sink = ByteSink(self.out / "imu.sbg")
-        self.imu = SbgRecordingSource(config, self.imu_sink.write, self._observe_imu, **self._sbg_options)
         try:
+            self.imu_sink = ByteSink(self.out / "imu.sbg")
+            self.imu = SbgRecordingSource(config, self.imu_sink.write, self._observe_imu, **self._sbg_options)
             async for measurement in self.imu:
                 self.spans["imu"].add(measurement.t_s)
         except RecordWriteError as exc:
@@ -422,9 +422,9 @@ class Recorder:
         except (OSError, ValueError, KeyError, yaml.YAMLError) as exc:
             log.error("camera %s: cannot load camchain %s: %s; not recorded", config.name, config.camchain, exc)
             return
-        video = VideoSink(self.out, config)
-        self.videos.append(video)
         try:
+            video = VideoSink(self.out, config)
+            self.videos.append(video)
             while not self._stop.is_set():
                 frame = await asyncio.to_thread(source.read)
                 if frame is None:
