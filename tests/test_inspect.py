@@ -10,6 +10,7 @@ import yaml
 
 from companion.cli import main
 from companion.tools.inspect import inspect_path, timing
+from drivers import sbgecom
 from drivers.ouster import ScanWriter, simulated_sensor_info, write_metadata
 
 OS128 = ("OS-1-128_v2.3.0_1024x10_lb_n3.pcap", "OS-1-128_v2.3.0_1024x10.json")
@@ -44,7 +45,7 @@ def test_inspect_truncated_pcap_reports_partial_scan(shared_data, tmp_path, caps
     assert row.split()[1:3] == ["scan", "2"]
 
 
-def _write_recording(directory, with_imu):
+def _write_recording(directory, with_imu, truth="truth.tum"):
     info = simulated_sensor_info()
     with ScanWriter(directory / "lidar.pcap", info) as writer:
         for k in (0, 1, 2, 4):  # scan 3 missing: one gap
@@ -61,7 +62,7 @@ def _write_recording(directory, with_imu):
                "cameras": [{"name": "cam0", "file": "cam0.mp4", "camchain": "camchain.yaml"}]}
     if with_imu:
         streams["imu"] = {"file": "imu.sbg", "format": "sbgecom"}
-    (directory / "recording.yaml").write_text(yaml.safe_dump({"version": 1, "streams": streams}))
+    (directory / "recording.yaml").write_text(yaml.safe_dump({"version": 1, "streams": streams, "truth": truth}))
 
 
 def test_inspect_recording_directory(tmp_path):
@@ -76,17 +77,23 @@ def test_inspect_recording_directory(tmp_path):
     assert streams["truth"]["messages"]["pose"]["rate_hz"] == pytest.approx(50.0)
 
 
+def test_inspect_field_recording_without_truth(tmp_path):
+    """`companion record` writes truth: null (no reference on the boat)."""
+    _write_recording(tmp_path, with_imu=False, truth=None)
+    (tmp_path / "truth.tum").unlink()
+    assert set(inspect_path(tmp_path)["streams"]) == {"lidar", "cam0"}
+
+
 def test_inspect_sbg_file(tmp_path):
-    sbg = pytest.importorskip("drivers.sbgecom", reason="the sbgECom codec (contract A) is not merged yet")
     data = bytearray()
     for k in range(400):  # 200 Hz IMU, 50 Hz EKF for 2 s; samples 100-109 lost
         if 100 <= k < 110:
             continue
         t_us = 1_000_000 + k * 5000
-        data += sbg.encode_log(sbg.ImuShort(t_us, 0, np.zeros(3), np.zeros(3), 25.0))
+        data += sbgecom.encode_log(sbgecom.ImuShort(t_us, 0, np.zeros(3), np.zeros(3), 25.0))
         if k % 4 == 0:
-            data += sbg.encode_log(sbg.EkfEuler(t_us, np.zeros(3), np.full(3, 0.01), 0, 0.0, 0.0))
-    bad = bytearray(sbg.encode_log(sbg.ImuShort(3_000_000, 0, np.zeros(3), np.zeros(3), 25.0)))
+            data += sbgecom.encode_log(sbgecom.EkfEuler(t_us, np.zeros(3), np.full(3, 0.01), 0, 0.0, 0.0))
+    bad = bytearray(sbgecom.encode_log(sbgecom.ImuShort(3_000_000, 0, np.zeros(3), np.zeros(3), 25.0)))
     bad[10] ^= 0xFF  # one frame with a CRC error
     (tmp_path / "imu.sbg").write_bytes(bytes(data + bad + b"garbage" + data[:7]))
     stream = inspect_path(tmp_path / "imu.sbg")["streams"]["imu"]

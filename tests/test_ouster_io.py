@@ -7,7 +7,6 @@ import json
 import logging
 import os
 import shutil
-import socket
 import subprocess
 import sys
 from pathlib import Path
@@ -17,6 +16,7 @@ import pytest
 from ouster.sdk import core, open_source, pcap
 
 from companion.config import LidarSensor
+from udp_replay import capture_packets, free_udp_ports, send_packets
 from drivers.ouster import (
     FrameAssembler,
     OusterUdpSource,
@@ -244,21 +244,10 @@ def test_low_bandwidth_profile_quantises_to_8_mm(tmp_path):
 
 # ----- live UDP source (loopback replay of a real capture) ---------------------------------------
 
-def _free_udp_ports(n=2):
-    socks = [socket.socket(socket.AF_INET, socket.SOCK_DGRAM) for _ in range(n)]
-    for s in socks:
-        s.bind(("127.0.0.1", 0))
-    ports = [s.getsockname()[1] for s in socks]
-    for s in socks:
-        s.close()
-    return ports
-
-
 def test_udp_source_replays_capture_over_loopback(shared_data):
     pcap_path, meta_path = _paths(shared_data, OS128)
-    packets = [(bytes(p.buf), isinstance(p, core.LidarPacket))
-               for _, p in pcap.PcapPacketSource(str(pcap_path), meta=[str(meta_path)])]
-    lidar_port, imu_port = _free_udp_ports()
+    packets = capture_packets(pcap_path, meta_path)
+    lidar_port, imu_port = free_udp_ports()
     config = LidarSensor(hostname="127.0.0.1", udp_port_lidar=lidar_port, udp_port_imu=imu_port,
                          metadata=meta_path)
     lidar_index = [i for i, (_, is_lidar) in enumerate(packets) if is_lidar]
@@ -277,11 +266,7 @@ def test_udp_source_replays_capture_over_loopback(shared_data):
             first = asyncio.ensure_future(stream.__anext__())
             await until(lambda: source.counters["silences"] == 1)
             assert not source.healthy  # nothing sent yet
-            with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as sock:
-                for i, (buf, is_lidar) in enumerate(packets):
-                    if i not in dropped:
-                        sock.sendto(buf, ("127.0.0.1", lidar_port if is_lidar else imu_port))
-                    await asyncio.sleep(0.001)  # paced: the loopback socket buffer holds ~25 packets
+            await send_packets(packets, lidar_port, imu_port, dropped=dropped)
             scans = [await asyncio.wait_for(first, 5)]
             scans += [await asyncio.wait_for(stream.__anext__(), 5) for _ in range(2)]
             healthy_while_streaming = source.healthy
@@ -315,7 +300,7 @@ def test_udp_source_with_unreadable_metadata_ends(tmp_path, caplog):
 def test_exit_without_close_does_not_abort(shared_data, tmp_path):
     """A reader thread left inside the SDK at interpreter exit used to abort Python (SIGABRT)."""
     _, meta_path = _paths(shared_data, OS128)
-    lidar_port, imu_port = _free_udp_ports()
+    lidar_port, imu_port = free_udp_ports()
     script = tmp_path / "forget_close.py"
     script.write_text(f"""
 import asyncio

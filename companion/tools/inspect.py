@@ -79,7 +79,7 @@ def inspect_recording(directory: Path) -> dict:
         streams["imu"] = inspect_sbg(directory / streams_meta["imu"]["file"])
     for camera in streams_meta.get("cameras") or []:
         streams[camera.get("name", camera["file"])] = inspect_video(directory / camera["file"])
-    truth = directory / meta.get("truth", "truth.tum")
+    truth = directory / (meta.get("truth") or "truth.tum")
     if truth.is_file():
         streams["truth"] = inspect_tum(truth)
     return streams
