@@ -39,6 +39,27 @@ sensors:
 estimator:
   primary: coastal-kiss        # coastal-kiss | visual
   fallback: none               # used while the primary is unhealthy: coastal-kiss | visual | none
+  coastal_kiss:                # LiDAR estimator; every stage's parameters: `companion config check`
+    mode: coastal-kiss         # kiss-icp (odometry only) | water-plane | coastal-kiss (full)
+    pose_factor_every: 10      # scans between full SE(3) coastal pose factors (water plane + map)
+    odometry:                  # KISS-ICP
+      min_range_m: 5.0         # drops the wake and hull returns, which move with the boat
+      max_range_m: 120.0
+      voxel_size_m: 1.5        # larger = cheaper and coarser; 1.5 m keeps p95 < 100 ms on 2 cores
+    satellite_view:
+      wake_rear_radius_m: 25.0 # returns closer than this astern are wake, not shore
+    smoother:
+      lag_s: 3.0               # fixed-lag window of the GTSAM smoother
+
+vision:
+  segmenter:
+    backend: cpu               # cpu (no weights, real time on one core) | grounded-sam2 (models extra)
+    grounded_sam2:             # local save_pretrained() directories; nothing is ever downloaded
+      grounding_dino_dir: null
+      sam2_dir: null
+      device: auto             # auto | cpu | cuda
+      frame_stride: 4          # process one frame in four of a 15 Hz stream
+      reinit_every: 100        # processed frames between Grounding DINO re-initialisations
 
 mavlink:
   endpoint: udpout:127.0.0.1:14550   # serial:/dev/ttyAMA0:921600 | udpout:HOST:PORT | tcp:HOST:PORT
@@ -47,6 +68,10 @@ mavlink:
   message: odometry            # odometry (ODOMETRY) | vision_position (VISION_POSITION/SPEED_ESTIMATE)
   rate_hz: 20.0                # steady output rate, 10..30 Hz (EKF3 drops samples < 20 ms apart)
   reset_jump_m: 2.0            # a correction larger than this increments reset_counter
+  lost_action: stop            # estimator lost: stop sending | quality (keep sending with quality -1)
+  max_propagation_s: 1.0       # output stops this long after the last estimate
+  origin_wait_gps_s: 5.0       # with GPS, give the autopilot this long to set its own origin
+  gps_recover_s: 3.0           # GPS must stay good this long before switching back to it
   ekf_source: switch           # switch: go to external nav when GPS is lost | always: stay on it
   ekf_source_set_external: 2   # EK3_SRCn set that uses ExternalNav
   ekf_source_set_gps: 1
@@ -59,6 +84,12 @@ mavlink:
     lat_deg: null
     lon_deg: null
     heading_deg: null
+
+daemon:
+  status_interval_s: 5.0       # status line period
+  estimator_timeout_s: 2.0     # no estimate this long: the estimator is unhealthy
+  max_restarts: 5              # a task that crashes more often than this is given up
+  recordings_dir: /var/lib/coastal-companion/recordings
 
 logging:
   level: INFO
