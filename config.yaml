@@ -10,8 +10,8 @@ origin:
   lon_deg: -158.104
   alt_m: 0.0
 
-# Coastline map (maps/README.md): a GeoTIFF land raster (water 0, land 1, <= 1 m/px) or GeoJSON
-# land polygons (convert shapefiles with ogr2ogr). null = the map of the simulated mission (demo, --sim).
+# Coastline map (maps/README.md): a GeoTIFF land raster (water 0, land 1, <= 1 m/px) or GeoJSON /
+# shapefile land polygons. null = the map of the simulated mission (demo, --sim).
 map:
   path: null
   resolution_m: 1.0            # grid used when rasterising vector maps

@@ -28,6 +28,7 @@ import cv2
 import numpy as np
 import rasterio
 import rasterio.features
+import shapefile
 import shapely
 from pyproj import CRS, Transformer
 from rasterio.transform import Affine
@@ -113,9 +114,9 @@ class CoastlineMap:
         return cls(land, float(resolution_m), x0, y1, origin)
 
     @classmethod
-    def from_geojson(cls, path, origin: GeodeticOrigin, resolution_m: float = 1.0,
-                     bounds_enu=None, margin_m: float = 200.0) -> CoastlineMap:
-        """Rasterise the Polygon/MultiPolygon features of a GeoJSON file (land polygons).
+    def from_vector(cls, path, origin: GeodeticOrigin, resolution_m: float = 1.0,
+                    bounds_enu=None, margin_m: float = 200.0) -> CoastlineMap:
+        """Rasterise the Polygon/MultiPolygon features of a GeoJSON file or shapefile (land polygons).
 
         bounds_enu: the region needed (xmin, ymin, xmax, ymax) in ENU metres, default the land
         polygons' extent; either is grown by margin_m.
@@ -293,26 +294,43 @@ def _signed_distance(land: np.ndarray, resolution_m: float) -> np.ndarray:
 
 
 def read_land_polygons_enu(path, frame: LocalFrame) -> shapely.Geometry:
-    """Union of a GeoJSON file's polygon features, projected to ENU metres of `frame`.
+    """Union of the polygon features of a GeoJSON file or shapefile, projected to ENU metres of `frame`.
 
-    Coordinates are lon/lat (RFC 7946), or in the CRS named by a legacy top-level "crs" member.
+    GeoJSON coordinates are lon/lat (RFC 7946), or in the CRS named by a legacy top-level "crs"
+    member; a shapefile's CRS is its .prj (lon/lat WGS84 when there is none).
     """
-    doc = json.loads(pathlib.Path(path).read_text())
-    features = doc.get("features", [doc] if doc.get("type") == "Feature" else [{"geometry": doc}])
-    geometries = [shapely.geometry.shape(f["geometry"]) for f in features if f.get("geometry")]
+    if pathlib.Path(path).suffix.lower() == ".shp":
+        geometries, crs_name = _read_shapefile(path)
+    else:
+        geometries, crs_name = _read_geojson(path)
     polygons = [shapely.make_valid(g) for g in geometries if g.geom_type in ("Polygon", "MultiPolygon")]
     if len(polygons) < len(geometries):
         log.info("%s: ignored %d non-polygon features (only polygons define land)",
                  path, len(geometries) - len(polygons))
     if not polygons:
         raise ValueError(f"{path}: no Polygon/MultiPolygon land features")
-    to_lonlat = _to_lonlat(doc.get("crs", {}).get("properties", {}).get("name"))
+    to_lonlat = _to_lonlat(crs_name)
 
     def lonlat_to_enu(coords: np.ndarray) -> np.ndarray:
         lon, lat = to_lonlat(coords[:, 0], coords[:, 1])
         return frame.geodetic_to_enu(lat, lon, 0.0)[:, :2]
 
     return shapely.transform(shapely.union_all(polygons), lonlat_to_enu)
+
+
+def _read_geojson(path) -> tuple[list[shapely.Geometry], str | None]:
+    doc = json.loads(pathlib.Path(path).read_text())
+    features = doc.get("features", [doc] if doc.get("type") == "Feature" else [{"geometry": doc}])
+    geometries = [shapely.geometry.shape(f["geometry"]) for f in features if f.get("geometry")]
+    return geometries, doc.get("crs", {}).get("properties", {}).get("name")
+
+
+def _read_shapefile(path) -> tuple[list[shapely.Geometry], str | None]:
+    prj = pathlib.Path(path).with_suffix(".prj")
+    with shapefile.Reader(str(path)) as reader:
+        geometries = [shapely.geometry.shape(shape.__geo_interface__) for shape in reader.iterShapes()
+                      if shape.shapeType != shapefile.NULL]
+    return geometries, prj.read_text() if prj.is_file() else None
 
 
 def _to_lonlat(crs_name: str | None):
@@ -379,20 +397,17 @@ def _resample_to_enu(land: np.ndarray, crs: CRS, transform: Affine, origin: Geod
 
 def load_coastline_map(path, origin: GeodeticOrigin, resolution_m: float = 1.0,
                        bounds_enu=None, margin_m: float = 200.0) -> CoastlineMap:
-    """A map from a GeoTIFF land mask or GeoJSON land polygons, chosen by file suffix.
+    """A map from a GeoTIFF land mask, or GeoJSON / shapefile land polygons, chosen by file suffix.
 
     A GeoTIFF loads at its own resolution (resampled onto `origin`'s ENU grid unless already on
-    it); resolution_m, bounds_enu and margin_m apply to GeoJSON. Shapefiles are not read (no vector I/O library in the
-    dependencies): convert with `ogr2ogr -f GeoJSON land.geojson land.shp`.
+    it); resolution_m, bounds_enu and margin_m apply to vector maps.
     """
     suffix = pathlib.Path(path).suffix.lower()
     if suffix in (".tif", ".tiff"):
         return CoastlineMap.from_geotiff(path, origin)
-    if suffix in (".geojson", ".json"):
-        return CoastlineMap.from_geojson(path, origin, resolution_m, bounds_enu, margin_m)
-    if suffix == ".shp":
-        raise ValueError(f"{path}: shapefiles are not supported; convert: ogr2ogr -f GeoJSON out.geojson {path}")
-    raise ValueError(f"{path}: unknown map format {suffix!r} (GeoTIFF .tif or GeoJSON .geojson)")
+    if suffix in (".geojson", ".json", ".shp"):
+        return CoastlineMap.from_vector(path, origin, resolution_m, bounds_enu, margin_m)
+    raise ValueError(f"{path}: unknown map format {suffix!r} (GeoTIFF .tif, GeoJSON .geojson or shapefile .shp)")
 
 
 def get_coastline_map(config, bounds_enu=None) -> CoastlineMap | None:

@@ -89,7 +89,7 @@ class Sensors(Section):
 # ----- map ----------------------------------------------------------------------------------------
 
 class MapConfig(Section):
-    path: Path | None = None  # GeoTIFF raster or GeoJSON land polygons; None = sim's map
+    path: Path | None = None  # GeoTIFF raster or GeoJSON / shapefile land polygons; None = sim's map
     resolution_m: float = Field(1.0, gt=0, le=1.0)
     registration_window_m: float = Field(200.0, gt=10)
 

@@ -6,8 +6,9 @@ import json
 import numpy as np
 import pytest
 import rasterio
+import shapefile
 import shapely
-from pyproj import Transformer
+from pyproj import CRS, Transformer
 from rasterio.transform import Affine
 
 from companion.coastline_map import CoastlineMap, get_coastline_map, load_coastline_map, read_land_polygons_enu
@@ -163,8 +164,29 @@ def test_from_geojson_lonlat_polygon(tmp_path):
     ]}
     path = tmp_path / "island.geojson"
     path.write_text(json.dumps(doc))
-    m = CoastlineMap.from_geojson(path, ORIGIN, resolution_m=1.0, margin_m=50.0)
+    m = CoastlineMap.from_vector(path, ORIGIN, resolution_m=1.0, margin_m=50.0)
     assert m.bounds_enu == pytest.approx((-30.0, -80.0, 230.0, 180.0), abs=1.0)
+    assert m.is_land([[100.0, 50.0]])[0] and not m.is_land([[0.0, -60.0]])[0]
+    assert m.distance_to_coast_m([[100.0, 180.0]])[0] == pytest.approx(50.0, abs=0.6)
+
+
+@pytest.mark.parametrize("crs", ["lonlat-no-prj", "utm4n"])
+def test_from_shapefile_matches_the_polygon(tmp_path, crs):
+    """A shapefile island (pyshp-written, lon/lat without .prj or UTM 4N with its .prj) rasterises
+    to the same disc as the polygon it came from."""
+    frame = LocalFrame(ORIGIN)
+    ring_enu = np.array(shapely.Point(100.0, 50.0).buffer(80.0, quad_segs=64).exterior.coords)
+    lla = frame.enu_to_geodetic(np.column_stack([ring_enu, np.zeros(len(ring_enu))]))
+    xy = lla[:, [1, 0]]
+    if crs == "utm4n":
+        utm = CRS.from_epsg(32604)
+        xy = np.column_stack(Transformer.from_crs("OGC:CRS84", utm, always_xy=True).transform(xy[:, 0], xy[:, 1]))
+        (tmp_path / "island.prj").write_text(utm.to_wkt("WKT1_ESRI"))
+    with shapefile.Writer(str(tmp_path / "island"), shapeType=shapefile.POLYGON) as writer:
+        writer.field("name", "C")
+        writer.poly([xy[::-1].tolist()])  # shapefile outer rings are clockwise
+        writer.record("island")
+    m = load_coastline_map(tmp_path / "island.shp", ORIGIN, resolution_m=1.0, margin_m=50.0)
     assert m.is_land([[100.0, 50.0]])[0] and not m.is_land([[0.0, -60.0]])[0]
     assert m.distance_to_coast_m([[100.0, 180.0]])[0] == pytest.approx(50.0, abs=0.6)
 
@@ -174,7 +196,7 @@ def test_geojson_without_polygons_is_an_error(tmp_path):
     path.write_text(json.dumps({"type": "FeatureCollection", "features": [
         {"type": "Feature", "geometry": {"type": "LineString", "coordinates": [[0, 0], [1, 1]]}}]}))
     with pytest.raises(ValueError, match="no Polygon"):
-        CoastlineMap.from_geojson(path, ORIGIN)
+        CoastlineMap.from_vector(path, ORIGIN)
 
 
 # ----- real O'ahu north shore --------------------------------------------------------------------
@@ -182,7 +204,7 @@ def test_geojson_without_polygons_is_an_error(tmp_path):
 @pytest.fixture(scope="module")
 def haleiwa(shared_data):
     origin = GeodeticOrigin(21.5975, -158.1040, 0.0)
-    return CoastlineMap.from_geojson(shared_data / OAHU, origin, resolution_m=1.0,
+    return CoastlineMap.from_vector(shared_data / OAHU, origin, resolution_m=1.0,
                                      bounds_enu=(-1000, -1000, 1000, 1000))
 
 
@@ -213,8 +235,8 @@ def test_load_by_suffix(tmp_path):
     assert again.origin == moved and again.resolution_m == pytest.approx(0.5)
     shift = LocalFrame(moved).geodetic_to_enu(ORIGIN.lat_deg, ORIGIN.lon_deg)[:2]  # old origin, new frame
     assert again.is_land([shift])[0] and again.distance_to_coast_m([shift + [80.0, 0.0]])[0] == pytest.approx(30.0, abs=0.5)
-    with pytest.raises(ValueError, match="ogr2ogr"):
-        load_coastline_map(tmp_path / "land.shp", ORIGIN)
+    with pytest.raises(ValueError, match="unknown map format '.kml'"):
+        load_coastline_map(tmp_path / "land.kml", ORIGIN)
 
 
 def test_cli_build_and_show(tmp_path, shared_data):
@@ -259,6 +281,6 @@ def test_geojson_self_intersecting_polygon_is_repaired(tmp_path):
     path.write_text(json.dumps({"type": "FeatureCollection", "features": [
         {"type": "Feature", "geometry": {"type": "Polygon", "coordinates": [ring[:, [1, 0]].tolist()]}}
         for ring in (lla, box)]}))
-    m = CoastlineMap.from_geojson(path, ORIGIN, margin_m=10.0)
+    m = CoastlineMap.from_vector(path, ORIGIN, margin_m=10.0)
     np.testing.assert_array_equal(m.is_land([[10.0, 50.0], [90.0, 50.0], [50.0, 10.0], [50.0, 90.0], [-40, 50]]),
                                   [True, True, False, False, True])

@@ -110,7 +110,7 @@ def _file_scene(config: SimConfig, origin: GeodeticOrigin) -> Scene:
     if path.suffix.lower() in (".tif", ".tiff"):
         cmap = CoastlineMap.from_geotiff(path, origin)
     else:
-        cmap = CoastlineMap.from_geojson(path, origin, resolution_m=config.map.resolution_m, bounds_enu=bounds)
+        cmap = CoastlineMap.from_vector(path, origin, resolution_m=config.map.resolution_m, bounds_enu=bounds)
     route = _offset_ring_route(cmap, (sx, sy), config.route.mean_shore_distance_m,
                                1.3 * config.route.length_m, config.map.direction)
     return Scene(cmap, route, str(path))

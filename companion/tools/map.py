@@ -27,8 +27,8 @@ def _floats(text: str, n: tuple[int, ...], what: str) -> tuple[float, ...]:
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
     sub = parser.add_subparsers(dest="action", required=True)
-    build = sub.add_parser("build", help="rasterise GeoJSON land polygons into a GeoTIFF land mask")
-    build.add_argument("vector", help="GeoJSON file with land Polygon/MultiPolygon features (lon/lat)")
+    build = sub.add_parser("build", help="rasterise GeoJSON or shapefile land polygons into a GeoTIFF land mask")
+    build.add_argument("vector", help="GeoJSON or shapefile with land Polygon/MultiPolygon features")
     build.add_argument("--out", required=True, help="output GeoTIFF")
     build.add_argument("--origin", required=True, type=lambda s: _floats(s, (2, 3), "--origin"),
                        help="LAT,LON[,ALT] of the local ENU map frame [deg, deg, m]")
@@ -50,7 +50,7 @@ def run(args: argparse.Namespace) -> int:
 def _build(args: argparse.Namespace) -> int:
     start = time.perf_counter()
     try:
-        cmap = CoastlineMap.from_geojson(args.vector, GeodeticOrigin(*args.origin), args.resolution,
+        cmap = CoastlineMap.from_vector(args.vector, GeodeticOrigin(*args.origin), args.resolution,
                                          args.bounds, args.margin)
     except (OSError, ValueError) as exc:
         log.error("map build failed: %s", exc)
