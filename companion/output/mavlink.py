@@ -188,6 +188,8 @@ class MavlinkOutput:
             self.ekf_flags = msg.flags
             if msg.flags & mavlink.EKF_ATTITUDE:
                 self._set_ekf_ready(now_s)
+            if msg.flags & mavlink.EKF_GPS_GLITCHING and self.gps_good_since_s is not None:
+                self._gps_lost("EKF: GPS glitching")  # good again only after gps_recover_s without it
         elif kind == "GPS_GLOBAL_ORIGIN" and (msg.latitude or msg.longitude):
             self._set_ekf_origin(GeodeticOrigin(msg.latitude * 1e-7, msg.longitude * 1e-7, msg.altitude * 1e-3))
         elif kind == "GPS_RAW_INT":
@@ -204,8 +206,7 @@ class MavlinkOutput:
 
     @property
     def gps_good(self) -> bool:
-        glitching = bool(self.ekf_flags & mavlink.EKF_GPS_GLITCHING)
-        return self.gps_good_since_s is not None and not glitching
+        return self.gps_good_since_s is not None
 
     def initial_T_map_vehicle(self) -> np.ndarray | None:
         """Vehicle FLU in map ENU for initialising an estimator: autopilot GPS + heading, or config."""
@@ -271,7 +272,7 @@ class MavlinkOutput:
 
     def _on_gps(self, msg, now_s: float) -> None:
         self.gps_fix_type, self.gps_last_s = msg.fix_type, now_s
-        good = msg.fix_type >= 3
+        good = msg.fix_type >= 3 and not self.ekf_flags & mavlink.EKF_GPS_GLITCHING
         if good:
             self.gps_lat_lon_deg = (msg.lat * 1e-7, msg.lon * 1e-7)
             if msg.cog != 65535 and self.gps_heading_deg is None:

@@ -43,7 +43,7 @@ PARM = Path(__file__).with_name("external_nav.parm")
 HOME = GeodeticOrigin(21.5975, -158.104, 0.0)  # off the O'ahu north shore, the map origin
 ROVER_GUIDED, ROVER_HOLD = 15, 4
 # a leg parallel to the coast and back out: ENU metres from home
-WAYPOINTS_ENU = [(0.0, -60.0), (120.0, -60.0), (240.0, -40.0), (360.0, -60.0)]
+WAYPOINTS_ENU = [(0.0, -40.0), (60.0, -40.0), (120.0, -30.0), (180.0, -40.0), (240.0, -40.0)]
 
 
 class SharedTruth:
@@ -117,6 +117,7 @@ class Gcs:
         self.ekf_flags: list[tuple[float, int]] = []
         self.ekf_errors: list[tuple[float, float]] = []
         self.mode: int | None = None
+        self.armed = False
 
     def connect(self, timeout_s: float = 60.0) -> None:
         deadline = time.monotonic() + timeout_s
@@ -152,6 +153,7 @@ class Gcs:
                 log.info("SITL: %s", msg.text)
             elif kind == "HEARTBEAT" and msg.get_srcComponent() == 1:
                 self.mode = msg.custom_mode
+                self.armed = bool(msg.base_mode & mavutil.mavlink.MAV_MODE_FLAG_SAFETY_ARMED)
 
     def goto(self, p_enu) -> None:
         lat, lon, _ = self.truth.frame.enu_to_geodetic(np.array([p_enu[0], p_enu[1], 0.0]))
@@ -170,12 +172,14 @@ async def mission(gcs: Gcs, daemon: Daemon, timeout_s: float) -> dict:
     while daemon.output.state.value != "tracking" and time.monotonic() - t0 < 120:
         gcs.poll()
         await asyncio.sleep(0.1)
-    gcs.command(mavutil.mavlink.MAV_CMD_DO_SET_MODE, 1, ROVER_GUIDED)
-    gcs.command(mavutil.mavlink.MAV_CMD_COMPONENT_ARM_DISARM, 1, 21196)  # SITL: force
-    reached, gps_off_s, held = 0, None, False
+    reached, gps_off_s, held, next_arm_s = 0, None, False, 0.0
     t_start = time.monotonic()
     while reached < len(WAYPOINTS_ENU) and time.monotonic() - t_start < timeout_s:
         gcs.poll()
+        if (not gcs.armed or gcs.mode != ROVER_GUIDED) and gps_off_s is None and time.monotonic() > next_arm_s:
+            gcs.command(mavutil.mavlink.MAV_CMD_DO_SET_MODE, 1, ROVER_GUIDED)
+            gcs.command(mavutil.mavlink.MAV_CMD_COMPONENT_ARM_DISARM, 1, 21196)  # SITL: force
+            next_arm_s = time.monotonic() + 2.0
         target = WAYPOINTS_ENU[reached]
         gcs.goto(target)
         T = gcs.truth.T_map_vehicle
@@ -224,6 +228,7 @@ async def run_loop(binary: str, defaults: list[str], timeout_s: float, sigma_m: 
         "ekf_error_after_gps_off_max_m": float(max(ekf_err)) if ekf_err else None,
         "estimator_error_after_gps_off_rms_m": float(np.sqrt(np.mean(np.square(own_err)))) if own_err else None,
         "daemon": daemon.stats(), "statustexts": gcs.texts[-40:], "workdir": str(workdir),
+        "autopilot_texts": [t for t in gcs.texts if not t.startswith("CC ")][:80],
     }
 
 
