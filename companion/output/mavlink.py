@@ -167,6 +167,8 @@ class MavlinkOutput:
         self.source_set: int | None = None  # the set the autopilot acknowledged
         self.estimator_healthy = False
         self._ekf_ready_s: float | None = None
+        self._glitch_since_s: float | None = None
+        self._gps_first_s: float | None = None
         self._next_heartbeat_s = -math.inf
         self._next_origin_s = -math.inf
         self._streams_requested = False
@@ -188,8 +190,7 @@ class MavlinkOutput:
             self.ekf_flags = msg.flags
             if msg.flags & mavlink.EKF_ATTITUDE:
                 self._set_ekf_ready(now_s)
-            if msg.flags & mavlink.EKF_GPS_GLITCHING and self.gps_good_since_s is not None:
-                self._gps_lost("EKF: GPS glitching")  # good again only after gps_recover_s without it
+            self._on_glitch_flag(bool(msg.flags & mavlink.EKF_GPS_GLITCHING), now_s)
         elif kind == "GPS_GLOBAL_ORIGIN" and (msg.latitude or msg.longitude):
             self._set_ekf_origin(GeodeticOrigin(msg.latitude * 1e-7, msg.longitude * 1e-7, msg.altitude * 1e-3))
         elif kind == "GPS_RAW_INT":
@@ -272,7 +273,8 @@ class MavlinkOutput:
 
     def _on_gps(self, msg, now_s: float) -> None:
         self.gps_fix_type, self.gps_last_s = msg.fix_type, now_s
-        good = msg.fix_type >= 3 and not self.ekf_flags & mavlink.EKF_GPS_GLITCHING
+        self._gps_first_s = now_s if self._gps_first_s is None else self._gps_first_s
+        good = msg.fix_type >= 3 and not self._glitching(now_s)
         if good:
             self.gps_lat_lon_deg = (msg.lat * 1e-7, msg.lon * 1e-7)
             if msg.cog != 65535 and self.gps_heading_deg is None:
@@ -283,6 +285,18 @@ class MavlinkOutput:
             self._statustext("CC GPS good")
         elif not good and self.gps_good_since_s is not None:
             self._gps_lost("no fix")
+
+    def _glitching(self, now_s: float) -> bool:
+        """The EKF has flagged the GPS as glitching for GPS_TIMEOUT_S on end (brief flags are ignored)."""
+        return self._glitch_since_s is not None and now_s - self._glitch_since_s >= GPS_TIMEOUT_S
+
+    def _on_glitch_flag(self, flagged: bool, now_s: float) -> None:
+        if not flagged:
+            self._glitch_since_s = None
+            return
+        self._glitch_since_s = self._glitch_since_s if self._glitch_since_s is not None else now_s
+        if self._glitching(now_s) and self.gps_good_since_s is not None:
+            self._gps_lost("EKF: GPS glitching")  # good again only after gps_recover_s without it
 
     def _gps_lost(self, why: str) -> None:
         self.gps_good_since_s, self.gps_error_m = None, None
@@ -343,9 +357,9 @@ class MavlinkOutput:
     def _choose_source_set(self, now_s: float) -> None:
         if self.gps_good_since_s is not None and now_s - self.gps_last_s > GPS_TIMEOUT_S:
             self._gps_lost("silent")
-        if self.ekf_origin is None:
-            return
         cfg = self.config
+        if self.ekf_origin is None or (cfg.ekf_source == "switch" and not self._gps_verdict(now_s)):
+            return
         # on GPS while it stays good; back to it only once it has been good for gps_recover_s
         on_gps_or_start = self.source_set in (None, cfg.ekf_source_set_gps)
         gps_settled = self.gps_good and (on_gps_or_start or now_s - self.gps_good_since_s >= cfg.gps_recover_s)
@@ -354,6 +368,13 @@ class MavlinkOutput:
         pending = self._pending.get(mavlink.MAV_CMD_SET_EKF_SOURCE_SET)
         if wanted != self.source_set and (pending is None or pending.params[0] != wanted):
             self._pending[mavlink.MAV_CMD_SET_EKF_SOURCE_SET] = _Command(mavlink.MAV_CMD_SET_EKF_SOURCE_SET, (wanted,))
+
+    def _gps_verdict(self, now_s: float) -> bool:
+        """Enough seen to choose a source set: a good GPS, or none/no fix for GPS_TIMEOUT_S."""
+        if self.gps_good:
+            return True
+        since = self._gps_first_s if self._gps_first_s is not None else self._ekf_ready_s
+        return since is not None and now_s - since >= GPS_TIMEOUT_S
 
     def _commands(self, now_s: float) -> list:
         out = []
