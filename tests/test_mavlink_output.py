@@ -407,3 +407,20 @@ def test_endpoint_strings():
     for bad in ("serial:/dev/ttyAMA0", "http://x", "udp2:1:2"):
         with pytest.raises(ValueError):
             connection_url(bad)
+
+
+def test_brief_gps_glitch_flags_do_not_flap_the_source_set():
+    rules = AutopilotRules(home=HOME, truth=lambda now: Truth(HOME.lat_deg, HOME.lon_deg), ekf_init_s=0.5)
+    prop, on_step, _, _ = moving_source(p0=(0, 0, 0), v_enu=(0, 0, 0))
+    out = MavlinkOutput(MavlinkConfig(gps_recover_s=2.0), HOME, prop.sample)
+    out.set_estimator_healthy(True)
+
+    def step(now):
+        on_step(now)
+        rules.gps_glitching = 3.0 <= now < 3.6 or 5.0 <= now < 9.0  # a blip, then a real glitch
+
+    simulate(out, rules, 13.0, on_step=step, dt_s=0.01)
+    switches = [(round(t, 1), s) for t, kind, s in rules.events if kind == "source_set"]
+    assert [s for _, s in switches] == [1, 2, 1]
+    assert 7.0 <= switches[1][0] <= 7.7  # after 2 s of glitching
+    assert 11.0 <= switches[2][0] <= 11.7  # clear for gps_recover_s

@@ -85,6 +85,7 @@ class AutopilotRules:
     truth: TruthFn | None = None
     ekf_init_s: float = 2.0
     gps_enabled: bool = True
+    gps_glitching: bool = False  # EKF_STATUS_REPORT's GPS glitch flag, set by tests
     jump_m: float = 2.0
     system_id: int = 1
     start_s: float = 0.0
@@ -267,6 +268,8 @@ class AutopilotRules:
                 flags |= mavlink.EKF_POS_HORIZ_ABS | mavlink.EKF_PRED_POS_HORIZ_ABS
         else:
             flags = mavlink.EKF_UNINITIALIZED
+        if self.gps_glitching:
+            flags |= mavlink.EKF_GPS_GLITCHING
         return mavlink.MAVLink_ekf_status_report_message(flags, 0.1, 0.1, 0.1, 0.1, 0.0, 0.0)
 
     def _external_recent(self, now_s: float) -> bool:
