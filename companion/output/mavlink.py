@@ -284,7 +284,7 @@ class MavlinkOutput:
             self.gps_good_since_s = now_s
             self._statustext("CC GPS good")
         elif not good and self.gps_good_since_s is not None:
-            self._gps_lost("no fix")
+            self._gps_lost("EKF: GPS glitching" if msg.fix_type >= 3 else "no fix")
 
     def _glitching(self, now_s: float) -> bool:
         """The EKF has flagged the GPS as glitching for GPS_TIMEOUT_S on end (brief flags are ignored)."""
