@@ -140,20 +140,20 @@ def replay_inputs(path: Path, config: Config) -> Inputs:
         origin=GeodeticOrigin(float(o.lat_deg), float(o.lon_deg), float(o.alt_m)))
 
 
-def sim_inputs(preset: str, config: Config, out_dir: Path | None = None, duration_s: float | None = None) -> Inputs:
-    """A simulated preset mission (companion.sim), rendered into out_dir (a temporary directory when
-    None) ahead of the run and then replayed at real time like a recording."""
+def sim_inputs(preset: str, config: Config, out_dir: Path | None = None, **overrides) -> Inputs:
+    """A simulated preset mission (companion.sim; `overrides` of its SimConfig, e.g. duration_s),
+    rendered into out_dir (a temporary directory when None) ahead of the run, then replayed at real
+    time like a recording."""
     from companion.sim.config import load_sim_config
     from companion.sim.recording import write_recording
 
-    overrides = {} if duration_s is None else {"duration_s": duration_s}
     sim_config = load_sim_config(preset, **overrides)
     if out_dir is None:
         import tempfile
 
         out_dir = Path(tempfile.mkdtemp(prefix=f"companion-sim-{preset}-"))
     log.info("simulating %s (%.0f s) into %s", preset, sim_config.duration_s, out_dir)
-    write_recording(sim_config, out_dir, workers=max(1, (os.cpu_count() or 1) - 1))
+    write_recording(sim_config, out_dir)
     return replay_inputs(out_dir, config)
 
 

@@ -52,7 +52,8 @@ def _inputs(args, config: Config) -> tuple[Inputs, object | None, str]:
     from companion.sitl.synthetic import T_VEHICLE_IMU, Arc, TruthEstimator
 
     if not args.synthetic and _have("companion.sim.recording"):
-        inputs = sim_inputs(args.preset, config, out_dir=args.out / "recording", duration_s=args.duration)
+        inputs = sim_inputs(args.preset, config, out_dir=args.out / "recording", duration_s=args.duration,
+                            cameras=False)  # the demo runs the LiDAR estimator
         if _have("companion.lidar.coastal_kiss"):
             return inputs, None, f"simulated '{args.preset}' with {config.estimator.primary}"
         log.warning("Coastal-KISS is not installed: the simulated mission runs with a stand-in estimator "
