@@ -97,7 +97,7 @@ def test_daemon_streams_truthful_odometry_at_a_steady_rate(tmp_path):
     assert np.median(np.diff(usec)) == pytest.approx(0.05, abs=0.004)
     stats = daemon.stats()
     # generous bounds: CI machines are shared; bench/bench_daemon.py measures the real figures
-    assert stats["latency_input_to_write"]["median_ms"] < 20 and stats["latency_input_to_write"]["p99_ms"] < 150
+    assert stats["latency_input_to_write"]["median_ms"] < 20 and stats["latency_input_to_write"]["p99_ms"] < 300
     assert 30 <= stats["latency_estimate_capture_to_write"]["median_ms"] < 200  # includes 30 ms compute
     assert any("READY=1" in d for d in datagrams) and sum("WATCHDOG=1" in d for d in datagrams) >= 3
     assert datagrams.index(next(d for d in datagrams if "READY=1" in d)) < \

@@ -106,6 +106,17 @@ def test_reset_counter_on_each_discontinuity():
     assert prop.sample(2.05).reset_counter == 4
 
 
+def test_a_late_correction_that_moves_the_present_output_resets():
+    prop = PosePropagator(T_vehicle_imu=T_from_xyz_rpy(0, 0, 0, math.pi, 0, 0), reset_jump_m=2.0)
+    for ti in np.arange(0.0, 2.0, 0.01):
+        prop.add_imu(imu(ti))
+    prop.add_estimate(estimate(0.5, (0, 0, 0), v_enu=(4.0, 0, 0)))
+    # 0.9 s later an estimate captured at 0.6 s: 0.1 m off then, but 0 m/s instead of 4 m/s
+    assert prop.add_estimate(estimate(0.6, (0.5, 0, 0), v_enu=(0.0, 0, 0)))
+    assert dict(prop.resets) == {"jump": 1}
+    assert not prop.add_estimate(estimate(0.7, (0.5, 0, 0), v_enu=(0.0, 0, 0)))
+
+
 def test_bad_input_is_counted_not_raised():
     prop = PosePropagator()
     prop.add_imu(imu(0.0, gyro_frd=(math.nan, 0, 0)))

@@ -106,11 +106,17 @@ class PosePropagator:
             self.counters["estimate_out_of_order"] += 1
             return False
         reason = self._discontinuity(estimate)
+        t_now = max(estimate.t_s, self._imu[-1].t_s if self._imu else estimate.t_s)
+        before = None if reason else self.sample(t_now)
+        self._anchor = estimate
+        self._state = self._integrate(estimate)
+        if before is not None:  # a late estimate can move the output "now" more than at its capture time
+            after = self.sample(t_now)
+            if np.linalg.norm(after.position_map_m - before.position_map_m) > self.reset_jump_m:
+                reason = "jump"
         if reason:
             self.reset_counter = (self.reset_counter + 1) % 256
             self.resets[reason] += 1
-        self._anchor = estimate
-        self._state = self._integrate(estimate)
         self.counters["estimates"] += 1
         return bool(reason)
 
