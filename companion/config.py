@@ -134,6 +134,7 @@ class DaemonConfig(Section):
     status_interval_s: float = Field(5.0, gt=0)
     estimator_timeout_s: float = Field(2.0, gt=0)  # no estimate this long: the estimator is unhealthy
     max_restarts: int = Field(5, ge=0)  # a task that crashes more often than this is given up
+    estimator_process: bool = True  # run the estimator in its own process (else a thread)
     recordings_dir: Path = Path("/var/lib/coastal-companion/recordings")
 
 

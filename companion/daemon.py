@@ -231,40 +231,54 @@ def get_estimator(name: str, config: Config, inputs: Inputs):
     raise ValueError(f"unknown estimator {name!r}")
 
 
+def run_job(estimator, job: str, args: tuple):
+    """One estimator call: ("initialize", (t_s, T)) or ("scan", (imu_samples, scan)) -> estimates."""
+    if job == "initialize":
+        return estimator.initialize(*args)
+    imu, scan = args
+    if hasattr(estimator, "add_imu"):
+        for sample in imu:
+            estimator.add_imu(sample)
+    return estimator.add_scan(scan)
+
+
 class EstimatorWorker:
-    """One daemon thread that owns an estimator object; calls are serialised and never block the loop."""
+    """One daemon thread that owns an estimator object; calls are serialised and never block the loop
+    (as long as the estimator releases the GIL; ProcessEstimatorWorker when it may not)."""
 
     def __init__(self, name: str, estimator):
         self.name, self.estimator = name, estimator
         self.busy = False
-        self.crashes = 0
         self.initialized = False
         self.compute_s: collections.deque = collections.deque(maxlen=2000)
         self._jobs: queue.SimpleQueue = queue.SimpleQueue()
         self._thread = threading.Thread(target=self._work, name=f"estimator-{name}", daemon=True)
         self._thread.start()
 
-    def submit(self, fn: Callable, *args) -> asyncio.Future:
+    def submit(self, job: str, *args) -> asyncio.Future:
         loop = asyncio.get_running_loop()
         future = loop.create_future()
         self.busy = True
-        self._jobs.put((loop, future, fn, args))
+        self._jobs.put((loop, future, job, args))
         return future
 
     def stop(self) -> None:
         self._jobs.put(None)
 
     def _work(self) -> None:
-        while (job := self._jobs.get()) is not None:
-            loop, future, fn, args = job
+        while (item := self._jobs.get()) is not None:
+            loop, future, job, args = item
             t0 = time.perf_counter()
             try:
-                result, error = fn(*args), None
+                result, error = self._call(job, args), None
             except Exception as exc:
                 result, error = None, exc
             self.compute_s.append(time.perf_counter() - t0)
             with contextlib.suppress(RuntimeError):  # the loop closed while this job ran (shutdown)
                 loop.call_soon_threadsafe(self._done, future, result, error)
+
+    def _call(self, job: str, args: tuple):
+        return run_job(self.estimator, job, args)
 
     def _done(self, future: asyncio.Future, result, error) -> None:
         self.busy = False
@@ -276,11 +290,51 @@ class EstimatorWorker:
             future.set_result(result)
 
 
-def _scan_job(estimator, imu: list[ImuSample], scan: LidarScan) -> list[PoseEstimate]:
-    if hasattr(estimator, "add_imu"):
-        for sample in imu:
-            estimator.add_imu(sample)
-    return estimator.add_scan(scan)
+def _estimator_process(conn, name: str, config: Config, coastline_map, T_vehicle_lidar) -> None:
+    """Child process: build the estimator, then answer (job, args) requests until None."""
+    signal.signal(signal.SIGINT, signal.SIG_IGN)  # the parent decides when to stop
+    inputs = Inputs(measurements=lambda: None, paced=False, finite=False, coastline_map=coastline_map,
+                    T_vehicle_lidar=T_vehicle_lidar)
+    estimator = get_estimator(name, config, inputs)
+    conn.send(("ready", None))
+    while (request := conn.recv()) is not None:
+        try:
+            conn.send(("ok", run_job(estimator, *request)))
+        except Exception as exc:
+            conn.send(("error", exc))
+
+
+class ProcessEstimatorWorker(EstimatorWorker):
+    """The estimator in its own process: the GIL it holds in C++ (gtsam, kiss-icp) or Python never
+    delays the event loop. Scans go over a pipe (about 2 MB and 1 ms each for an OS1-128)."""
+
+    def __init__(self, name: str, config: Config, inputs: Inputs):
+        import multiprocessing
+
+        ctx = multiprocessing.get_context("spawn")
+        self._conn, child = ctx.Pipe()
+        self._process = ctx.Process(target=_estimator_process, name=f"estimator-{name}", daemon=True,
+                                    args=(child, name, config, inputs.coastline_map, inputs.T_vehicle_lidar))
+        self._process.start()
+        status, error = self._conn.recv()  # its start-up (imports, map) happens before the daemon runs
+        if status != "ready":
+            raise RuntimeError(f"estimator process {name} failed: {error!r}")
+        super().__init__(name, None)
+
+    def _call(self, job: str, args: tuple):
+        self._conn.send((job, args))
+        status, result = self._conn.recv()
+        if status == "error":
+            raise result
+        return result
+
+    def stop(self) -> None:
+        super().stop()
+        with contextlib.suppress(OSError):
+            self._conn.send(None)
+        self._process.join(timeout=0.3)
+        if self._process.is_alive():
+            self._process.kill()
 
 
 # ----- the daemon ---------------------------------------------------------------------------------
@@ -301,7 +355,7 @@ class Daemon:
                  notifier: SdNotify | None = None, record_output: bool = False):
         self.config = config
         self.inputs = inputs
-        self.estimator_factory = estimator_factory or (lambda name: get_estimator(name, config, inputs))
+        self.estimator_factory = estimator_factory  # None: get_estimator(config) in a process or thread
         self.notifier = notifier or SdNotify()
         o = inputs.origin or GeodeticOrigin(config.origin.lat_deg, config.origin.lon_deg, config.origin.alt_m)
         self.map_origin = o
@@ -352,6 +406,9 @@ class Daemon:
                 loop.add_signal_handler(sig, self._stop.set)
         self.link = MavlinkLink(self.config.mavlink)
         self.output.map_frame.geodetic_to_enu(self.map_origin.lat_deg, self.map_origin.lon_deg)  # PROJ set-up: ~0.4 s
+        fallback = self.config.estimator.fallback
+        for name in {self.config.estimator.primary, fallback} - {"none"}:  # start-up may take seconds: now
+            self._add_worker(name)
         self._start_estimator(self.config.estimator.primary)
         tasks = {
             "source": asyncio.create_task(self._supervise("source", self._source_task)),
@@ -434,14 +491,23 @@ class Daemon:
             self._start_estimator(fallback)
             self._unhealthy_since_s = None
 
+    def _make_worker(self, name: str) -> EstimatorWorker:
+        if self.estimator_factory is not None:
+            return EstimatorWorker(name, self.estimator_factory(name))
+        if self.config.daemon.estimator_process:
+            return ProcessEstimatorWorker(name, self.config, self.inputs)
+        return EstimatorWorker(name, get_estimator(name, self.config, self.inputs))
+
+    def _add_worker(self, name: str) -> None:
+        try:
+            self.workers[name] = self._make_worker(name)
+        except Exception as exc:
+            log.error("estimator %s unavailable: %r", name, exc)
+            self.counters[f"estimator_unavailable_{name}"] += 1
+
     def _start_estimator(self, name: str) -> None:
         if name not in self.workers:
-            try:
-                self.workers[name] = EstimatorWorker(name, self.estimator_factory(name))
-            except Exception as exc:
-                log.error("estimator %s unavailable: %r", name, exc)
-                self.counters[f"estimator_unavailable_{name}"] += 1
-                return
+            return
         self.workers[name].initialized = False
         self.active = name
 
@@ -487,12 +553,12 @@ class Daemon:
             if T0 is None:
                 self.counters["scan_waiting_initial_pose"] += 1
                 return
-            worker.submit(worker.estimator.initialize, scan.t_s, T0).add_done_callback(self._log_failure)
+            worker.submit("initialize", scan.t_s, T0).add_done_callback(self._log_failure)
             worker.initialized = True
             self._imu_pending.clear()
             return
         imu, self._imu_pending = list(self._imu_pending), collections.deque(maxlen=2000)
-        future = worker.submit(_scan_job, worker.estimator, imu, scan)
+        future = worker.submit("scan", imu, scan)
         future.add_done_callback(lambda f, w=worker: self._on_estimates(w, f))
 
     def _initial_pose(self, t_s: float) -> np.ndarray | None:
@@ -511,7 +577,6 @@ class Daemon:
         if future.cancelled():
             return
         if future.exception() is not None:
-            worker.crashes += 1
             self.counters["estimator_errors"] += 1
             log.error("estimator %s failed on a scan: %r", worker.name, future.exception())
             return

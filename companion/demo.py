@@ -143,6 +143,10 @@ def _report(daemon: Daemon, rules: AutopilotRules, inputs: Inputs, out: Path, la
           f"(p99 {iv['p99_ms']:.1f}), capture->write latency median {lat['median_ms']:.1f} ms / p99 "
           f"{lat['p99_ms']:.1f} ms; autopilot rule violations: {dict(rules.violations) or 'none'}; "
           f"source set now {rules.source_set}; resets accepted {rules.resets_accepted}")
+    for name, c in stats["estimator_compute"].items():
+        if c["n"]:
+            print(f"estimator {name}: {c['n']} scans, compute median {c['median_ms']:.0f} ms / p99 {c['p99_ms']:.0f} ms, "
+                  f"{daemon.counters['scan_dropped_busy']} scans dropped while it was busy")
     print(f"wrote {out / 'trajectory.png'}, {out / 'companion.tum'}, {out / 'truth.tum'}")
     return 0
 
