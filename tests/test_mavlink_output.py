@@ -106,6 +106,17 @@ def test_reset_counter_on_each_discontinuity():
     assert prop.sample(2.05).reset_counter == 4
 
 
+def test_a_late_correction_that_moves_the_present_output_resets():
+    prop = PosePropagator(T_vehicle_imu=T_from_xyz_rpy(0, 0, 0, math.pi, 0, 0), reset_jump_m=2.0)
+    for ti in np.arange(0.0, 2.0, 0.01):
+        prop.add_imu(imu(ti))
+    prop.add_estimate(estimate(0.5, (0, 0, 0), v_enu=(4.0, 0, 0)))
+    # 0.9 s later an estimate captured at 0.6 s: 0.1 m off then, but 0 m/s instead of 4 m/s
+    assert prop.add_estimate(estimate(0.6, (0.5, 0, 0), v_enu=(0.0, 0, 0)))
+    assert dict(prop.resets) == {"jump": 1}
+    assert not prop.add_estimate(estimate(0.7, (0.5, 0, 0), v_enu=(0.0, 0, 0)))
+
+
 def test_bad_input_is_counted_not_raised():
     prop = PosePropagator()
     prop.add_imu(imu(0.0, gyro_frd=(math.nan, 0, 0)))
@@ -407,3 +418,20 @@ def test_endpoint_strings():
     for bad in ("serial:/dev/ttyAMA0", "http://x", "udp2:1:2"):
         with pytest.raises(ValueError):
             connection_url(bad)
+
+
+def test_brief_gps_glitch_flags_do_not_flap_the_source_set():
+    rules = AutopilotRules(home=HOME, truth=lambda now: Truth(HOME.lat_deg, HOME.lon_deg), ekf_init_s=0.5)
+    prop, on_step, _, _ = moving_source(p0=(0, 0, 0), v_enu=(0, 0, 0))
+    out = MavlinkOutput(MavlinkConfig(gps_recover_s=2.0), HOME, prop.sample)
+    out.set_estimator_healthy(True)
+
+    def step(now):
+        on_step(now)
+        rules.gps_glitching = 3.0 <= now < 3.6 or 5.0 <= now < 9.0  # a blip, then a real glitch
+
+    simulate(out, rules, 13.0, on_step=step, dt_s=0.01)
+    switches = [(round(t, 1), s) for t, kind, s in rules.events if kind == "source_set"]
+    assert [s for _, s in switches] == [1, 2, 1]
+    assert 7.0 <= switches[1][0] <= 7.7  # after 2 s of glitching
+    assert 11.0 <= switches[2][0] <= 11.7  # clear for gps_recover_s
