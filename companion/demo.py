@@ -7,15 +7,13 @@ switched off halfway so the EKF source set goes to external navigation. A status
 estimate, its error against the truth and the message rate; at the end come the accuracy table
 (companion.eval) and a PNG of the trajectory over the coastline.
 
-Without the estimator installed, a stand-in (the simulator's truth plus 0.5 m correlated noise) takes
-its place; without the simulator (or with `--synthetic`), a synthetic arc mission with a truth
-stand-in. Both exercise everything but the estimator, and say so.
+`--synthetic` runs a synthetic arc mission with a truth stand-in estimator instead: it exercises
+everything but the estimator (in seconds, no rendering), and says so.
 """
 from __future__ import annotations
 
 import argparse
 import asyncio
-import importlib.util
 import logging
 import math
 import time
@@ -40,28 +38,14 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--synthetic", action="store_true", help="synthetic mission + truth stand-in estimator")
 
 
-def _have(*modules: str) -> bool:
-    try:
-        return all(importlib.util.find_spec(m) is not None for m in modules)
-    except ModuleNotFoundError:
-        return False
-
-
 def _inputs(args, config: Config) -> tuple[Inputs, object | None, str]:
     """(inputs, estimator override or None for the configured one, description)."""
-    from companion.sitl.synthetic import T_VEHICLE_IMU, Arc, TruthEstimator
-
-    if not args.synthetic and _have("companion.sim.recording"):
+    if not args.synthetic:
         inputs = sim_inputs(args.preset, config, out_dir=args.out / "recording", duration_s=args.duration,
                             cameras=False)  # the demo runs the LiDAR estimator
-        if _have("companion.lidar.coastal_kiss"):
-            return inputs, None, f"simulated '{args.preset}' with {config.estimator.primary}"
-        log.warning("Coastal-KISS is not installed: the simulated mission runs with a stand-in estimator "
-                    "(truth + 0.5 m correlated noise); the table shows the output layer, not the estimator")
-        stand_in = TruthEstimator(inputs.truth, noise_m=0.5)
-        return inputs, stand_in, f"simulated '{args.preset}', stand-in estimator (truth + 0.5 m noise)"
-    if not args.synthetic:
-        log.warning("simulator not installed: running the synthetic mission with a truth stand-in estimator")
+        return inputs, None, f"simulated '{args.preset}' with {config.estimator.primary}"
+    from companion.sitl.synthetic import T_VEHICLE_IMU, Arc, TruthEstimator
+
     arc = Arc()
 
     async def measurements():
