@@ -41,7 +41,7 @@ def ensure_recording(preset: str, recordings: Path, duration_s: float | None) ->
     tag = preset if duration_s is None else f"{preset}-{int(duration_s)}s"
     out = recordings / tag
     if not (out / "recording.yaml").is_file():
-        cmd = [sys.executable, "-m", "companion", "sim", preset, "--out", str(out)]
+        cmd = [sys.executable, "-m", "companion", "sim", preset, "--out", str(out), "--no-cameras"]
         if duration_s is not None:
             cmd += ["--duration", str(duration_s)]
         print("generating:", " ".join(cmd), flush=True)
@@ -67,17 +67,18 @@ def water_plane_errors(result: ReplayResult) -> dict:
     return out
 
 
-def latency(result: ReplayResult) -> dict:
-    """median / p95 / max per stage over the scans where the stage ran, KISS-ICP's share, real-time factor."""
+def latency(result: ReplayResult, suffix: str) -> dict:
+    """median / p95 / max per stage over the scans where the stage ran, the pipeline's cost relative to
+    KISS-ICP alone (its odometry stage, same scans), real-time factor; suffix "_ms" elapsed, "_cpu_ms" CPU."""
     out = {}
     for stage in STAGES:
-        ms = np.array([r[f"{stage}_ms"] for r in result.timing_rows])
+        ms = np.array([r[f"{stage}{suffix}"] for r in result.timing_rows])
         ran = ms[ms > 0]
         out[stage] = {"median_ms": float(np.median(ran)) if len(ran) else 0.0,
                       "p95_ms": float(np.percentile(ran, 95)) if len(ran) else 0.0,
                       "max_ms": float(ran.max()) if len(ran) else 0.0, "runs": int(len(ran))}
-    total = np.array([r["total_ms"] for r in result.timing_rows])
-    odom = np.array([r["odometry_ms"] for r in result.timing_rows])
+    total = np.array([r[f"total{suffix}"] for r in result.timing_rows])
+    odom = np.array([r[f"odometry{suffix}"] for r in result.timing_rows])
     out["ratio_to_kiss_icp_median"] = float(np.median(total) / np.median(odom))
     out["ratio_to_kiss_icp_sum"] = float(total.sum() / odom.sum())
     out["real_time_factor"] = float(result.span_s / (1e-3 * total.sum()))
@@ -116,7 +117,8 @@ def bench_preset(preset: str, recordings: Path, duration_s: float | None) -> dic
         row[mode] = {"ate": metrics, "error_trend": error_trend(traj, ck.truth)}
         print(f"  {preset} {mode}: T_xy {metrics['T_xy_m']:.2f} m, T_z {metrics['T_z_m']:.2f} m, "
               f"R {metrics['R_deg']:.2f} deg", flush=True)
-    row["latency"] = latency(ck)
+    row["latency"] = latency(ck, "_ms")
+    row["cpu"] = latency(ck, "_cpu_ms")
     row["stats"] = {"coastal-kiss": ck.stats, "water-plane": results["water-plane"].stats}
     row["water_plane"] = water_plane_errors(results["water-plane"])
     return row
@@ -128,7 +130,7 @@ def print_tables(results: dict) -> None:
     print(f"{'':10s} | {'T_xy   T_z    R':>22s} | {'T_xy   T_z    R':>22s} | {'T_xy   T_z    R':>22s} |")
     for preset, row in results.items():
         cells = [" ".join(f"{row[m]['ate'][k]:6.2f}" for k in ("T_xy_m", "T_z_m", "R_deg")) for m in MODES]
-        p = PAPER.get(preset, {})
+        p = PAPER.get(preset.split("-")[0], {})
         print(f"{preset:10s} | {cells[0]:>22s} | {cells[1]:>22s} | {cells[2]:>22s} | "
               f"{p.get('T_xy_sat')}/{p.get('T_xy_wp')}/{p.get('T_xy_kiss')}")
     print("\nWater plane per scan (error mean +- std; accepted planes / scans)")
@@ -140,15 +142,16 @@ def print_tables(results: dict) -> None:
         print(f"{preset:10s} roll {w['roll_deg_mean']:+.2f} +- {w['roll_deg_std']:.2f} deg, pitch "
               f"{w['pitch_deg_mean']:+.2f} +- {w['pitch_deg_std']:.2f} deg, heave {w['heave_m_mean']:+.3f} +- "
               f"{w['heave_m_std']:.3f} m  ({w['n']}/{w['scans']}; paper roll std "
-              f"{PAPER.get(preset, {}).get('roll_std_deg')} deg)")
-    print("\nLatency per scan [ms] median / p95 / max (KISS-ICP alone = the odometry stage of the same run)")
-    for preset, row in results.items():
-        lat = row["latency"]
-        print(f"{preset:10s} " + ", ".join(
-            f"{s} {lat[s]['median_ms']:.1f}/{lat[s]['p95_ms']:.1f}/{lat[s]['max_ms']:.1f}" for s in STAGES))
-        print(f"{'':10s} total / KISS-ICP: {lat['ratio_to_kiss_icp_median']:.2f} (medians), "
-              f"{lat['ratio_to_kiss_icp_sum']:.2f} (sums); real-time factor {lat['real_time_factor']:.2f}; "
-              f"{row['scans']} scans, {row['replayed_s']:.0f} s replayed")
+              f"{PAPER.get(preset.split('-')[0], {}).get('roll_std_deg')} deg)")
+    for key, title in (("latency", "Elapsed time"), ("cpu", "Process CPU time")):
+        print(f"\n{title} per scan [ms] median / p95 / max (KISS-ICP alone = the odometry stage of the same run)")
+        for preset, row in results.items():
+            lat = row[key]
+            print(f"{preset:10s} " + ", ".join(
+                f"{s} {lat[s]['median_ms']:.1f}/{lat[s]['p95_ms']:.1f}/{lat[s]['max_ms']:.1f}" for s in STAGES))
+            print(f"{'':10s} total / KISS-ICP: {lat['ratio_to_kiss_icp_median']:.2f} (medians), "
+                  f"{lat['ratio_to_kiss_icp_sum']:.2f} (sums); real-time factor {lat['real_time_factor']:.2f}; "
+                  f"{row['scans']} scans, {row['replayed_s']:.0f} s replayed")
 
 
 def main(argv: list[str] | None = None) -> int:

@@ -94,10 +94,11 @@ def run_estimators(rec, estimators: dict, duration_s: float | None = None,
         for name, estimator in estimators.items():
             out = estimator.add_scan(scan)
             estimates[name].extend(out)
-            timing = estimator.stats["timing_ms"]
+            wall, cpu = estimator.stats["timing_ms"], estimator.stats["cpu_ms"]
             rows[name].append({"t_s": scan.t_s, "n_points": estimator.odometry.last_n_points,
                                "quality": out[-1].quality if out else 0,
-                               **{f"{s}_ms": round(timing.get(s, 0.0), 3) for s in STAGES}})
+                               **{f"{s}_ms": round(wall.get(s, 0.0), 3) for s in STAGES},
+                               **{f"{s}_cpu_ms": round(cpu.get(s, 0.0), 3) for s in STAGES}})
         bar.update(round(min(scan.t_s - t_first, total) - bar.n, 1))
     bar.close()
     wall_s = time.perf_counter() - wall0
@@ -105,7 +106,7 @@ def run_estimators(rec, estimators: dict, duration_s: float | None = None,
     for name, estimator in estimators.items():
         r = rows[name]
         span_s = (r[-1]["t_s"] - r[0]["t_s"] + 0.1) if r else 0.0
-        stats = {k: v for k, v in estimator.stats.items() if k != "timing_ms"}
+        stats = {k: v for k, v in estimator.stats.items() if k not in ("timing_ms", "cpu_ms")}
         results[name] = ReplayResult(estimates[name], r, stats, truth, wall_s, span_s,
                                      {"preset": getattr(rec.meta, "preset", "")})
     return results
@@ -120,11 +121,13 @@ def write_outputs(result: ReplayResult, out: Path) -> None:
             writer = csv.DictWriter(f, fieldnames=list(result.timing_rows[0]))
             writer.writeheader()
             writer.writerows(result.timing_rows)
-    total = np.array([r["total_ms"] for r in result.timing_rows]) if result.timing_rows else np.zeros(1)
     summary = {"scans": len(result.timing_rows), "wall_s": result.wall_s, "span_s": result.span_s,
                "real_time_factor": result.span_s / result.wall_s if result.wall_s > 0 else None,
-               "total_ms_median": float(np.median(total)), "total_ms_p95": float(np.percentile(total, 95)),
-               "total_ms_max": float(total.max()), "stats": result.stats}
+               "stats": result.stats}
+    for key in ("total_ms", "total_cpu_ms"):
+        ms = np.array([r[key] for r in result.timing_rows]) if result.timing_rows else np.zeros(1)
+        summary.update({f"{key}_median": float(np.median(ms)), f"{key}_p95": float(np.percentile(ms, 95)),
+                        f"{key}_max": float(ms.max())})
     out.with_suffix(".summary.json").write_text(json.dumps(summary, indent=2, default=str))
 
 

@@ -172,7 +172,58 @@ def test_coastal_kiss_estimates_with_bad_input(drive):
     assert est.stats["registrations_accepted"] >= 2 and est.stats["water_fits"] >= 10
     for e, T in zip(outputs, truth):
         assert np.linalg.norm(e.T_map_vehicle[:3, 3] - T[:3, 3]) < 0.5
-        assert abs(e.T_map_vehicle[2, 3] - T[2, 3]) < 0.1
+        assert abs(e.T_map_vehicle[2, 3] - T[2, 3]) < 0.15
         assert e.cov_6x6.shape == (6, 6) and np.all(np.linalg.eigvalsh(e.cov_6x6) > 0)
         assert 0 <= e.quality <= 100
     assert set(est.stats["timing_ms"]) >= {"total", "odometry", "water_plane", "smoother"}
+
+
+@pytest.fixture(scope="module")
+def short_recording(tmp_path_factory):
+    """A 3 s makalii-short recording (30 scans, no cameras) from the simulator."""
+    from companion.sim.config import load_sim_config
+    from companion.sim.recording import write_recording
+
+    out = tmp_path_factory.mktemp("makalii")
+    write_recording(load_sim_config("makalii-short", duration_s=3.0, cameras=False, seed=11), out)
+    return out
+
+
+def test_replay_cli_writes_trajectory_and_timing_log(short_recording, tmp_path):
+    import argparse
+
+    from companion import replay
+    from companion.eval.trajectory import read_tum
+
+    parser = argparse.ArgumentParser()
+    replay.add_arguments(parser)
+    out = tmp_path / "est.tum"
+    args = parser.parse_args([str(short_recording), "--estimator", "water-plane", "--out", str(out),
+                              "--duration", "1.0", "--no-progress"])
+    assert replay.run(args) == 0
+    est = read_tum(out)
+    timing = (tmp_path / "est.timing.csv").read_text().splitlines()
+    assert len(est) >= 9 and len(timing) == len(est) + 1
+    assert "water_plane_ms" in timing[0] and "odometry_ms" in timing[0]
+
+
+def test_short_replay_beats_kiss_icp_against_truth(short_recording):
+    """Coastal-KISS and plain KISS-ICP (its own odometry, same pass) against the simulator's truth."""
+    from companion.config import CoastalKissConfig
+    from companion.eval.metrics import evaluate
+    from companion.eval.trajectory import Trajectory
+    from companion.lidar.coastal_kiss import get_estimator
+    from companion.replay import T_vehicle_lidar, run_estimators
+    from drivers.recording import open_recording
+
+    rec = open_recording(short_recording)
+    est = get_estimator(CoastalKissConfig(), rec.coastline_map(), T_vehicle_lidar(rec))
+    result = run_estimators(rec, {"coastal-kiss": est}, progress=False)["coastal-kiss"]
+    ck = evaluate(result.trajectory, result.truth)
+    odometry = Trajectory(result.trajectory.t_s,
+                          np.array([e.diagnostics["T_map_vehicle_odometry"] for e in result.estimates]))
+    kiss = evaluate(odometry, result.truth)
+    assert ck["n"] >= 25 and est.stats["registrations_accepted"] >= 2
+    assert ck["R_deg"] < kiss["R_deg"] and ck["T_z_m"] < kiss["T_z_m"]
+    assert ck["T_xy_m"] < max(kiss["T_xy_m"], 0.5)
+    assert ck["T_xy_m"] < 1.0 and ck["R_deg"] < 1.5

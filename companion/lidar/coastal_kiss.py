@@ -8,7 +8,8 @@ Modes (CoastalKissConfig.mode):
 
 Poses are stamped at the end of each sweep (KISS-ICP deskews to the last column). Heights are above
 the local water surface, taken as map z = 0 (mean water level; tide is not modelled).
-time.perf_counter() is read only to fill stats["timing_ms"]; no result depends on it.
+time.perf_counter() / process_time() are read only to fill stats["timing_ms"] / stats["cpu_ms"]; no
+result depends on them.
 """
 from __future__ import annotations
 
@@ -45,7 +46,7 @@ class CoastalKiss:
                 raise ValueError("mode 'coastal-kiss' needs a coastline map")
             self.matcher = CoastlineMatcher(config.registration, coastline_map.coastline_points_m())
         self.smoother = PoseSmoother(config.smoother)
-        self.stats: dict = {"timing_ms": {}}
+        self.stats: dict = {"timing_ms": {}, "cpu_ms": {}}
         self._count_keys = ("scans", "scans_bad", "scans_before_initialize", "imu", "water_fits", "water_missing", "water_gated",
                             "registrations", "registrations_accepted", "registrations_degenerate")
         self.stats.update(dict.fromkeys(self._count_keys, 0))
@@ -72,7 +73,7 @@ class CoastalKiss:
         self.stats["imu"] += 1
 
     def add_scan(self, scan: LidarScan) -> list[PoseEstimate]:
-        self.stats["timing_ms"] = {}
+        self.stats["timing_ms"], self.stats["cpu_ms"] = {}, {}
         if not _scan_ok(scan):
             self.stats["scans_bad"] += 1
             log.warning("dropping scan at t=%.3f: incomplete or non-finite", scan.t_s)
@@ -208,12 +209,14 @@ class CoastalKiss:
 
     @contextmanager
     def _timed(self, stage: str):
-        t0 = time.perf_counter()
+        """Adds the stage's elapsed [ms] to stats["timing_ms"] and its process CPU time (all threads)
+        to stats["cpu_ms"]: on a shared machine the CPU time is the cost, the elapsed time the latency."""
+        t0, c0 = time.perf_counter(), time.process_time()
         try:
             yield
         finally:
-            timing = self.stats["timing_ms"]
-            timing[stage] = timing.get(stage, 0.0) + 1e3 * (time.perf_counter() - t0)
+            for key, dt in (("timing_ms", time.perf_counter() - t0), ("cpu_ms", time.process_time() - c0)):
+                self.stats[key][stage] = self.stats[key].get(stage, 0.0) + 1e3 * dt
 
 
 def _scan_ok(scan: LidarScan) -> bool:
