@@ -170,6 +170,8 @@ def main(argv: list[str] | None = None) -> int:
                   "note": "shared 2-core machine, other jobs running; timings are indicative",
                   "config": CoastalKissConfig().model_dump(mode="json")}
     args.out.parent.mkdir(parents=True, exist_ok=True)
+    if args.out.is_file():  # presets benchmarked by earlier (or parallel) invocations are kept
+        results = {**json.loads(args.out.read_text()).get("results", {}), **results}
     args.out.write_text(json.dumps({"conditions": conditions, "results": results}, indent=2, default=str))
     print(f"\nwrote {args.out}")
     return 0

@@ -149,7 +149,7 @@ class SatelliteViewConfig(Section):
     wake_rear_radius_m: float = 25.0  # ... and closer than this astern, where the wake trails
     wake_rear_half_angle_deg: float = 35.0
     max_range_m: float = 150.0
-    min_height_m: float = -0.5  # above the water plane; lower returns are water or mirror images
+    min_height_m: float = 0.3  # above the water plane; lower returns are water (surf, wake) or mirrors
     max_height_m: float = 40.0
     close_px: int = 3  # dilate-then-erode kernel that fills gaps in sparse canopy
     min_blob_cells: int = 4  # occupied components smaller than this are noise
@@ -162,7 +162,8 @@ class ShoreRegistrationConfig(Section):
     cauchy_scale_m: float = 0.7
     normal_neighbours: int = 7
     min_points: int = 40
-    min_fitness: float = 0.5  # fraction of scan points with a map correspondence at the last gate
+    fitness_gate_m: float = 3.0  # a scan point within this of the map coast counts as explained
+    min_fitness: float = 0.5  # fraction of scan points explained by the map after alignment
     sigma_floor_m: float = 0.35  # 1 m map cells: residuals below this are quantisation, not precision
     degenerate_ratio: float = 1e-3  # min/max information eigenvalue (scaled to metres) below: degenerate
     max_step_m: float = 10.0  # a total correction beyond this from the prior is rejected

@@ -82,8 +82,8 @@ class CoastlineMatcher:
 
     def _result(self, pts, x, prior) -> Registration:
         p = self.params
+        fitness = float(np.mean(self.tree.query(transform_points(T2_from_se2(*x), pts))[0] < p.fitness_gate_m))
         r, J, w, matched = self._linearise(pts, x, p.max_correspondence_m[-1])
-        fitness = float(matched.mean())
         rmse = float(np.sqrt(np.mean(r**2))) if len(r) else np.inf
         H = J.T @ (w[:, None] * J)
         sigma2 = max(float(np.sum(w * r**2) / max(w.sum() - 3, 1.0)), p.sigma_floor_m**2)
