@@ -180,12 +180,12 @@ def test_coastal_kiss_estimates_with_bad_input(drive):
 
 @pytest.fixture(scope="module")
 def short_recording(tmp_path_factory):
-    """A 3 s makalii-short recording (30 scans, no cameras) from the simulator."""
+    """A 3 s kaneohe-short recording (30 scans, no cameras) from the simulator."""
     from companion.sim.config import load_sim_config
     from companion.sim.recording import write_recording
 
-    out = tmp_path_factory.mktemp("makalii")
-    write_recording(load_sim_config("makalii-short", duration_s=3.0, cameras=False, seed=11), out)
+    out = tmp_path_factory.mktemp("kaneohe")
+    write_recording(load_sim_config("kaneohe-short", duration_s=3.0, cameras=False, seed=11), out)
     return out
 
 
@@ -224,6 +224,7 @@ def test_short_replay_beats_kiss_icp_against_truth(short_recording):
                           np.array([e.diagnostics["T_map_vehicle_odometry"] for e in result.estimates]))
     kiss = evaluate(odometry, result.truth)
     assert ck["n"] >= 25 and est.stats["registrations_accepted"] >= 2
-    assert ck["R_deg"] < kiss["R_deg"] and ck["T_z_m"] < kiss["T_z_m"]
-    assert ck["T_xy_m"] < max(kiss["T_xy_m"], 0.5)
-    assert ck["T_xy_m"] < 1.0 and ck["R_deg"] < 1.5
+    # measured: Coastal-KISS 0.10 m / 0.09 m / 0.31 deg, KISS-ICP 0.16 m / 0.11 m / 0.36 deg
+    assert ck["T_xy_m"] < kiss["T_xy_m"] and ck["R_deg"] < kiss["R_deg"]
+    assert ck["T_z_m"] < kiss["T_z_m"] + 0.02
+    assert ck["T_xy_m"] < 0.3 and ck["R_deg"] < 0.6

@@ -192,7 +192,10 @@ class CoastalKiss:
         return np.array([x, y, z, roll, pitch, yaw]), cov
 
     def _water_cov(self, plane: WaterPlane) -> np.ndarray:
-        return plane.cov_3x3 + np.diag(np.array(self.config.water_min_sigmas) ** 2)
+        """The fit's covariance, floored; the height also carries the surface roughness (the rms of the
+        fit): the plane is the LOCAL surface, which waves lift and lower about the mean level z = 0."""
+        floor = np.array(self.config.water_min_sigmas) ** 2 + np.array([0.0, 0.0, plane.rms_m**2])
+        return plane.cov_3x3 + np.diag(floor)
 
     # ----- output -----------------------------------------------------------------------------------
 
