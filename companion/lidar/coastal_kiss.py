@@ -24,7 +24,7 @@ from companion.frames import invert_T, rpy_from_rot, se2_from_T
 from companion.lidar.odometry import LidarOdometry
 from companion.lidar.registration import CoastlineMatcher, Registration
 from companion.lidar.satellite_view import SatelliteView
-from companion.lidar.smoother import PoseSmoother, xyz_rpy_from_T
+from companion.lidar.smoother import PoseSmoother
 from companion.lidar.water_plane import WaterPlane, WaterPlaneEstimator
 from companion.types import ImuSample, LidarScan, PoseEstimate
 

@@ -13,7 +13,7 @@ import gtsam
 import numpy as np
 
 from companion.config import SmootherConfig
-from companion.frames import T_from_xyz_rpy, rpy_from_rot
+from companion.frames import T_from_xyz_rpy
 
 X = gtsam.symbol_shorthand.X
 
@@ -127,6 +127,3 @@ class PoseSmoother:
         self._values.insert(X(self.k), guess)
         self._stamps.insert((X(self.k), t_s))
 
-
-def xyz_rpy_from_T(T: np.ndarray) -> np.ndarray:
-    return np.r_[T[:3, 3], rpy_from_rot(T[:3, :3])]
