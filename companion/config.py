@@ -137,7 +137,8 @@ class WaterPlaneConfig(Section):
     max_tilt_deg: float = 25.0  # candidate planes steeper than this (vehicle frame) are not water
     min_inliers: int = 40
     min_inlier_ratio: float = 0.3
-    mirror_margin_m: float = 0.6  # returns this far below the previous plane are mirror images
+    mirror_margin_m: float = 0.3  # returns this far below the previous plane are mirror images
+    mirror_near_m: float = 25.0  # mirror images beyond this: the whole column is dropped
     gauss_newton_iterations: int = 3
     surface_sigma_m: float = 0.05  # water-surface / range noise of one boundary point
     beam_step_deg: float = 0.354  # elevation step between beams (OS1-128: 45 deg / 127)
@@ -197,7 +198,7 @@ class CoastalKissConfig(Section):
     mode: Literal["kiss-icp", "water-plane", "coastal-kiss"] = "coastal-kiss"
     pose_factor_every: int = Field(10, ge=1)  # scans between full SE(3) coastal pose factors
     registration_min_sigmas: tuple[float, float, float] = (0.5, 0.5, 0.005)  # floor on x, y [m], yaw [rad]
-    water_min_sigmas: tuple[float, float, float] = (0.005, 0.005, 0.05)  # floor on roll, pitch [rad], z [m]
+    water_min_sigmas: tuple[float, float, float] = (0.015, 0.015, 0.05)  # floor on roll, pitch [rad], z [m]
     water_gate_sigma: float = Field(6.0, gt=0)  # a plane this many sigma off the prediction is dropped
     water_plane: WaterPlaneConfig = WaterPlaneConfig()
     satellite_view: SatelliteViewConfig = SatelliteViewConfig()

@@ -2,7 +2,7 @@
 
 Pipeline (paper, LiDAR ground plane on water): morphological filtering of the return mask that deletes
 small isolated returns (a neighbour-count erosion: a plain 3x3 opening would also erase the sparse
-wake); with a previous plane, rejection of the columns that hold specular mirror returns below it;
+wake); with a previous plane, rejection of the specular mirror returns below it;
 bottom-up first valid return per column; 1-D circular median filter of that boundary along the
 columns; back-projection through the scan's xyz; RANSAC plane fit (deterministic) and a Gauss-Newton
 refinement in (roll, pitch, height) whose covariance comes from the inlier residuals.
@@ -66,12 +66,13 @@ class WaterPlaneEstimator:
         """The plane of this scan, or None when too few consistent water/shore returns are found.
 
         returns: the scan's returns_mask() when the caller already has it. With a prior (the previous
-        plane or the smoother's prediction), a column holding returns more than mirror_margin_m below
-        it sees specular mirror images of the shore off calm water: its waterline cannot be told from
-        its mirror image, so the whole column is dropped."""
+        plane or the smoother's prediction), returns more than mirror_margin_m below it are specular
+        mirror images of the shore off calm water and are skipped, so the bottom-up search stops at the
+        first return near or above the surface; a column whose images lie far away is dropped whole
+        (see mirror_returns)."""
         mask = self.returns_mask(scan) if returns is None else returns.copy()
         if prior is not None:
-            mask[:, self.mirror_columns(scan, mask, prior)] = False
+            mask &= ~self.mirror_returns(scan, mask, prior)
         candidates = self.boundary_points_vehicle(scan, mask)
         p = self.params
         if len(candidates) < p.min_inliers:
@@ -97,13 +98,22 @@ class WaterPlaneEstimator:
         neighbours = cv2.filter2D(v, cv2.CV_16S, self._kernel, borderType=cv2.BORDER_CONSTANT) - v
         return valid & (neighbours >= p.min_neighbours)
 
-    def mirror_columns(self, scan: LidarScan, mask: np.ndarray, prior: WaterPlane) -> np.ndarray:
-        """Columns holding a return more than mirror_margin_m below the prior plane."""
+    def mirror_returns(self, scan: LidarScan, mask: np.ndarray, prior: WaterPlane) -> np.ndarray:
+        """(H,W) bool to drop: returns more than mirror_margin_m below the prior plane (mirror images),
+        and every return of a column whose mirror images start beyond mirror_near_m: there the
+        prior's angular error exceeds the margin, so the waterline cannot be told from its image."""
+        p = self.params
         rows, cols = np.nonzero(mask)
+        xyz = scan.xyz_lidar_m[rows, cols]
         n_v = prior.normal_vehicle  # height above the plane = p_v . n_v + h, with p_v = R p_l + t
         R, t = self.T_vehicle_lidar[:3, :3], self.T_vehicle_lidar[:3, 3]
-        height = scan.xyz_lidar_m[rows, cols] @ (R.T @ n_v) + (t @ n_v + prior.height_m)
-        return np.unique(cols[height < -self.params.mirror_margin_m])
+        below = xyz @ (R.T @ n_v) + (t @ n_v + prior.height_m) < -p.mirror_margin_m
+        drop = np.zeros_like(mask)
+        drop[rows[below], cols[below]] = True
+        nearest_m = np.full(mask.shape[1], np.inf)
+        np.minimum.at(nearest_m, cols[below], np.hypot(xyz[below, 0], xyz[below, 1]))
+        drop[:, nearest_m > p.mirror_near_m] |= np.isfinite(nearest_m[nearest_m > p.mirror_near_m])
+        return drop
 
     def boundary_rows(self, valid: np.ndarray) -> np.ndarray:
         """(W,) row of the bottom-most valid return per column (-1 where the column has none),
