@@ -198,8 +198,10 @@ class CoastalKissConfig(Section):
     mode: Literal["kiss-icp", "water-plane", "coastal-kiss"] = "coastal-kiss"
     pose_factor_every: int = Field(10, ge=1)  # scans between full SE(3) coastal pose factors
     registration_min_sigmas: tuple[float, float, float] = (0.5, 0.5, 0.005)  # floor on x, y [m], yaw [rad]
-    water_min_sigmas: tuple[float, float, float] = (0.015, 0.015, 0.05)  # floor on roll, pitch [rad], z [m]
+    water_min_sigmas: tuple[float, float, float] = (0.005, 0.005, 0.05)  # floor on roll, pitch [rad], z [m]
     water_gate_sigma: float = Field(6.0, gt=0)  # a plane this many sigma off the prediction is dropped
+    water_innovation_alpha: float = Field(0.02, gt=0, le=1)  # running mean of squared innovations (~50 scans)
+    water_noise_inflation: float = Field(3.0, ge=1)  # sigma factor for the innovations' time correlation
     water_plane: WaterPlaneConfig = WaterPlaneConfig()
     satellite_view: SatelliteViewConfig = SatelliteViewConfig()
     registration: ShoreRegistrationConfig = ShoreRegistrationConfig()

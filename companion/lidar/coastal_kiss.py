@@ -58,6 +58,7 @@ class CoastalKiss:
         self._T_prev_odom: np.ndarray | None = None
         self._last_output: tuple[float, np.ndarray] | None = None
         self._distance_m = 0.0
+        self._innovation_var = np.array(config.water_min_sigmas) ** 2  # roll, pitch, z of the water plane
         self._n_scan = 0
 
     # ----- contract F -------------------------------------------------------------------------------
@@ -155,6 +156,8 @@ class CoastalKiss:
         if np.any(np.abs(dev) > self.config.water_gate_sigma * sig):
             self.stats["water_gated"] += 1
             return None
+        a = self.config.water_innovation_alpha
+        self._innovation_var = (1 - a) * self._innovation_var + a * dev**2
         self.stats["water_fits"] += 1
         return plane
 
@@ -192,10 +195,13 @@ class CoastalKiss:
         return np.array([x, y, z, roll, pitch, yaw]), cov
 
     def _water_cov(self, plane: WaterPlane) -> np.ndarray:
-        """The fit's covariance, floored; the height also carries the surface roughness (the rms of the
-        fit): the plane is the LOCAL surface, which waves lift and lower about the mean level z = 0."""
+        """Covariance of a water measurement. The plane is the LOCAL surface: wave slopes tilt it and
+        waves lift it, errors that a single fit cannot see and that persist over many scans. So the
+        variance is the larger of the floor (plus the fit rms for the height) and the running mean
+        square of the innovations (measurement - prediction), inflated for that time correlation."""
         floor = np.array(self.config.water_min_sigmas) ** 2 + np.array([0.0, 0.0, plane.rms_m**2])
-        return plane.cov_3x3 + np.diag(floor)
+        seen = self.config.water_noise_inflation**2 * self._innovation_var
+        return plane.cov_3x3 + np.diag(np.maximum(floor, seen))
 
     # ----- output -----------------------------------------------------------------------------------
 
