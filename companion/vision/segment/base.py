@@ -1,0 +1,67 @@
+"""The one segmenter interface, its label values and the factory over the backends."""
+from __future__ import annotations
+
+from abc import ABC, abstractmethod
+
+import numpy as np
+
+from companion.config import SegmenterConfig
+
+# Label values of every label image in the project (simulator labels, evaluation files, segmenters).
+WATER, SKY, LAND, BACKGROUND = 0, 1, 2, 3
+IGNORE = 255  # evaluation labels only: pixels not scored
+CLASS_NAMES = {WATER: "water", SKY: "sky", LAND: "land", BACKGROUND: "background"}
+
+
+class Segmenter(ABC):
+    """Image (H, W, 3) BGR uint8 in, label image (H, W) uint8 (WATER/SKY/LAND/BACKGROUND) out.
+
+    Segmenters may keep state across calls (temporal smoothing, tracking); `reset()` forgets it,
+    e.g. between unrelated images.
+    """
+
+    name: str = ""
+
+    @abstractmethod
+    def segment(self, image_bgr: np.ndarray) -> np.ndarray: ...
+
+    def reset(self) -> None:
+        """Forget the state carried from earlier frames."""
+
+
+def labels_from_water_sky(water: np.ndarray, sky: np.ndarray, strip_max_px: int) -> np.ndarray:
+    """Compose a label image from water and sky masks (H, W) bool: every other pixel is land, except
+    vertical runs of at most `strip_max_px` such pixels with sky directly above and water directly
+    below, which stay BACKGROUND (the unlabelled strip a segmenter leaves along a water-sky horizon)."""
+    labels = np.full(water.shape, LAND, np.uint8)
+    labels[sky] = SKY
+    labels[water] = WATER  # water wins where masks overlap
+    if strip_max_px <= 0:
+        return labels
+    neither = np.pad(labels.T == LAND, ((0, 0), (1, 1)))  # column-major, padded rows
+    edges = np.diff(neither.astype(np.int8), axis=1)
+    col_s, start = np.nonzero(edges == 1)  # run [start, end) in image rows; same order as ends
+    _, end = np.nonzero(edges == -1)
+    length = end - start
+    height = labels.shape[0]
+    inner = (length <= strip_max_px) & (start > 0) & (end < height)
+    col, start, length = col_s[inner], start[inner], length[inner]
+    thin = (labels[start - 1, col] == SKY) & (labels[start + length, col] == WATER)
+    col, start, length = col[thin], start[thin], length[thin]
+    for k in range(strip_max_px):
+        run = length > k
+        labels[start[run] + k, col[run]] = BACKGROUND
+    return labels
+
+
+def get_segmenter(config: SegmenterConfig) -> Segmenter:
+    """The backend named by `config.backend`; grounded-sam2 imports torch lazily."""
+    if config.backend == "cpu":
+        from companion.vision.segment.cpu import CpuSegmenter
+
+        return CpuSegmenter(config.cpu, strip_max_px=config.strip_max_px)
+    if config.backend == "grounded-sam2":
+        from companion.vision.segment.grounded_sam2 import GroundedSam2Segmenter
+
+        return GroundedSam2Segmenter(config.grounded_sam2, strip_max_px=config.strip_max_px)
+    raise ValueError(f"unknown segmenter backend {config.backend!r}")

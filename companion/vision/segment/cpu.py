@@ -1,0 +1,370 @@
+"""CPU segmenter without weights: colour/texture class models + column-wise layering.
+
+Every image column is modelled as sky on top, then land, then water at the bottom (each layer may be
+empty). At a reduced working resolution (160 px wide), pixels carry Lab colour and local contrast;
+each class is a Gaussian whose mean is linear in the pixel position (sky and water brighten towards
+the horizon and the sun). The two layer boundaries per column that maximise the column's likelihood
+are found exactly by dynamic programming over prefix sums, and the class models are re-estimated from
+that split (EM-like; warm-started from the previous frame). Daylight colour priors seed and check the
+layers: sky and water are initialised from sky-/water-like pixels at the top / bottom, land from the
+warmest (Lab b*) pixels; a textured or yellow/green 'sky', a sand-coloured 'water' and a land layer no
+warmer than sky and water are dropped (near a cliff, with no water in view, on an open horizon), and
+land pays a soft prior for cool pixels (bright far water, haze). No water lies in the top and no sky in
+the bottom `geometry_margin` of the view. Each boundary is then refined on the full-resolution column
+by a two-segment Gaussian change point of the colour (mean and variance) in a window around it; sea
+horizons (sky directly on water) are searched well above the layer split (far water looks like sky)
+and made one smooth curve by a RANSAC quadratic.
+"""
+from __future__ import annotations
+
+import logging
+from dataclasses import dataclass
+
+import cv2
+import numpy as np
+from scipy.ndimage import median_filter, uniform_filter1d
+
+from companion.config import CpuSegmenterConfig
+from companion.vision.segment.base import BACKGROUND, Segmenter, labels_from_water_sky
+
+log = logging.getLogger(__name__)
+
+# layer order in a column, top to bottom
+_SKY, _LAND, _WATER = 0, 1, 2
+
+
+@dataclass
+class Gaussian:
+    """A class model: features given the normalised pixel position q = (y, x) (y 0 top .. 1 bottom,
+    x -0.5 left .. 0.5 right) are Gaussian with a mean linear in q (sky and water brighten towards
+    the horizon and the sun) and a constant covariance."""
+
+    coef: np.ndarray  # (3, D): mean(q) = coef[0] + q @ coef[1:]
+    cov: np.ndarray  # (D, D)
+    pixel_mean: np.ndarray  # (D,) plain mean of the pixels it was fitted to
+
+    @classmethod
+    def fit(cls, x: np.ndarray, q: np.ndarray, var_floor: np.ndarray, ridge: float = 1.0) -> Gaussian:
+        """Ridge regression of x (N, D) on [1, q - mean(q)]: slopes shrink where q spans little."""
+        q_mean, x_mean = q.mean(axis=0), x.mean(axis=0)
+        dq = q - q_mean
+        slope = np.linalg.solve(dq.T @ dq + ridge * np.eye(q.shape[1]), dq.T @ (x - x_mean))
+        coef = np.vstack([x_mean - q_mean @ slope, slope])
+        resid = x - cls._predict(coef, q)
+        cov = resid.T @ resid / max(1, len(x) - 1) + np.diag(var_floor)
+        return cls(coef, cov, x_mean)
+
+    @staticmethod
+    def _predict(coef: np.ndarray, q: np.ndarray) -> np.ndarray:
+        return coef[0] + q @ coef[1:]
+
+    def mean(self, q: np.ndarray) -> np.ndarray:
+        """Mean feature vector(s) at positions q (..., 2)."""
+        return self._predict(self.coef, np.asarray(q, dtype=float))
+
+    def log_likelihood(self, x: np.ndarray, q: np.ndarray) -> np.ndarray:
+        """log N(x; mean(q), cov) up to the shared constant, of x (N, D) at positions q (N, 2)."""
+        chol = np.linalg.cholesky(self.cov)
+        z = (x - self.mean(q)) @ np.linalg.inv(chol).T
+        return -0.5 * np.einsum("ij,ij->i", z, z) - np.log(np.diag(chol)).sum()
+
+
+# variance floors: Lab units^2 and texture (log) units^2
+_VAR_FLOOR = np.array([4.0, 1.0, 1.0, 0.01])
+
+
+def features(image_bgr: np.ndarray, work_size: tuple[int, int]) -> np.ndarray:
+    """(h, w, 4) float32 features at the working size (w, h): L*, a*, b* and log local contrast."""
+    small = cv2.resize(image_bgr, work_size, interpolation=cv2.INTER_AREA)
+    lab = cv2.cvtColor(small.astype(np.float32) / 255.0, cv2.COLOR_BGR2Lab)
+    mid = (work_size[0] * 2, work_size[1] * 2)
+    gray = cv2.cvtColor(cv2.resize(image_bgr, mid, interpolation=cv2.INTER_AREA), cv2.COLOR_BGR2GRAY)
+    contrast = np.abs(cv2.Laplacian(gray.astype(np.float32), cv2.CV_32F, ksize=3))
+    texture = np.log1p(cv2.resize(contrast, work_size, interpolation=cv2.INTER_AREA))
+    return np.dstack([lab, texture])
+
+
+def positions(rows: np.ndarray, cols: np.ndarray, height: int, width: int) -> np.ndarray:
+    """(len(rows) * len(cols), 2) normalised (y, x) of the grid rows x cols, row-major."""
+    yy, xx = np.meshgrid((rows + 0.5) / height, (cols + 0.5) / width - 0.5, indexing="ij")
+    return np.column_stack([yy.ravel(), xx.ravel()])
+
+
+def column_layers(ll: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Exact per-column maximum-likelihood split into sky [0, s), land [s, w), water [w, h).
+
+    ll: (3, h, w) log-likelihoods in layer order sky, land, water. Returns s, w (w,) int, s <= w.
+    """
+    _, h, width = ll.shape
+    prefix = np.zeros((3, h + 1, width))
+    np.cumsum(ll, axis=1, out=prefix[:, 1:])
+    a = prefix[_SKY] - prefix[_LAND]  # (h+1, w): gain of sky over land above row s
+    best_a = np.maximum.accumulate(a, axis=0)
+    total = best_a + prefix[_LAND] + prefix[_WATER][-1] - prefix[_WATER]
+    w = np.argmax(total, axis=0)
+    rows = np.arange(h + 1)[:, None]
+    s = np.argmax(np.where(rows <= w, a, -np.inf), axis=0)
+    return s, w
+
+
+def layer_masks(s: np.ndarray, w: np.ndarray, height: int) -> tuple[np.ndarray, np.ndarray]:
+    """(sky, water) (height, len(s)) bool masks of per-column boundaries (rows, may be fractional)."""
+    rows = np.arange(height)[:, None] + 0.5
+    return rows < s[None, :], rows >= w[None, :]
+
+
+def changepoint(x: np.ndarray, var_floor: float = 1.0) -> np.ndarray:
+    """Per row of x (n, k, c): the split b in [2, k-2] of the k samples into two segments, each
+    Gaussian with its own mean and (per channel) variance, of the highest likelihood: it finds a step
+    in colour as well as a change of texture (smooth sky over rippled water)."""
+    k = x.shape[1]
+    s1 = np.cumsum(x, axis=1)
+    s2 = np.cumsum(x**2, axis=1)
+    b = np.arange(2, k - 1)  # samples above the split
+    n_up, n_dn = b[None, :, None], (k - b)[None, :, None]
+    up1, up2 = s1[:, b - 1], s2[:, b - 1]
+    dn1, dn2 = s1[:, -1:] - up1, s2[:, -1:] - up2
+    var_up = np.maximum(up2 / n_up - (up1 / n_up) ** 2, var_floor)
+    var_dn = np.maximum(dn2 / n_dn - (dn1 / n_dn) ** 2, var_floor)
+    cost = (n_up * np.log(var_up) + n_dn * np.log(var_dn)).sum(axis=2)
+    return b[np.argmin(cost, axis=1)]
+
+
+def sky_changepoint(x: np.ndarray, var_floor: float = 1.0) -> np.ndarray:
+    """Like `changepoint`, but the upper segment is a linear ramp (the sky brightens smoothly towards
+    the horizon) and the lower one Gaussian: the split where the smooth sky ends."""
+    n, k, _ = x.shape
+    t = np.arange(k, dtype=float)[None, :, None]
+    c = lambda a: np.cumsum(a, axis=1)  # noqa: E731
+    s_x, s_xt, s_xx = c(x), c(x * t), c(x**2)
+    s_t, s_tt = np.cumsum(t, axis=1), np.cumsum(t**2, axis=1)
+    b = np.arange(3, k - 2)  # rows above the split
+    i = b - 1
+    m = b[None, :, None].astype(float)
+    sxx_c = s_xx[:, i] - s_x[:, i] ** 2 / m
+    stt_c = s_tt[:, i] - s_t[:, i] ** 2 / m
+    sxt_c = s_xt[:, i] - s_t[:, i] * s_x[:, i] / m
+    var_up = np.maximum((sxx_c - sxt_c**2 / stt_c) / m, var_floor)
+    n_dn = (k - b)[None, :, None].astype(float)
+    dn1, dn2 = s_x[:, -1:] - s_x[:, i], s_xx[:, -1:] - s_xx[:, i]
+    var_dn = np.maximum(dn2 / n_dn - (dn1 / n_dn) ** 2, var_floor)
+    cost = (m * np.log(var_up) + n_dn * np.log(var_dn)).sum(axis=2)
+    return b[np.argmin(cost, axis=1)]
+
+
+class CpuSegmenter(Segmenter):
+    name = "cpu"
+
+    def __init__(self, config: CpuSegmenterConfig, strip_max_px: int = 3):
+        self.config = config
+        self.strip_max_px = strip_max_px
+        self.models: list[Gaussian] | None = None
+        self.counters = {"frames": 0, "no_water": 0, "no_sky": 0, "no_land": 0, "bad_input": 0}
+
+    def reset(self) -> None:
+        self.models = None
+
+    def segment(self, image_bgr: np.ndarray) -> np.ndarray:
+        if image_bgr.ndim != 3 or image_bgr.shape[2] != 3 or image_bgr.dtype != np.uint8:
+            raise ValueError(f"expected (H, W, 3) uint8 BGR, got {image_bgr.shape} {image_bgr.dtype}")
+        self.counters["frames"] += 1
+        height, width = image_bgr.shape[:2]
+        if height < 32 or width < 32:
+            self.counters["bad_input"] += 1
+            log.warning("image of %dx%d px is too small to segment; labelled background", width, height)
+            return np.full((height, width), BACKGROUND, np.uint8)
+        work_w = min(self.config.work_width_px, width)
+        work_h = max(8, round(height * work_w / width))
+        x = features(image_bgr, (work_w, work_h)).reshape(work_h * work_w, -1).astype(np.float64)
+        s, w = self._layers(x, positions(np.arange(work_h), np.arange(work_w), work_h, work_w), (work_h, work_w))
+        s_full, w_full = self._upsample(s, w, work_h, height, width)
+        if self.config.refine_boundaries:
+            half = int(np.ceil(3.0 * height / work_h))
+            s_full, w_full = self._refine(image_bgr, s_full, w_full, half)
+        sky, water = layer_masks(s_full, w_full, height)
+        return labels_from_water_sky(water, sky, self.strip_max_px)
+
+    # ----- class models and layers at the working resolution -------------------------------------
+
+    def _layers(self, x, y, shape) -> tuple[np.ndarray, np.ndarray]:
+        """Per work column the sky end s and water start w: EM over the layer split, then the layers
+        the frame really has, a land-warmth prior and the cool-band check."""
+        work_h, work_w = shape
+        warm = self.config.warm_start and self.models is not None
+        models = self.models if warm else self._initial_models(x, y, work_h)
+        iterations = self.config.warm_em_iterations if warm else self.config.em_iterations
+        present = {_SKY: True, _LAND: True, _WATER: True}
+        for _ in range(iterations):
+            s, w = column_layers(self._log_likelihoods(models, x, y, shape, present))
+            models = self._refit(models, x, y, s, w, work_h)
+        present = self._plausible(models, s, w, work_h)
+        if not all(present.values()):  # drop the implausible layers and settle the others once more
+            s, w = column_layers(self._log_likelihoods(models, x, y, shape, present))
+            models = self._refit(models, x, y, s, w, work_h)
+        for layer, name in ((_WATER, "no_water"), (_SKY, "no_sky"), (_LAND, "no_land")):
+            self.counters[name] += not present[layer]
+        self.models = models if all(present.values()) else None
+        ll = self._log_likelihoods(models, x, y, shape, present)
+        if not all(present.values()):
+            return column_layers(ll)
+        b_star = x[:, 2].reshape(shape)
+        ll[_LAND] += self._warmth_prior(b_star, models)
+        return self._drop_cool_land(ll, b_star, *column_layers(ll), models)
+
+    def _initial_models(self, x, y, work_h) -> list[Gaussian]:
+        """Sky from the top rows, water from the bottom rows (the pixels of both that look like sky /
+        water where there are enough), land from the warmest (highest Lab b*: vegetation, sand, rock
+        in daylight against blue-grey sky and water) pixels in between."""
+        cfg = self.config
+        top = y[:, 0] < max(2, work_h // 12) / work_h
+        bottom = y[:, 0] > 1.0 - max(2, work_h // 8) / work_h
+        between = ~top & ~bottom
+        sky_like = (y[:, 0] < 0.5) & (x[:, 2] <= cfg.max_sky_b) & (x[:, 3] <= cfg.max_sky_texture)
+        top = top & sky_like if (top & sky_like).sum() >= 30 else (sky_like if sky_like.sum() >= 30 else top)
+        water_like = bottom & (x[:, 2] <= cfg.max_water_b)
+        bottom = water_like if water_like.sum() >= 30 else bottom
+        warm = between & (x[:, 2] >= np.percentile(x[between, 2], 85))
+        land = Gaussian.fit(x[warm], y[warm], _VAR_FLOOR)
+        land.cov *= 2.0
+        return [Gaussian.fit(x[top], y[top], _VAR_FLOOR), land, Gaussian.fit(x[bottom], y[bottom], _VAR_FLOOR)]
+
+    def _log_likelihoods(self, models, x, y, shape, present: dict[int, bool]) -> np.ndarray:
+        ll = np.stack([m.log_likelihood(x, y).reshape(shape) for m in models])
+        ll = np.maximum(ll, -50.0)  # outliers (sparkles, masts) cost a bounded amount
+        for k in range(3):
+            ll[k] = cv2.blur(ll[k], (3, 3))
+        margin = int(round(self.config.geometry_margin * shape[0]))
+        ll[_WATER, :margin] = -1e6  # the top of the view is above the horizon, the bottom below it
+        ll[_SKY, shape[0] - margin :] = -1e6
+        for layer, ok in present.items():
+            if not ok:
+                ll[layer] = -1e6
+        return ll
+
+    @staticmethod
+    def _refit(models, x, y, s, w, h) -> list[Gaussian]:
+        """Re-estimate each class from the pixels of its layer, one row away from the boundaries."""
+        rows = np.arange(h)[:, None]
+        masks = [rows < s - 1, (rows >= s + 1) & (rows < w - 1), rows >= w + 1]
+        refit = []
+        for model, mask in zip(models, masks):
+            keep = mask.ravel()
+            refit.append(Gaussian.fit(x[keep], y[keep], _VAR_FLOOR) if keep.sum() >= 20 else model)
+        return refit
+
+    def _warmth_prior(self, b_star, models) -> np.ndarray:
+        """Log prior of land per pixel: land is warmer (Lab b*) than sky and water; pixels that are
+        not (bright far water, haze) pay a Gaussian penalty (1.5 b* units per sigma)."""
+        reference = max(models[_SKY].pixel_mean[2], models[_WATER].pixel_mean[2]) + self.config.min_land_warmth
+        return -0.5 * (np.maximum(0.0, reference - b_star) / 1.5) ** 2
+
+    def _drop_cool_land(self, ll, b_star, s, w, models) -> tuple[np.ndarray, np.ndarray]:
+        """Columns whose land layer is not warmer (Lab b*) than sky and water hold a band of far
+        water or haze, not land: split them again into sky and water only."""
+        rows = np.arange(ll.shape[1])[:, None]
+        band = (rows >= s) & (rows < w)
+        n = band.sum(axis=0)
+        mean_b = (b_star * band).sum(axis=0) / np.maximum(n, 1)
+        reference = max(models[_SKY].pixel_mean[2], models[_WATER].pixel_mean[2])
+        cool = (n > 0) & (mean_b < reference + self.config.min_land_warmth)
+        if cool.any():
+            no_land = ll[:, :, cool].copy()
+            no_land[_LAND] = -1e6
+            s, w = s.copy(), w.copy()
+            s[cool], w[cool] = column_layers(no_land)
+        return s, w
+
+    def _plausible(self, models, s, w, work_h) -> dict[int, bool]:
+        """Which layers the frame really has:
+        water not sand/vegetation coloured and distinct from land; daylight sky smooth and blue to
+        white (else it is land filling the top of the view); land warmer (Lab b*) than sky and water
+        (else the 'land' layer is a band of far water or haze on an open horizon)."""
+        cfg = self.config
+        sky, land, water = models
+        b = 2
+        water_ok = (w < work_h).any() and water.pixel_mean[b] <= cfg.max_water_b
+        if water_ok and ((w - s) > 0).any():
+            diff = water.pixel_mean - land.pixel_mean
+            water_ok = float(np.sqrt(diff @ np.linalg.solve(0.5 * (water.cov + land.cov), diff))) >= cfg.min_water_separation
+        sky_ok = (s > 0).any() and sky.pixel_mean[3] <= cfg.max_sky_texture and sky.pixel_mean[b] <= cfg.max_sky_b
+        cool = [m.pixel_mean[b] for m, ok in ((sky, sky_ok), (water, water_ok)) if ok]
+        land_ok = not cool or land.pixel_mean[b] - max(cool) >= cfg.min_land_warmth
+        return {_SKY: bool(sky_ok), _LAND: bool(land_ok), _WATER: bool(water_ok)}
+
+    # ----- full-resolution boundaries -------------------------------------------------------------
+
+    @staticmethod
+    def _upsample(s, w, work_h, height, width) -> tuple[np.ndarray, np.ndarray]:
+        """Boundary rows at full resolution for every full-res column (linear between work columns)."""
+        work_w = len(s)
+        centres = (np.arange(work_w) + 0.5) * width / work_w - 0.5
+        cols = np.arange(width)
+        scale = height / work_h
+        return np.interp(cols, centres, s * scale), np.interp(cols, centres, w * scale)
+
+    def _refine(self, image_bgr, s_full, w_full, half) -> tuple[np.ndarray, np.ndarray]:
+        """Move each boundary to the best colour change point nearby on the full-res column, the
+        water boundary's window kept below the sky and the sky boundary's above the water; where the
+        column has no land layer the sky ends where the water begins."""
+        height = image_bgr.shape[0]
+        land_band = (w_full - s_full) > 0.5
+        has_water = w_full < height - 0.5
+        w_ref = self._refine_one(image_bgr, w_full, half, has_water & land_band, lowest_row=np.ceil(s_full))
+        # a sky-water horizon: bright far water looks like sky, so the layer split tends to lie below
+        # the horizon; search from `horizon_search` of the height above it to 3 % below it
+        up, down = self.config.horizon_search * height, 0.03 * height
+        horizon = has_water & ~land_band
+        sampled = horizon & (np.arange(len(w_ref)) % 4 == 0)  # the curve fit below fills the others in
+        shifted = self._refine_one(image_bgr, w_ref - 0.5 * (up - down), int(0.5 * (up + down)), sampled,
+                                   split=sky_changepoint)
+        w_ref = np.where(horizon, self._smooth_horizon(image_bgr, shifted, sampled, horizon, half), w_ref)
+        s_ref = self._refine_one(image_bgr, s_full, half, land_band & (s_full > 0.5), highest_row=w_ref - 1)
+        s_ref = np.where(land_band, np.minimum(s_ref, w_ref), w_ref)
+        return s_ref, w_ref
+
+    def _smooth_horizon(self, image_bgr, rows, sampled, horizon, half) -> np.ndarray:
+        """The sea horizon is one smooth curve (a line bent by the lens): a RANSAC quadratic through
+        the change points of the sampled columns replaces the outliers (cloud edges, wave crests),
+        then every horizon column is refined again close to the curve."""
+        cols = np.nonzero(sampled)[0]
+        if len(cols) < 8:
+            return np.interp(np.arange(len(rows)), cols, rows[cols]) if len(cols) else rows
+        rng = np.random.default_rng(0)
+        u = (cols - cols.mean()) / max(1.0, cols.std())
+        samples = np.stack([rng.choice(len(cols), 3, replace=False) for _ in range(100)])
+        best, best_count = None, 0
+        for idx in samples:
+            if np.ptp(u[idx]) < 1e-6:
+                continue
+            coef = np.polyfit(u[idx], rows[cols][idx], 2)
+            count = int((np.abs(np.polyval(coef, u) - rows[cols]) < 3.0).sum())
+            if count > best_count:
+                best, best_count = coef, count
+        all_cols = np.arange(len(rows))
+        if best is None or best_count < 0.3 * len(cols):
+            return np.interp(all_cols, cols, median_filter(rows[cols], size=5, mode="nearest"))
+        inliers = np.abs(np.polyval(best, u) - rows[cols]) < 3.0
+        coef = np.polyfit(u[inliers], rows[cols][inliers], 2)
+        curve = np.polyval(coef, (all_cols - cols.mean()) / max(1.0, cols.std()))
+        return self._refine_one(image_bgr, curve, max(2, half // 3), horizon)
+
+    @staticmethod
+    def _refine_one(image_bgr, boundary, half, valid, lowest_row=None, highest_row=None, split=changepoint) -> np.ndarray:
+        """Two-segment Gaussian change point of the Lab colour in a window of 2*half rows around
+        `boundary` in each valid column (colours averaged over 5 neighbouring columns); window rows
+        outside [lowest_row, highest_row] repeat the edge row, so another boundary cannot win."""
+        height = image_bgr.shape[0]
+        cols = np.nonzero(valid)[0]
+        if len(cols) == 0 or height <= 2 * half:
+            return boundary
+        start = np.clip(np.round(boundary[cols]).astype(int) - half, 0, height - 2 * half)
+        rows = start[:, None] + np.arange(2 * half)[None, :]
+        lo = 0 if lowest_row is None else np.asarray(lowest_row)[cols, None].astype(int)
+        hi = height - 1 if highest_row is None else np.asarray(highest_row)[cols, None].astype(int)
+        rows = np.clip(rows, lo, np.maximum(lo, hi))
+        band = image_bgr[rows, cols[:, None]]  # (n, k, 3)
+        lab = cv2.cvtColor(band.astype(np.float32) / 255.0, cv2.COLOR_BGR2Lab)
+        lab = uniform_filter1d(lab, size=5, axis=0, mode="nearest")
+        refined = boundary.copy()
+        refined[cols] = start + split(lab)
+        return refined
