@@ -152,7 +152,10 @@ class WaterPlaneConfig(Section):
     min_inliers: int = 40
     min_inlier_ratio: float = 0.3
     mirror_margin_m: float = 0.3  # returns this far below the previous plane are mirror images
-    mirror_near_m: float = 25.0  # mirror images beyond this: the whole column is dropped
+    # mirror images nearer than this are skipped, not their column: keeps the river's banks, but then
+    # images within the margin bias the plane down and, with the smoother's prediction as the prior,
+    # that runs away (measured on anahulu: +0.9 m in 6 s), so by default every such column is dropped
+    mirror_near_m: float = Field(0.0, ge=0.0)
     gauss_newton_iterations: int = 3
     surface_sigma_m: float = 0.05  # water-surface / range noise of one boundary point
     beam_step_deg: float = 0.354  # elevation step between beams (OS1-128: 45 deg / 127)
