@@ -152,7 +152,11 @@ class WaterPlaneConfig(Section):
     max_tilt_deg: float = 25.0  # candidate planes steeper than this (vehicle frame) are not water
     min_inliers: int = 40
     min_inlier_ratio: float = 0.3
-    mirror_margin_m: float = 0.6  # returns this far below the previous plane are mirror images
+    mirror_margin_m: float = 0.3  # returns this far below the previous plane are mirror images
+    # mirror images nearer than this are skipped, not their column: keeps the river's banks, but then
+    # images within the margin bias the plane down and, with the smoother's prediction as the prior,
+    # that runs away (measured on anahulu: +0.9 m in 6 s), so by default every such column is dropped
+    mirror_near_m: float = Field(0.0, ge=0.0)
     gauss_newton_iterations: int = 3
     surface_sigma_m: float = 0.05  # water-surface / range noise of one boundary point
     beam_step_deg: float = 0.354  # elevation step between beams (OS1-128: 45 deg / 127)
@@ -164,7 +168,7 @@ class SatelliteViewConfig(Section):
     wake_rear_radius_m: float = 25.0  # ... and closer than this astern, where the wake trails
     wake_rear_half_angle_deg: float = 35.0
     max_range_m: float = 150.0
-    min_height_m: float = -0.5  # above the water plane; lower returns are water or mirror images
+    min_height_m: float = 0.3  # above the water plane; lower returns are water (surf, wake) or mirrors
     max_height_m: float = 40.0
     close_px: int = 3  # dilate-then-erode kernel that fills gaps in sparse canopy
     min_blob_cells: int = 4  # occupied components smaller than this are noise
@@ -177,20 +181,24 @@ class ShoreRegistrationConfig(Section):
     cauchy_scale_m: float = 0.7
     normal_neighbours: int = 7
     min_points: int = 40
-    min_fitness: float = 0.5  # fraction of scan points with a map correspondence at the last gate
+    fitness_gate_m: float = 3.0  # a scan point within this of the map coast counts as explained
+    min_fitness: float = 0.5  # fraction of scan points explained by the map after alignment
     sigma_floor_m: float = 0.35  # 1 m map cells: residuals below this are quantisation, not precision
     degenerate_ratio: float = 1e-3  # min/max information eigenvalue (scaled to metres) below: degenerate
     max_step_m: float = 10.0  # a total correction beyond this from the prior is rejected
 
 
 class LidarOdometryConfig(Section):
+    # OS1-128 at sea: 5-90k returns per scan, shore 5-70 m away. A 1.5 m voxel leaves ~600-1000 ICP
+    # points (half of 1.0 m's, same accuracy on the presets) and 30 ICP iterations cap the scans where
+    # moving water returns keep ICP from converging; max range = the sensor's useful range on shore.
     min_range_m: float = 5.0  # drops the wake and hull returns, which move with the boat
     max_range_m: float = 120.0
-    voxel_size_m: float = 1.0
+    voxel_size_m: float = 1.5
     max_points_per_voxel: int = 20
     deskew: bool = True
     max_threads: int = 2
-    max_iterations: int = 100
+    max_iterations: int = 30
     column_stride: int = 1  # >1 keeps every n-th column before KISS-ICP (a cheaper scan)
 
 
@@ -210,6 +218,8 @@ class CoastalKissConfig(Section):
     registration_min_sigmas: tuple[float, float, float] = (0.5, 0.5, 0.005)  # floor on x, y [m], yaw [rad]
     water_min_sigmas: tuple[float, float, float] = (0.005, 0.005, 0.05)  # floor on roll, pitch [rad], z [m]
     water_gate_sigma: float = Field(6.0, gt=0)  # a plane this many sigma off the prediction is dropped
+    water_innovation_alpha: float = Field(0.02, gt=0, le=1)  # running mean of squared innovations (~50 scans)
+    water_noise_inflation: float = Field(3.0, ge=1)  # sigma factor for the innovations' time correlation
     water_plane: WaterPlaneConfig = WaterPlaneConfig()
     satellite_view: SatelliteViewConfig = SatelliteViewConfig()
     registration: ShoreRegistrationConfig = ShoreRegistrationConfig()

@@ -8,7 +8,8 @@ Modes (CoastalKissConfig.mode):
 
 Poses are stamped at the end of each sweep (KISS-ICP deskews to the last column). Heights are above
 the local water surface, taken as map z = 0 (mean water level; tide is not modelled).
-time.perf_counter() is read only to fill stats["timing_ms"]; no result depends on it.
+time.perf_counter() / process_time() are read only to fill stats["timing_ms"] / stats["cpu_ms"]; no
+result depends on them.
 """
 from __future__ import annotations
 
@@ -23,7 +24,7 @@ from companion.frames import invert_T, rpy_from_rot, se2_from_T
 from companion.lidar.odometry import LidarOdometry
 from companion.lidar.registration import CoastlineMatcher, Registration
 from companion.lidar.satellite_view import SatelliteView
-from companion.lidar.smoother import PoseSmoother, xyz_rpy_from_T
+from companion.lidar.smoother import PoseSmoother
 from companion.lidar.water_plane import WaterPlane, WaterPlaneEstimator
 from companion.types import ImuSample, LidarScan, PoseEstimate
 
@@ -45,7 +46,7 @@ class CoastalKiss:
                 raise ValueError("mode 'coastal-kiss' needs a coastline map")
             self.matcher = CoastlineMatcher(config.registration, coastline_map.coastline_points_m())
         self.smoother = PoseSmoother(config.smoother)
-        self.stats: dict = {"timing_ms": {}}
+        self.stats: dict = {"timing_ms": {}, "cpu_ms": {}}
         self._count_keys = ("scans", "scans_bad", "scans_before_initialize", "imu", "water_fits", "water_missing", "water_gated",
                             "registrations", "registrations_accepted", "registrations_degenerate")
         self.stats.update(dict.fromkeys(self._count_keys, 0))
@@ -57,6 +58,7 @@ class CoastalKiss:
         self._T_prev_odom: np.ndarray | None = None
         self._last_output: tuple[float, np.ndarray] | None = None
         self._distance_m = 0.0
+        self._innovation_var = np.array(config.water_min_sigmas) ** 2  # roll, pitch, z of the water plane
         self._n_scan = 0
 
     # ----- contract F -------------------------------------------------------------------------------
@@ -72,7 +74,7 @@ class CoastalKiss:
         self.stats["imu"] += 1
 
     def add_scan(self, scan: LidarScan) -> list[PoseEstimate]:
-        self.stats["timing_ms"] = {}
+        self.stats["timing_ms"], self.stats["cpu_ms"] = {}, {}
         if not _scan_ok(scan):
             self.stats["scans_bad"] += 1
             log.warning("dropping scan at t=%.3f: incomplete or non-finite", scan.t_s)
@@ -154,6 +156,8 @@ class CoastalKiss:
         if np.any(np.abs(dev) > self.config.water_gate_sigma * sig):
             self.stats["water_gated"] += 1
             return None
+        a = self.config.water_innovation_alpha
+        self._innovation_var = (1 - a) * self._innovation_var + a * dev**2
         self.stats["water_fits"] += 1
         return plane
 
@@ -191,7 +195,13 @@ class CoastalKiss:
         return np.array([x, y, z, roll, pitch, yaw]), cov
 
     def _water_cov(self, plane: WaterPlane) -> np.ndarray:
-        return plane.cov_3x3 + np.diag(np.array(self.config.water_min_sigmas) ** 2)
+        """Covariance of a water measurement. The plane is the LOCAL surface: wave slopes tilt it and
+        waves lift it, errors that a single fit cannot see and that persist over many scans. So the
+        variance is the larger of the floor (plus the fit rms for the height) and the running mean
+        square of the innovations (measurement - prediction), inflated for that time correlation."""
+        floor = np.array(self.config.water_min_sigmas) ** 2 + np.array([0.0, 0.0, plane.rms_m**2])
+        seen = self.config.water_noise_inflation**2 * self._innovation_var
+        return plane.cov_3x3 + np.diag(np.maximum(floor, seen))
 
     # ----- output -----------------------------------------------------------------------------------
 
@@ -208,12 +218,14 @@ class CoastalKiss:
 
     @contextmanager
     def _timed(self, stage: str):
-        t0 = time.perf_counter()
+        """Adds the stage's elapsed [ms] to stats["timing_ms"] and its process CPU time (all threads)
+        to stats["cpu_ms"]: on a shared machine the CPU time is the cost, the elapsed time the latency."""
+        t0, c0 = time.perf_counter(), time.process_time()
         try:
             yield
         finally:
-            timing = self.stats["timing_ms"]
-            timing[stage] = timing.get(stage, 0.0) + 1e3 * (time.perf_counter() - t0)
+            for key, dt in (("timing_ms", time.perf_counter() - t0), ("cpu_ms", time.process_time() - c0)):
+                self.stats[key][stage] = self.stats[key].get(stage, 0.0) + 1e3 * dt
 
 
 def _scan_ok(scan: LidarScan) -> bool:
