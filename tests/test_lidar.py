@@ -228,3 +228,11 @@ def test_short_replay_beats_kiss_icp_against_truth(short_recording):
     assert ck["T_xy_m"] < kiss["T_xy_m"] and ck["R_deg"] < kiss["R_deg"]
     assert ck["T_z_m"] < kiss["T_z_m"] + 0.02
     assert ck["T_xy_m"] < 0.3 and ck["R_deg"] < 1.0
+    # the velocity the output layer propagates with, once its 1 s odometry window is full: measured
+    # 0.1-0.2 m/s RMS (differences of the fused pose gave 1.5 m/s, a zigzag in the MAVLink stream)
+    t_truth, T_truth = result.truth.t_s, result.truth.T
+    truth_v = np.gradient(T_truth[:, :2, 3], t_truth, axis=0)
+    later = [e for e in result.estimates if e.t_s > result.estimates[0].t_s + 1.0]
+    est_v = np.array([e.velocity_map_mps[:2] for e in later])
+    ref_v = np.column_stack([np.interp([e.t_s for e in later], t_truth, truth_v[:, i]) for i in (0, 1)])
+    assert len(later) >= 15 and np.sqrt(np.mean(np.sum((est_v - ref_v) ** 2, axis=1))) < 0.3

@@ -13,6 +13,7 @@ result depends on them.
 """
 from __future__ import annotations
 
+import collections
 import logging
 import time
 from contextlib import contextmanager
@@ -31,6 +32,7 @@ from companion.types import ImuSample, LidarScan, PoseEstimate
 log = logging.getLogger(__name__)
 
 ODOM_DRIFT_PER_M = 0.03  # kiss-icp mode: horizontal 1-sigma grows by this fraction of the distance
+VELOCITY_WINDOW_S = 1.0  # odometry displacement window of the reported velocity
 
 
 class CoastalKiss:
@@ -57,6 +59,7 @@ class CoastalKiss:
         self._T_map_odom: np.ndarray | None = None
         self._T_prev_odom: np.ndarray | None = None
         self._last_output: tuple[float, np.ndarray] | None = None
+        self._odometry_history: collections.deque = collections.deque()  # (t_s, p_odom_m), for velocity
         self._distance_m = 0.0
         self._innovation_var = np.array(config.water_min_sigmas) ** 2  # roll, pitch, z of the water plane
         self._n_scan = 0
@@ -98,7 +101,7 @@ class CoastalKiss:
             else:
                 T, cov = self._fused(t_s, scan, T_odom_vehicle)
         self._n_scan += 1
-        estimate = self._estimate(t_s, T, cov)
+        estimate = self._estimate(t_s, T, cov, self._velocity_map(t_s, T_odom_vehicle, T[:3, :3]))
         estimate.diagnostics["T_map_vehicle_odometry"] = T_odometry  # KISS-ICP alone, same run
         if self._plane is not None:
             mid_s = 0.5 * float(scan.column_t_s[0] + scan.column_t_s[-1])
@@ -205,10 +208,22 @@ class CoastalKiss:
 
     # ----- output -----------------------------------------------------------------------------------
 
-    def _estimate(self, t_s: float, T: np.ndarray, cov: np.ndarray) -> PoseEstimate:
-        velocity = np.zeros(3)
-        if self._last_output is not None and t_s > self._last_output[0]:
-            velocity = (T[:3, 3] - self._last_output[1][:3, 3]) / (t_s - self._last_output[0])
+    def _velocity_map(self, t_s: float, T_odom_vehicle: np.ndarray, R_map_vehicle: np.ndarray) -> np.ndarray:
+        """Map-frame velocity [m/s]: KISS-ICP's displacement over the last VELOCITY_WINDOW_S, rotated
+        from the odometry frame into the map with the fused attitude. Scan-to-scan steps are too noisy
+        (~0.1 m per 0.1 s) and differences of the fused pose carry the registration corrections; the
+        output layer propagates this velocity between estimates."""
+        history = self._odometry_history
+        history.append((t_s, T_odom_vehicle[:3, 3].copy()))
+        while history[-1][0] - history[0][0] > VELOCITY_WINDOW_S:
+            history.popleft()
+        (t0, p0), (t1, p1) = history[0], history[-1]
+        if t1 <= t0:
+            return np.zeros(3)
+        R_map_odom = R_map_vehicle @ T_odom_vehicle[:3, :3].T
+        return R_map_odom @ (p1 - p0) / (t1 - t0)
+
+    def _estimate(self, t_s: float, T: np.ndarray, cov: np.ndarray, velocity: np.ndarray) -> PoseEstimate:
         self._last_output = (t_s, T)
         sigma_xy = float(np.sqrt(np.max(np.linalg.eigvalsh(cov[:2, :2]))))
         quality = int(np.clip(round(100.0 - 10.0 * sigma_xy), 0, 100))
