@@ -59,7 +59,9 @@ def test_constant_velocity_without_imu():
     np.testing.assert_allclose(pose.position_map_m, [5.5, -2.75, 0.0], atol=1e-12)
     assert pose.cov_6x6[0, 0] > 0.04  # grows with the propagated time
     assert prop.sample(11.5) is None  # past max_age_s
-    assert prop.sample(9.9) is None  # before the anchor
+    # an estimate stamped ahead of the output clock (end of a LiDAR sweep) is extrapolated back ...
+    np.testing.assert_allclose(prop.sample(9.9).position_map_m, [4.8, -3.1, 0.0], atol=1e-12)
+    assert prop.sample(9.7) is None  # ... but not by more than MAX_LEAD_S
 
 
 def test_imu_propagation_turns_and_accelerates_in_frd():
@@ -106,12 +108,21 @@ def test_reset_counter_on_each_discontinuity():
     assert prop.sample(2.05).reset_counter == 4
 
 
-def test_a_late_correction_that_moves_the_present_output_resets():
-    prop = PosePropagator(T_vehicle_imu=T_from_xyz_rpy(0, 0, 0, math.pi, 0, 0), reset_jump_m=2.0)
-    for ti in np.arange(0.0, 2.0, 0.01):
+def test_sampling_before_the_newest_imu_sample_integrates_only_up_to_then():
+    prop = PosePropagator(T_vehicle_imu=T_from_xyz_rpy(0, 0, 0, math.pi, 0, 0))
+    for ti in np.arange(0.0, 1.405, 0.01):
         prop.add_imu(imu(ti))
     prop.add_estimate(estimate(0.5, (0, 0, 0), v_enu=(4.0, 0, 0)))
-    # 0.9 s later an estimate captured at 0.6 s: 0.1 m off then, but 0 m/s instead of 4 m/s
+    np.testing.assert_allclose(prop.sample(1.0).position_map_m, [2.0, 0, 0], atol=1e-6)
+    np.testing.assert_allclose(prop.sample(1.4).position_map_m, [3.6, 0, 0], atol=1e-6)
+
+
+def test_a_late_correction_that_moves_the_present_output_resets():
+    prop = PosePropagator(T_vehicle_imu=T_from_xyz_rpy(0, 0, 0, math.pi, 0, 0), reset_jump_m=2.0)
+    for ti in np.arange(0.0, 1.405, 0.01):
+        prop.add_imu(imu(ti))
+    prop.add_estimate(estimate(0.5, (0, 0, 0), v_enu=(4.0, 0, 0)))
+    # at 1.4 s an estimate captured at 0.6 s: 0.1 m off then, but 0 m/s instead of 4 m/s: 3.1 m now
     assert prop.add_estimate(estimate(0.6, (0.5, 0, 0), v_enu=(0.0, 0, 0)))
     assert dict(prop.resets) == {"jump": 1}
     assert not prop.add_estimate(estimate(0.7, (0.5, 0, 0), v_enu=(0.0, 0, 0)))

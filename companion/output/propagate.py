@@ -23,6 +23,7 @@ import numpy as np
 from companion.types import ImuSample, PoseEstimate
 
 GRAVITY_ENU_MPS2 = np.array([0.0, 0.0, -9.80665])
+MAX_LEAD_S = 0.2  # how far an estimate may be stamped ahead of the output clock (a 10 Hz sweep is 0.1 s)
 
 
 @dataclass(frozen=True)
@@ -135,11 +136,14 @@ class PosePropagator:
         return self._anchor is None or t_s - self._anchor.t_s > self.max_age_s
 
     def sample(self, t_s: float) -> PropagatedPose | None:
-        """The pose at t_s, or None when there is no anchor or it is older than max_age_s."""
-        if self.is_stale(t_s) or t_s < self._anchor.t_s:
+        """The pose at t_s, or None when there is no anchor, it is older than max_age_s, or t_s is more
+        than MAX_LEAD_S before it. An estimate can be stamped a little ahead of the output clock (a
+        LiDAR estimate is stamped at the end of its sweep): such a pose is extrapolated back."""
+        if self.is_stale(t_s) or t_s < self._anchor.t_s - MAX_LEAD_S:
             return None
-        s, a = self._state, self._anchor
-        dt = max(0.0, t_s - s.t_s)
+        a = self._anchor
+        s = self._state if t_s >= self._state.t_s else self._integrate(a, until_s=t_s)
+        dt = t_s - s.t_s  # < 0 only before the anchor itself
         R = s.R_map_vehicle @ gtsam.Rot3.Expmap(s.omega_flu_radps * dt).matrix()
         accel = np.zeros(3) if s.f_flu_mps2 is None else s.R_map_vehicle @ s.f_flu_mps2 + GRAVITY_ENU_MPS2
         v = s.v_map_mps + accel * dt
@@ -172,7 +176,8 @@ class PosePropagator:
         jump_m = np.linalg.norm(estimate.position_map_m - predicted.position_map_m)
         return "jump" if jump_m > self.reset_jump_m else ""
 
-    def _integrate(self, estimate: PoseEstimate) -> _State:
+    def _integrate(self, estimate: PoseEstimate, until_s: float = np.inf) -> _State:
+        """The estimate advanced over the buffered IMU samples after it, up to until_s."""
         state = _State(
             t_s=estimate.t_s,
             R_map_vehicle=np.array(estimate.T_map_vehicle[:3, :3], dtype=float),
@@ -184,7 +189,7 @@ class PosePropagator:
             state.omega_flu_radps = self.R_vehicle_imu @ before[-1].gyro_frd_radps
             state.f_flu_mps2 = self.R_vehicle_imu @ before[-1].accel_frd_mps2
         for sample in self._imu:
-            if sample.t_s > estimate.t_s:
+            if estimate.t_s < sample.t_s <= until_s:
                 self._step(state, sample)
         return state
 
