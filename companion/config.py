@@ -339,12 +339,17 @@ def _format_error(err: dict[str, Any]) -> str:
     return f"{key} = {err['input']!r}: {err['msg']}"
 
 
-def config_from_dict(data: dict[str, Any] | None, source: str = "config") -> Config:
+def validate_model(model: type[BaseModel], data: dict[str, Any] | None, source: str):
+    """model.model_validate(data), with a ConfigError naming every bad key, value and limit."""
     try:
-        return Config.model_validate(data or {})
+        return model.model_validate(data or {})
     except ValidationError as exc:
         lines = "\n".join(f"  {_format_error(e)}" for e in exc.errors())
         raise ConfigError(f"{source}: invalid configuration:\n{lines}") from None
+
+
+def config_from_dict(data: dict[str, Any] | None, source: str = "config") -> Config:
+    return validate_model(Config, data, source)
 
 
 def load_config(path: str | Path | None) -> Config:

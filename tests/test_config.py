@@ -76,3 +76,14 @@ def test_cli_check_prints_defaulted_config_and_fails_on_bad_file(tmp_path, capsy
     bad.write_text("mavlink: {rate_hz: fast}\n")
     assert main(["config", "check", str(bad)]) == 2
     assert "mavlink.rate_hz = 'fast'" in capsys.readouterr().err
+
+
+def test_simulator_yaml_errors_name_the_key_too(tmp_path):
+    from companion.sim.config import load_sim_config
+
+    path = tmp_path / "mission.yaml"
+    path.write_text("base: kaneohe-short\nwaves: {hs: 2}\nroute: {speed_mps: -1}\n")
+    with pytest.raises(ConfigError) as exc:
+        load_sim_config(path)
+    assert "waves.hs: unknown key" in str(exc.value)
+    assert "route.speed_mps = -1" in str(exc.value)

@@ -10,7 +10,7 @@ from typing import Literal
 import yaml
 from pydantic import Field
 
-from companion.config import Extrinsics, Origin, Section
+from companion.config import Extrinsics, Origin, Section, validate_model
 
 PRESET_DIR = Path(__file__).with_name("presets")
 
@@ -179,4 +179,4 @@ def load_sim_config(preset_or_path: str | Path, **overrides) -> SimConfig:
         data = merged
     data.setdefault("preset", path.stem)
     data.update({k: v for k, v in overrides.items() if v is not None})
-    return SimConfig.model_validate(data)
+    return validate_model(SimConfig, data, str(path))
