@@ -141,73 +141,73 @@ class DaemonConfig(Section):
 # ----- Coastal-KISS LiDAR estimator (owner: lidar) --------------------------------------------------
 
 class WaterPlaneConfig(Section):
-    min_range_m: float = 2.0  # hull / deck self-returns closer than this are ignored
-    max_range_m: float = 150.0
+    min_range_m: float = Field(2.0, ge=0)  # hull / deck self-returns closer than this are ignored
+    max_range_m: float = Field(150.0, gt=0)
     min_neighbours: int = Field(2, ge=0, le=8)  # a return with fewer returns around it is isolated noise
-    median_window_cols: int = 9  # 1-D median along the columns (odd)
-    max_boundary_jump_rows: int = 3  # a column whose raw boundary is further from the median is dropped
-    ransac_iterations: int = 120
-    ransac_threshold_m: float = 0.25
+    median_window_cols: int = Field(9, ge=1)  # 1-D median along the columns (odd)
+    max_boundary_jump_rows: int = Field(3, ge=0)  # a column whose raw boundary is further from the median is dropped
+    ransac_iterations: int = Field(120, ge=1)
+    ransac_threshold_m: float = Field(0.25, gt=0)
     ransac_seed: int = 7
-    max_tilt_deg: float = 25.0  # candidate planes steeper than this (vehicle frame) are not water
-    min_inliers: int = 40
-    min_inlier_ratio: float = 0.3
-    mirror_margin_m: float = 0.3  # returns this far below the previous plane are mirror images
+    max_tilt_deg: float = Field(25.0, gt=0, le=90)  # candidate planes steeper than this (vehicle frame) are not water
+    min_inliers: int = Field(40, ge=3)
+    min_inlier_ratio: float = Field(0.3, ge=0, le=1)
+    mirror_margin_m: float = Field(0.3, ge=0)  # returns this far below the previous plane are mirror images
     # mirror images nearer than this are skipped, not their column: keeps the river's banks, but then
     # images within the margin bias the plane down and, with the smoother's prediction as the prior,
     # that runs away (measured on anahulu: +0.9 m in 6 s), so by default every such column is dropped
     mirror_near_m: float = Field(0.0, ge=0.0)
-    gauss_newton_iterations: int = 3
-    surface_sigma_m: float = 0.05  # water-surface / range noise of one boundary point
-    beam_step_deg: float = 0.354  # elevation step between beams (OS1-128: 45 deg / 127)
+    gauss_newton_iterations: int = Field(3, ge=0)
+    surface_sigma_m: float = Field(0.05, gt=0)  # water-surface / range noise of one boundary point
+    beam_step_deg: float = Field(0.354, gt=0)  # elevation step between beams (OS1-128: 45 deg / 127)
 
 
 class SatelliteViewConfig(Section):
-    cell_m: float = 1.0
-    wake_radius_m: float = 5.0  # returns closer than this (spray, own hull) are dropped all round
-    wake_rear_radius_m: float = 25.0  # ... and closer than this astern, where the wake trails
-    wake_rear_half_angle_deg: float = 35.0
-    max_range_m: float = 150.0
+    cell_m: float = Field(1.0, gt=0)
+    wake_radius_m: float = Field(5.0, ge=0)  # returns closer than this (spray, own hull) are dropped all round
+    wake_rear_radius_m: float = Field(25.0, ge=0)  # ... and closer than this astern, where the wake trails
+    wake_rear_half_angle_deg: float = Field(35.0, ge=0, le=180)
+    max_range_m: float = Field(150.0, gt=0)
     min_height_m: float = 0.3  # above the water plane; lower returns are water (surf, wake) or mirrors
-    max_height_m: float = 40.0
-    close_px: int = 3  # dilate-then-erode kernel that fills gaps in sparse canopy
-    min_blob_cells: int = 4  # occupied components smaller than this are noise
-    ray_bins: int = 720  # radial rays (0.5 deg)
-    min_points: int = 30
+    max_height_m: float = Field(40.0, gt=0)
+    close_px: int = Field(3, ge=0)  # dilate-then-erode kernel that fills gaps in sparse canopy
+    min_blob_cells: int = Field(4, ge=0)  # occupied components smaller than this are noise
+    ray_bins: int = Field(720, ge=8)  # radial rays (0.5 deg)
+    min_points: int = Field(30, ge=3)
 
 
 class ShoreRegistrationConfig(Section):
     max_correspondence_m: tuple[float, ...] = (8.0, 4.0, 2.0, 2.0, 1.5, 1.5)  # one per iteration
-    cauchy_scale_m: float = 0.7
-    normal_neighbours: int = 7
-    min_points: int = 40
-    fitness_gate_m: float = 3.0  # a scan point within this of the map coast counts as explained
-    min_fitness: float = 0.5  # fraction of scan points explained by the map after alignment
-    sigma_floor_m: float = 0.35  # 1 m map cells: residuals below this are quantisation, not precision
-    degenerate_ratio: float = 1e-3  # min/max information eigenvalue (scaled to metres) below: degenerate
-    max_step_m: float = 10.0  # a total correction beyond this from the prior is rejected
+    cauchy_scale_m: float = Field(0.7, gt=0)
+    normal_neighbours: int = Field(7, ge=2)
+    min_points: int = Field(40, ge=3)
+    fitness_gate_m: float = Field(3.0, gt=0)  # a scan point within this of the map coast counts as explained
+    min_fitness: float = Field(0.5, ge=0, le=1)  # fraction of scan points explained by the map after alignment
+    sigma_floor_m: float = Field(0.35, ge=0)  # 1 m map cells: residuals below this are quantisation, not precision
+    degenerate_ratio: float = Field(1e-3, gt=0, lt=1)  # min/max information eigenvalue (scaled to metres) below: degenerate
+    max_step_m: float = Field(10.0, gt=0)  # a total correction beyond this from the prior is rejected
 
 
 class LidarOdometryConfig(Section):
     # OS1-128 at sea: 5-90k returns per scan, shore 5-70 m away. A 1.5 m voxel leaves ~600-1000 ICP
     # points (half of 1.0 m's, same accuracy on the presets) and 30 ICP iterations cap the scans where
     # moving water returns keep ICP from converging; max range = the sensor's useful range on shore.
-    min_range_m: float = 5.0  # drops the wake and hull returns, which move with the boat
-    max_range_m: float = 120.0
-    voxel_size_m: float = 1.5
-    max_points_per_voxel: int = 20
+    min_range_m: float = Field(5.0, ge=0)  # drops the wake and hull returns, which move with the boat
+    max_range_m: float = Field(120.0, gt=0)
+    voxel_size_m: float = Field(1.5, gt=0)
+    max_points_per_voxel: int = Field(20, ge=1)
     deskew: bool = True
-    max_threads: int = 2
-    max_iterations: int = 30
-    column_stride: int = 1  # >1 keeps every n-th column before KISS-ICP (a cheaper scan)
+    max_threads: int = Field(2, ge=1)
+    max_iterations: int = Field(30, ge=1)
+    column_stride: int = Field(1, ge=1)  # >1 keeps every n-th column before KISS-ICP (a cheaper scan)
 
 
 class SmootherConfig(Section):
-    lag_s: float = 3.0
+    lag_s: float = Field(3.0, gt=0)
     prior_sigmas: tuple[float, ...] = (0.01, 0.01, 0.01, 0.1, 0.1, 0.1)  # rot [rad], trans [m]
     odom_sigmas: tuple[float, ...] = (0.002, 0.002, 0.004, 0.03, 0.03, 0.03)  # per scan, rot [rad], trans [m]
-    huber_k: float = 1.345
-    relinearize_threshold: float = 0.01
+    huber_k: float = Field(1.345, gt=0)
+    relinearize_threshold: float = Field(0.01, gt=0)
 
 
 class CoastalKissConfig(Section):

@@ -87,3 +87,11 @@ def test_simulator_yaml_errors_name_the_key_too(tmp_path):
         load_sim_config(path)
     assert "waves.hs: unknown key" in str(exc.value)
     assert "route.speed_mps = -1" in str(exc.value)
+
+
+def test_estimator_parameters_are_range_checked():
+    bad = {"estimator": {"coastal_kiss": {"odometry": {"voxel_size_m": 0}, "water_plane": {"ransac_iterations": -1}}}}
+    with pytest.raises(ConfigError) as exc:
+        config_from_dict(bad)
+    assert "estimator.coastal_kiss.odometry.voxel_size_m = 0: Input should be greater than 0" in str(exc.value)
+    assert "estimator.coastal_kiss.water_plane.ransac_iterations = -1" in str(exc.value)
