@@ -1,3 +1,4 @@
 from companion.cli import main
 
-raise SystemExit(main())
+if __name__ == "__main__":  # spawned child processes (companion.sim.recording) re-import this module
+    raise SystemExit(main())

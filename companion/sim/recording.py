@@ -1,13 +1,18 @@
 """Write a simulated mission as a recording directory (drivers/recording.py describes the layout).
 
 Deterministic for a seed: every random draw comes from generators seeded by (seed, stream, index),
-times come from the simulated clocks, and nothing reads the wall clock.
+times come from the simulated clocks, and nothing reads the wall clock. The cameras render in a
+second (spawned) process that rebuilds the mission from the same SimConfig, concurrently with the
+LiDAR in this one; the two write disjoint files.
 """
 from __future__ import annotations
 
 import importlib.util
 import logging
+import multiprocessing
+import queue
 import time
+import traceback
 from pathlib import Path
 from typing import Callable
 
@@ -30,32 +35,43 @@ def write_recording(config: SimConfig, out_dir: str | Path,
                     timings: dict[str, float] | None = None) -> RecordingMeta:
     """Generate the mission of `config` into out_dir; returns the metadata it wrote.
 
-    `progress(n, stream)` is called as LiDAR scans / camera frames are done. `timings` (if given) receives the
-    wall-clock seconds of each stage (for benchmarks; nothing written depends on them).
+    `progress(n, stream)` is called (in this process) as LiDAR scans / camera frames are done. `timings`
+    (if given) receives the wall-clock seconds of each stage (for benchmarks; nothing written depends
+    on them): "cameras" is the camera process's own wall time, "cameras_wait" the time spent waiting
+    for it after the LiDAR. An error in the camera process is raised here as a RuntimeError that
+    carries its traceback.
     """
     out = Path(out_dir)
     out.mkdir(parents=True, exist_ok=True)
     clock = _StageClock(timings)
-    mission = build_mission(config)
-    clock.lap("world")
-    world, vessel, t0 = mission.world, mission.vessel, config.t0_s
-    world.map.to_geotiff(out / "map.tif")
-    t_truth = t0 + np.arange(0.0, config.duration_s + 1e-9, 1.0 / TRUTH_RATE_HZ)
-    write_tum(out / "truth.tum", Trajectory(t_truth, vessel.pose_at(t_truth)))
-    streams: dict = {"cameras": []}
-    clock.lap("truth")
-    if config.imu.enabled:
-        logs, device, _ = simulate_imu(vessel, config.imu, t0, config.duration_s, config.seed)
-        write_sbg(out / "imu.sbg", logs)
-        streams["imu"] = {"file": "imu.sbg", "format": "sbgecom",
-                          "clock": {"offset_s": device.offset_s, "scale": device.scale},
-                          "T_vehicle_sensor": config.imu.T_vehicle_sensor.matrix().tolist()}
-        clock.lap("imu")
-    if config.lidar.enabled:
-        streams["lidar"] = _write_lidar(mission, out, progress, clock)
-    if config.cameras and importlib.util.find_spec("companion.sim.camera") is not None:
-        streams["cameras"] = _write_cameras(mission, out, progress)
-        clock.lap("cameras")
+    with_cameras = bool(config.cameras) and importlib.util.find_spec("companion.sim.camera") is not None
+    cameras = _CameraProcess(config, out, progress) if with_cameras else None
+    try:
+        mission = build_mission(config)
+        clock.lap("world")
+        world, vessel, t0 = mission.world, mission.vessel, config.t0_s
+        world.map.to_geotiff(out / "map.tif")
+        t_truth = t0 + np.arange(0.0, config.duration_s + 1e-9, 1.0 / TRUTH_RATE_HZ)
+        write_tum(out / "truth.tum", Trajectory(t_truth, vessel.pose_at(t_truth)))
+        streams: dict = {"cameras": []}
+        clock.lap("truth")
+        if config.imu.enabled:
+            logs, device, _ = simulate_imu(vessel, config.imu, t0, config.duration_s, config.seed)
+            write_sbg(out / "imu.sbg", logs)
+            streams["imu"] = {"file": "imu.sbg", "format": "sbgecom",
+                              "clock": {"offset_s": device.offset_s, "scale": device.scale},
+                              "T_vehicle_sensor": config.imu.T_vehicle_sensor.matrix().tolist()}
+            clock.lap("imu")
+        if config.lidar.enabled:
+            streams["lidar"] = _write_lidar(mission, out, progress, clock, cameras)
+        if cameras is not None:
+            streams["cameras"], camera_wall_s = cameras.join()
+            clock.lap("cameras_wait")
+            if timings is not None:
+                timings["cameras"] = camera_wall_s
+    finally:
+        if cameras is not None:
+            cameras.close()
     meta = RecordingMeta(
         seed=config.seed, preset=config.preset, origin=config.origin.model_dump(),
         map={"path": "map.tif", "resolution_m": world.map.resolution_m}, duration_s=config.duration_s,
@@ -77,7 +93,8 @@ class _StageClock:
         self.last = now
 
 
-def _write_lidar(mission: Mission, out: Path, progress, clock: _StageClock) -> dict:
+def _write_lidar(mission: Mission, out: Path, progress, clock: _StageClock,
+                 cameras: _CameraProcess | None) -> dict:
     config = mission.config
     sim = LidarSimulator(mission.world, mission.vessel, config.lidar, config.seed)
     n_scans = int(np.floor(config.duration_s * config.lidar.fps + 1e-9))
@@ -94,6 +111,8 @@ def _write_lidar(mission: Mission, out: Path, progress, clock: _StageClock) -> d
             clock.lap("lidar_encode")
             if progress:
                 progress(1, "lidar")
+            if cameras is not None:
+                cameras.poll()
     return {"file": name, "metadata": "lidar.json" if fmt == "pcap" else None, "format": fmt,
             "T_vehicle_sensor": sim.T_vehicle_sensor.tolist()}
 
@@ -108,6 +127,67 @@ def _write_cameras(mission: Mission, out: Path, progress) -> list[dict]:
     return camera.record_cameras(rig, mission.vessel.pose_at, config.t0_s, config.duration_s, out,
                                  config.imu.T_vehicle_sensor.matrix(), label_every=4 if long_mission else 1,
                                  progress=(lambda n: progress(n, "camera")) if progress else None)
+
+
+class _CameraProcess:
+    """The camera recording of `config` in a spawned child process (not forked: numba's threading
+    layer in this process makes fork unsafe). The child reports ("frames", n), then ("done", (entries,
+    wall_s)) or ("error", traceback text) on a queue; poll() forwards its progress to `progress`."""
+
+    def __init__(self, config: SimConfig, out: Path, progress: Callable[[int, str], None] | None):
+        ctx = multiprocessing.get_context("spawn")
+        self.progress, self.result = progress, None
+        self.queue = ctx.Queue()
+        self.process = ctx.Process(target=_camera_child, args=(config, out, self.queue, progress is not None),
+                                   name="companion-sim-cameras", daemon=True)
+        self.process.start()
+
+    def poll(self, timeout_s: float = 0.0) -> None:
+        """Handle the child's messages, waiting up to timeout_s for the first one."""
+        try:
+            while self.result is None:
+                self._handle(*self.queue.get(block=timeout_s > 0, timeout=timeout_s))
+                timeout_s = 0.0
+        except queue.Empty:
+            pass
+
+    def join(self) -> tuple[list[dict], float]:
+        """Wait for the child; returns (recording.yaml camera entries, its wall seconds)."""
+        while self.result is None:
+            alive = self.process.is_alive()
+            self.poll(timeout_s=1.0)
+            if self.result is None and not alive:
+                raise RuntimeError(f"camera process exited with code {self.process.exitcode} without a result")
+        self.process.join()
+        return self.result
+
+    def close(self) -> None:
+        """Stop the child if it still runs (this process failed first)."""
+        if self.process.is_alive():
+            self.process.terminate()
+        self.process.join()
+        self.queue.close()
+
+    def _handle(self, kind: str, value) -> None:
+        if kind == "frames":
+            if self.progress:
+                self.progress(value, "camera")
+        elif kind == "done":
+            self.result = value
+        else:
+            raise RuntimeError(f"camera process failed:\n{value}")
+
+
+def _camera_child(config: SimConfig, out: Path, messages, report_progress: bool) -> None:
+    """Child process body: rebuild the mission (deterministic) and record its cameras."""
+    try:
+        wall0 = time.perf_counter()
+        progress = (lambda n, _stream: messages.put(("frames", n))) if report_progress else None
+        entries = _write_cameras(build_mission(config), out, progress)
+        messages.put(("done", (entries, time.perf_counter() - wall0)))
+    except BaseException:
+        messages.put(("error", traceback.format_exc()))
+        raise SystemExit(1)
 
 
 def mission_stats(mission: Mission) -> dict[str, float]:
