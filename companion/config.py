@@ -121,7 +121,7 @@ class MavlinkConfig(Section):
     ekf_source_set_gps: int = Field(1, ge=1, le=3)
     signing: Signing = Signing()
     initial_pose: InitialPose = InitialPose()
-    # daemon/output additions (helper "daemon"):
+    # output behaviour:
     lost_action: Literal["stop", "quality"] = "stop"  # estimator lost: stop sending, or send quality -1
     max_propagation_s: float = Field(1.0, gt=0, le=5.0)  # output stops this long after the last estimate
     origin_wait_gps_s: float = Field(5.0, ge=0)  # with GPS, give the autopilot this long to set its own origin
@@ -129,7 +129,7 @@ class MavlinkConfig(Section):
 
 
 class DaemonConfig(Section):
-    """The asyncio shell around drivers, estimators and the MAVLink output (helper "daemon")."""
+    """The asyncio shell around drivers, estimators and the MAVLink output."""
 
     status_interval_s: float = Field(5.0, gt=0)
     estimator_timeout_s: float = Field(2.0, gt=0)  # no estimate this long: the estimator is unhealthy
@@ -138,7 +138,7 @@ class DaemonConfig(Section):
     recordings_dir: Path = Path("/var/lib/coastal-companion/recordings")
 
 
-# ----- Coastal-KISS LiDAR estimator (owner: lidar) --------------------------------------------------
+# ----- Coastal-KISS LiDAR estimator ---------------------------------------------------------------
 
 class WaterPlaneConfig(Section):
     min_range_m: float = Field(2.0, ge=0)  # hull / deck self-returns closer than this are ignored
@@ -235,7 +235,7 @@ class EstimatorConfig(Section):
     coastal_kiss: CoastalKissConfig = CoastalKissConfig()
 
 
-# ----- vision front-end (owner: vision) -----------------------------------------------------------
+# ----- vision front-end ---------------------------------------------------------------------------
 
 class CpuSegmenterConfig(Section):
     """Colour/texture statistics + column-wise sky/land/water layering (no weights)."""
