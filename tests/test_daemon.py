@@ -254,7 +254,6 @@ def test_crashed_source_task_is_restarted():
 
 def test_replays_a_simulated_recording_through_the_output(tmp_path):
     """drivers.recording -> daemon (the simulated IMU drives the propagation) -> ODOMETRY on the truth."""
-    pytest.importorskip("companion.sim.recording")
     from companion.daemon import replay_inputs
     from companion.sim.config import load_sim_config
     from companion.sim.recording import write_recording

@@ -7,8 +7,6 @@ from companion.sim.config import SimConfig, load_sim_config
 from companion.sim.mission import build_mission
 from companion.sim.recording import _write_cameras, write_recording
 
-pytest.importorskip("companion.sim.camera")
-
 
 def _cameras_only(duration_s: float) -> SimConfig:
     config = load_sim_config("makalii-short", duration_s=duration_s, seed=3)

@@ -7,7 +7,6 @@ LiDAR in this one; the two write disjoint files.
 """
 from __future__ import annotations
 
-import importlib.util
 import logging
 import multiprocessing
 import queue
@@ -44,8 +43,7 @@ def write_recording(config: SimConfig, out_dir: str | Path,
     out = Path(out_dir)
     out.mkdir(parents=True, exist_ok=True)
     clock = _StageClock(timings)
-    with_cameras = bool(config.cameras) and importlib.util.find_spec("companion.sim.camera") is not None
-    cameras = _CameraProcess(config, out, progress) if with_cameras else None
+    cameras = _CameraProcess(config, out, progress) if config.cameras else None
     try:
         mission = build_mission(config)
         clock.lap("world")
