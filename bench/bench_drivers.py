@@ -118,6 +118,17 @@ def feed_sbg(seconds: float) -> None:
 
 # ----- measured cases -----------------------------------------------------------------------------
 
+def _run_fed(main, feeder: subprocess.Popen, counts: dict) -> dict:
+    """asyncio.run(main()) while the feeder process plays the sensor; stop it whatever happens."""
+    try:
+        result = asyncio.run(main())
+    finally:
+        feeder.terminate()
+        feeder.wait()
+    result["counters"] = {k: int(v) for k, v in counts.items()}
+    return result
+
+
 def _free_udp_ports() -> list[int]:
     socks = [socket.socket(socket.AF_INET, socket.SOCK_DGRAM) for _ in range(2)]
     for sock in socks:
@@ -173,13 +184,7 @@ def run_lidar_case(capture: tuple[Path, Path], record_dir: Path | None, seconds:
         result["skew"] = recorder.skew.summary()
         return result
 
-    try:
-        result = asyncio.run(main())
-    finally:
-        feeder.terminate()
-        feeder.wait()
-    result["counters"] = {k: int(v) for k, v in counts.items()}
-    return result
+    return _run_fed(main, feeder, counts)
 
 
 def run_sbg_case(record_dir: Path | None, seconds: float) -> dict:
@@ -219,13 +224,7 @@ def run_sbg_case(record_dir: Path | None, seconds: float) -> dict:
             result["skew"] = recorder.skew.summary()
         return result
 
-    try:
-        result = asyncio.run(main())
-    finally:
-        feeder.terminate()
-        feeder.wait()
-    result["counters"] = {k: int(v) for k, v in counts.items()}
-    return result
+    return _run_fed(main, feeder, counts)
 
 
 def synthetic_full_profile(directory: Path, sweeps: int = 10) -> tuple[Path, Path]:
