@@ -1,7 +1,7 @@
 """The paper's LiDAR tables on the simulator presets: trajectory ATE, water-plane accuracy, latency.
 
     PYTHONPATH=. python bench/bench_lidar.py --presets makalii kaneohe anahulu [--duration 300]
-        [--recordings DIR] [--out bench/results/lidar.json]
+        [--recordings DIR] [--out bench/results/lidar.json] [--trajectories DIR]
 
 For each preset the recording is generated once with `companion sim` (kept under --recordings), then
 replayed once through companion.replay.run_estimators: Coastal-KISS, the water-plane mode beside it on
@@ -23,7 +23,7 @@ import numpy as np
 from companion.config import CoastalKissConfig
 from companion.eval.metrics import evaluate
 from companion.frames import rpy_from_rot
-from companion.eval.trajectory import Trajectory
+from companion.eval.trajectory import Trajectory, write_tum
 from companion.lidar.coastal_kiss import get_estimator
 from companion.lidar.odometry import SharedOdometry
 from companion.replay import STAGES, ReplayResult, T_vehicle_lidar, interpolate_pose, run_estimators
@@ -93,7 +93,7 @@ def error_trend(est: Trajectory, truth: Trajectory) -> dict:
             "last_third_rms_m": float(np.sqrt(np.mean(err[-n:] ** 2))), "max_m": float(err.max())}
 
 
-def bench_preset(preset: str, recordings: Path, duration_s: float | None) -> dict:
+def bench_preset(preset: str, recordings: Path, duration_s: float | None, trajectories_dir: Path | None = None) -> dict:
     """One pass over the recording: Coastal-KISS, and beside it the water-plane mode on the same
     KISS-ICP output (SharedOdometry); plain KISS-ICP is that odometry composed onto the initial pose."""
     from drivers.recording import open_recording
@@ -113,6 +113,9 @@ def bench_preset(preset: str, recordings: Path, duration_s: float | None) -> dic
     row = {"recording": str(ensure_recording(preset, recordings, duration_s)),
            "replayed_s": ck.span_s, "scans": len(ck.estimates), "wall_s": ck.wall_s}
     for mode, traj in trajectories.items():
+        if trajectories_dir is not None:
+            trajectories_dir.mkdir(parents=True, exist_ok=True)
+            write_tum(trajectories_dir / f"{preset}_{mode}.tum", traj)
         metrics = evaluate(traj, ck.truth, align=False)
         row[mode] = {"ate": metrics, "error_trend": error_trend(traj, ck.truth)}
         print(f"  {preset} {mode}: T_xy {metrics['T_xy_m']:.2f} m, T_z {metrics['T_z_m']:.2f} m, "
@@ -161,10 +164,12 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--recordings", type=Path, default=Path(os.environ.get("TMPDIR", "/tmp")) / "coastal-recordings",
                         help="where generated recordings are kept (outside the repository)")
     parser.add_argument("--out", type=Path, default=ROOT / "bench" / "results" / "lidar.json")
+    parser.add_argument("--trajectories", type=Path, default=None,
+                        help="also write each mode's trajectory as DIR/<preset>_<mode>.tum (for companion eval)")
     args = parser.parse_args(argv)
     results = {}
     for preset in args.presets:
-        results[preset] = bench_preset(preset, args.recordings, args.duration)
+        results[preset] = bench_preset(preset, args.recordings, args.duration, args.trajectories)
     print_tables(results)
     conditions = {"machine": platform.platform(), "cpus": os.cpu_count(), "python": platform.python_version(),
                   "note": "shared 2-core machine, other jobs running; timings are indicative",

@@ -9,6 +9,7 @@ import pytest
 from lidar_scenes import T_VEHICLE_LIDAR, make_scan, raster_coastline_points, shore_walls_curved
 
 from companion.config import SatelliteViewConfig, ShoreRegistrationConfig, WaterPlaneConfig
+from companion.lidar.deskew import deskew_to_end
 from companion.lidar.registration import CoastlineMatcher
 from companion.lidar.satellite_view import SatelliteView
 from companion.lidar.water_plane import WaterPlane, WaterPlaneEstimator
@@ -88,6 +89,29 @@ def test_registration_reports_degeneracy_on_straight_shore():
     std_cross, std_along = np.sqrt(reg.cov_3x3[0, 0]), np.sqrt(reg.cov_3x3[1, 1])  # shore runs along y
     assert abs(reg.xy_yaw[0] - 3.0) < 0.3 and std_cross < 0.5
     assert std_along > 100 * std_cross
+
+
+def test_deskew_moves_every_column_to_the_end_of_the_sweep():
+    """A turning, moving sensor (2 m/s, 10 deg/s) sweeps fixed points; deskewed, each lands where the
+    end-of-sweep sensor sees it, to millimetres (raw, the first columns are 0.2 m and 1 deg off)."""
+    import gtsam
+
+    rng = np.random.default_rng(3)
+    W, dt = 64, 0.1
+    column_t_s = 100.0 + np.linspace(0.0, dt, W, endpoint=False) + dt / W
+    xi = np.array([0.0, 0.0, np.radians(10.0), 2.0, 0.1, 0.0])  # body twist per second (rot, trans)
+    p_end = rng.uniform(-60, 60, size=(4, W, 3))  # points in the end-of-sweep sensor frame
+    p_end[0, 5] = 0.0  # a missing return
+    raw = np.empty_like(p_end)
+    for c, t in enumerate(column_t_s):
+        T_end_c = gtsam.Pose3.Expmap(xi * (t - column_t_s[-1])).matrix()  # pose at t_c in the end frame
+        raw[:, c] = (p_end[:, c] - T_end_c[:3, 3]) @ T_end_c[:3, :3]
+    raw[0, 5] = 0.0
+    T_prev_curr = gtsam.Pose3.Expmap(xi * dt).matrix()
+    out = deskew_to_end(raw, column_t_s, T_prev_curr, dt)
+    assert np.abs(raw - p_end).max() > 0.2
+    assert np.abs(out - p_end).max() < 0.005
+    assert np.all(out[0, 5] == 0.0)
 
 
 def test_water_factor_jacobian_matches_numerical():

@@ -22,6 +22,7 @@ import numpy as np
 
 from companion.config import CoastalKissConfig
 from companion.frames import invert_T, rpy_from_rot, se2_from_T
+from companion.lidar.deskew import deskew_to_end
 from companion.lidar.odometry import LidarOdometry
 from companion.lidar.registration import CoastlineMatcher, Registration
 from companion.lidar.satellite_view import SatelliteView
@@ -58,6 +59,8 @@ class CoastalKiss:
         self._plane: WaterPlane | None = None  # this scan's accepted water plane, for diagnostics
         self._T_map_odom: np.ndarray | None = None
         self._T_prev_odom: np.ndarray | None = None
+        self._step: tuple[np.ndarray, float] | None = None  # last odometry increment (T_prev_curr, dt_s)
+        self._t_prev_s = 0.0
         self._last_output: tuple[float, np.ndarray] | None = None
         self._odometry_history: collections.deque = collections.deque()  # (t_s, p_odom_m), for velocity
         self._distance_m = 0.0
@@ -125,17 +128,19 @@ class CoastalKiss:
                 self.smoother = sm = PoseSmoother(self.config.smoother)
                 sm.start(t_s, self._initial[1])
                 self._initial = None
-                self._T_prev_odom = T_odom_vehicle
+                self._step = None
             else:
-                sm.add_odometry(t_s, invert_T(self._T_prev_odom) @ T_odom_vehicle)
-                self._T_prev_odom = T_odom_vehicle
+                T_prev_curr = invert_T(self._T_prev_odom) @ T_odom_vehicle
+                sm.add_odometry(t_s, T_prev_curr)
+                self._step = (T_prev_curr, t_s - self._t_prev_s)
+            self._T_prev_odom, self._t_prev_s = T_odom_vehicle, t_s
         T_pred = sm.latest_pose().matrix()
         with self._timed("water_plane"):
             returns = self.water_plane.returns_mask(scan)
             plane = self._plane = self._water_plane(scan, returns, T_pred)
         registration = None
         if self.matcher is not None and self._n_scan % self.config.pose_factor_every == 0:
-            registration = self._register(scan.xyz_lidar_m[returns], plane, T_pred)
+            registration = self._register(self._deskewed_xyz(scan)[returns], plane, T_pred)
         with self._timed("smoother"):
             if registration is not None:
                 sm.add_pose(*self._pose_measurement(registration, plane, T_pred))
@@ -163,6 +168,15 @@ class CoastalKiss:
         self._innovation_var = (1 - a) * self._innovation_var + a * dev**2
         self.stats["water_fits"] += 1
         return plane
+
+    def _deskewed_xyz(self, scan: LidarScan) -> np.ndarray:
+        """The scan's points in the sensor frame at its last column, moved with the last odometry step."""
+        if self._step is None:
+            return scan.xyz_lidar_m
+        T_lidar_vehicle = invert_T(self.T_vehicle_lidar)
+        T_prev_curr_lidar = T_lidar_vehicle @ self._step[0] @ self.T_vehicle_lidar
+        with self._timed("satellite_view"):
+            return deskew_to_end(scan.xyz_lidar_m, scan.column_t_s, T_prev_curr_lidar, self._step[1])
 
     def _register(self, xyz_lidar_m: np.ndarray, plane: WaterPlane | None, T_pred: np.ndarray) -> Registration | None:
         """Shoreline registration of the scan's (opened) returns, levelled by the plane or prediction."""

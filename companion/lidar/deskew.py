@@ -1,0 +1,34 @@
+"""Motion compensation of a sweep to its last column, for the stages that use the raw points.
+
+KISS-ICP deskews the points it registers internally, but the water plane and the simulated satellite
+view read the scan's own xyz, each pixel in the sensor frame at its column's capture time. At 2 m/s a
+0.1 s sweep moves the sensor 0.2 m, and a 5 deg/s turn smears a shore 50 m away by 0.4 m, so the
+shoreline is moved to the end-of-sweep frame (the time its pose factor refers to) under constant
+velocity: the twist of the last odometry increment, first order in time (rotation vector scaled,
+translation linear), which is exact to millimetres over one sweep.
+"""
+from __future__ import annotations
+
+import numpy as np
+from scipy.spatial.transform import Rotation
+
+
+def deskew_to_end(xyz_lidar_m: np.ndarray, column_t_s: np.ndarray, T_prev_curr_lidar: np.ndarray,
+                  dt_s: float) -> np.ndarray:
+    """(H, W, 3) points of column c moved to the sensor frame at column_t_s[-1].
+
+    T_prev_curr_lidar: the sensor's motion over the last dt_s seconds (previous sweep end -> this
+    sweep end, e.g. from odometry). Zero points (no return) stay zero."""
+    xyz = np.asarray(xyz_lidar_m, dtype=float)
+    if dt_s <= 0:
+        return xyz.copy()
+    rotvec_rad_s = Rotation.from_matrix(T_prev_curr_lidar[:3, :3]).as_rotvec() / dt_s
+    v_mps = T_prev_curr_lidar[:3, 3] / dt_s
+    # T_end_c = (T_c_end)^-1, with T_c_end the motion from column time to the end: tau = t_end - t_c
+    tau_s = float(column_t_s[-1]) - np.asarray(column_t_s, dtype=float)
+    R_c_end = Rotation.from_rotvec(np.outer(tau_s, rotvec_rad_s)).as_matrix()  # (W, 3, 3)
+    t_c_end = np.outer(tau_s, v_mps)  # (W, 3)
+    # p_end = R_c_end^T (p_c - t_c_end)
+    out = np.einsum("wji,hwj->hwi", R_c_end, xyz - t_c_end[None, :, :])
+    out[~np.any(xyz != 0.0, axis=-1)] = 0.0
+    return out
