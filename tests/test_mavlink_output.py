@@ -432,17 +432,22 @@ def test_endpoint_strings():
 
 
 def test_brief_gps_glitch_flags_do_not_flap_the_source_set():
+    """EKF3 flags GPS glitching for 10 s after the first fix and after each switch to the GPS set
+    (the emulator does too): those flags, and a brief one, change nothing; a lasting one does."""
     rules = AutopilotRules(home=HOME, truth=lambda now: Truth(HOME.lat_deg, HOME.lon_deg), ekf_init_s=0.5)
     prop, on_step, _, _ = moving_source(p0=(0, 0, 0), v_enu=(0, 0, 0))
     out = MavlinkOutput(MavlinkConfig(gps_recover_s=2.0), HOME, prop.sample)
     out.set_estimator_healthy(True)
+    flagged = []
 
     def step(now):
         on_step(now)
-        rules.gps_glitching = 3.0 <= now < 3.6 or 5.0 <= now < 9.0  # a blip, then a real glitch
+        rules.gps_glitching = 14.0 <= now < 14.6 or 16.0 <= now < 20.0  # a blip, then a real glitch
+        flagged.append(bool(rules._ekf_status(now).flags & mavlink.EKF_GPS_GLITCHING))
 
-    simulate(out, rules, 13.0, on_step=step, dt_s=0.01)
+    simulate(out, rules, 26.0, on_step=step, dt_s=0.01)
     switches = [(round(t, 1), s) for t, kind, s in rules.events if kind == "source_set"]
     assert [s for _, s in switches] == [1, 2, 1]
-    assert 7.0 <= switches[1][0] <= 7.7  # after 2 s of glitching
-    assert 11.0 <= switches[2][0] <= 11.7  # clear for gps_recover_s
+    assert all(flagged[100:1000]) and flagged[-1]  # settling after the first fix and after the switch back
+    assert 18.0 <= switches[1][0] <= 18.7  # after 2 s of glitching
+    assert 22.0 <= switches[2][0] <= 22.7  # clear for gps_recover_s

@@ -53,6 +53,11 @@ EKF3_READY_TEXT = "EKF3 IMU0 initialised"
 MIN_INTERVAL_S = 0.02  # EKF3 drops samples closer than this
 MAX_GAP_S = 0.3  # longer makes the visual odometry unhealthy
 GPS_TIMEOUT_S = 2.0
+# EKF3 flags "GPS glitching" until its innovations have passed for 10 s, counted from when GPS data
+# first reaches it and again from any innovation failure on another source (calcGpsGoodForFlight in
+# AP_NavEKF3_VehicleStatus.cpp): for this long after GPS appears or its source set is taken, the flag
+# says nothing about the GPS
+GPS_GLITCH_SETTLE_S = 12.0
 COMMAND_RETRY_S = 1.0
 UPPER_TRIANGLE = np.triu_indices(6)  # row-major upper triangle: diagonal at 0, 6, 11, 15, 18, 20
 
@@ -169,6 +174,8 @@ class MavlinkOutput:
         self._ekf_ready_s: float | None = None
         self._glitch_since_s: float | None = None
         self._gps_first_s: float | None = None
+        self._gps_fix_first_s: float | None = None
+        self._gps_set_since_s: float | None = None  # when the autopilot acknowledged the GPS source set
         self._next_heartbeat_s = -math.inf
         self._next_origin_s = -math.inf
         self._streams_requested = False
@@ -198,7 +205,7 @@ class MavlinkOutput:
         elif kind == "GLOBAL_POSITION_INT" and msg.hdg != 65535:
             self.gps_heading_deg = msg.hdg * 0.01
         elif kind == "COMMAND_ACK" and msg.command in self._pending:
-            self._on_ack(msg)
+            self._on_ack(msg, now_s)
 
     def set_estimator_healthy(self, healthy: bool) -> None:
         self.estimator_healthy = healthy
@@ -274,6 +281,8 @@ class MavlinkOutput:
     def _on_gps(self, msg, now_s: float) -> None:
         self.gps_fix_type, self.gps_last_s = msg.fix_type, now_s
         self._gps_first_s = now_s if self._gps_first_s is None else self._gps_first_s
+        if msg.fix_type >= 3 and self._gps_fix_first_s is None:
+            self._gps_fix_first_s = now_s
         good = msg.fix_type >= 3 and not self._glitching(now_s)
         if good:
             self.gps_lat_lon_deg = (msg.lat * 1e-7, msg.lon * 1e-7)
@@ -290,8 +299,13 @@ class MavlinkOutput:
         """The EKF has flagged the GPS as glitching for GPS_TIMEOUT_S on end (brief flags are ignored)."""
         return self._glitch_since_s is not None and now_s - self._glitch_since_s >= GPS_TIMEOUT_S
 
+    def _gps_settling(self, now_s: float) -> bool:
+        """Within GPS_GLITCH_SETTLE_S of the GPS's first fix or of the last switch to its source set."""
+        starts = [t for t in (self._gps_fix_first_s, self._gps_set_since_s) if t is not None]
+        return bool(starts) and now_s - max(starts) < GPS_GLITCH_SETTLE_S
+
     def _on_glitch_flag(self, flagged: bool, now_s: float) -> None:
-        if not flagged:
+        if not flagged or self._gps_settling(now_s):
             self._glitch_since_s = None
             return
         self._glitch_since_s = self._glitch_since_s if self._glitch_since_s is not None else now_s
@@ -310,10 +324,12 @@ class MavlinkOutput:
         p_gps = self.map_frame.geodetic_to_enu(*self.gps_lat_lon_deg, self.map_origin.alt_m)
         self.gps_error_m = float(np.linalg.norm(p_gps[:2] - pose.position_map_m[:2]))
 
-    def _on_ack(self, msg) -> None:
+    def _on_ack(self, msg, now_s: float) -> None:
         cmd = self._pending[msg.command]
         if msg.command == mavlink.MAV_CMD_SET_EKF_SOURCE_SET:
             if msg.result == mavlink.MAV_RESULT_ACCEPTED:
+                if int(cmd.params[0]) == self.config.ekf_source_set_gps and self.source_set != int(cmd.params[0]):
+                    self._gps_set_since_s = now_s
                 self.source_set = int(cmd.params[0])
                 self._statustext(f"CC EKF source set {self.source_set}")
                 del self._pending[msg.command]

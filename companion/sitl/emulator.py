@@ -86,6 +86,7 @@ class AutopilotRules:
     ekf_init_s: float = 2.0
     gps_enabled: bool = True
     gps_glitching: bool = False  # EKF_STATUS_REPORT's GPS glitch flag, set by tests
+    gps_settle_s: float = 10.0  # EKF3 also flags it this long after the first fix and each switch to set 1
     jump_m: float = 2.0
     system_id: int = 1
     start_s: float = 0.0
@@ -104,6 +105,7 @@ class AutopilotRules:
     def __post_init__(self):
         self._next = collections.defaultdict(lambda: -math.inf)
         self._out: list = []
+        self._gps_settle_from_s: float | None = None  # first fix, then each switch back to set 1
 
     # ----- inputs ---------------------------------------------------------------------------------
 
@@ -181,6 +183,8 @@ class AutopilotRules:
 
     def _on_command(self, msg, now_s: float) -> None:
         if msg.command == mavlink.MAV_CMD_SET_EKF_SOURCE_SET:
+            if int(msg.param1) == 1 and self.source_set != 1:
+                self._gps_settle_from_s = now_s
             self.source_set = int(msg.param1)
             self.events.append((now_s, "source_set", self.source_set))
             self._ack(msg.command, mavlink.MAV_RESULT_ACCEPTED)
@@ -268,7 +272,9 @@ class AutopilotRules:
                 flags |= mavlink.EKF_POS_HORIZ_ABS | mavlink.EKF_PRED_POS_HORIZ_ABS
         else:
             flags = mavlink.EKF_UNINITIALIZED
-        if self.gps_glitching:
+        settling = (self.source_set == 1 and self._gps_settle_from_s is not None
+                    and now_s - self._gps_settle_from_s < self.gps_settle_s)
+        if self.gps_glitching or settling:
             flags |= mavlink.EKF_GPS_GLITCHING
         return mavlink.MAVLink_ekf_status_report_message(flags, 0.1, 0.1, 0.1, 0.1, 0.0, 0.0)
 
@@ -279,6 +285,8 @@ class AutopilotRules:
         t = self.truth(now_s) if self.truth else None
         if not self.gps_enabled or t is None:
             return [mavlink.MAVLink_gps_raw_int_message(int(now_s * 1e6), 0, 0, 0, 0, 65535, 65535, 65535, 65535, 0)]
+        if self._gps_settle_from_s is None:
+            self._gps_settle_from_s = now_s
         lat, lon = round(t.lat_deg * 1e7), round(t.lon_deg * 1e7)
         cdeg = round(t.heading_deg % 360.0 * 100) % 36000
         return [

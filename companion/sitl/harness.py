@@ -35,7 +35,7 @@ from pymavlink import mavutil  # noqa: E402
 
 from companion.config import Config  # noqa: E402
 from companion.daemon import Daemon, Inputs, SdNotify  # noqa: E402
-from companion.frames import GeodeticOrigin, LocalFrame, heading_ned_to_yaw_enu, make_T, rot_from_rpy  # noqa: E402
+from companion.frames import GeodeticOrigin, LocalFrame, heading_ned_to_yaw_enu, make_T, ned_to_enu, rot_from_rpy  # noqa: E402
 from companion.types import LidarScan, PoseEstimate  # noqa: E402
 
 log = logging.getLogger("companion.sitl")
@@ -47,44 +47,59 @@ WAYPOINTS_ENU = [(0.0, -40.0), (60.0, -40.0), (120.0, -30.0), (180.0, -40.0), (2
 
 
 class SharedTruth:
-    """The newest SIM_STATE, in the map frame."""
+    """The newest SIM_STATE (position, velocity, yaw) in the map frame, received at t_s (monotonic)."""
 
     def __init__(self):
         self.frame = LocalFrame(HOME)
         self.t_s: float | None = None
         self.T_map_vehicle: np.ndarray | None = None
+        self.v_map_mps = np.zeros(3)
 
     def update(self, msg, now_s: float) -> None:
         p = self.frame.geodetic_to_enu(msg.lat_int * 1e-7, msg.lon_int * 1e-7, 0.0)
         p[2] = 0.0
         yaw = float(heading_ned_to_yaw_enu(msg.yaw))
         self.t_s, self.T_map_vehicle = now_s, make_T(rot_from_rpy(0.0, 0.0, yaw), p)
+        self.v_map_mps = ned_to_enu(np.array([msg.vn, msg.ve, 0.0]))
+
+    def T_at(self, t_s: float) -> np.ndarray | None:
+        """The truth pose extrapolated with its velocity to t_s (SIM_STATE arrives at 10 Hz)."""
+        if self.T_map_vehicle is None:
+            return None
+        T = self.T_map_vehicle.copy()
+        T[:3, 3] += self.v_map_mps * (t_s - self.t_s)
+        return T
 
 
 class NoisyTruth:
-    """Stand-in estimator: SITL truth + AR(1) noise (sigma_m, correlation time tau_s) per scan."""
+    """Stand-in estimator: SITL truth + AR(1) position noise (sigma_m per axis, correlation time tau_s),
+    the slowly varying error of a map-aligned pose; its velocity is the true velocity plus white noise
+    (velocity_sigma_mps per axis), the error of a velocity from scan-to-scan odometry (Coastal-KISS
+    takes it from KISS-ICP's displacement over 1 s, not from the map-aligned pose)."""
 
-    def __init__(self, truth: SharedTruth, sigma_m: float = 0.5, tau_s: float = 5.0, seed: int = 1):
+    def __init__(self, truth: SharedTruth, sigma_m: float = 0.5, tau_s: float = 5.0,
+                 velocity_sigma_mps: float = 0.1, seed: int = 1):
         self.truth, self.sigma_m, self.tau_s = truth, sigma_m, tau_s
+        self.velocity_sigma_mps = velocity_sigma_mps
         self.rng = np.random.default_rng(seed)
         self.noise = np.zeros(2)
         self.errors_m: list[tuple[float, float]] = []
-        self._last: tuple[float, np.ndarray] | None = None
+        self._last_t_s: float | None = None
 
     def initialize(self, t_s, T_map_vehicle) -> None:
         pass
 
     def add_scan(self, scan: LidarScan) -> list[PoseEstimate]:
-        if self.truth.T_map_vehicle is None:
+        T = self.truth.T_at(scan.t_s)
+        if T is None or (self._last_t_s is not None and scan.t_s <= self._last_t_s):
             return []
-        a = math.exp(-0.1 / self.tau_s)
+        dt = 0.1 if self._last_t_s is None else scan.t_s - self._last_t_s
+        self._last_t_s = scan.t_s
+        a = math.exp(-dt / self.tau_s)
         self.noise = a * self.noise + math.sqrt(1 - a * a) * self.sigma_m * self.rng.standard_normal(2)
-        T = self.truth.T_map_vehicle.copy()
         T[:2, 3] += self.noise
-        v = np.zeros(3)
-        if self._last is not None and scan.t_s > self._last[0]:
-            v = (T[:3, 3] - self._last[1]) / (scan.t_s - self._last[0])
-        self._last = (scan.t_s, T[:3, 3].copy())
+        v = self.truth.v_map_mps.copy()
+        v[:2] += self.velocity_sigma_mps * self.rng.standard_normal(2)
         self.errors_m.append((scan.t_s, float(np.linalg.norm(self.noise))))
         cov = np.diag([self.sigma_m ** 2, self.sigma_m ** 2, 1.0, 1e-3, 1e-3, 1e-2])
         return [PoseEstimate(scan.t_s, T, v, cov, 80, 0, "noisy-truth")]
@@ -145,7 +160,7 @@ class Gcs:
                 self.truth.update(msg, now)
             elif kind == "GLOBAL_POSITION_INT" and self.truth.T_map_vehicle is not None:
                 p = self.truth.frame.geodetic_to_enu(msg.lat * 1e-7, msg.lon * 1e-7, 0.0)
-                self.ekf_errors.append((now, float(np.linalg.norm(p[:2] - self.truth.T_map_vehicle[:2, 3]))))
+                self.ekf_errors.append((now, float(np.linalg.norm(p[:2] - self.truth.T_at(now)[:2, 3]))))
             elif kind == "EKF_STATUS_REPORT":
                 self.ekf_flags.append((now, msg.flags))
             elif kind == "STATUSTEXT":
@@ -154,6 +169,12 @@ class Gcs:
             elif kind == "HEARTBEAT" and msg.get_srcComponent() == 1:
                 self.mode = msg.custom_mode
                 self.armed = bool(msg.base_mode & mavutil.mavlink.MAV_MODE_FLAG_SAFETY_ARMED)
+
+    async def pump(self, period_s: float = 0.01) -> None:
+        """Read the autopilot's stream as it comes (truth must be fresh for the estimator)."""
+        while True:
+            self.poll()
+            await asyncio.sleep(period_s)
 
     def goto(self, p_enu) -> None:
         lat, lon, _ = self.truth.frame.enu_to_geodetic(np.array([p_enu[0], p_enu[1], 0.0]))
@@ -170,16 +191,21 @@ class Gcs:
 async def mission(gcs: Gcs, daemon: Daemon, timeout_s: float) -> dict:
     t0 = time.monotonic()
     while daemon.output.state.value != "tracking" and time.monotonic() - t0 < 120:
-        gcs.poll()
         await asyncio.sleep(0.1)
-    reached, gps_off_s, held, next_arm_s = 0, None, False, 0.0
-    t_start = time.monotonic()
+    reached, gps_off_s, switched_s, held, next_arm_s, external_s = 0, None, None, False, 0.0, 0.0
+    t_start = last = time.monotonic()
     while reached < len(WAYPOINTS_ENU) and time.monotonic() - t_start < timeout_s:
-        gcs.poll()
-        if (not gcs.armed or gcs.mode != ROVER_GUIDED) and gps_off_s is None and time.monotonic() > next_arm_s:
+        now = time.monotonic()
+        if daemon.output.source_set == daemon.config.mavlink.ekf_source_set_external:
+            external_s += now - last
+            if gps_off_s is not None and switched_s is None:
+                switched_s = now
+                log.info("on external navigation %.1f s after GPS off", now - gps_off_s)
+        last = now
+        if (not gcs.armed or gcs.mode != ROVER_GUIDED) and gps_off_s is None and now > next_arm_s:
             gcs.command(mavutil.mavlink.MAV_CMD_DO_SET_MODE, 1, ROVER_GUIDED)
             gcs.command(mavutil.mavlink.MAV_CMD_COMPONENT_ARM_DISARM, 1, 21196)  # SITL: force
-            next_arm_s = time.monotonic() + 2.0
+            next_arm_s = now + 2.0
         target = WAYPOINTS_ENU[reached]
         gcs.goto(target)
         T = gcs.truth.T_map_vehicle
@@ -188,11 +214,13 @@ async def mission(gcs: Gcs, daemon: Daemon, timeout_s: float) -> dict:
             log.info("waypoint %d reached", reached)
             if reached == len(WAYPOINTS_ENU) // 2 and gps_off_s is None:
                 gcs.set_param("SIM_GPS1_ENABLE", 0)
-                gps_off_s = time.monotonic()
+                gps_off_s = now
                 log.info("GPS off")
         held = held or (gps_off_s is not None and gcs.mode == ROVER_HOLD)
         await asyncio.sleep(0.2)
-    return {"waypoints_reached": reached, "gps_off_s": gps_off_s, "hold_after_gps_off": held}
+    return {"waypoints_reached": reached, "gps_off_s": gps_off_s, "hold_after_gps_off": held,
+            "mission_s": time.monotonic() - t_start, "external_nav_s": external_s,
+            "switch_delay_s": None if switched_s is None else switched_s - gps_off_s}
 
 
 async def run_loop(binary: str, defaults: list[str], timeout_s: float, sigma_m: float) -> dict:
@@ -210,9 +238,11 @@ async def run_loop(binary: str, defaults: list[str], timeout_s: float, sigma_m: 
         daemon = Daemon(config, inputs, estimator_factory=lambda name: estimator, notifier=SdNotify(""))
         stop = asyncio.Event()
         daemon_task = asyncio.create_task(daemon.run(stop))
+        pump = asyncio.create_task(gcs.pump())
         result = await mission(gcs, daemon, timeout_s)
         stop.set()
         await daemon_task
+        pump.cancel()
     finally:
         os.killpg(sitl.pid, signal.SIGTERM)
         sitl.wait(timeout=10)
