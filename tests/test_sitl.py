@@ -17,6 +17,17 @@ ROOT = Path(__file__).resolve().parents[1]
 pytestmark = pytest.mark.sitl
 
 
+def _netns_command() -> list[str]:
+    """`unshare -n` (root), else `unshare -rn` (an unprivileged user namespace); skip when neither works."""
+    errors = []
+    for cmd in (["unshare", "-n"], ["unshare", "-rn"]):
+        probe = subprocess.run([*cmd, "true"], capture_output=True)
+        if probe.returncode == 0:
+            return cmd
+        errors.append(probe.stderr.decode().strip())
+    pytest.skip(f"cannot create a network namespace: {'; '.join(errors)}")
+
+
 def _sitl_binary() -> str:
     binary = os.environ.get("ARDUPILOT_SITL")
     if not binary:
@@ -25,9 +36,6 @@ def _sitl_binary() -> str:
         pytest.skip(f"ARDUPILOT_SITL={binary} is not an executable")
     if shutil.which("unshare") is None or shutil.which("ip") is None:
         pytest.skip("unshare/ip not available for a private network namespace")
-    probe = subprocess.run(["unshare", "-n", "true"], capture_output=True)
-    if probe.returncode != 0:
-        pytest.skip(f"cannot create a network namespace: {probe.stderr.decode().strip()}")
     return binary
 
 
@@ -37,10 +45,13 @@ def test_gps_denied_mission_keeps_absolute_position(tmp_path):
     harness = (f"ip link set lo up && exec {sys.executable} -m companion.sitl.harness --ardurover {binary} "
                f"--defaults '{os.environ.get('ARDUPILOT_DEFAULTS', '')}' --out {out}")
     env = {**os.environ, "PYTHONPATH": str(ROOT)}
-    proc = subprocess.run(["unshare", "-n", "sh", "-c", harness], env=env, capture_output=True, text=True,
+    proc = subprocess.run([*_netns_command(), "sh", "-c", harness], env=env, capture_output=True, text=True,
                           timeout=900)
     assert proc.returncode == 0, proc.stderr[-4000:]
     r = json.loads(out.read_text())
+    print({k: r[k] for k in ("waypoints_reached", "mission_s", "switch_delay_s", "external_nav_after_gps_off_s",
+                             "ekf_error_after_gps_off_rms_m", "ekf_error_after_gps_off_max_m",
+                             "estimator_error_after_gps_off_rms_m", "failsafe_texts")})
     assert r["gps_off_s"] is not None, "the mission never reached the GPS-off point"
     assert r["waypoints_reached"] == r["waypoints"], r["statustexts"]
     assert r["ekf_abs_position_kept"], r["statustexts"]

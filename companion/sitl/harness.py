@@ -220,7 +220,8 @@ async def mission(gcs: Gcs, daemon: Daemon, timeout_s: float) -> dict:
         await asyncio.sleep(0.2)
     return {"waypoints_reached": reached, "gps_off_s": gps_off_s, "hold_after_gps_off": held,
             "mission_s": time.monotonic() - t_start, "external_nav_s": external_s,
-            "switch_delay_s": None if switched_s is None else switched_s - gps_off_s}
+            "switch_delay_s": None if switched_s is None else switched_s - gps_off_s,
+            "external_nav_after_gps_off_s": None if switched_s is None else time.monotonic() - switched_s}
 
 
 async def run_loop(binary: str, defaults: list[str], timeout_s: float, sigma_m: float) -> dict:
