@@ -232,6 +232,7 @@ class CoastalKissConfig(Section):
 class EstimatorConfig(Section):
     primary: Literal["coastal-kiss", "visual"] = "coastal-kiss"
     fallback: Literal["coastal-kiss", "visual", "none"] = "none"
+    recover_s: float = Field(5.0, ge=0)  # the primary, healthy again this long, is taken back from the fallback
     coastal_kiss: CoastalKissConfig = CoastalKissConfig()
 
 

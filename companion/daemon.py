@@ -377,8 +377,10 @@ class Daemon:
         self.ready_sent = False
         self.finished = asyncio.Event()
         self._stop: asyncio.Event | None = None
-        self._imu_pending: collections.deque = collections.deque(maxlen=2000)
-        self._last_good_estimate_s: float | None = None
+        self._imu_pending: collections.defaultdict = collections.defaultdict(lambda: collections.deque(maxlen=2000))
+        self._last_good_estimate_s: float | None = None  # of the active estimator
+        self._good_since_s: dict[str, float | None] = {}  # per estimator: start of its run of good estimates
+        self._last_good_s: dict[str, float] = {}  # per estimator
         self._last_data_mono_s = -np.inf
         self._last_link_tick_s = -np.inf
         self._unhealthy_since_s: float | None = None
@@ -478,6 +480,7 @@ class Daemon:
         return last is not None and self.data_now() - last < self.config.daemon.estimator_timeout_s
 
     def _update_health(self) -> None:
+        self._take_back_primary()
         healthy = self.estimator_healthy()
         self.output.set_estimator_healthy(healthy)
         now = time.monotonic()
@@ -490,6 +493,30 @@ class Daemon:
             log.warning("estimator %s unhealthy: falling back to %s", self.active, fallback)
             self._start_estimator(fallback)
             self._unhealthy_since_s = None
+
+    def _take_back_primary(self) -> None:
+        """Back to the primary once it has delivered good estimates for estimator.recover_s on end. It
+        kept running on the scans meanwhile, so it is not re-initialised; the propagator counts the
+        change of estimator as a reset."""
+        primary, now = self.config.estimator.primary, self.data_now()
+        since = self._good_since_s.get(primary)
+        if self.active == primary or since is None or primary not in self.workers:
+            return
+        fresh = now - self._last_good_s[primary] < self.config.daemon.estimator_timeout_s
+        if fresh and now - since >= self.config.estimator.recover_s:
+            log.warning("estimator %s healthy again for %.1f s: switching back from %s", primary, now - since,
+                        self.active)
+            self.active = primary
+            self.counters["estimator_taken_back"] += 1
+
+    def _track_health(self, name: str, t_s: float, good: bool) -> None:
+        if not good:
+            self._good_since_s[name] = None
+            return
+        gap_s = t_s - self._last_good_s.get(name, -np.inf)
+        if self._good_since_s.get(name) is None or gap_s > self.config.daemon.estimator_timeout_s:
+            self._good_since_s[name] = t_s
+        self._last_good_s[name] = t_s
 
     def _make_worker(self, name: str) -> EstimatorWorker:
         if self.estimator_factory is not None:
@@ -535,7 +562,8 @@ class Daemon:
         self.counters[kind] += 1
         if isinstance(m, ImuSample):
             self.propagator.add_imu(m)
-            self._imu_pending.append(m)
+            for name in self.workers:
+                self._imu_pending[name].append(m)
         elif isinstance(m, LidarScan):
             self._on_scan(m)
         # camera frames and the IMU's own attitude are counted; no estimator here consumes them yet
@@ -545,6 +573,12 @@ class Daemon:
         if worker is None:
             self.counters["scan_no_estimator"] += 1
             return
+        self._feed(worker, scan)
+        primary = self.workers.get(self.config.estimator.primary)
+        if primary is not None and primary is not worker and primary.initialized:
+            self._feed(primary, scan)  # it keeps running behind the fallback, to be taken back when it recovers
+
+    def _feed(self, worker: EstimatorWorker, scan: LidarScan) -> None:
         if worker.busy:
             self.counters["scan_dropped_busy"] += 1
             return
@@ -555,9 +589,9 @@ class Daemon:
                 return
             worker.submit("initialize", scan.t_s, T0).add_done_callback(self._log_failure)
             worker.initialized = True
-            self._imu_pending.clear()
+            self._imu_pending[worker.name].clear()
             return
-        imu, self._imu_pending = list(self._imu_pending), collections.deque(maxlen=2000)
+        imu = list(self._imu_pending.pop(worker.name, ()))
         future = worker.submit("scan", imu, scan)
         future.add_done_callback(lambda f, w=worker: self._on_estimates(w, f))
 
@@ -579,10 +613,12 @@ class Daemon:
         if future.exception() is not None:
             self.counters["estimator_errors"] += 1
             log.error("estimator %s failed on a scan: %r", worker.name, future.exception())
-            return
-        if worker.name != self.active:
+            self._good_since_s[worker.name] = None
             return
         for estimate in future.result() or []:
+            self._track_health(worker.name, estimate.t_s, estimate.quality > 0)
+            if worker.name != self.active:
+                continue
             if estimate.quality <= 0:
                 self.counters["estimate_untrusted"] += 1
                 continue

@@ -132,6 +132,24 @@ def test_lost_estimator_stops_output_and_fallback_resets():
     assert rules.samples[-1].reset_counter >= 1
 
 
+def test_recovered_primary_is_taken_back_from_the_fallback():
+    primary = TruthEstimator(ARC.T_map_vehicle, lost_from_s=2.0, lost_to_s=6.5)
+    fallback = TruthEstimator(ARC.T_map_vehicle, name="visual", jump_at_s=0.0, jump_m=5.0)  # frame 5 m off
+    code, daemon, rules = run_daemon(10.0, {"coastal-kiss": primary, "visual": fallback},
+                                     config_changes={"estimator": {"fallback": "visual", "recover_s": 1.0}},
+                                     gps=False)
+    assert code == 0 and rules.violations == {}
+    assert daemon.active == "coastal-kiss" and daemon.counters["estimator_taken_back"] == 1
+    assert primary.initialized_at[0] < 1.0  # it kept running behind the fallback: never re-initialised
+    assert daemon.propagator.resets["estimator_change"] == 2  # to the fallback and back, each with a reset
+    t_back = next(t for t, T, q in daemon.output_log if t > 6.0 and abs(T[0, 3] - ARC.T_map_vehicle(t)[0, 3]) < 1.0)
+    assert 7.3 <= t_back <= 8.5  # after recover_s of good estimates from 6.5 s
+    last = rules.samples[-1]
+    t = last.usec * 1e-6 - daemon.clock_offset_s
+    lat, lon, alt = LocalFrame(HOME).enu_to_geodetic(ARC.T_map_vehicle(t)[:3, 3])
+    assert np.linalg.norm((last.p_ned_m - LocalFrame(rules.origin).geodetic_to_ned(lat, lon, alt))[:2]) < 0.3
+
+
 def test_estimator_crash_is_counted_and_output_degrades_to_lost():
     class Crashing(TruthEstimator):
         def add_scan(self, scan):
