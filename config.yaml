@@ -39,6 +39,7 @@ sensors:
 estimator:
   primary: coastal-kiss        # coastal-kiss | visual
   fallback: none               # used while the primary is unhealthy: coastal-kiss | visual | none
+  recover_s: 5.0               # the primary, healthy again this long, takes over back from the fallback
   coastal_kiss:                # LiDAR estimator; every stage's parameters: `companion config check`
     mode: coastal-kiss         # kiss-icp (odometry only) | water-plane | coastal-kiss (full)
     pose_factor_every: 10      # scans between full SE(3) coastal pose factors (water plane + map)

@@ -9,10 +9,10 @@ coastline offshore of the home position, switches the simulated GPS off halfway
 and absolute-position flags, the EKF's horizontal error against SIM_STATE truth (lat_int/lon_int),
 and the estimator's own error.
 
-The estimator here is `NoisyTruth`: the SITL truth plus time-correlated noise of a chosen size, so the
-loop tests what the autopilot makes of our output for an estimator of known error (the Coastal-KISS
-estimator runs on simulated LiDAR in the daemon's other inputs; sensor synthesis for the SITL
-vehicle's own trajectory is not wired here).
+The estimator here is `NoisyTruth`: the SITL truth plus time-correlated position noise of a chosen
+size and an odometry-like velocity, so the loop tests what the autopilot makes of our output for an
+estimator of known error (sensor synthesis for the SITL vehicle's own trajectory, which would put
+Coastal-KISS itself in the loop, is not wired here).
 """
 from __future__ import annotations
 
