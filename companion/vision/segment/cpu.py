@@ -130,26 +130,67 @@ def changepoint(x: np.ndarray, var_floor: float = 1.0) -> np.ndarray:
     return b[np.argmin(cost, axis=1)]
 
 
-def sky_changepoint(x: np.ndarray, var_floor: float = 1.0) -> np.ndarray:
-    """Like `changepoint`, but the upper segment is a linear ramp (the sky brightens smoothly towards
-    the horizon) and the lower one Gaussian: the split where the smooth sky ends."""
+def _linear_fit_variance(s_x, s_xt, s_xx, s_t, s_tt, m, var_floor):
+    """Per-channel residual variance of a least-squares line through m samples from their sums."""
+    sxx_c = s_xx - s_x**2 / m
+    stt_c = np.maximum(s_tt - s_t**2 / m, 1e-9)
+    sxt_c = s_xt - s_t * s_x / m
+    return np.maximum((sxx_c - sxt_c**2 / stt_c) / m, var_floor)
+
+
+def ramp_changepoint(x: np.ndarray, var_floor: float = 1.0) -> np.ndarray:
+    """Like `changepoint`, but each segment is a linear ramp with its own residual variance: the sky
+    brightens smoothly towards the horizon and the water darkens away from it (the Fresnel
+    reflectance falls as the ray steepens), so a constant-mean model of either side would pull the
+    split into the ramp. Returns the split b in [3, k-3] (rows above it) per row of x (n, k, c)."""
     n, k, _ = x.shape
     t = np.arange(k, dtype=float)[None, :, None]
-    c = lambda a: np.cumsum(a, axis=1)  # noqa: E731
-    s_x, s_xt, s_xx = c(x), c(x * t), c(x**2)
-    s_t, s_tt = np.cumsum(t, axis=1), np.cumsum(t**2, axis=1)
+    sums = [np.cumsum(a, axis=1) for a in (x, x * t, x**2, np.broadcast_to(t, x.shape), np.broadcast_to(t**2, x.shape))]
     b = np.arange(3, k - 2)  # rows above the split
-    i = b - 1
-    m = b[None, :, None].astype(float)
-    sxx_c = s_xx[:, i] - s_x[:, i] ** 2 / m
-    stt_c = s_tt[:, i] - s_t[:, i] ** 2 / m
-    sxt_c = s_xt[:, i] - s_t[:, i] * s_x[:, i] / m
-    var_up = np.maximum((sxx_c - sxt_c**2 / stt_c) / m, var_floor)
-    n_dn = (k - b)[None, :, None].astype(float)
-    dn1, dn2 = s_x[:, -1:] - s_x[:, i], s_xx[:, -1:] - s_xx[:, i]
-    var_dn = np.maximum(dn2 / n_dn - (dn1 / n_dn) ** 2, var_floor)
-    cost = (m * np.log(var_up) + n_dn * np.log(var_dn)).sum(axis=2)
+    m_up = b[None, :, None].astype(float)
+    m_dn = (k - b)[None, :, None].astype(float)
+    up = [s[:, b - 1] for s in sums]
+    dn = [s[:, -1:] - u for s, u in zip(sums, up)]
+    var_up = _linear_fit_variance(*up, m_up, var_floor)
+    var_dn = _linear_fit_variance(*dn, m_dn, var_floor)
+    cost = (m_up * np.log(var_up) + m_dn * np.log(var_dn)).sum(axis=2)
     return b[np.argmin(cost, axis=1)]
+
+
+def snap_to_edge(image_bgr: np.ndarray, curve: np.ndarray, valid: np.ndarray, radius: int,
+                 along_px: int = 48, step_rows: int = 2) -> np.ndarray:
+    """Move a boundary curve (first water row per column) onto the colour edge next to it.
+
+    The Lab samples across the curve (rows round(curve) + j, |j| <= radius) of the valid columns are
+    pooled along the curve over `along_px` neighbouring valid columns: a real edge is coherent along
+    the curve, while wave ripples and cloud texture are not. In each column the edge is the split with
+    the largest two-sample statistic |mean above - mean below|^2 / (var above + var below) of the
+    `step_rows` rows either side (sub-pixel by a parabola through the peak): the step from the smooth
+    sky to the water beats the stronger but noisier ripple edges further down."""
+    height = image_bgr.shape[0]
+    cols = np.nonzero(valid)[0]
+    if len(cols) == 0:
+        return curve
+    offsets = np.arange(-radius - step_rows, radius + step_rows)
+    base = np.round(curve[cols]).astype(int)
+    rows = np.clip(base[:, None] + offsets[None, :], 0, height - 1)
+    lab = cv2.cvtColor(image_bgr[rows, cols[:, None]].astype(np.float32) / 255.0, cv2.COLOR_BGR2Lab)
+    size = min(along_px, len(cols))
+    m1, m2 = (uniform_filter1d(a, size=size, axis=0, mode="nearest") for a in (lab, lab**2))
+    c1, c2 = (np.concatenate([np.zeros((len(cols), 1, 3)), np.cumsum(m, axis=1)], axis=1) for m in (m1, m2))
+    split = np.arange(step_rows, len(offsets) - step_rows + 1)  # profile rows above the edge
+    side = lambda c, a, b: (c[:, b] - c[:, a]) / step_rows  # noqa: E731  mean over rows [a, b)
+    mean_up, mean_dn = side(c1, split - step_rows, split), side(c1, split, split + step_rows)
+    var_up = side(c2, split - step_rows, split) - mean_up**2
+    var_dn = side(c2, split, split + step_rows) - mean_dn**2
+    jump = ((mean_up - mean_dn) ** 2).sum(axis=2) / ((var_up + var_dn).sum(axis=2) + 1.0)  # (columns, splits)
+    k = np.clip(np.argmax(jump, axis=1), 1, len(split) - 2)
+    j0, j1, j2 = (jump[np.arange(len(cols)), k + d] for d in (-1, 0, 1))
+    curvature = j0 - 2 * j1 + j2
+    sub = np.clip(0.5 * (j0 - j2) / np.where(curvature < 0, curvature, -np.inf), -0.5, 0.5)
+    out = curve.copy()
+    out[cols] = base + offsets[0] + split[k] + sub
+    return out
 
 
 class CpuSegmenter(Segmenter):
@@ -316,7 +357,7 @@ class CpuSegmenter(Segmenter):
         horizon = has_water & ~land_band
         sampled = horizon & (np.arange(len(w_ref)) % 4 == 0)  # the curve fit below fills the others in
         shifted = self._refine_one(image_bgr, w_ref - 0.5 * (up - down), int(0.5 * (up + down)), sampled,
-                                   split=sky_changepoint)
+                                   split=ramp_changepoint)
         w_ref = np.where(horizon, self._smooth_horizon(image_bgr, shifted, sampled, horizon, half), w_ref)
         s_ref = self._refine_one(image_bgr, s_full, half, land_band & (s_full > 0.5), highest_row=w_ref - 1)
         s_ref = np.where(land_band, np.minimum(s_ref, w_ref), w_ref)
@@ -346,7 +387,7 @@ class CpuSegmenter(Segmenter):
         inliers = np.abs(np.polyval(best, u) - rows[cols]) < 3.0
         coef = np.polyfit(u[inliers], rows[cols][inliers], 2)
         curve = np.polyval(coef, (all_cols - cols.mean()) / max(1.0, cols.std()))
-        return self._refine_one(image_bgr, curve, max(2, half // 3), horizon)
+        return snap_to_edge(image_bgr, curve, horizon, radius=max(4, half // 2))
 
     @staticmethod
     def _refine_one(image_bgr, boundary, half, valid, lowest_row=None, highest_row=None, split=changepoint) -> np.ndarray:
