@@ -90,10 +90,13 @@ def positions(rows: np.ndarray, cols: np.ndarray, height: int, width: int) -> np
     return np.column_stack([yy.ravel(), xx.ravel()])
 
 
-def column_layers(ll: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    """Exact per-column maximum-likelihood split into sky [0, s), land [s, w), water [w, h).
+def column_layers(ll: np.ndarray, jump_cost: float = 0.0, break_cost: float = np.inf) -> tuple[np.ndarray, np.ndarray]:
+    """Maximum-likelihood split of every column into sky [0, s), land [s, w), water [w, h).
 
     ll: (3, h, w) log-likelihoods in layer order sky, land, water. Returns s, w (w,) int, s <= w.
+    With jump_cost > 0 the water boundary is one curve across the columns (Viterbi): a step of n rows
+    between neighbouring columns costs min(jump_cost * n, break_cost) (the waterline is continuous,
+    except where a nearer shore occludes a farther one); the sky boundary is then the best per column.
     """
     _, h, width = ll.shape
     prefix = np.zeros((3, h + 1, width))
@@ -101,10 +104,31 @@ def column_layers(ll: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     a = prefix[_SKY] - prefix[_LAND]  # (h+1, w): gain of sky over land above row s
     best_a = np.maximum.accumulate(a, axis=0)
     total = best_a + prefix[_LAND] + prefix[_WATER][-1] - prefix[_WATER]
-    w = np.argmax(total, axis=0)
+    w = np.argmax(total, axis=0) if jump_cost <= 0 else _smooth_argmax(total, jump_cost, break_cost)
     rows = np.arange(h + 1)[:, None]
     s = np.argmax(np.where(rows <= w, a, -np.inf), axis=0)
     return s, w
+
+
+def _smooth_argmax(score: np.ndarray, jump_cost: float, break_cost: float) -> np.ndarray:
+    """Rows r_c maximising sum_c score[r_c, c] - sum_c min(jump_cost |r_c - r_c+1|, break_cost)
+    (Viterbi; the L1 part of each transition by two running maxima, O(rows) per column)."""
+    n, width = score.shape
+    ramp = jump_cost * np.arange(n)
+    values = np.empty((width, n))
+    value = score[:, 0]
+    values[0] = value
+    for c in range(1, width):
+        from_above = np.maximum.accumulate(value + ramp) - ramp  # best from rows r' <= r
+        from_below = np.maximum.accumulate((value - ramp)[::-1])[::-1] + ramp  # from rows r' >= r
+        value = np.maximum(np.maximum(from_above, from_below), value.max() - break_cost) + score[:, c]
+        values[c] = value
+    out = np.empty(width, dtype=int)
+    out[-1] = int(np.argmax(value))
+    for c in range(width - 1, 0, -1):
+        step = np.minimum(np.abs(ramp - ramp[out[c]]), break_cost)
+        out[c - 1] = int(np.argmax(values[c - 1] - step))
+    return out
 
 
 def layer_masks(s: np.ndarray, w: np.ndarray, height: int) -> tuple[np.ndarray, np.ndarray]:
@@ -236,21 +260,25 @@ class CpuSegmenter(Segmenter):
         iterations = self.config.warm_em_iterations if warm else self.config.em_iterations
         present = {_SKY: True, _LAND: True, _WATER: True}
         for _ in range(iterations):
-            s, w = column_layers(self._log_likelihoods(models, x, y, shape, present))
+            s, w = self._column_layers(self._log_likelihoods(models, x, y, shape, present))
             models = self._refit(models, x, y, s, w, work_h)
         present = self._plausible(models, s, w, work_h)
         if not all(present.values()):  # drop the implausible layers and settle the others once more
-            s, w = column_layers(self._log_likelihoods(models, x, y, shape, present))
+            s, w = self._column_layers(self._log_likelihoods(models, x, y, shape, present))
             models = self._refit(models, x, y, s, w, work_h)
         for layer, name in ((_WATER, "no_water"), (_SKY, "no_sky"), (_LAND, "no_land")):
             self.counters[name] += not present[layer]
         self.models = models if all(present.values()) else None
         ll = self._log_likelihoods(models, x, y, shape, present)
         if not all(present.values()):
-            return column_layers(ll)
+            return self._column_layers(ll)
         b_star = x[:, 2].reshape(shape)
         ll[_LAND] += self._warmth_prior(b_star, models)
-        return self._drop_cool_land(ll, b_star, *column_layers(ll), models)
+        return self._drop_cool_land(ll, b_star, *self._column_layers(ll), models)
+
+    def _column_layers(self, ll) -> tuple[np.ndarray, np.ndarray]:
+        """The final split: the water boundary one curve across the columns."""
+        return column_layers(ll, self.config.boundary_jump_cost, self.config.boundary_break_cost)
 
     def _initial_models(self, x, y, work_h) -> list[Gaussian]:
         """Sky from the top rows, water from the bottom rows (the pixels of both that look like sky /
