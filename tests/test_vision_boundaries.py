@@ -1,0 +1,96 @@
+"""CPU segmenter boundaries: the sea horizon on the sky-water step when the water darkens and roughens
+below it (as the simulator and real seas render it), and the waterline as one curve across columns."""
+from __future__ import annotations
+
+import cv2
+import numpy as np
+
+from companion.config import HorizonConfig, SegmenterConfig
+from companion.vision.boundary import HORIZON, extract_boundary
+from companion.vision.camera_model import pinhole_camera
+from companion.vision.horizon import HorizonEstimator, horizon_dip_rad
+from companion.vision.segment.cpu import _smooth_argmax, column_layers
+from companion.vision.segment.base import get_segmenter
+from companion.vision.synthetic import level_rays
+
+CAMERA = pinhole_camera(960, 600, 560.0, dist=(-0.2, 0.05, 1e-4, -2e-4))
+
+
+def graded_sea(roll_rad: float, pitch_rad: float, height_m: float, seed: int = 0) -> tuple[np.ndarray, np.ndarray]:
+    """Sky brightening towards the horizon; below it water a step darker that keeps darkening with
+    the depression angle (falling Fresnel reflectance) under ripples that grow towards the camera.
+    Returns (image BGR, first water row per column)."""
+    rays = level_rays(CAMERA, roll_rad, pitch_rad)
+    elevation = np.arctan2(rays[..., 2], np.hypot(rays[..., 0], rays[..., 1]))
+    below = -elevation - horizon_dip_rad(height_m)  # rad below the sea horizon (> 0: water)
+    water = below > 0
+    deg = np.degrees(np.abs(below))[..., None]
+    rng = np.random.default_rng(seed)
+    sky = np.array([200.0, 185.0, 170.0]) - 3.0 * deg
+    ripple = cv2.GaussianBlur(rng.normal(0, 1, water.shape), (0, 0), 1.0)[..., None] * np.minimum(30.0, 15.0 * deg)
+    sea = np.array([190.0, 175.0, 160.0]) - 25.0 * np.minimum(deg, 3.0) + ripple
+    image = np.where(water[..., None], sea, sky) + rng.normal(0, 1.5, water.shape + (3,))
+    return np.clip(image, 0, 255).astype(np.uint8), np.argmax(water, axis=0)
+
+
+def test_sea_horizon_on_the_step_not_inside_the_darkening_water():
+    """A constant-colour water model pulls the split several px into the darkening water (a pitch
+    bias of -0.3..-0.5 deg on the simulator frames); the edge is where the smooth sky ends."""
+    roll, pitch, height_m = np.radians(3.0), np.radians(-2.0), 2.0
+    image, first_water = graded_sea(roll, pitch, height_m)
+    labels = get_segmenter(SegmenterConfig()).segment(image)
+    boundary = extract_boundary(labels)
+    horizon = boundary.select(HORIZON)
+    assert len(horizon.cols) > 900
+    row_err = horizon.rows - (first_water[horizon.cols] - 0.5)  # truth: edge between the two rows
+    assert abs(np.median(row_err)) <= 0.5 and np.percentile(np.abs(row_err), 95) <= 1.5
+    est = HorizonEstimator(HorizonConfig(), CAMERA, height_m).estimate(boundary)
+    assert est.valid, est.reason
+    assert abs(np.degrees(est.pitch_rad - pitch)) < 0.06 and abs(np.degrees(est.roll_rad - roll)) < 0.06
+
+
+def _brute_force_path(score: np.ndarray, jump_cost: float, break_cost: float) -> np.ndarray:
+    n, width = score.shape
+    r = np.arange(n)
+    penalty = np.minimum(jump_cost * np.abs(r[:, None] - r[None, :]), break_cost)
+    value, back = score[:, 0].copy(), np.zeros((width, n), int)
+    for c in range(1, width):
+        cand = value[None, :] - penalty
+        back[c] = np.argmax(cand, axis=1)
+        value = cand[r, back[c]] + score[:, c]
+    path = np.zeros(width, int)
+    path[-1] = np.argmax(value)
+    for c in range(width - 1, 0, -1):
+        path[c - 1] = back[c, path[c]]
+    return path
+
+
+def _objective(score, path, jump_cost, break_cost) -> float:
+    steps = np.minimum(jump_cost * np.abs(np.diff(path)), break_cost)
+    return float(score[path, np.arange(score.shape[1])].sum() - steps.sum())
+
+
+def test_smooth_waterline_is_the_optimal_path():
+    rng = np.random.default_rng(3)
+    for _ in range(5):
+        score = rng.normal(0, 4, (41, 60)).cumsum(axis=0)
+        fast = _smooth_argmax(score, 1.0, 15.0)
+        best = _brute_force_path(score, 1.0, 15.0)
+        assert abs(_objective(score, fast, 1.0, 15.0) - _objective(score, best, 1.0, 15.0)) < 1e-9
+
+
+def test_waterline_one_curve_across_columns_but_occlusion_steps_stay():
+    """Columns whose pixels wrongly favour land for 20 rows below the waterline (wave shadow, dark
+    rock reflections) follow the coast when the step cost exceeds their gain; a headland that really
+    steps the waterline 30 rows over a run of columns is kept."""
+    h, width = 100, 80
+    rows = np.arange(h)[:, None]
+    coast = np.where(np.arange(width) < 50, 50, 20)  # occlusion step at column 50
+    truth = np.where(rows < 10, 0, np.where(rows < coast, 1, 2))  # sky / land / water layers
+    ll = np.stack([np.where(truth == k, 0.0, -1.0) for k in range(3)])
+    for col in (12, 30):  # isolated columns: land-like water in rows [50, 70)
+        ll[1, 50:70, col], ll[2, 50:70, col] = 0.0, -1.0
+    _, w_free = column_layers(ll)
+    _, w_smooth = column_layers(ll, jump_cost=1.0, break_cost=15.0)
+    assert w_free[12] == 70 and w_free[30] == 70
+    assert np.array_equal(w_smooth, coast)
