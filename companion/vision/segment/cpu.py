@@ -71,6 +71,7 @@ class Gaussian:
 
 # variance floors: Lab units^2 and texture (log) units^2
 _VAR_FLOOR = np.array([4.0, 1.0, 1.0, 0.01])
+_LAND_RIDGE = 1e9
 
 
 def features(image_bgr: np.ndarray, work_size: tuple[int, int]) -> np.ndarray:
@@ -259,8 +260,11 @@ class CpuSegmenter(Segmenter):
         models = self.models if warm else self._initial_models(x, y, work_h)
         iterations = self.config.warm_em_iterations if warm else self.config.em_iterations
         present = {_SKY: True, _LAND: True, _WATER: True}
+        b_star = x[:, 2].reshape(shape)
         for _ in range(iterations):
-            s, w = self._column_layers(self._log_likelihoods(models, x, y, shape, present))
+            ll = self._log_likelihoods(models, x, y, shape, present)
+            ll[_LAND] += self._warmth_prior(b_star, models)
+            s, w = self._column_layers(ll)
             models = self._refit(models, x, y, s, w, work_h)
         present = self._plausible(models, s, w, work_h)
         if not all(present.values()):  # drop the implausible layers and settle the others once more
@@ -272,12 +276,11 @@ class CpuSegmenter(Segmenter):
         ll = self._log_likelihoods(models, x, y, shape, present)
         if not all(present.values()):
             return self._column_layers(ll)
-        b_star = x[:, 2].reshape(shape)
         ll[_LAND] += self._warmth_prior(b_star, models)
         return self._drop_cool_land(ll, b_star, *self._column_layers(ll), models)
 
     def _column_layers(self, ll) -> tuple[np.ndarray, np.ndarray]:
-        """The final split: the water boundary one curve across the columns."""
+        """The layer split with the water boundary one curve across the columns."""
         return column_layers(ll, self.config.boundary_jump_cost, self.config.boundary_break_cost)
 
     def _initial_models(self, x, y, work_h) -> list[Gaussian]:
@@ -293,7 +296,7 @@ class CpuSegmenter(Segmenter):
         water_like = bottom & (x[:, 2] <= cfg.max_water_b)
         bottom = water_like if water_like.sum() >= 30 else bottom
         warm = between & (x[:, 2] >= np.percentile(x[between, 2], 85))
-        land = Gaussian.fit(x[warm], y[warm], _VAR_FLOOR)
+        land = Gaussian.fit(x[warm], y[warm], _VAR_FLOOR, ridge=_LAND_RIDGE)
         land.cov *= 2.0
         return [Gaussian.fit(x[top], y[top], _VAR_FLOOR), land, Gaussian.fit(x[bottom], y[bottom], _VAR_FLOOR)]
 
@@ -316,9 +319,10 @@ class CpuSegmenter(Segmenter):
         rows = np.arange(h)[:, None]
         masks = [rows < s - 1, (rows >= s + 1) & (rows < w - 1), rows >= w + 1]
         refit = []
-        for model, mask in zip(models, masks):
+        for layer, (model, mask) in enumerate(zip(models, masks)):
             keep = mask.ravel()
-            refit.append(Gaussian.fit(x[keep], y[keep], _VAR_FLOOR) if keep.sum() >= 20 else model)
+            ridge = _LAND_RIDGE if layer == _LAND else 1.0
+            refit.append(Gaussian.fit(x[keep], y[keep], _VAR_FLOOR, ridge) if keep.sum() >= 20 else model)
         return refit
 
     def _warmth_prior(self, b_star, models) -> np.ndarray:
