@@ -327,9 +327,9 @@ class CpuSegmenter(Segmenter):
 
     def _warmth_prior(self, b_star, models) -> np.ndarray:
         """Log prior of land per pixel: land is warmer (Lab b*) than sky and water; pixels that are
-        not (bright far water, haze) pay a Gaussian penalty (1.5 b* units per sigma)."""
+        not (bright far water, haze) pay a Gaussian penalty (1 b* unit per sigma)."""
         reference = max(models[_SKY].pixel_mean[2], models[_WATER].pixel_mean[2]) + self.config.min_land_warmth
-        return -0.5 * (np.maximum(0.0, reference - b_star) / 1.5) ** 2
+        return -0.5 * (np.maximum(0.0, reference - b_star) / 1.0) ** 2
 
     def _drop_cool_land(self, ll, b_star, s, w, models) -> tuple[np.ndarray, np.ndarray]:
         """Columns whose land layer is not warmer (Lab b*) than sky and water hold a band of far
