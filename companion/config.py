@@ -254,6 +254,8 @@ class CpuSegmenterConfig(Section):
     horizon_search: float = Field(0.35, ge=0, le=0.5)  # height fraction above the layer split searched for a horizon
     boundary_jump_cost: float = Field(1.0, ge=0)  # log-likelihood per work row of waterline step between columns (0: independent columns)
     boundary_break_cost: float = Field(15.0, gt=0)  # most a step costs (occlusion edges)
+    land_colour_min_b: float = 3.0  # Lab b* from which a pixel is land-coloured (sky and water are blue to grey)
+    land_colour_loglik: float = -20.0  # least land log-likelihood (Gaussian units) of a land-coloured pixel
 
 
 class GroundedSam2Config(Section):

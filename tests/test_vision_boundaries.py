@@ -11,7 +11,8 @@ from companion.vision.camera_model import pinhole_camera
 from companion.vision.horizon import HorizonEstimator, horizon_dip_rad
 from companion.vision.segment.cpu import _smooth_argmax, column_layers
 from companion.vision.segment.base import get_segmenter
-from companion.vision.synthetic import level_rays
+from companion.vision.segment.base import LAND
+from companion.vision.synthetic import level_rays, render_scene
 
 CAMERA = pinhole_camera(960, 600, 560.0, dist=(-0.2, 0.05, 1e-4, -2e-4))
 
@@ -94,3 +95,20 @@ def test_waterline_one_curve_across_columns_but_occlusion_steps_stay():
     _, w_smooth = column_layers(ll, jump_cost=1.0, break_cost=15.0)
     assert w_free[12] == 70 and w_free[30] == 70
     assert np.array_equal(w_smooth, coast)
+
+
+def test_dark_rock_at_the_waterline_is_land():
+    """A band of dark grey-brown rock (Lab b* about +5) between vegetation and rippled water: far from
+    the vegetation colour, yet no daylight water is yellowish, so the waterline is the rock's foot."""
+    height_m, wall_x_m = 2.0, 40.0
+    image, truth = render_scene(CAMERA, 0.0, np.radians(1.0), height_m, wall_x_m=wall_x_m, seed=2)
+    rays = level_rays(CAMERA, 0.0, np.radians(1.0))
+    with np.errstate(divide="ignore", invalid="ignore"):
+        z_at_wall_m = height_m + wall_x_m * rays[..., 2] / rays[..., 0]
+    rock = (truth == LAND) & (z_at_wall_m < 2.0)
+    rng = np.random.default_rng(5)
+    image[rock] = np.clip(np.array([50.0, 60.0, 72.0]) + rng.normal(0, 6, (rock.sum(), 3)), 0, 255).astype(np.uint8)
+    assert rock.sum() > 960 * 15  # a band about 20 rows tall
+    labels = get_segmenter(SegmenterConfig()).segment(image)
+    err = np.abs(extract_boundary(labels).rows_by_column() - extract_boundary(truth).rows_by_column())
+    assert np.nanmedian(err) <= 1.0 and np.nanpercentile(err, 95) <= 3.0

@@ -303,6 +303,11 @@ class CpuSegmenter(Segmenter):
     def _log_likelihoods(self, models, x, y, shape, present: dict[int, bool]) -> np.ndarray:
         ll = np.stack([m.log_likelihood(x, y).reshape(shape) for m in models])
         ll = np.maximum(ll, -50.0)  # outliers (sparkles, masts) cost a bounded amount
+        # land is heterogeneous (vegetation, sand, dark rock, soil) and one Gaussian fits only the
+        # bulk of it, but daylight sky and water are blue to grey: a yellowish pixel the land
+        # model does not explain (dark rock at the waterline) still is at least this likely land
+        land_coloured = x[:, 2].reshape(shape) >= self.config.land_colour_min_b
+        ll[_LAND] = np.where(land_coloured, np.maximum(ll[_LAND], self.config.land_colour_loglik), ll[_LAND])
         for k in range(3):
             ll[k] = cv2.blur(ll[k], (3, 3))
         margin = int(round(self.config.geometry_margin * shape[0]))
