@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import cv2
 import numpy as np
+import pytest
 
 from companion.config import HorizonConfig, SegmenterConfig
 from companion.vision.boundary import HORIZON, extract_boundary
@@ -11,7 +12,7 @@ from companion.vision.camera_model import pinhole_camera
 from companion.vision.horizon import HorizonEstimator, horizon_dip_rad
 from companion.vision.segment.cpu import _smooth_argmax, column_layers
 from companion.vision.segment.base import get_segmenter
-from companion.vision.segment.base import LAND
+from companion.vision.segment.base import LAND, WATER
 from companion.vision.synthetic import level_rays, render_scene
 
 CAMERA = pinhole_camera(960, 600, 560.0, dist=(-0.2, 0.05, 1e-4, -2e-4))
@@ -97,18 +98,27 @@ def test_waterline_one_curve_across_columns_but_occlusion_steps_stay():
     assert np.array_equal(w_smooth, coast)
 
 
-def test_dark_rock_at_the_waterline_is_land():
-    """A band of dark grey-brown rock (Lab b* about +5) between vegetation and rippled water: far from
-    the vegetation colour, yet no daylight water is yellowish, so the waterline is the rock's foot."""
+@pytest.mark.parametrize("foot_bgr, foot_top_m, water_bgr", [
+    ((50.0, 60.0, 72.0), 2.0, None),  # dark rock under vegetation, deep blue water
+    ((125.0, 150.0, 160.0), 0.6, (160.0, 150.0, 140.0)),  # thin beach over bright far water
+], ids=["dark-rock", "thin-beach"])
+def test_waterline_at_the_foot_of_rock_or_beach(foot_bgr, foot_top_m, water_bgr):
+    """A band of dark grey-brown rock (Lab b* about +5: far from the vegetation colour, yet no
+    daylight water is yellowish) or a thin sand beach above bright water (the vegetation-sand edge
+    is stronger than the sand-water one) at the foot of the land: the waterline is the foot of the
+    band, not its top."""
     height_m, wall_x_m = 2.0, 40.0
     image, truth = render_scene(CAMERA, 0.0, np.radians(1.0), height_m, wall_x_m=wall_x_m, seed=2)
     rays = level_rays(CAMERA, 0.0, np.radians(1.0))
     with np.errstate(divide="ignore", invalid="ignore"):
         z_at_wall_m = height_m + wall_x_m * rays[..., 2] / rays[..., 0]
-    rock = (truth == LAND) & (z_at_wall_m < 2.0)
+    foot = (truth == LAND) & (z_at_wall_m < foot_top_m)
     rng = np.random.default_rng(5)
-    image[rock] = np.clip(np.array([50.0, 60.0, 72.0]) + rng.normal(0, 6, (rock.sum(), 3)), 0, 255).astype(np.uint8)
-    assert rock.sum() > 960 * 15  # a band about 20 rows tall
+    if water_bgr is not None:
+        water = truth == WATER
+        image[water] = np.clip(np.array(water_bgr) + rng.normal(0, 8, (water.sum(), 1)), 0, 255).astype(np.uint8)
+    image[foot] = np.clip(np.array(foot_bgr) + rng.normal(0, 6, (foot.sum(), 3)), 0, 255).astype(np.uint8)
+    assert foot.sum() > 960 * 6  # a band 7-20 rows tall
     labels = get_segmenter(SegmenterConfig()).segment(image)
     err = np.abs(extract_boundary(labels).rows_by_column() - extract_boundary(truth).rows_by_column())
     assert np.nanmedian(err) <= 1.0 and np.nanpercentile(err, 95) <= 3.0

@@ -58,6 +58,10 @@ class Gaussian:
     def _predict(coef: np.ndarray, q: np.ndarray) -> np.ndarray:
         return coef[0] + q @ coef[1:]
 
+    def marginal(self, dims: int) -> Gaussian:
+        """The model of the first `dims` features."""
+        return Gaussian(self.coef[:, :dims], self.cov[:dims, :dims], self.pixel_mean[:dims])
+
     def mean(self, q: np.ndarray) -> np.ndarray:
         """Mean feature vector(s) at positions q (..., 2)."""
         return self._predict(self.coef, np.asarray(q, dtype=float))
@@ -242,19 +246,19 @@ class CpuSegmenter(Segmenter):
         work_w = min(self.config.work_width_px, width)
         work_h = max(8, round(height * work_w / width))
         x = features(image_bgr, (work_w, work_h)).reshape(work_h * work_w, -1).astype(np.float64)
-        s, w = self._layers(x, positions(np.arange(work_h), np.arange(work_w), work_h, work_w), (work_h, work_w))
+        s, w, models = self._layers(x, positions(np.arange(work_h), np.arange(work_w), work_h, work_w), (work_h, work_w))
         s_full, w_full = self._upsample(s, w, work_h, height, width)
         if self.config.refine_boundaries:
             half = int(np.ceil(3.0 * height / work_h))
-            s_full, w_full = self._refine(image_bgr, s_full, w_full, half)
+            s_full, w_full = self._refine(image_bgr, s_full, w_full, half, models)
         sky, water = layer_masks(s_full, w_full, height)
         return labels_from_water_sky(water, sky, self.strip_max_px)
 
     # ----- class models and layers at the working resolution -------------------------------------
 
-    def _layers(self, x, y, shape) -> tuple[np.ndarray, np.ndarray]:
+    def _layers(self, x, y, shape) -> tuple[np.ndarray, np.ndarray, list[Gaussian]]:
         """Per work column the sky end s and water start w: EM over the layer split, then the layers
-        the frame really has, a land-warmth prior and the cool-band check."""
+        the frame really has, a land-warmth prior and the cool-band check. Also the class models."""
         work_h, work_w = shape
         warm = self.config.warm_start and self.models is not None
         models = self.models if warm else self._initial_models(x, y, work_h)
@@ -275,9 +279,9 @@ class CpuSegmenter(Segmenter):
         self.models = models if all(present.values()) else None
         ll = self._log_likelihoods(models, x, y, shape, present)
         if not all(present.values()):
-            return self._column_layers(ll)
+            return *self._column_layers(ll), models
         ll[_LAND] += self._warmth_prior(b_star, models)
-        return self._drop_cool_land(ll, b_star, *self._column_layers(ll), models)
+        return *self._drop_cool_land(ll, b_star, *self._column_layers(ll), models), models
 
     def _column_layers(self, ll) -> tuple[np.ndarray, np.ndarray]:
         """The layer split with the water boundary one curve across the columns."""
@@ -380,14 +384,14 @@ class CpuSegmenter(Segmenter):
         scale = height / work_h
         return np.interp(cols, centres, s * scale), np.interp(cols, centres, w * scale)
 
-    def _refine(self, image_bgr, s_full, w_full, half) -> tuple[np.ndarray, np.ndarray]:
+    def _refine(self, image_bgr, s_full, w_full, half, models) -> tuple[np.ndarray, np.ndarray]:
         """Move each boundary to the best colour change point nearby on the full-res column, the
         water boundary's window kept below the sky and the sky boundary's above the water; where the
         column has no land layer the sky ends where the water begins."""
         height = image_bgr.shape[0]
         land_band = (w_full - s_full) > 0.5
         has_water = w_full < height - 0.5
-        w_ref = self._refine_one(image_bgr, w_full, half, has_water & land_band, lowest_row=np.ceil(s_full))
+        w_ref = self._refine_waterline(image_bgr, w_full, half, has_water & land_band, np.ceil(s_full), models)
         # a sky-water horizon: bright far water looks like sky, so the layer split tends to lie below
         # the horizon; search from `horizon_search` of the height above it to 3 % below it
         up, down = self.config.horizon_search * height, 0.03 * height
@@ -427,22 +431,50 @@ class CpuSegmenter(Segmenter):
         return snap_to_edge(image_bgr, curve, horizon, radius=max(4, half // 2))
 
     @staticmethod
-    def _refine_one(image_bgr, boundary, half, valid, lowest_row=None, highest_row=None, split=changepoint) -> np.ndarray:
-        """Two-segment Gaussian change point of the Lab colour in a window of 2*half rows around
-        `boundary` in each valid column (colours averaged over 5 neighbouring columns); window rows
-        outside [lowest_row, highest_row] repeat the edge row, so another boundary cannot win."""
+    def _windows(image_bgr, boundary, half, valid, lowest_row=None, highest_row=None):
+        """Per valid column a window of 2*half rows around `boundary`: (cols, start row, rows (n, k),
+        Lab colours (n, k, 3) averaged over 5 neighbouring columns); window rows outside
+        [lowest_row, highest_row] repeat the edge row, so another boundary cannot win. None if empty."""
         height = image_bgr.shape[0]
         cols = np.nonzero(valid)[0]
         if len(cols) == 0 or height <= 2 * half:
-            return boundary
+            return None
         start = np.clip(np.round(boundary[cols]).astype(int) - half, 0, height - 2 * half)
         rows = start[:, None] + np.arange(2 * half)[None, :]
         lo = 0 if lowest_row is None else np.asarray(lowest_row)[cols, None].astype(int)
         hi = height - 1 if highest_row is None else np.asarray(highest_row)[cols, None].astype(int)
         rows = np.clip(rows, lo, np.maximum(lo, hi))
-        band = image_bgr[rows, cols[:, None]]  # (n, k, 3)
-        lab = cv2.cvtColor(band.astype(np.float32) / 255.0, cv2.COLOR_BGR2Lab)
-        lab = uniform_filter1d(lab, size=5, axis=0, mode="nearest")
+        lab = cv2.cvtColor(image_bgr[rows, cols[:, None]].astype(np.float32) / 255.0, cv2.COLOR_BGR2Lab)
+        return cols, start, rows, uniform_filter1d(lab, size=5, axis=0, mode="nearest")
+
+    def _refine_one(self, image_bgr, boundary, half, valid, lowest_row=None, highest_row=None, split=changepoint) -> np.ndarray:
+        """Colour change point (`split` of the Lab window) around `boundary` in each valid column."""
+        window = self._windows(image_bgr, boundary, half, valid, lowest_row, highest_row)
+        if window is None:
+            return boundary
+        cols, start, _, lab = window
         refined = boundary.copy()
         refined[cols] = start + split(lab)
+        return refined
+
+    def _refine_waterline(self, image_bgr, boundary, half, valid, lowest_row, models) -> np.ndarray:
+        """Water-land boundary on the full-res column: the split of each window with the highest
+        likelihood of land (the frame's land model, its colour floor and warmth prior, on Lab) above
+        and water below. A colour change point would take the strongest edge, e.g. vegetation over a
+        thin beach, instead of where the water begins."""
+        window = self._windows(image_bgr, boundary, half, valid, lowest_row)
+        if window is None:
+            return boundary
+        cols, start, rows, lab = window
+        height, width = image_bgr.shape[:2]
+        n, k, _ = lab.shape
+        q = np.column_stack([((rows + 0.5) / height).ravel(), np.repeat((cols + 0.5) / width - 0.5, k)])
+        x = lab.reshape(-1, 3).astype(np.float64)
+        land, water = (models[layer].marginal(3) for layer in (_LAND, _WATER))
+        ll_land = np.maximum(land.log_likelihood(x, q), -50.0) + self._warmth_prior(x[:, 2], models)
+        ll_land = np.where(x[:, 2] >= self.config.land_colour_min_b, np.maximum(ll_land, self.config.land_colour_loglik), ll_land)
+        ll_water = np.maximum(water.log_likelihood(x, q), -50.0)
+        gain = np.cumsum((ll_land - ll_water).reshape(n, k), axis=1)  # land over water in rows [0, b]
+        refined = boundary.copy()
+        refined[cols] = start + 1 + np.argmax(gain[:, :-1], axis=1)
         return refined
