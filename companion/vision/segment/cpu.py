@@ -2,18 +2,22 @@
 
 Every image column is modelled as sky on top, then land, then water at the bottom (each layer may be
 empty). At a reduced working resolution (160 px wide), pixels carry Lab colour and local contrast;
-each class is a Gaussian whose mean is linear in the pixel position (sky and water brighten towards
-the horizon and the sun). The two layer boundaries per column that maximise the column's likelihood
-are found exactly by dynamic programming over prefix sums, and the class models are re-estimated from
-that split (EM-like; warm-started from the previous frame). Daylight colour priors seed and check the
-layers: sky and water are initialised from sky-/water-like pixels at the top / bottom, land from the
-warmest (Lab b*) pixels; a textured or yellow/green 'sky', a sand-coloured 'water' and a land layer no
-warmer than sky and water are dropped (near a cliff, with no water in view, on an open horizon), and
-land pays a soft prior for cool pixels (bright far water, haze). No water lies in the top and no sky in
-the bottom `geometry_margin` of the view. Each boundary is then refined on the full-resolution column
-by a two-segment Gaussian change point of the colour (mean and variance) in a window around it; sea
-horizons (sky directly on water) are searched well above the layer split (far water looks like sky)
-and made one smooth curve by a RANSAC quadratic.
+sky and water are Gaussians whose mean is linear in the pixel position (they brighten towards the
+horizon and the sun), land a Gaussian of constant mean. The two layer boundaries per column that
+maximise the likelihood are found by dynamic programming over prefix sums, the water boundary as one
+curve across the columns (Viterbi with a truncated-L1 step cost: the waterline is continuous except
+at occlusions), and the class models are re-estimated from that split (EM-like; warm-started from
+the previous frame). Daylight colour priors seed and check the layers: sky and water are initialised
+from sky-/water-like pixels at the top / bottom, land from the warmest (Lab b*) pixels; a textured or
+yellow/green 'sky', a sand-coloured 'water' and a land layer no warmer than sky and water are dropped
+(near a cliff, with no water in view, on an open horizon); land pays a soft prior for cool pixels
+(bright far water, haze), and a yellowish pixel (b* >= land_colour_min_b: no daylight sky or water
+is) keeps a floor on its land likelihood whatever the land model says (dark rock, soil). No water
+lies in the top and no sky in the bottom `geometry_margin` of the view. Each boundary is then refined
+on the full-resolution column: the water-land one by the class models (the best split into land
+above and water below), the sky-land one by a two-segment Gaussian change point of the colour; sea
+horizons (sky directly on water) are searched well above the layer split (far water looks like sky),
+made one smooth curve by a RANSAC quadratic and snapped onto the sky-water step, pooled along it.
 """
 from __future__ import annotations
 
@@ -75,7 +79,7 @@ class Gaussian:
 
 # variance floors: Lab units^2 and texture (log) units^2
 _VAR_FLOOR = np.array([4.0, 1.0, 1.0, 0.01])
-_LAND_RIDGE = 1e9
+_LAND_RIDGE = 1e9  # land colour has no trend with image position: its fitted mean is constant
 
 
 def features(image_bgr: np.ndarray, work_size: tuple[int, int]) -> np.ndarray:
