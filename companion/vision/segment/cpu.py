@@ -2,18 +2,22 @@
 
 Every image column is modelled as sky on top, then land, then water at the bottom (each layer may be
 empty). At a reduced working resolution (160 px wide), pixels carry Lab colour and local contrast;
-each class is a Gaussian whose mean is linear in the pixel position (sky and water brighten towards
-the horizon and the sun). The two layer boundaries per column that maximise the column's likelihood
-are found exactly by dynamic programming over prefix sums, and the class models are re-estimated from
-that split (EM-like; warm-started from the previous frame). Daylight colour priors seed and check the
-layers: sky and water are initialised from sky-/water-like pixels at the top / bottom, land from the
-warmest (Lab b*) pixels; a textured or yellow/green 'sky', a sand-coloured 'water' and a land layer no
-warmer than sky and water are dropped (near a cliff, with no water in view, on an open horizon), and
-land pays a soft prior for cool pixels (bright far water, haze). No water lies in the top and no sky in
-the bottom `geometry_margin` of the view. Each boundary is then refined on the full-resolution column
-by a two-segment Gaussian change point of the colour (mean and variance) in a window around it; sea
-horizons (sky directly on water) are searched well above the layer split (far water looks like sky)
-and made one smooth curve by a RANSAC quadratic.
+sky and water are Gaussians whose mean is linear in the pixel position (they brighten towards the
+horizon and the sun), land a Gaussian of constant mean. The two layer boundaries per column that
+maximise the likelihood are found by dynamic programming over prefix sums, the water boundary as one
+curve across the columns (Viterbi with a truncated-L1 step cost: the waterline is continuous except
+at occlusions), and the class models are re-estimated from that split (EM-like; warm-started from
+the previous frame). Daylight colour priors seed and check the layers: sky and water are initialised
+from sky-/water-like pixels at the top / bottom, land from the warmest (Lab b*) pixels; a textured or
+yellow/green 'sky', a sand-coloured 'water' and a land layer no warmer than sky and water are dropped
+(near a cliff, with no water in view, on an open horizon); land pays a soft prior for cool pixels
+(bright far water, haze), and a yellowish pixel (b* >= land_colour_min_b: no daylight sky or water
+is) keeps a floor on its land likelihood whatever the land model says (dark rock, soil). No water
+lies in the top and no sky in the bottom `geometry_margin` of the view. Each boundary is then refined
+on the full-resolution column: the water-land one by the class models (the best split into land
+above and water below), the sky-land one by a two-segment Gaussian change point of the colour; sea
+horizons (sky directly on water) are searched well above the layer split (far water looks like sky),
+made one smooth curve by a RANSAC quadratic and snapped onto the sky-water step, pooled along it.
 """
 from __future__ import annotations
 
@@ -58,6 +62,10 @@ class Gaussian:
     def _predict(coef: np.ndarray, q: np.ndarray) -> np.ndarray:
         return coef[0] + q @ coef[1:]
 
+    def marginal(self, dims: int) -> Gaussian:
+        """The model of the first `dims` features."""
+        return Gaussian(self.coef[:, :dims], self.cov[:dims, :dims], self.pixel_mean[:dims])
+
     def mean(self, q: np.ndarray) -> np.ndarray:
         """Mean feature vector(s) at positions q (..., 2)."""
         return self._predict(self.coef, np.asarray(q, dtype=float))
@@ -71,6 +79,7 @@ class Gaussian:
 
 # variance floors: Lab units^2 and texture (log) units^2
 _VAR_FLOOR = np.array([4.0, 1.0, 1.0, 0.01])
+_LAND_RIDGE = 1e9  # land colour has no trend with image position: its fitted mean is constant
 
 
 def features(image_bgr: np.ndarray, work_size: tuple[int, int]) -> np.ndarray:
@@ -90,10 +99,13 @@ def positions(rows: np.ndarray, cols: np.ndarray, height: int, width: int) -> np
     return np.column_stack([yy.ravel(), xx.ravel()])
 
 
-def column_layers(ll: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    """Exact per-column maximum-likelihood split into sky [0, s), land [s, w), water [w, h).
+def column_layers(ll: np.ndarray, jump_cost: float = 0.0, break_cost: float = np.inf) -> tuple[np.ndarray, np.ndarray]:
+    """Maximum-likelihood split of every column into sky [0, s), land [s, w), water [w, h).
 
     ll: (3, h, w) log-likelihoods in layer order sky, land, water. Returns s, w (w,) int, s <= w.
+    With jump_cost > 0 the water boundary is one curve across the columns (Viterbi): a step of n rows
+    between neighbouring columns costs min(jump_cost * n, break_cost) (the waterline is continuous,
+    except where a nearer shore occludes a farther one); the sky boundary is then the best per column.
     """
     _, h, width = ll.shape
     prefix = np.zeros((3, h + 1, width))
@@ -101,10 +113,31 @@ def column_layers(ll: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     a = prefix[_SKY] - prefix[_LAND]  # (h+1, w): gain of sky over land above row s
     best_a = np.maximum.accumulate(a, axis=0)
     total = best_a + prefix[_LAND] + prefix[_WATER][-1] - prefix[_WATER]
-    w = np.argmax(total, axis=0)
+    w = np.argmax(total, axis=0) if jump_cost <= 0 else _smooth_argmax(total, jump_cost, break_cost)
     rows = np.arange(h + 1)[:, None]
     s = np.argmax(np.where(rows <= w, a, -np.inf), axis=0)
     return s, w
+
+
+def _smooth_argmax(score: np.ndarray, jump_cost: float, break_cost: float) -> np.ndarray:
+    """Rows r_c maximising sum_c score[r_c, c] - sum_c min(jump_cost |r_c - r_c+1|, break_cost)
+    (Viterbi; the L1 part of each transition by two running maxima, O(rows) per column)."""
+    n, width = score.shape
+    ramp = jump_cost * np.arange(n)
+    values = np.empty((width, n))
+    value = score[:, 0]
+    values[0] = value
+    for c in range(1, width):
+        from_above = np.maximum.accumulate(value + ramp) - ramp  # best from rows r' <= r
+        from_below = np.maximum.accumulate((value - ramp)[::-1])[::-1] + ramp  # from rows r' >= r
+        value = np.maximum(np.maximum(from_above, from_below), value.max() - break_cost) + score[:, c]
+        values[c] = value
+    out = np.empty(width, dtype=int)
+    out[-1] = int(np.argmax(value))
+    for c in range(width - 1, 0, -1):
+        step = np.minimum(np.abs(ramp - ramp[out[c]]), break_cost)
+        out[c - 1] = int(np.argmax(values[c - 1] - step))
+    return out
 
 
 def layer_masks(s: np.ndarray, w: np.ndarray, height: int) -> tuple[np.ndarray, np.ndarray]:
@@ -130,26 +163,67 @@ def changepoint(x: np.ndarray, var_floor: float = 1.0) -> np.ndarray:
     return b[np.argmin(cost, axis=1)]
 
 
-def sky_changepoint(x: np.ndarray, var_floor: float = 1.0) -> np.ndarray:
-    """Like `changepoint`, but the upper segment is a linear ramp (the sky brightens smoothly towards
-    the horizon) and the lower one Gaussian: the split where the smooth sky ends."""
+def _linear_fit_variance(s_x, s_xt, s_xx, s_t, s_tt, m, var_floor):
+    """Per-channel residual variance of a least-squares line through m samples from their sums."""
+    sxx_c = s_xx - s_x**2 / m
+    stt_c = np.maximum(s_tt - s_t**2 / m, 1e-9)
+    sxt_c = s_xt - s_t * s_x / m
+    return np.maximum((sxx_c - sxt_c**2 / stt_c) / m, var_floor)
+
+
+def ramp_changepoint(x: np.ndarray, var_floor: float = 1.0) -> np.ndarray:
+    """Like `changepoint`, but each segment is a linear ramp with its own residual variance: the sky
+    brightens smoothly towards the horizon and the water darkens away from it (the Fresnel
+    reflectance falls as the ray steepens), so a constant-mean model of either side would pull the
+    split into the ramp. Returns the split b in [3, k-3] (rows above it) per row of x (n, k, c)."""
     n, k, _ = x.shape
     t = np.arange(k, dtype=float)[None, :, None]
-    c = lambda a: np.cumsum(a, axis=1)  # noqa: E731
-    s_x, s_xt, s_xx = c(x), c(x * t), c(x**2)
-    s_t, s_tt = np.cumsum(t, axis=1), np.cumsum(t**2, axis=1)
+    sums = [np.cumsum(a, axis=1) for a in (x, x * t, x**2, np.broadcast_to(t, x.shape), np.broadcast_to(t**2, x.shape))]
     b = np.arange(3, k - 2)  # rows above the split
-    i = b - 1
-    m = b[None, :, None].astype(float)
-    sxx_c = s_xx[:, i] - s_x[:, i] ** 2 / m
-    stt_c = s_tt[:, i] - s_t[:, i] ** 2 / m
-    sxt_c = s_xt[:, i] - s_t[:, i] * s_x[:, i] / m
-    var_up = np.maximum((sxx_c - sxt_c**2 / stt_c) / m, var_floor)
-    n_dn = (k - b)[None, :, None].astype(float)
-    dn1, dn2 = s_x[:, -1:] - s_x[:, i], s_xx[:, -1:] - s_xx[:, i]
-    var_dn = np.maximum(dn2 / n_dn - (dn1 / n_dn) ** 2, var_floor)
-    cost = (m * np.log(var_up) + n_dn * np.log(var_dn)).sum(axis=2)
+    m_up = b[None, :, None].astype(float)
+    m_dn = (k - b)[None, :, None].astype(float)
+    up = [s[:, b - 1] for s in sums]
+    dn = [s[:, -1:] - u for s, u in zip(sums, up)]
+    var_up = _linear_fit_variance(*up, m_up, var_floor)
+    var_dn = _linear_fit_variance(*dn, m_dn, var_floor)
+    cost = (m_up * np.log(var_up) + m_dn * np.log(var_dn)).sum(axis=2)
     return b[np.argmin(cost, axis=1)]
+
+
+def snap_to_edge(image_bgr: np.ndarray, curve: np.ndarray, valid: np.ndarray, radius: int,
+                 along_px: int = 48, step_rows: int = 2) -> np.ndarray:
+    """Move a boundary curve (first water row per column) onto the colour edge next to it.
+
+    The Lab samples across the curve (rows round(curve) + j, |j| <= radius) of the valid columns are
+    pooled along the curve over `along_px` neighbouring valid columns: a real edge is coherent along
+    the curve, while wave ripples and cloud texture are not. In each column the edge is the split with
+    the largest two-sample statistic |mean above - mean below|^2 / (var above + var below) of the
+    `step_rows` rows either side (sub-pixel by a parabola through the peak): the step from the smooth
+    sky to the water beats the stronger but noisier ripple edges further down."""
+    height = image_bgr.shape[0]
+    cols = np.nonzero(valid)[0]
+    if len(cols) == 0:
+        return curve
+    offsets = np.arange(-radius - step_rows, radius + step_rows)
+    base = np.round(curve[cols]).astype(int)
+    rows = np.clip(base[:, None] + offsets[None, :], 0, height - 1)
+    lab = cv2.cvtColor(image_bgr[rows, cols[:, None]].astype(np.float32) / 255.0, cv2.COLOR_BGR2Lab)
+    size = min(along_px, len(cols))
+    m1, m2 = (uniform_filter1d(a, size=size, axis=0, mode="nearest") for a in (lab, lab**2))
+    c1, c2 = (np.concatenate([np.zeros((len(cols), 1, 3)), np.cumsum(m, axis=1)], axis=1) for m in (m1, m2))
+    split = np.arange(step_rows, len(offsets) - step_rows + 1)  # profile rows above the edge
+    side = lambda c, a, b: (c[:, b] - c[:, a]) / step_rows  # noqa: E731  mean over rows [a, b)
+    mean_up, mean_dn = side(c1, split - step_rows, split), side(c1, split, split + step_rows)
+    var_up = side(c2, split - step_rows, split) - mean_up**2
+    var_dn = side(c2, split, split + step_rows) - mean_dn**2
+    jump = ((mean_up - mean_dn) ** 2).sum(axis=2) / ((var_up + var_dn).sum(axis=2) + 1.0)  # (columns, splits)
+    k = np.clip(np.argmax(jump, axis=1), 1, len(split) - 2)
+    j0, j1, j2 = (jump[np.arange(len(cols)), k + d] for d in (-1, 0, 1))
+    curvature = j0 - 2 * j1 + j2
+    sub = np.clip(0.5 * (j0 - j2) / np.where(curvature < 0, curvature, -np.inf), -0.5, 0.5)
+    out = curve.copy()
+    out[cols] = base + offsets[0] + split[k] + sub
+    return out
 
 
 class CpuSegmenter(Segmenter):
@@ -176,40 +250,46 @@ class CpuSegmenter(Segmenter):
         work_w = min(self.config.work_width_px, width)
         work_h = max(8, round(height * work_w / width))
         x = features(image_bgr, (work_w, work_h)).reshape(work_h * work_w, -1).astype(np.float64)
-        s, w = self._layers(x, positions(np.arange(work_h), np.arange(work_w), work_h, work_w), (work_h, work_w))
+        s, w, models = self._layers(x, positions(np.arange(work_h), np.arange(work_w), work_h, work_w), (work_h, work_w))
         s_full, w_full = self._upsample(s, w, work_h, height, width)
         if self.config.refine_boundaries:
             half = int(np.ceil(3.0 * height / work_h))
-            s_full, w_full = self._refine(image_bgr, s_full, w_full, half)
+            s_full, w_full = self._refine(image_bgr, s_full, w_full, half, models)
         sky, water = layer_masks(s_full, w_full, height)
         return labels_from_water_sky(water, sky, self.strip_max_px)
 
     # ----- class models and layers at the working resolution -------------------------------------
 
-    def _layers(self, x, y, shape) -> tuple[np.ndarray, np.ndarray]:
+    def _layers(self, x, y, shape) -> tuple[np.ndarray, np.ndarray, list[Gaussian]]:
         """Per work column the sky end s and water start w: EM over the layer split, then the layers
-        the frame really has, a land-warmth prior and the cool-band check."""
+        the frame really has, a land-warmth prior and the cool-band check. Also the class models."""
         work_h, work_w = shape
         warm = self.config.warm_start and self.models is not None
         models = self.models if warm else self._initial_models(x, y, work_h)
         iterations = self.config.warm_em_iterations if warm else self.config.em_iterations
         present = {_SKY: True, _LAND: True, _WATER: True}
+        b_star = x[:, 2].reshape(shape)
         for _ in range(iterations):
-            s, w = column_layers(self._log_likelihoods(models, x, y, shape, present))
+            ll = self._log_likelihoods(models, x, y, shape, present)
+            ll[_LAND] += self._warmth_prior(b_star, models)
+            s, w = self._column_layers(ll)
             models = self._refit(models, x, y, s, w, work_h)
         present = self._plausible(models, s, w, work_h)
         if not all(present.values()):  # drop the implausible layers and settle the others once more
-            s, w = column_layers(self._log_likelihoods(models, x, y, shape, present))
+            s, w = self._column_layers(self._log_likelihoods(models, x, y, shape, present))
             models = self._refit(models, x, y, s, w, work_h)
         for layer, name in ((_WATER, "no_water"), (_SKY, "no_sky"), (_LAND, "no_land")):
             self.counters[name] += not present[layer]
         self.models = models if all(present.values()) else None
         ll = self._log_likelihoods(models, x, y, shape, present)
         if not all(present.values()):
-            return column_layers(ll)
-        b_star = x[:, 2].reshape(shape)
+            return *self._column_layers(ll), models
         ll[_LAND] += self._warmth_prior(b_star, models)
-        return self._drop_cool_land(ll, b_star, *column_layers(ll), models)
+        return *self._drop_cool_land(ll, b_star, *self._column_layers(ll), models), models
+
+    def _column_layers(self, ll) -> tuple[np.ndarray, np.ndarray]:
+        """The layer split with the water boundary one curve across the columns."""
+        return column_layers(ll, self.config.boundary_jump_cost, self.config.boundary_break_cost)
 
     def _initial_models(self, x, y, work_h) -> list[Gaussian]:
         """Sky from the top rows, water from the bottom rows (the pixels of both that look like sky /
@@ -224,13 +304,18 @@ class CpuSegmenter(Segmenter):
         water_like = bottom & (x[:, 2] <= cfg.max_water_b)
         bottom = water_like if water_like.sum() >= 30 else bottom
         warm = between & (x[:, 2] >= np.percentile(x[between, 2], 85))
-        land = Gaussian.fit(x[warm], y[warm], _VAR_FLOOR)
+        land = Gaussian.fit(x[warm], y[warm], _VAR_FLOOR, ridge=_LAND_RIDGE)
         land.cov *= 2.0
         return [Gaussian.fit(x[top], y[top], _VAR_FLOOR), land, Gaussian.fit(x[bottom], y[bottom], _VAR_FLOOR)]
 
     def _log_likelihoods(self, models, x, y, shape, present: dict[int, bool]) -> np.ndarray:
         ll = np.stack([m.log_likelihood(x, y).reshape(shape) for m in models])
         ll = np.maximum(ll, -50.0)  # outliers (sparkles, masts) cost a bounded amount
+        # land is heterogeneous (vegetation, sand, dark rock, soil) and one Gaussian fits only the
+        # bulk of it, but daylight sky and water are blue to grey: a yellowish pixel the land
+        # model does not explain (dark rock at the waterline) still is at least this likely land
+        land_coloured = x[:, 2].reshape(shape) >= self.config.land_colour_min_b
+        ll[_LAND] = np.where(land_coloured, np.maximum(ll[_LAND], self.config.land_colour_loglik), ll[_LAND])
         for k in range(3):
             ll[k] = cv2.blur(ll[k], (3, 3))
         margin = int(round(self.config.geometry_margin * shape[0]))
@@ -247,16 +332,17 @@ class CpuSegmenter(Segmenter):
         rows = np.arange(h)[:, None]
         masks = [rows < s - 1, (rows >= s + 1) & (rows < w - 1), rows >= w + 1]
         refit = []
-        for model, mask in zip(models, masks):
+        for layer, (model, mask) in enumerate(zip(models, masks)):
             keep = mask.ravel()
-            refit.append(Gaussian.fit(x[keep], y[keep], _VAR_FLOOR) if keep.sum() >= 20 else model)
+            ridge = _LAND_RIDGE if layer == _LAND else 1.0
+            refit.append(Gaussian.fit(x[keep], y[keep], _VAR_FLOOR, ridge) if keep.sum() >= 20 else model)
         return refit
 
     def _warmth_prior(self, b_star, models) -> np.ndarray:
         """Log prior of land per pixel: land is warmer (Lab b*) than sky and water; pixels that are
-        not (bright far water, haze) pay a Gaussian penalty (1.5 b* units per sigma)."""
+        not (bright far water, haze) pay a Gaussian penalty (1 b* unit per sigma)."""
         reference = max(models[_SKY].pixel_mean[2], models[_WATER].pixel_mean[2]) + self.config.min_land_warmth
-        return -0.5 * (np.maximum(0.0, reference - b_star) / 1.5) ** 2
+        return -0.5 * (np.maximum(0.0, reference - b_star) / 1.0) ** 2
 
     def _drop_cool_land(self, ll, b_star, s, w, models) -> tuple[np.ndarray, np.ndarray]:
         """Columns whose land layer is not warmer (Lab b*) than sky and water hold a band of far
@@ -302,21 +388,21 @@ class CpuSegmenter(Segmenter):
         scale = height / work_h
         return np.interp(cols, centres, s * scale), np.interp(cols, centres, w * scale)
 
-    def _refine(self, image_bgr, s_full, w_full, half) -> tuple[np.ndarray, np.ndarray]:
+    def _refine(self, image_bgr, s_full, w_full, half, models) -> tuple[np.ndarray, np.ndarray]:
         """Move each boundary to the best colour change point nearby on the full-res column, the
         water boundary's window kept below the sky and the sky boundary's above the water; where the
         column has no land layer the sky ends where the water begins."""
         height = image_bgr.shape[0]
         land_band = (w_full - s_full) > 0.5
         has_water = w_full < height - 0.5
-        w_ref = self._refine_one(image_bgr, w_full, half, has_water & land_band, lowest_row=np.ceil(s_full))
+        w_ref = self._refine_waterline(image_bgr, w_full, half, has_water & land_band, np.ceil(s_full), models)
         # a sky-water horizon: bright far water looks like sky, so the layer split tends to lie below
         # the horizon; search from `horizon_search` of the height above it to 3 % below it
         up, down = self.config.horizon_search * height, 0.03 * height
         horizon = has_water & ~land_band
         sampled = horizon & (np.arange(len(w_ref)) % 4 == 0)  # the curve fit below fills the others in
         shifted = self._refine_one(image_bgr, w_ref - 0.5 * (up - down), int(0.5 * (up + down)), sampled,
-                                   split=sky_changepoint)
+                                   split=ramp_changepoint)
         w_ref = np.where(horizon, self._smooth_horizon(image_bgr, shifted, sampled, horizon, half), w_ref)
         s_ref = self._refine_one(image_bgr, s_full, half, land_band & (s_full > 0.5), highest_row=w_ref - 1)
         s_ref = np.where(land_band, np.minimum(s_ref, w_ref), w_ref)
@@ -346,25 +432,53 @@ class CpuSegmenter(Segmenter):
         inliers = np.abs(np.polyval(best, u) - rows[cols]) < 3.0
         coef = np.polyfit(u[inliers], rows[cols][inliers], 2)
         curve = np.polyval(coef, (all_cols - cols.mean()) / max(1.0, cols.std()))
-        return self._refine_one(image_bgr, curve, max(2, half // 3), horizon)
+        return snap_to_edge(image_bgr, curve, horizon, radius=max(4, half // 2))
 
     @staticmethod
-    def _refine_one(image_bgr, boundary, half, valid, lowest_row=None, highest_row=None, split=changepoint) -> np.ndarray:
-        """Two-segment Gaussian change point of the Lab colour in a window of 2*half rows around
-        `boundary` in each valid column (colours averaged over 5 neighbouring columns); window rows
-        outside [lowest_row, highest_row] repeat the edge row, so another boundary cannot win."""
+    def _windows(image_bgr, boundary, half, valid, lowest_row=None, highest_row=None):
+        """Per valid column a window of 2*half rows around `boundary`: (cols, start row, rows (n, k),
+        Lab colours (n, k, 3) averaged over 5 neighbouring columns); window rows outside
+        [lowest_row, highest_row] repeat the edge row, so another boundary cannot win. None if empty."""
         height = image_bgr.shape[0]
         cols = np.nonzero(valid)[0]
         if len(cols) == 0 or height <= 2 * half:
-            return boundary
+            return None
         start = np.clip(np.round(boundary[cols]).astype(int) - half, 0, height - 2 * half)
         rows = start[:, None] + np.arange(2 * half)[None, :]
         lo = 0 if lowest_row is None else np.asarray(lowest_row)[cols, None].astype(int)
         hi = height - 1 if highest_row is None else np.asarray(highest_row)[cols, None].astype(int)
         rows = np.clip(rows, lo, np.maximum(lo, hi))
-        band = image_bgr[rows, cols[:, None]]  # (n, k, 3)
-        lab = cv2.cvtColor(band.astype(np.float32) / 255.0, cv2.COLOR_BGR2Lab)
-        lab = uniform_filter1d(lab, size=5, axis=0, mode="nearest")
+        lab = cv2.cvtColor(image_bgr[rows, cols[:, None]].astype(np.float32) / 255.0, cv2.COLOR_BGR2Lab)
+        return cols, start, rows, uniform_filter1d(lab, size=5, axis=0, mode="nearest")
+
+    def _refine_one(self, image_bgr, boundary, half, valid, lowest_row=None, highest_row=None, split=changepoint) -> np.ndarray:
+        """Colour change point (`split` of the Lab window) around `boundary` in each valid column."""
+        window = self._windows(image_bgr, boundary, half, valid, lowest_row, highest_row)
+        if window is None:
+            return boundary
+        cols, start, _, lab = window
         refined = boundary.copy()
         refined[cols] = start + split(lab)
+        return refined
+
+    def _refine_waterline(self, image_bgr, boundary, half, valid, lowest_row, models) -> np.ndarray:
+        """Water-land boundary on the full-res column: the split of each window with the highest
+        likelihood of land (the frame's land model, its colour floor and warmth prior, on Lab) above
+        and water below. A colour change point would take the strongest edge, e.g. vegetation over a
+        thin beach, instead of where the water begins."""
+        window = self._windows(image_bgr, boundary, half, valid, lowest_row)
+        if window is None:
+            return boundary
+        cols, start, rows, lab = window
+        height, width = image_bgr.shape[:2]
+        n, k, _ = lab.shape
+        q = np.column_stack([((rows + 0.5) / height).ravel(), np.repeat((cols + 0.5) / width - 0.5, k)])
+        x = lab.reshape(-1, 3).astype(np.float64)
+        land, water = (models[layer].marginal(3) for layer in (_LAND, _WATER))
+        ll_land = np.maximum(land.log_likelihood(x, q), -50.0) + self._warmth_prior(x[:, 2], models)
+        ll_land = np.where(x[:, 2] >= self.config.land_colour_min_b, np.maximum(ll_land, self.config.land_colour_loglik), ll_land)
+        ll_water = np.maximum(water.log_likelihood(x, q), -50.0)
+        gain = np.cumsum((ll_land - ll_water).reshape(n, k), axis=1)  # land over water in rows [0, b]
+        refined = boundary.copy()
+        refined[cols] = start + 1 + np.argmax(gain[:, :-1], axis=1)
         return refined
