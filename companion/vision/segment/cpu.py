@@ -99,13 +99,15 @@ def positions(rows: np.ndarray, cols: np.ndarray, height: int, width: int) -> np
     return np.column_stack([yy.ravel(), xx.ravel()])
 
 
-def column_layers(ll: np.ndarray, jump_cost: float = 0.0, break_cost: float = np.inf) -> tuple[np.ndarray, np.ndarray]:
+def column_layers(ll: np.ndarray, jump_cost: float = 0.0, break_cost: float = np.inf,
+                  water_gain: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray]:
     """Maximum-likelihood split of every column into sky [0, s), land [s, w), water [w, h).
 
     ll: (3, h, w) log-likelihoods in layer order sky, land, water. Returns s, w (w,) int, s <= w.
     With jump_cost > 0 the water boundary is one curve across the columns (Viterbi): a step of n rows
     between neighbouring columns costs min(jump_cost * n, break_cost) (the waterline is continuous,
     except where a nearer shore occludes a farther one); the sky boundary is then the best per column.
+    water_gain: optional (h+1, w) log-likelihood added to a water boundary at row w (mirror images).
     """
     _, h, width = ll.shape
     prefix = np.zeros((3, h + 1, width))
@@ -113,10 +115,40 @@ def column_layers(ll: np.ndarray, jump_cost: float = 0.0, break_cost: float = np
     a = prefix[_SKY] - prefix[_LAND]  # (h+1, w): gain of sky over land above row s
     best_a = np.maximum.accumulate(a, axis=0)
     total = best_a + prefix[_LAND] + prefix[_WATER][-1] - prefix[_WATER]
+    if water_gain is not None:
+        total = total + water_gain
     w = np.argmax(total, axis=0) if jump_cost <= 0 else _smooth_argmax(total, jump_cost, break_cost)
     rows = np.arange(h + 1)[:, None]
     s = np.argmax(np.where(rows <= w, a, -np.inf), axis=0)
     return s, w
+
+
+def reflection_gain(x: np.ndarray, body: np.ndarray, chol: np.ndarray, max_gain: float, cost: float,
+                    reach: int, source_ok: np.ndarray) -> np.ndarray:
+    """Per column of x (k, n, c) and split row b in [0, k]: log-likelihood gained by the water rows
+    [b, b + reach) when each may be the calm-water mirror image of the row reflected about b.
+
+    A still surface mirrors the bank about the waterline (a bank point z above the water at distance
+    d appears (z - h)/d above the horizontal, its reflection (z + h)/d below: symmetric about the
+    waterline at -h/d), and the reflection is the water body mixed with the mirrored scene by the
+    Fresnel reflectance: x(b + j) = body + f (x(b - 1 - j) - body), 0 <= f <= max_gain < 1, darker
+    and duller than its source (f fitted per pair). A pixel gains where that explains it better than
+    the water model and better than a plain continuation of its source (f = 1: uniform land or sky
+    is mirror-symmetric about any row), less a prior `cost`; residuals are whitened by the water
+    model's Cholesky factor `chol`. body: (k, n, c) water body mean; source_ok: (k, n) bool, rows
+    that may be mirrored (land-coloured: the reflected sky is part of the water model)."""
+    k = x.shape[0]
+    inv = np.linalg.inv(chol).T
+    gain = np.zeros((k + 1,) + x.shape[1:-1])
+    for j in range(min(reach, k // 2)):
+        b = np.arange(j + 1, k - j)  # splits with both the pixel b + j and its mirror b - 1 - j in view
+        dx = (x[b + j] - body[b + j]) @ inv  # whitened: pixel and mirrored source relative to the body
+        ds = (x[b - 1 - j] - body[b + j]) @ inv
+        f = np.clip((dx * ds).sum(-1) / np.maximum((ds * ds).sum(-1), 1e-6), 0.0, max_gain)
+        misfit = 0.5 * ((dx - f[..., None] * ds) ** 2).sum(-1) + cost
+        other = np.minimum(0.5 * np.minimum((dx * dx).sum(-1), ((dx - ds) ** 2).sum(-1)), 50.0)
+        gain[b] += np.where(source_ok[b - 1 - j], np.maximum(0.0, other - misfit), 0.0)
+    return gain
 
 
 def _smooth_argmax(score: np.ndarray, jump_cost: float, break_cost: float) -> np.ndarray:
@@ -272,7 +304,7 @@ class CpuSegmenter(Segmenter):
         for _ in range(iterations):
             ll = self._log_likelihoods(models, x, y, shape, present)
             ll[_LAND] += self._warmth_prior(b_star, models)
-            s, w = self._column_layers(ll)
+            s, w = self._column_layers(ll, self._mirror_gain(models, x, y, shape))
             models = self._refit(models, x, y, s, w, work_h)
         present = self._plausible(models, s, w, work_h)
         if not all(present.values()):  # drop the implausible layers and settle the others once more
@@ -285,11 +317,24 @@ class CpuSegmenter(Segmenter):
         if not all(present.values()):
             return *self._column_layers(ll), models
         ll[_LAND] += self._warmth_prior(b_star, models)
-        return *self._drop_cool_land(ll, b_star, *self._column_layers(ll), models), models
+        split = self._column_layers(ll, self._mirror_gain(models, x, y, shape))
+        return *self._drop_cool_land(ll, b_star, *split, models), models
 
-    def _column_layers(self, ll) -> tuple[np.ndarray, np.ndarray]:
+    def _column_layers(self, ll, gain=None) -> tuple[np.ndarray, np.ndarray]:
         """The layer split with the water boundary one curve across the columns."""
-        return column_layers(ll, self.config.boundary_jump_cost, self.config.boundary_break_cost)
+        return column_layers(ll, self.config.boundary_jump_cost, self.config.boundary_break_cost, gain)
+
+    def _mirror_gain(self, models, x, y, shape) -> np.ndarray | None:
+        """`reflection_gain` of the work image under the water model (Lab): (h+1, w)."""
+        cfg = self.config
+        reach = int(round(cfg.reflection_reach * shape[0]))
+        if reach < 1:
+            return None
+        water = models[_WATER].marginal(3)
+        lab = x[:, :3].reshape(*shape, 3)
+        body = water.mean(y).reshape(*shape, 3)
+        return reflection_gain(lab, body, np.linalg.cholesky(water.cov), cfg.reflection_max_gain,
+                               cfg.reflection_cost, reach, lab[..., 2] >= cfg.land_colour_min_b)
 
     def _initial_models(self, x, y, work_h) -> list[Gaussian]:
         """Sky from the top rows, water from the bottom rows (the pixels of both that look like sky /
