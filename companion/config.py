@@ -257,9 +257,10 @@ class CpuSegmenterConfig(Section):
     boundary_break_cost: float = Field(15.0, gt=0)  # most a step costs (occlusion edges)
     land_colour_min_b: float = 3.0  # Lab b* from which a pixel is land-coloured (sky and water are blue to grey)
     land_colour_loglik: float = -20.0  # least land log-likelihood (Gaussian units) of a land-coloured pixel
-    reflection_reach: float = Field(0.12, ge=0, le=0.5)  # height fraction below the waterline searched for mirror images (0: off)
+    reflection_reach: float = Field(0.2, ge=0, le=0.5)  # height fraction below the waterline searched for mirror images (0: off)
     reflection_max_gain: float = Field(0.6, ge=0, lt=1)  # most Fresnel mix of the mirrored scene into the water body
-    reflection_cost: float = Field(3.0, ge=0)  # log prior cost of a pixel being a mirror image rather than water
+    reflection_cost: float = Field(0.5, ge=0)  # log prior cost of a pixel being a mirror image rather than water
+    reflection_share: float = Field(0.5, ge=0, lt=1)  # prior share of bank-coloured mirror images in the water at the waterline
 
 
 class GroundedSam2Config(Section):

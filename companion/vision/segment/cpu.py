@@ -139,15 +139,20 @@ def reflection_gain(x: np.ndarray, body: np.ndarray, chol: np.ndarray, max_gain:
     that may be mirrored (land-coloured: the reflected sky is part of the water model)."""
     k = x.shape[0]
     inv = np.linalg.inv(chol).T
-    gain = np.zeros((k + 1,) + x.shape[1:-1])
+    xw, bw = (np.moveaxis(a @ inv, -1, 0).astype(np.float32) for a in (x, body))  # whitened, (c, k, n)
+    dx_all = xw - bw  # pixel relative to the body
+    dot = lambda a, b: sum(a[i] * b[i] for i in range(len(a)))  # noqa: E731  over the channels
+    dxx_all = dot(dx_all, dx_all)
+    gain = np.zeros((k + 1,) + x.shape[1:-1], np.float32)
     for j in range(min(reach, k // 2)):
-        b = np.arange(j + 1, k - j)  # splits with both the pixel b + j and its mirror b - 1 - j in view
-        dx = (x[b + j] - body[b + j]) @ inv  # whitened: pixel and mirrored source relative to the body
-        ds = (x[b - 1 - j] - body[b + j]) @ inv
-        f = np.clip((dx * ds).sum(-1) / np.maximum((ds * ds).sum(-1), 1e-6), 0.0, max_gain)
-        misfit = 0.5 * ((dx - f[..., None] * ds) ** 2).sum(-1) + cost
-        other = np.minimum(0.5 * np.minimum((dx * dx).sum(-1), ((dx - ds) ** 2).sum(-1)), 50.0)
-        gain[b] += np.where(source_ok[b - 1 - j], np.maximum(0.0, other - misfit), 0.0)
+        # splits b = j+1 .. k-j-1: the pixel b + j (rows 2j+1 ..) and its mirror b - 1 - j (rows 0 ..)
+        dx, dxx = dx_all[:, 2 * j + 1 :], dxx_all[2 * j + 1 :]
+        ds = xw[:, : k - 2 * j - 1] - bw[:, 2 * j + 1 :]  # mirrored source relative to the body
+        sx, ss = dot(dx, ds), dot(ds, ds)
+        f = np.clip(sx / np.maximum(ss, 1e-6), 0.0, max_gain)
+        misfit = 0.5 * (dxx - 2.0 * f * sx + f * f * ss) + cost  # 0.5 |dx - f ds|^2 + cost
+        other = np.minimum(0.5 * np.minimum(dxx, dxx - 2.0 * sx + ss), 50.0)  # water model, or f = 1
+        gain[j + 1 : k - j] += np.where(source_ok[: k - 2 * j - 1], np.maximum(0.0, other - misfit), 0.0)
     return gain
 
 
@@ -304,7 +309,8 @@ class CpuSegmenter(Segmenter):
         for _ in range(iterations):
             ll = self._log_likelihoods(models, x, y, shape, present)
             ll[_LAND] += self._warmth_prior(b_star, models)
-            s, w = self._column_layers(ll, self._mirror_gain(models, x, y, shape))
+            mirror = self._mirror_gain(models, x, y, shape)  # the final split keeps the last one
+            s, w = self._column_layers(ll, mirror)
             models = self._refit(models, x, y, s, w, work_h)
         present = self._plausible(models, s, w, work_h)
         if not all(present.values()):  # drop the implausible layers and settle the others once more
@@ -317,7 +323,7 @@ class CpuSegmenter(Segmenter):
         if not all(present.values()):
             return *self._column_layers(ll), models
         ll[_LAND] += self._warmth_prior(b_star, models)
-        split = self._column_layers(ll, self._mirror_gain(models, x, y, shape))
+        split = self._column_layers(ll, mirror)
         return *self._drop_cool_land(ll, b_star, *split, models), models
 
     def _column_layers(self, ll, gain=None) -> tuple[np.ndarray, np.ndarray]:
@@ -333,8 +339,11 @@ class CpuSegmenter(Segmenter):
         water = models[_WATER].marginal(3)
         lab = x[:, :3].reshape(*shape, 3)
         body = water.mean(y).reshape(*shape, 3)
+        # mirrored sources are land: warmer (Lab b*) than the water (a sky or water gradient
+        # darkening downwards would otherwise pass for its own Fresnel-darkened reflection)
+        warm_b = models[_WATER].pixel_mean[2] + cfg.min_land_warmth
         return reflection_gain(lab, body, np.linalg.cholesky(water.cov), cfg.reflection_max_gain,
-                               cfg.reflection_cost, reach, lab[..., 2] >= cfg.land_colour_min_b)
+                               cfg.reflection_cost, reach, lab[..., 2] >= max(cfg.land_colour_min_b, warm_b))
 
     def _initial_models(self, x, y, work_h) -> list[Gaussian]:
         """Sky from the top rows, water from the bottom rows (the pixels of both that look like sky /
@@ -510,7 +519,10 @@ class CpuSegmenter(Segmenter):
         """Water-land boundary on the full-res column: the split of each window with the highest
         likelihood of land (the frame's land model, its colour floor and warmth prior, on Lab) above
         and water below. A colour change point would take the strongest edge, e.g. vegetation over a
-        thin beach, instead of where the water begins."""
+        thin beach, instead of where the water begins. Water is a mixture: with `reflection_share`
+        a pixel is a mirror image of the bank, which far off (Fresnel reflectance near 1) has the
+        bank's colour, so land-like pixels below the split cost little and the split is the top of
+        the clearly-water pixels (the reflected sky between the ripple-broken images) under the bank."""
         window = self._windows(image_bgr, boundary, half, valid, lowest_row)
         if window is None:
             return boundary
@@ -523,6 +535,9 @@ class CpuSegmenter(Segmenter):
         ll_land = np.maximum(land.log_likelihood(x, q), -50.0) + self._warmth_prior(x[:, 2], models)
         ll_land = np.where(x[:, 2] >= self.config.land_colour_min_b, np.maximum(ll_land, self.config.land_colour_loglik), ll_land)
         ll_water = np.maximum(water.log_likelihood(x, q), -50.0)
+        if self.config.reflection_share > 0:  # far off, the mirror image of the bank looks like the bank
+            share = self.config.reflection_share
+            ll_water = np.logaddexp(np.log(share) + ll_land, np.log1p(-share) + ll_water)
         gain = np.cumsum((ll_land - ll_water).reshape(n, k), axis=1)  # land over water in rows [0, b]
         refined = boundary.copy()
         refined[cols] = start + 1 + np.argmax(gain[:, :-1], axis=1)
