@@ -260,6 +260,7 @@ class CpuSegmenterConfig(Section):
     reflection_reach: float = Field(0.2, ge=0, le=0.5)  # height fraction below the waterline searched for mirror images (0: off)
     reflection_max_gain: float = Field(0.6, ge=0, lt=1)  # most Fresnel mix of the mirrored scene into the water body
     reflection_cost: float = Field(0.5, ge=0)  # log prior cost of a pixel being a mirror image rather than water
+    reflection_max_misfit: float = Field(4.5, gt=0)  # most half squared (water-whitened) residual of a mirror image
     reflection_share: float = Field(0.5, ge=0, lt=1)  # prior share of bank-coloured mirror images in the water at the waterline
 
 

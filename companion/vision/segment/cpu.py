@@ -124,7 +124,7 @@ def column_layers(ll: np.ndarray, jump_cost: float = 0.0, break_cost: float = np
 
 
 def reflection_gain(x: np.ndarray, body: np.ndarray, chol: np.ndarray, max_gain: float, cost: float,
-                    reach: int, source_ok: np.ndarray) -> np.ndarray:
+                    reach: int, source_ok: np.ndarray, max_misfit: float = np.inf) -> np.ndarray:
     """Per column of x (k, n, c) and split row b in [0, k]: log-likelihood gained by the water rows
     [b, b + reach) when each may be the calm-water mirror image of the row reflected about b.
 
@@ -134,8 +134,9 @@ def reflection_gain(x: np.ndarray, body: np.ndarray, chol: np.ndarray, max_gain:
     Fresnel reflectance: x(b + j) = body + f (x(b - 1 - j) - body), 0 <= f <= max_gain < 1, darker
     and duller than its source (f fitted per pair). A pixel gains where that explains it better than
     the water model and better than a plain continuation of its source (f = 1: uniform land or sky
-    is mirror-symmetric about any row), less a prior `cost`; residuals are whitened by the water
-    model's Cholesky factor `chol`. body: (k, n, c) water body mean; source_ok: (k, n) bool, rows
+    is mirror-symmetric about any row), less a prior `cost`, if the fit is good (half the squared
+    whitened residual <= max_misfit); residuals are whitened by the water model's Cholesky factor
+    `chol`. body: (k, n, c) water body mean; source_ok: (k, n) bool, rows
     that may be mirrored (land-coloured: the reflected sky is part of the water model)."""
     k = x.shape[0]
     inv = np.linalg.inv(chol).T
@@ -150,9 +151,10 @@ def reflection_gain(x: np.ndarray, body: np.ndarray, chol: np.ndarray, max_gain:
         ds = xw[:, : k - 2 * j - 1] - bw[:, 2 * j + 1 :]  # mirrored source relative to the body
         sx, ss = dot(dx, ds), dot(ds, ds)
         f = np.clip(sx / np.maximum(ss, 1e-6), 0.0, max_gain)
-        misfit = 0.5 * (dxx - 2.0 * f * sx + f * f * ss) + cost  # 0.5 |dx - f ds|^2 + cost
+        misfit = 0.5 * (dxx - 2.0 * f * sx + f * f * ss)  # 0.5 |dx - f ds|^2
         other = np.minimum(0.5 * np.minimum(dxx, dxx - 2.0 * sx + ss), 50.0)  # water model, or f = 1
-        gain[j + 1 : k - j] += np.where(source_ok[: k - 2 * j - 1], np.maximum(0.0, other - misfit), 0.0)
+        ok = source_ok[: k - 2 * j - 1] & (misfit <= max_misfit)
+        gain[j + 1 : k - j] += np.where(ok, np.maximum(0.0, other - misfit - cost), 0.0)
     return gain
 
 
@@ -343,7 +345,8 @@ class CpuSegmenter(Segmenter):
         # darkening downwards would otherwise pass for its own Fresnel-darkened reflection)
         warm_b = models[_WATER].pixel_mean[2] + cfg.min_land_warmth
         return reflection_gain(lab, body, np.linalg.cholesky(water.cov), cfg.reflection_max_gain,
-                               cfg.reflection_cost, reach, lab[..., 2] >= max(cfg.land_colour_min_b, warm_b))
+                               cfg.reflection_cost, reach, lab[..., 2] >= max(cfg.land_colour_min_b, warm_b),
+                               cfg.reflection_max_misfit)
 
     def _initial_models(self, x, y, work_h) -> list[Gaussian]:
         """Sky from the top rows, water from the bottom rows (the pixels of both that look like sky /
