@@ -10,7 +10,7 @@ from companion.config import HorizonConfig, SegmenterConfig
 from companion.vision.boundary import HORIZON, extract_boundary
 from companion.vision.camera_model import pinhole_camera
 from companion.vision.horizon import HorizonEstimator, horizon_dip_rad
-from companion.vision.segment.cpu import _smooth_argmax, column_layers
+from companion.vision.segment.cpu import _smooth_argmax, column_layers, reflection_gain
 from companion.vision.segment.base import get_segmenter
 from companion.vision.segment.base import LAND, WATER
 from companion.vision.synthetic import level_rays, render_scene
@@ -122,3 +122,67 @@ def test_waterline_at_the_foot_of_rock_or_beach(foot_bgr, foot_top_m, water_bgr)
     labels = get_segmenter(SegmenterConfig()).segment(image)
     err = np.abs(extract_boundary(labels).rows_by_column() - extract_boundary(truth).rows_by_column())
     assert np.nanmedian(err) <= 1.0 and np.nanpercentile(err, 95) <= 3.0
+
+
+def mirrored_bank(fresnel: float, seed: int = 4) -> tuple[np.ndarray, np.ndarray]:
+    """A vegetated bank 4 m tall with a sand beach at its foot standing in calm water 60 m off, and its
+    mirror image in the water: row wl + j shows the water body mixed by the Fresnel reflectance
+    with the bank pixel at wl - 1 - j, beyond it with the sky, broken by ripples into patches
+    (blocks of about 12 x 6 px) that reflect the sky instead of the bank and the dark water body
+    instead of the sky. Returns (image BGR, labels)."""
+    height_m, wall_x_m = 2.0, 60.0
+    image, truth = render_scene(CAMERA, 0.0, np.radians(1.0), height_m, wall_x_m=wall_x_m, wall_top_m=4.0, seed=seed)
+    rays = level_rays(CAMERA, 0.0, np.radians(1.0))
+    with np.errstate(divide="ignore", invalid="ignore"):
+        z_at_wall_m = height_m + wall_x_m * rays[..., 2] / rays[..., 0]
+    rng = np.random.default_rng(seed)
+    sand = (truth == LAND) & (z_at_wall_m < 1.5)
+    image[sand] = np.clip(np.array([150.0, 195.0, 215.0]) + rng.normal(0, 6, (sand.sum(), 3)), 0, 255).astype(np.uint8)
+    height, width = truth.shape
+    waterline = extract_boundary(truth).rows_by_column()
+    rows = np.arange(height)[:, None]
+    first_water = np.ceil(waterline).astype(int)[None, :]
+    source_row = np.clip(2 * first_water - 1 - rows, 0, height - 1)
+    source = image[source_row, np.arange(width)[None, :]].astype(float)
+    body = np.array([60.0, 70.0, 35.0])
+    sky = np.array([235.0, 200.0, 160.0])
+    ripple = cv2.resize(rng.random((height // 6, width // 12)), (width, height), interpolation=cv2.INTER_NEAREST) < 0.35
+    mirrored = (truth[source_row, np.arange(width)[None, :]] == LAND)[..., None]
+    reflected = np.where(mirrored, np.where(ripple[..., None], sky, source), np.where(ripple[..., None], body, sky))
+    water = body + fresnel * (reflected - body) + rng.normal(0, 3, image.shape)
+    image = np.where((truth == WATER)[..., None], np.clip(water, 0, 255), image).astype(np.uint8)
+    return image, truth
+
+
+def test_waterline_above_the_calm_water_mirror_image_of_the_bank():
+    """Calm water mirrors the bank about the waterline, near the camera as a darker, duller copy
+    (Fresnel reflectance about 0.45: grey, between the sand and the water body), patchy with
+    reflected sky. Without the mirror term the boundary lies at the bottom of the mirror image
+    (median 27 px, p95 37 px below the waterline); with it the bulk of the waterline is exact, while
+    ripple-free stretches of the mirrored beach still pull single columns down (p95 about 14 px)."""
+    image, truth = mirrored_bank(0.45)
+    labels = get_segmenter(SegmenterConfig()).segment(image)
+    err = extract_boundary(labels).rows_by_column() - extract_boundary(truth).rows_by_column()
+    assert np.isfinite(err).mean() > 0.95
+    assert np.nanmedian(np.abs(err)) <= 3.0 and np.nanpercentile(np.abs(err), 95) <= 16.0, np.nanpercentile(err, [5, 50, 95])
+    assert np.mean(np.abs(err) <= 3.0) >= 0.6
+
+
+def test_mirror_gain_peaks_at_the_mirror_row_and_ignores_uniform_or_unfit_columns():
+    """reflection_gain on single columns (Lab, water body 0, unit water covariance): a textured land
+    profile above row 20 and its Fresnel-darkened copy below it gain most at split 20; a uniform
+    column (mirror-symmetric about any row) gains nothing, a brighter-than-its-source 'reflection'
+    only where single pixels of the random texture happen to match (far below the true mirror)."""
+    rng = np.random.default_rng(1)
+    k = 40
+    land = np.column_stack([rng.uniform(5, 15, k), rng.uniform(-8, 8, k), rng.uniform(6, 14, k)])
+    textured = land.copy()
+    textured[20:] = 0.45 * land[19::-1][: k - 20]  # row 20 + j mirrors row 19 - j
+    uniform = np.tile([10.0, 0.0, 10.0], (k, 1))
+    brighter = land.copy()
+    brighter[20:] = 1.6 * land[19::-1][: k - 20]
+    x = np.stack([textured, uniform, brighter], axis=1)  # (k, 3 columns, 3)
+    gain = reflection_gain(x, np.zeros_like(x), np.eye(3), 0.6, 0.5, 12, np.ones((k, 3), bool), 4.5)
+    assert np.argmax(gain[:, 0]) == 20 and gain[20, 0] > 12 * 5.0
+    assert np.all(gain[:, 1] == 0.0)
+    assert gain[15:26, 2].max() == 0.0 and gain[:, 2].max() < 0.25 * gain[20, 0]
