@@ -13,9 +13,12 @@ yellow/green 'sky', a sand-coloured 'water' and a land layer no warmer than sky 
 (near a cliff, with no water in view, on an open horizon); land pays a soft prior for cool pixels
 (bright far water, haze), and a yellowish pixel (b* >= land_colour_min_b: no daylight sky or water
 is) keeps a floor on its land likelihood whatever the land model says (dark rock, soil). No water
-lies in the top and no sky in the bottom `geometry_margin` of the view. Each boundary is then refined
-on the full-resolution column: the water-land one by the class models (the best split into land
-above and water below), the sky-land one by a two-segment Gaussian change point of the colour; sea
+lies in the top and no sky in the bottom `geometry_margin` of the view. Calm water mirrors the bank
+about the waterline: each candidate waterline row gains the likelihood of the rows below it that
+are better explained as Fresnel-darkened copies of the land rows mirrored about it than as water
+(`reflection_gain`). Each boundary is then refined on the full-resolution column: the water-land one
+by the class models (the best split into land above and water below, water a mixture with the
+bank-coloured far mirror images), the sky-land one by a two-segment Gaussian change point of the colour; sea
 horizons (sky directly on water) are searched well above the layer split (far water looks like sky),
 made one smooth curve by a RANSAC quadratic and snapped onto the sky-water step, pooled along it.
 """
