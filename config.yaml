@@ -46,7 +46,8 @@ estimator:
     odometry:                  # KISS-ICP
       min_range_m: 5.0         # drops the wake and hull returns, which move with the boat
       max_range_m: 120.0
-      voxel_size_m: 1.5        # larger = cheaper and coarser; 1.5 m keeps p95 < 100 ms on 2 cores
+      voxel_size_m: 2.0        # larger = cheaper and coarser (1.5 m: twice the CPU, same accuracy)
+      deskew: false            # KISS-ICP's own deskew oscillates with a distant, one-sided shore
     satellite_view:
       wake_rear_radius_m: 25.0 # returns closer than this astern are wake, not shore
     smoother:

@@ -189,23 +189,34 @@ class ShoreRegistrationConfig(Section):
 
 
 class LidarOdometryConfig(Section):
-    # OS1-128 at sea: 5-90k returns per scan, shore 5-70 m away. A 1.5 m voxel leaves ~600-1000 ICP
-    # points (half of 1.0 m's, same accuracy on the presets) and 30 ICP iterations cap the scans where
+    # OS1-128 at sea: 5-90k returns per scan, shore 5-70 m away. A 2.0 m voxel halves KISS-ICP's cost
+    # against 1.5 m (makalii 150 s: 43 vs 87 ms CPU median, ATE 0.31 vs 0.38 m; anahulu 30 s: 98 vs 222 ms,
+    # same ATE), which keeps p95 under 100 ms on 2 cores; 30 ICP iterations cap the scans where
     # moving water returns keep ICP from converging; max range = the sensor's useful range on shore.
     min_range_m: float = Field(5.0, ge=0)  # drops the wake and hull returns, which move with the boat
     max_range_m: float = Field(120.0, gt=0)
-    voxel_size_m: float = Field(1.5, gt=0)
+    voxel_size_m: float = Field(2.0, gt=0)
     max_points_per_voxel: int = Field(20, ge=1)
-    deskew: bool = True
+    # KISS-ICP's own deskew takes the sweep's motion from its last registration; with a distant,
+    # one-sided shore that estimate is noisy and the loop oscillates (kaneohe 300 s: 0.84 m scan-to-scan
+    # jitter and 6.0 m ATE with it, 0.29 m and 3.2 m without). The satellite view is deskewed open-loop.
+    deskew: bool = False
     max_threads: int = Field(2, ge=1)
     max_iterations: int = Field(30, ge=1)
     column_stride: int = Field(1, ge=1)  # >1 keeps every n-th column before KISS-ICP (a cheaper scan)
+    normal_neighbours: int = Field(6, ge=3)  # neighbours of a registered point for its normal (degeneracy)
 
 
 class SmootherConfig(Section):
     lag_s: float = Field(3.0, gt=0)
     prior_sigmas: tuple[float, ...] = (0.01, 0.01, 0.01, 0.1, 0.1, 0.1)  # rot [rad], trans [m]
     odom_sigmas: tuple[float, ...] = (0.002, 0.002, 0.004, 0.03, 0.03, 0.03)  # per scan, rot [rad], trans [m]
+    # a direction the scan's structure cannot see (along a straight shore) gets up to this sigma per scan;
+    # the constant-velocity motion model carries the position there
+    odom_degenerate_sigma_m: float = Field(1.0, gt=0)
+    velocity_prior_sigma_mps: float = Field(1.0, gt=0)  # on the velocity at (re)start
+    velocity_walk_mps2: float = Field(1.0, gt=0)  # the boat's velocity changes by this x dt between scans (1 sigma)
+    cv_position_sigma_m: float = Field(0.02, gt=0)  # p(k+1) - p(k) - v(k) dt per scan
     huber_k: float = Field(1.345, gt=0)
     relinearize_threshold: float = Field(0.01, gt=0)
 

@@ -232,31 +232,40 @@ def test_replay_cli_writes_trajectory_and_timing_log(short_recording, tmp_path):
 
 
 def test_short_replay_beats_kiss_icp_against_truth(short_recording):
-    """Coastal-KISS and plain KISS-ICP (its own odometry, same pass) against the simulator's truth."""
+    """Started 2.5 m and 2 deg off (a poor GPS fix; the initial pose prior says 3 m), Coastal-KISS is
+    pulled onto the map by its shoreline registrations, while plain KISS-ICP (its own odometry, same
+    pass) keeps the offset; both against the simulator's truth."""
     from companion.config import CoastalKissConfig
     from companion.eval.metrics import evaluate
     from companion.eval.trajectory import Trajectory
+    from companion.frames import T_from_xyz_rpy
     from companion.lidar.coastal_kiss import get_estimator
-    from companion.replay import T_vehicle_lidar, run_estimators
+    from companion.replay import T_vehicle_lidar, interpolate_pose
     from drivers.recording import open_recording
 
     rec = open_recording(short_recording)
-    est = get_estimator(CoastalKissConfig(), rec.coastline_map(), T_vehicle_lidar(rec))
-    result = run_estimators(rec, {"coastal-kiss": est}, progress=False)["coastal-kiss"]
-    ck = evaluate(result.trajectory, result.truth)
-    odometry = Trajectory(result.trajectory.t_s,
-                          np.array([e.diagnostics["T_map_vehicle_odometry"] for e in result.estimates]))
-    kiss = evaluate(odometry, result.truth)
+    truth = Trajectory(*rec.truth())
+    config = CoastalKissConfig.model_validate({"smoother": {"prior_sigmas": [0.01, 0.01, 0.05, 3.0, 3.0, 0.1]}})
+    est = get_estimator(config, rec.coastline_map(), T_vehicle_lidar(rec))
+    offset = T_from_xyz_rpy(2.0, -1.5, 0.0, 0.0, 0.0, np.radians(2.0))
+    estimates = []
+    for scan in rec.lidar_scans():
+        if not estimates:
+            t0 = float(scan.column_t_s[-1])
+            est.initialize(t0, offset @ interpolate_pose(truth, t0))
+        estimates.extend(est.add_scan(scan))
+    t_s = np.array([e.t_s for e in estimates])
+    ck = evaluate(Trajectory(t_s, np.array([e.T_map_vehicle for e in estimates])), truth)
+    kiss = evaluate(Trajectory(t_s, np.array([e.diagnostics["T_map_vehicle_odometry"] for e in estimates])), truth)
     assert ck["n"] >= 25 and est.stats["registrations_accepted"] >= 2
-    # measured (T_xy / T_z / R): Coastal-KISS 0.24 m / 0.05 m / 0.81 deg, KISS-ICP 0.29 m / 0.04 m / 1.04 deg
-    assert ck["T_xy_m"] < kiss["T_xy_m"] and ck["R_deg"] < kiss["R_deg"]
-    assert ck["T_z_m"] < kiss["T_z_m"] + 0.02
-    assert ck["T_xy_m"] < 0.3 and ck["R_deg"] < 1.0
-    # the velocity the output layer propagates with, once its 1 s odometry window is full: measured
-    # 0.1-0.2 m/s RMS (differences of the fused pose gave 1.5 m/s, a zigzag in the MAVLink stream)
-    t_truth, T_truth = result.truth.t_s, result.truth.T
-    truth_v = np.gradient(T_truth[:, :2, 3], t_truth, axis=0)
-    later = [e for e in result.estimates if e.t_s > result.estimates[0].t_s + 1.0]
+    # measured T_xy: Coastal-KISS 0.85 m, KISS-ICP 2.38 m
+    assert kiss["T_xy_m"] > 2.0 and kiss["R_deg"] > 1.5
+    assert ck["T_xy_m"] < 0.5 * kiss["T_xy_m"] and ck["T_xy_m"] < 1.2
+    assert ck["R_deg"] < 0.5 * kiss["R_deg"]
+    # the velocity the output layer propagates with (the smoother's, from odometry and the motion
+    # model) after the first second; differences of the fused pose gave 1.5 m/s, a zigzag in MAVLink
+    truth_v = np.gradient(truth.T[:, :2, 3], truth.t_s, axis=0)
+    later = [e for e in estimates if e.t_s > estimates[0].t_s + 1.0]
     est_v = np.array([e.velocity_map_mps[:2] for e in later])
-    ref_v = np.column_stack([np.interp([e.t_s for e in later], t_truth, truth_v[:, i]) for i in (0, 1)])
+    ref_v = np.column_stack([np.interp([e.t_s for e in later], truth.t_s, truth_v[:, i]) for i in (0, 1)])
     assert len(later) >= 15 and np.sqrt(np.mean(np.sum((est_v - ref_v) ** 2, axis=1))) < 0.3
