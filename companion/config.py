@@ -204,19 +204,12 @@ class LidarOdometryConfig(Section):
     max_threads: int = Field(2, ge=1)
     max_iterations: int = Field(30, ge=1)
     column_stride: int = Field(1, ge=1)  # >1 keeps every n-th column before KISS-ICP (a cheaper scan)
-    normal_neighbours: int = Field(6, ge=3)  # neighbours of a registered point for its normal (degeneracy)
 
 
 class SmootherConfig(Section):
     lag_s: float = Field(3.0, gt=0)
     prior_sigmas: tuple[float, ...] = (0.01, 0.01, 0.01, 0.1, 0.1, 0.1)  # rot [rad], trans [m]
     odom_sigmas: tuple[float, ...] = (0.002, 0.002, 0.004, 0.03, 0.03, 0.03)  # per scan, rot [rad], trans [m]
-    # a direction the scan's structure cannot see (along a straight shore) gets up to this sigma per scan;
-    # the constant-velocity motion model carries the position there
-    odom_degenerate_sigma_m: float = Field(1.0, gt=0)
-    velocity_prior_sigma_mps: float = Field(1.0, gt=0)  # on the velocity at (re)start
-    velocity_walk_mps2: float = Field(1.0, gt=0)  # the boat's velocity changes by this x dt between scans (1 sigma)
-    cv_position_sigma_m: float = Field(0.02, gt=0)  # p(k+1) - p(k) - v(k) dt per scan
     huber_k: float = Field(1.345, gt=0)
     relinearize_threshold: float = Field(0.01, gt=0)
 

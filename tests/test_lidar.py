@@ -132,41 +132,6 @@ def test_water_factor_jacobian_matches_numerical():
     np.testing.assert_allclose(J, J_num, atol=1e-5)
 
 
-def test_constant_velocity_factor_jacobians_match_numerical():
-    import gtsam
-
-    from companion.frames import T_from_xyz_rpy
-    from companion.lidar.smoother import cv_error_and_jacobians
-
-    p0 = gtsam.Pose3(T_from_xyz_rpy(1.0, 2.0, 0.1, 0.1, -0.05, 0.7))
-    p1 = gtsam.Pose3(T_from_xyz_rpy(1.2, 2.1, 0.0, 0.05, 0.02, 0.8))
-    v0 = np.array([1.5, 0.4, 0.0])
-    e, J0, J1, Jv = cv_error_and_jacobians(p0, p1, v0, 0.1)
-    np.testing.assert_allclose(e, [0.05, 0.06, -0.1], atol=1e-9)
-    for J, f in ((J0, lambda d: cv_error_and_jacobians(p0.retract(d), p1, v0, 0.1)[0]),
-                 (J1, lambda d: cv_error_and_jacobians(p0, p1.retract(d), v0, 0.1)[0])):
-        J_num = np.column_stack([(f(1e-7 * np.eye(6)[i]) - e) / 1e-7 for i in range(6)])
-        np.testing.assert_allclose(J, J_num, atol=1e-5)
-    np.testing.assert_allclose(Jv, -0.1 * np.eye(3))
-
-
-def test_odometry_noise_is_large_along_a_straight_shore_only():
-    """A wall of points seen 40 m abeam constrains motion across it, not along it or up it."""
-    from companion.config import SmootherConfig
-    from companion.lidar.odometry import translation_information
-    from companion.lidar.smoother import odometry_cov
-
-    rng = np.random.default_rng(0)
-    wall = np.column_stack([40.0 + rng.normal(0, 0.1, 800), rng.uniform(-100, 100, 800), rng.uniform(0, 8, 800)])
-    params = SmootherConfig()
-    sigma = np.sqrt(np.diag(odometry_cov(params, translation_information(wall, 6))[3:, 3:]))
-    assert sigma[0] < 0.05 and sigma[1] > 0.2 and sigma[2] > 0.2
-    assert sigma.max() <= params.odom_degenerate_sigma_m + 1e-9
-    box = rng.uniform(-30, 30, size=(3000, 3))
-    box[np.arange(3000), rng.integers(0, 3, 3000)] = rng.choice([-30.0, 30.0], 3000)  # six walls
-    assert np.sqrt(np.diag(odometry_cov(params, translation_information(box, 6))[3:, 3:])).max() < 0.06
-
-
 def test_smoother_pulls_drifting_odometry_to_water_plane():
     """Odometry that drifts 0.1 deg of roll and 2 cm of height per scan; water factors hold it."""
     from companion.config import SmootherConfig
@@ -297,8 +262,8 @@ def test_short_replay_beats_kiss_icp_against_truth(short_recording):
     assert kiss["T_xy_m"] > 2.0 and kiss["R_deg"] > 1.5
     assert ck["T_xy_m"] < 0.5 * kiss["T_xy_m"] and ck["T_xy_m"] < 1.2
     assert ck["R_deg"] < 0.5 * kiss["R_deg"]
-    # the velocity the output layer propagates with (the smoother's, from odometry and the motion
-    # model) after the first second; differences of the fused pose gave 1.5 m/s, a zigzag in MAVLink
+    # the velocity the output layer propagates with, once its 1 s odometry window is full (differences
+    # of the fused pose gave 1.5 m/s, a zigzag in the MAVLink stream)
     truth_v = np.gradient(truth.T[:, :2, 3], truth.t_s, axis=0)
     later = [e for e in estimates if e.t_s > estimates[0].t_s + 1.0]
     est_v = np.array([e.velocity_map_mps[:2] for e in later])

@@ -104,9 +104,7 @@ class CoastalKiss:
             else:
                 T, cov = self._fused(t_s, scan, T_odom_vehicle)
         self._n_scan += 1
-        v_odometry = self._velocity_map(t_s, T_odom_vehicle, T[:3, :3])
-        v = v_odometry if self.config.mode == "kiss-icp" else self.smoother.latest_velocity()
-        estimate = self._estimate(t_s, T, cov, v)
+        estimate = self._estimate(t_s, T, cov, self._velocity_map(t_s, T_odom_vehicle, T[:3, :3]))
         estimate.diagnostics["T_map_vehicle_odometry"] = T_odometry  # KISS-ICP alone, same run
         if self._plane is not None:
             mid_s = 0.5 * float(scan.column_t_s[0] + scan.column_t_s[-1])
@@ -133,8 +131,7 @@ class CoastalKiss:
                 self._step = None
             else:
                 T_prev_curr = invert_T(self._T_prev_odom) @ T_odom_vehicle
-                R_vl = self.T_vehicle_lidar[:3, :3]
-                sm.add_odometry(t_s, T_prev_curr, R_vl @ self.odometry.last_information_lidar @ R_vl.T)
+                sm.add_odometry(t_s, T_prev_curr)
                 self._step = (T_prev_curr, t_s - self._t_prev_s)
             self._T_prev_odom, self._t_prev_s = T_odom_vehicle, t_s
         T_pred = sm.latest_pose().matrix()

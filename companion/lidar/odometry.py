@@ -12,7 +12,6 @@ from __future__ import annotations
 
 
 import numpy as np
-from scipy.spatial import cKDTree
 from kiss_icp.config import KISSConfig
 from kiss_icp.config.config import AdaptiveThresholdConfig, DataConfig, MappingConfig, RegistrationConfig
 from kiss_icp.kiss_icp import KissICP
@@ -31,14 +30,12 @@ class LidarOdometry:
         self._T_lidar_vehicle = invert_T(self.T_vehicle_lidar)
         self.kiss = KissICP(kiss_config(params))
         self.last_n_points = 0
-        self.last_information_lidar = np.zeros((3, 3))  # translation information of the last scan
 
     def register(self, scan: LidarScan) -> np.ndarray:
         """Register one scan; returns T_odom_vehicle (4x4) at the scan's last column time."""
         points, stamps = self.points_and_stamps(scan)
         self.last_n_points = len(points)
-        _, source = self.kiss.register_frame(points, stamps)
-        self.last_information_lidar = translation_information(np.asarray(source), self.params.normal_neighbours)
+        self.kiss.register_frame(points, stamps)
         return self.T_vehicle_lidar @ self.kiss.last_pose @ self._T_lidar_vehicle
 
     def points_and_stamps(self, scan: LidarScan) -> tuple[np.ndarray, np.ndarray]:
@@ -52,18 +49,6 @@ class LidarOdometry:
         valid = rng > 0
         stamps = np.broadcast_to(t_norm[None, :], rng.shape)[valid]
         return np.ascontiguousarray(xyz[valid], dtype=np.float64), np.ascontiguousarray(stamps)
-
-
-def translation_information(points_m: np.ndarray, k: int) -> np.ndarray:
-    """3x3 sum of n n^T over the points' local surface normals (smallest principal axis of each point
-    and its k nearest neighbours); isotropic structure gives about len/3 per axis."""
-    if len(points_m) <= k:
-        return np.zeros((3, 3))
-    _, idx = cKDTree(points_m).query(points_m, k=k + 1)
-    nb = points_m[idx] - points_m[idx].mean(axis=1, keepdims=True)
-    _, vecs = np.linalg.eigh(np.einsum("nki,nkj->nij", nb, nb))
-    n = vecs[:, :, 0]
-    return n.T @ n
 
 
 def kiss_config(params: LidarOdometryConfig) -> KISSConfig:
@@ -86,10 +71,6 @@ class SharedOdometry:
     @property
     def last_n_points(self) -> int:
         return self.owner.last_n_points
-
-    @property
-    def last_information_lidar(self) -> np.ndarray:
-        return self.owner.last_information_lidar
 
     def register(self, scan: LidarScan) -> np.ndarray:
         return self.owner.T_vehicle_lidar @ self.owner.kiss.last_pose @ self.owner._T_lidar_vehicle

@@ -1,11 +1,8 @@
 """GTSAM fixed-lag smoother (gtsam.IncrementalFixedLagSmoother, iSAM2 underneath) over vehicle poses.
 
-Factors: a prior on the first pose and velocity; KISS-ICP between factors whose translation noise
-follows the scan's structure (degenerate directions get a large sigma); a constant-velocity motion
-model (velocity keys in the map frame, p(k+1) = p(k) + v(k) dt, a velocity random walk), which carries
-the position where the odometry cannot see; a water-surface factor on roll, pitch and height (a
-gtsam.CustomFactor with analytic Jacobians); a full SE(3) coastal pose factor (water plane + shoreline
-registration) on every n-th scan. All measurement factors use robust (Huber) noise.
+Factors: a prior on the first pose; KISS-ICP between factors; a water-surface factor on roll, pitch
+and height (a gtsam.CustomFactor with analytic Jacobians); a full SE(3) coastal pose factor (water
+plane + shoreline registration) on every n-th scan. All measurement factors use robust (Huber) noise.
 Covariances leave the smoother as PoseEstimate.cov_6x6: (x_e, y_n, z_u) in the map frame, then the
 rotation as a right perturbation.
 """
@@ -19,7 +16,6 @@ from companion.config import SmootherConfig
 from companion.frames import T_from_xyz_rpy
 
 X = gtsam.symbol_shorthand.X
-V = gtsam.symbol_shorthand.V
 
 
 def _huber(base: gtsam.noiseModel.Base, k: float) -> gtsam.noiseModel.Robust:
@@ -41,42 +37,6 @@ def water_error_and_jacobian(pose: gtsam.Pose3, measured: np.ndarray) -> tuple[n
     e = np.array([roll, pitch, pose.translation()[2]]) - measured
     e[:2] = (e[:2] + np.pi) % (2 * np.pi) - np.pi
     return e, J
-
-
-def cv_error_and_jacobians(pose0: gtsam.Pose3, pose1: gtsam.Pose3, v0_map: np.ndarray, dt_s: float):
-    """e = p1 - p0 - v0 dt (map frame) and its Jacobians wrt pose0, pose1 (gtsam local coordinates:
-    rotation, then translation in the body frame) and v0."""
-    R0, R1 = pose0.rotation().matrix(), pose1.rotation().matrix()
-    e = pose1.translation() - pose0.translation() - np.asarray(v0_map) * dt_s
-    J0, J1 = np.zeros((3, 6)), np.zeros((3, 6))
-    J0[:, 3:], J1[:, 3:] = -R0, R1
-    return e, J0, J1, -dt_s * np.eye(3)
-
-
-def cv_factor(key0: int, key1: int, vkey0: int, dt_s: float, sigma_m: float) -> gtsam.CustomFactor:
-    def error(this: gtsam.CustomFactor, values: gtsam.Values, H: list[np.ndarray] | None) -> np.ndarray:
-        k0, k1, kv = this.keys()
-        e, J0, J1, Jv = cv_error_and_jacobians(values.atPose3(k0), values.atPose3(k1), values.atPoint3(kv), dt_s)
-        if H is not None:
-            H[0], H[1], H[2] = J0, J1, Jv
-        return e
-
-    return gtsam.CustomFactor(gtsam.noiseModel.Isotropic.Sigma(3, sigma_m), [key0, key1, vkey0], error)
-
-
-def odometry_cov(params: SmootherConfig, information_vehicle: np.ndarray | None) -> np.ndarray:
-    """6x6 (rot, trans) covariance of one KISS-ICP increment. The translation variance per principal
-    direction of the scan's point-to-plane information is sigma^2 / r, r = eigenvalue / (trace / 3)
-    (1 for isotropic structure), capped at odom_degenerate_sigma_m."""
-    sig = np.array(params.odom_sigmas, dtype=float)
-    cov = np.diag(sig**2)
-    if information_vehicle is None or np.trace(information_vehicle) <= 0:
-        return cov
-    vals, vecs = np.linalg.eigh(0.5 * (information_vehicle + information_vehicle.T))
-    r = np.maximum(vals / (np.trace(information_vehicle) / 3.0), 1e-12)
-    var = np.minimum(np.mean(sig[3:] ** 2) / r, params.odom_degenerate_sigma_m**2)
-    cov[3:, 3:] = (vecs * var) @ vecs.T
-    return cov
 
 
 def water_factor(key: int, roll_pitch_z: np.ndarray, cov_3x3: np.ndarray, huber_k: float) -> gtsam.CustomFactor:
@@ -117,36 +77,25 @@ class PoseSmoother:
         isam.relinearizeSkip = 1
         self.smoother = gtsam.IncrementalFixedLagSmoother(params.lag_s, isam)
         self.k = -1
-        self._t_last_s = 0.0
+        self._odom_noise = _huber(gtsam.noiseModel.Diagonal.Sigmas(np.array(params.odom_sigmas)), params.huber_k)
         self._graph = gtsam.NonlinearFactorGraph()
         self._values = gtsam.Values()
         self._stamps = gtsam.FixedLagSmootherKeyTimestampMap()
         self.estimate = gtsam.Values()
 
-    def start(self, t_s: float, T_map_vehicle: np.ndarray, velocity_map_mps=(0.0, 0.0, 0.0)) -> None:
+    def start(self, t_s: float, T_map_vehicle: np.ndarray) -> None:
         self.k = 0
         noise = gtsam.noiseModel.Diagonal.Sigmas(np.array(self.params.prior_sigmas))
-        v0 = np.asarray(velocity_map_mps, dtype=float)
-        self._new_key(t_s, gtsam.Pose3(T_map_vehicle), v0)
+        self._new_key(t_s, gtsam.Pose3(T_map_vehicle))
         self._graph.add(gtsam.PriorFactorPose3(X(0), gtsam.Pose3(T_map_vehicle), noise))
-        self._graph.add(gtsam.PriorFactorPoint3(V(0), v0, gtsam.noiseModel.Isotropic.Sigma(
-            3, self.params.velocity_prior_sigma_mps)))
 
-    def add_odometry(self, t_s: float, T_prev_curr: np.ndarray, information_vehicle: np.ndarray | None = None) -> None:
-        """A new pose and velocity key at t_s, linked to the previous by the odometry increment (its
-        noise from the scan's translation information, vehicle frame) and by the motion model."""
-        p = self.params
+    def add_odometry(self, t_s: float, T_prev_curr: np.ndarray) -> None:
+        """A new pose key at t_s, linked to the previous by the odometry increment."""
         delta = gtsam.Pose3(T_prev_curr)
         guess = self.latest_pose().compose(delta)
-        dt = max(t_s - self._t_last_s, 1e-3)
-        v_prev = self.latest_velocity()
         self.k += 1
-        self._new_key(t_s, guess, v_prev)
-        noise = _huber(gtsam.noiseModel.Gaussian.Covariance(odometry_cov(p, information_vehicle)), p.huber_k)
-        self._graph.add(gtsam.BetweenFactorPose3(X(self.k - 1), X(self.k), delta, noise))
-        self._graph.add(cv_factor(X(self.k - 1), X(self.k), V(self.k - 1), dt, p.cv_position_sigma_m))
-        self._graph.add(gtsam.BetweenFactorPoint3(V(self.k - 1), V(self.k), np.zeros(3),
-                                                  gtsam.noiseModel.Isotropic.Sigma(3, p.velocity_walk_mps2 * dt)))
+        self._new_key(t_s, guess)
+        self._graph.add(gtsam.BetweenFactorPose3(X(self.k - 1), X(self.k), delta, self._odom_noise))
 
     def add_water(self, roll_pitch_z: np.ndarray, cov_3x3: np.ndarray) -> None:
         self._graph.add(water_factor(X(self.k), roll_pitch_z, cov_3x3, self.params.huber_k))
@@ -165,11 +114,6 @@ class PoseSmoother:
         key = X(self.k)
         return self._values.atPose3(key) if self._values.exists(key) else self.estimate.atPose3(key)
 
-    def latest_velocity(self) -> np.ndarray:
-        """Map-frame velocity [m/s] at the newest key."""
-        key = V(self.k)
-        return np.asarray(self._values.atPoint3(key) if self._values.exists(key) else self.estimate.atPoint3(key))
-
     def latest_cov_6x6(self) -> np.ndarray:
         """Contract ordering: (x_e, y_n, z_u) position in the map frame, then rotation (right perturbation)."""
         cov_t = self.smoother.marginalCovariance(X(self.k))  # gtsam tangent (rot, trans), trans in body
@@ -179,10 +123,7 @@ class PoseSmoother:
         A[3:, :3] = np.eye(3)
         return A @ cov_t @ A.T
 
-    def _new_key(self, t_s: float, guess: gtsam.Pose3, v_guess_map: np.ndarray) -> None:
+    def _new_key(self, t_s: float, guess: gtsam.Pose3) -> None:
         self._values.insert(X(self.k), guess)
-        self._values.insert(V(self.k), np.asarray(v_guess_map, dtype=float))
         self._stamps.insert((X(self.k), t_s))
-        self._stamps.insert((V(self.k), t_s))
-        self._t_last_s = t_s
 
