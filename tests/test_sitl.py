@@ -39,21 +39,41 @@ def _sitl_binary() -> str:
     return binary
 
 
-def test_gps_denied_mission_keeps_absolute_position(tmp_path):
+def _run_harness(tmp_path, *options: str) -> dict:
     binary = _sitl_binary()
     out = tmp_path / "sitl.json"
     harness = (f"ip link set lo up && exec {sys.executable} -m companion.sitl.harness --ardurover {binary} "
-               f"--defaults '{os.environ.get('ARDUPILOT_DEFAULTS', '')}' --out {out}")
+               f"--defaults '{os.environ.get('ARDUPILOT_DEFAULTS', '')}' --out {out} {' '.join(options)}")
     env = {**os.environ, "PYTHONPATH": str(ROOT)}
     proc = subprocess.run([*_netns_command(), "sh", "-c", harness], env=env, capture_output=True, text=True,
                           timeout=900)
     assert proc.returncode == 0, proc.stderr[-4000:]
     r = json.loads(out.read_text())
-    print({k: r[k] for k in ("waypoints_reached", "mission_s", "switch_delay_s", "external_nav_after_gps_off_s",
-                             "ekf_error_after_gps_off_rms_m", "ekf_error_after_gps_off_max_m",
-                             "estimator_error_after_gps_off_rms_m", "failsafe_texts")})
+    print({k: r.get(k) for k in ("estimator", "waypoints_reached", "mission_s", "switch_delay_s",
+                                 "external_nav_after_gps_off_s", "ekf_error_after_gps_off_rms_m",
+                                 "ekf_error_after_gps_off_max_m", "estimator_error_after_gps_off_rms_m",
+                                 "estimator_error_after_gps_off_max_m", "output_error_after_gps_off_rms_m",
+                                 "failsafe_texts", "scans", "cpu")})
+    return r
+
+
+def _assert_gps_denied_mission_ok(r: dict) -> None:
     assert r["gps_off_s"] is not None, "the mission never reached the GPS-off point"
     assert r["waypoints_reached"] == r["waypoints"], r["statustexts"]
     assert r["ekf_abs_position_kept"], r["statustexts"]
     assert r["failsafe_texts"] == [] and not r["hold_after_gps_off"]
     assert r["ekf_error_after_gps_off_rms_m"] <= 1.5 * r["estimator_error_after_gps_off_rms_m"], r
+
+
+def test_gps_denied_mission_keeps_absolute_position(tmp_path):
+    """The stand-in estimator (SITL truth + 0.5 m AR(1) noise) off the O'ahu north shore."""
+    _assert_gps_denied_mission_ok(_run_harness(tmp_path, "--estimator", "noisy-truth"))
+
+
+def test_gps_denied_mission_on_coastal_kiss(tmp_path):
+    """Coastal-KISS in the loop, on LiDAR rendered live for the SITL boat in the kaneohe-short world."""
+    r = _run_harness(tmp_path, "--estimator", "coastal-kiss", "--preset", "kaneohe-short", "--timeout", "300")
+    _assert_gps_denied_mission_ok(r)
+    scans = r["scans"]
+    assert scans["render_errors"] == 0 and scans["without_truth"] <= 5, scans
+    assert scans["rendered"] >= 0.8 * r["mission_s"] * 10 * 0.5, scans  # most sweeps rendered

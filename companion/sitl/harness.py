@@ -4,29 +4,44 @@
 
 Starts `ardurover` (its defaults, then companion/sitl/external_nav.parm), connects as a GCS on
 SERIAL0 (tcp 5760), runs the companion daemon on SERIAL1 (tcp 5762), drives a GUIDED mission along a
-coastline offshore of the home position, switches the simulated GPS off halfway
-(SIM_GPS1_ENABLE 0), and writes what happened as JSON: whether the mission completed, EKF failsafes
-and absolute-position flags, the EKF's horizontal error against SIM_STATE truth (lat_int/lon_int),
-and the estimator's own error.
+coastline, switches the simulated GPS off halfway (SIM_GPS1_ENABLE 0), and writes what happened as
+JSON: whether the mission completed, EKF failsafes and absolute-position flags, the EKF's horizontal
+error against SIM_STATE truth (lat_int/lon_int), the estimator's own error, scans and CPU.
 
-The estimator here is `NoisyTruth`: the SITL truth plus time-correlated position noise of a chosen
-size and an odometry-like velocity, so the loop tests what the autopilot makes of our output for an
-estimator of known error (sensor synthesis for the SITL vehicle's own trajectory, which would put
-Coastal-KISS itself in the loop, is not wired here).
+Two estimators (`--estimator`):
+- `coastal-kiss` (the product): a preset's simulated world (companion.sim: map, terrain, canopy,
+  waves; `--preset`, default kaneohe-short) is put around the SITL home, which sits on the preset's
+  own planned route, and the waypoints follow that route. Every 10 Hz sweep of the simulated OS1-128
+  is rendered, once it has ended, for where the SITL boat is (SIM_STATE extrapolated with its velocity
+  and body rates to each column's time, heave from the wave field; companion/sitl/live_lidar.py) in
+  its own process; a sweep that ends while the renderer is still busy is dropped and counted. The
+  daemon runs Coastal-KISS as it always does (its own process, the preset's satellite map, initialised
+  from the autopilot's GPS position and heading). No IMU is synthesised: between estimates the output
+  is propagated at constant velocity.
+- `noisy-truth` (a stand-in of known error): the SITL truth plus time-correlated position noise and an
+  odometry-like velocity error, on 10 Hz scan markers, off the O'ahu north shore.
+
+SITL runs at real time (no --speedup): the daemon stamps and propagates on the host clock, so a
+simulation running slower than the wall clock would make every velocity we send wrong by that factor.
 """
 from __future__ import annotations
 
 import argparse
 import asyncio
+import bisect
+import collections
 import json
 import logging
 import math
 import os
+import resource
 import signal
 import subprocess
 import tempfile
 import time
+from dataclasses import dataclass, field
 from pathlib import Path
+from typing import AsyncIterator, Callable
 
 import numpy as np
 
@@ -35,7 +50,8 @@ from pymavlink import mavutil  # noqa: E402
 
 from companion.config import Config  # noqa: E402
 from companion.daemon import Daemon, Inputs, SdNotify  # noqa: E402
-from companion.frames import GeodeticOrigin, LocalFrame, heading_ned_to_yaw_enu, make_T, ned_to_enu, rot_from_rpy  # noqa: E402
+from companion.frames import GeodeticOrigin, LocalFrame, yaw_enu_to_heading_ned  # noqa: E402
+from companion.sitl.live_lidar import LidarRenderProcess, TruthSample, truth_from_sim_state  # noqa: E402
 from companion.types import LidarScan, PoseEstimate  # noqa: E402
 
 log = logging.getLogger("companion.sitl")
@@ -46,28 +62,84 @@ ROVER_GUIDED, ROVER_HOLD = 15, 4
 WAYPOINTS_ENU = [(0.0, -40.0), (60.0, -40.0), (120.0, -30.0), (180.0, -40.0), (240.0, -40.0)]
 
 
-class SharedTruth:
-    """The newest SIM_STATE (position, velocity, yaw) in the map frame, received at t_s (monotonic)."""
+@dataclass(frozen=True)
+class Scenario:
+    """Where the mission happens: the map frame, the SITL home and the waypoints (map ENU metres)."""
 
-    def __init__(self):
-        self.frame = LocalFrame(HOME)
-        self.t_s: float | None = None
-        self.T_map_vehicle: np.ndarray | None = None
-        self.v_map_mps = np.zeros(3)
+    map_origin: GeodeticOrigin
+    home_enu: tuple[float, float]
+    home_heading_deg: float  # compass
+    waypoints_enu: list[tuple[float, float]]
+    sim_config: object | None = None  # companion.sim SimConfig of the world the LiDAR sees
+    coastline_map: object | None = None  # its satellite map (what Coastal-KISS registers against)
+
+    @property
+    def home(self) -> GeodeticOrigin:
+        lat, lon, _ = LocalFrame(self.map_origin).enu_to_geodetic(np.array([*self.home_enu, 0.0]))
+        return GeodeticOrigin(float(lat), float(lon), 0.0)
+
+
+STAND_IN = Scenario(HOME, (0.0, 0.0), 90.0, WAYPOINTS_ENU)
+
+
+def preset_scenario(preset: str, leg_m: float = 40.0, legs: int = 5, lidar_columns: int = 512) -> Scenario:
+    """The SITL home at the start of the preset's planned route, waypoints every leg_m along it; the
+    preset's LiDAR in its `lidar_columns` x 10 Hz mode (512: half the render and odometry cost of 1024)."""
+    from companion.sim.config import load_sim_config
+    from companion.sim.mission import build_mission
+
+    probe = load_sim_config(preset)
+    sim_config = load_sim_config(preset, duration_s=(legs * leg_m + 100.0) / probe.route.speed_mps)
+    sim_config = sim_config.model_copy(update={"lidar": sim_config.lidar.model_copy(update={"columns": lidar_columns})})
+    mission = build_mission(sim_config)
+    xy = mission.route.xy(np.arange(legs + 1) * leg_m)
+    dx, dy = mission.route.xy(0.0, 1)
+    heading = float(np.degrees(yaw_enu_to_heading_ned(math.atan2(dy, dx)))) % 360.0
+    o = sim_config.origin
+    return Scenario(GeodeticOrigin(o.lat_deg, o.lon_deg, o.alt_m), tuple(map(float, xy[0])), heading,
+                    [tuple(map(float, p)) for p in xy[1:]], sim_config, mission.world.map)
+
+
+class SharedTruth:
+    """Every SIM_STATE of the run as TruthSamples in the map frame, received at t_s (monotonic)."""
+
+    def __init__(self, map_origin: GeodeticOrigin = HOME):
+        self.frame = LocalFrame(map_origin)
+        self.samples: list[TruthSample] = []
+        self._times: list[float] = []
 
     def update(self, msg, now_s: float) -> None:
-        p = self.frame.geodetic_to_enu(msg.lat_int * 1e-7, msg.lon_int * 1e-7, 0.0)
-        p[2] = 0.0
-        yaw = float(heading_ned_to_yaw_enu(msg.yaw))
-        self.t_s, self.T_map_vehicle = now_s, make_T(rot_from_rpy(0.0, 0.0, yaw), p)
-        self.v_map_mps = ned_to_enu(np.array([msg.vn, msg.ve, 0.0]))
+        self.samples.append(truth_from_sim_state(msg, self.frame, now_s))
+        self._times.append(now_s)
+
+    @property
+    def T_map_vehicle(self) -> np.ndarray | None:
+        return self.samples[-1].T_map_vehicle if self.samples else None
+
+    @property
+    def v_map_mps(self) -> np.ndarray:
+        return self.samples[-1].velocity_map_mps if self.samples else np.zeros(3)
+
+    def nearest(self, t_s: float) -> TruthSample | None:
+        i = bisect.bisect_left(self._times, t_s)
+        near = [self.samples[j] for j in (i - 1, i) if 0 <= j < len(self.samples)]
+        return min(near, key=lambda s: abs(s.t_s - t_s)) if near else None
 
     def T_at(self, t_s: float) -> np.ndarray | None:
-        """The truth pose extrapolated with its velocity to t_s (SIM_STATE arrives at 10 Hz)."""
-        if self.T_map_vehicle is None:
+        """The truth pose at t_s: positions interpolated between samples (SIM_STATE arrives at 10 Hz),
+        extrapolated with the velocity beyond the newest (or before the oldest)."""
+        if not self.samples:
             return None
-        T = self.T_map_vehicle.copy()
-        T[:3, 3] += self.v_map_mps * (t_s - self.t_s)
+        i = bisect.bisect_left(self._times, t_s)
+        if 0 < i < len(self.samples):
+            a, b = self.samples[i - 1], self.samples[i]
+            w = (t_s - a.t_s) / max(b.t_s - a.t_s, 1e-9)
+            T = a.T_map_vehicle
+            T[:3, 3] = (1 - w) * a.p_map_m + w * b.p_map_m
+            return T
+        s = self.samples[-1] if i else self.samples[0]
+        T = s.T_map_vehicle
+        T[:3, 3] += s.velocity_map_mps * (t_s - s.t_s)
         return T
 
 
@@ -113,10 +185,11 @@ async def scan_markers():
         await asyncio.sleep(0.1)
 
 
-def start_sitl(binary: str, defaults: list[str], workdir: Path) -> subprocess.Popen:
+def start_sitl(binary: str, defaults: list[str], workdir: Path, scenario: Scenario) -> subprocess.Popen:
     parms = ",".join([*defaults, str(PARM)])
-    cmd = [binary, "--model", "motorboat", "--defaults", parms, "--home", f"{HOME.lat_deg},{HOME.lon_deg},0,90",
-           "-I0", "--wipe"]
+    home = scenario.home
+    cmd = [binary, "--model", "motorboat", "--defaults", parms,
+           "--home", f"{home.lat_deg:.8f},{home.lon_deg:.8f},0,{scenario.home_heading_deg:.1f}", "-I0", "--wipe"]
     log.info("starting %s", " ".join(cmd))
     return subprocess.Popen(cmd, cwd=workdir, stdin=subprocess.DEVNULL, stdout=open(workdir / "sitl.log", "w"),
                             stderr=subprocess.STDOUT, start_new_session=True)
@@ -188,13 +261,58 @@ class Gcs:
                                      mavutil.mavlink.MAV_PARAM_TYPE_REAL32)
 
 
-async def mission(gcs: Gcs, daemon: Daemon, timeout_s: float) -> dict:
+async def rendered_scans(renderer: LidarRenderProcess, truth: SharedTruth, counters: collections.Counter,
+                         render_every: int = 1) -> AsyncIterator[LidarScan]:
+    """The simulated LiDAR's sweeps (every render_every-th of its fixed 10 Hz grid), each rendered once
+    it has ended from the truth sample nearest its middle. Sweeps that end while a render is still
+    running are dropped (counters["sweeps_dropped_render_busy"]); rendering runs in its own process."""
+    loop = asyncio.get_running_loop()
+    next_k = -(-renderer.frame_at(time.monotonic()) // render_every) * render_every
+    while True:
+        newest = renderer.frame_at(time.monotonic()) - 1  # the newest sweep that has ended
+        newest -= newest % render_every
+        if newest < next_k:
+            await asyncio.sleep(max(renderer.sweep_end_s(next_k) - time.monotonic(), 0.0) + 1e-3)
+            continue
+        counters["sweeps_dropped_render_busy"] += (newest - next_k) // render_every
+        next_k = newest + render_every
+        sample = truth.nearest(renderer.sweep_end_s(newest) - 0.5 / renderer.fps)
+        if sample is None:
+            counters["sweeps_without_truth"] += 1
+            continue
+        scan = await loop.run_in_executor(None, renderer.render, sample, newest)
+        if scan is not None:
+            counters["scans_rendered"] += 1
+            yield scan
+
+
+class ObservedDaemon(Daemon):
+    """The daemon, keeping every estimate of its active estimator (t_s, position, quality) for the report."""
+
+    def __init__(self, *args, **kwargs):
+        super().__init__(*args, **kwargs)
+        self.estimates: list[tuple[float, np.ndarray, int]] = []  # (t_s, T_map_vehicle, quality)
+        self.initial_poses: list[tuple[float, np.ndarray]] = []  # what the estimator was (re)initialised with
+
+    def _on_estimates(self, worker, future) -> None:
+        if not future.cancelled() and future.exception() is None and worker.name == self.active:
+            self.estimates.extend((e.t_s, e.T_map_vehicle.copy(), e.quality) for e in future.result() or [])
+        super()._on_estimates(worker, future)
+
+    def _initial_pose(self, t_s: float):
+        T0 = super()._initial_pose(t_s)
+        if T0 is not None:
+            self.initial_poses.append((t_s, T0.copy()))
+        return T0
+
+
+async def mission(gcs: Gcs, daemon: Daemon, waypoints: list, timeout_s: float) -> dict:
     t0 = time.monotonic()
     while daemon.output.state.value != "tracking" and time.monotonic() - t0 < 120:
         await asyncio.sleep(0.1)
     reached, gps_off_s, switched_s, held, next_arm_s, external_s = 0, None, None, False, 0.0, 0.0
     t_start = last = time.monotonic()
-    while reached < len(WAYPOINTS_ENU) and time.monotonic() - t_start < timeout_s:
+    while reached < len(waypoints) and time.monotonic() - t_start < timeout_s:
         now = time.monotonic()
         if daemon.output.source_set == daemon.config.mavlink.ekf_source_set_external:
             external_s += now - last
@@ -206,74 +324,209 @@ async def mission(gcs: Gcs, daemon: Daemon, timeout_s: float) -> dict:
             gcs.command(mavutil.mavlink.MAV_CMD_DO_SET_MODE, 1, ROVER_GUIDED)
             gcs.command(mavutil.mavlink.MAV_CMD_COMPONENT_ARM_DISARM, 1, 21196)  # SITL: force
             next_arm_s = now + 2.0
-        target = WAYPOINTS_ENU[reached]
+        target = waypoints[reached]
         gcs.goto(target)
         T = gcs.truth.T_map_vehicle
         if T is not None and math.dist(T[:2, 3], target) < 8.0:
             reached += 1
             log.info("waypoint %d reached", reached)
-            if reached == len(WAYPOINTS_ENU) // 2 and gps_off_s is None:
+            if reached == len(waypoints) // 2 and gps_off_s is None:
                 gcs.set_param("SIM_GPS1_ENABLE", 0)
                 gps_off_s = now
                 log.info("GPS off")
         held = held or (gps_off_s is not None and gcs.mode == ROVER_HOLD)
         await asyncio.sleep(0.2)
-    return {"waypoints_reached": reached, "gps_off_s": gps_off_s, "hold_after_gps_off": held,
+    return {"waypoints_reached": reached, "gps_off_s": gps_off_s, "hold_after_gps_off": held, "mission_start_s": t_start,
             "mission_s": time.monotonic() - t_start, "external_nav_s": external_s,
             "switch_delay_s": None if switched_s is None else switched_s - gps_off_s,
             "external_nav_after_gps_off_s": None if switched_s is None else time.monotonic() - switched_s}
 
 
-async def run_loop(binary: str, defaults: list[str], timeout_s: float, sigma_m: float) -> dict:
+def cpu_s(pid: int) -> float | None:
+    """User + system CPU seconds of a live process (Linux /proc), None when it cannot be read."""
+    try:
+        fields = Path(f"/proc/{pid}/stat").read_text().rsplit(")", 1)[1].split()
+        return (int(fields[11]) + int(fields[12])) / os.sysconf("SC_CLK_TCK")
+    except (OSError, IndexError, ValueError):
+        return None
+
+
+def _rms_max(errors: list[float]) -> tuple[float | None, float | None]:
+    if not errors:
+        return None, None
+    return float(np.sqrt(np.mean(np.square(errors)))), float(max(errors))
+
+
+def _errors(samples, truth: SharedTruth) -> list[tuple[float, float]]:
+    """(t_s, horizontal error) of (t_s, position) samples against the truth at their own times."""
+    out = []
+    for t_s, p in samples:
+        T = truth.T_at(t_s)
+        if T is not None:
+            out.append((t_s, float(np.linalg.norm(p[:2] - T[:2, 3]))))
+    return out
+
+
+def _pose_error(t_s: float, T: np.ndarray, T_true: np.ndarray | None) -> dict:
+    if T_true is None:
+        return {"t_s": round(t_s, 1)}
+    yaw = math.degrees(math.atan2(T[1, 0], T[0, 0]) - math.atan2(T_true[1, 0], T_true[0, 0]))
+    return {"t_s": round(t_s, 1), "position_error_m": round(float(np.linalg.norm(T[:2, 3] - T_true[:2, 3])), 2),
+            "yaw_error_deg": round((yaw + 180.0) % 360.0 - 180.0, 2)}
+
+
+def _trace(errors: list[tuple[float, float]], t_ref_s: float, period_s: float = 2.0) -> list[tuple[float, float]]:
+    """(t - t_ref, error) every period_s, for the report."""
+    out, next_t = [], -math.inf
+    for t, e in errors:
+        if t >= next_t:
+            out.append((round(t - t_ref_s, 1), round(e, 2)))
+            next_t = t + period_s
+    return out
+
+
+@dataclass
+class Loop:
+    """What one closed-loop run is made of (for the report)."""
+
+    daemon: Daemon
+    estimator_errors: Callable[[], list[tuple[float, float]]]  # the estimator's own (t_s, horizontal error)
+    renderer: LidarRenderProcess | None = None
+    counters: collections.Counter = field(default_factory=collections.Counter)
+
+
+def build_loop(estimator: str, scenario: Scenario, truth: SharedTruth, sigma_m: float, render_every: int,
+               kiss_deskew: bool = False) -> Loop:
+    config = Config()
+    config.mavlink.endpoint = "tcp:127.0.0.1:5762"
+    config.daemon.status_interval_s = 5.0
+    if estimator == "noisy-truth":
+        stand_in = NoisyTruth(truth, sigma_m=sigma_m)
+        inputs = Inputs(measurements=scan_markers, paced=False, finite=False, origin=scenario.map_origin)
+        daemon = Daemon(config, inputs, estimator_factory=lambda name: stand_in, notifier=SdNotify(""))
+        return Loop(daemon, lambda: stand_in.errors_m)
+    config.estimator.primary, config.estimator.fallback = "coastal-kiss", "none"
+    config.estimator.coastal_kiss.odometry.deskew = kiss_deskew
+    sim = scenario.sim_config
+    renderer = LidarRenderProcess(sim, t0_s=time.monotonic())
+    counters: collections.Counter = collections.Counter()
+    inputs = Inputs(measurements=lambda: rendered_scans(renderer, truth, counters, render_every), paced=False,
+                    finite=False, coastline_map=scenario.coastline_map,
+                    T_vehicle_lidar=sim.lidar.T_vehicle_sensor.matrix(), truth=truth.T_at,
+                    origin=scenario.map_origin)
+    daemon = ObservedDaemon(config, inputs, notifier=SdNotify(""), record_output=True)
+    return Loop(daemon, lambda: _errors([(t, T[:3, 3]) for t, T, q in daemon.estimates if q > 0], truth), renderer,
+                counters)
+
+
+def _cpu_report(loop: Loop, sitl_pid: int, wall_s: float) -> dict:
+    worker = loop.daemon.workers.get("coastal-kiss")
+    process = getattr(worker, "_process", None)
+    cpu = {"sitl_s": cpu_s(sitl_pid), "harness_and_daemon_s": resource.getrusage(resource.RUSAGE_SELF).ru_utime
+           + resource.getrusage(resource.RUSAGE_SELF).ru_stime, "wall_s": wall_s}
+    if process is not None:
+        cpu["estimator_process_s"] = cpu_s(process.pid)
+    if loop.renderer is not None:
+        cpu["lidar_render_s"], cpu["lidar_render_startup_s"] = loop.renderer.cpu_s, loop.renderer.startup_cpu_s
+    return cpu
+
+
+def _scan_report(loop: Loop) -> dict:
+    counters = loop.daemon.counters
+    out = {"to_estimator": counters["LidarScan"], "dropped_estimator_busy": counters["scan_dropped_busy"],
+           "estimates": len(getattr(loop.daemon, "estimates", []))}
+    if loop.renderer is not None:
+        out.update(rendered=loop.renderer.counters["rendered"], render_errors=loop.renderer.counters["errors"],
+                   dropped_render_busy=loop.counters["sweeps_dropped_render_busy"],
+                   without_truth=loop.counters["sweeps_without_truth"])
+    return out
+
+
+async def run_loop(binary: str, defaults: list[str], timeout_s: float, sigma_m: float, estimator: str = "noisy-truth",
+                   preset: str = "kaneohe-short", render_every: int = 2, speed_mps: float | None = None,
+                   lidar_columns: int = 512, kiss_deskew: bool = False) -> dict:
+    scenario = STAND_IN if estimator == "noisy-truth" else preset_scenario(preset, lidar_columns=lidar_columns)
+    if speed_mps is None and scenario.sim_config is not None:
+        speed_mps = scenario.sim_config.route.speed_mps  # the preset's own boat speed
     workdir = Path(tempfile.mkdtemp(prefix="companion-sitl-"))
-    sitl = start_sitl(binary, defaults, workdir)
-    truth = SharedTruth()
+    truth = SharedTruth(scenario.map_origin)
+    loop = build_loop(estimator, scenario, truth, sigma_m, render_every, kiss_deskew)
+    sitl = start_sitl(binary, defaults, workdir, scenario)
+    wall0 = time.monotonic()
     try:
         gcs = Gcs(truth)
         await asyncio.get_running_loop().run_in_executor(None, gcs.connect)
-        config = Config()
-        config.mavlink.endpoint = "tcp:127.0.0.1:5762"
-        config.daemon.status_interval_s = 5.0
-        estimator = NoisyTruth(truth, sigma_m=sigma_m)
-        inputs = Inputs(measurements=scan_markers, paced=False, finite=False, origin=HOME)
-        daemon = Daemon(config, inputs, estimator_factory=lambda name: estimator, notifier=SdNotify(""))
+        if speed_mps is not None:
+            for name in ("WP_SPEED", "CRUISE_SPEED"):
+                gcs.set_param(name, speed_mps)
+        daemon = loop.daemon
         stop = asyncio.Event()
-        daemon_task = asyncio.create_task(daemon.run(stop))
         pump = asyncio.create_task(gcs.pump())
-        result = await mission(gcs, daemon, timeout_s)
+        daemon_task = asyncio.create_task(daemon.run(stop))
+        result = await mission(gcs, daemon, scenario.waypoints_enu, timeout_s)
+        cpu = _cpu_report(loop, sitl.pid, time.monotonic() - wall0)
         stop.set()
         await daemon_task
         pump.cancel()
     finally:
         os.killpg(sitl.pid, signal.SIGTERM)
         sitl.wait(timeout=10)
+        if loop.renderer is not None:
+            loop.renderer.close()
     off = result["gps_off_s"] or math.inf
-    ekf_err = [e for t, e in gcs.ekf_errors if t > off + 2.0]
-    own_err = [e for t, e in estimator.errors_m if t > off + 2.0]
+    ekf_rms, ekf_max = _rms_max([e for t, e in gcs.ekf_errors if t > off + 2.0])
+    own = loop.estimator_errors()
+    own_rms, own_max = _rms_max([e for t, e in own if t > off + 2.0])
     abs_flag = mavutil.mavlink.EKF_POS_HORIZ_ABS
-    return {
-        **result, "waypoints": len(WAYPOINTS_ENU),
+    report = {
+        **result, "estimator": estimator, "waypoints": len(scenario.waypoints_enu),
         "ekf_abs_position_kept": all(f & abs_flag for t, f in gcs.ekf_flags if t > off),
         "failsafe_texts": [t for t in gcs.texts if "failsafe" in t.lower() or "variance" in t.lower()],
-        "ekf_error_after_gps_off_rms_m": float(np.sqrt(np.mean(np.square(ekf_err)))) if ekf_err else None,
-        "ekf_error_after_gps_off_max_m": float(max(ekf_err)) if ekf_err else None,
-        "estimator_error_after_gps_off_rms_m": float(np.sqrt(np.mean(np.square(own_err)))) if own_err else None,
+        "ekf_error_after_gps_off_rms_m": ekf_rms, "ekf_error_after_gps_off_max_m": ekf_max,
+        "estimator_error_after_gps_off_rms_m": own_rms, "estimator_error_after_gps_off_max_m": own_max,
+        "estimator_error_before_gps_off_rms_m": _rms_max([e for t, e in own if t <= off])[0],
+        "scans": _scan_report(loop), "cpu": cpu,
         "daemon": daemon.stats(), "statustexts": gcs.texts[-40:], "workdir": str(workdir),
         "autopilot_texts": [t for t in gcs.texts if not t.startswith("CC ")][:80],
     }
+    t_ref = off if math.isfinite(off) else result["mission_start_s"]
+    report["ekf_error_trace_s_m"] = _trace(gcs.ekf_errors, t_ref)
+    report["estimator_error_trace_s_m"] = _trace(own, t_ref)
+    if isinstance(daemon, ObservedDaemon):
+        report["initialisations"] = [_pose_error(t - t_ref, T, truth.T_at(t)) for t, T in daemon.initial_poses]
+    if daemon.output_log is not None:  # what the EKF was fed: the propagated 20 Hz output stream
+        sent = [(t, T[:3, 3]) for t, T, q in daemon.output_log if q > 0]
+        report["output_error_after_gps_off_rms_m"], report["output_error_after_gps_off_max_m"] = _rms_max(
+            [e for t, e in _errors(sent, truth) if t > off + 2.0])
+    if scenario.sim_config is not None:
+        report["scenario"] = {"preset": scenario.sim_config.preset, "home_enu": scenario.home_enu,
+                              "home_heading_deg": scenario.home_heading_deg, "waypoints_enu": scenario.waypoints_enu,
+                              "shore_distance_m": [float(d) for d in scenario.coastline_map.distance_to_coast_m(
+                                  np.array(scenario.waypoints_enu))]}
+    return report
 
 
 def main() -> int:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--ardurover", required=True)
     parser.add_argument("--defaults", default="", help="comma-separated default parameter files")
+    parser.add_argument("--estimator", choices=("noisy-truth", "coastal-kiss"), default="noisy-truth")
+    parser.add_argument("--preset", default="kaneohe-short", help="coastal-kiss: the simulated world")
+    parser.add_argument("--render-every", type=int, default=2, help="coastal-kiss: render every n-th 10 Hz sweep")
+    parser.add_argument("--columns", type=int, choices=(512, 1024, 2048), default=512,
+                        help="coastal-kiss: LiDAR columns per 10 Hz sweep")
+    parser.add_argument("--kiss-deskew", action="store_true",
+                        help="coastal-kiss: KISS-ICP's own deskew (off: it over-corrects when sweeps are skipped)")
+    parser.add_argument("--speed", type=float, default=None,
+                        help="WP_SPEED / CRUISE_SPEED [m/s] (default: the preset's speed; noisy-truth: SITL's)")
     parser.add_argument("--timeout", type=float, default=400.0, help="mission time limit [s]")
-    parser.add_argument("--sigma", type=float, default=0.5, help="stand-in estimator error [m]")
+    parser.add_argument("--sigma", type=float, default=0.5, help="noisy-truth: stand-in estimator error [m]")
     parser.add_argument("--out", type=Path, required=True)
     args = parser.parse_args()
     logging.basicConfig(level=logging.INFO, format="%(asctime)s %(name)s: %(message)s")
     defaults = [d for d in args.defaults.split(",") if d]
-    result = asyncio.run(run_loop(args.ardurover, defaults, args.timeout, args.sigma))
+    result = asyncio.run(run_loop(args.ardurover, defaults, args.timeout, args.sigma, args.estimator, args.preset,
+                                  args.render_every, args.speed, args.columns, args.kiss_deskew))
     args.out.write_text(json.dumps(result, indent=2, default=str))
     return 0
 
