@@ -206,6 +206,7 @@ class Gcs:
         self.ekf_errors: list[tuple[float, float]] = []
         self.mode: int | None = None
         self.armed = False
+        self.gps_fix_s: float | None = None  # first GPS_RAW_INT with a 3D fix
 
     def connect(self, timeout_s: float = 60.0) -> None:
         deadline = time.monotonic() + timeout_s
@@ -234,6 +235,8 @@ class Gcs:
             elif kind == "GLOBAL_POSITION_INT" and self.truth.T_map_vehicle is not None:
                 p = self.truth.frame.geodetic_to_enu(msg.lat * 1e-7, msg.lon * 1e-7, 0.0)
                 self.ekf_errors.append((now, float(np.linalg.norm(p[:2] - self.truth.T_at(now)[:2, 3]))))
+            elif kind == "GPS_RAW_INT" and msg.fix_type >= 3 and self.gps_fix_s is None:
+                self.gps_fix_s = now
             elif kind == "EKF_STATUS_REPORT":
                 self.ekf_flags.append((now, msg.flags))
             elif kind == "STATUSTEXT":
@@ -262,11 +265,14 @@ class Gcs:
 
 
 async def rendered_scans(renderer: LidarRenderProcess, truth: SharedTruth, counters: collections.Counter,
-                         render_every: int = 1) -> AsyncIterator[LidarScan]:
-    """The simulated LiDAR's sweeps (every render_every-th of its fixed 10 Hz grid), each rendered once
-    it has ended from the truth sample nearest its middle. Sweeps that end while a render is still
-    running are dropped (counters["sweeps_dropped_render_busy"]); rendering runs in its own process."""
+                         render_every: int = 1, start: Callable[[], bool] = lambda: True) -> AsyncIterator[LidarScan]:
+    """The simulated LiDAR's sweeps (every render_every-th of its fixed 10 Hz grid) from when start()
+    is first true, each rendered once it has ended from the truth sample nearest its middle. Sweeps
+    that end while a render is still running are dropped (counters["sweeps_dropped_render_busy"]);
+    rendering runs in its own process."""
     loop = asyncio.get_running_loop()
+    while not start():
+        await asyncio.sleep(0.1)
     next_k = -(-renderer.frame_at(time.monotonic()) // render_every) * render_every
     while True:
         newest = renderer.frame_at(time.monotonic()) - 1  # the newest sweep that has ended
@@ -395,8 +401,12 @@ class Loop:
     counters: collections.Counter = field(default_factory=collections.Counter)
 
 
-def build_loop(estimator: str, scenario: Scenario, truth: SharedTruth, sigma_m: float, render_every: int,
-               kiss_deskew: bool = False) -> Loop:
+def build_loop(estimator: str, scenario: Scenario, gcs: Gcs, sigma_m: float, render_every: int,
+               kiss_deskew: bool = False, settle_s: float = 8.0) -> Loop:
+    """The daemon and its inputs. coastal-kiss: the LiDAR starts settle_s after the GPS's first 3D fix,
+    so the daemon initialises Coastal-KISS from a heading with the magnetic declination applied (at the
+    first fix GLOBAL_POSITION_INT.hdg was 9.6 degrees off SIM_STATE's yaw at Kane'ohe: the declination)."""
+    truth = gcs.truth
     config = Config()
     config.mavlink.endpoint = "tcp:127.0.0.1:5762"
     config.daemon.status_interval_s = 5.0
@@ -410,7 +420,8 @@ def build_loop(estimator: str, scenario: Scenario, truth: SharedTruth, sigma_m: 
     sim = scenario.sim_config
     renderer = LidarRenderProcess(sim, t0_s=time.monotonic())
     counters: collections.Counter = collections.Counter()
-    inputs = Inputs(measurements=lambda: rendered_scans(renderer, truth, counters, render_every), paced=False,
+    settled = lambda: gcs.gps_fix_s is not None and time.monotonic() - gcs.gps_fix_s > settle_s  # noqa: E731
+    inputs = Inputs(measurements=lambda: rendered_scans(renderer, truth, counters, render_every, settled), paced=False,
                     finite=False, coastline_map=scenario.coastline_map,
                     T_vehicle_lidar=sim.lidar.T_vehicle_sensor.matrix(), truth=truth.T_at,
                     origin=scenario.map_origin)
@@ -450,11 +461,11 @@ async def run_loop(binary: str, defaults: list[str], timeout_s: float, sigma_m: 
         speed_mps = scenario.sim_config.route.speed_mps  # the preset's own boat speed
     workdir = Path(tempfile.mkdtemp(prefix="companion-sitl-"))
     truth = SharedTruth(scenario.map_origin)
-    loop = build_loop(estimator, scenario, truth, sigma_m, render_every, kiss_deskew)
+    gcs = Gcs(truth)
+    loop = build_loop(estimator, scenario, gcs, sigma_m, render_every, kiss_deskew)
     sitl = start_sitl(binary, defaults, workdir, scenario)
     wall0 = time.monotonic()
     try:
-        gcs = Gcs(truth)
         await asyncio.get_running_loop().run_in_executor(None, gcs.connect)
         if speed_mps is not None:
             for name in ("WP_SPEED", "CRUISE_SPEED"):

@@ -98,8 +98,9 @@ def scan_from_frame(frame, simulator) -> LidarScan:
     from ouster.sdk import core
 
     mask = core.PacketFormat.from_info(simulator.info).field_value_mask("RANGE")
-    step_m = (mask & -mask) * 1e-3
-    range_m = (np.round(frame.range_m / step_m) * step_m).astype(np.float32)
+    lsb_mm = mask & -mask  # as ScanWriter encodes and ScanConverter decodes the range field
+    range_mm = np.clip(np.round(np.nan_to_num(frame.range_m) * (1000.0 / lsb_mm)) * lsb_mm, 0, mask).astype(np.uint32)
+    range_m = (range_mm * 1e-3).astype(np.float32)
     H, W = simulator.shape
     xyz = simulator.origins_sensor.reshape(H, W, 3) + range_m[..., None] * simulator.dirs_sensor.reshape(H, W, 3)
     xyz[range_m <= 0] = 0.0
