@@ -1,6 +1,7 @@
 """Closed loop with ArduPilot Rover SITL (`--model motorboat`), run inside a private network namespace.
 
-    unshare -n sh -c 'ip link set lo up && python -m companion.sitl.harness --ardurover BIN --out r.json'
+    unshare -n sh -c 'ip link set lo up && python -m companion.sitl.harness --ardurover BIN --out r.json \
+        [--estimator coastal-kiss]'
 
 Starts `ardurover` (its defaults, then companion/sitl/external_nav.parm), connects as a GCS on
 SERIAL0 (tcp 5760), runs the companion daemon on SERIAL1 (tcp 5762), drives a GUIDED mission along a
@@ -10,14 +11,20 @@ error against SIM_STATE truth (lat_int/lon_int), the estimator's own error, scan
 
 Two estimators (`--estimator`):
 - `coastal-kiss` (the product): a preset's simulated world (companion.sim: map, terrain, canopy,
-  waves; `--preset`, default kaneohe-short) is put around the SITL home, which sits on the preset's
-  own planned route, and the waypoints follow that route. Every 10 Hz sweep of the simulated OS1-128
-  is rendered, once it has ended, for where the SITL boat is (SIM_STATE extrapolated with its velocity
-  and body rates to each column's time, heave from the wave field; companion/sitl/live_lidar.py) in
-  its own process; a sweep that ends while the renderer is still busy is dropped and counted. The
-  daemon runs Coastal-KISS as it always does (its own process, the preset's satellite map, initialised
-  from the autopilot's GPS position and heading). No IMU is synthesised: between estimates the output
-  is propagated at constant velocity.
+  waves; `--preset`, default kaneohe-short; building it costs about 1 s) is put around the SITL home,
+  which sits at the start of the preset's own planned route (25-55 m off its shore); five waypoints
+  follow that route every 40 m, at the preset's boat speed (WP_SPEED). The simulated OS1-128 (512 x
+  10 Hz by default, `--columns`) has its sweeps rendered, each once it has ended, for where the SITL
+  boat was (SIM_STATE extrapolated with its velocity and body rates to each column's time, heave from
+  the wave field: companion/sitl/live_lidar.py), in their own process, every `--render-every`-th
+  sweep (default 2: 5 Hz, what Coastal-KISS keeps up with on the 2-core development machine); a sweep
+  that ends while a render is still running is dropped and counted. The daemon runs Coastal-KISS as
+  it always does (its own process, the preset's satellite map), initialised from the autopilot's GPS
+  position and heading; the LiDAR starts 8 s after the GPS's first fix, when the autopilot's heading
+  has the magnetic declination in it. KISS-ICP's own deskew is off by default (`--kiss-deskew`): it
+  spreads the motion since the previous *registered* sweep over one sweep, so with skipped sweeps it
+  over-corrects. No IMU is synthesised: between estimates the output is propagated at constant
+  velocity.
 - `noisy-truth` (a stand-in of known error): the SITL truth plus time-correlated position noise and an
   odometry-like velocity error, on 10 Hz scan markers, off the O'ahu north shore.
 
@@ -58,6 +65,7 @@ log = logging.getLogger("companion.sitl")
 PARM = Path(__file__).with_name("external_nav.parm")
 HOME = GeodeticOrigin(21.5975, -158.104, 0.0)  # off the O'ahu north shore, the map origin
 ROVER_GUIDED, ROVER_HOLD = 15, 4
+HOLD_GIVE_UP_S = 20.0  # the mission has failed once the boat sits in HOLD this long after GPS off
 # a leg parallel to the coast and back out: ENU metres from home
 WAYPOINTS_ENU = [(0.0, -40.0), (60.0, -40.0), (120.0, -30.0), (180.0, -40.0), (240.0, -40.0)]
 
@@ -340,9 +348,14 @@ async def mission(gcs: Gcs, daemon: Daemon, waypoints: list, timeout_s: float) -
                 gcs.set_param("SIM_GPS1_ENABLE", 0)
                 gps_off_s = now
                 log.info("GPS off")
-        held = held or (gps_off_s is not None and gcs.mode == ROVER_HOLD)
+        if gps_off_s is not None and gcs.mode == ROVER_HOLD:
+            held = held or now
+            if now - held > HOLD_GIVE_UP_S:
+                log.warning("in HOLD for %.0f s after GPS off: mission failed", HOLD_GIVE_UP_S)
+                break
         await asyncio.sleep(0.2)
-    return {"waypoints_reached": reached, "gps_off_s": gps_off_s, "hold_after_gps_off": held, "mission_start_s": t_start,
+    return {"waypoints_reached": reached, "gps_off_s": gps_off_s, "hold_after_gps_off": bool(held),
+            "mission_start_s": t_start,
             "mission_s": time.monotonic() - t_start, "external_nav_s": external_s,
             "switch_delay_s": None if switched_s is None else switched_s - gps_off_s,
             "external_nav_after_gps_off_s": None if switched_s is None else time.monotonic() - switched_s}
@@ -455,7 +468,7 @@ def _scan_report(loop: Loop) -> dict:
 
 async def run_loop(binary: str, defaults: list[str], timeout_s: float, sigma_m: float, estimator: str = "noisy-truth",
                    preset: str = "kaneohe-short", render_every: int = 2, speed_mps: float | None = None,
-                   lidar_columns: int = 512, kiss_deskew: bool = False) -> dict:
+                   lidar_columns: int = 512, kiss_deskew: bool = False, params: dict | None = None) -> dict:
     scenario = STAND_IN if estimator == "noisy-truth" else preset_scenario(preset, lidar_columns=lidar_columns)
     if speed_mps is None and scenario.sim_config is not None:
         speed_mps = scenario.sim_config.route.speed_mps  # the preset's own boat speed
@@ -470,6 +483,8 @@ async def run_loop(binary: str, defaults: list[str], timeout_s: float, sigma_m: 
         if speed_mps is not None:
             for name in ("WP_SPEED", "CRUISE_SPEED"):
                 gcs.set_param(name, speed_mps)
+        for name, value in (params or {}).items():
+            gcs.set_param(name, value)
         daemon = loop.daemon
         stop = asyncio.Event()
         pump = asyncio.create_task(gcs.pump())
@@ -496,7 +511,7 @@ async def run_loop(binary: str, defaults: list[str], timeout_s: float, sigma_m: 
         "ekf_error_after_gps_off_rms_m": ekf_rms, "ekf_error_after_gps_off_max_m": ekf_max,
         "estimator_error_after_gps_off_rms_m": own_rms, "estimator_error_after_gps_off_max_m": own_max,
         "estimator_error_before_gps_off_rms_m": _rms_max([e for t, e in own if t <= off])[0],
-        "scans": _scan_report(loop), "cpu": cpu,
+        "scans": _scan_report(loop), "cpu": cpu, "params": params or {},
         "daemon": daemon.stats(), "statustexts": gcs.texts[-40:], "workdir": str(workdir),
         "autopilot_texts": [t for t in gcs.texts if not t.startswith("CC ")][:80],
     }
@@ -530,6 +545,8 @@ def main() -> int:
                         help="coastal-kiss: KISS-ICP's own deskew (off: it over-corrects when sweeps are skipped)")
     parser.add_argument("--speed", type=float, default=None,
                         help="WP_SPEED / CRUISE_SPEED [m/s] (default: the preset's speed; noisy-truth: SITL's)")
+    parser.add_argument("--param", action="append", default=[], metavar="NAME=VALUE",
+                        help="an autopilot parameter set at start (e.g. VISO_POS_M_NSE=1.0); repeatable")
     parser.add_argument("--timeout", type=float, default=400.0, help="mission time limit [s]")
     parser.add_argument("--sigma", type=float, default=0.5, help="noisy-truth: stand-in estimator error [m]")
     parser.add_argument("--out", type=Path, required=True)
@@ -537,7 +554,8 @@ def main() -> int:
     logging.basicConfig(level=logging.INFO, format="%(asctime)s %(name)s: %(message)s")
     defaults = [d for d in args.defaults.split(",") if d]
     result = asyncio.run(run_loop(args.ardurover, defaults, args.timeout, args.sigma, args.estimator, args.preset,
-                                  args.render_every, args.speed, args.columns, args.kiss_deskew))
+                                  args.render_every, args.speed, args.columns, args.kiss_deskew,
+                                  {k: float(v) for k, v in (p.split("=", 1) for p in args.param)}))
     args.out.write_text(json.dumps(result, indent=2, default=str))
     return 0
 
