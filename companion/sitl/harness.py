@@ -305,12 +305,12 @@ class ObservedDaemon(Daemon):
 
     def __init__(self, *args, **kwargs):
         super().__init__(*args, **kwargs)
-        self.estimates: list[tuple[float, np.ndarray, int]] = []  # (t_s, T_map_vehicle, quality)
+        self.estimates: list[PoseEstimate] = []
         self.initial_poses: list[tuple[float, np.ndarray]] = []  # what the estimator was (re)initialised with
 
     def _on_estimates(self, worker, future) -> None:
         if not future.cancelled() and future.exception() is None and worker.name == self.active:
-            self.estimates.extend((e.t_s, e.T_map_vehicle.copy(), e.quality) for e in future.result() or [])
+            self.estimates.extend(future.result() or [])
         super()._on_estimates(worker, future)
 
     def _initial_pose(self, t_s: float):
@@ -320,11 +320,12 @@ class ObservedDaemon(Daemon):
         return T0
 
 
-async def mission(gcs: Gcs, daemon: Daemon, waypoints: list, timeout_s: float) -> dict:
+async def mission(gcs: Gcs, daemon: Daemon, waypoints: list, timeout_s: float, gps_off_delay_s: float = 0.0) -> dict:
     t0 = time.monotonic()
     while daemon.output.state.value != "tracking" and time.monotonic() - t0 < 120:
         await asyncio.sleep(0.1)
     reached, gps_off_s, switched_s, held, next_arm_s, external_s = 0, None, None, False, 0.0, 0.0
+    gps_off_at_s = None
     t_start = last = time.monotonic()
     while reached < len(waypoints) and time.monotonic() - t_start < timeout_s:
         now = time.monotonic()
@@ -344,10 +345,12 @@ async def mission(gcs: Gcs, daemon: Daemon, waypoints: list, timeout_s: float) -
         if T is not None and math.dist(T[:2, 3], target) < 8.0:
             reached += 1
             log.info("waypoint %d reached", reached)
-            if reached == len(waypoints) // 2 and gps_off_s is None:
-                gcs.set_param("SIM_GPS1_ENABLE", 0)
-                gps_off_s = now
-                log.info("GPS off")
+            if reached == len(waypoints) // 2 and gps_off_at_s is None:
+                gps_off_at_s = now + gps_off_delay_s  # mid-leg, away from the turn at the waypoint
+        if gps_off_at_s is not None and gps_off_s is None and now >= gps_off_at_s:
+            gcs.set_param("SIM_GPS1_ENABLE", 0)
+            gps_off_s = now
+            log.info("GPS off")
         if gps_off_s is not None and gcs.mode == ROVER_HOLD:
             held = held or now
             if now - held > HOLD_GIVE_UP_S:
@@ -392,6 +395,21 @@ def _pose_error(t_s: float, T: np.ndarray, T_true: np.ndarray | None) -> dict:
     yaw = math.degrees(math.atan2(T[1, 0], T[0, 0]) - math.atan2(T_true[1, 0], T_true[0, 0]))
     return {"t_s": round(t_s, 1), "position_error_m": round(float(np.linalg.norm(T[:2, 3] - T_true[:2, 3])), 2),
             "yaw_error_deg": round((yaw + 180.0) % 360.0 - 180.0, 2)}
+
+
+def _velocity_yaw_errors(estimates: list[PoseEstimate], truth: SharedTruth) -> dict:
+    """RMS / max of the estimates' horizontal velocity error [m/s] and yaw error [deg] against the
+    nearest SIM_STATE (10 Hz)."""
+    v_err, yaw_err = [], []
+    for e in estimates:
+        s = truth.nearest(e.t_s)
+        if s is None or abs(s.t_s - e.t_s) > 0.1:
+            continue
+        v_err.append(float(np.linalg.norm(e.velocity_map_mps[:2] - s.velocity_map_mps[:2])))
+        yaw_err.append(abs(_pose_error(0.0, e.T_map_vehicle, s.T_map_vehicle)["yaw_error_deg"]))
+    (v_rms, v_max), (y_rms, y_max) = _rms_max(v_err), _rms_max(yaw_err)
+    return {"velocity_error_rms_mps": v_rms, "velocity_error_max_mps": v_max, "yaw_error_rms_deg": y_rms,
+            "yaw_error_max_deg": y_max, "n": len(v_err)}
 
 
 def _trace(errors: list[tuple[float, float]], t_ref_s: float, period_s: float = 2.0) -> list[tuple[float, float]]:
@@ -439,8 +457,8 @@ def build_loop(estimator: str, scenario: Scenario, gcs: Gcs, sigma_m: float, ren
                     T_vehicle_lidar=sim.lidar.T_vehicle_sensor.matrix(), truth=truth.T_at,
                     origin=scenario.map_origin)
     daemon = ObservedDaemon(config, inputs, notifier=SdNotify(""), record_output=True)
-    return Loop(daemon, lambda: _errors([(t, T[:3, 3]) for t, T, q in daemon.estimates if q > 0], truth), renderer,
-                counters)
+    return Loop(daemon, lambda: _errors([(e.t_s, e.position_map_m) for e in daemon.estimates if e.quality > 0], truth),
+                renderer, counters)
 
 
 def _cpu_report(loop: Loop, sitl_pid: int, wall_s: float) -> dict:
@@ -468,7 +486,8 @@ def _scan_report(loop: Loop) -> dict:
 
 async def run_loop(binary: str, defaults: list[str], timeout_s: float, sigma_m: float, estimator: str = "noisy-truth",
                    preset: str = "kaneohe-short", render_every: int = 2, speed_mps: float | None = None,
-                   lidar_columns: int = 512, kiss_deskew: bool = False, params: dict | None = None) -> dict:
+                   lidar_columns: int = 512, kiss_deskew: bool = False, params: dict | None = None,
+                   gps_off_delay_s: float = 0.0) -> dict:
     scenario = STAND_IN if estimator == "noisy-truth" else preset_scenario(preset, lidar_columns=lidar_columns)
     if speed_mps is None and scenario.sim_config is not None:
         speed_mps = scenario.sim_config.route.speed_mps  # the preset's own boat speed
@@ -489,7 +508,7 @@ async def run_loop(binary: str, defaults: list[str], timeout_s: float, sigma_m: 
         stop = asyncio.Event()
         pump = asyncio.create_task(gcs.pump())
         daemon_task = asyncio.create_task(daemon.run(stop))
-        result = await mission(gcs, daemon, scenario.waypoints_enu, timeout_s)
+        result = await mission(gcs, daemon, scenario.waypoints_enu, timeout_s, gps_off_delay_s)
         cpu = _cpu_report(loop, sitl.pid, time.monotonic() - wall0)
         stop.set()
         await daemon_task
@@ -518,8 +537,12 @@ async def run_loop(binary: str, defaults: list[str], timeout_s: float, sigma_m: 
     t_ref = off if math.isfinite(off) else result["mission_start_s"]
     report["ekf_error_trace_s_m"] = _trace(gcs.ekf_errors, t_ref)
     report["estimator_error_trace_s_m"] = _trace(own, t_ref)
+    rates = [abs(float(x.omega_vehicle_radps[2])) for x in truth.samples if off - 10.0 < x.t_s < off + 10.0]
+    report["truth_yaw_rate_max_degps_around_gps_off"] = math.degrees(max(rates)) if rates else None
     if isinstance(daemon, ObservedDaemon):
         report["initialisations"] = [_pose_error(t - t_ref, T, truth.T_at(t)) for t, T in daemon.initial_poses]
+        report["estimator_after_gps_off"] = _velocity_yaw_errors(
+            [e for e in daemon.estimates if e.quality > 0 and e.t_s > off + 2.0], truth)
     if daemon.output_log is not None:  # what the EKF was fed: the propagated 20 Hz output stream
         sent = [(t, T[:3, 3]) for t, T, q in daemon.output_log if q > 0]
         report["output_error_after_gps_off_rms_m"], report["output_error_after_gps_off_max_m"] = _rms_max(
@@ -547,6 +570,8 @@ def main() -> int:
                         help="WP_SPEED / CRUISE_SPEED [m/s] (default: the preset's speed; noisy-truth: SITL's)")
     parser.add_argument("--param", action="append", default=[], metavar="NAME=VALUE",
                         help="an autopilot parameter set at start (e.g. VISO_POS_M_NSE=1.0); repeatable")
+    parser.add_argument("--gps-off-delay", type=float, default=0.0,
+                        help="switch the GPS off this long after the middle waypoint [s]")
     parser.add_argument("--timeout", type=float, default=400.0, help="mission time limit [s]")
     parser.add_argument("--sigma", type=float, default=0.5, help="noisy-truth: stand-in estimator error [m]")
     parser.add_argument("--out", type=Path, required=True)
@@ -555,7 +580,7 @@ def main() -> int:
     defaults = [d for d in args.defaults.split(",") if d]
     result = asyncio.run(run_loop(args.ardurover, defaults, args.timeout, args.sigma, args.estimator, args.preset,
                                   args.render_every, args.speed, args.columns, args.kiss_deskew,
-                                  {k: float(v) for k, v in (p.split("=", 1) for p in args.param)}))
+                                  {k: float(v) for k, v in (p.split("=", 1) for p in args.param)}, args.gps_off_delay))
     args.out.write_text(json.dumps(result, indent=2, default=str))
     return 0
 
