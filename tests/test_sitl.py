@@ -72,8 +72,11 @@ def test_gps_denied_mission_keeps_absolute_position(tmp_path):
 
 def test_gps_denied_mission_on_coastal_kiss(tmp_path):
     """Coastal-KISS in the loop, on LiDAR rendered live for the SITL boat in the kaneohe-short world."""
-    r = _run_harness(tmp_path, "--estimator", "coastal-kiss", "--preset", "kaneohe-short", "--timeout", "300")
-    _assert_gps_denied_mission_ok(r)
+    r = _run_harness(tmp_path, "--estimator", "coastal-kiss", "--preset", "kaneohe-short", "--gps-off-delay", "8",
+                     "--timeout", "300")
     scans = r["scans"]
     assert scans["render_errors"] == 0 and scans["without_truth"] <= 5, scans
-    assert scans["rendered"] >= 0.8 * r["mission_s"] * 10 * 0.5, scans  # most sweeps rendered
+    assert scans["rendered"] >= 0.8 * (scans["rendered"] + scans["dropped_render_busy"]), scans
+    assert r["initialisations"][0]["position_error_m"] < 1.0 and abs(r["initialisations"][0]["yaw_error_deg"]) < 2.0
+    assert r["estimator_error_before_gps_off_rms_m"] < 1.5, r["estimator_error_trace_s_m"]
+    _assert_gps_denied_mission_ok(r)

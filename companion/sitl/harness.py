@@ -17,14 +17,16 @@ Two estimators (`--estimator`):
   10 Hz by default, `--columns`) has its sweeps rendered, each once it has ended, for where the SITL
   boat was (SIM_STATE extrapolated with its velocity and body rates to each column's time, heave from
   the wave field: companion/sitl/live_lidar.py), in their own process, every `--render-every`-th
-  sweep (default 2: 5 Hz, what Coastal-KISS keeps up with on the 2-core development machine); a sweep
-  that ends while a render is still running is dropped and counted. The daemon runs Coastal-KISS as
-  it always does (its own process, the preset's satellite map), initialised from the autopilot's GPS
-  position and heading; the LiDAR starts 8 s after the GPS's first fix, when the autopilot's heading
-  has the magnetic declination in it. KISS-ICP's own deskew is off by default (`--kiss-deskew`): it
-  spreads the motion since the previous *registered* sweep over one sweep, so with skipped sweeps it
-  over-corrects. No IMU is synthesised: between estimates the output is propagated at constant
-  velocity.
+  sweep (default every one); a sweep that ends while a render is still running is dropped and
+  counted, as the daemon counts the scans it drops while Coastal-KISS is busy. The daemon runs
+  Coastal-KISS as it always does (its own process, the product's configuration, the preset's
+  satellite map), initialised from the autopilot's GPS position and heading; the LiDAR starts 8 s
+  after the GPS's first fix, when the autopilot's heading has the magnetic declination in it.
+  `--no-kiss-deskew` turns KISS-ICP's own deskew off (it spreads the motion since the previous
+  *registered* sweep over one sweep, so it over-corrects after skipped sweeps, but without it fast
+  turns smear the sweep). No IMU is synthesised: between estimates the output is propagated at
+  constant velocity. `--param NAME=VALUE` sets autopilot parameters at start, `--gps-off-delay`
+  moves the GPS loss off the turn at the middle waypoint.
 - `noisy-truth` (a stand-in of known error): the SITL truth plus time-correlated position noise and an
   odometry-like velocity error, on 10 Hz scan markers, off the O'ahu north shore.
 
@@ -433,7 +435,7 @@ class Loop:
 
 
 def build_loop(estimator: str, scenario: Scenario, gcs: Gcs, sigma_m: float, render_every: int,
-               kiss_deskew: bool = False, settle_s: float = 8.0) -> Loop:
+               kiss_deskew: bool = True, settle_s: float = 8.0) -> Loop:
     """The daemon and its inputs. coastal-kiss: the LiDAR starts settle_s after the GPS's first 3D fix,
     so the daemon initialises Coastal-KISS from a heading with the magnetic declination applied (at the
     first fix GLOBAL_POSITION_INT.hdg was 9.6 degrees off SIM_STATE's yaw at Kane'ohe: the declination)."""
@@ -485,8 +487,8 @@ def _scan_report(loop: Loop) -> dict:
 
 
 async def run_loop(binary: str, defaults: list[str], timeout_s: float, sigma_m: float, estimator: str = "noisy-truth",
-                   preset: str = "kaneohe-short", render_every: int = 2, speed_mps: float | None = None,
-                   lidar_columns: int = 512, kiss_deskew: bool = False, params: dict | None = None,
+                   preset: str = "kaneohe-short", render_every: int = 1, speed_mps: float | None = None,
+                   lidar_columns: int = 512, kiss_deskew: bool = True, params: dict | None = None,
                    gps_off_delay_s: float = 0.0) -> dict:
     scenario = STAND_IN if estimator == "noisy-truth" else preset_scenario(preset, lidar_columns=lidar_columns)
     if speed_mps is None and scenario.sim_config is not None:
@@ -561,11 +563,11 @@ def main() -> int:
     parser.add_argument("--defaults", default="", help="comma-separated default parameter files")
     parser.add_argument("--estimator", choices=("noisy-truth", "coastal-kiss"), default="noisy-truth")
     parser.add_argument("--preset", default="kaneohe-short", help="coastal-kiss: the simulated world")
-    parser.add_argument("--render-every", type=int, default=2, help="coastal-kiss: render every n-th 10 Hz sweep")
+    parser.add_argument("--render-every", type=int, default=1, help="coastal-kiss: render every n-th 10 Hz sweep")
     parser.add_argument("--columns", type=int, choices=(512, 1024, 2048), default=512,
                         help="coastal-kiss: LiDAR columns per 10 Hz sweep")
-    parser.add_argument("--kiss-deskew", action="store_true",
-                        help="coastal-kiss: KISS-ICP's own deskew (off: it over-corrects when sweeps are skipped)")
+    parser.add_argument("--no-kiss-deskew", dest="kiss_deskew", action="store_false",
+                        help="coastal-kiss: KISS-ICP's own deskew off (it over-corrects when sweeps are skipped)")
     parser.add_argument("--speed", type=float, default=None,
                         help="WP_SPEED / CRUISE_SPEED [m/s] (default: the preset's speed; noisy-truth: SITL's)")
     parser.add_argument("--param", action="append", default=[], metavar="NAME=VALUE",
