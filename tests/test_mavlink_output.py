@@ -243,6 +243,13 @@ def test_origin_sent_only_after_ekf_ready_and_stream_consistent():
     assert len(usec) / (usec[-1] - usec[0]) == pytest.approx(20.0, rel=0.05)
 
 
+def test_output_loop_waits_while_it_has_no_pose_to_send():
+    """Due but with no estimate yet (or lost), the loop still sleeps: it once spun at 100 % CPU."""
+    out = MavlinkOutput(MavlinkConfig(), HOME, lambda t_s: None)
+    now = time.monotonic()
+    assert out.limiter.due(now) and out.sleep_s(now) >= 0.005
+
+
 def test_gps_origin_is_read_and_positions_are_relative_to_it():
     lf = LocalFrame(HOME)
     boat_enu = np.array([350.0, -120.0, 0.0])

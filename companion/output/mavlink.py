@@ -51,6 +51,7 @@ MAV_FRAME_BODY_FRD = 12
 MAV_CMD_DO_SET_GLOBAL_ORIGIN = 611  # newer than pymavlink 2.4.50's common.xml
 EKF3_READY_TEXT = "EKF3 IMU0 initialised"
 MIN_INTERVAL_S = 0.02  # EKF3 drops samples closer than this
+IDLE_POLL_S = 0.005  # shortest wait of the output loop [s]
 MAX_GAP_S = 0.3  # longer makes the visual odometry unhealthy
 GPS_TIMEOUT_S = 2.0
 # EKF3 flags "GPS glitching" until its innovations have passed for 10 s, counted from when GPS data
@@ -262,8 +263,9 @@ class MavlinkOutput:
         return out
 
     def sleep_s(self, now_s: float) -> float:
-        """How long the caller may sleep before the next poll is useful."""
-        return min(self.limiter.sleep_s(now_s), max(0.0, self._next_heartbeat_s - now_s), 0.05)
+        """How long the caller may sleep before the next poll is useful; at least IDLE_POLL_S, so a
+        sample that is due but has no pose to send (no estimate yet, lost) does not spin the loop."""
+        return max(IDLE_POLL_S, min(self.limiter.sleep_s(now_s), max(0.0, self._next_heartbeat_s - now_s), 0.05))
 
     # ----- internals: inputs ----------------------------------------------------------------------
 
