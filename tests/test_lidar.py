@@ -114,6 +114,24 @@ def test_deskew_moves_every_column_to_the_end_of_the_sweep():
     assert np.all(out[0, 5] == 0.0)
 
 
+def test_odometry_prediction_spans_the_time_since_the_last_registered_sweep():
+    """After a skipped scan KISS-ICP's constant-velocity step (measured over 0.1 s) must cover 0.2 s."""
+    import gtsam
+
+    from companion.config import LidarOdometryConfig
+    from companion.lidar.odometry import LidarOdometry
+
+    odometry = LidarOdometry(LidarOdometryConfig(), T_VEHICLE_LIDAR)
+    xi = np.array([0.0, 0.0, 0.02, 0.18, 0.01, 0.0])  # one 0.1 s sweep: 0.18 m forward, 1.1 deg of yaw
+    odometry.kiss.last_delta = gtsam.Pose3.Expmap(xi).matrix()
+    odometry._t_end_s, odometry._dt_last_s = 10.1, 0.1
+    odometry._rescale_motion(10.3)  # the sweep ending at 10.2 was skipped
+    np.testing.assert_allclose(gtsam.Pose3.Logmap(gtsam.Pose3(odometry.kiss.last_delta)), 2.0 * xi, atol=1e-9)
+    odometry._t_end_s, odometry._dt_last_s = 10.3, 0.2
+    odometry._rescale_motion(10.4)  # consecutive again: back to one sweep's motion
+    np.testing.assert_allclose(gtsam.Pose3.Logmap(gtsam.Pose3(odometry.kiss.last_delta)), xi, atol=1e-9)
+
+
 def test_water_factor_jacobian_matches_numerical():
     import gtsam
 

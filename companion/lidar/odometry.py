@@ -11,6 +11,7 @@ first scan.
 from __future__ import annotations
 
 
+import gtsam
 import numpy as np
 from kiss_icp.config import KISSConfig
 from kiss_icp.config.config import AdaptiveThresholdConfig, DataConfig, MappingConfig, RegistrationConfig
@@ -30,13 +31,29 @@ class LidarOdometry:
         self._T_lidar_vehicle = invert_T(self.T_vehicle_lidar)
         self.kiss = KissICP(kiss_config(params))
         self.last_n_points = 0
+        self._t_end_s: float | None = None  # end of the last registered sweep
+        self._dt_last_s: float | None = None  # time KISS-ICP's last_delta spans
 
     def register(self, scan: LidarScan) -> np.ndarray:
         """Register one scan; returns T_odom_vehicle (4x4) at the scan's last column time."""
         points, stamps = self.points_and_stamps(scan)
         self.last_n_points = len(points)
+        t_end_s = float(scan.column_t_s[-1])
+        self._rescale_motion(t_end_s)
         self.kiss.register_frame(points, stamps)
+        self._dt_last_s = None if self._t_end_s is None else t_end_s - self._t_end_s
+        self._t_end_s = t_end_s
         return self.T_vehicle_lidar @ self.kiss.last_pose @ self._T_lidar_vehicle
+
+    def _rescale_motion(self, t_end_s: float) -> None:
+        """KISS-ICP predicts (and deskews) with the motion between its last two registered sweeps as if
+        sweeps were consecutive; after skipped scans (a busy estimator) that motion spans a different
+        time than the one to predict, so it is scaled (in se(3)) to the actual gap."""
+        if self._t_end_s is None or not self._dt_last_s or self._dt_last_s <= 0:
+            return
+        ratio = (t_end_s - self._t_end_s) / self._dt_last_s
+        if abs(ratio - 1.0) > 0.05:
+            self.kiss.last_delta = gtsam.Pose3.Expmap(ratio * gtsam.Pose3.Logmap(gtsam.Pose3(self.kiss.last_delta))).matrix()
 
     def points_and_stamps(self, scan: LidarScan) -> tuple[np.ndarray, np.ndarray]:
         """(N,3) float64 sensor points with a return and their normalised times in [0, 1]."""
