@@ -222,6 +222,10 @@ class CoastalKissConfig(Section):
     registration_min_sigmas: tuple[float, float, float] = (0.5, 0.5, 0.005)  # floor on x, y [m], yaw [rad]
     water_min_sigmas: tuple[float, float, float] = (0.005, 0.005, 0.05)  # floor on roll, pitch [rad], z [m]
     water_gate_sigma: float = Field(6.0, gt=0)  # a plane this many sigma off the prediction is dropped
+    # after this many scans in a row without an accepted plane, planes are fitted without the mirror
+    # test and the gate (independent of the prediction) until one passes them again: a drifted prediction
+    # would otherwise flag every wave trough as a mirror image and lock the plane out for good
+    water_reacquire_after: int = Field(10, ge=1)
     water_innovation_alpha: float = Field(0.02, gt=0, le=1)  # running mean of squared innovations (~50 scans)
     water_noise_inflation: float = Field(3.0, ge=1)  # sigma factor for the innovations' time correlation
     water_plane: WaterPlaneConfig = WaterPlaneConfig()

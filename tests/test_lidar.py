@@ -220,6 +220,24 @@ def test_coastal_kiss_estimates_with_bad_input(drive):
     assert set(est.stats["timing_ms"]) >= {"total", "odometry", "water_plane", "smoother"}
 
 
+def test_water_plane_is_reacquired_after_the_prediction_drifted():
+    """A prediction 10 deg off in pitch flags returns as mirror images below it or gates the plane,
+    scan after scan; from the water_reacquire_after-th miss on, fits without the mirror test and the
+    gate bring the plane back."""
+    from companion.config import CoastalKissConfig
+    from companion.frames import T_from_xyz_rpy
+    from companion.lidar.coastal_kiss import get_estimator
+
+    est = get_estimator(CoastalKissConfig(mode="water-plane", water_reacquire_after=3), None, T_VEHICLE_LIDAR)
+    scan = make_scan(np.radians(1.0), np.radians(-0.5), 0.05, CURVED, seed=9)
+    returns = est.water_plane.returns_mask(scan)
+    T_pred = T_from_xyz_rpy(0.0, 0.0, 0.05, np.radians(1.0), np.radians(9.5), 0.0)
+    planes = [est._water_plane(scan, returns, T_pred) for _ in range(4)]
+    assert planes[:2] == [None, None] and None not in planes[2:]
+    assert est.stats["water_reacquired"] >= 1
+    assert abs(planes[2].height_m - 0.05) < 0.05 and abs(np.degrees(planes[2].pitch_rad) + 0.5) < 0.3
+
+
 @pytest.fixture(scope="module")
 def short_recording(tmp_path_factory):
     """A 3 s kaneohe-short recording (30 scans, no cameras) from the simulator."""

@@ -50,7 +50,7 @@ class CoastalKiss:
             self.matcher = CoastlineMatcher(config.registration, coastline_map.coastline_points_m())
         self.smoother = PoseSmoother(config.smoother)
         self.stats: dict = {"timing_ms": {}, "cpu_ms": {}}
-        self._count_keys = ("scans", "scans_bad", "scans_before_initialize", "imu", "water_fits", "water_missing", "water_gated",
+        self._count_keys = ("scans", "scans_bad", "scans_before_initialize", "imu", "water_fits", "water_missing", "water_gated", "water_reacquired",
                             "registrations", "registrations_accepted", "registrations_degenerate")
         self.stats.update(dict.fromkeys(self._count_keys, 0))
         self.reset_counter = 0
@@ -66,6 +66,7 @@ class CoastalKiss:
         self._distance_m = 0.0
         self._innovation_var = np.array(config.water_min_sigmas) ** 2  # roll, pitch, z of the water plane
         self._n_scan = 0
+        self._water_misses = 0  # scans in a row without an accepted plane
 
     # ----- contract F -------------------------------------------------------------------------------
 
@@ -155,15 +156,17 @@ class CoastalKiss:
         """The scan's plane, with the smoother's prediction as the mirror-rejection prior and gate."""
         roll, pitch, _ = rpy_from_rot(T_pred[:3, :3])
         prior = WaterPlane(roll, pitch, float(T_pred[2, 3]), np.eye(3), 0, 0, 0.0)
-        plane = self.water_plane.estimate(scan, prior, returns)
-        if plane is None:
-            self.stats["water_missing"] += 1
-            return None
+        plane = self._gated(self.water_plane.estimate(scan, prior, returns), roll, pitch, T_pred[2, 3])
+        if plane is not None:
+            self._water_misses = 0
+        else:
+            self._water_misses += 1
+            if self._water_misses >= self.config.water_reacquire_after:  # independent of the prediction
+                plane = self.water_plane.estimate(scan, None, returns)
+                self.stats["water_reacquired"] += int(plane is not None)
+            if plane is None:
+                return None
         dev = np.array([plane.roll_rad - roll, plane.pitch_rad - pitch, plane.height_m - T_pred[2, 3]])
-        sig = np.sqrt(np.diag(self._water_cov(plane)) + np.array([0.02, 0.02, 0.3]) ** 2)
-        if np.any(np.abs(dev) > self.config.water_gate_sigma * sig):
-            self.stats["water_gated"] += 1
-            return None
         a = self.config.water_innovation_alpha
         self._innovation_var = (1 - a) * self._innovation_var + a * dev**2
         self.stats["water_fits"] += 1
@@ -177,6 +180,18 @@ class CoastalKiss:
         T_prev_curr_lidar = T_lidar_vehicle @ self._step[0] @ self.T_vehicle_lidar
         with self._timed("satellite_view"):
             return deskew_to_end(scan.xyz_lidar_m, scan.column_t_s, T_prev_curr_lidar, self._step[1])
+
+    def _gated(self, plane: WaterPlane | None, roll: float, pitch: float, height_m: float) -> WaterPlane | None:
+        """The plane, unless missing or more than water_gate_sigma off the prediction (counted)."""
+        if plane is None:
+            self.stats["water_missing"] += 1
+            return None
+        dev = np.array([plane.roll_rad - roll, plane.pitch_rad - pitch, plane.height_m - height_m])
+        sig = np.sqrt(np.diag(self._water_cov(plane)) + np.array([0.02, 0.02, 0.3]) ** 2)
+        if np.any(np.abs(dev) > self.config.water_gate_sigma * sig):
+            self.stats["water_gated"] += 1
+            return None
+        return plane
 
     def _register(self, xyz_lidar_m: np.ndarray, plane: WaterPlane | None, T_pred: np.ndarray) -> Registration | None:
         """Shoreline registration of the scan's (opened) returns, levelled by the plane or prediction."""
