@@ -302,6 +302,26 @@ def test_gps_denial_switches_source_set(mode):
     assert rules.violations == {}
 
 
+@pytest.mark.parametrize("mode", ["switch", "always"])
+def test_external_source_set_waits_for_a_tracked_pose(mode):
+    """Without GPS the external-nav set is commanded only once poses flow, never before the first."""
+    rules = AutopilotRules(home=HOME, truth=None, ekf_init_s=0.5, gps_enabled=False)
+    prop, on_step, _, _ = moving_source(p0=(0, 0, 0), v_enu=(0, 0, 0))
+    out = MavlinkOutput(MavlinkConfig(ekf_source=mode), HOME, prop.sample)
+    out.set_estimator_healthy(True)
+    first = {}
+
+    def step(now):
+        if now >= 6.0:  # the estimator delivers from 6 s on
+            on_step(now)
+        first.setdefault("tracking", now) if out.state == LinkState.TRACKING else None
+
+    simulate(out, rules, 9.0, on_step=step, dt_s=0.01)
+    switches = [t for t, kind, s in rules.events if kind == "source_set" and s == 2]
+    assert switches and min(switches) >= first["tracking"] >= 6.0
+    assert rules.violations == {}
+
+
 @pytest.mark.parametrize("lost_action", ["stop", "quality"])
 def test_estimator_lost_stops_trusting(lost_action):
     rules = AutopilotRules(home=HOME, truth=None, ekf_init_s=0.5, gps_enabled=False)

@@ -383,6 +383,8 @@ class MavlinkOutput:
         gps_settled = self.gps_good and (on_gps_or_start or now_s - self.gps_good_since_s >= cfg.gps_recover_s)
         use_gps = cfg.ekf_source == "switch" and gps_settled
         wanted = cfg.ekf_source_set_gps if use_gps else cfg.ekf_source_set_external
+        if wanted == cfg.ekf_source_set_external and self.state != LinkState.TRACKING:
+            return  # no trusted pose in the stream yet: the EKF would fail over to nothing
         pending = self._pending.get(mavlink.MAV_CMD_SET_EKF_SOURCE_SET)
         if wanted != self.source_set and (pending is None or pending.params[0] != wanted):
             self._pending[mavlink.MAV_CMD_SET_EKF_SOURCE_SET] = _Command(mavlink.MAV_CMD_SET_EKF_SOURCE_SET, (wanted,))
