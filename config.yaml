@@ -86,6 +86,7 @@ mavlink:
     lat_deg: null
     lon_deg: null
     heading_deg: null
+    gps_settle_s: 8.0          # autopilot: GPS good this long first (its heading gains the declination)
 
 daemon:
   status_interval_s: 5.0       # status line period

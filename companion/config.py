@@ -107,6 +107,9 @@ class InitialPose(Section):
     lat_deg: float | None = Field(None, ge=-90, le=90)
     lon_deg: float | None = Field(None, ge=-180, le=180)
     heading_deg: float | None = Field(None, ge=-360, le=360)
+    # source autopilot: the GPS must have been good this long first (ArduPilot applies the magnetic
+    # declination to its heading only some seconds after the first fix: 9.6 deg off before, in SITL)
+    gps_settle_s: float = Field(8.0, ge=0)
 
 
 class MavlinkConfig(Section):

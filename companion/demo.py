@@ -89,6 +89,7 @@ async def _mission(config: Config, inputs: Inputs, estimator, gps_off_s: float) 
     rules = AutopilotRules(home=origin, truth=_gps_truth(ref, inputs, origin), ekf_init_s=2.0)
     with AutopilotEmulator(rules) as emu:
         config.mavlink.endpoint = emu.endpoint
+        config.mavlink.initial_pose.gps_settle_s = 0.0  # the emulator's heading is right from the first fix
         factory = None if estimator is None else (lambda name: estimator)
         daemon = Daemon(config, inputs, estimator_factory=factory, record_output=True)
         ref["d"] = daemon

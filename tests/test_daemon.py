@@ -54,6 +54,7 @@ def run_daemon(duration_s, estimators, config_changes=None, gps=True, notify_add
                            ekf_init_s=ekf_init_s, gps_enabled=gps)
     with AutopilotEmulator(rules) as emu:
         config.mavlink.endpoint = emu.endpoint
+        config.mavlink.initial_pose.gps_settle_s = 0.0  # the emulator's heading is right from the first fix
         if not gps:
             config.mavlink.initial_pose.source = "config"
             lat, lon, _ = LocalFrame(HOME).enu_to_geodetic(ARC.T_map_vehicle(0.0)[:3, 3])

@@ -263,10 +263,13 @@ def test_gps_origin_is_read_and_positions_are_relative_to_it():
     def on_step(now):
         if out.initial_T_map_vehicle() is not None and now >= state["next"]:
             T = out.initial_T_map_vehicle()  # initial pose from the autopilot's GPS and heading
+            state.setdefault("first_s", now)
             prop.add_estimate(PoseEstimate(now, T, np.zeros(3), np.eye(6) * 0.01, 90, 0, "coastal-kiss"))
             state["next"] = now + 0.1
 
-    simulate(out, rules, 5.0, on_step=on_step)
+    simulate(out, rules, 12.0, on_step=on_step, dt_s=0.01)
+    # offered only once the GPS has been good for gps_settle_s (the autopilot's heading settles)
+    assert state["first_s"] >= out.gps_good_since_s + MavlinkConfig().initial_pose.gps_settle_s - 0.3
     T0 = out.initial_T_map_vehicle()
     np.testing.assert_allclose(T0[:2, 3], boat_enu[:2], atol=0.02)  # GPS_RAW_INT: 1e-7 deg
     assert math.degrees(rpy_from_rot(T0[:3, :3])[2]) == pytest.approx(60.0)  # heading 30 deg = ENU yaw 60

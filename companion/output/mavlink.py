@@ -227,6 +227,8 @@ class MavlinkOutput:
         else:
             if not self.gps_good or self.gps_lat_lon_deg is None or self.gps_heading_deg is None:
                 return None
+            if self.gps_last_s - self.gps_good_since_s < init.gps_settle_s:
+                return None
             (lat, lon), heading_deg = self.gps_lat_lon_deg, self.gps_heading_deg
         p_enu = self.map_frame.geodetic_to_enu(lat, lon, self.map_origin.alt_m)
         p_enu[2] = 0.0
