@@ -74,6 +74,7 @@ async def _aiter(it):
 async def run_daemon(endpoint: str, duration_s: float, compute_s: float, window_s: float) -> dict:
     config = Config()
     config.mavlink.endpoint = endpoint
+    config.mavlink.initial_pose.gps_settle_s = 0.0  # the emulator's heading is right from the first fix
     config.daemon.status_interval_s = 60.0
     inputs = Inputs(measurements=lambda: _aiter(ARC.measurements(duration_s, imu_rate_hz=200)), paced=True,
                     finite=True, T_vehicle_imu=T_VEHICLE_IMU, truth=ARC.T_map_vehicle, origin=HOME)
