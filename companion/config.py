@@ -229,6 +229,10 @@ class CoastalKissConfig(Section):
     # test and the gate (independent of the prediction) until one passes them again: a drifted prediction
     # would otherwise flag every wave trough as a mirror image and lock the plane out for good
     water_reacquire_after: int = Field(10, ge=1)
+    # a plane re-acquired without a prior must be physically plausible: a boat neither lists nor heaves
+    # this far (on calm rivers, mirror images of the banks otherwise give planes tilted 10-20 deg)
+    water_reacquire_max_tilt_deg: float = Field(8.0, gt=0, le=90)
+    water_reacquire_max_height_m: float = Field(1.0, gt=0)
     water_innovation_alpha: float = Field(0.02, gt=0, le=1)  # running mean of squared innovations (~50 scans)
     water_noise_inflation: float = Field(3.0, ge=1)  # sigma factor for the innovations' time correlation
     water_plane: WaterPlaneConfig = WaterPlaneConfig()

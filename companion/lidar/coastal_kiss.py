@@ -162,7 +162,7 @@ class CoastalKiss:
         else:
             self._water_misses += 1
             if self._water_misses >= self.config.water_reacquire_after:  # independent of the prediction
-                plane = self.water_plane.estimate(scan, None, returns)
+                plane = self._plausible(self.water_plane.estimate(scan, None, returns))
                 self.stats["water_reacquired"] += int(plane is not None)
             if plane is None:
                 return None
@@ -180,6 +180,14 @@ class CoastalKiss:
         T_prev_curr_lidar = T_lidar_vehicle @ self._step[0] @ self.T_vehicle_lidar
         with self._timed("satellite_view"):
             return deskew_to_end(scan.xyz_lidar_m, scan.column_t_s, T_prev_curr_lidar, self._step[1])
+
+    def _plausible(self, plane: WaterPlane | None) -> WaterPlane | None:
+        """The plane if a boat could be so tilted and so high above the water, else None."""
+        c = self.config
+        if plane is None or abs(plane.height_m) > c.water_reacquire_max_height_m:
+            return None
+        tilt_rad = np.arccos(np.clip(plane.normal_vehicle[2], -1.0, 1.0))
+        return plane if tilt_rad <= np.radians(c.water_reacquire_max_tilt_deg) else None
 
     def _gated(self, plane: WaterPlane | None, roll: float, pitch: float, height_m: float) -> WaterPlane | None:
         """The plane, unless missing or more than water_gate_sigma off the prediction (counted)."""
