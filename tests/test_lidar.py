@@ -236,6 +236,10 @@ def test_water_plane_is_reacquired_after_the_prediction_drifted():
     assert planes[:2] == [None, None] and None not in planes[2:]
     assert est.stats["water_reacquired"] >= 1
     assert abs(planes[2].height_m - 0.05) < 0.05 and abs(np.degrees(planes[2].pitch_rad) + 0.5) < 0.3
+    # without a prior only a plausible plane is taken: no boat lists 12 deg or floats 1.5 m up
+    assert est._plausible(dataclasses.replace(planes[2], roll_rad=np.radians(12.0))) is None
+    assert est._plausible(dataclasses.replace(planes[2], height_m=1.5)) is None
+    assert est._plausible(planes[2]) is planes[2]
 
 
 @pytest.fixture(scope="module")
