@@ -337,7 +337,9 @@ async def mission(gcs: Gcs, daemon: Daemon, waypoints: list, timeout_s: float, g
                 switched_s = now
                 log.info("on external navigation %.1f s after GPS off", now - gps_off_s)
         last = now
-        if (not gcs.armed or gcs.mode != ROVER_GUIDED) and gps_off_s is None and now > next_arm_s:
+        ekf_absolute = bool(gcs.ekf_flags) and bool(gcs.ekf_flags[-1][1] & mavutil.mavlink.EKF_POS_HORIZ_ABS)
+        if (not gcs.armed or gcs.mode != ROVER_GUIDED) and gps_off_s is None and now > next_arm_s and ekf_absolute:
+            # arming before the EKF has an absolute position trips its failsafe (GPS found late)
             gcs.command(mavutil.mavlink.MAV_CMD_DO_SET_MODE, 1, ROVER_GUIDED)
             gcs.command(mavutil.mavlink.MAV_CMD_COMPONENT_ARM_DISARM, 1, 21196)  # SITL: force
             next_arm_s = now + 2.0
