@@ -6,7 +6,7 @@ Modes (CoastalKissConfig.mode):
 - "coastal-kiss": additionally, every `pose_factor_every`-th scan, the water plane and the shoreline
   registration form one full SE(3) pose factor (it replaces that scan's water factor).
 
-Poses are stamped at the end of each sweep (KISS-ICP deskews to the last column). Heights are above
+Poses are stamped at the end of each sweep (the shoreline input is deskewed to it). Heights are above
 the local water surface, taken as map z = 0 (mean water level; tide is not modelled).
 time.perf_counter() / process_time() are read only to fill stats["timing_ms"] / stats["cpu_ms"]; no
 result depends on them.
@@ -156,7 +156,7 @@ class CoastalKiss:
         """The scan's plane, with the smoother's prediction as the mirror-rejection prior and gate."""
         roll, pitch, _ = rpy_from_rot(T_pred[:3, :3])
         prior = WaterPlane(roll, pitch, float(T_pred[2, 3]), np.eye(3), 0, 0, 0.0)
-        plane = self._gated(self.water_plane.estimate(scan, prior, returns), roll, pitch, T_pred[2, 3])
+        plane = self._gated(self.water_plane.estimate(scan, prior, returns), prior)
         if plane is not None:
             self._water_misses = 0
         else:
@@ -166,7 +166,7 @@ class CoastalKiss:
                 self.stats["water_reacquired"] += int(plane is not None)
             if plane is None:
                 return None
-        dev = np.array([plane.roll_rad - roll, plane.pitch_rad - pitch, plane.height_m - T_pred[2, 3]])
+        dev = _innovation(plane, prior)
         a = self.config.water_innovation_alpha
         self._innovation_var = (1 - a) * self._innovation_var + a * dev**2
         self.stats["water_fits"] += 1
@@ -189,12 +189,12 @@ class CoastalKiss:
         tilt_rad = np.arccos(np.clip(plane.normal_vehicle[2], -1.0, 1.0))
         return plane if tilt_rad <= np.radians(c.water_reacquire_max_tilt_deg) else None
 
-    def _gated(self, plane: WaterPlane | None, roll: float, pitch: float, height_m: float) -> WaterPlane | None:
+    def _gated(self, plane: WaterPlane | None, predicted: WaterPlane) -> WaterPlane | None:
         """The plane, unless missing or more than water_gate_sigma off the prediction (counted)."""
         if plane is None:
             self.stats["water_missing"] += 1
             return None
-        dev = np.array([plane.roll_rad - roll, plane.pitch_rad - pitch, plane.height_m - height_m])
+        dev = _innovation(plane, predicted)
         sig = np.sqrt(np.diag(self._water_cov(plane)) + np.array([0.02, 0.02, 0.3]) ** 2)
         if np.any(np.abs(dev) > self.config.water_gate_sigma * sig):
             self.stats["water_gated"] += 1
@@ -278,6 +278,12 @@ class CoastalKiss:
         finally:
             for key, dt in (("timing_ms", time.perf_counter() - t0), ("cpu_ms", time.process_time() - c0)):
                 self.stats[key][stage] = self.stats[key].get(stage, 0.0) + 1e3 * dt
+
+
+def _innovation(plane: WaterPlane, predicted: WaterPlane) -> np.ndarray:
+    """(roll, pitch, height) of a measured plane minus the predicted one [rad, rad, m]."""
+    return np.array([plane.roll_rad - predicted.roll_rad, plane.pitch_rad - predicted.pitch_rad,
+                     plane.height_m - predicted.height_m])
 
 
 def _scan_ok(scan: LidarScan) -> bool:

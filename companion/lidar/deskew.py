@@ -1,11 +1,12 @@
 """Motion compensation of a sweep to its last column, for the stages that use the raw points.
 
-KISS-ICP deskews the points it registers internally, but the water plane and the simulated satellite
-view read the scan's own xyz, each pixel in the sensor frame at its column's capture time. At 2 m/s a
-0.1 s sweep moves the sensor 0.2 m, and a 5 deg/s turn smears a shore 50 m away by 0.4 m, so the
-shoreline is moved to the end-of-sweep frame (the time its pose factor refers to) under constant
-velocity: the twist of the last odometry increment, first order in time (rotation vector scaled,
-translation linear), which is exact to millimetres over one sweep.
+The simulated satellite view reads the scan's own xyz, each pixel in the sensor frame at its column's
+capture time (KISS-ICP's own deskew, off by default, applies only to the points KISS-ICP registers).
+At 2 m/s a 0.1 s sweep moves the sensor 0.2 m, and a 5 deg/s turn smears a shore 50 m away by 0.4 m,
+so the shoreline is moved to the end-of-sweep frame (the time its pose factor refers to) under
+constant velocity: the twist of the last odometry increment, open loop (nothing registered from the
+deskewed points feeds back into that twist), first order in time (rotation vector scaled, translation
+linear), which is exact to millimetres over one sweep.
 """
 from __future__ import annotations
 

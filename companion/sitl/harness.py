@@ -59,7 +59,7 @@ from pymavlink import mavutil  # noqa: E402
 
 from companion.config import Config  # noqa: E402
 from companion.daemon import Daemon, Inputs, SdNotify  # noqa: E402
-from companion.frames import GeodeticOrigin, LocalFrame, yaw_enu_to_heading_ned  # noqa: E402
+from companion.frames import GeodeticOrigin, LocalFrame, wrap_angle_rad, yaw_enu_to_heading_ned  # noqa: E402
 from companion.sitl.live_lidar import LidarRenderProcess, TruthSample, truth_from_sim_state  # noqa: E402
 from companion.types import LidarScan, PoseEstimate  # noqa: E402
 
@@ -396,9 +396,9 @@ def _errors(samples, truth: SharedTruth) -> list[tuple[float, float]]:
 def _pose_error(t_s: float, T: np.ndarray, T_true: np.ndarray | None) -> dict:
     if T_true is None:
         return {"t_s": round(t_s, 1)}
-    yaw = math.degrees(math.atan2(T[1, 0], T[0, 0]) - math.atan2(T_true[1, 0], T_true[0, 0]))
+    yaw_rad = wrap_angle_rad(math.atan2(T[1, 0], T[0, 0]) - math.atan2(T_true[1, 0], T_true[0, 0]))
     return {"t_s": round(t_s, 1), "position_error_m": round(float(np.linalg.norm(T[:2, 3] - T_true[:2, 3])), 2),
-            "yaw_error_deg": round((yaw + 180.0) % 360.0 - 180.0, 2)}
+            "yaw_error_deg": round(math.degrees(float(yaw_rad)), 2)}
 
 
 def _velocity_yaw_errors(estimates: list[PoseEstimate], truth: SharedTruth) -> dict:

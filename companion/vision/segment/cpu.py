@@ -371,11 +371,7 @@ class CpuSegmenter(Segmenter):
     def _log_likelihoods(self, models, x, y, shape, present: dict[int, bool]) -> np.ndarray:
         ll = np.stack([m.log_likelihood(x, y).reshape(shape) for m in models])
         ll = np.maximum(ll, -50.0)  # outliers (sparkles, masts) cost a bounded amount
-        # land is heterogeneous (vegetation, sand, dark rock, soil) and one Gaussian fits only the
-        # bulk of it, but daylight sky and water are blue to grey: a yellowish pixel the land
-        # model does not explain (dark rock at the waterline) still is at least this likely land
-        land_coloured = x[:, 2].reshape(shape) >= self.config.land_colour_min_b
-        ll[_LAND] = np.where(land_coloured, np.maximum(ll[_LAND], self.config.land_colour_loglik), ll[_LAND])
+        ll[_LAND] = self._land_colour_floor(ll[_LAND], x[:, 2].reshape(shape))
         for k in range(3):
             ll[k] = cv2.blur(ll[k], (3, 3))
         margin = int(round(self.config.geometry_margin * shape[0]))
@@ -521,6 +517,13 @@ class CpuSegmenter(Segmenter):
         refined[cols] = start + split(lab)
         return refined
 
+    def _land_colour_floor(self, ll_land: np.ndarray, b_star: np.ndarray) -> np.ndarray:
+        """Land is heterogeneous (vegetation, sand, dark rock, soil) and one Gaussian fits only the bulk
+        of it, but daylight sky and water are blue to grey: a yellowish pixel (b* >= land_colour_min_b)
+        the land model does not explain (dark rock at the waterline) is still at least this likely land."""
+        cfg = self.config
+        return np.where(b_star >= cfg.land_colour_min_b, np.maximum(ll_land, cfg.land_colour_loglik), ll_land)
+
     def _refine_waterline(self, image_bgr, boundary, half, valid, lowest_row, models) -> np.ndarray:
         """Water-land boundary on the full-res column: the split of each window with the highest
         likelihood of land (the frame's land model, its colour floor and warmth prior, on Lab) above
@@ -539,7 +542,7 @@ class CpuSegmenter(Segmenter):
         x = lab.reshape(-1, 3).astype(np.float64)
         land, water = (models[layer].marginal(3) for layer in (_LAND, _WATER))
         ll_land = np.maximum(land.log_likelihood(x, q), -50.0) + self._warmth_prior(x[:, 2], models)
-        ll_land = np.where(x[:, 2] >= self.config.land_colour_min_b, np.maximum(ll_land, self.config.land_colour_loglik), ll_land)
+        ll_land = self._land_colour_floor(ll_land, x[:, 2])
         ll_water = np.maximum(water.log_likelihood(x, q), -50.0)
         if self.config.reflection_share > 0:  # far off, the mirror image of the bank looks like the bank
             share = self.config.reflection_share
