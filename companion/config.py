@@ -200,13 +200,16 @@ class LidarOdometryConfig(Section):
     max_range_m: float = Field(120.0, gt=0)
     voxel_size_m: float = Field(2.0, gt=0)
     max_points_per_voxel: int = Field(20, ge=1)
-    # KISS-ICP's own deskew takes the sweep's motion from its last registration; with a distant,
+    # deskew (companion/lidar/odometry.py) takes the sweep's motion from the last registration; with a distant,
     # one-sided shore that estimate is noisy and the loop oscillates (kaneohe 300 s: 0.84 m scan-to-scan
     # jitter and 6.0 m ATE with it, 0.29 m and 3.2 m without). The satellite view is deskewed open-loop.
     deskew: bool = False
     max_threads: int = Field(2, ge=1)
     max_iterations: int = Field(30, ge=1)
     column_stride: int = Field(1, ge=1)  # >1 keeps every n-th column before KISS-ICP (a cheaper scan)
+    # predict the rotation between sweeps with the IMU's gyro when its samples arrive (KISS-ICP's
+    # constant velocity otherwise): turns that start or stop within a sweep break constant velocity
+    gyro_prediction: bool = True
 
 
 class SmootherConfig(Section):
@@ -235,6 +238,10 @@ class CoastalKissConfig(Section):
     water_reacquire_max_height_m: float = Field(1.0, gt=0)
     water_innovation_alpha: float = Field(0.02, gt=0, le=1)  # running mean of squared innovations (~50 scans)
     water_noise_inflation: float = Field(3.0, ge=1)  # sigma factor for the innovations' time correlation
+    # the reported velocity is a line fitted through this much of KISS-ICP's trajectory: longer is
+    # smoother (1 s: 0.1-0.4 m/s RMS error, 3 s: 0.06-0.10 m/s on open water) and later, by half the
+    # window, in a change of speed
+    velocity_window_s: float = Field(3.0, gt=0, le=30)
     water_plane: WaterPlaneConfig = WaterPlaneConfig()
     satellite_view: SatelliteViewConfig = SatelliteViewConfig()
     registration: ShoreRegistrationConfig = ShoreRegistrationConfig()

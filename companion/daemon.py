@@ -223,7 +223,8 @@ def get_estimator(name: str, config: Config, inputs: Inputs):
     if name == "coastal-kiss":
         from companion.lidar.coastal_kiss import get_estimator as get_coastal_kiss
 
-        return get_coastal_kiss(config.estimator.coastal_kiss, inputs.coastline_map, inputs.T_vehicle_lidar)
+        return get_coastal_kiss(config.estimator.coastal_kiss, inputs.coastline_map, inputs.T_vehicle_lidar,
+                                inputs.T_vehicle_imu)
     if name == "visual":
         from companion.vision import get_estimator as get_visual
 

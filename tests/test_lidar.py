@@ -132,6 +132,30 @@ def test_odometry_prediction_spans_the_time_since_the_last_registered_sweep():
     np.testing.assert_allclose(gtsam.Pose3.Logmap(gtsam.Pose3(odometry.kiss.last_delta)), xi, atol=1e-9)
 
 
+def test_odometry_deskew_moves_each_column_by_its_age_after_a_skipped_scan():
+    """Deskew moves a column captured tau before the sweep's end by the predicted motion over tau, also
+    when that motion spans two sweeps (KISS-ICP's own deskew would spread it over one: 2 x too far)."""
+    import gtsam
+
+    from companion.config import LidarOdometryConfig
+    from companion.lidar.odometry import LidarOdometry
+    from companion.types import LidarScan
+
+    odometry = LidarOdometry(LidarOdometryConfig(deskew=True, column_stride=2), T_VEHICLE_LIDAR)
+    odometry.kiss.last_delta = gtsam.Pose3.Expmap(np.array([0.0, 0.0, 0.0, 0.36, 0.0, 0.0])).matrix()  # 0.2 s
+    W = 8
+    column_t_s = 20.0 + 0.1 * np.arange(W) / W  # sweep ends at 20.0875
+    xyz = np.zeros((2, W, 3), dtype=np.float32)
+    xyz[:, :, 1] = 30.0  # a wall 30 m to the left
+    scan = LidarScan(t_s=20.0, t_source_ns=0, range_m=np.full((2, W), 30.0, np.float32), xyz_lidar_m=xyz,
+                     column_t_s=column_t_s)
+    points = odometry.points(scan, delta_span_s=0.2).reshape(2, W // 2, 3)
+    tau_s = column_t_s[-1] - column_t_s[::2]
+    np.testing.assert_allclose(points[0, :, 0], -1.8 * tau_s, atol=1e-6)  # 1.8 m/s forward
+    np.testing.assert_allclose(points[:, :, 1], 30.0, atol=1e-6)
+    assert np.all(odometry.points(scan)[:, 0] == 0.0)  # no motion given, no deskew
+
+
 def test_water_factor_jacobian_matches_numerical():
     import gtsam
 
@@ -302,10 +326,12 @@ def test_short_replay_beats_kiss_icp_against_truth(short_recording):
     assert kiss["T_xy_m"] > 2.0 and kiss["R_deg"] > 1.5
     assert ck["T_xy_m"] < 0.5 * kiss["T_xy_m"] and ck["T_xy_m"] < 1.2
     assert ck["R_deg"] < 0.5 * kiss["R_deg"]
-    # the velocity the output layer propagates with, once its 1 s odometry window is full (differences
-    # of the fused pose gave 1.5 m/s, a zigzag in the MAVLink stream)
+    # the velocity the output layer propagates with, 1 s after the start (a line through the odometry
+    # positions: measured 0.035 m/s RMS; differences of the fused pose gave 1.5 m/s, a zigzag in the
+    # MAVLink stream)
     truth_v = np.gradient(truth.T[:, :2, 3], truth.t_s, axis=0)
     later = [e for e in estimates if e.t_s > estimates[0].t_s + 1.0]
     est_v = np.array([e.velocity_map_mps[:2] for e in later])
     ref_v = np.column_stack([np.interp([e.t_s for e in later], truth.t_s, truth_v[:, i]) for i in (0, 1)])
-    assert len(later) >= 15 and np.sqrt(np.mean(np.sum((est_v - ref_v) ** 2, axis=1))) < 0.3
+    v_rms = np.sqrt(np.mean(np.sum((est_v - ref_v) ** 2, axis=1)))
+    assert len(later) >= 15 and v_rms < 0.1

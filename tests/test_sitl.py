@@ -73,7 +73,7 @@ def test_gps_denied_mission_keeps_absolute_position(tmp_path):
 def test_gps_denied_mission_on_coastal_kiss(tmp_path):
     """Coastal-KISS in the loop, on LiDAR rendered live for the SITL boat in the kaneohe-short world."""
     r = _run_harness(tmp_path, "--estimator", "coastal-kiss", "--preset", "kaneohe-short", "--gps-off-delay", "8",
-                     "--timeout", "300")
+                     "--render-every", "2", "--timeout", "300")
     scans = r["scans"]
     assert scans["render_errors"] == 0 and scans["without_truth"] <= 5, scans
     assert scans["rendered"] >= 0.8 * (scans["rendered"] + scans["dropped_render_busy"]), scans

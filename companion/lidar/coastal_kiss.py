@@ -13,7 +13,6 @@ result depends on them.
 """
 from __future__ import annotations
 
-import collections
 import logging
 import time
 from contextlib import contextmanager
@@ -23,21 +22,23 @@ import numpy as np
 from companion.config import CoastalKissConfig
 from companion.frames import invert_T, rpy_from_rot, se2_from_T
 from companion.lidar.deskew import deskew_to_end
+from companion.lidar.inertial import ImuHistory
 from companion.lidar.odometry import LidarOdometry
 from companion.lidar.registration import CoastlineMatcher, Registration
 from companion.lidar.satellite_view import SatelliteView
 from companion.lidar.smoother import PoseSmoother
+from companion.lidar.velocity import WindowVelocity
 from companion.lidar.water_plane import WaterPlane, WaterPlaneEstimator
 from companion.types import ImuSample, LidarScan, PoseEstimate
 
 log = logging.getLogger(__name__)
 
 ODOM_DRIFT_PER_M = 0.03  # kiss-icp mode: horizontal 1-sigma grows by this fraction of the distance
-VELOCITY_WINDOW_S = 1.0  # odometry displacement window of the reported velocity
 
 
 class CoastalKiss:
-    def __init__(self, config: CoastalKissConfig, coastline_map, T_vehicle_lidar: np.ndarray):
+    def __init__(self, config: CoastalKissConfig, coastline_map, T_vehicle_lidar: np.ndarray,
+                 T_vehicle_imu: np.ndarray | None = None):
         self.config = config
         self.T_vehicle_lidar = np.asarray(T_vehicle_lidar, dtype=float)
         self.odometry = LidarOdometry(config.odometry, self.T_vehicle_lidar)
@@ -49,6 +50,7 @@ class CoastalKiss:
                 raise ValueError("mode 'coastal-kiss' needs a coastline map")
             self.matcher = CoastlineMatcher(config.registration, coastline_map.coastline_points_m())
         self.smoother = PoseSmoother(config.smoother)
+        self.imu = ImuHistory(T_vehicle_imu)
         self.stats: dict = {"timing_ms": {}, "cpu_ms": {}}
         self._count_keys = ("scans", "scans_bad", "scans_before_initialize", "imu", "water_fits", "water_missing", "water_gated", "water_reacquired",
                             "registrations", "registrations_accepted", "registrations_degenerate")
@@ -62,7 +64,7 @@ class CoastalKiss:
         self._step: tuple[np.ndarray, float] | None = None  # last odometry increment (T_prev_curr, dt_s)
         self._t_prev_s = 0.0
         self._last_output: tuple[float, np.ndarray] | None = None
-        self._odometry_history: collections.deque = collections.deque()  # (t_s, p_odom_m), for velocity
+        self._odometry_velocity = WindowVelocity(config.velocity_window_s)
         self._distance_m = 0.0
         self._innovation_var = np.array(config.water_min_sigmas) ** 2  # roll, pitch, z of the water plane
         self._n_scan = 0
@@ -77,8 +79,10 @@ class CoastalKiss:
         self._initial = (float(t_s), np.asarray(T_map_vehicle, dtype=float).copy())
 
     def add_imu(self, sample: ImuSample) -> None:
-        """Counted only: the LiDAR pipeline does not use the IMU."""
+        """The gyro predicts KISS-ICP's rotation between sweeps (odometry.gyro_prediction)."""
         self.stats["imu"] += 1
+        self.imu.add(sample)
+        self.stats["imu_rejected"] = self.imu.rejected
 
     def add_scan(self, scan: LidarScan) -> list[PoseEstimate]:
         self.stats["timing_ms"], self.stats["cpu_ms"] = {}, {}
@@ -95,7 +99,9 @@ class CoastalKiss:
         t_s = float(scan.column_t_s[-1])
         with self._timed("total"):
             with self._timed("odometry"):
-                T_odom_vehicle = self.odometry.register(scan)
+                T_odom_vehicle = self.odometry.register(scan, self.imu if self.config.odometry.gyro_prediction else None)
+            self.stats["gyro_predictions"] = self.odometry.gyro_predictions
+            self.stats["gyro_fallbacks"] = self.odometry.gyro_fallbacks
             if self._initial is not None:
                 self._T_map_odom = self._initial[1] @ invert_T(T_odom_vehicle)
             T_odometry = self._T_map_odom @ T_odom_vehicle
@@ -246,19 +252,15 @@ class CoastalKiss:
     # ----- output -----------------------------------------------------------------------------------
 
     def _velocity_map(self, t_s: float, T_odom_vehicle: np.ndarray, R_map_vehicle: np.ndarray) -> np.ndarray:
-        """Map-frame velocity [m/s]: KISS-ICP's displacement over the last VELOCITY_WINDOW_S, rotated
-        from the odometry frame into the map with the fused attitude. Scan-to-scan steps are too noisy
-        (~0.1 m per 0.1 s) and differences of the fused pose carry the registration corrections; the
-        output layer propagates this velocity between estimates."""
-        history = self._odometry_history
-        history.append((t_s, T_odom_vehicle[:3, 3].copy()))
-        while history[-1][0] - history[0][0] > VELOCITY_WINDOW_S:
-            history.popleft()
-        (t0, p0), (t1, p1) = history[0], history[-1]
-        if t1 <= t0:
+        """Map-frame velocity [m/s] at t_s: a line through KISS-ICP's positions over the last
+        velocity_window_s (companion/lidar/velocity.py), turned to t_s by the fitted yaw rate and
+        rotated from the odometry frame into the map with the fused attitude. Scan-to-scan steps are
+        too noisy (~0.1 m per 0.1 s) and differences of the fused pose carry the registration
+        corrections; the output layer propagates this velocity between estimates."""
+        fit = self._odometry_velocity.update(t_s, T_odom_vehicle)
+        if fit is None:
             return np.zeros(3)
-        R_map_odom = R_map_vehicle @ T_odom_vehicle[:3, :3].T
-        return R_map_odom @ (p1 - p0) / (t1 - t0)
+        return R_map_vehicle @ T_odom_vehicle[:3, :3].T @ fit.turned_to(t_s)
 
     def _estimate(self, t_s: float, T: np.ndarray, cov: np.ndarray, velocity: np.ndarray) -> PoseEstimate:
         self._last_output = (t_s, T)
@@ -293,5 +295,6 @@ def _scan_ok(scan: LidarScan) -> bool:
             and bool(np.isfinite(r).all()))
 
 
-def get_estimator(config: CoastalKissConfig, coastline_map, T_vehicle_lidar: np.ndarray) -> CoastalKiss:
-    return CoastalKiss(config, coastline_map, T_vehicle_lidar)
+def get_estimator(config: CoastalKissConfig, coastline_map, T_vehicle_lidar: np.ndarray,
+                  T_vehicle_imu: np.ndarray | None = None) -> CoastalKiss:
+    return CoastalKiss(config, coastline_map, T_vehicle_lidar, T_vehicle_imu)

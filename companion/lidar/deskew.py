@@ -15,18 +15,18 @@ from scipy.spatial.transform import Rotation
 
 
 def deskew_to_end(xyz_lidar_m: np.ndarray, column_t_s: np.ndarray, T_prev_curr_lidar: np.ndarray,
-                  dt_s: float) -> np.ndarray:
-    """(H, W, 3) points of column c moved to the sensor frame at column_t_s[-1].
+                  dt_s: float, end_s: float | None = None) -> np.ndarray:
+    """(H, W, 3) points of column c moved to the sensor frame at end_s (default column_t_s[-1]).
 
-    T_prev_curr_lidar: the sensor's motion over the last dt_s seconds (previous sweep end -> this
-    sweep end, e.g. from odometry). Zero points (no return) stay zero."""
+    T_prev_curr_lidar: the sensor's motion over dt_s seconds (previous sweep end -> this sweep end,
+    e.g. from odometry), taken as constant velocity. Zero points (no return) stay zero."""
     xyz = np.asarray(xyz_lidar_m, dtype=float)
     if dt_s <= 0:
         return xyz.copy()
     rotvec_rad_s = Rotation.from_matrix(T_prev_curr_lidar[:3, :3]).as_rotvec() / dt_s
     v_mps = T_prev_curr_lidar[:3, 3] / dt_s
     # T_end_c = (T_c_end)^-1, with T_c_end the motion from column time to the end: tau = t_end - t_c
-    tau_s = float(column_t_s[-1]) - np.asarray(column_t_s, dtype=float)
+    tau_s = float(column_t_s[-1] if end_s is None else end_s) - np.asarray(column_t_s, dtype=float)
     R_c_end = Rotation.from_rotvec(np.outer(tau_s, rotvec_rad_s)).as_matrix()  # (W, 3, 3)
     t_c_end = np.outer(tau_s, v_mps)  # (W, 3)
     # p_end = R_c_end^T (p_c - t_c_end)

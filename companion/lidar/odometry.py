@@ -1,8 +1,9 @@
 """KISS-ICP LiDAR odometry (the kiss-icp package), expressed for the vehicle frame.
 
-Each scan's valid points go to kiss_icp.kiss_icp.KissICP with per-point timestamps from the scan's
-per-column times, normalised to [0, 1] over the sweep. With `deskew` on, KISS-ICP deskews them to the
-END of the sweep (kiss-icp >= 1.0 deskews to the last stamp); it is off by default (see
+Each scan's valid points go to kiss_icp.kiss_icp.KissICP. With `deskew` on, they are first moved to the
+END of the sweep with KISS-ICP's predicted motion (its constant-velocity last_delta) over the time
+since each column's capture (companion/lidar/deskew.py); KISS-ICP's own deskew is never used (it
+normalises the stamps to one sweep whatever time last_delta spans). Deskew is off by default (see
 LidarOdometryConfig), and the pose is then stamped at the sweep's end all the same.
 Poses are turned from the sensor's odometry frame to the vehicle's: T_odom_vehicle(k) =
 T_vehicle_lidar T_lidar0_lidar(k) T_vehicle_lidar^-1, so the odometry frame is the vehicle frame at the
@@ -19,6 +20,8 @@ from kiss_icp.kiss_icp import KissICP
 
 from companion.config import LidarOdometryConfig
 from companion.frames import invert_T
+from companion.lidar.deskew import deskew_to_end
+from companion.lidar.inertial import ImuHistory
 from companion.types import LidarScan
 
 
@@ -31,46 +34,68 @@ class LidarOdometry:
         self._T_lidar_vehicle = invert_T(self.T_vehicle_lidar)
         self.kiss = KissICP(kiss_config(params))
         self.last_n_points = 0
+        self.gyro_predictions = 0  # sweeps predicted with the gyro's rotation
+        self.gyro_fallbacks = 0  # sweeps with a gyro that did not cover the interval
         self._t_end_s: float | None = None  # end of the last registered sweep
         self._dt_last_s: float | None = None  # time KISS-ICP's last_delta spans
 
-    def register(self, scan: LidarScan) -> np.ndarray:
-        """Register one scan; returns T_odom_vehicle (4x4) at the scan's last column time."""
-        points, stamps = self.points_and_stamps(scan)
-        self.last_n_points = len(points)
+    def register(self, scan: LidarScan, gyro: ImuHistory | None = None) -> np.ndarray:
+        """Register one scan; returns T_odom_vehicle (4x4) at the scan's last column time. With a gyro
+        that covers the time since the last registered sweep, the predicted rotation is the gyro's."""
         t_end_s = float(scan.column_t_s[-1])
-        self._rescale_motion(t_end_s)
-        self.kiss.register_frame(points, stamps)
+        delta_span_s = self._rescale_motion(t_end_s)
+        if gyro is not None and gyro.has_samples and delta_span_s:
+            self._predict_rotation(gyro.rotation(self._t_end_s, t_end_s))
+        points = self.points(scan, delta_span_s if self.params.deskew else None)
+        self.last_n_points = len(points)
+        self.kiss.register_frame(points, np.zeros(len(points)))
         self._dt_last_s = None if self._t_end_s is None else t_end_s - self._t_end_s
         self._t_end_s = t_end_s
         return self.T_vehicle_lidar @ self.kiss.last_pose @ self._T_lidar_vehicle
 
-    def _rescale_motion(self, t_end_s: float) -> None:
-        """KISS-ICP predicts (and deskews) with the motion between its last two registered sweeps as if
-        sweeps were consecutive; after skipped scans (a busy estimator) that motion spans a different
-        time than the one to predict, so it is scaled (in se(3)) to the actual gap."""
+    def _rescale_motion(self, t_end_s: float) -> float | None:
+        """KISS-ICP predicts with the motion between its last two registered sweeps as if sweeps were
+        consecutive; after skipped scans (a busy estimator) that motion spans a different time than
+        the one to predict, so it is scaled (in se(3)) to the actual gap. Returns the time [s] the
+        motion now spans (None before two sweeps are registered)."""
         if self._t_end_s is None or not self._dt_last_s or self._dt_last_s <= 0:
-            return
-        ratio = (t_end_s - self._t_end_s) / self._dt_last_s
-        if abs(ratio - 1.0) > 0.05:
-            self.kiss.last_delta = gtsam.Pose3.Expmap(ratio * gtsam.Pose3.Logmap(gtsam.Pose3(self.kiss.last_delta))).matrix()
+            return None
+        gap_s = t_end_s - self._t_end_s
+        ratio = gap_s / self._dt_last_s
+        if abs(ratio - 1.0) <= 0.05:
+            return self._dt_last_s
+        self.kiss.last_delta = gtsam.Pose3.Expmap(ratio * gtsam.Pose3.Logmap(gtsam.Pose3(self.kiss.last_delta))).matrix()
+        return gap_s
 
-    def points_and_stamps(self, scan: LidarScan) -> tuple[np.ndarray, np.ndarray]:
-        """(N,3) float64 sensor points with a return and their normalised times in [0, 1]."""
+    def _predict_rotation(self, R_prev_curr_vehicle: np.ndarray | None) -> None:
+        """Replace the rotation of KISS-ICP's predicted motion (its translation stays constant velocity)."""
+        if R_prev_curr_vehicle is None:
+            self.gyro_fallbacks += 1
+            return
+        R_vehicle_lidar = self.T_vehicle_lidar[:3, :3]
+        delta = np.array(self.kiss.last_delta, dtype=float)
+        delta[:3, :3] = R_vehicle_lidar.T @ R_prev_curr_vehicle @ R_vehicle_lidar
+        self.kiss.last_delta = delta
+        self.gyro_predictions += 1
+
+    def points(self, scan: LidarScan, delta_span_s: float | None = None) -> np.ndarray:
+        """(N,3) float64 sensor points with a return, every column_stride-th column. With
+        delta_span_s (the time KISS-ICP's predicted motion last_delta spans), each point is deskewed
+        to the end of the sweep by that motion over the time since its own column's capture. KISS-ICP's
+        own deskew would spread last_delta over one sweep whatever time it spans, over-correcting by
+        the number of sweeps after skipped scans."""
         stride = self.params.column_stride
         rng = scan.range_m[:, ::stride]
         xyz = scan.xyz_lidar_m[:, ::stride]
-        t_col = np.asarray(scan.column_t_s, dtype=float)[::stride]
-        span = t_col[-1] - t_col[0]
-        t_norm = (t_col - t_col[0]) / span if span > 0 else np.zeros_like(t_col)
-        valid = rng > 0
-        stamps = np.broadcast_to(t_norm[None, :], rng.shape)[valid]
-        return np.ascontiguousarray(xyz[valid], dtype=np.float64), np.ascontiguousarray(stamps)
+        if delta_span_s:
+            t_col = np.asarray(scan.column_t_s, dtype=float)[::stride]
+            xyz = deskew_to_end(xyz, t_col, self.kiss.last_delta, delta_span_s, end_s=float(scan.column_t_s[-1]))
+        return np.ascontiguousarray(xyz[rng > 0], dtype=np.float64)
 
 
 def kiss_config(params: LidarOdometryConfig) -> KISSConfig:
     return KISSConfig(
-        data=DataConfig(max_range=params.max_range_m, min_range=params.min_range_m, deskew=params.deskew),
+        data=DataConfig(max_range=params.max_range_m, min_range=params.min_range_m, deskew=False),
         mapping=MappingConfig(voxel_size=params.voxel_size_m, max_points_per_voxel=params.max_points_per_voxel),
         registration=RegistrationConfig(max_num_iterations=params.max_iterations, max_num_threads=params.max_threads),
         adaptive_threshold=AdaptiveThresholdConfig(),
@@ -89,5 +114,14 @@ class SharedOdometry:
     def last_n_points(self) -> int:
         return self.owner.last_n_points
 
-    def register(self, scan: LidarScan) -> np.ndarray:
+    @property
+    def gyro_predictions(self) -> int:
+        return self.owner.gyro_predictions
+
+    @property
+    def gyro_fallbacks(self) -> int:
+        return self.owner.gyro_fallbacks
+
+    def register(self, scan: LidarScan, gyro: ImuHistory | None = None) -> np.ndarray:
+        """The owner's pose for this scan (the owner's own gyro, if any, predicted it)."""
         return self.owner.T_vehicle_lidar @ self.owner.kiss.last_pose @ self.owner._T_lidar_vehicle

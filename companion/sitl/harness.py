@@ -22,11 +22,12 @@ Two estimators (`--estimator`):
   Coastal-KISS as it always does (its own process, the product's configuration, the preset's
   satellite map), initialised from the autopilot's GPS position and heading; the LiDAR starts 8 s
   after the GPS's first fix, when the autopilot's heading has the magnetic declination in it.
-  `--no-kiss-deskew` turns KISS-ICP's own deskew off (it spreads the motion since the previous
-  *registered* sweep over one sweep, so it over-corrects after skipped sweeps, but without it fast
-  turns smear the sweep). No IMU is synthesised: between estimates the output is propagated at
-  constant velocity. `--param NAME=VALUE` sets autopilot parameters at start, `--gps-off-delay`
-  moves the GPS loss off the turn at the middle waypoint.
+  `--no-kiss-deskew` turns the odometry's deskew off (without it fast turns smear the sweep). The
+  daemon gets SIM_STATE's gyro and accelerometer as ImuSamples (10 Hz, as they arrive; `--no-imu`
+  leaves them out): Coastal-KISS predicts KISS-ICP's rotation with the gyro, the output is propagated
+  with the IMU between estimates (at constant velocity with `--no-imu`). `--param NAME=VALUE` sets
+  autopilot parameters at start, `--gps-off-delay` moves the GPS loss off the turn at the middle
+  waypoint.
 - `noisy-truth` (a stand-in of known error): the SITL truth plus time-correlated position noise and an
   odometry-like velocity error, on 10 Hz scan markers, off the O'ahu north shore.
 
@@ -61,12 +62,14 @@ from companion.config import Config  # noqa: E402
 from companion.daemon import Daemon, Inputs, SdNotify  # noqa: E402
 from companion.frames import GeodeticOrigin, LocalFrame, wrap_angle_rad, yaw_enu_to_heading_ned  # noqa: E402
 from companion.sitl.live_lidar import LidarRenderProcess, TruthSample, truth_from_sim_state  # noqa: E402
-from companion.types import LidarScan, PoseEstimate  # noqa: E402
+from companion.sitl.synthetic import T_VEHICLE_IMU  # noqa: E402
+from companion.types import ImuSample, LidarScan, PoseEstimate  # noqa: E402
 
 log = logging.getLogger("companion.sitl")
 PARM = Path(__file__).with_name("external_nav.parm")
 HOME = GeodeticOrigin(21.5975, -158.104, 0.0)  # off the O'ahu north shore, the map origin
 ROVER_GUIDED, ROVER_HOLD = 15, 4
+IMU_POLL_S = 0.01  # how often the LiDAR stream passes on new SIM_STATE IMU samples
 HOLD_GIVE_UP_S = 20.0  # the mission has failed once the boat sits in HOLD this long after GPS off
 # a leg parallel to the coast and back out: ENU metres from home
 WAYPOINTS_ENU = [(0.0, -40.0), (60.0, -40.0), (120.0, -30.0), (180.0, -40.0), (240.0, -40.0)]
@@ -117,10 +120,13 @@ class SharedTruth:
         self.frame = LocalFrame(map_origin)
         self.samples: list[TruthSample] = []
         self._times: list[float] = []
+        self.imu: collections.deque[ImuSample] = collections.deque(maxlen=1000)  # not yet taken by the daemon
 
     def update(self, msg, now_s: float) -> None:
         self.samples.append(truth_from_sim_state(msg, self.frame, now_s))
         self._times.append(now_s)
+        self.imu.append(ImuSample(now_s, int(now_s * 1e6), np.array([msg.xacc, msg.yacc, msg.zacc]),
+                                  np.array([msg.xgyro, msg.ygyro, msg.zgyro])))
 
     @property
     def T_map_vehicle(self) -> np.ndarray | None:
@@ -275,20 +281,26 @@ class Gcs:
 
 
 async def rendered_scans(renderer: LidarRenderProcess, truth: SharedTruth, counters: collections.Counter,
-                         render_every: int = 1, start: Callable[[], bool] = lambda: True) -> AsyncIterator[LidarScan]:
+                         render_every: int = 1, start: Callable[[], bool] = lambda: True,
+                         imu: bool = True) -> AsyncIterator[LidarScan | ImuSample]:
     """The simulated LiDAR's sweeps (every render_every-th of its fixed 10 Hz grid) from when start()
     is first true, each rendered once it has ended from the truth sample nearest its middle. Sweeps
     that end while a render is still running are dropped (counters["sweeps_dropped_render_busy"]);
-    rendering runs in its own process."""
+    rendering runs in its own process. With imu, SIM_STATE's gyro and accelerometer (body FRD, 10 Hz)
+    go out as ImuSamples as they arrive, as an IMU would."""
     loop = asyncio.get_running_loop()
     while not start():
         await asyncio.sleep(0.1)
+    truth.imu.clear()
     next_k = -(-renderer.frame_at(time.monotonic()) // render_every) * render_every
     while True:
+        while imu and truth.imu:
+            yield truth.imu.popleft()
         newest = renderer.frame_at(time.monotonic()) - 1  # the newest sweep that has ended
         newest -= newest % render_every
         if newest < next_k:
-            await asyncio.sleep(max(renderer.sweep_end_s(next_k) - time.monotonic(), 0.0) + 1e-3)
+            wait_s = max(renderer.sweep_end_s(next_k) - time.monotonic(), 0.0) + 1e-3
+            await asyncio.sleep(min(wait_s, IMU_POLL_S) if imu else wait_s)
             continue
         counters["sweeps_dropped_render_busy"] += (newest - next_k) // render_every
         next_k = newest + render_every
@@ -437,7 +449,7 @@ class Loop:
 
 
 def build_loop(estimator: str, scenario: Scenario, gcs: Gcs, sigma_m: float, render_every: int,
-               kiss_deskew: bool = True, settle_s: float = 8.0) -> Loop:
+               kiss_deskew: bool = True, imu: bool = True, settle_s: float = 8.0) -> Loop:
     """The daemon and its inputs. coastal-kiss: the LiDAR starts settle_s after the GPS's first 3D fix,
     so the daemon initialises Coastal-KISS from a heading with the magnetic declination applied (at the
     first fix GLOBAL_POSITION_INT.hdg was 9.6 degrees off SIM_STATE's yaw at Kane'ohe: the declination)."""
@@ -456,10 +468,10 @@ def build_loop(estimator: str, scenario: Scenario, gcs: Gcs, sigma_m: float, ren
     renderer = LidarRenderProcess(sim, t0_s=time.monotonic())
     counters: collections.Counter = collections.Counter()
     settled = lambda: gcs.gps_fix_s is not None and time.monotonic() - gcs.gps_fix_s > settle_s  # noqa: E731
-    inputs = Inputs(measurements=lambda: rendered_scans(renderer, truth, counters, render_every, settled), paced=False,
-                    finite=False, coastline_map=scenario.coastline_map,
-                    T_vehicle_lidar=sim.lidar.T_vehicle_sensor.matrix(), truth=truth.T_at,
-                    origin=scenario.map_origin)
+    inputs = Inputs(measurements=lambda: rendered_scans(renderer, truth, counters, render_every, settled, imu),
+                    paced=False, finite=False, coastline_map=scenario.coastline_map,
+                    T_vehicle_lidar=sim.lidar.T_vehicle_sensor.matrix(), T_vehicle_imu=T_VEHICLE_IMU,
+                    truth=truth.T_at, origin=scenario.map_origin)
     daemon = ObservedDaemon(config, inputs, notifier=SdNotify(""), record_output=True)
     return Loop(daemon, lambda: _errors([(e.t_s, e.position_map_m) for e in daemon.estimates if e.quality > 0], truth),
                 renderer, counters)
@@ -491,14 +503,14 @@ def _scan_report(loop: Loop) -> dict:
 async def run_loop(binary: str, defaults: list[str], timeout_s: float, sigma_m: float, estimator: str = "noisy-truth",
                    preset: str = "kaneohe-short", render_every: int = 1, speed_mps: float | None = None,
                    lidar_columns: int = 512, kiss_deskew: bool = True, params: dict | None = None,
-                   gps_off_delay_s: float = 0.0) -> dict:
+                   gps_off_delay_s: float = 0.0, imu: bool = True) -> dict:
     scenario = STAND_IN if estimator == "noisy-truth" else preset_scenario(preset, lidar_columns=lidar_columns)
     if speed_mps is None and scenario.sim_config is not None:
         speed_mps = scenario.sim_config.route.speed_mps  # the preset's own boat speed
     workdir = Path(tempfile.mkdtemp(prefix="companion-sitl-"))
     truth = SharedTruth(scenario.map_origin)
     gcs = Gcs(truth)
-    loop = build_loop(estimator, scenario, gcs, sigma_m, render_every, kiss_deskew)
+    loop = build_loop(estimator, scenario, gcs, sigma_m, render_every, kiss_deskew, imu)
     sitl = start_sitl(binary, defaults, workdir, scenario)
     wall0 = time.monotonic()
     try:
@@ -570,6 +582,9 @@ def main() -> int:
                         help="coastal-kiss: LiDAR columns per 10 Hz sweep")
     parser.add_argument("--no-kiss-deskew", dest="kiss_deskew", action="store_false",
                         help="coastal-kiss: KISS-ICP's own deskew off (it over-corrects when sweeps are skipped)")
+    parser.add_argument("--no-imu", dest="imu", action="store_false",
+                        help="coastal-kiss: no IMU samples (from SIM_STATE) to the daemon: KISS-ICP predicts at "
+                             "constant velocity, the output is propagated at constant velocity")
     parser.add_argument("--speed", type=float, default=None,
                         help="WP_SPEED / CRUISE_SPEED [m/s] (default: the preset's speed; noisy-truth: SITL's)")
     parser.add_argument("--param", action="append", default=[], metavar="NAME=VALUE",
@@ -584,7 +599,8 @@ def main() -> int:
     defaults = [d for d in args.defaults.split(",") if d]
     result = asyncio.run(run_loop(args.ardurover, defaults, args.timeout, args.sigma, args.estimator, args.preset,
                                   args.render_every, args.speed, args.columns, args.kiss_deskew,
-                                  {k: float(v) for k, v in (p.split("=", 1) for p in args.param)}, args.gps_off_delay))
+                                  {k: float(v) for k, v in (p.split("=", 1) for p in args.param)}, args.gps_off_delay,
+                                  args.imu))
     args.out.write_text(json.dumps(result, indent=2, default=str))
     return 0
 
