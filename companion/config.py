@@ -242,6 +242,12 @@ class CoastalKissConfig(Section):
     # smoother (1 s: 0.1-0.4 m/s RMS error, 3 s: 0.06-0.10 m/s on open water) and later, by half the
     # window, in a change of speed
     velocity_window_s: float = Field(3.0, gt=0, le=30)
+    # with IMU samples, the velocity is filtered instead (accelerometer in, KISS-ICP position as the
+    # measurement): it follows a change of speed at once, where the line is late by half its window
+    velocity_imu: bool = True
+    # that filter's KISS-ICP position sigma [m], accelerometer noise [m/s^2/sqrt(Hz)] (sensor noise plus
+    # the error of rotating it with KISS-ICP's attitude) and bias random walk [m/s^2/sqrt(s)]
+    velocity_filter_sigmas: tuple[float, float, float] = (0.5, 0.03, 0.005)
     water_plane: WaterPlaneConfig = WaterPlaneConfig()
     satellite_view: SatelliteViewConfig = SatelliteViewConfig()
     registration: ShoreRegistrationConfig = ShoreRegistrationConfig()

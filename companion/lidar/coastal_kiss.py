@@ -27,7 +27,7 @@ from companion.lidar.odometry import LidarOdometry
 from companion.lidar.registration import CoastlineMatcher, Registration
 from companion.lidar.satellite_view import SatelliteView
 from companion.lidar.smoother import PoseSmoother
-from companion.lidar.velocity import WindowVelocity
+from companion.lidar.velocity import InertialVelocity, WindowVelocity
 from companion.lidar.water_plane import WaterPlane, WaterPlaneEstimator
 from companion.types import ImuSample, LidarScan, PoseEstimate
 
@@ -53,7 +53,7 @@ class CoastalKiss:
         self.imu = ImuHistory(T_vehicle_imu)
         self.stats: dict = {"timing_ms": {}, "cpu_ms": {}}
         self._count_keys = ("scans", "scans_bad", "scans_before_initialize", "imu", "water_fits", "water_missing", "water_gated", "water_reacquired",
-                            "registrations", "registrations_accepted", "registrations_degenerate")
+                            "registrations", "registrations_accepted", "registrations_degenerate", "velocity_imu")
         self.stats.update(dict.fromkeys(self._count_keys, 0))
         self.reset_counter = 0
         self._initial: tuple[float, np.ndarray] | None = None
@@ -65,6 +65,7 @@ class CoastalKiss:
         self._t_prev_s = 0.0
         self._last_output: tuple[float, np.ndarray] | None = None
         self._odometry_velocity = WindowVelocity(config.velocity_window_s)
+        self._inertial_velocity = InertialVelocity(self.imu, *config.velocity_filter_sigmas)
         self._distance_m = 0.0
         self._innovation_var = np.array(config.water_min_sigmas) ** 2  # roll, pitch, z of the water plane
         self._n_scan = 0
@@ -252,15 +253,22 @@ class CoastalKiss:
     # ----- output -----------------------------------------------------------------------------------
 
     def _velocity_map(self, t_s: float, T_odom_vehicle: np.ndarray, R_map_vehicle: np.ndarray) -> np.ndarray:
-        """Map-frame velocity [m/s] at t_s: a line through KISS-ICP's positions over the last
-        velocity_window_s (companion/lidar/velocity.py), turned to t_s by the fitted yaw rate and
-        rotated from the odometry frame into the map with the fused attitude. Scan-to-scan steps are
-        too noisy (~0.1 m per 0.1 s) and differences of the fused pose carry the registration
-        corrections; the output layer propagates this velocity between estimates."""
+        """Map-frame velocity [m/s] at t_s from KISS-ICP's positions, rotated from the odometry frame into
+        the map with the fused attitude: filtered with the IMU where its samples arrive
+        (companion/lidar/velocity.py, InertialVelocity), else a line through the last velocity_window_s
+        turned to t_s by the fitted yaw rate. Scan-to-scan steps are too noisy (~0.1 m per 0.1 s) and
+        differences of the fused pose carry the registration corrections; the output layer propagates
+        this velocity between estimates."""
         fit = self._odometry_velocity.update(t_s, T_odom_vehicle)
-        if fit is None:
+        g_odom_mps2 = self._T_map_odom[:3, :3].T @ np.array([0.0, 0.0, -9.80665])
+        v_odom = self._inertial_velocity.update(t_s, T_odom_vehicle, g_odom_mps2) if self.config.velocity_imu else None
+        if v_odom is not None:
+            self.stats["velocity_imu"] += 1
+        elif fit is not None:
+            v_odom = fit.turned_to(t_s)
+        else:
             return np.zeros(3)
-        return R_map_vehicle @ T_odom_vehicle[:3, :3].T @ fit.turned_to(t_s)
+        return R_map_vehicle @ T_odom_vehicle[:3, :3].T @ v_odom
 
     def _estimate(self, t_s: float, T: np.ndarray, cov: np.ndarray, velocity: np.ndarray) -> PoseEstimate:
         self._last_output = (t_s, T)
