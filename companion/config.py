@@ -210,6 +210,7 @@ class LidarOdometryConfig(Section):
     # predict the rotation between sweeps with the IMU's gyro when its samples arrive (KISS-ICP's
     # constant velocity otherwise): turns that start or stop within a sweep break constant velocity
     gyro_prediction: bool = True
+    max_speed_mps: float = Field(10.0, gt=0)  # the boat's top speed: KISS-ICP's predicted step is capped to it
 
 
 class SmootherConfig(Section):

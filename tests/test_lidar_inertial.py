@@ -63,3 +63,20 @@ def test_odometry_prediction_takes_the_gyro_rotation():
     odometry._predict_rotation(None)
     assert odometry.gyro_predictions == 1 and odometry.gyro_fallbacks == 1
 
+
+
+def test_odometry_prediction_is_capped_to_the_boats_top_speed():
+    import gtsam
+    from lidar_scenes import T_VEHICLE_LIDAR
+
+    from companion.config import LidarOdometryConfig
+    from companion.lidar.odometry import LidarOdometry
+
+    odometry = LidarOdometry(LidarOdometryConfig(max_speed_mps=10.0), T_VEHICLE_LIDAR)
+    odometry.kiss.last_delta = gtsam.Pose3.Expmap(np.array([0.0, 0.0, 0.1, 3.0, 4.0, 0.0])).matrix()  # 50 m/s
+    odometry._cap_speed(0.1)
+    assert abs(np.linalg.norm(odometry.kiss.last_delta[:3, 3]) - 1.0) < 1e-9 and odometry.speed_capped == 1
+    R = np.array(odometry.kiss.last_delta[:3, :3])
+    odometry._cap_speed(0.1)  # within the cap now: untouched
+    np.testing.assert_allclose(odometry.kiss.last_delta[:3, :3], R)
+    assert odometry.speed_capped == 1

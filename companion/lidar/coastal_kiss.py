@@ -103,6 +103,7 @@ class CoastalKiss:
                 T_odom_vehicle = self.odometry.register(scan, self.imu if self.config.odometry.gyro_prediction else None)
             self.stats["gyro_predictions"] = self.odometry.gyro_predictions
             self.stats["gyro_fallbacks"] = self.odometry.gyro_fallbacks
+            self.stats["odometry_speed_capped"] = self.odometry.speed_capped
             if self._initial is not None:
                 self._T_map_odom = self._initial[1] @ invert_T(T_odom_vehicle)
             T_odometry = self._T_map_odom @ T_odom_vehicle

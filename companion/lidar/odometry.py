@@ -36,6 +36,7 @@ class LidarOdometry:
         self.last_n_points = 0
         self.gyro_predictions = 0  # sweeps predicted with the gyro's rotation
         self.gyro_fallbacks = 0  # sweeps with a gyro that did not cover the interval
+        self.speed_capped = 0  # sweeps whose predicted motion was cut to max_speed_mps
         self._t_end_s: float | None = None  # end of the last registered sweep
         self._dt_last_s: float | None = None  # time KISS-ICP's last_delta spans
 
@@ -44,6 +45,8 @@ class LidarOdometry:
         that covers the time since the last registered sweep, the predicted rotation is the gyro's."""
         t_end_s = float(scan.column_t_s[-1])
         delta_span_s = self._rescale_motion(t_end_s)
+        if delta_span_s:
+            self._cap_speed(delta_span_s)
         if gyro is not None and gyro.has_samples and delta_span_s:
             self._predict_rotation(gyro.rotation(self._t_end_s, t_end_s))
         points = self.points(scan, delta_span_s if self.params.deskew else None)
@@ -66,6 +69,17 @@ class LidarOdometry:
             return self._dt_last_s
         self.kiss.last_delta = gtsam.Pose3.Expmap(ratio * gtsam.Pose3.Logmap(gtsam.Pose3(self.kiss.last_delta))).matrix()
         return gap_s
+
+    def _cap_speed(self, delta_span_s: float) -> None:
+        """A predicted motion faster than max_speed_mps is a registration gone wrong (a false lock in a
+        fast turn): predicting the next sweep with it would feed the error forward, sweep after sweep
+        (in SITL KISS-ICP ran away to 165 m/s within 6 s), so its translation is cut to that speed."""
+        delta = np.array(self.kiss.last_delta, dtype=float)
+        speed_mps = float(np.linalg.norm(delta[:3, 3])) / delta_span_s
+        if speed_mps > self.params.max_speed_mps:
+            delta[:3, 3] *= self.params.max_speed_mps / speed_mps
+            self.kiss.last_delta = delta
+            self.speed_capped += 1
 
     def _predict_rotation(self, R_prev_curr_vehicle: np.ndarray | None) -> None:
         """Replace the rotation of KISS-ICP's predicted motion (its translation stays constant velocity)."""
@@ -121,6 +135,10 @@ class SharedOdometry:
     @property
     def gyro_fallbacks(self) -> int:
         return self.owner.gyro_fallbacks
+
+    @property
+    def speed_capped(self) -> int:
+        return self.owner.speed_capped
 
     def register(self, scan: LidarScan, gyro: ImuHistory | None = None) -> np.ndarray:
         """The owner's pose for this scan (the owner's own gyro, if any, predicted it)."""
