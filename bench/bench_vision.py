@@ -1,6 +1,11 @@
 """Vision front-end benchmark: the paper's segmentation table and the geometry accuracy.
 
   PYTHONPATH=. python bench/bench_vision.py [--sim DIR ...] [--backend cpu|grounded-sam2] [--config C]
+      [--sim-frames N --sim-start-s T --sim-span-s S --sim-presets P ...]
+
+The default simulator instants (4 per preset, 5 s + k * 15 s) are the tuning set; a held-out set of
+other instants: --sim-frames 7 --sim-start-s 12.5 --sim-span-s 70 (12.5 s + k * 10 s, none of them
+a tuning instant).
 
 Sections (printed as tables, all written to bench/results/vision.json):
 - maritime: the real ViCoS photographs (../shared/data/maritime): horizon row / roll error
@@ -107,9 +112,10 @@ SIM_PRESETS = ("makalii-short", "kaneohe-short", "anahulu-short")
 RANGE_BINS_M = (0.0, 25.0, 50.0, 100.0, 200.0, 400.0, np.inf)
 
 
-def render_sim(out: Path, preset: str, frames: int) -> list[dict]:
-    """Render `frames` instants (all cameras) of a preset into out/images|labels; returns per image the
-    truth needed for attitude and range: camera model, T_map_optical, hit range image."""
+def render_sim(out: Path, preset: str, frames: int, start_s: float = 5.0, span_s: float = 60.0) -> list[dict]:
+    """Render `frames` instants (all cameras) of a preset, start_s + k * span_s / frames after the
+    mission start (span clipped to end 5 s before the mission does), into out/images|labels; returns
+    per image the truth needed for attitude and range: camera model, T_map_optical, hit range image."""
     from companion.sim.camera import CameraRig, default_cameras, get_render_style
     from companion.sim.config import load_sim_config
     from companion.sim.mission import build_mission
@@ -121,9 +127,9 @@ def render_sim(out: Path, preset: str, frames: int) -> list[dict]:
     (out / "images").mkdir(parents=True, exist_ok=True)
     (out / "labels").mkdir(exist_ok=True)
     truth = []
-    span_s = min(60.0, config.duration_s - 10.0)
+    span_s = min(span_s, config.duration_s - 5.0 - start_s)
     for k in range(frames):
-        t_s = config.t0_s + 5.0 + k * span_s / frames
+        t_s = config.t0_s + start_s + k * span_s / frames
         T_map_vehicle = mission.vessel.pose_at(t_s)
         for i, frame in enumerate(rig.render(t_s, T_map_vehicle)):
             name = f"{k:03d}_cam{i}"
@@ -185,7 +191,7 @@ def sim_geometry(vision, folder: Path, truth: list[dict]) -> dict:
     return out
 
 
-def bench_sim(vision, seg, frames: int) -> dict:
+def bench_sim(vision, seg, frames: int, presets=SIM_PRESETS, start_s: float = 5.0, span_s: float = 60.0) -> dict:
     import tempfile
 
     try:
@@ -196,12 +202,12 @@ def bench_sim(vision, seg, frames: int) -> dict:
         return {"skipped": str(exc)}
     results = {}
     with tempfile.TemporaryDirectory() as tmp:
-        for preset in SIM_PRESETS:
+        for preset in presets:
             folder = Path(tmp) / preset
-            truth = render_sim(folder, preset, frames)
+            truth = render_sim(folder, preset, frames, start_s, span_s)
             summary, _ = evaluate_dir(folder, seg, vision.horizon)
             results[preset] = {"summary": summary, **sim_geometry(vision, folder, truth)}
-            print(format_table(f"simulator {preset} ({frames} instants x 3 cameras)", summary))
+            print(format_table(f"simulator {preset} ({frames} instants x 3 cameras from {start_s:g} s)", summary))
             geo = {k: v for k, v in results[preset].items() if k not in ("summary", "shoreline_range")}
             print("  horizon attitude:", {k: round(v, 3) if isinstance(v, float) else v for k, v in geo.items()})
             for row in results[preset]["shoreline_range"]:
@@ -216,6 +222,9 @@ def main() -> int:
     parser.add_argument("--config", type=Path)
     parser.add_argument("--out", type=Path, default=ROOT / "bench" / "results" / "vision.json")
     parser.add_argument("--sim-frames", type=int, default=4, help="rendered instants per preset (0: none)")
+    parser.add_argument("--sim-start-s", type=float, default=5.0, help="first rendered instant after the mission start")
+    parser.add_argument("--sim-span-s", type=float, default=60.0, help="rendered instants spread over this span")
+    parser.add_argument("--sim-presets", nargs="+", default=list(SIM_PRESETS), help="simulator presets to render")
     args = parser.parse_args()
     vision = load_config(args.config).vision
     if args.backend:
@@ -229,7 +238,7 @@ def main() -> int:
         for name, row in per_image.items():
             print(f"  {name}: {row}")
     if args.sim_frames > 0:
-        results["sim_rendered"] = bench_sim(vision, seg, args.sim_frames)
+        results["sim_rendered"] = bench_sim(vision, seg, args.sim_frames, args.sim_presets, args.sim_start_s, args.sim_span_s)
     for folder in args.sim:
         summary, _ = evaluate_dir(folder, seg, vision.horizon, sequence=True)
         results.setdefault("sim", {})[folder.name] = summary

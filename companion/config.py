@@ -277,6 +277,7 @@ class CpuSegmenterConfig(Section):
     reflection_cost: float = Field(0.5, ge=0)  # log prior cost of a pixel being a mirror image rather than water
     reflection_max_misfit: float = Field(4.5, gt=0)  # most half squared (water-whitened) residual of a mirror image
     reflection_share: float = Field(0.5, ge=0, lt=1)  # prior share of bank-coloured mirror images in the water at the waterline
+    water_fit_max_b: float = 17.0  # Lab b* above which a pixel of the water layer is left out of the water model's refit (sand)
 
 
 class GroundedSam2Config(Section):

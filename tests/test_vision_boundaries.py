@@ -186,3 +186,51 @@ def test_mirror_gain_peaks_at_the_mirror_row_and_ignores_uniform_or_unfit_column
     assert np.argmax(gain[:, 0]) == 20 and gain[20, 0] > 12 * 5.0
     assert np.all(gain[:, 1] == 0.0)
     assert gain[15:26, 2].max() == 0.0 and gain[:, 2].max() < 0.25 * gain[20, 0]
+
+
+def close_sunlit_beach(seed: int = 3) -> tuple[np.ndarray, np.ndarray]:
+    """A close view of a bank with no sky in view: vegetation over a tall sunlit sand beach (110 rows,
+    bright at the top, darker towards the waterline) over dark calm water. Returns (image, labels)."""
+    rng = np.random.default_rng(seed)
+    height, width = 600, 960
+    cols, rows = np.arange(width), np.arange(height)[:, None]
+    sand_top = (330 + 8 * np.sin(cols / 90.0)).astype(int)[None, :]
+    waterline = (440 + 12 * np.sin(cols / 150.0 + 1.0)).astype(int)[None, :]
+    truth = np.where(rows < waterline, LAND, WATER).astype(np.uint8)
+    vegetation = np.array([45.0, 105.0, 50.0]) * (1 + 0.15 * rng.standard_normal((height, width, 1)))
+    down = np.clip((rows - sand_top) / (waterline - sand_top), 0, 1)[..., None]
+    sand = np.array([175.0, 222.0, 235.0]) * (1 - 0.45 * down**2) + rng.normal(0, 6, (height, width, 3))
+    depth = np.clip((rows - waterline) / 160.0, 0, 1)[..., None]
+    water = np.array([80.0, 88.0, 62.0]) * (1 - 0.2 * depth) + rng.normal(0, 4, (height, width, 3))
+    image = np.where((rows < sand_top)[..., None], vegetation, np.where(truth[..., None] == LAND, sand, water))
+    return np.clip(image, 0, 255).astype(np.uint8), truth
+
+
+def test_close_sunlit_beach_without_sky_stays_land():
+    """With no sky in view, the top layer (vegetation) is dropped as implausible sky; the river's
+    beach below must not then be taken for water: the water model's colour trend is fitted to the
+    water-coloured pixels only (with the sand in, it bent towards the beach and took it whole:
+    median 112 px above the waterline before)."""
+    image, truth = close_sunlit_beach()
+    labels = get_segmenter(SegmenterConfig()).segment(image)
+    err = np.abs(extract_boundary(labels).rows_by_column() - extract_boundary(truth).rows_by_column())
+    assert np.isfinite(err).mean() > 0.95
+    assert np.nanmedian(err) <= 1.0 and np.nanpercentile(err, 95) <= 3.0, np.nanpercentile(err, [50, 95])
+    sand_fit = SegmenterConfig(cpu={"water_fit_max_b": 1e9})  # the old refit, for contrast
+    old = extract_boundary(get_segmenter(sand_fit).segment(image)).rows_by_column()
+    assert np.nanmedian(np.abs(old - extract_boundary(truth).rows_by_column())) > 50
+
+
+def test_land_warmth_prior_ignores_a_dropped_sky_layer():
+    """The land-warmth prior compares with the sky and water the frame has: a 'sky' layer that was
+    dropped (vegetation filling the top of a close view, Lab b* 24) must not make sand (b* 20) pay."""
+    from companion.vision.segment.cpu import CpuSegmenter, Gaussian
+
+    seg = CpuSegmenter(SegmenterConfig().cpu)
+    model = lambda b: Gaussian(np.zeros((3, 4)), np.eye(4), np.array([50.0, 0.0, b, 2.0]))  # noqa: E731
+    models = [model(24.0), model(20.0), model(5.0)]
+    sand_b = np.array([20.0, 8.0])
+    with_sky = seg._warmth_prior(sand_b, models, {0: True, 1: True, 2: True})
+    without_sky = seg._warmth_prior(sand_b, models, {0: False, 1: True, 2: True})
+    assert with_sky[0] < -10 and without_sky[0] == 0.0
+    assert without_sky[1] == pytest.approx(-0.5 * (5.0 + 4.0 - 8.0) ** 2)

@@ -292,19 +292,20 @@ class CpuSegmenter(Segmenter):
         work_w = min(self.config.work_width_px, width)
         work_h = max(8, round(height * work_w / width))
         x = features(image_bgr, (work_w, work_h)).reshape(work_h * work_w, -1).astype(np.float64)
-        s, w, models = self._layers(x, positions(np.arange(work_h), np.arange(work_w), work_h, work_w), (work_h, work_w))
+        s, w, models, present = self._layers(x, positions(np.arange(work_h), np.arange(work_w), work_h, work_w), (work_h, work_w))
         s_full, w_full = self._upsample(s, w, work_h, height, width)
         if self.config.refine_boundaries:
             half = int(np.ceil(3.0 * height / work_h))
-            s_full, w_full = self._refine(image_bgr, s_full, w_full, half, models)
+            s_full, w_full = self._refine(image_bgr, s_full, w_full, half, models, present)
         sky, water = layer_masks(s_full, w_full, height)
         return labels_from_water_sky(water, sky, self.strip_max_px)
 
     # ----- class models and layers at the working resolution -------------------------------------
 
-    def _layers(self, x, y, shape) -> tuple[np.ndarray, np.ndarray, list[Gaussian]]:
+    def _layers(self, x, y, shape) -> tuple[np.ndarray, np.ndarray, list[Gaussian], dict[int, bool]]:
         """Per work column the sky end s and water start w: EM over the layer split, then the layers
-        the frame really has, a land-warmth prior and the cool-band check. Also the class models."""
+        the frame really has, a land-warmth prior and the cool-band check. Also the class models and
+        which layers the frame has."""
         work_h, work_w = shape
         warm = self.config.warm_start and self.models is not None
         models = self.models if warm else self._initial_models(x, y, work_h)
@@ -313,7 +314,7 @@ class CpuSegmenter(Segmenter):
         b_star = x[:, 2].reshape(shape)
         for _ in range(iterations):
             ll = self._log_likelihoods(models, x, y, shape, present)
-            ll[_LAND] += self._warmth_prior(b_star, models)
+            ll[_LAND] += self._warmth_prior(b_star, models, present)
             mirror = self._mirror_gain(models, x, y, shape)  # the final split keeps the last one
             s, w = self._column_layers(ll, mirror)
             models = self._refit(models, x, y, s, w, work_h)
@@ -326,10 +327,10 @@ class CpuSegmenter(Segmenter):
         self.models = models if all(present.values()) else None
         ll = self._log_likelihoods(models, x, y, shape, present)
         if not all(present.values()):
-            return *self._column_layers(ll), models
-        ll[_LAND] += self._warmth_prior(b_star, models)
+            return *self._column_layers(ll), models, present
+        ll[_LAND] += self._warmth_prior(b_star, models, present)
         split = self._column_layers(ll, mirror)
-        return *self._drop_cool_land(ll, b_star, *split, models), models
+        return *self._drop_cool_land(ll, b_star, *split, models), models, present
 
     def _column_layers(self, ll, gain=None) -> tuple[np.ndarray, np.ndarray]:
         """The layer split with the water boundary one curve across the columns."""
@@ -382,11 +383,13 @@ class CpuSegmenter(Segmenter):
                 ll[layer] = -1e6
         return ll
 
-    @staticmethod
-    def _refit(models, x, y, s, w, h) -> list[Gaussian]:
-        """Re-estimate each class from the pixels of its layer, one row away from the boundaries."""
+    def _refit(self, models, x, y, s, w, h) -> list[Gaussian]:
+        """Re-estimate each class from the pixels of its layer, one row away from the boundaries;
+        water from its pixels that are not sand coloured (b* <= water_fit_max_b): a beach taken for
+        water would otherwise bend the water's colour trend towards the sand and keep it there."""
         rows = np.arange(h)[:, None]
-        masks = [rows < s - 1, (rows >= s + 1) & (rows < w - 1), rows >= w + 1]
+        water_coloured = x[:, 2].reshape(h, -1) <= self.config.water_fit_max_b
+        masks = [rows < s - 1, (rows >= s + 1) & (rows < w - 1), (rows >= w + 1) & water_coloured]
         refit = []
         for layer, (model, mask) in enumerate(zip(models, masks)):
             keep = mask.ravel()
@@ -394,10 +397,13 @@ class CpuSegmenter(Segmenter):
             refit.append(Gaussian.fit(x[keep], y[keep], _VAR_FLOOR, ridge) if keep.sum() >= 20 else model)
         return refit
 
-    def _warmth_prior(self, b_star, models) -> np.ndarray:
-        """Log prior of land per pixel: land is warmer (Lab b*) than sky and water; pixels that are
-        not (bright far water, haze) pay a Gaussian penalty (1 b* unit per sigma)."""
-        reference = max(models[_SKY].pixel_mean[2], models[_WATER].pixel_mean[2]) + self.config.min_land_warmth
+    def _warmth_prior(self, b_star, models, present: dict[int, bool]) -> np.ndarray:
+        """Log prior of land per pixel: land is warmer (Lab b*) than the sky and water the frame has;
+        pixels that are not (bright far water, haze) pay a Gaussian penalty (1 b* unit per sigma)."""
+        cool = [models[k].pixel_mean[2] for k in (_SKY, _WATER) if present[k]]
+        if not cool:
+            return np.zeros_like(b_star)
+        reference = max(cool) + self.config.min_land_warmth
         return -0.5 * (np.maximum(0.0, reference - b_star) / 1.0) ** 2
 
     def _drop_cool_land(self, ll, b_star, s, w, models) -> tuple[np.ndarray, np.ndarray]:
@@ -444,14 +450,14 @@ class CpuSegmenter(Segmenter):
         scale = height / work_h
         return np.interp(cols, centres, s * scale), np.interp(cols, centres, w * scale)
 
-    def _refine(self, image_bgr, s_full, w_full, half, models) -> tuple[np.ndarray, np.ndarray]:
+    def _refine(self, image_bgr, s_full, w_full, half, models, present) -> tuple[np.ndarray, np.ndarray]:
         """Move each boundary to the best colour change point nearby on the full-res column, the
         water boundary's window kept below the sky and the sky boundary's above the water; where the
         column has no land layer the sky ends where the water begins."""
         height = image_bgr.shape[0]
         land_band = (w_full - s_full) > 0.5
         has_water = w_full < height - 0.5
-        w_ref = self._refine_waterline(image_bgr, w_full, half, has_water & land_band, np.ceil(s_full), models)
+        w_ref = self._refine_waterline(image_bgr, w_full, half, has_water & land_band, np.ceil(s_full), models, present)
         # a sky-water horizon: bright far water looks like sky, so the layer split tends to lie below
         # the horizon; search from `horizon_search` of the height above it to 3 % below it
         up, down = self.config.horizon_search * height, 0.03 * height
@@ -524,7 +530,7 @@ class CpuSegmenter(Segmenter):
         cfg = self.config
         return np.where(b_star >= cfg.land_colour_min_b, np.maximum(ll_land, cfg.land_colour_loglik), ll_land)
 
-    def _refine_waterline(self, image_bgr, boundary, half, valid, lowest_row, models) -> np.ndarray:
+    def _refine_waterline(self, image_bgr, boundary, half, valid, lowest_row, models, present) -> np.ndarray:
         """Water-land boundary on the full-res column: the split of each window with the highest
         likelihood of land (the frame's land model, its colour floor and warmth prior, on Lab) above
         and water below. A colour change point would take the strongest edge, e.g. vegetation over a
@@ -541,7 +547,7 @@ class CpuSegmenter(Segmenter):
         q = np.column_stack([((rows + 0.5) / height).ravel(), np.repeat((cols + 0.5) / width - 0.5, k)])
         x = lab.reshape(-1, 3).astype(np.float64)
         land, water = (models[layer].marginal(3) for layer in (_LAND, _WATER))
-        ll_land = np.maximum(land.log_likelihood(x, q), -50.0) + self._warmth_prior(x[:, 2], models)
+        ll_land = np.maximum(land.log_likelihood(x, q), -50.0) + self._warmth_prior(x[:, 2], models, present)
         ll_land = self._land_colour_floor(ll_land, x[:, 2])
         ll_water = np.maximum(water.log_likelihood(x, q), -50.0)
         if self.config.reflection_share > 0:  # far off, the mirror image of the bank looks like the bank
