@@ -278,6 +278,11 @@ class CpuSegmenterConfig(Section):
     reflection_max_misfit: float = Field(4.5, gt=0)  # most half squared (water-whitened) residual of a mirror image
     reflection_share: float = Field(0.5, ge=0, lt=1)  # prior share of bank-coloured mirror images in the water at the waterline
     water_fit_max_b: float = 17.0  # Lab b* above which a pixel of the water layer is left out of the water model's refit (sand)
+    waterline_opening_px: int = Field(121, ge=0)  # coarse waterline: downward excursions narrower than this are cut (mirror images; <2: off)
+    waterline_fine_opening_px: int = Field(15, ge=0)  # the same on the refined waterline
+    waterline_step_ratio: float = Field(3.0, ge=0)  # a colour step below the waterline this much stronger than at it moves it down (wet beach; 0: off)
+    waterline_step_min_lab: float = Field(8.0, ge=0)  # least such step, Lab distance of the 3-row means either side
+    waterline_closing_px: int = Field(31, ge=0)  # after the step: upward notches narrower than this are filled (<2: off)
 
 
 class GroundedSam2Config(Section):

@@ -188,9 +188,11 @@ def test_mirror_gain_peaks_at_the_mirror_row_and_ignores_uniform_or_unfit_column
     assert gain[15:26, 2].max() == 0.0 and gain[:, 2].max() < 0.25 * gain[20, 0]
 
 
-def close_sunlit_beach(seed: int = 3) -> tuple[np.ndarray, np.ndarray]:
+def close_sunlit_beach(seed: int = 3, wet_rows: int = 0) -> tuple[np.ndarray, np.ndarray]:
     """A close view of a bank with no sky in view: vegetation over a tall sunlit sand beach (110 rows,
-    bright at the top, darker towards the waterline) over dark calm water. Returns (image, labels)."""
+    bright at the top, darker towards the waterline) over dark calm water; with wet_rows > 0 the
+    beach's last wet_rows rows instead darken and grey linearly to wet sand (Lab L* 46, b* 6 at the
+    waterline, against L* 88, b* 25 dry). Returns (image, labels)."""
     rng = np.random.default_rng(seed)
     height, width = 600, 960
     cols, rows = np.arange(width), np.arange(height)[:, None]
@@ -198,8 +200,13 @@ def close_sunlit_beach(seed: int = 3) -> tuple[np.ndarray, np.ndarray]:
     waterline = (440 + 12 * np.sin(cols / 150.0 + 1.0)).astype(int)[None, :]
     truth = np.where(rows < waterline, LAND, WATER).astype(np.uint8)
     vegetation = np.array([45.0, 105.0, 50.0]) * (1 + 0.15 * rng.standard_normal((height, width, 1)))
-    down = np.clip((rows - sand_top) / (waterline - sand_top), 0, 1)[..., None]
-    sand = np.array([175.0, 222.0, 235.0]) * (1 - 0.45 * down**2) + rng.normal(0, 6, (height, width, 3))
+    dry = np.array([175.0, 222.0, 235.0])
+    if wet_rows > 0:
+        wet = np.clip((rows - (waterline - wet_rows)) / wet_rows, 0, 1)[..., None]
+        sand = dry + wet * (np.array([100.0, 110.0, 112.0]) - dry)
+    else:
+        sand = dry * (1 - 0.45 * np.clip((rows - sand_top) / (waterline - sand_top), 0, 1)[..., None] ** 2)
+    sand = sand + rng.normal(0, 6, (height, width, 3))
     depth = np.clip((rows - waterline) / 160.0, 0, 1)[..., None]
     water = np.array([80.0, 88.0, 62.0]) * (1 - 0.2 * depth) + rng.normal(0, 4, (height, width, 3))
     image = np.where((rows < sand_top)[..., None], vegetation, np.where(truth[..., None] == LAND, sand, water))
@@ -234,3 +241,38 @@ def test_land_warmth_prior_ignores_a_dropped_sky_layer():
     without_sky = seg._warmth_prior(sand_b, models, {0: False, 1: True, 2: True})
     assert with_sky[0] < -10 and without_sky[0] == 0.0
     assert without_sky[1] == pytest.approx(-0.5 * (5.0 + 4.0 - 8.0) ** 2)
+
+
+def test_dark_wet_beach_band_above_the_waterline_stays_land():
+    """A beach that darkens and greys over its last 24 rows towards the water (wet sand, as the river
+    renders show: L* 36-45, b* 5-10 within a few px of the waterline) is land down to the colour step
+    into the water: the class models alone put the boundary 9 px up inside the wet band (median)."""
+    image, truth = close_sunlit_beach(wet_rows=24)
+    gt = extract_boundary(truth).rows_by_column()
+    labels = get_segmenter(SegmenterConfig()).segment(image)
+    err = extract_boundary(labels).rows_by_column() - gt
+    assert np.isfinite(err).mean() > 0.95
+    assert np.nanmedian(np.abs(err)) <= 1.0 and np.nanpercentile(np.abs(err), 95) <= 3.0, np.nanpercentile(err, [5, 50, 95])
+    no_step = SegmenterConfig(cpu={"waterline_step_ratio": 0.0})
+    err_no_step = extract_boundary(get_segmenter(no_step).segment(image)).rows_by_column() - gt
+    assert np.nanmedian(err_no_step) < -5.0
+
+
+def test_cut_excursions_removes_narrow_drops_and_keeps_wide_steps():
+    """A waterline with a 10-column drop of 25 rows (a mirror-image patch taken for land) and a
+    200-column step of 40 rows (a nearer bank): opening at 15 columns removes the drop only; closing
+    fills a 10-column notch; columns that are not valid are left alone."""
+    from companion.vision.segment.cpu import cut_excursions
+
+    rows = np.full(400, 300.0)
+    rows[100:110] += 25.0
+    rows[200:400] += 40.0
+    valid = np.ones(400, bool)
+    valid[50] = False
+    rows[50] = 10.0
+    opened = cut_excursions(rows, valid, 15)
+    assert np.all(opened[95:115] == 300.0) and np.all(opened[200:] == 340.0) and opened[50] == 10.0
+    notched = np.full(400, 300.0)
+    notched[150:160] -= 20.0
+    assert np.all(cut_excursions(notched, valid, 15, notches=True)[valid] == 300.0)
+    assert np.array_equal(cut_excursions(rows, valid, 0), rows)

@@ -29,7 +29,7 @@ from dataclasses import dataclass
 
 import cv2
 import numpy as np
-from scipy.ndimage import median_filter, uniform_filter1d
+from scipy.ndimage import grey_closing, grey_opening, median_filter, uniform_filter1d
 
 from companion.config import CpuSegmenterConfig
 from companion.vision.segment.base import BACKGROUND, Segmenter, labels_from_water_sky
@@ -232,20 +232,14 @@ def ramp_changepoint(x: np.ndarray, var_floor: float = 1.0) -> np.ndarray:
     return b[np.argmin(cost, axis=1)]
 
 
-def snap_to_edge(image_bgr: np.ndarray, curve: np.ndarray, valid: np.ndarray, radius: int,
-                 along_px: int = 48, step_rows: int = 2) -> np.ndarray:
-    """Move a boundary curve (first water row per column) onto the colour edge next to it.
-
-    The Lab samples across the curve (rows round(curve) + j, |j| <= radius) of the valid columns are
-    pooled along the curve over `along_px` neighbouring valid columns: a real edge is coherent along
-    the curve, while wave ripples and cloud texture are not. In each column the edge is the split with
-    the largest two-sample statistic |mean above - mean below|^2 / (var above + var below) of the
-    `step_rows` rows either side (sub-pixel by a parabola through the peak): the step from the smooth
-    sky to the water beats the stronger but noisier ripple edges further down."""
+def edge_strength(image_bgr: np.ndarray, curve: np.ndarray, cols: np.ndarray, radius: int,
+                  along_px: int = 48, step_rows: int = 2) -> tuple[np.ndarray, np.ndarray]:
+    """Colour-edge strength across a curve, pooled along it: for the columns `cols` the candidate
+    edge rows (n, 2 radius + 1) (the first row below the edge, round(curve) + j, |j| <= radius) and
+    the two-sample statistic |mean above - mean below|^2 / (var above + var below) of the Lab of the
+    `step_rows` rows either side, the samples averaged over `along_px` neighbouring columns along the
+    curve first (a real edge is coherent along the curve, wave ripples and cloud texture are not)."""
     height = image_bgr.shape[0]
-    cols = np.nonzero(valid)[0]
-    if len(cols) == 0:
-        return curve
     offsets = np.arange(-radius - step_rows, radius + step_rows)
     base = np.round(curve[cols]).astype(int)
     rows = np.clip(base[:, None] + offsets[None, :], 0, height - 1)
@@ -258,13 +252,41 @@ def snap_to_edge(image_bgr: np.ndarray, curve: np.ndarray, valid: np.ndarray, ra
     mean_up, mean_dn = side(c1, split - step_rows, split), side(c1, split, split + step_rows)
     var_up = side(c2, split - step_rows, split) - mean_up**2
     var_dn = side(c2, split, split + step_rows) - mean_dn**2
-    jump = ((mean_up - mean_dn) ** 2).sum(axis=2) / ((var_up + var_dn).sum(axis=2) + 1.0)  # (columns, splits)
-    k = np.clip(np.argmax(jump, axis=1), 1, len(split) - 2)
-    j0, j1, j2 = (jump[np.arange(len(cols)), k + d] for d in (-1, 0, 1))
+    jump = ((mean_up - mean_dn) ** 2).sum(axis=2) / ((var_up + var_dn).sum(axis=2) + 1.0)
+    return base[:, None] + offsets[0] + split[None, :], jump
+
+
+def snap_to_edge(image_bgr: np.ndarray, curve: np.ndarray, valid: np.ndarray, radius: int,
+                 along_px: int = 48, step_rows: int = 2) -> np.ndarray:
+    """Move a boundary curve (first water row per column) onto the colour edge next to it: in each
+    valid column the strongest `edge_strength` within `radius` rows (sub-pixel by a parabola through
+    the peak): the step from the smooth sky to the water beats the stronger but noisier ripple edges
+    further down."""
+    cols = np.nonzero(valid)[0]
+    if len(cols) == 0:
+        return curve
+    rows, jump = edge_strength(image_bgr, curve, cols, radius, along_px, step_rows)
+    k = np.clip(np.argmax(jump, axis=1), 1, jump.shape[1] - 2)
+    n = np.arange(len(cols))
+    j0, j1, j2 = (jump[n, k + d] for d in (-1, 0, 1))
     curvature = j0 - 2 * j1 + j2
     sub = np.clip(0.5 * (j0 - j2) / np.where(curvature < 0, curvature, -np.inf), -0.5, 0.5)
     out = curve.copy()
-    out[cols] = base + offsets[0] + split[k] + sub
+    out[cols] = rows[n, k] + sub
+    return out
+
+
+def cut_excursions(rows: np.ndarray, valid: np.ndarray, width_px: int, notches: bool = False) -> np.ndarray:
+    """A waterline (first water row per column) with its downward excursions narrower than
+    `width_px` columns cut off (grey opening over the valid columns, taken side by side): patches
+    of mirror image taken for land hang below the bank; with notches=True the upward notches are
+    filled instead (grey closing). width_px < 2: unchanged."""
+    cols = np.nonzero(valid)[0]
+    if width_px < 2 or len(cols) == 0:
+        return rows
+    morph = grey_closing if notches else grey_opening
+    out = rows.copy()
+    out[cols] = morph(rows[cols], size=width_px, mode="nearest")
     return out
 
 
@@ -457,7 +479,14 @@ class CpuSegmenter(Segmenter):
         height = image_bgr.shape[0]
         land_band = (w_full - s_full) > 0.5
         has_water = w_full < height - 0.5
-        w_ref = self._refine_waterline(image_bgr, w_full, half, has_water & land_band, np.ceil(s_full), models, present)
+        cfg = self.config
+        waterline = has_water & land_band
+        w_full = cut_excursions(w_full, waterline, cfg.waterline_opening_px)
+        w_ref = self._refine_waterline(image_bgr, w_full, half, waterline, np.ceil(s_full), models, present)
+        w_ref = cut_excursions(w_ref, waterline, cfg.waterline_fine_opening_px)
+        if cfg.waterline_step_ratio > 0:
+            w_ref = self._waterline_step(image_bgr, w_ref, waterline, 2 * half)
+            w_ref = cut_excursions(w_ref, waterline, cfg.waterline_closing_px, notches=True)
         # a sky-water horizon: bright far water looks like sky, so the layer split tends to lie below
         # the horizon; search from `horizon_search` of the height above it to 3 % below it
         up, down = self.config.horizon_search * height, 0.03 * height
@@ -469,6 +498,41 @@ class CpuSegmenter(Segmenter):
         s_ref = self._refine_one(image_bgr, s_full, half, land_band & (s_full > 0.5), highest_row=w_ref - 1)
         s_ref = np.where(land_band, np.minimum(s_ref, w_ref), w_ref)
         return s_ref, w_ref
+
+    def _waterline_step(self, image_bgr, boundary, valid, reach, m: int = 3) -> np.ndarray:
+        """A beach darkens and greys towards the water (wet sand) and the class models take that band
+        for water. Where the colour step (Lab distance of the means of the m rows either side)
+        at most `reach` rows below the waterline is the strongest below it, exceeds
+        `waterline_step_min_lab` and `waterline_step_ratio` times the step at the waterline, and the
+        band it crosses is a ramp (no step of half its size: not patchy mirror images) of
+        land-coloured pixels (mean b* >= land_colour_min_b: not bright far water), the waterline moves
+        down onto it."""
+        cfg = self.config
+        r = max(2, reach // 2)
+        window = self._windows(image_bgr, boundary + r, r + m, valid)
+        if window is None:
+            return boundary
+        cols, start, _, lab = window
+        n, k, _ = lab.shape
+        c = np.zeros((n, k + 1, 3), np.float32)
+        np.cumsum(lab, axis=1, out=c[:, 1:])
+        split = np.arange(m, k - m + 1)  # first row below the candidate edge, in the window
+        d = (2 * c[:, split] - c[:, split - m] - c[:, split + m]) / m
+        step2 = np.einsum("ijk,ijk->ij", d, d)  # squared step
+        rows = start[:, None] + split[None, :]
+        at = boundary[cols, None]
+        idx = np.arange(n)
+        best = np.argmax(np.where(rows > at + 0.5, step2, -1.0), axis=1)
+        top2, best_row = step2[idx, best], rows[idx, best][:, None]
+        here2 = step2[idx, np.argmin(np.abs(rows - at), axis=1)]
+        ramp = np.where((rows > at + m) & (rows < best_row - m), step2, 0.0).max(axis=1) < 0.25 * top2
+        band = (rows >= at) & (rows < best_row)
+        band_b = (lab[:, split, 2] * band).sum(axis=1) / np.maximum(band.sum(axis=1), 1)
+        move = ((top2 > cfg.waterline_step_min_lab**2) & (top2 > cfg.waterline_step_ratio**2 * here2) & ramp
+                & (band_b >= cfg.land_colour_min_b))
+        out = boundary.copy()
+        out[cols[move]] = best_row[move, 0]
+        return out
 
     def _smooth_horizon(self, image_bgr, rows, sampled, horizon, half) -> np.ndarray:
         """The sea horizon is one smooth curve (a line bent by the lens): a RANSAC quadratic through
