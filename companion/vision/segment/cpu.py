@@ -16,11 +16,16 @@ is) keeps a floor on its land likelihood whatever the land model says (dark rock
 lies in the top and no sky in the bottom `geometry_margin` of the view. Calm water mirrors the bank
 about the waterline: each candidate waterline row gains the likelihood of the rows below it that
 are better explained as Fresnel-darkened copies of the land rows mirrored about it than as water
-(`reflection_gain`). Each boundary is then refined on the full-resolution column: the water-land one
-by the class models (the best split into land above and water below, water a mixture with the
-bank-coloured far mirror images), the sky-land one by a two-segment Gaussian change point of the colour; sea
-horizons (sky directly on water) are searched well above the layer split (far water looks like sky),
-made one smooth curve by a RANSAC quadratic and snapped onto the sky-water step, pooled along it.
+(`reflection_gain`). The water's colour trend is refitted from its water-coloured pixels only (a
+beach taken for water would bend it towards the sand). Each boundary is then refined on the
+full-resolution column: the water-land one by the class models (the best split into land above and
+water below, water a mixture with the bank-coloured far mirror images), its downward excursions
+narrower than `waterline_opening_px` (patches of mirror image taken for land) cut off before and
+after, and moved down onto a colour step below it that ends a land-coloured ramp (a wet beach
+darkening towards the water); the sky-land one by a two-segment Gaussian change point of the
+colour; sea horizons (sky directly on water) are searched well above the layer split (far water
+looks like sky), made one smooth curve by a RANSAC quadratic and snapped onto the sky-water step,
+pooled along it.
 """
 from __future__ import annotations
 
@@ -232,14 +237,20 @@ def ramp_changepoint(x: np.ndarray, var_floor: float = 1.0) -> np.ndarray:
     return b[np.argmin(cost, axis=1)]
 
 
-def edge_strength(image_bgr: np.ndarray, curve: np.ndarray, cols: np.ndarray, radius: int,
-                  along_px: int = 48, step_rows: int = 2) -> tuple[np.ndarray, np.ndarray]:
-    """Colour-edge strength across a curve, pooled along it: for the columns `cols` the candidate
-    edge rows (n, 2 radius + 1) (the first row below the edge, round(curve) + j, |j| <= radius) and
-    the two-sample statistic |mean above - mean below|^2 / (var above + var below) of the Lab of the
-    `step_rows` rows either side, the samples averaged over `along_px` neighbouring columns along the
-    curve first (a real edge is coherent along the curve, wave ripples and cloud texture are not)."""
+def snap_to_edge(image_bgr: np.ndarray, curve: np.ndarray, valid: np.ndarray, radius: int,
+                 along_px: int = 48, step_rows: int = 2) -> np.ndarray:
+    """Move a boundary curve (first water row per column) onto the colour edge next to it.
+
+    The Lab samples across the curve (rows round(curve) + j, |j| <= radius) of the valid columns are
+    pooled along the curve over `along_px` neighbouring valid columns: a real edge is coherent along
+    the curve, while wave ripples and cloud texture are not. In each column the edge is the split with
+    the largest two-sample statistic |mean above - mean below|^2 / (var above + var below) of the
+    `step_rows` rows either side (sub-pixel by a parabola through the peak): the step from the smooth
+    sky to the water beats the stronger but noisier ripple edges further down."""
     height = image_bgr.shape[0]
+    cols = np.nonzero(valid)[0]
+    if len(cols) == 0:
+        return curve
     offsets = np.arange(-radius - step_rows, radius + step_rows)
     base = np.round(curve[cols]).astype(int)
     rows = np.clip(base[:, None] + offsets[None, :], 0, height - 1)
@@ -252,27 +263,13 @@ def edge_strength(image_bgr: np.ndarray, curve: np.ndarray, cols: np.ndarray, ra
     mean_up, mean_dn = side(c1, split - step_rows, split), side(c1, split, split + step_rows)
     var_up = side(c2, split - step_rows, split) - mean_up**2
     var_dn = side(c2, split, split + step_rows) - mean_dn**2
-    jump = ((mean_up - mean_dn) ** 2).sum(axis=2) / ((var_up + var_dn).sum(axis=2) + 1.0)
-    return base[:, None] + offsets[0] + split[None, :], jump
-
-
-def snap_to_edge(image_bgr: np.ndarray, curve: np.ndarray, valid: np.ndarray, radius: int,
-                 along_px: int = 48, step_rows: int = 2) -> np.ndarray:
-    """Move a boundary curve (first water row per column) onto the colour edge next to it: in each
-    valid column the strongest `edge_strength` within `radius` rows (sub-pixel by a parabola through
-    the peak): the step from the smooth sky to the water beats the stronger but noisier ripple edges
-    further down."""
-    cols = np.nonzero(valid)[0]
-    if len(cols) == 0:
-        return curve
-    rows, jump = edge_strength(image_bgr, curve, cols, radius, along_px, step_rows)
-    k = np.clip(np.argmax(jump, axis=1), 1, jump.shape[1] - 2)
-    n = np.arange(len(cols))
-    j0, j1, j2 = (jump[n, k + d] for d in (-1, 0, 1))
+    jump = ((mean_up - mean_dn) ** 2).sum(axis=2) / ((var_up + var_dn).sum(axis=2) + 1.0)  # (columns, splits)
+    k = np.clip(np.argmax(jump, axis=1), 1, len(split) - 2)
+    j0, j1, j2 = (jump[np.arange(len(cols)), k + d] for d in (-1, 0, 1))
     curvature = j0 - 2 * j1 + j2
     sub = np.clip(0.5 * (j0 - j2) / np.where(curvature < 0, curvature, -np.inf), -0.5, 0.5)
     out = curve.copy()
-    out[cols] = rows[n, k] + sub
+    out[cols] = base + offsets[0] + split[k] + sub
     return out
 
 
