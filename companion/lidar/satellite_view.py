@@ -15,15 +15,15 @@ import cv2
 import numpy as np
 
 from companion.config import SatelliteViewConfig
-from companion.frames import rot_from_rpy, transform_points
+from companion.frames import rot_from_rpy
 
 
-def level_points_m(xyz_vehicle_m: np.ndarray, roll_rad: float, pitch_rad: float, height_m: float) -> np.ndarray:
-    """Vehicle-frame points (N,3) in the level frame; z is the height above the water [m]."""
-    R_level_vehicle = rot_from_rpy(roll_rad, pitch_rad, 0.0)
-    p = xyz_vehicle_m @ R_level_vehicle.T
-    p[:, 2] += height_m
-    return p
+def T_level_vehicle(roll_rad: float, pitch_rad: float, height_m: float) -> np.ndarray:
+    """4x4 from the vehicle frame to the level frame, whose z is the height above the water [m]."""
+    T = np.eye(4)
+    T[:3, :3] = rot_from_rpy(roll_rad, pitch_rad, 0.0)
+    T[2, 3] = height_m
+    return T
 
 
 class SatelliteView:
@@ -37,29 +37,34 @@ class SatelliteView:
                           height_m: float) -> np.ndarray:
         """(N,2) first-hit shoreline points [m] in the level frame from sensor-frame returns (..., 3)
         (best the water-plane stage's opened returns mask: isolated crest and spray hits removed)."""
-        pts = xyz_lidar_m.reshape(-1, 3).astype(float)
-        pts = pts[np.any(pts != 0.0, axis=1)]
-        level = level_points_m(transform_points(self.T_vehicle_lidar, pts), roll_rad, pitch_rad, height_m)
+        pts = np.asarray(xyz_lidar_m, dtype=float).reshape(-1, 3)
+        pts = pts[(pts[:, 0] != 0.0) | (pts[:, 1] != 0.0) | (pts[:, 2] != 0.0)]
+        T = T_level_vehicle(roll_rad, pitch_rad, height_m) @ self.T_vehicle_lidar
+        # a contiguous rotation: p @ T[:3, :3].T (a strided view) misses BLAS, ~20x slower on 90k points
+        level = pts @ np.ascontiguousarray(T[:3, :3].T)
+        level += T[:3, 3]
         grid = self.occupancy(level)
         return self.first_hits_m(self.contour_cells(grid))
 
     def occupancy(self, level_m: np.ndarray) -> np.ndarray:
         """Square uint8 grid centred on the vehicle, row = +x cells, col = +y cells (index half = 0)."""
         p = self.params
-        r = np.hypot(level_m[:, 0], level_m[:, 1])
-        astern = np.abs(np.arctan2(level_m[:, 1], -level_m[:, 0])) < np.radians(p.wake_rear_half_angle_deg)
+        x, y, z = level_m[:, 0], level_m[:, 1], level_m[:, 2]
+        r = np.hypot(x, y)
+        astern = -x > r * np.cos(np.radians(p.wake_rear_half_angle_deg))  # within the half angle of -x
         keep = (r > p.wake_radius_m) & (r < p.max_range_m) & ~(astern & (r < p.wake_rear_radius_m))
-        keep &= (level_m[:, 2] > p.min_height_m) & (level_m[:, 2] < p.max_height_m)
+        keep &= (z > p.min_height_m) & (z < p.max_height_m)
         n = 2 * self._half_cells + 1
-        ij = np.floor(level_m[keep, :2] / p.cell_m + 0.5).astype(int) + self._half_cells
-        ij = ij[np.all((ij >= 0) & (ij < n), axis=1)]
+        # r < max_range_m <= half_cells * cell_m keeps every index in [0, n)
+        i = np.floor(x[keep] / p.cell_m + 0.5).astype(np.intp) + self._half_cells
+        j = np.floor(y[keep] / p.cell_m + 0.5).astype(np.intp) + self._half_cells
         grid = np.zeros((n, n), np.uint8)
-        grid[ij[:, 0], ij[:, 1]] = 1
+        grid[i, j] = 1
         grid = cv2.morphologyEx(grid, cv2.MORPH_CLOSE, self._close_kernel)
-        count, labels, stats, _ = cv2.connectedComponentsWithStats(grid, connectivity=8)
-        big = np.flatnonzero(stats[:, cv2.CC_STAT_AREA] >= p.min_blob_cells)
-        big = big[big != 0]
-        return np.isin(labels, big).astype(np.uint8)
+        _, labels, stats, _ = cv2.connectedComponentsWithStats(grid, connectivity=8)
+        big = (stats[:, cv2.CC_STAT_AREA] >= p.min_blob_cells).astype(np.uint8)
+        big[0] = 0  # the background
+        return big[labels]
 
     def contour_cells(self, grid: np.ndarray) -> np.ndarray:
         """(M,2) cell offsets (x, y) from the vehicle of the exterior contours of the grid."""

@@ -103,16 +103,13 @@ class WaterPlaneEstimator:
         and every return of a column whose mirror images start beyond mirror_near_m: there the
         prior's angular error exceeds the margin, so the waterline cannot be told from its image."""
         p = self.params
-        rows, cols = np.nonzero(mask)
-        xyz = scan.xyz_lidar_m[rows, cols]
+        xyz = scan.xyz_lidar_m
         n_v = prior.normal_vehicle  # height above the plane = p_v . n_v + h, with p_v = R p_l + t
         R, t = self.T_vehicle_lidar[:3, :3], self.T_vehicle_lidar[:3, 3]
-        below = xyz @ (R.T @ n_v) + (t @ n_v + prior.height_m) < -p.mirror_margin_m
-        drop = np.zeros_like(mask)
-        drop[rows[below], cols[below]] = True
-        nearest_m = np.full(mask.shape[1], np.inf)
-        np.minimum.at(nearest_m, cols[below], np.hypot(xyz[below, 0], xyz[below, 1]))
-        drop[:, nearest_m > p.mirror_near_m] |= np.isfinite(nearest_m[nearest_m > p.mirror_near_m])
+        drop = mask & (xyz @ (R.T @ n_v) + (t @ n_v + prior.height_m) < -p.mirror_margin_m)
+        # whole-image arithmetic: cheaper than gathering the ~90k returns of a river scan
+        nearest_m2 = np.where(drop, xyz[..., 0] ** 2 + xyz[..., 1] ** 2, np.inf).min(axis=0)
+        drop[:, np.isfinite(nearest_m2) & (nearest_m2 > p.mirror_near_m**2)] = True
         return drop
 
     def boundary_rows(self, valid: np.ndarray) -> np.ndarray:
