@@ -124,21 +124,9 @@ class SharedOdometry:
     def __init__(self, owner: LidarOdometry):
         self.owner = owner
 
-    @property
-    def last_n_points(self) -> int:
-        return self.owner.last_n_points
-
-    @property
-    def gyro_predictions(self) -> int:
-        return self.owner.gyro_predictions
-
-    @property
-    def gyro_fallbacks(self) -> int:
-        return self.owner.gyro_fallbacks
-
-    @property
-    def speed_capped(self) -> int:
-        return self.owner.speed_capped
+    def __getattr__(self, name: str):
+        """last_n_points and the counters (gyro_predictions, ...): the owner's."""
+        return getattr(self.owner, name)
 
     def register(self, scan: LidarScan, gyro: ImuHistory | None = None) -> np.ndarray:
         """The owner's pose for this scan (the owner's own gyro, if any, predicted it)."""
