@@ -43,11 +43,14 @@ estimator:
   coastal_kiss:                # LiDAR estimator; every stage's parameters: `companion config check`
     mode: coastal-kiss         # kiss-icp (odometry only) | water-plane | coastal-kiss (full)
     pose_factor_every: 10      # scans between full SE(3) coastal pose factors (water plane + map)
+    velocity_imu: true         # velocity filtered with the IMU's accelerometer (else a line through 3 s)
     odometry:                  # KISS-ICP
       min_range_m: 5.0         # drops the wake and hull returns, which move with the boat
       max_range_m: 120.0
       voxel_size_m: 2.0        # larger = cheaper and coarser (1.5 m: twice the CPU, same accuracy)
       deskew: false            # KISS-ICP's own deskew oscillates with a distant, one-sided shore
+      gyro_prediction: true    # the IMU's gyro predicts KISS-ICP's rotation between sweeps (fast turns)
+      max_speed_mps: 10.0      # the boat's top speed: a faster predicted step is a registration gone wrong
     satellite_view:
       wake_rear_radius_m: 25.0 # returns closer than this astern are wake, not shore
     smoother:
