@@ -335,3 +335,37 @@ def test_short_replay_beats_kiss_icp_against_truth(short_recording):
     ref_v = np.column_stack([np.interp([e.t_s for e in later], truth.t_s, truth_v[:, i]) for i in (0, 1)])
     v_rms = np.sqrt(np.mean(np.sum((est_v - ref_v) ** 2, axis=1)))
     assert len(later) >= 15 and v_rms < 0.1
+
+
+def test_short_replay_with_the_imu_uses_it_for_rotation_and_velocity(short_recording):
+    """The daemon feeds the IMU (the recording's sbgECom stream) before each scan: the gyro predicts
+    KISS-ICP's rotation and the velocity is filtered with the accelerometer."""
+    from companion.config import CoastalKissConfig
+    from companion.eval.trajectory import Trajectory
+    from companion.lidar.coastal_kiss import get_estimator
+    from companion.replay import T_vehicle_lidar, interpolate_pose
+    from companion.types import ImuSample
+    from drivers.recording import open_recording
+
+    rec = open_recording(short_recording)
+    truth = Trajectory(*rec.truth())
+    est = get_estimator(CoastalKissConfig(), rec.coastline_map(), T_vehicle_lidar(rec),
+                        np.asarray(rec.meta.streams.imu.T_vehicle_sensor, dtype=float))
+    imu = [m for m in rec.imu_samples() if isinstance(m, ImuSample)]
+    estimates, i = [], 0
+    for scan in rec.lidar_scans():
+        t_end = float(scan.column_t_s[-1])
+        if not estimates:
+            est.initialize(t_end, interpolate_pose(truth, t_end))
+        while i < len(imu) and imu[i].t_s <= t_end:
+            est.add_imu(imu[i])
+            i += 1
+        estimates.extend(est.add_scan(scan))
+    later = [e for e in estimates if e.t_s > estimates[0].t_s + 1.0]
+    truth_v = np.gradient(truth.T[:, :2, 3], truth.t_s, axis=0)
+    ref_v = np.column_stack([np.interp([e.t_s for e in later], truth.t_s, truth_v[:, k]) for k in (0, 1)])
+    v_rms = np.sqrt(np.mean(np.sum((np.array([e.velocity_map_mps[:2] for e in later]) - ref_v) ** 2, axis=1)))
+    assert est.stats["gyro_predictions"] >= 25 and est.stats["gyro_fallbacks"] == 0
+    assert est.stats["velocity_imu"] >= 25 and est.stats["imu_rejected"] == 0
+    # measured 0.09 m/s RMS from 1 s after the start (the filter starts at rest, 3 m/s sigma)
+    assert len(later) >= 15 and v_rms < 0.15

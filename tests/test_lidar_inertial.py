@@ -64,7 +64,6 @@ def test_odometry_prediction_takes_the_gyro_rotation():
     assert odometry.gyro_predictions == 1 and odometry.gyro_fallbacks == 1
 
 
-
 def test_odometry_prediction_is_capped_to_the_boats_top_speed():
     import gtsam
     from lidar_scenes import T_VEHICLE_LIDAR

@@ -80,10 +80,10 @@ class CoastalKiss:
         self._initial = (float(t_s), np.asarray(T_map_vehicle, dtype=float).copy())
 
     def add_imu(self, sample: ImuSample) -> None:
-        """The gyro predicts KISS-ICP's rotation between sweeps (odometry.gyro_prediction)."""
+        """The gyro predicts KISS-ICP's rotation between sweeps (odometry.gyro_prediction); gyro and
+        accelerometer filter the reported velocity (velocity_imu)."""
         self.stats["imu"] += 1
         self.imu.add(sample)
-        self.stats["imu_rejected"] = self.imu.rejected
 
     def add_scan(self, scan: LidarScan) -> list[PoseEstimate]:
         self.stats["timing_ms"], self.stats["cpu_ms"] = {}, {}
@@ -104,6 +104,7 @@ class CoastalKiss:
             self.stats["gyro_predictions"] = self.odometry.gyro_predictions
             self.stats["gyro_fallbacks"] = self.odometry.gyro_fallbacks
             self.stats["odometry_speed_capped"] = self.odometry.speed_capped
+            self.stats["imu_rejected"] = self.imu.rejected
             if self._initial is not None:
                 self._T_map_odom = self._initial[1] @ invert_T(T_odom_vehicle)
             T_odometry = self._T_map_odom @ T_odom_vehicle

@@ -15,7 +15,7 @@ import cv2
 import numpy as np
 
 from companion.config import SatelliteViewConfig
-from companion.frames import rot_from_rpy
+from companion.frames import rot_from_rpy, transform_points
 
 
 def T_level_vehicle(roll_rad: float, pitch_rad: float, height_m: float) -> np.ndarray:
@@ -39,10 +39,7 @@ class SatelliteView:
         (best the water-plane stage's opened returns mask: isolated crest and spray hits removed)."""
         pts = np.asarray(xyz_lidar_m, dtype=float).reshape(-1, 3)
         pts = pts[(pts[:, 0] != 0.0) | (pts[:, 1] != 0.0) | (pts[:, 2] != 0.0)]
-        T = T_level_vehicle(roll_rad, pitch_rad, height_m) @ self.T_vehicle_lidar
-        # a contiguous rotation: p @ T[:3, :3].T (a strided view) misses BLAS, ~20x slower on 90k points
-        level = pts @ np.ascontiguousarray(T[:3, :3].T)
-        level += T[:3, 3]
+        level = transform_points(T_level_vehicle(roll_rad, pitch_rad, height_m) @ self.T_vehicle_lidar, pts)
         grid = self.occupancy(level)
         return self.first_hits_m(self.contour_cells(grid))
 

@@ -1,11 +1,12 @@
-"""Velocity from odometry poses: a least-squares line through the last window of positions.
+"""Velocity from odometry poses, in the odometry frame.
 
-KISS-ICP's scan-to-scan jitter (0.1-0.3 m per sweep on open water) makes a displacement over 1 s
-0.1-0.4 m/s noisy; a line fitted through 3 s of positions is 0.06-0.10 m/s (kaneohe, makalii, 90 s).
-The fitted slope is the velocity at the window's mean time. It is brought to the newest pose by the
-IMU's velocity change since then where there is an IMU (companion/lidar/inertial.py), otherwise by the
-fitted yaw rate times that lag (a steady turn is a constant velocity in the turning frame; a change
-of speed is then late by half the window).
+- WindowVelocity (no IMU): KISS-ICP's scan-to-scan jitter (0.1-0.3 m per sweep on open water) makes a
+  displacement over 1 s 0.1-0.4 m/s noisy; a least-squares line through 3 s of positions is
+  0.06-0.10 m/s (kaneohe, makalii, 90 s). Its slope is the velocity at the window's mean time, turned
+  to the newest pose by the fitted yaw rate (a steady turn is a constant velocity in the turning
+  frame); a change of speed stays late by half the window.
+- InertialVelocity (with IMU samples): a Kalman filter over position, velocity and accelerometer bias
+  with the IMU's increments between poses as input, which follows a change of speed at once.
 """
 from __future__ import annotations
 
@@ -80,7 +81,7 @@ class InertialVelocity:
         the time since the previous pose (the filter then starts again)."""
         last, self._last = self._last, (float(t_s), T_odom_vehicle[:3, :3].copy())
         p_m = T_odom_vehicle[:3, 3]
-        increments = None if last is None or self._x is None else self.imu.increments(last[0], t_s, last[1], g_odom_mps2)
+        increments = None if last is None else self.imu.increments(last[0], t_s, last[1], g_odom_mps2)
         if increments is None:
             self._start(p_m)
             return None

@@ -24,8 +24,9 @@ Two estimators (`--estimator`):
   after the GPS's first fix, when the autopilot's heading has the magnetic declination in it.
   `--no-kiss-deskew` turns the odometry's deskew off (without it fast turns smear the sweep). The
   daemon gets SIM_STATE's gyro and accelerometer as ImuSamples (10 Hz, as they arrive; `--no-imu`
-  leaves them out): Coastal-KISS predicts KISS-ICP's rotation with the gyro, the output is propagated
-  with the IMU between estimates (at constant velocity with `--no-imu`). `--param NAME=VALUE` sets
+  leaves them out): Coastal-KISS predicts KISS-ICP's rotation with the gyro and filters its velocity
+  with the IMU, and the output is propagated with the IMU between estimates (at constant velocity
+  with `--no-imu`). `--param NAME=VALUE` sets
   autopilot parameters at start, `--gps-off-delay` moves the GPS loss off the turn at the middle
   waypoint.
 - `noisy-truth` (a stand-in of known error): the SITL truth plus time-correlated position noise and an
@@ -480,8 +481,8 @@ def build_loop(estimator: str, scenario: Scenario, gcs: Gcs, sigma_m: float, ren
 def _cpu_report(loop: Loop, sitl_pid: int, wall_s: float) -> dict:
     worker = loop.daemon.workers.get("coastal-kiss")
     process = getattr(worker, "_process", None)
-    cpu = {"sitl_s": cpu_s(sitl_pid), "harness_and_daemon_s": resource.getrusage(resource.RUSAGE_SELF).ru_utime
-           + resource.getrusage(resource.RUSAGE_SELF).ru_stime, "wall_s": wall_s}
+    usage = resource.getrusage(resource.RUSAGE_SELF)
+    cpu = {"sitl_s": cpu_s(sitl_pid), "harness_and_daemon_s": usage.ru_utime + usage.ru_stime, "wall_s": wall_s}
     if process is not None:
         cpu["estimator_process_s"] = cpu_s(process.pid)
     if loop.renderer is not None:
@@ -581,7 +582,7 @@ def main() -> int:
     parser.add_argument("--columns", type=int, choices=(512, 1024, 2048), default=512,
                         help="coastal-kiss: LiDAR columns per 10 Hz sweep")
     parser.add_argument("--no-kiss-deskew", dest="kiss_deskew", action="store_false",
-                        help="coastal-kiss: KISS-ICP's own deskew off (it over-corrects when sweeps are skipped)")
+                        help="coastal-kiss: the odometry's deskew off (the product default; fast turns smear the sweep)")
     parser.add_argument("--no-imu", dest="imu", action="store_false",
                         help="coastal-kiss: no IMU samples (from SIM_STATE) to the daemon: KISS-ICP predicts at "
                              "constant velocity, the output is propagated at constant velocity")
