@@ -76,6 +76,18 @@ def test_satellite_view_points_lie_on_the_shore():
     assert np.percentile(d, 90) < 1.5
 
 
+def test_first_hits_keep_the_near_shore_between_its_cell_centres():
+    """A land block 20..60 m ahead: at 20 m one 1 m cell spans ~6 rays of 0.5 deg, so a ray between the
+    front cells' centres must still stop at the front face, never at the block's back 40 m behind."""
+    view = SatelliteView(SatelliteViewConfig(), T_VEHICLE_LIDAR)
+    grid = np.zeros((2 * view._half_cells + 1,) * 2, np.uint8)
+    h = view._half_cells
+    grid[h + 20:h + 61, h - 40:h + 41] = 1  # rows = +x, cols = +y
+    hits = view.first_hits_m(view.contour_cells(grid))
+    assert np.all(hits[:, 0] == 20.0)  # the front face only
+    assert len(hits) == 81  # every front cell, once
+
+
 def test_registration_recovers_offset_on_curved_shore():
     _, reg = _register(CURVED, 3.0, 2.0, np.radians(3.0))
     assert reg.accepted and not reg.degenerate

@@ -73,12 +73,22 @@ class SatelliteView:
         return (cells - self._half_cells).astype(float)
 
     def first_hits_m(self, cells: np.ndarray) -> np.ndarray:
-        """Keep the nearest contour cell on each radial ray; (N,2) metres in the level frame."""
+        """The nearest contour cell on each radial ray; (N,2) metres in the level frame, one per cell.
+
+        A cell covers every ray within its angular width (1 m at 30 m spans four 0.5 deg rays), so
+        rays between the centres of a near shore's cells find that shore, not a cell behind it."""
         if len(cells) == 0:
             return np.zeros((0, 2))
-        xy = cells * self.params.cell_m
+        p = self.params
+        xy = cells * p.cell_m
         r = np.hypot(xy[:, 0], xy[:, 1])
-        bins = np.floor((np.arctan2(xy[:, 1], xy[:, 0]) + np.pi) / (2 * np.pi) * self.params.ray_bins).astype(int)
-        order = np.lexsort((r, bins))
-        first = order[np.r_[True, np.diff(bins[order]) != 0]]
-        return xy[first]
+        bin_rad = 2 * np.pi / p.ray_bins
+        half_rad = np.arctan2(0.5 * p.cell_m, r)
+        azimuth = np.arctan2(xy[:, 1], xy[:, 0]) + np.pi
+        lo = np.floor((azimuth - half_rad) / bin_rad).astype(int)
+        count = np.floor((azimuth + half_rad) / bin_rad).astype(int) - lo + 1
+        cell = np.repeat(np.arange(len(xy)), count)
+        bins = (lo[cell] + np.arange(len(cell)) - np.repeat(np.cumsum(count) - count, count)) % p.ray_bins
+        order = np.lexsort((r[cell], bins))
+        first = cell[order[np.r_[True, np.diff(bins[order]) != 0]]]
+        return xy[np.unique(first)]
