@@ -22,7 +22,6 @@ import logging
 import math
 import pathlib
 from dataclasses import dataclass, field
-from functools import cached_property
 
 import cv2
 import numpy as np
@@ -242,18 +241,14 @@ class CoastlineMap:
         return np.abs(self.signed_distance_at(xy_m))
 
     def coastline_points_m(self) -> np.ndarray:
-        """(M, 2) ENU centres of land cells with a water 4-neighbour (the grid's edge is no coast)."""
-        return self.cell_to_world(np.argwhere(self._coast_cells))
-
-    @cached_property
-    def _coast_cells(self) -> np.ndarray:
+        """(M, 2) ENU midpoints of the edges between a land cell and a water 4-neighbour: points on
+        the raster's waterline itself, not land-cell centres half a cell inland (the grid's edge is
+        no coast)."""
         land = self.land.astype(bool)
-        water_next = np.zeros_like(land)
-        water_next[1:, :] |= ~land[:-1, :]
-        water_next[:-1, :] |= ~land[1:, :]
-        water_next[:, 1:] |= ~land[:, :-1]
-        water_next[:, :-1] |= ~land[:, 1:]
-        return land & water_next
+        down = land[:-1, :] != land[1:, :]  # between row i and i + 1
+        right = land[:, :-1] != land[:, 1:]  # between col j and j + 1
+        rc = np.concatenate([np.argwhere(down) + [0.5, 0.0], np.argwhere(right) + [0.0, 0.5]])
+        return self.cell_to_world(rc)
 
     def window(self, center_xy_m, size_m: float) -> CoastlineMap:
         """Sub-map of the cells within a size_m square around an ENU point, clipped to the grid.

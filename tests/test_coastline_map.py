@@ -88,11 +88,14 @@ def test_cell_world_round_trip_and_lattice():
 
 def test_coastline_points_lie_on_the_edge():
     m = disc_map()
-    r = np.hypot(*m.coastline_points_m().T)
-    assert r.min() > 50.0 - m.resolution_m and r.max() < 50.0
-    assert m.is_land(m.coastline_points_m()).all()
-    # an 8-connected chain around a digital circle holds sum(max(|dx|, |dy|)) = 4 sqrt(2) r / res cells
-    assert len(r) == pytest.approx(4 * np.sqrt(2) * 50 / 0.5, rel=0.03)
+    pts = m.coastline_points_m()
+    r = np.hypot(*pts.T)
+    # on the raster's land/water edges: within a cell of the true circle and not biased inland
+    assert np.abs(r - 50.0).max() < m.resolution_m
+    assert abs(r.mean() - 50.0) < 0.02
+    np.testing.assert_allclose(m.signed_distance_at(pts), 0.0, atol=1e-6)
+    # one point per land/water cell edge: a digital disc's 4-connected perimeter is 8 r / res edges
+    assert len(r) == pytest.approx(8 * 50 / 0.5, rel=0.01)
 
 
 def test_window_200m_shares_grid_and_distances():
