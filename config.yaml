@@ -51,6 +51,7 @@ estimator:
       deskew: false            # KISS-ICP's own deskew oscillates with a distant, one-sided shore
       gyro_prediction: true    # the IMU's gyro predicts KISS-ICP's rotation between sweeps (fast turns)
       max_speed_mps: 10.0      # the boat's top speed: a faster predicted step is a registration gone wrong
+      prediction_window: 10    # sweeps whose mean velocity predicts the next (1 = stock KISS-ICP's last step)
     satellite_view:
       wake_rear_radius_m: 25.0 # returns closer than this astern are wake, not shore
     smoother:

@@ -211,6 +211,9 @@ class LidarOdometryConfig(Section):
     # constant velocity otherwise): turns that start or stop within a sweep break constant velocity
     gyro_prediction: bool = True
     max_speed_mps: float = Field(10.0, gt=0)  # the boat's top speed: KISS-ICP's predicted step is capped to it
+    # KISS-ICP predicts each sweep's translation with its last step; this many last steps are
+    # averaged instead (1 = stock KISS-ICP): damps an along-shore oscillation of the prediction loop
+    prediction_window: int = Field(10, ge=1)
 
 
 class SmootherConfig(Section):

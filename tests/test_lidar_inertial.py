@@ -1,5 +1,6 @@
 """ImuHistory and the gyro-predicted KISS-ICP rotation."""
 import numpy as np
+import pytest
 from scipy.spatial.transform import Rotation
 
 from companion.lidar.inertial import ImuHistory
@@ -79,3 +80,28 @@ def test_odometry_prediction_is_capped_to_the_boats_top_speed():
     odometry._cap_speed(0.1)  # within the cap now: untouched
     np.testing.assert_allclose(odometry.kiss.last_delta[:3, :3], R)
     assert odometry.speed_capped == 1
+
+
+def test_odometry_predicts_with_the_mean_velocity_of_the_last_sweeps():
+    """An along-shore oscillation of KISS-ICP's steps (0.1, 0.3 m per 0.1 s) is predicted at its mean,
+    2 m/s, also over a 0.2 s gap; with prediction_window 1 the last step alone (stock KISS-ICP)."""
+    import gtsam
+    from lidar_scenes import T_VEHICLE_LIDAR
+
+    from companion.config import LidarOdometryConfig
+    from companion.lidar.odometry import LidarOdometry
+
+    def after_steps(window: int, gap_s: float) -> np.ndarray:
+        odometry = LidarOdometry(LidarOdometryConfig(prediction_window=window), T_VEHICLE_LIDAR)
+        for k, step_m in enumerate([0.5, 0.1, 0.3, 0.1, 0.3]):  # the first, from far off, leaves the window
+            odometry.kiss.last_delta = gtsam.Pose3.Expmap(np.array([0, 0, 0.01, step_m, 0, 0])).matrix()
+            odometry._t_end_s, odometry._dt_last_s = 10.0 + 0.1 * k, 0.1
+            odometry._remember_velocity()
+        odometry._smooth_translation()
+        odometry._rescale_motion(odometry._t_end_s + gap_s)
+        return gtsam.Pose3.Logmap(gtsam.Pose3(odometry.kiss.last_delta))
+
+    np.testing.assert_allclose(after_steps(4, 0.1)[3:], [0.2, 0.0, 0.0], atol=1e-3)
+    np.testing.assert_allclose(after_steps(4, 0.2)[3:], [0.4, 0.0, 0.0], atol=2e-3)
+    assert after_steps(4, 0.1)[2] == pytest.approx(0.01, abs=1e-9)  # the rotation stays KISS-ICP's
+    np.testing.assert_allclose(after_steps(1, 0.1)[3:], [0.3, 0.0, 0.0], atol=1e-3)

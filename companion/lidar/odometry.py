@@ -39,11 +39,13 @@ class LidarOdometry:
         self.speed_capped = 0  # sweeps whose predicted motion was cut to max_speed_mps
         self._t_end_s: float | None = None  # end of the last registered sweep
         self._dt_last_s: float | None = None  # time KISS-ICP's last_delta spans
+        self._recent_velocities: list[np.ndarray] = []  # KISS-ICP's last registered steps / their spans [m/s], sensor frame
 
     def register(self, scan: LidarScan, gyro: ImuHistory | None = None) -> np.ndarray:
         """Register one scan; returns T_odom_vehicle (4x4) at the scan's last column time. With a gyro
         that covers the time since the last registered sweep, the predicted rotation is the gyro's."""
         t_end_s = float(scan.column_t_s[-1])
+        self._smooth_translation()
         delta_span_s = self._rescale_motion(t_end_s)
         if delta_span_s:
             self._cap_speed(delta_span_s)
@@ -54,6 +56,7 @@ class LidarOdometry:
         self.kiss.register_frame(points, np.zeros(len(points)))
         self._dt_last_s = None if self._t_end_s is None else t_end_s - self._t_end_s
         self._t_end_s = t_end_s
+        self._remember_velocity()
         return self.T_vehicle_lidar @ self.kiss.last_pose @ self._T_lidar_vehicle
 
     def _rescale_motion(self, t_end_s: float) -> float | None:
@@ -69,6 +72,23 @@ class LidarOdometry:
             return self._dt_last_s
         self.kiss.last_delta = gtsam.Pose3.Expmap(ratio * gtsam.Pose3.Logmap(gtsam.Pose3(self.kiss.last_delta))).matrix()
         return gap_s
+
+    def _remember_velocity(self) -> None:
+        """Keep the last prediction_window registered translational velocities [m/s]."""
+        if self._dt_last_s and self._dt_last_s > 0:
+            v_mps = np.array(self.kiss.last_delta[:3, 3], dtype=float) / self._dt_last_s
+            self._recent_velocities = (self._recent_velocities + [v_mps])[-self.params.prediction_window:]
+
+    def _smooth_translation(self) -> None:
+        """Predict the translation with the mean velocity of the last prediction_window sweeps over the
+        time last_delta spans. Along a straight shore the along-shore fix is weak, and KISS-ICP's
+        constant-velocity loop (each step predicts the next) oscillated +-1.5 m at ~1.7 s period in
+        simulation; the mean damps that loop and leaves a boat's slow changes of speed."""
+        if len(self._recent_velocities) < 2 or not self._dt_last_s:
+            return
+        delta = np.array(self.kiss.last_delta, dtype=float)
+        delta[:3, 3] = np.mean(self._recent_velocities, axis=0) * self._dt_last_s
+        self.kiss.last_delta = delta
 
     def _cap_speed(self, delta_span_s: float) -> None:
         """A predicted motion faster than max_speed_mps is a registration gone wrong (a false lock in a
