@@ -5,8 +5,10 @@
 
 For each preset the recording is generated once with `companion sim` (kept under --recordings), then
 replayed once through companion.replay.run_estimators: Coastal-KISS, the water-plane mode beside it on
-the same KISS-ICP output, and plain KISS-ICP as that odometry alone, so all three and their latencies
-come from one pass on the same machine load. Prints the tables and writes JSON.
+the same odometry, that odometry alone (KISS-ICP with our averaged velocity prediction), and stock
+KISS-ICP (its own constant-velocity prediction: prediction_window 1, same voxel and range settings, no
+IMU) as its own estimator, so all four and their latencies come from one pass on the same machine load.
+The paper's KISS-ICP column and the latency ratio are stock KISS-ICP's. Prints the tables, writes JSON.
 """
 from __future__ import annotations
 
@@ -20,7 +22,7 @@ from pathlib import Path
 
 import numpy as np
 
-from companion.config import CoastalKissConfig
+from companion.config import CoastalKissConfig, LidarOdometryConfig
 from companion.eval.metrics import evaluate
 from companion.frames import rpy_from_rot
 from companion.eval.trajectory import Trajectory, write_tum
@@ -29,7 +31,7 @@ from companion.lidar.odometry import SharedOdometry
 from companion.replay import STAGES, ReplayResult, T_vehicle_lidar, interpolate_pose, run_estimators
 
 ROOT = Path(__file__).resolve().parents[1]
-MODES = ("coastal-kiss", "water-plane", "kiss-icp")
+MODES = ("coastal-kiss", "water-plane", "odometry", "kiss-icp")
 PAPER = {  # Coastal-KISS w/ satellite T_xy, water plane T_xy, KISS-ICP T_xy [m]; roll std [deg]; heave std [m]
     "makalii": {"T_xy_sat": 7.2, "T_xy_wp": 24.8, "T_xy_kiss": 40.3, "roll_std_deg": 0.86, "heave_std_m": 0.09},
     "kaneohe": {"T_xy_sat": 8.1, "T_xy_wp": 20.4, "T_xy_kiss": 22.4, "roll_std_deg": 0.56, "heave_std_m": 0.06},
@@ -67,9 +69,10 @@ def water_plane_errors(result: ReplayResult) -> dict:
     return out
 
 
-def latency(result: ReplayResult, suffix: str) -> dict:
+def latency(result: ReplayResult, kiss: ReplayResult, suffix: str) -> dict:
     """median / p95 / max per stage over the scans where the stage ran, the pipeline's cost relative to
-    KISS-ICP alone (its odometry stage, same scans), real-time factor; suffix "_ms" elapsed, "_cpu_ms" CPU."""
+    stock KISS-ICP alone (kiss: its estimator on the same scans), real-time factor; suffix "_ms"
+    elapsed, "_cpu_ms" CPU."""
     out = {}
     for stage in STAGES:
         ms = np.array([r[f"{stage}{suffix}"] for r in result.timing_rows])
@@ -78,10 +81,11 @@ def latency(result: ReplayResult, suffix: str) -> dict:
                       "p95_ms": float(np.percentile(ran, 95)) if len(ran) else 0.0,
                       "max_ms": float(ran.max()) if len(ran) else 0.0, "runs": int(len(ran))}
     total = np.array([r[f"total{suffix}"] for r in result.timing_rows])
-    odom = np.array([r[f"odometry{suffix}"] for r in result.timing_rows])
+    odom = np.array([r[f"odometry{suffix}"] for r in kiss.timing_rows])
     out["ratio_to_kiss_icp_median"] = float(np.median(total) / np.median(odom))
     out["ratio_to_kiss_icp_sum"] = float(total.sum() / odom.sum())
     out["real_time_factor"] = float(result.span_s / (1e-3 * total.sum()))
+    out["kiss_icp_odometry"] = {"median_ms": float(np.median(odom)), "p95_ms": float(np.percentile(odom, 95))}
     return out
 
 
@@ -94,8 +98,8 @@ def error_trend(est: Trajectory, truth: Trajectory) -> dict:
 
 
 def bench_preset(preset: str, recordings: Path, duration_s: float | None, trajectories_dir: Path | None = None) -> dict:
-    """One pass over the recording: Coastal-KISS, and beside it the water-plane mode on the same
-    KISS-ICP output (SharedOdometry); plain KISS-ICP is that odometry composed onto the initial pose."""
+    """One pass over the recording: Coastal-KISS, beside it the water-plane mode on the same odometry
+    (SharedOdometry) and that odometry composed onto the initial pose, and stock KISS-ICP."""
     from drivers.recording import open_recording
 
     rec = open_recording(ensure_recording(preset, recordings, duration_s))
@@ -103,12 +107,15 @@ def bench_preset(preset: str, recordings: Path, duration_s: float | None, trajec
     full = get_estimator(CoastalKissConfig(mode="coastal-kiss"), rec.coastline_map(), T_vl)
     water = get_estimator(CoastalKissConfig(mode="water-plane"), None, T_vl)
     water.odometry = SharedOdometry(full.odometry)
-    results = run_estimators(rec, {"coastal-kiss": full, "water-plane": water}, duration_s, sys.stderr.isatty())
+    stock = get_estimator(CoastalKissConfig(mode="kiss-icp", odometry=LidarOdometryConfig(prediction_window=1)), None, T_vl)
+    results = run_estimators(rec, {"coastal-kiss": full, "water-plane": water, "kiss-icp": stock}, duration_s,
+                             sys.stderr.isatty())
     ck = results["coastal-kiss"]
     trajectories = {
         "coastal-kiss": ck.trajectory,
         "water-plane": results["water-plane"].trajectory,
-        "kiss-icp": Trajectory(ck.trajectory.t_s, np.array([e.diagnostics["T_map_vehicle_odometry"] for e in ck.estimates])),
+        "odometry": Trajectory(ck.trajectory.t_s, np.array([e.diagnostics["T_map_vehicle_odometry"] for e in ck.estimates])),
+        "kiss-icp": results["kiss-icp"].trajectory,
     }
     row = {"recording": str(ensure_recording(preset, recordings, duration_s)),
            "replayed_s": ck.span_s, "scans": len(ck.estimates), "wall_s": ck.wall_s}
@@ -120,8 +127,8 @@ def bench_preset(preset: str, recordings: Path, duration_s: float | None, trajec
         row[mode] = {"ate": metrics, "error_trend": error_trend(traj, ck.truth)}
         print(f"  {preset} {mode}: T_xy {metrics['T_xy_m']:.2f} m, T_z {metrics['T_z_m']:.2f} m, "
               f"R {metrics['R_deg']:.2f} deg", flush=True)
-    row["latency"] = latency(ck, "_ms")
-    row["cpu"] = latency(ck, "_cpu_ms")
+    row["latency"] = latency(ck, results["kiss-icp"], "_ms")
+    row["cpu"] = latency(ck, results["kiss-icp"], "_cpu_ms")
     row["stats"] = {"coastal-kiss": ck.stats, "water-plane": results["water-plane"].stats}
     row["water_plane"] = water_plane_errors(results["water-plane"])
     return row
@@ -129,13 +136,15 @@ def bench_preset(preset: str, recordings: Path, duration_s: float | None, trajec
 
 def print_tables(results: dict) -> None:
     print("\nTrajectory ATE RMSE (no alignment; initialised from the first truth pose)")
-    print(f"{'preset':10s} | {'Coastal-KISS w/ sat':>22s} | {'water plane':>22s} | {'KISS-ICP':>22s} | paper T_xy sat/wp/kiss")
-    print(f"{'':10s} | {'T_xy   T_z    R':>22s} | {'T_xy   T_z    R':>22s} | {'T_xy   T_z    R':>22s} |")
+    titles = ("Coastal-KISS w/ sat", "water plane", "odometry (averaged)", "KISS-ICP (stock)")
+    print(f"{'preset':10s} | " + " | ".join(f"{t:>20s}" for t in titles) + " | paper T_xy sat/wp/kiss | sat/kiss")
+    print(f"{'':10s} | " + " | ".join(f"{'T_xy   T_z    R':>20s}" for _ in titles) + " |")
     for preset, row in results.items():
         cells = [" ".join(f"{row[m]['ate'][k]:6.2f}" for k in ("T_xy_m", "T_z_m", "R_deg")) for m in MODES]
         p = PAPER.get(preset.split("-")[0], {})
-        print(f"{preset:10s} | {cells[0]:>22s} | {cells[1]:>22s} | {cells[2]:>22s} | "
-              f"{p.get('T_xy_sat')}/{p.get('T_xy_wp')}/{p.get('T_xy_kiss')}")
+        ratio = row["coastal-kiss"]["ate"]["T_xy_m"] / row["kiss-icp"]["ate"]["T_xy_m"]
+        print(f"{preset:10s} | " + " | ".join(f"{c:>20s}" for c in cells) +
+              f" | {p.get('T_xy_sat')}/{p.get('T_xy_wp')}/{p.get('T_xy_kiss')} | {ratio:.2f}")
     print("\nWater plane per scan (error mean +- std; accepted planes / scans)")
     for preset, row in results.items():
         w = row["water_plane"]
@@ -147,13 +156,14 @@ def print_tables(results: dict) -> None:
               f"{w['heave_m_std']:.3f} m  ({w['n']}/{w['scans']}; paper roll std "
               f"{PAPER.get(preset.split('-')[0], {}).get('roll_std_deg')} deg)")
     for key, title in (("latency", "Elapsed time"), ("cpu", "Process CPU time")):
-        print(f"\n{title} per scan [ms] median / p95 / max (KISS-ICP alone = the odometry stage of the same run)")
+        print(f"\n{title} per scan [ms] median / p95 / max (KISS-ICP alone = stock KISS-ICP in the same run)")
         for preset, row in results.items():
             lat = row[key]
             print(f"{preset:10s} " + ", ".join(
                 f"{s} {lat[s]['median_ms']:.1f}/{lat[s]['p95_ms']:.1f}/{lat[s]['max_ms']:.1f}" for s in STAGES))
             print(f"{'':10s} total / KISS-ICP: {lat['ratio_to_kiss_icp_median']:.2f} (medians), "
-                  f"{lat['ratio_to_kiss_icp_sum']:.2f} (sums); real-time factor {lat['real_time_factor']:.2f}; "
+                  f"{lat['ratio_to_kiss_icp_sum']:.2f} (sums; KISS-ICP {lat['kiss_icp_odometry']['median_ms']:.1f}/"
+                  f"{lat['kiss_icp_odometry']['p95_ms']:.1f}); real-time factor {lat['real_time_factor']:.2f}; "
                   f"{row['scans']} scans, {row['replayed_s']:.0f} s replayed")
 
 
