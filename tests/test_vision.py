@@ -89,6 +89,25 @@ def test_curved_or_sparse_boundary_is_rejected():
     assert not est.valid and est.reason
 
 
+def test_straight_run_over_part_of_a_ragged_edge_is_rejected_by_the_inlier_fraction():
+    """A harbour front or canal (real photos example_01 / example_05): the water's upper edge is
+    straight over ~45 % of the width (a quay, a roofline, a clamp of the segmenter) and ragged
+    elsewhere. The straight run alone passes the count, span, rms and sagitta checks; only the
+    fraction of all boundary points keeps it from being reported as the horizon."""
+    rng = np.random.default_rng(1)
+    cols = np.arange(512.0)
+    rows = 130 + 40 * np.sin(cols / 23.0) + rng.normal(0, 15, len(cols))  # ragged: boats, walls
+    run = (cols >= 272) & (cols < 500)  # 228 columns, 45 %
+    rows[run] = 217 + rng.normal(0, 0.3, run.sum())
+    points = np.column_stack([cols, rows])
+    fit = fit_line_ransac(points, 2.0, 200)
+    n_in = int(fit.inliers.sum())
+    assert fit.inliers[run].mean() > 0.95 and n_in < 0.5 * len(points)
+    consensus_only = HorizonConfig(min_inlier_fraction=0.0)
+    assert check_fit(fit, len(points), 512, consensus_only) == ""  # the consensus set looks perfect
+    assert check_fit(fit, len(points), 512, HorizonConfig()).startswith("inlier fraction")
+
+
 # ----- shoreline ------------------------------------------------------------------------------------
 
 def test_shoreline_range_of_exact_coast_pixels():
