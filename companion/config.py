@@ -207,6 +207,9 @@ class LidarOdometryConfig(Section):
     max_threads: int = Field(2, ge=1)
     max_iterations: int = Field(30, ge=1)
     column_stride: int = Field(1, ge=1)  # >1 keeps every n-th column before KISS-ICP (a cheaper scan)
+    # a scan with more returns in range than this reaches KISS-ICP as every n-th beam and column, the
+    # smallest n that brings it within: the river's ~90k returns cost twice the open sea's ~30k
+    max_points: int = Field(40000, ge=1000)
     # predict the rotation between sweeps with the IMU's gyro when its samples arrive (KISS-ICP's
     # constant velocity otherwise): turns that start or stop within a sweep break constant velocity
     gyro_prediction: bool = True

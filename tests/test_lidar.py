@@ -381,3 +381,27 @@ def test_short_replay_with_the_imu_uses_it_for_rotation_and_velocity(short_recor
     assert est.stats["velocity_imu"] >= 25 and est.stats["imu_rejected"] == 0
     # measured 0.09 m/s RMS from 1 s after the start (the filter starts at rest, 3 m/s sigma)
     assert len(later) >= 15 and v_rms < 0.15
+
+
+def test_dense_scans_reach_kiss_icp_thinned_to_the_point_budget():
+    """A river corridor's ~130k returns go to KISS-ICP as every 2nd beam and column (within 40k);
+    an open-sea scan of 30k returns, and the water and near-hull returns, are left as they are."""
+    from companion.config import LidarOdometryConfig
+    from companion.lidar.odometry import LidarOdometry
+    from companion.types import LidarScan
+
+    def scan(rows: int) -> LidarScan:
+        rng = np.zeros((128, 1024), np.float32)
+        rng[:rows] = 30.0
+        rng[rows:rows + 10] = 3.0  # inside min_range_m: not counted
+        xyz = np.zeros((128, 1024, 3), np.float32)
+        xyz[..., 0] = np.arange(128)[:, None]  # beam index, to see which beams are kept
+        xyz[..., 1] = np.arange(1024)[None, :]  # column index
+        xyz[..., 2] = rng
+        return LidarScan(t_s=0.0, t_source_ns=0, range_m=rng, xyz_lidar_m=xyz, column_t_s=np.linspace(0, 0.1, 1024))
+
+    odometry = LidarOdometry(LidarOdometryConfig(max_points=40000), T_VEHICLE_LIDAR)
+    dense = odometry.points(scan(128))
+    assert len(dense) == 64 * 512 and set(dense[:, 0] % 2) == {0} and set(dense[:, 1] % 2) == {0}
+    sparse = odometry.points(scan(30))
+    assert odometry.thinning(scan(30).range_m) == 1 and len(sparse) == 40 * 1024

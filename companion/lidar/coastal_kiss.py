@@ -104,6 +104,7 @@ class CoastalKiss:
             self.stats["gyro_predictions"] = self.odometry.gyro_predictions
             self.stats["gyro_fallbacks"] = self.odometry.gyro_fallbacks
             self.stats["odometry_speed_capped"] = self.odometry.speed_capped
+            self.stats["odometry_thinned"] = self.odometry.thinned
             self.stats["imu_rejected"] = self.imu.rejected
             if self._initial is not None:
                 self._T_map_odom = self._initial[1] @ invert_T(T_odom_vehicle)

@@ -37,6 +37,7 @@ class LidarOdometry:
         self.gyro_predictions = 0  # sweeps predicted with the gyro's rotation
         self.gyro_fallbacks = 0  # sweeps with a gyro that did not cover the interval
         self.speed_capped = 0  # sweeps whose predicted motion was cut to max_speed_mps
+        self.thinned = 0  # sweeps thinned to max_points
         self._t_end_s: float | None = None  # end of the last registered sweep
         self._dt_last_s: float | None = None  # time KISS-ICP's last_delta spans
         self._recent_velocities: list[np.ndarray] = []  # KISS-ICP's last registered steps / their spans [m/s], sensor frame
@@ -113,18 +114,30 @@ class LidarOdometry:
         self.gyro_predictions += 1
 
     def points(self, scan: LidarScan, delta_span_s: float | None = None) -> np.ndarray:
-        """(N,3) float64 sensor points with a return, every column_stride-th column. With
-        delta_span_s (the time KISS-ICP's predicted motion last_delta spans), each point is deskewed
+        """(N,3) float64 sensor points with a return, every column_stride-th column (and every n-th
+        beam and column more where the scan is dense, see thinning). With delta_span_s (the time
+        KISS-ICP's predicted motion last_delta spans), each point is deskewed
         to the end of the sweep by that motion over the time since its own column's capture. KISS-ICP's
         own deskew would spread last_delta over one sweep whatever time it spans, over-correcting by
         the number of sweeps after skipped scans."""
-        stride = self.params.column_stride
-        rng = scan.range_m[:, ::stride]
-        xyz = scan.xyz_lidar_m[:, ::stride]
+        thin = self.thinning(scan.range_m)
+        self.thinned += thin > 1
+        stride = self.params.column_stride * thin
+        rng = scan.range_m[::thin, ::stride]
+        xyz = scan.xyz_lidar_m[::thin, ::stride]
         if delta_span_s:
             t_col = np.asarray(scan.column_t_s, dtype=float)[::stride]
             xyz = deskew_to_end(xyz, t_col, self.kiss.last_delta, delta_span_s, end_s=float(scan.column_t_s[-1]))
         return np.ascontiguousarray(xyz[rng > 0], dtype=np.float64)
+
+
+    def thinning(self, range_m: np.ndarray) -> int:
+        """The smallest stride n (every n-th beam and column) that brings the returns within KISS-ICP's
+        range down to max_points: KISS-ICP's cost grows with them (a river corridor: ~90k)."""
+        p = self.params
+        kept = range_m[:, ::p.column_stride]
+        n = int(np.count_nonzero((kept > p.min_range_m) & (kept < p.max_range_m)))
+        return max(1, int(np.ceil(np.sqrt(n / p.max_points))))
 
 
 def kiss_config(params: LidarOdometryConfig) -> KISSConfig:
