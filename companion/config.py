@@ -204,7 +204,9 @@ class LidarOdometryConfig(Section):
     # one-sided shore that estimate is noisy and the loop oscillates (kaneohe 300 s: 0.84 m scan-to-scan
     # jitter and 6.0 m ATE with it, 0.29 m and 3.2 m without). The satellite view is deskewed open-loop.
     deskew: bool = False
-    max_threads: int = Field(2, ge=1)
+    # one thread: KISS-ICP's parallel sums make two threads non-deterministic (poses 5e-15 apart after
+    # 80 scans, metres apart after 5 river minutes) for the same CPU time; the other core is the vision's
+    max_threads: int = Field(1, ge=1)
     max_iterations: int = Field(30, ge=1)
     column_stride: int = Field(1, ge=1)  # >1 keeps every n-th column before KISS-ICP (a cheaper scan)
     # a scan with more returns in range than this reaches KISS-ICP as every n-th beam and column, the
