@@ -289,6 +289,24 @@ def short_recording(tmp_path_factory):
     return out
 
 
+def test_odometry_replayed_twice_gives_the_same_poses_bit_for_bit(short_recording):
+    """Estimators are deterministic: the same recording through KISS-ICP twice (its default single
+    thread; two threads gave poses 5e-15 m apart after 80 scans) gives identical poses."""
+    from companion.config import LidarOdometryConfig
+    from companion.lidar.odometry import LidarOdometry
+    from companion.replay import T_vehicle_lidar
+    from drivers.recording import open_recording
+
+    def poses() -> np.ndarray:
+        rec = open_recording(short_recording)
+        odometry = LidarOdometry(LidarOdometryConfig(), T_vehicle_lidar(rec))
+        return np.array([odometry.register(scan) for scan in rec.lidar_scans()])
+
+    first, second = poses(), poses()
+    assert len(first) >= 25 and np.linalg.norm(first[-1][:2, 3] - first[0][:2, 3]) > 3.0  # it moved
+    np.testing.assert_array_equal(first, second)
+
+
 def test_replay_cli_writes_trajectory_and_timing_log(short_recording, tmp_path):
     import argparse
 
