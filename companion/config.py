@@ -199,10 +199,7 @@ class LidarOdometryConfig(Section):
     min_range_m: float = Field(5.0, ge=0)  # drops the wake and hull returns, which move with the boat
     max_range_m: float = Field(120.0, gt=0)
     voxel_size_m: float = Field(2.0, gt=0)
-    # KISS-ICP's map points per voxel: each ICP correspondence search scans them, so 10 instead of 20
-    # cuts its CPU by a third at the same drift (median / p95 ms, drift RMS: anahulu 60 s 69.5 / 123.8
-    # -> 45.6 / 75.5, 0.14 -> 0.12 m; makalii 90 s 33.1 / 65.6 -> 23.5 / 45.2, 0.11 -> 0.13 m)
-    max_points_per_voxel: int = Field(10, ge=1)
+    max_points_per_voxel: int = Field(20, ge=1)
     # deskew (companion/lidar/odometry.py) takes the sweep's motion from the last registration; with a distant,
     # one-sided shore that estimate is noisy and the loop oscillates (kaneohe 300 s: 0.84 m scan-to-scan
     # jitter and 6.0 m ATE with it, 0.29 m and 3.2 m without). The satellite view is deskewed open-loop.
