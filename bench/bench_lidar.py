@@ -6,9 +6,9 @@
 For each preset the recording is generated once with `companion sim` (kept under --recordings), then
 replayed once through companion.replay.run_estimators: Coastal-KISS, the water-plane mode beside it on
 the same odometry, that odometry alone (KISS-ICP with our averaged velocity prediction), and stock
-KISS-ICP (its own constant-velocity prediction: prediction_window 1, same voxel and range settings, no
-IMU) as its own estimator, so all four and their latencies come from one pass on the same machine load.
-The paper's KISS-ICP column and the latency ratio are stock KISS-ICP's. Prints the tables, writes JSON.
+KISS-ICP (its own constant-velocity prediction: prediction_window 1; same voxel, range, point budget
+and speed cap; no IMU) as its own estimator, so all four and their latencies come from one pass on the
+same machine load. The paper's KISS-ICP column and the latency ratio are stock KISS-ICP's. Prints the tables, writes JSON.
 """
 from __future__ import annotations
 

@@ -116,10 +116,10 @@ class LidarOdometry:
     def points(self, scan: LidarScan, delta_span_s: float | None = None) -> np.ndarray:
         """(N,3) float64 sensor points with a return, every column_stride-th column (and every n-th
         beam and column more where the scan is dense, see thinning). With delta_span_s (the time
-        KISS-ICP's predicted motion last_delta spans), each point is deskewed
-        to the end of the sweep by that motion over the time since its own column's capture. KISS-ICP's
-        own deskew would spread last_delta over one sweep whatever time it spans, over-correcting by
-        the number of sweeps after skipped scans."""
+        KISS-ICP's predicted motion last_delta spans), each point is deskewed to the end of the sweep
+        by that motion over the time since its own column's capture. KISS-ICP's own deskew would
+        spread last_delta over one sweep whatever time it spans, over-correcting by the number of
+        sweeps after skipped scans."""
         thin = self.thinning(scan.range_m)
         self.thinned += thin > 1
         stride = self.params.column_stride * thin
@@ -129,7 +129,6 @@ class LidarOdometry:
             t_col = np.asarray(scan.column_t_s, dtype=float)[::stride]
             xyz = deskew_to_end(xyz, t_col, self.kiss.last_delta, delta_span_s, end_s=float(scan.column_t_s[-1]))
         return np.ascontiguousarray(xyz[rng > 0], dtype=np.float64)
-
 
     def thinning(self, range_m: np.ndarray) -> int:
         """The smallest stride n (every n-th beam and column) that brings the returns within KISS-ICP's
