@@ -170,6 +170,15 @@ def test_wave_driven_motion_in_the_presets_range(preset, roll_deg, heave_m):
     assert stats["shore_distance_min_m"] >= mission.config.route.min_shore_distance_m - 2.0
 
 
+def test_river_route_keeps_the_mast_out_from_under_the_overhanging_canopy():
+    """anahulu's banks overhang the water by 3.5 m at 1.2 m clearance, lower than the 1.6 m LiDAR;
+    the route planned to the waterline alone went 0.01 m from the canopy's edge."""
+    config = load_sim_config("anahulu")
+    stats = mission_stats(build_mission(config))
+    assert stats["canopy_distance_min_m"] >= config.route.min_canopy_distance_m - 0.75
+    assert stats["shore_distance_mean_m"] == pytest.approx(config.route.mean_shore_distance_m, abs=1.5)
+
+
 def _generate(out, seed: int) -> None:
     """`companion sim` in a fresh process (ouster-sdk's pcap writer numbers IP packets per process)."""
     cmd = [sys.executable, "-m", "companion", "sim", "makalii-short", "--out", str(out), "--seed", str(seed),

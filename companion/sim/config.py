@@ -73,6 +73,9 @@ class RouteConfig(Section):
     mean_shore_distance_m: float = Field(25.0, gt=1.0)
     max_shore_distance_m: float = Field(48.0, gt=1.0)
     min_shore_distance_m: float = Field(6.0, gt=0.5)
+    # boat centre to the overhead coastline (land or canopy): the sensor mast (LiDAR 1.6 m, cameras
+    # 1.9 m) would run through branches that hang 1-2 m above the water
+    min_canopy_distance_m: float = Field(2.0, ge=0.0)
 
 
 class MotionConfig(Section):

@@ -22,7 +22,7 @@ def build_mission(config: SimConfig) -> Mission:
     scene = get_scene(config)
     world = build_world(scene.waterline_map, config.terrain, config.waves, config.seed, config.t0_s)
     needed_m = config.route.speed_mps * config.duration_s * 1.1 + 40.0
-    route = plan_route(scene.waterline_map, scene.nominal_route_xy_m, config.route, needed_m, config.seed)
+    route = plan_route(scene.waterline_map, world.map, scene.nominal_route_xy_m, config.route, needed_m, config.seed)
     vessel = Vessel(route, world.waves, config.motion, config.route.speed_mps, config.seed, config.duration_s,
                     config.t0_s)
     return Mission(config, scene, world, route, vessel)

@@ -195,12 +195,13 @@ def mission_stats(mission: Mission) -> dict[str, float]:
     state = vessel.state(t)
     xy = state.T_map_vehicle[:, :2, 3]
     shore = mission.world.waterline_map.distance_to_coast_m(xy)
+    canopy = mission.world.map.signed_distance_at(xy)  # to land or overhanging canopy; - under it
     rpy = np.degrees(state.rpy_rad)
     return {
         "length_m": float(np.sum(np.linalg.norm(np.diff(xy, axis=0), axis=1))),
         "speed_mps": float(np.linalg.norm(state.velocity_map_mps[:, :2], axis=1).mean()),
         "shore_distance_mean_m": float(np.nanmean(shore)), "shore_distance_max_m": float(np.nanmax(shore)),
-        "shore_distance_min_m": float(np.nanmin(shore)),
+        "shore_distance_min_m": float(np.nanmin(shore)), "canopy_distance_min_m": float(np.nanmin(canopy)),
         "roll_std_deg": float(rpy[:, 0].std()), "pitch_std_deg": float(rpy[:, 1].std()),
         "heave_std_m": float(state.T_map_vehicle[:, 2, 3].std()), "hs_m": mission.world.waves.hs_m,
     }

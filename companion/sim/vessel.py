@@ -38,9 +38,10 @@ class Route:
         return self.spline(np.clip(s_m, 0.0, self.length_m), nu=derivative)
 
 
-def plan_route(waterline_map: CoastlineMap, nominal_xy_m: np.ndarray, config: RouteConfig, needed_m: float,
-               seed: int) -> Route:
-    """Route of `needed_m` metres whose distance to the waterline follows the configured profile."""
+def plan_route(waterline_map: CoastlineMap, overhead_map: CoastlineMap, nominal_xy_m: np.ndarray,
+               config: RouteConfig, needed_m: float, seed: int) -> Route:
+    """Route of `needed_m` metres whose distance to the waterline follows the configured profile and
+    which keeps out from under overhanging canopy (`overhead_map`: land or canopy seen from above)."""
     xy = _resample(nominal_xy_m, ROUTE_STEP_M)
     if len(xy) * ROUTE_STEP_M < needed_m:
         raise ValueError(f"the scene's route is {len(xy) * ROUTE_STEP_M:.0f} m long, the mission needs {needed_m:.0f} m")
@@ -50,9 +51,9 @@ def plan_route(waterline_map: CoastlineMap, nominal_xy_m: np.ndarray, config: Ro
         dist, grad = _distance_and_gradient(waterline_map, xy)
         xy = xy + np.clip(np.nan_to_num(target - dist), -4.0, 4.0)[:, None] * grad
         xy = _resample(gaussian_filter1d(xy, 6.0, axis=0, mode="nearest"), ROUTE_STEP_M)
-    for _ in range(6):  # smoothing cuts bends: push those points back out to the minimum stand-off
-        dist, grad = _distance_and_gradient(waterline_map, xy)
-        xy = xy + np.clip(np.nan_to_num(config.min_shore_distance_m - dist), 0.0, 4.0)[:, None] * grad
+    for _ in range(6):  # smoothing cuts bends: push those points back out to the minimum stand-offs
+        xy = _push_out(xy, waterline_map, config.min_shore_distance_m)
+        xy = _push_out(xy, overhead_map, config.min_canopy_distance_m)
         xy = _resample(gaussian_filter1d(xy, 2.0, axis=0, mode="nearest"), ROUTE_STEP_M)
     s = np.arange(len(xy)) * ROUTE_STEP_M
     spline = make_interp_spline(s, xy, k=5)
@@ -79,10 +80,17 @@ def _standoff_profile(n: int, config: RouteConfig, rng) -> np.ndarray:
     return d
 
 
+def _push_out(xy: np.ndarray, cmap: CoastlineMap, min_distance_m: float) -> np.ndarray:
+    """Points closer than min_distance_m to cmap's coast (or on its land) moved up to 4 m seawards."""
+    dist, grad = _distance_and_gradient(cmap, xy)
+    return xy + np.clip(np.nan_to_num(min_distance_m - dist), 0.0, 4.0)[:, None] * grad
+
+
 def _distance_and_gradient(cmap: CoastlineMap, xy: np.ndarray, h_m: float = 2.0):
-    dist = cmap.distance_to_coast_m(xy)
-    gx = cmap.distance_to_coast_m(xy + [h_m, 0]) - cmap.distance_to_coast_m(xy - [h_m, 0])
-    gy = cmap.distance_to_coast_m(xy + [0, h_m]) - cmap.distance_to_coast_m(xy - [0, h_m])
+    """Signed distance [m] (+ water) at xy and its unit gradient (seawards)."""
+    dist = cmap.signed_distance_at(xy)
+    gx = cmap.signed_distance_at(xy + [h_m, 0]) - cmap.signed_distance_at(xy - [h_m, 0])
+    gy = cmap.signed_distance_at(xy + [0, h_m]) - cmap.signed_distance_at(xy - [0, h_m])
     grad = np.stack([gx, gy], 1)
     grad /= np.maximum(np.linalg.norm(grad, axis=1, keepdims=True), 1e-9)
     return dist, grad
