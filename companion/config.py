@@ -177,6 +177,13 @@ class SatelliteViewConfig(Section):
     min_blob_cells: int = Field(4, ge=0)  # occupied components smaller than this are noise
     ray_bins: int = Field(720, ge=8)  # radial rays (0.5 deg)
     min_points: int = Field(30, ge=3)
+    # beach ramps: a first hit on a gently rising shore moves down the ground's ramp to z = 0
+    ramp_max_shift_m: float = Field(12.0, ge=0)  # 0 turns it off
+    ramp_band_m: tuple[float, float] = (-0.05, 1.2)  # heights [m] above the water that form the ramp
+    ramp_window_m: tuple[float, float] = (14.0, 2.0)  # ramp returns from this far before to after the hit
+    ramp_min_points: int = Field(4, ge=2)
+    ramp_slope: tuple[float, float] = (0.02, 0.6)  # rise per metre of a beach, not a bank or cliff
+    ramp_max_rms_m: float = Field(0.12, gt=0)  # line-fit residual: a ramp, not scattered waves
 
 
 class ShoreRegistrationConfig(Section):

@@ -88,6 +88,43 @@ def test_first_hits_keep_the_near_shore_between_its_cell_centres():
     assert len(hits) == 81  # every front cell, once
 
 
+def _shore_ahead(ground_z, x_m=np.arange(5.0, 80.0, 1.5), seed: int = 3) -> np.ndarray:
+    """Level-frame returns (N,3) of ground z = ground_z(x) ahead, 40 m wide, beams 1.5 m apart in x."""
+    rng = np.random.default_rng(seed)
+    x, y = np.meshgrid(x_m, np.arange(-20.0, 20.0, 0.25))
+    x, y = x.ravel() + rng.uniform(-0.3, 0.3, x.size), y.ravel()
+    z = ground_z(x) + rng.normal(0.0, 0.02, x.size)
+    keep = z > -0.05  # the water itself returns nothing at grazing incidence
+    return np.column_stack([x, y, z])[keep]
+
+
+def _hits_ahead(view, level_m):
+    hits = view.first_hits_m(view.contour_cells(view.occupancy(level_m)))
+    return hits[np.abs(np.arctan2(hits[:, 1], hits[:, 0])) < np.radians(15)]  # the shore ahead, not its ends
+
+
+def test_first_hits_on_a_flat_beach_move_down_its_ramp_to_the_waterline():
+    """A 1:14 beach rising from the waterline at x = 40 m: the first return above 0.3 m is 4-6 m
+    inland; the ramp's line fit brings the hits back to within 0.5 m of the waterline."""
+    view = SatelliteView(SatelliteViewConfig(), T_VEHICLE_LIDAR)
+    level = _shore_ahead(lambda x: np.minimum((x - 40.0) / 14.0, 2.5))
+    raw = _hits_ahead(view, level)
+    assert np.median(raw[:, 0]) >= 44.0  # the bias this corrects
+    hits = view.down_the_ramp_m(raw, level)
+    assert abs(np.median(hits[:, 0]) - 40.0) < 0.5
+    assert np.percentile(np.abs(hits[:, 0] - 40.0), 90) < 1.5
+
+
+def test_first_hits_on_a_bank_or_behind_scattered_waves_stay_put():
+    view = SatelliteView(SatelliteViewConfig(), T_VEHICLE_LIDAR)
+    bank = _shore_ahead(lambda x: np.where(x > 40.0, 3.0, -1.0))  # a 3 m bank at x = 40 m
+    rng = np.random.default_rng(4)
+    waves = np.column_stack([rng.uniform(25.0, 40.0, 600), rng.uniform(-20.0, 20.0, 600), rng.uniform(-0.05, 0.3, 600)])
+    for level in (bank, np.vstack([bank, waves])):
+        raw = _hits_ahead(view, level)
+        assert np.allclose(view.down_the_ramp_m(raw, level), raw)
+
+
 def test_registration_recovers_offset_on_curved_shore():
     _, reg = _register(CURVED, 3.0, 2.0, np.radians(3.0))
     assert reg.accepted and not reg.degenerate

@@ -6,7 +6,9 @@ x along the vehicle's heading), collapsed to a 1 m occupancy grid, the wake is g
 gaps in sparse canopy are closed (dilate then erode) and specks removed by connected-component area
 (an erosion of a 1 m grid would delete the one-cell-thick trace of a distant shore), the exterior
 contours are traced (cv2.findContours) and along radial rays from the sensor only the first contour
-cell is kept. Output: (N,2) shoreline points in the level frame [m].
+cell is kept. On a flat beach that first cell lies min_height_m / slope inland of the waterline (4 m
+for 0.3 m on a 1:14 beach, more where the beams are metres apart), so a hit on a ramp of low returns
+is moved down the ramp's line fit to z = 0. Output: (N,2) shoreline points in the level frame [m].
 """
 from __future__ import annotations
 
@@ -40,8 +42,8 @@ class SatelliteView:
         pts = np.asarray(xyz_lidar_m, dtype=float).reshape(-1, 3)
         pts = pts[(pts[:, 0] != 0.0) | (pts[:, 1] != 0.0) | (pts[:, 2] != 0.0)]
         level = transform_points(T_level_vehicle(roll_rad, pitch_rad, height_m) @ self.T_vehicle_lidar, pts)
-        grid = self.occupancy(level)
-        return self.first_hits_m(self.contour_cells(grid))
+        hits = self.first_hits_m(self.contour_cells(self.occupancy(level)))
+        return self.down_the_ramp_m(hits, level)
 
     def occupancy(self, level_m: np.ndarray) -> np.ndarray:
         """Square uint8 grid centred on the vehicle, row = +x cells, col = +y cells (index half = 0)."""
@@ -92,3 +94,48 @@ class SatelliteView:
         order = np.lexsort((r[cell], bins))
         first = cell[order[np.r_[True, np.diff(bins[order]) != 0]]]
         return xy[np.unique(first)]
+
+    def down_the_ramp_m(self, hits_m: np.ndarray, level_m: np.ndarray) -> np.ndarray:
+        """First hits (N,2) moved along their ray to where the ground under them meets the water.
+
+        Per ray bin (and its two neighbours), the level-frame returns in ramp_band_m heights and
+        ramp_window_m of the bin's nearest hit are fitted with z = a (r - r0); a hit moves to r0 when
+        the fit is a beach (ramp_min_points, slope in ramp_slope, rms under ramp_max_rms_m) and the
+        shift is seawards and under ramp_max_shift_m. Banks, cliffs and scattered waves stay put."""
+        p = self.params
+        if len(hits_m) == 0 or p.ramp_max_shift_m <= 0:
+            return hits_m
+        hit_bin, hit_r = self._ray_bin(hits_m), np.hypot(hits_m[:, 0], hits_m[:, 1])
+        nearest_r = np.full(p.ray_bins, np.inf)
+        np.minimum.at(nearest_r, hit_bin, hit_r)
+        z = level_m[:, 2]
+        band = level_m[(z > p.ramp_band_m[0]) & (z < p.ramp_band_m[1])]
+        r0, ok = self._ramp_fits(band, nearest_r)
+        shift = np.where(ok, nearest_r - r0, 0.0)
+        shift = np.where((shift > 0) & (shift < p.ramp_max_shift_m), shift, 0.0)[hit_bin]
+        return hits_m * ((hit_r - shift) / np.maximum(hit_r, 1e-9))[:, None]
+
+    def _ray_bin(self, xy_m: np.ndarray) -> np.ndarray:
+        bins = self.params.ray_bins
+        return np.floor((np.arctan2(xy_m[:, 1], xy_m[:, 0]) + np.pi) * bins / (2 * np.pi)).astype(int) % bins
+
+    def _ramp_fits(self, band_m: np.ndarray, nearest_r: np.ndarray):
+        """Per ray bin: the least-squares line's zero crossing r0 [m] and whether the fit is a beach."""
+        p = self.params
+        r, z, b = np.hypot(band_m[:, 0], band_m[:, 1]), band_m[:, 2], self._ray_bin(band_m)
+        sums = np.zeros((6, p.ray_bins))  # n, sum r, z, r^2, r z, z^2
+        for db in (-1, 0, 1):
+            bb = (b + db) % p.ray_bins
+            m = (r > nearest_r[bb] - p.ramp_window_m[0]) & (r < nearest_r[bb] + p.ramp_window_m[1])
+            rm, zm, bm = r[m], z[m], bb[m]
+            for i, v in enumerate((np.ones_like(rm), rm, zm, rm * rm, rm * zm, zm * zm)):
+                sums[i] += np.bincount(bm, v, p.ray_bins)
+        n, sr, sz, srr, srz, szz = sums
+        with np.errstate(divide="ignore", invalid="ignore"):
+            slope = (n * srz - sr * sz) / (n * srr - sr**2)
+            icpt = (sz - slope * sr) / n
+            sse = szz - 2 * slope * srz - 2 * icpt * sz + slope**2 * srr + 2 * slope * icpt * sr + n * icpt**2
+            rms = np.sqrt(np.maximum(sse, 0.0) / n)
+            r0 = -icpt / slope
+        ok = (n >= p.ramp_min_points) & (slope > p.ramp_slope[0]) & (slope < p.ramp_slope[1])
+        return r0, ok & (rms < p.ramp_max_rms_m)
