@@ -209,6 +209,26 @@ def test_cpu_horizon_on_real_photographs(shared_data):
         assert rows[name]["horizon"].startswith("rejected"), rows[name]
 
 
+def test_cpu_finds_a_hazy_sea_horizon_far_below_its_layer_split():
+    """makalii at 62.5 s, starboard camera: open sea under a hazy sky. The layer split lies 40-100 px
+    above the horizon in the middle columns; a search reaching only 3 % below it missed the horizon
+    there (p95 242 px, 62 % of the columns)."""
+    sim_camera = pytest.importorskip("companion.sim.camera")
+    from companion.sim.config import load_sim_config
+    from companion.sim.mission import build_mission
+    from companion.vision.seg_metrics import shoreline_errors_px
+
+    config = load_sim_config("makalii-short")
+    mission = build_mission(config)
+    rig = sim_camera.CameraRig(mission.world, sim_camera.default_cameras(3), sim_camera.get_render_style(config.preset),
+                               seed=config.seed)
+    t_s = config.t0_s + 62.5
+    frame = rig.render(t_s, mission.vessel.pose_at(t_s))[2]
+    assert (extract_boundary(frame.labels).kind == HORIZON).mean() > 0.99  # sky on water only
+    err, _ = shoreline_errors_px(get_segmenter(SegmenterConfig()).segment(frame.image_bgr), frame.labels)
+    assert len(err) == frame.labels.shape[1] and np.percentile(err, 95) <= 3.0
+
+
 def test_horizon_mask_rows():
     mask = np.zeros((10, 5), np.uint8)
     mask[6:, :] = 1

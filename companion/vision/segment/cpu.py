@@ -24,8 +24,8 @@ narrower than `waterline_opening_px` (patches of mirror image taken for land) cu
 after, and moved down onto a colour step below it that ends a land-coloured ramp (a wet beach
 darkening towards the water); the sky-land one by a two-segment Gaussian change point of the
 colour; sea horizons (sky directly on water) are searched well above the layer split (far water
-looks like sky), made one smooth curve by a RANSAC quadratic and snapped onto the sky-water step,
-pooled along it.
+looks like sky) and below it (haze over the horizon looks like far water), made one smooth curve
+by a RANSAC quadratic and snapped onto the sky-water step, pooled along it.
 """
 from __future__ import annotations
 
@@ -485,8 +485,8 @@ class CpuSegmenter(Segmenter):
             w_ref = self._waterline_step(image_bgr, w_ref, waterline, 2 * half)
             w_ref = cut_excursions(w_ref, waterline, cfg.waterline_closing_px, notches=True)
         # a sky-water horizon: bright far water looks like sky, so the layer split tends to lie below
-        # the horizon; search from `horizon_search` of the height above it to 3 % below it
-        up, down = self.config.horizon_search * height, 0.03 * height
+        # the horizon; search from `horizon_search` of the height above it to `horizon_search_below` below
+        up, down = self.config.horizon_search * height, self.config.horizon_search_below * height
         horizon = has_water & ~land_band
         sampled = horizon & (np.arange(len(w_ref)) % 4 == 0)  # the curve fit below fills the others in
         shifted = self._refine_one(image_bgr, w_ref - 0.5 * (up - down), int(0.5 * (up + down)), sampled,
