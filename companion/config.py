@@ -297,7 +297,7 @@ class CpuSegmenterConfig(Section):
     min_land_warmth: float = 4.0  # land must exceed sky and water in Lab b* by this, else no land layer
     geometry_margin: float = Field(0.1, ge=0, le=0.4)  # no water in the top, no sky in the bottom fraction
     horizon_search: float = Field(0.35, ge=0, le=0.5)  # height fraction above the layer split searched for a horizon
-    horizon_search_below: float = Field(0.2, ge=0, le=0.5)  # ... and below it (the bright haze over
+    horizon_search_below: float = Field(0.1, ge=0, le=0.5)  # ... and below it (the bright haze over
     # the horizon can pull the split up to 100 px above it)
     boundary_jump_cost: float = Field(1.0, ge=0)  # log-likelihood per work row of waterline step between columns (0: independent columns)
     boundary_break_cost: float = Field(15.0, gt=0)  # most a step costs (occlusion edges)
