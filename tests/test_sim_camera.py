@@ -165,6 +165,21 @@ def test_shoreline_under_overhanging_canopy_appears_at_the_waterline():
     assert np.isfinite(frame.range_m[frame.labels == LAND]).all()
 
 
+def test_beach_keeps_its_colour_down_to_the_waterline():
+    """Land pixels just above the waterline are sand, not sand mixed with the water material's blue
+    (the per-cell albedo is sampled bilinearly across the waterline)."""
+    spec = camera(model=PinholeRadtan().scaled(0.5))
+    world = make_world(lambda X, Y: np.clip((X - 8.0) * 0.05, -3.0, 1.5))  # a 1:20 sand beach at x = 8 m
+    frame = CameraRig(world, [spec], get_render_style("kaneohe", breaking_waves=False), seed=4).render(
+        0.0, T_from_xyz_rpy(0.0, 0.0, 2.0, 0.0, np.radians(8.0), 0.0))[0]
+    lab = cv2.cvtColor(frame.image_bgr, cv2.COLOR_BGR2Lab).astype(float)  # b* + 128
+    rows = boundary_rows(frame.labels, WATER, (LAND,))
+    cols = np.nonzero(np.isfinite(rows))[0][::4]
+    b_star = lambda dr: np.median([lab[int(rows[u]) - dr, u, 2] for u in cols])
+    assert len(cols) > 0.2 * spec.model.width
+    assert max(abs(b_star(0) - b_star(12)), abs(b_star(1) - b_star(12))) < 3.0  # was 13 and 6 lower
+
+
 def test_image_has_texture_in_every_class_and_exposure_drifts():
     spec = camera(model=PinholeRadtan().scaled(0.5))
     rig = CameraRig(shore_world(60.0), [spec], get_render_style("makalii"), seed=2)

@@ -252,6 +252,11 @@ class _Terrain:
         self.layers = np.ascontiguousarray(np.stack([ground, bottom, top, has.astype(np.float32)], axis=-1))
         self.border = (-10.0, 1e4, -1e4, 0.0)
         material = np.asarray(getattr(world, "ground_material", world.material))  # the ground, not its canopy
+        under = ground <= 0.0
+        if under.any() and not under.all():  # under water, the nearest land's: bilinear albedo of a
+            # land pixel by the waterline would otherwise mix in the water material's blue
+            idx = ndimage.distance_transform_edt(under, return_distances=False, return_indices=True)
+            material = material[idx[0], idx[1]]
         albedo = MATERIAL_BGR[np.clip(material, 0, len(MATERIAL_BGR) - 1)]
         dz_drow, dz_dcol = np.gradient(ground, self.res_m)
         normal = np.stack([-dz_dcol, dz_drow, np.ones_like(ground)], axis=-1)  # rows run south
