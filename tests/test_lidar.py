@@ -244,6 +244,33 @@ def test_smoother_pulls_drifting_odometry_to_water_plane():
     assert cov[0, 0] > cov[2, 2]  # x unobserved by the water plane, z observed
 
 
+def test_registrations_without_water_planes_hold_the_boat_level():
+    """On the river nearly no water plane is accepted (3 of 9,600 scans, mirror images); one that is
+    1.2 deg off in pitch tilted every later pose, and 1 km of travel took z 11 m deep. Registration-only
+    pose factors take the boat as level at the surface (level_sigmas), which pulls it back."""
+    from companion.config import CoastalKissConfig, SmootherConfig
+    from companion.frames import T_from_xyz_rpy, rpy_from_rot
+    from companion.lidar.coastal_kiss import get_estimator
+    from companion.lidar.registration import Registration
+    from companion.lidar.smoother import PoseSmoother
+
+    est = get_estimator(CoastalKissConfig(), _MapOf(CURVED), T_VEHICLE_LIDAR)
+    sm = PoseSmoother(SmootherConfig())
+    sm.start(0.0, np.eye(4))
+    for k in range(1, 301):
+        sm.add_odometry(0.1 * k, T_from_xyz_rpy(1.0, 0.0, 0.0, 0.0, 0.0, 0.0))
+        if k == 1:  # the one wrong plane
+            sm.add_water(np.array([0.0, np.radians(1.2), 0.0]), np.diag([1e-6, 1e-6, 1e-4]))
+        if k % 10 == 0:
+            reg = Registration(np.array([float(k), 0.0, 0.0]), np.diag([0.01, 0.01, 1e-4]), 1.0, 0.1, 100,
+                               np.ones(3), False, True)
+            sm.add_pose(*est._pose_measurement(reg, None))
+        sm.update()
+    T = sm.latest_pose().matrix()
+    assert abs(np.degrees(rpy_from_rot(T[:3, :3])[1])) < 0.3  # tilt kept: 1.2 deg
+    assert abs(T[2, 3]) < 0.5  # tilt kept: 6 m deep after 300 m
+
+
 class _MapOf:
     """The slice of CoastlineMap that the estimator uses."""
 

@@ -154,7 +154,7 @@ class CoastalKiss:
             registration = self._register(self._deskewed_xyz(scan)[returns], plane, T_pred)
         with self._timed("smoother"):
             if registration is not None:
-                sm.add_pose(*self._pose_measurement(registration, plane, T_pred))
+                sm.add_pose(*self._pose_measurement(registration, plane))
             elif plane is not None:
                 sm.add_water(np.array([plane.roll_rad, plane.pitch_rad, plane.height_m]), self._water_cov(plane))
             sm.update()
@@ -228,7 +228,7 @@ class CoastalKiss:
         self.stats["registrations_accepted"] += 1
         return reg
 
-    def _pose_measurement(self, reg: Registration, plane: WaterPlane | None, T_pred: np.ndarray):
+    def _pose_measurement(self, reg: Registration, plane: WaterPlane | None):
         """(x, y, z, roll, pitch, yaw) and its 6x6 covariance from a registration and a plane."""
         x, y, yaw = reg.xy_yaw
         floor = np.array(self.config.registration_min_sigmas) ** 2
@@ -238,10 +238,9 @@ class CoastalKiss:
         if plane is not None:
             cov[np.ix_([3, 4, 2], [3, 4, 2])] = self._water_cov(plane)
             roll, pitch, z = plane.roll_rad, plane.pitch_rad, plane.height_m
-        else:  # registration only: roll, pitch, z barely constrained
-            roll, pitch, _ = rpy_from_rot(T_pred[:3, :3])
-            z = T_pred[2, 3]
-            cov[np.ix_([3, 4, 2], [3, 4, 2])] = np.diag([1.0, 1.0, 100.0])
+        else:  # registration only: level at the surface, within the vessel's motion
+            roll, pitch, z = 0.0, 0.0, 0.0
+            cov[np.ix_([3, 4, 2], [3, 4, 2])] = np.diag(np.array(self.config.level_sigmas) ** 2)
         return np.array([x, y, z, roll, pitch, yaw]), cov
 
     def _water_cov(self, plane: WaterPlane) -> np.ndarray:
