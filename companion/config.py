@@ -243,8 +243,8 @@ class CoastalKissConfig(Section):
     pose_factor_every: int = Field(10, ge=1)  # scans between full SE(3) coastal pose factors
     registration_min_sigmas: tuple[float, float, float] = (0.5, 0.5, 0.005)  # floor on x, y [m], yaw [rad]
     water_min_sigmas: tuple[float, float, float] = (0.005, 0.005, 0.05)  # floor on roll, pitch [rad], z [m]
-    # a registration without a water plane: the boat floats level at the water surface (roll, pitch,
-    # z = 0) within these [rad, rad, m]; else the tilt is free to absorb the registration's corrections
+    # a registration without a water plane: the boat floats level (roll, pitch = 0) at its usual height
+    # (the initial pose's, then the accepted planes' running mean) within these [rad, rad, m]
     level_sigmas: tuple[float, float, float] = (0.05, 0.05, 0.5)
     water_gate_sigma: float = Field(6.0, gt=0)  # a plane this many sigma off the prediction is dropped
     # after this many scans in a row without an accepted plane, planes are fitted without the mirror

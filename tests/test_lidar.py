@@ -255,12 +255,14 @@ def test_registrations_without_water_planes_hold_the_boat_level():
     from companion.lidar.smoother import PoseSmoother
 
     est = get_estimator(CoastalKissConfig(), _MapOf(CURVED), T_VEHICLE_LIDAR)
+    start = T_from_xyz_rpy(0.0, 0.0, 0.4, 0.0, 0.0, 0.0)  # the vehicle origin floats 0.4 m above the water
+    est.initialize(0.0, start)
     sm = PoseSmoother(SmootherConfig())
-    sm.start(0.0, np.eye(4))
+    sm.start(0.0, start)
     for k in range(1, 301):
         sm.add_odometry(0.1 * k, T_from_xyz_rpy(1.0, 0.0, 0.0, 0.0, 0.0, 0.0))
         if k == 1:  # the one wrong plane
-            sm.add_water(np.array([0.0, np.radians(1.2), 0.0]), np.diag([1e-6, 1e-6, 1e-4]))
+            sm.add_water(np.array([0.0, np.radians(1.2), 0.4]), np.diag([1e-6, 1e-6, 1e-4]))
         if k % 10 == 0:
             reg = Registration(np.array([float(k), 0.0, 0.0]), np.diag([0.01, 0.01, 1e-4]), 1.0, 0.1, 100,
                                np.ones(3), False, True)
@@ -268,7 +270,7 @@ def test_registrations_without_water_planes_hold_the_boat_level():
         sm.update()
     T = sm.latest_pose().matrix()
     assert abs(np.degrees(rpy_from_rot(T[:3, :3])[1])) < 0.3  # tilt kept: 1.2 deg
-    assert abs(T[2, 3]) < 0.5  # tilt kept: 6 m deep after 300 m
+    assert abs(T[2, 3] - 0.4) < 0.1  # tilt kept: 6 m deep after 300 m; a prior at z = 0: 0.4 m low
 
 
 class _MapOf:

@@ -70,6 +70,7 @@ class CoastalKiss:
         self._innovation_var = np.array(config.water_min_sigmas) ** 2  # roll, pitch, z of the water plane
         self._n_scan = 0
         self._water_misses = 0  # scans in a row without an accepted plane
+        self._float_height_m = 0.0  # the vehicle origin's mean height above the water
 
     # ----- contract F -------------------------------------------------------------------------------
 
@@ -78,6 +79,7 @@ class CoastalKiss:
         if self._initial is not None or self._started:
             self.reset_counter += 1
         self._initial = (float(t_s), np.asarray(T_map_vehicle, dtype=float).copy())
+        self._float_height_m = float(self._initial[1][2, 3])
 
     def add_imu(self, sample: ImuSample) -> None:
         """The gyro predicts KISS-ICP's rotation between sweeps (odometry.gyro_prediction); gyro and
@@ -179,6 +181,7 @@ class CoastalKiss:
         dev = _innovation(plane, prior)
         a = self.config.water_innovation_alpha
         self._innovation_var = (1 - a) * self._innovation_var + a * dev**2
+        self._float_height_m += a * (plane.height_m - self._float_height_m)
         self.stats["water_fits"] += 1
         return plane
 
@@ -238,8 +241,8 @@ class CoastalKiss:
         if plane is not None:
             cov[np.ix_([3, 4, 2], [3, 4, 2])] = self._water_cov(plane)
             roll, pitch, z = plane.roll_rad, plane.pitch_rad, plane.height_m
-        else:  # registration only: level at the surface, within the vessel's motion
-            roll, pitch, z = 0.0, 0.0, 0.0
+        else:  # registration only: level, floating at its usual height, within the vessel's motion
+            roll, pitch, z = 0.0, 0.0, self._float_height_m
             cov[np.ix_([3, 4, 2], [3, 4, 2])] = np.diag(np.array(self.config.level_sigmas) ** 2)
         return np.array([x, y, z, roll, pitch, yaw]), cov
 
