@@ -8,7 +8,8 @@ replayed once through companion.replay.run_estimators: Coastal-KISS, the water-p
 the same odometry, that odometry alone (KISS-ICP with our averaged velocity prediction), and stock
 KISS-ICP (its own constant-velocity prediction: prediction_window 1; same voxel, range, point budget
 and speed cap; no IMU) as its own estimator, so all four and their latencies come from one pass on the
-same machine load. The paper's KISS-ICP column and the latency ratio are stock KISS-ICP's. Prints the tables, writes JSON.
+same machine load. The paper's KISS-ICP column and the latency ratio are stock KISS-ICP's. Prints the
+tables, writes JSON.
 """
 from __future__ import annotations
 

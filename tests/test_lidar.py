@@ -246,8 +246,8 @@ def test_smoother_pulls_drifting_odometry_to_water_plane():
 
 def test_registrations_without_water_planes_hold_the_boat_level():
     """On the river nearly no water plane is accepted (3 of 9,600 scans, mirror images); one that is
-    1.2 deg off in pitch tilted every later pose, and 1 km of travel took z 11 m deep. Registration-only
-    pose factors take the boat as level at the surface (level_sigmas), which pulls it back."""
+    1.2 deg off in pitch tilted every later pose, and 1 km of travel took z 4-13 m deep. Registration-only
+    pose factors take the boat as level at its usual floating height (level_sigmas), which pulls it back."""
     from companion.config import CoastalKissConfig, SmootherConfig
     from companion.frames import T_from_xyz_rpy, rpy_from_rot
     from companion.lidar.coastal_kiss import get_estimator

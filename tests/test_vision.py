@@ -213,7 +213,7 @@ def test_cpu_finds_a_hazy_sea_horizon_far_below_its_layer_split():
     """makalii at 62.5 s, starboard camera: open sea under a hazy sky. The layer split lies 40-100 px
     above the horizon in the middle columns; a search reaching only 3 % below it missed the horizon
     there (p95 242 px, 62 % of the columns)."""
-    sim_camera = pytest.importorskip("companion.sim.camera")
+    from companion.sim import camera as sim_camera
     from companion.sim.config import load_sim_config
     from companion.sim.mission import build_mission
     from companion.vision.seg_metrics import shoreline_errors_px

@@ -233,6 +233,12 @@ def _remap(src: np.ndarray, col: np.ndarray, row: np.ndarray, border=cv2.BORDER_
     return out.reshape(*shape, *ch)
 
 
+def _from_nearest(hole: np.ndarray, *rasters: np.ndarray) -> tuple[np.ndarray, ...]:
+    """Each raster with its `hole` cells set to the value of the nearest cell outside the hole."""
+    idx = ndimage.distance_transform_edt(hole, return_distances=False, return_indices=True)
+    return tuple(r[idx[0], idx[1]] for r in rasters)
+
+
 class _Terrain:
     """The World's layers as float32 rasters ready for bilinear sampling in map ENU metres."""
 
@@ -244,8 +250,7 @@ class _Terrain:
         top = np.asarray(world.canopy_top_m, np.float32)
         has = np.isfinite(bottom) & np.isfinite(top) & (top > bottom)
         if has.any() and not has.all():  # fill holes with the nearest canopy so bilinear edges stay sane
-            idx = ndimage.distance_transform_edt(~has, return_distances=False, return_indices=True)
-            bottom, top = bottom[idx[0], idx[1]], top[idx[0], idx[1]]
+            bottom, top = _from_nearest(~has, bottom, top)
         elif not has.any():
             bottom, top = np.full_like(ground, 1e4), np.full_like(ground, -1e4)
         self.ground = np.ascontiguousarray(ground)
@@ -255,8 +260,7 @@ class _Terrain:
         under = ground <= 0.0
         if under.any() and not under.all():  # under water, the nearest land's: bilinear albedo of a
             # land pixel by the waterline would otherwise mix in the water material's blue
-            idx = ndimage.distance_transform_edt(under, return_distances=False, return_indices=True)
-            material = material[idx[0], idx[1]]
+            (material,) = _from_nearest(under, material)
         albedo = MATERIAL_BGR[np.clip(material, 0, len(MATERIAL_BGR) - 1)]
         dz_drow, dz_dcol = np.gradient(ground, self.res_m)
         normal = np.stack([-dz_dcol, dz_drow, np.ones_like(ground)], axis=-1)  # rows run south
