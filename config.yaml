@@ -48,6 +48,7 @@ estimator:
       min_range_m: 5.0         # drops the wake and hull returns, which move with the boat
       max_range_m: 120.0
       voxel_size_m: 2.0        # larger = cheaper and coarser (1.5 m: twice the CPU, same accuracy)
+      max_points_per_voxel: 5  # map points per voxel (KISS-ICP's 20: twice the CPU on a river, same accuracy)
       max_points: 40000        # a denser scan (a river: ~90k returns) is thinned to every n-th beam and column
       deskew: false            # KISS-ICP's own deskew oscillates with a distant, one-sided shore
       gyro_prediction: true    # the IMU's gyro predicts KISS-ICP's rotation between sweeps (fast turns)

@@ -201,12 +201,17 @@ class ShoreRegistrationConfig(Section):
 class LidarOdometryConfig(Section):
     # OS1-128 at sea: 5-90k returns per scan, shore 5-70 m away. A 2.0 m voxel halves KISS-ICP's cost
     # against 1.5 m (makalii 150 s: 43 vs 87 ms CPU median, ATE 0.31 vs 0.38 m; anahulu 30 s: 98 vs 222 ms,
-    # same ATE), which keeps p95 under 100 ms on 2 cores; 30 ICP iterations cap the scans where
-    # moving water returns keep ICP from converging; max range = the sensor's useful range on shore.
+    # same ATE); 30 ICP iterations cap the scans where moving water returns keep ICP from converging;
+    # max range = the sensor's useful range on shore. Each map voxel keeps at most max_points_per_voxel
+    # points, and ICP looks at all of them in 27 voxels per point: a river's banks fill every voxel and
+    # KISS-ICP's 20 cost 89 / 159 ms CPU median / p95 there by the end of a 16 min mission. 5 points
+    # (the first ones seen) halve it and lose nothing (300 s, CPU odometry p95 / Coastal-KISS T_xy:
+    # anahulu 53 ms / 0.28 m vs 105 ms at 90 s already; makalii 29 / 0.46 vs 60 / 0.50; kaneohe 27 / 1.53
+    # vs 62 / 1.50).
     min_range_m: float = Field(5.0, ge=0)  # drops the wake and hull returns, which move with the boat
     max_range_m: float = Field(120.0, gt=0)
     voxel_size_m: float = Field(2.0, gt=0)
-    max_points_per_voxel: int = Field(20, ge=1)
+    max_points_per_voxel: int = Field(5, ge=1)
     # deskew (companion/lidar/odometry.py) takes the sweep's motion from the last registration; with a distant,
     # one-sided shore that estimate is noisy and the loop oscillates (kaneohe 300 s: 0.84 m scan-to-scan
     # jitter and 6.0 m ATE with it, 0.29 m and 3.2 m without). The satellite view is deskewed open-loop.
