@@ -55,6 +55,8 @@ estimator:
       max_speed_mps: 10.0      # the boat's top speed: a faster predicted step is a registration gone wrong
       prediction_window: 10    # sweeps whose mean velocity predicts the next (1 = stock KISS-ICP's last step)
     level_sigmas: [0.05, 0.05, 0.5]  # roll, pitch [rad], z [m] of a registration without a water plane
+    vertical_reference:        # the IMU's own roll/pitch (SBG EKF) levels the satellite view (beaches: 0.1 deg = 1 m at 50 m)
+      enabled: true
     satellite_view:
       wake_rear_radius_m: 25.0 # returns closer than this astern are wake, not shore
       ramp_max_shift_m: 12.0   # a first hit on a flat beach moves down its ramp to the waterline (0: off)

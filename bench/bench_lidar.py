@@ -1,7 +1,7 @@
 """The paper's LiDAR tables on the simulator presets: trajectory ATE, water-plane accuracy, latency.
 
     PYTHONPATH=. python bench/bench_lidar.py --presets makalii kaneohe anahulu [--duration 300]
-        [--recordings DIR] [--out bench/results/lidar.json] [--trajectories DIR]
+        [--recordings DIR] [--out bench/results/lidar.json] [--trajectories DIR] [--imu]
 
 For each preset the recording is generated once with `companion sim` (kept under --recordings), then
 replayed once through companion.replay.run_estimators: Coastal-KISS, the water-plane mode beside it on
@@ -9,7 +9,9 @@ the same odometry, that odometry alone (KISS-ICP with our averaged velocity pred
 KISS-ICP (its own constant-velocity prediction: prediction_window 1; same voxel, range, point budget
 and speed cap; no IMU) as its own estimator, so all four and their latencies come from one pass on the
 same machine load. The paper's KISS-ICP column and the latency ratio are stock KISS-ICP's. Prints the
-tables, writes JSON.
+tables, writes JSON. LiDAR only, as in the paper; with --imu, Coastal-KISS and the water-plane mode also
+get the recording's SBG stream (gyro prediction, inertial velocity, the EKF's roll/pitch levelling the
+satellite view) as the daemon hands it over, stock KISS-ICP still none.
 """
 from __future__ import annotations
 
@@ -29,7 +31,7 @@ from companion.frames import rpy_from_rot
 from companion.eval.trajectory import Trajectory, write_tum
 from companion.lidar.coastal_kiss import get_estimator
 from companion.lidar.odometry import SharedOdometry
-from companion.replay import STAGES, ReplayResult, T_vehicle_lidar, interpolate_pose, run_estimators
+from companion.replay import STAGES, ReplayResult, T_vehicle_imu, T_vehicle_lidar, interpolate_pose, run_estimators
 
 ROOT = Path(__file__).resolve().parents[1]
 MODES = ("coastal-kiss", "water-plane", "odometry", "kiss-icp")
@@ -98,19 +100,21 @@ def error_trend(est: Trajectory, truth: Trajectory) -> dict:
             "last_third_rms_m": float(np.sqrt(np.mean(err[-n:] ** 2))), "max_m": float(err.max())}
 
 
-def bench_preset(preset: str, recordings: Path, duration_s: float | None, trajectories_dir: Path | None = None) -> dict:
+def bench_preset(preset: str, recordings: Path, duration_s: float | None, trajectories_dir: Path | None = None,
+                 imu: bool = False) -> dict:
     """One pass over the recording: Coastal-KISS, beside it the water-plane mode on the same odometry
-    (SharedOdometry) and that odometry composed onto the initial pose, and stock KISS-ICP."""
+    (SharedOdometry) and that odometry composed onto the initial pose, and stock KISS-ICP; with imu the
+    first two get the IMU stream."""
     from drivers.recording import open_recording
 
     rec = open_recording(ensure_recording(preset, recordings, duration_s))
-    T_vl = T_vehicle_lidar(rec)
-    full = get_estimator(CoastalKissConfig(mode="coastal-kiss"), rec.coastline_map(), T_vl)
-    water = get_estimator(CoastalKissConfig(mode="water-plane"), None, T_vl)
+    T_vl, T_vi = T_vehicle_lidar(rec), T_vehicle_imu(rec)
+    full = get_estimator(CoastalKissConfig(mode="coastal-kiss"), rec.coastline_map(), T_vl, T_vi)
+    water = get_estimator(CoastalKissConfig(mode="water-plane"), None, T_vl, T_vi)
     water.odometry = SharedOdometry(full.odometry)
     stock = get_estimator(CoastalKissConfig(mode="kiss-icp", odometry=LidarOdometryConfig(prediction_window=1)), None, T_vl)
     results = run_estimators(rec, {"coastal-kiss": full, "water-plane": water, "kiss-icp": stock}, duration_s,
-                             sys.stderr.isatty())
+                             sys.stderr.isatty(), {"coastal-kiss", "water-plane"} if imu else ())
     ck = results["coastal-kiss"]
     trajectories = {
         "coastal-kiss": ck.trajectory,
@@ -119,7 +123,7 @@ def bench_preset(preset: str, recordings: Path, duration_s: float | None, trajec
         "kiss-icp": results["kiss-icp"].trajectory,
     }
     row = {"recording": str(ensure_recording(preset, recordings, duration_s)),
-           "replayed_s": ck.span_s, "scans": len(ck.estimates), "wall_s": ck.wall_s}
+           "replayed_s": ck.span_s, "scans": len(ck.estimates), "wall_s": ck.wall_s, "imu": imu}
     for mode, traj in trajectories.items():
         if trajectories_dir is not None:
             trajectories_dir.mkdir(parents=True, exist_ok=True)
@@ -177,10 +181,11 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--out", type=Path, default=ROOT / "bench" / "results" / "lidar.json")
     parser.add_argument("--trajectories", type=Path, default=None,
                         help="also write each mode's trajectory as DIR/<preset>_<mode>.tum (for companion eval)")
+    parser.add_argument("--imu", action="store_true", help="Coastal-KISS and the water-plane mode get the IMU stream too")
     args = parser.parse_args(argv)
     results = {}
     for preset in args.presets:
-        results[preset] = bench_preset(preset, args.recordings, args.duration, args.trajectories)
+        results[preset] = bench_preset(preset, args.recordings, args.duration, args.trajectories, args.imu)
     print_tables(results)
     conditions = {"machine": platform.platform(), "cpus": os.cpu_count(), "python": platform.python_version(),
                   "note": "shared 2-core machine, other jobs running; timings are indicative",

@@ -241,6 +241,16 @@ class SmootherConfig(Section):
     relinearize_threshold: float = Field(0.01, gt=0)
 
 
+class VerticalReferenceConfig(Section):
+    """The IMU's own roll/pitch (SBG EKF attitude) levels the satellite view when it is fresh and valid.
+    A beach rises 1:10-1:15, so a tilt error d moves a first hit at range r by r d / slope (0.1 deg at
+    50 m: 1 m); the water plane measures the tilt of the wave-tilted water patch around the boat."""
+
+    enabled: bool = True
+    max_std_deg: float = Field(0.5, gt=0)  # a roll or pitch the unit reports less certain than this is not used
+    max_age_s: float = Field(0.1, gt=0)  # the samples around the scan's end must be this close to it
+
+
 class CoastalKissConfig(Section):
     """Coastal-KISS (companion/lidar): KISS-ICP odometry fused with water-plane and shoreline factors."""
 
@@ -273,6 +283,7 @@ class CoastalKissConfig(Section):
     # the error of rotating it with KISS-ICP's attitude) and bias random walk [m/s^2/sqrt(s)]
     velocity_filter_sigmas: tuple[float, float, float] = (0.5, 0.03, 0.005)
     water_plane: WaterPlaneConfig = WaterPlaneConfig()
+    vertical_reference: VerticalReferenceConfig = VerticalReferenceConfig()
     satellite_view: SatelliteViewConfig = SatelliteViewConfig()
     registration: ShoreRegistrationConfig = ShoreRegistrationConfig()
     odometry: LidarOdometryConfig = LidarOdometryConfig()

@@ -36,7 +36,7 @@ from companion.config import Config, ConfigError, load_config
 from companion.frames import GeodeticOrigin
 from companion.output.mavlink import MavlinkLink, MavlinkOutput, exchange
 from companion.output.propagate import PosePropagator
-from companion.types import ImuSample, LidarScan, PoseEstimate
+from companion.types import AttitudeSample, ImuSample, LidarScan, PoseEstimate, feed_inertial
 
 log = logging.getLogger("companion.daemon")
 
@@ -237,9 +237,7 @@ def run_job(estimator, job: str, args: tuple):
     if job == "initialize":
         return estimator.initialize(*args)
     imu, scan = args
-    if hasattr(estimator, "add_imu"):
-        for sample in imu:
-            estimator.add_imu(sample)
+    feed_inertial(estimator, imu)
     return estimator.add_scan(scan)
 
 
@@ -563,11 +561,12 @@ class Daemon:
         self.counters[kind] += 1
         if isinstance(m, ImuSample):
             self.propagator.add_imu(m)
+        if isinstance(m, (ImuSample, AttitudeSample)):  # the IMU's own attitude levels the satellite view
             for name in self.workers:
                 self._imu_pending[name].append(m)
         elif isinstance(m, LidarScan):
             self._on_scan(m)
-        # camera frames and the IMU's own attitude are counted; no estimator here consumes them yet
+        # camera frames are counted; no estimator here consumes them yet
 
     def _on_scan(self, scan: LidarScan) -> None:
         worker = self.workers.get(self.active)

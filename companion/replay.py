@@ -1,7 +1,8 @@
-"""`companion replay RECORDING --estimator coastal-kiss|kiss-icp|water-plane --out est.tum`.
+"""`companion replay RECORDING --estimator coastal-kiss|kiss-icp|water-plane --out est.tum [--imu]`.
 
 Runs the Coastal-KISS estimator offline over a recording read through the real parsers
-(drivers/recording.py, ouster-sdk for the pcap). The estimator is initialised from the recording's
+(drivers/recording.py, ouster-sdk for the pcap; with --imu also the sbgECom stream, whose samples up
+to each scan's last column reach the estimator before the scan, as the daemon hands them over). The estimator is initialised from the recording's
 first truth pose at the first scan (a real user gives the initial pose from GPS at the start). Writes
 the trajectory as TUM, a per-scan timing log `<out>.timing.csv` and a summary `<out>.summary.json`.
 """
@@ -22,7 +23,7 @@ from tqdm import tqdm
 from companion.config import CoastalKissConfig, load_config
 from companion.eval.trajectory import Trajectory, write_tum
 from companion.lidar.coastal_kiss import get_estimator
-from companion.types import PoseEstimate
+from companion.types import PoseEstimate, feed_inertial
 
 log = logging.getLogger(__name__)
 
@@ -59,24 +60,44 @@ def interpolate_pose(truth: Trajectory, t_s: float) -> np.ndarray:
 
 
 def replay(recording_dir, config: CoastalKissConfig, duration_s: float | None = None,
-           progress: bool = True) -> ReplayResult:
-    """Run one estimator mode over a recording (the first duration_s seconds of scans when given)."""
+           progress: bool = True, imu: bool = False) -> ReplayResult:
+    """Run one estimator mode over a recording (the first duration_s seconds of scans when given),
+    with the recording's IMU stream when imu is set."""
     from drivers.recording import open_recording  # imported here: `companion --help` works without it
 
     rec = open_recording(recording_dir)
     estimator = get_estimator(config, rec.coastline_map() if config.mode == "coastal-kiss" else None,
-                              T_vehicle_lidar(rec))
-    return run_estimators(rec, {config.mode: estimator}, duration_s, progress)[config.mode]
+                              T_vehicle_lidar(rec), T_vehicle_imu(rec))
+    return run_estimators(rec, {config.mode: estimator}, duration_s, progress,
+                          {config.mode} if imu else ())[config.mode]
 
 
 def T_vehicle_lidar(rec) -> np.ndarray:
     return np.asarray(rec.meta.streams.lidar.T_vehicle_sensor, dtype=float)
 
 
+def T_vehicle_imu(rec) -> np.ndarray | None:
+    imu = rec.meta.streams.imu
+    return None if imu is None else np.asarray(imu.T_vehicle_sensor, dtype=float)
+
+
+def scans_with_imu(rec, imu: bool):
+    """(scan, IMU samples up to its last column time) in order; no samples when imu is False."""
+    samples = iter(rec.imu_samples() if imu else ())
+    pending = next(samples, None)
+    for scan in rec.lidar_scans():
+        t_end_s, batch = float(scan.column_t_s[-1]), []
+        while pending is not None and pending.t_s <= t_end_s:
+            batch.append(pending)
+            pending = next(samples, None)
+        yield scan, batch
+
+
 def run_estimators(rec, estimators: dict, duration_s: float | None = None,
-                   progress: bool = True) -> dict[str, ReplayResult]:
+                   progress: bool = True, imu_for=()) -> dict[str, ReplayResult]:
     """Feed every scan of an open recording to each estimator in turn (dict order), all initialised
-    from the truth pose at the first scan; per-estimator results with per-scan timing rows."""
+    from the truth pose at the first scan, the estimators named in imu_for with the IMU stream too;
+    per-estimator results with per-scan timing rows."""
     truth = Trajectory(*rec.truth())
     estimates = {name: [] for name in estimators}
     rows = {name: [] for name in estimators}
@@ -84,7 +105,7 @@ def run_estimators(rec, estimators: dict, duration_s: float | None = None,
     total = rec.meta.duration_s if duration_s is None else min(duration_s, rec.meta.duration_s)
     bar = tqdm(total=round(total, 1), unit="s", disable=not progress, desc="+".join(estimators))
     wall0 = time.perf_counter()
-    for scan in rec.lidar_scans():
+    for scan, imu in scans_with_imu(rec, bool(imu_for)):
         if t_first is None:
             t_first, t_init = scan.t_s, float(scan.column_t_s[-1])
             for estimator in estimators.values():
@@ -92,6 +113,8 @@ def run_estimators(rec, estimators: dict, duration_s: float | None = None,
         if duration_s is not None and scan.t_s - t_first > duration_s:
             break
         for name, estimator in estimators.items():
+            if name in imu_for:
+                feed_inertial(estimator, imu)
             out = estimator.add_scan(scan)
             estimates[name].extend(out)
             wall, cpu = estimator.stats["timing_ms"], estimator.stats["cpu_ms"]
@@ -137,6 +160,8 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--out", type=Path, default=Path("est.tum"), help="TUM trajectory to write")
     parser.add_argument("--config", type=Path, default=None, help="config.yaml (estimator.coastal_kiss)")
     parser.add_argument("--duration", type=float, default=None, help="replay only the first N seconds")
+    parser.add_argument("--imu", action="store_true",
+                        help="feed the recording's IMU too (gyro prediction, inertial velocity, vertical reference)")
     parser.add_argument("--no-progress", action="store_true")
 
 
@@ -145,7 +170,7 @@ def run(args: argparse.Namespace) -> int:
     if not (args.recording / "recording.yaml").is_file():
         log.error("%s is not a recording directory (no recording.yaml)", args.recording)
         return 2
-    result = replay(args.recording, config, args.duration, progress=not args.no_progress)
+    result = replay(args.recording, config, args.duration, progress=not args.no_progress, imu=args.imu)
     if not result.estimates:
         log.error("no pose estimates: the recording has no usable LiDAR scans")
         return 1

@@ -95,3 +95,12 @@ class PoseEstimate:
     @property
     def position_map_m(self) -> np.ndarray:
         return self.T_map_vehicle[:3, 3]
+
+
+def feed_inertial(estimator, samples) -> None:
+    """Hand an estimator the IMU's samples it takes: ImuSample to add_imu, AttitudeSample to
+    add_attitude (an estimator without the method ignores them; MagSample is not used)."""
+    for sample in samples:
+        method = {ImuSample: "add_imu", AttitudeSample: "add_attitude"}.get(type(sample))
+        if method and hasattr(estimator, method):
+            getattr(estimator, method)(sample)

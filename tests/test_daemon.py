@@ -271,6 +271,13 @@ def test_crashed_source_task_is_restarted():
     assert daemon.counters["ImuSample"] > 200  # the second run delivered the data
 
 
+class _AttitudeCounting(TruthEstimator):
+    attitude_seen = 0
+
+    def add_attitude(self, sample) -> None:
+        self.attitude_seen += 1
+
+
 def test_replays_a_simulated_recording_through_the_output(tmp_path):
     """drivers.recording -> daemon (the simulated IMU drives the propagation) -> ODOMETRY on the truth."""
     from companion.daemon import replay_inputs
@@ -287,11 +294,12 @@ def test_replays_a_simulated_recording_through_the_output(tmp_path):
         init = config.mavlink.initial_pose
         init.source, init.lat_deg, init.lon_deg = "config", inp.origin.lat_deg, inp.origin.lon_deg
         init.heading_deg = 0.0
-        estimator = TruthEstimator(inp.truth)
+        estimator = _AttitudeCounting(inp.truth)
         daemon = Daemon(config, inp, estimator_factory=lambda name: estimator, notifier=SdNotify(""),
                         record_output=True)
         asyncio.run(asyncio.wait_for(daemon.run(), 30))
     assert rules.violations == {} and len(rules.samples) > 20
     assert daemon.counters["ImuSample"] > 400 and daemon.counters["LidarScan"] >= 25
+    assert estimator.attitude_seen > 100  # the EKF's own attitude reaches the estimator (50 Hz)
     errs = [np.linalg.norm(T[:2, 3] - inp.truth(t)[:2, 3]) for t, T, q in daemon.output_log if inp.truth(t) is not None]
     assert len(errs) > 20 and max(errs) < 0.3  # simulated IMU between exact 10 Hz estimates

@@ -122,6 +122,19 @@ def test_R_ned_frd_round_trip_and_vector_consistency(r):
     np.testing.assert_allclose(R_ned_frd @ F.flu_to_frd(v_flu), F.enu_to_ned(R_enu_flu @ v_flu), atol=1e-12)
 
 
+@given(rpy, rpy)
+def test_vehicle_attitude_from_a_mounted_imus_own_euler_angles(r_vehicle, r_mount):
+    """An IMU mounted at any R_vehicle_imu reports the NED Euler angles of its own FRD axes; turned
+    back, they give the vehicle's attitude (with the usual upright mount, R_FLU_FRD, the plain
+    FRD/FLU conversion)."""
+    R_enu_vehicle, R_vehicle_imu = rotation(r_vehicle), rotation(r_mount)
+    R_ned_imu = F.R_NED_ENU @ R_enu_vehicle @ R_vehicle_imu
+    euler = F.rpy_from_rot(R_ned_imu)
+    np.testing.assert_allclose(F.R_enu_vehicle_from_imu_euler(*euler, R_vehicle_imu), R_enu_vehicle, atol=1e-9)
+    np.testing.assert_allclose(F.R_enu_vehicle_from_imu_euler(*euler, F.R_FLU_FRD),
+                               F.R_enu_flu_from_R_ned_frd(R_ned_imu), atol=1e-9)
+
+
 @given(rpy)
 def test_heading_of_R_ned_frd_matches_yaw_conversion(r):
     roll, pitch, yaw = r

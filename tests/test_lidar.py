@@ -433,29 +433,27 @@ def test_short_replay_beats_kiss_icp_against_truth(short_recording):
     assert len(later) >= 15 and v_rms < 0.1
 
 
-def test_short_replay_with_the_imu_uses_it_for_rotation_and_velocity(short_recording):
-    """The daemon feeds the IMU (the recording's sbgECom stream) before each scan: the gyro predicts
-    KISS-ICP's rotation and the velocity is filtered with the accelerometer."""
+def test_short_replay_with_the_imu_uses_it_for_rotation_velocity_and_levelling(short_recording):
+    """The daemon feeds the IMU (the recording's sbgECom stream) before each scan, as the replay does:
+    the gyro predicts KISS-ICP's rotation, the velocity is filtered with the accelerometer and the
+    EKF's roll/pitch level every satellite view."""
     from companion.config import CoastalKissConfig
     from companion.eval.trajectory import Trajectory
     from companion.lidar.coastal_kiss import get_estimator
-    from companion.replay import T_vehicle_lidar, interpolate_pose
-    from companion.types import ImuSample
+    from companion.replay import T_vehicle_imu, T_vehicle_lidar, interpolate_pose, scans_with_imu
+    from companion.types import feed_inertial
     from drivers.recording import open_recording
 
     rec = open_recording(short_recording)
     truth = Trajectory(*rec.truth())
-    est = get_estimator(CoastalKissConfig(), rec.coastline_map(), T_vehicle_lidar(rec),
-                        np.asarray(rec.meta.streams.imu.T_vehicle_sensor, dtype=float))
-    imu = [m for m in rec.imu_samples() if isinstance(m, ImuSample)]
-    estimates, i = [], 0
-    for scan in rec.lidar_scans():
+    est = get_estimator(CoastalKissConfig(), rec.coastline_map(), T_vehicle_lidar(rec), T_vehicle_imu(rec))
+    estimates = []
+    for scan, imu in scans_with_imu(rec, True):
         t_end = float(scan.column_t_s[-1])
+        assert all(m.t_s <= t_end for m in imu)
         if not estimates:
             est.initialize(t_end, interpolate_pose(truth, t_end))
-        while i < len(imu) and imu[i].t_s <= t_end:
-            est.add_imu(imu[i])
-            i += 1
+        feed_inertial(est, imu)
         estimates.extend(est.add_scan(scan))
     later = [e for e in estimates if e.t_s > estimates[0].t_s + 1.0]
     truth_v = np.gradient(truth.T[:, :2, 3], truth.t_s, axis=0)
@@ -463,6 +461,8 @@ def test_short_replay_with_the_imu_uses_it_for_rotation_and_velocity(short_recor
     v_rms = np.sqrt(np.mean(np.sum((np.array([e.velocity_map_mps[:2] for e in later]) - ref_v) ** 2, axis=1)))
     assert est.stats["gyro_predictions"] >= 25 and est.stats["gyro_fallbacks"] == 0
     assert est.stats["velocity_imu"] >= 25 and est.stats["imu_rejected"] == 0
+    assert est.stats["attitude"] >= 140 and est.stats["attitude_rejected"] == 0  # 50 Hz EKF_EULER
+    assert est.stats["levelled_by_imu"] == est.stats["registrations"] >= 2
     # measured 0.09 m/s RMS from 1 s after the start (the filter starts at rest, 3 m/s sigma)
     assert len(later) >= 15 and v_rms < 0.15
 

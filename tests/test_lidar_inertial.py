@@ -1,10 +1,15 @@
-"""ImuHistory and the gyro-predicted KISS-ICP rotation."""
+"""ImuHistory and the gyro-predicted KISS-ICP rotation; the IMU attitude as the satellite view's vertical reference."""
 import numpy as np
 import pytest
 from scipy.spatial.transform import Rotation
 
+from companion.config import CoastalKissConfig, VerticalReferenceConfig
+from companion.frames import R_NED_ENU, T_from_xyz_rpy, rot_from_rpy, rpy_from_rot
+from companion.lidar.coastal_kiss import get_estimator
 from companion.lidar.inertial import ImuHistory
-from companion.types import ImuSample
+from companion.lidar.vertical import ATTITUDE_VALID, VerticalReference
+from companion.lidar.water_plane import WaterPlane
+from companion.types import AttitudeSample, ImuSample
 
 
 def _imu(t_s: float, gyro_frd_radps, accel_frd_mps2=(0.0, 0.0, -9.80665)) -> ImuSample:
@@ -105,3 +110,54 @@ def test_odometry_predicts_with_the_mean_velocity_of_the_last_sweeps():
     np.testing.assert_allclose(after_steps(4, 0.2)[3:], [0.4, 0.0, 0.0], atol=2e-3)
     assert after_steps(4, 0.1)[2] == pytest.approx(0.01, abs=1e-9)  # the rotation stays KISS-ICP's
     np.testing.assert_allclose(after_steps(1, 0.1)[3:], [0.3, 0.0, 0.0], atol=1e-3)
+
+
+# an SBG mounted upside down and turned 90 deg about z (yaw) on the vehicle: vehicle <- IMU axes
+R_VEHICLE_IMU = rot_from_rpy(np.pi, 0.0, np.pi / 2)
+
+
+def _attitude(t_s: float, roll_deg: float, pitch_deg: float, status: int = ATTITUDE_VALID | 2,
+              std_deg: float = 0.1) -> AttitudeSample:
+    """The EKF_EULER sample such a unit reports for the vehicle at roll/pitch (FLU/ENU), heading 30 deg."""
+    R_enu_vehicle = rot_from_rpy(np.radians(roll_deg), np.radians(pitch_deg), np.radians(60.0))
+    roll, pitch, yaw = rpy_from_rot(R_NED_ENU @ R_enu_vehicle @ R_VEHICLE_IMU)
+    return AttitudeSample(t_s, int(t_s * 1e6), roll, pitch, yaw, np.radians([std_deg, std_deg, 1.0]), status)
+
+
+def test_vertical_reference_gives_the_vehicles_roll_and_pitch_between_samples():
+    ref = VerticalReference(VerticalReferenceConfig(), T_from_xyz_rpy(0, 0, 0, *rpy_from_rot(R_VEHICLE_IMU)))
+    assert ref.add(_attitude(10.00, 2.0, -1.0)) and ref.add(_attitude(10.02, 3.0, -2.0))
+    roll, pitch = np.degrees(ref.roll_pitch_at(10.01))
+    assert roll == pytest.approx(2.5, abs=1e-6) and pitch == pytest.approx(-1.5, abs=1e-6)
+    assert np.degrees(ref.roll_pitch_at(10.09)) == pytest.approx([3.0, -2.0], abs=1e-6)  # the last, 70 ms on
+    assert ref.roll_pitch_at(10.2) is None and ref.roll_pitch_at(9.8) is None  # further than max_age_s
+
+
+def test_vertical_reference_drops_invalid_uncertain_nan_and_late_samples():
+    ref = VerticalReference(VerticalReferenceConfig(max_std_deg=0.5), None)
+    assert not ref.add(_attitude(1.0, 2.0, 0.0, status=2))  # attitude-valid flag clear (aligning)
+    assert not ref.add(_attitude(1.0, 2.0, 0.0, std_deg=2.0))
+    assert not ref.add(_attitude(1.0, float("nan"), 0.0))
+    assert ref.roll_pitch_at(1.0) is None
+    assert ref.add(_attitude(1.0, 2.0, 0.0)) and not ref.add(_attitude(0.99, 2.0, 0.0))
+
+
+def test_satellite_view_is_levelled_by_the_imu_where_its_attitude_is_fresh():
+    """With fresh IMU attitude the shoreline is levelled by its roll/pitch and the smoother's height,
+    not by the wave-tilted water plane; 0.2 s after the last sample, by the plane again; without
+    either, by the prediction."""
+    est = get_estimator(CoastalKissConfig(mode="water-plane"), None, np.eye(4),
+                        T_from_xyz_rpy(0, 0, 0, *rpy_from_rot(R_VEHICLE_IMU)))
+    for t in np.arange(0.0, 1.0, 0.02):
+        est.add_attitude(_attitude(t, 1.5, -0.5))
+    est.add_attitude(_attitude(1.0, 1.5, -0.5, status=2))
+    plane = WaterPlane(np.radians(0.8), np.radians(0.3), 1.2, np.eye(3), 100, 100, 0.05)
+    T_pred = T_from_xyz_rpy(3.0, 4.0, 1.5, np.radians(0.2), np.radians(0.1), 0.4)
+    level = est._level(0.95, plane, T_pred)
+    np.testing.assert_allclose([np.degrees(level[0]), np.degrees(level[1]), level[2]], [1.5, -0.5, 1.5], atol=1e-6)
+    assert est._level(1.2, plane, T_pred) == (plane.roll_rad, plane.pitch_rad, plane.height_m)
+    np.testing.assert_allclose(est._level(1.2, None, T_pred), (np.radians(0.2), np.radians(0.1), 1.5), atol=1e-9)
+    assert est.stats["attitude"] == 51 and est.stats["attitude_rejected"] == 1 and est.stats["levelled_by_imu"] == 1
+    off = get_estimator(CoastalKissConfig(mode="water-plane", vertical_reference={"enabled": False}), None, np.eye(4))
+    off.add_attitude(_attitude(0.95, 1.5, -0.5))
+    assert off._level(0.95, plane, T_pred) == (plane.roll_rad, plane.pitch_rad, plane.height_m)
