@@ -2,9 +2,10 @@
 
 Runs the Coastal-KISS estimator offline over a recording read through the real parsers
 (drivers/recording.py, ouster-sdk for the pcap; with --imu also the sbgECom stream, whose samples up
-to each scan's last column reach the estimator before the scan, as the daemon hands them over). The estimator is initialised from the recording's
-first truth pose at the first scan (a real user gives the initial pose from GPS at the start). Writes
-the trajectory as TUM, a per-scan timing log `<out>.timing.csv` and a summary `<out>.summary.json`.
+to each scan's last column reach the estimator before the scan, as the daemon hands them over). The
+estimator is initialised from the recording's first truth pose at the first scan (a real user gives
+the initial pose from GPS at the start). Writes the trajectory as TUM, a per-scan timing log
+`<out>.timing.csv` and a summary `<out>.summary.json`.
 """
 from __future__ import annotations
 
