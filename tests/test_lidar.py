@@ -3,6 +3,7 @@ recording where the simulator is available."""
 from __future__ import annotations
 
 import dataclasses
+import json
 
 import numpy as np
 import pytest
@@ -389,6 +390,11 @@ def test_replay_cli_writes_trajectory_and_timing_log(short_recording, tmp_path):
     timing = (tmp_path / "est.timing.csv").read_text().splitlines()
     assert len(est) >= 9 and len(timing) == len(est) + 1
     assert "water_plane_ms" in timing[0] and "odometry_ms" in timing[0]
+    assert json.loads((tmp_path / "est.summary.json").read_text())["stats"]["imu"] == 0  # LiDAR only
+    assert replay.run(parser.parse_args([str(short_recording), "--out", str(out), "--duration", "1.0",
+                                         "--no-progress", "--imu"])) == 0
+    stats = json.loads((tmp_path / "est.summary.json").read_text())["stats"]
+    assert stats["imu"] >= 190 and stats["attitude"] >= 45 and stats["levelled_by_imu"] == stats["registrations"] >= 1
 
 
 def test_short_replay_beats_kiss_icp_against_truth(short_recording):
