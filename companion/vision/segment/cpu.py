@@ -541,18 +541,15 @@ class CpuSegmenter(Segmenter):
         rng = np.random.default_rng(0)
         u = (cols - cols.mean()) / max(1.0, cols.std())
         samples = np.stack([rng.choice(len(cols), 3, replace=False) for _ in range(100)])
-        best, best_count = None, 0
-        for idx in samples:
-            if np.ptp(u[idx]) < 1e-6:
-                continue
-            coef = np.polyfit(u[idx], rows[cols][idx], 2)
-            count = int((np.abs(np.polyval(coef, u) - rows[cols]) < 3.0).sum())
-            if count > best_count:
-                best, best_count = coef, count
+        powers = np.stack([u**2, u, np.ones_like(u)])  # (3, n): quadratic coefficients, highest first
+        vander = powers.T[samples]  # (100, 3, 3): each sample's quadratic through its 3 points
+        ok = np.abs(np.linalg.det(vander)) > 1e-9
+        coefs = np.linalg.solve(vander[ok], rows[cols][samples[ok]][..., None])[..., 0]
+        counts = (np.abs(coefs @ powers - rows[cols]) < 3.0).sum(axis=1)
         all_cols = np.arange(len(rows))
-        if best is None or best_count < 0.3 * len(cols):
+        if not len(counts) or counts.max() < 0.3 * len(cols):
             return np.interp(all_cols, cols, median_filter(rows[cols], size=5, mode="nearest"))
-        inliers = np.abs(np.polyval(best, u) - rows[cols]) < 3.0
+        inliers = np.abs(coefs[int(np.argmax(counts))] @ powers - rows[cols]) < 3.0
         coef = np.polyfit(u[inliers], rows[cols][inliers], 2)
         curve = np.polyval(coef, (all_cols - cols.mean()) / max(1.0, cols.std()))
         return snap_to_edge(image_bgr, curve, horizon, radius=max(4, half // 2))
