@@ -106,10 +106,15 @@ class WaterPlaneEstimator:
         xyz = scan.xyz_lidar_m
         n_v = prior.normal_vehicle  # height above the plane = p_v . n_v + h, with p_v = R p_l + t
         R, t = self.T_vehicle_lidar[:3, :3], self.T_vehicle_lidar[:3, 3]
-        drop = mask & (xyz @ (R.T @ n_v) + (t @ n_v + prior.height_m) < -p.mirror_margin_m)
-        # whole-image arithmetic: cheaper than gathering the ~90k returns of a river scan
-        nearest_m2 = np.where(drop, xyz[..., 0] ** 2 + xyz[..., 1] ** 2, np.inf).min(axis=0)
-        drop[:, np.isfinite(nearest_m2) & (nearest_m2 > p.mirror_near_m**2)] = True
+        # whole-image arithmetic in the scan's own precision: cheaper than gathering the ~90k
+        # returns of a river scan, or than float64 (0.65 -> 0.3 ms per scan)
+        n_l = (R.T @ n_v).astype(xyz.dtype)
+        drop = mask & (xyz @ n_l < xyz.dtype.type(-p.mirror_margin_m - (t @ n_v + prior.height_m)))
+        if p.mirror_near_m > 0:
+            nearest_m2 = np.where(drop, xyz[..., 0] ** 2 + xyz[..., 1] ** 2, np.inf).min(axis=0)
+            drop[:, np.isfinite(nearest_m2) & (nearest_m2 > p.mirror_near_m**2)] = True
+        else:  # every column with an image goes
+            drop[:, drop.any(axis=0)] = True
         return drop
 
     def boundary_rows(self, valid: np.ndarray) -> np.ndarray:
