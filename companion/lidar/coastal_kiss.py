@@ -132,8 +132,9 @@ class CoastalKiss:
         estimate = self._estimate(t_s, T, cov, self._velocity_map(t_s, T_odom_vehicle, T[:3, :3]))
         estimate.diagnostics["T_map_vehicle_odometry"] = T_odometry  # KISS-ICP alone, same run
         if self._plane is not None:
-            mid_s = 0.5 * float(scan.column_t_s[0] + scan.column_t_s[-1])
-            estimate.diagnostics["water_plane"] = {"t_s": mid_s, "roll_rad": self._plane.roll_rad,
+            # the plane's time: the sweep's end once it is deskewed (from the second scan), else its middle
+            plane_s = t_s if self._step is not None else 0.5 * float(scan.column_t_s[0] + scan.column_t_s[-1])
+            estimate.diagnostics["water_plane"] = {"t_s": plane_s, "roll_rad": self._plane.roll_rad,
                                                    "pitch_rad": self._plane.pitch_rad, "height_m": self._plane.height_m}
         return [estimate]
 
@@ -180,13 +181,14 @@ class CoastalKiss:
         """The scan's plane, with the smoother's prediction as the mirror-rejection prior and gate."""
         roll, pitch, _ = rpy_from_rot(T_pred[:3, :3])
         prior = WaterPlane(roll, pitch, float(T_pred[2, 3]), np.eye(3), 0, 0, 0.0)
-        plane = self._gated(self.water_plane.estimate(scan, prior, returns), prior)
+        motion = self._motion_lidar()  # the plane at the end of the sweep, the time of its factor
+        plane = self._gated(self.water_plane.estimate(scan, prior, returns, motion), prior)
         if plane is not None:
             self._water_misses = 0
         else:
             self._water_misses += 1
             if self._water_misses >= self.config.water_reacquire_after:  # independent of the prediction
-                plane = self._plausible(self.water_plane.estimate(scan, None, returns))
+                plane = self._plausible(self.water_plane.estimate(scan, None, returns, motion))
                 self.stats["water_reacquired"] += int(plane is not None)
             if plane is None:
                 return None
@@ -197,14 +199,20 @@ class CoastalKiss:
         self.stats["water_fits"] += 1
         return plane
 
+    def _motion_lidar(self) -> tuple[np.ndarray, float] | None:
+        """The sensor's last odometry step (T_prev_curr_lidar, dt_s); None before the second scan."""
+        if self._step is None:
+            return None
+        T_lidar_vehicle = invert_T(self.T_vehicle_lidar)
+        return T_lidar_vehicle @ self._step[0] @ self.T_vehicle_lidar, self._step[1]
+
     def _deskewed_xyz(self, scan: LidarScan) -> np.ndarray:
         """The scan's points in the sensor frame at its last column, moved with the last odometry step."""
-        if self._step is None:
+        motion = self._motion_lidar()
+        if motion is None:
             return scan.xyz_lidar_m
-        T_lidar_vehicle = invert_T(self.T_vehicle_lidar)
-        T_prev_curr_lidar = T_lidar_vehicle @ self._step[0] @ self.T_vehicle_lidar
         with self._timed("satellite_view"):
-            return deskew_to_end(scan.xyz_lidar_m, scan.column_t_s, T_prev_curr_lidar, self._step[1])
+            return deskew_to_end(scan.xyz_lidar_m, scan.column_t_s, *motion)
 
     def _plausible(self, plane: WaterPlane | None) -> WaterPlane | None:
         """The plane if a boat could be so tilted and so high above the water, else None."""

@@ -23,6 +23,7 @@ from scipy.ndimage import median_filter
 
 from companion.config import WaterPlaneConfig
 from companion.frames import transform_points
+from companion.lidar.deskew import deskew_to_end
 from companion.types import LidarScan
 
 
@@ -62,10 +63,13 @@ class WaterPlaneEstimator:
         self._kernel = np.ones((3, 3), np.int16)
 
     def estimate(self, scan: LidarScan, prior: WaterPlane | None = None,
-                 returns: np.ndarray | None = None) -> WaterPlane | None:
+                 returns: np.ndarray | None = None, motion: tuple[np.ndarray, float] | None = None) -> WaterPlane | None:
         """The plane of this scan, or None when too few consistent water/shore returns are found.
 
-        returns: the scan's returns_mask() when the caller already has it. With a prior (the previous
+        returns: the scan's returns_mask() when the caller already has it. motion: the sensor's last
+        motion (T_prev_curr_lidar over dt_s): the boundary points are moved with it to the end of the
+        sweep, so the plane is the end-of-sweep plane (without it, a mixture of the columns' times:
+        the fused attitude lagged the truth by 75 ms, 0.3-0.4 deg std on kaneohe's chop). With a prior (the previous
         plane or the smoother's prediction), returns more than mirror_margin_m below it are specular
         mirror images of the shore off calm water and are skipped, so the bottom-up search stops at the
         first return near or above the surface; a column whose images lie far away is dropped whole
@@ -73,7 +77,7 @@ class WaterPlaneEstimator:
         mask = self.returns_mask(scan) if returns is None else returns.copy()
         if prior is not None:
             mask &= ~self.mirror_returns(scan, mask, prior)
-        candidates = self.boundary_points_vehicle(scan, mask)
+        candidates = self.boundary_points_vehicle(scan, mask, motion)
         p = self.params
         if len(candidates) < p.min_inliers:
             return None
@@ -127,11 +131,16 @@ class WaterPlaneEstimator:
         keep = any_valid & (np.abs(raw - smooth) <= self.params.max_boundary_jump_rows)
         return np.where(keep, raw, -1)
 
-    def boundary_points_vehicle(self, scan: LidarScan, mask: np.ndarray) -> np.ndarray:
-        """(N,3) vehicle-frame points of the filtered first-return boundary of a returns mask."""
+    def boundary_points_vehicle(self, scan: LidarScan, mask: np.ndarray,
+                                motion: tuple[np.ndarray, float] | None = None) -> np.ndarray:
+        """(N,3) vehicle-frame points of the filtered first-return boundary of a returns mask, at the
+        end of the sweep when the sensor's motion (T_prev_curr_lidar, dt_s) is given."""
         rows = self.boundary_rows(mask)
         cols = np.flatnonzero(rows >= 0)
         xyz_l = scan.xyz_lidar_m[rows[cols], cols].astype(float)
+        if motion is not None:
+            t_col = np.asarray(scan.column_t_s, dtype=float)
+            xyz_l = deskew_to_end(xyz_l[None], t_col[cols], *motion, end_s=float(t_col[-1]))[0]
         return transform_points(self.T_vehicle_lidar, xyz_l)
 
     def _ransac(self, pts: np.ndarray) -> tuple[np.ndarray, float] | None:
