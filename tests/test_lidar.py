@@ -35,6 +35,30 @@ def test_water_plane_recovers_roll_pitch_heave(water_plane, roll_deg, pitch_deg,
     assert plane.cov_3x3.shape == (3, 3) and np.all(np.linalg.eigvalsh(plane.cov_3x3) > 0)
 
 
+def test_water_plane_of_a_rolling_sweep_is_the_plane_at_its_end(water_plane):
+    """A boat rolling at 10 deg/s turns 1 deg during the 0.1 s sweep. Moved to the sweep's end with
+    that motion, the boundary points give the end-of-sweep roll (the time of the plane's factor and of
+    the deskewed satellite view); without it the plane is the columns' mixture (measured 0.91 deg
+    behind)."""
+    from companion.frames import T_from_xyz_rpy, invert_T
+
+    rate_rad_s, roll_end_rad, blocks = np.radians(10.0), np.radians(2.0), 32
+    base = make_scan(roll_end_rad, 0.0, 0.1, CURVED, seed=5)
+    xyz, rng_m, width = base.xyz_lidar_m.copy(), base.range_m.copy(), base.xyz_lidar_m.shape[1]
+    for b in range(blocks):  # each block of columns seen at the roll of its own capture time
+        cols = slice(b * width // blocks, (b + 1) * width // blocks)
+        age_s = base.column_t_s[-1] - base.column_t_s[cols].mean()
+        part = make_scan(roll_end_rad - rate_rad_s * age_s, 0.0, 0.1, CURVED, seed=5)
+        xyz[:, cols], rng_m[:, cols] = part.xyz_lidar_m[:, cols], part.range_m[:, cols]
+    scan = dataclasses.replace(base, xyz_lidar_m=xyz, range_m=rng_m)
+    dt_s = 0.1
+    T_prev_curr_lidar = invert_T(T_VEHICLE_LIDAR) @ T_from_xyz_rpy(0, 0, 0, rate_rad_s * dt_s, 0, 0) @ T_VEHICLE_LIDAR
+    at_end = water_plane.estimate(scan, motion=(T_prev_curr_lidar, dt_s))
+    mixed = water_plane.estimate(scan)
+    assert abs(np.degrees(at_end.roll_rad - roll_end_rad)) < 0.1
+    assert np.degrees(roll_end_rad - mixed.roll_rad) > 0.5
+
+
 def test_water_plane_is_deterministic(water_plane):
     scan = make_scan(0.05, -0.02, 0.1, CURVED, seed=3)
     a, b = water_plane.estimate(scan), water_plane.estimate(scan)
