@@ -97,10 +97,13 @@ class PoseEstimate:
         return self.T_map_vehicle[:3, 3]
 
 
+_INERTIAL_METHODS = {ImuSample: "add_imu", AttitudeSample: "add_attitude"}
+
+
 def feed_inertial(estimator, samples) -> None:
     """Hand an estimator the IMU's samples it takes: ImuSample to add_imu, AttitudeSample to
     add_attitude (an estimator without the method ignores them; MagSample is not used)."""
     for sample in samples:
-        method = {ImuSample: "add_imu", AttitudeSample: "add_attitude"}.get(type(sample))
+        method = _INERTIAL_METHODS.get(type(sample))
         if method and hasattr(estimator, method):
             getattr(estimator, method)(sample)

@@ -69,11 +69,11 @@ class WaterPlaneEstimator:
         returns: the scan's returns_mask() when the caller already has it. motion: the sensor's last
         motion (T_prev_curr_lidar over dt_s): the boundary points are moved with it to the end of the
         sweep, so the plane is the end-of-sweep plane (without it, a mixture of the columns' times:
-        the fused attitude lagged the truth by 75 ms, 0.3-0.4 deg std on kaneohe's chop). With a prior (the previous
-        plane or the smoother's prediction), returns more than mirror_margin_m below it are specular
-        mirror images of the shore off calm water and are skipped, so the bottom-up search stops at the
-        first return near or above the surface; a column whose images lie far away is dropped whole
-        (see mirror_returns)."""
+        the fused attitude lagged the truth by 75 ms, 0.3-0.4 deg std on kaneohe's chop). With a
+        prior (the previous plane or the smoother's prediction), returns more than mirror_margin_m
+        below it are specular mirror images of the shore off calm water and are skipped, so the
+        bottom-up search stops at the first return near or above the surface; a column whose images
+        lie far away is dropped whole (see mirror_returns)."""
         mask = self.returns_mask(scan) if returns is None else returns.copy()
         if prior is not None:
             mask &= ~self.mirror_returns(scan, mask, prior)
@@ -111,7 +111,7 @@ class WaterPlaneEstimator:
         n_v = prior.normal_vehicle  # height above the plane = p_v . n_v + h, with p_v = R p_l + t
         R, t = self.T_vehicle_lidar[:3, :3], self.T_vehicle_lidar[:3, 3]
         # whole-image arithmetic in the scan's own precision: cheaper than gathering the ~90k
-        # returns of a river scan, or than float64 (0.65 -> 0.3 ms per scan)
+        # returns of a river scan, or than float64 (0.65 -> 0.24 ms per kaneohe scan)
         n_l = (R.T @ n_v).astype(xyz.dtype)
         drop = mask & (xyz @ n_l < xyz.dtype.type(-p.mirror_margin_m - (t @ n_v + prior.height_m)))
         if p.mirror_near_m > 0:
