@@ -57,6 +57,8 @@ estimator:
     level_sigmas: [0.05, 0.05, 0.5]  # roll, pitch [rad], z [m] of a registration without a water plane
     vertical_reference:        # the IMU's own roll/pitch (SBG EKF) levels the satellite view (beaches: 0.1 deg = 1 m at 50 m)
       enabled: true
+    water_plane:
+      half_step_correction: true  # first returns lowered by half their beam step (a shore on one side tilted the plane 0.13 deg)
     satellite_view:
       wake_rear_radius_m: 25.0 # returns closer than this astern are wake, not shore
       ramp_max_shift_m: 12.0   # a first hit on a flat beach moves down its ramp to the waterline (0: off)

@@ -163,6 +163,7 @@ class WaterPlaneConfig(Section):
     gauss_newton_iterations: int = Field(3, ge=0)
     surface_sigma_m: float = Field(0.05, gt=0)  # water-surface / range noise of one boundary point
     beam_step_deg: float = Field(0.354, gt=0)  # elevation step between beams (OS1-128: 45 deg / 127)
+    half_step_correction: bool = True  # lower each first return by half its step to the beam above
 
 
 class SatelliteViewConfig(Section):
@@ -196,6 +197,11 @@ class ShoreRegistrationConfig(Section):
     sigma_floor_m: float = Field(0.35, ge=0)  # 1 m map cells: residuals below this are quantisation, not precision
     degenerate_ratio: float = Field(1e-3, gt=0, lt=1)  # min/max information eigenvalue (scaled to metres) below: degenerate
     max_step_m: float = Field(10.0, gt=0)  # a total correction beyond this from the prior is rejected
+    # the shoreline's errors (levelling, surf, beach height) are correlated along the shore and do not
+    # average down with the number of rays (50-120): the covariance counts at most this many points.
+    # 5 makes kaneohe's registrations consistent (150-450 s: median NEES 2.5, chi2(3) 2.4; 5.6 with
+    # every ray); makalii's surf beach is still over-confident (20)
+    independent_points: int = Field(5, ge=1)
 
 
 class LidarOdometryConfig(Section):

@@ -59,6 +59,21 @@ def test_water_plane_of_a_rolling_sweep_is_the_plane_at_its_end(water_plane):
     assert np.degrees(roll_end_rad - mixed.roll_rad) > 0.5
 
 
+def test_water_plane_is_not_tilted_towards_a_shore_on_one_side():
+    """A shore 40 m to port only: its first returns sit up to a beam step (0.25 m there) above the
+    waterline, all on one side, and tilt the plane (measured 0.25 deg). Lowered by half the step to
+    the beam above, they give the roll within 0.06 deg (measured 0.05)."""
+    shore = [((-150.0, 40.0), (150.0, 40.0), 10.0)]
+    scans = [make_scan(0.0, 0.0, 0.0, shore, seed=s, noise_m=0.005) for s in range(3)]
+    for corrected, tol_deg in ((True, 0.06), (False, None)):
+        est = WaterPlaneEstimator(WaterPlaneConfig(half_step_correction=corrected), T_VEHICLE_LIDAR)
+        roll_deg = np.mean([np.degrees(est.estimate(scan).roll_rad) for scan in scans])
+        if tol_deg is None:
+            assert abs(roll_deg) > 0.2  # the bias this corrects
+        else:
+            assert abs(roll_deg) < tol_deg
+
+
 def test_water_plane_is_deterministic(water_plane):
     scan = make_scan(0.05, -0.02, 0.1, CURVED, seed=3)
     a, b = water_plane.estimate(scan), water_plane.estimate(scan)
@@ -155,6 +170,19 @@ def test_registration_recovers_offset_on_curved_shore():
     assert reg.accepted and not reg.degenerate
     assert np.hypot(reg.xy_yaw[0] - 3.0, reg.xy_yaw[1] - 2.0) < 0.3
     assert abs(np.degrees(reg.xy_yaw[2]) - 3.0) < 0.5
+
+
+def test_registration_covariance_does_not_shrink_with_the_ray_count():
+    """The same shore seen by every ray or by every other ray: the shoreline's errors are correlated
+    along the shore, so half the rays must not report twice the certainty (they do when every ray
+    counts as independent)."""
+    shore, _ = _register(CURVED, 3.0, 2.0, np.radians(3.0))
+    assert len(shore) > 100
+    for independent, ratio in ((5, (0.8, 1.25)), (1_000_000, (1.6, 2.5))):
+        matcher = CoastlineMatcher(ShoreRegistrationConfig(independent_points=independent), raster_coastline_points(CURVED))
+        every, other = (matcher.register(pts, np.zeros(3)) for pts in (shore, shore[::2]))
+        got = np.trace(other.cov_3x3[:2, :2]) / np.trace(every.cov_3x3[:2, :2])
+        assert ratio[0] < got < ratio[1], (independent, got)
 
 
 def test_registration_reports_degeneracy_on_straight_shore():

@@ -7,7 +7,8 @@ Modes (CoastalKissConfig.mode):
   registration form one full SE(3) pose factor (it replaces that scan's water factor).
 
 The satellite view is levelled by the IMU's own roll/pitch (vertical_reference) where its attitude
-samples arrive, with the smoother's height; otherwise by the scan's water plane, or the prediction.
+samples arrive, otherwise by the scan's water plane's or the prediction's, always at the smoother's
+height.
 
 Poses are stamped at the end of each sweep (the shoreline input is deskewed to it). Heights are above
 the local water surface, taken as map z = 0 (mean water level; tide is not modelled).
@@ -236,16 +237,20 @@ class CoastalKiss:
 
     def _level(self, t_s: float, plane: WaterPlane | None, T_pred: np.ndarray) -> tuple[float, float, float]:
         """Roll, pitch [rad] and height [m] that level the satellite view at t_s: the IMU's roll/pitch
-        with the smoother's height where the IMU has them (the fused height is steadier than one
-        plane's: 0.15 vs 0.27 m RMS on makalii), else the scan's water plane, else the prediction."""
+        where the IMU has them, else the scan's water plane's, else the prediction's; the height is
+        always the smoother's. On a 1:12 beach a height error moves the shoreline 12 times as far,
+        and the fused height is steadier than one plane's (makalii 600-700 s: 0.14 vs 0.23 m RMS;
+        600-900 s T_xy 2.28 -> 1.63 m). The prediction's roll/pitch are not: its KISS-ICP rotations
+        jitter (kaneohe 150-450 s: 0.39 -> 1.25 m)."""
+        height_m = float(T_pred[2, 3])
         roll_pitch = self.vertical.roll_pitch_at(t_s) if self.config.vertical_reference.enabled else None
         if roll_pitch is not None:
             self.stats["levelled_by_imu"] += 1
-            return (*roll_pitch, float(T_pred[2, 3]))
+            return (*roll_pitch, height_m)
         if plane is not None:
-            return plane.roll_rad, plane.pitch_rad, plane.height_m
+            return plane.roll_rad, plane.pitch_rad, height_m
         roll, pitch, _ = rpy_from_rot(T_pred[:3, :3])
-        return roll, pitch, float(T_pred[2, 3])
+        return roll, pitch, height_m
 
     def _register(self, xyz_lidar_m: np.ndarray, level: tuple[float, float, float], T_pred: np.ndarray) -> Registration | None:
         """Shoreline registration of the scan's (opened) returns, levelled by (roll, pitch, height)."""

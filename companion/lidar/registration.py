@@ -4,7 +4,9 @@ Point-to-line ICP against the map's coastline cells (normals from the local prin
 points), correspondences by scipy cKDTree within a shrinking gate, Cauchy-weighted Gauss-Newton. The
 result carries a covariance sigma^2 (J^T W J)^-1 from the final residuals, so a straight shore (no
 information along it) comes out with a large along-shore variance; the eigenvalues of the 3x3
-information matrix give the degeneracy verdict.
+information matrix give the degeneracy verdict. The shoreline's errors are correlated along the shore
+(levelling, surf, the beach's height), so the covariance counts at most `independent_points`
+points, not every ray's: it is scaled by n / independent_points.
 """
 from __future__ import annotations
 
@@ -92,7 +94,8 @@ class CoastlineMatcher:
         S = np.diag([1.0, 1.0, 1.0 / max(lever_m, 1.0)])
         eig_scaled = np.linalg.eigvalsh(S @ H @ S)
         degenerate = bool(eig_scaled[0] < p.degenerate_ratio * eig_scaled[-1])
-        cov = sigma2 * _safe_inverse(H, eig_floor=1e-9 * max(eig_scaled[-1], 1e-12))
+        correlated = max(float(w.sum()) / p.independent_points, 1.0)
+        cov = correlated * sigma2 * _safe_inverse(H, eig_floor=1e-9 * max(eig_scaled[-1], 1e-12))
         step = float(np.hypot(*(x[:2] - prior[:2])))
         reason = ""
         if fitness < p.min_fitness:

@@ -141,7 +141,26 @@ class WaterPlaneEstimator:
         if motion is not None:
             t_col = np.asarray(scan.column_t_s, dtype=float)
             xyz_l = deskew_to_end(xyz_l[None], t_col[cols], *motion, end_s=float(t_col[-1]))[0]
-        return transform_points(self.T_vehicle_lidar, xyz_l)
+        pts = transform_points(self.T_vehicle_lidar, xyz_l)
+        if self.params.half_step_correction:
+            pts[:, 2] -= self._half_step_m(scan, mask, rows[cols], cols, pts)
+        return pts
+
+    def _half_step_m(self, scan: LidarScan, mask: np.ndarray, rows: np.ndarray, cols: np.ndarray,
+                     pts_vehicle: np.ndarray) -> np.ndarray:
+        """(N,) expected height [m] of each first return above the surface crossing below it.
+
+        The beam under a first return passed over water, so the crossing lies between the two beams'
+        hits, on average half a step below the return. On a shore that step is the rise to the next
+        beam's return in the column (a beach's first hits sat 0.10-0.15 m above the water at 30-80 m
+        on kaneohe, and tilted the plane towards the shore by 0.13 deg); it is at most one beam step
+        r * beam_step, and nothing where the beam above has no return (water)."""
+        above = np.maximum(rows - 1, 0)
+        ok = (rows > 0) & mask[above, cols]
+        up_v = transform_points(self.T_vehicle_lidar, scan.xyz_lidar_m[above, cols].astype(float))
+        step_max = np.hypot(pts_vehicle[:, 0], pts_vehicle[:, 1]) * np.radians(self.params.beam_step_deg)
+        rise = np.clip(up_v[:, 2] - pts_vehicle[:, 2], 0.0, step_max)
+        return np.where(ok, 0.5 * rise, 0.0)
 
     def _ransac(self, pts: np.ndarray) -> tuple[np.ndarray, float] | None:
         """Best (unit up normal, height) of random 3-point planes; a fixed seed makes it repeatable."""
