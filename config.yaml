@@ -56,7 +56,7 @@ estimator:
       prediction_window: 10    # sweeps whose mean velocity predicts the next (1 = stock KISS-ICP's last step)
     level_sigmas: [0.05, 0.05, 0.5]  # roll, pitch [rad], z [m] of a registration without a water plane
     vertical_reference:        # the IMU's own roll/pitch (SBG EKF) levels the satellite view (beaches: 0.1 deg = 1 m at 50 m)
-      enabled: true
+      enabled: false           # true in a long swell (makalii 1.20 -> 1.06 m); in chop the water plane levels better (kaneohe 0.45 vs 0.92 m)
     water_plane:
       half_step_correction: true  # first returns lowered by half their beam step (a shore on one side tilted the plane 0.13 deg)
     satellite_view:

@@ -250,9 +250,12 @@ class SmootherConfig(Section):
 class VerticalReferenceConfig(Section):
     """The IMU's own roll/pitch (SBG EKF attitude) levels the satellite view when it is fresh and valid.
     A beach rises 1:10-1:15, so a tilt error d moves a first hit at range r by r d / slope (0.1 deg at
-    50 m: 1 m); the water plane measures the tilt of the wave-tilted water patch around the boat."""
+    50 m: 1 m); the water plane measures the tilt of the wave-tilted water patch around the boat.
+    Off by default: since the plane's first returns are lowered by half their beam step, the plane
+    levels better in chop (kaneohe, IMU fed, full mission: 0.92 m T_xy with the EKF's attitude vs
+    0.45 m LiDAR only); on in a long swell, where waves tilt the plane (makalii: 1.06 vs 1.20 m)."""
 
-    enabled: bool = True
+    enabled: bool = False
     max_std_deg: float = Field(0.5, gt=0)  # a roll or pitch the unit reports less certain than this is not used
     max_age_s: float = Field(0.1, gt=0)  # the samples around the scan's end must be this close to it
 

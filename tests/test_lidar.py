@@ -446,7 +446,8 @@ def test_replay_cli_writes_trajectory_and_timing_log(short_recording, tmp_path):
     assert replay.run(parser.parse_args([str(short_recording), "--out", str(out), "--duration", "1.0",
                                          "--no-progress", "--imu"])) == 0
     stats = json.loads((tmp_path / "est.summary.json").read_text())["stats"]
-    assert stats["imu"] >= 190 and stats["attitude"] >= 45 and stats["levelled_by_imu"] == stats["registrations"] >= 1
+    assert stats["imu"] >= 190 and stats["attitude"] >= 45  # the EKF's attitude arrives ...
+    assert stats["levelled_by_imu"] == 0 and stats["registrations"] >= 1  # ... but levels only when enabled
 
 
 def test_short_replay_beats_kiss_icp_against_truth(short_recording):
@@ -504,7 +505,8 @@ def test_short_replay_with_the_imu_uses_it_for_rotation_velocity_and_levelling(s
 
     rec = open_recording(short_recording)
     truth = Trajectory(*rec.truth())
-    est = get_estimator(CoastalKissConfig(), rec.coastline_map(), T_vehicle_lidar(rec), T_vehicle_imu(rec))
+    config = CoastalKissConfig(vertical_reference={"enabled": True})
+    est = get_estimator(config, rec.coastline_map(), T_vehicle_lidar(rec), T_vehicle_imu(rec))
     estimates = []
     for scan, imu in scans_with_imu(rec, True):
         t_end = float(scan.column_t_s[-1])

@@ -146,7 +146,7 @@ def test_satellite_view_is_levelled_by_the_imu_where_its_attitude_is_fresh():
     """With fresh IMU attitude the shoreline is levelled by its roll/pitch, not by the wave-tilted
     water plane; 0.2 s after the last sample, by the plane again; without either, by the prediction.
     The height is always the smoother's."""
-    est = get_estimator(CoastalKissConfig(mode="water-plane"), None, np.eye(4),
+    est = get_estimator(CoastalKissConfig(mode="water-plane", vertical_reference={"enabled": True}), None, np.eye(4),
                         T_from_xyz_rpy(0, 0, 0, *rpy_from_rot(R_VEHICLE_IMU)))
     for t in np.arange(0.0, 1.0, 0.02):
         est.add_attitude(_attitude(t, 1.5, -0.5))
@@ -158,6 +158,6 @@ def test_satellite_view_is_levelled_by_the_imu_where_its_attitude_is_fresh():
     assert est._level(1.2, plane, T_pred) == (plane.roll_rad, plane.pitch_rad, 1.5)
     np.testing.assert_allclose(est._level(1.2, None, T_pred), (np.radians(0.2), np.radians(0.1), 1.5), atol=1e-9)
     assert est.stats["attitude"] == 51 and est.stats["attitude_rejected"] == 1 and est.stats["levelled_by_imu"] == 1
-    off = get_estimator(CoastalKissConfig(mode="water-plane", vertical_reference={"enabled": False}), None, np.eye(4))
+    off = get_estimator(CoastalKissConfig(mode="water-plane"), None, np.eye(4))  # off by default
     off.add_attitude(_attitude(0.95, 1.5, -0.5))
     assert off._level(0.95, plane, T_pred) == (plane.roll_rad, plane.pitch_rad, 1.5)
