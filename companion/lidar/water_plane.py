@@ -138,16 +138,15 @@ class WaterPlaneEstimator:
         rows = self.boundary_rows(mask)
         cols = np.flatnonzero(rows >= 0)
         xyz_l = scan.xyz_lidar_m[rows[cols], cols].astype(float)
+        lowered_m = self._half_step_m(scan, mask, rows[cols], cols) if self.params.half_step_correction else 0.0
         if motion is not None:
             t_col = np.asarray(scan.column_t_s, dtype=float)
             xyz_l = deskew_to_end(xyz_l[None], t_col[cols], *motion, end_s=float(t_col[-1]))[0]
         pts = transform_points(self.T_vehicle_lidar, xyz_l)
-        if self.params.half_step_correction:
-            pts[:, 2] -= self._half_step_m(scan, mask, rows[cols], cols, pts)
+        pts[:, 2] -= lowered_m
         return pts
 
-    def _half_step_m(self, scan: LidarScan, mask: np.ndarray, rows: np.ndarray, cols: np.ndarray,
-                     pts_vehicle: np.ndarray) -> np.ndarray:
+    def _half_step_m(self, scan: LidarScan, mask: np.ndarray, rows: np.ndarray, cols: np.ndarray) -> np.ndarray:
         """(N,) expected height [m] of each first return above the surface crossing below it.
 
         The beam under a first return passed over water, so the crossing lies between the two beams'
@@ -157,9 +156,10 @@ class WaterPlaneEstimator:
         r * beam_step, and nothing where the beam above has no return (water)."""
         above = np.maximum(rows - 1, 0)
         ok = (rows > 0) & mask[above, cols]
-        up_v = transform_points(self.T_vehicle_lidar, scan.xyz_lidar_m[above, cols].astype(float))
-        step_max = np.hypot(pts_vehicle[:, 0], pts_vehicle[:, 1]) * np.radians(self.params.beam_step_deg)
-        rise = np.clip(up_v[:, 2] - pts_vehicle[:, 2], 0.0, step_max)
+        # both returns of a column share its capture time: the rise needs no deskew
+        first_v, up_v = (transform_points(self.T_vehicle_lidar, scan.xyz_lidar_m[r, cols].astype(float)) for r in (rows, above))
+        step_max = np.hypot(first_v[:, 0], first_v[:, 1]) * np.radians(self.params.beam_step_deg)
+        rise = np.clip(up_v[:, 2] - first_v[:, 2], 0.0, step_max)
         return np.where(ok, 0.5 * rise, 0.0)
 
     def _ransac(self, pts: np.ndarray) -> tuple[np.ndarray, float] | None:
