@@ -65,13 +65,13 @@ def test_water_plane_is_not_tilted_towards_a_shore_on_one_side():
     the beam above, they give the roll within 0.06 deg (measured 0.05)."""
     shore = [((-150.0, 40.0), (150.0, 40.0), 10.0)]
     scans = [make_scan(0.0, 0.0, 0.0, shore, seed=s, noise_m=0.005) for s in range(3)]
-    for corrected, tol_deg in ((True, 0.06), (False, None)):
+
+    def mean_roll_deg(corrected: bool) -> float:
         est = WaterPlaneEstimator(WaterPlaneConfig(half_step_correction=corrected), T_VEHICLE_LIDAR)
-        roll_deg = np.mean([np.degrees(est.estimate(scan).roll_rad) for scan in scans])
-        if tol_deg is None:
-            assert abs(roll_deg) > 0.2  # the bias this corrects
-        else:
-            assert abs(roll_deg) < tol_deg
+        return float(np.mean([np.degrees(est.estimate(scan).roll_rad) for scan in scans]))
+
+    assert abs(mean_roll_deg(False)) > 0.2  # the bias this corrects
+    assert abs(mean_roll_deg(True)) < 0.06
 
 
 def test_water_plane_is_deterministic(water_plane):

@@ -138,7 +138,7 @@ class WaterPlaneEstimator:
         rows = self.boundary_rows(mask)
         cols = np.flatnonzero(rows >= 0)
         xyz_l = scan.xyz_lidar_m[rows[cols], cols].astype(float)
-        lowered_m = self._half_step_m(scan, mask, rows[cols], cols) if self.params.half_step_correction else 0.0
+        lowered_m = self._half_step_m(scan, mask, rows[cols], cols, xyz_l) if self.params.half_step_correction else 0.0
         if motion is not None:
             t_col = np.asarray(scan.column_t_s, dtype=float)
             xyz_l = deskew_to_end(xyz_l[None], t_col[cols], *motion, end_s=float(t_col[-1]))[0]
@@ -146,18 +146,21 @@ class WaterPlaneEstimator:
         pts[:, 2] -= lowered_m
         return pts
 
-    def _half_step_m(self, scan: LidarScan, mask: np.ndarray, rows: np.ndarray, cols: np.ndarray) -> np.ndarray:
+    def _half_step_m(self, scan: LidarScan, mask: np.ndarray, rows: np.ndarray, cols: np.ndarray,
+                     first_l: np.ndarray) -> np.ndarray:
         """(N,) expected height [m] of each first return above the surface crossing below it.
 
         The beam under a first return passed over water, so the crossing lies between the two beams'
         hits, on average half a step below the return. On a shore that step is the rise to the next
         beam's return in the column (a beach's first hits sat 0.10-0.15 m above the water at 30-80 m
         on kaneohe, and tilted the plane towards the shore by 0.13 deg); it is at most one beam step
-        r * beam_step, and nothing where the beam above has no return (water)."""
+        r * beam_step, and nothing where the beam above has no return (water). first_l: the first
+        returns (N,3) in the sensor frame as captured; both returns of a column share its capture
+        time, so the rise needs no deskew."""
         above = np.maximum(rows - 1, 0)
         ok = (rows > 0) & mask[above, cols]
-        # both returns of a column share its capture time: the rise needs no deskew
-        first_v, up_v = (transform_points(self.T_vehicle_lidar, scan.xyz_lidar_m[r, cols].astype(float)) for r in (rows, above))
+        first_v = transform_points(self.T_vehicle_lidar, first_l)
+        up_v = transform_points(self.T_vehicle_lidar, scan.xyz_lidar_m[above, cols].astype(float))
         step_max = np.hypot(first_v[:, 0], first_v[:, 1]) * np.radians(self.params.beam_step_deg)
         rise = np.clip(up_v[:, 2] - first_v[:, 2], 0.0, step_max)
         return np.where(ok, 0.5 * rise, 0.0)
