@@ -9,27 +9,22 @@ import pytest
 import yaml
 
 from companion.frames import T_from_xyz_rpy, invert_T
+from companion.sim import camera as sim_camera
 from companion.sim.camera import (
     BACKGROUND, EARTH_RADIUS_M, LAND, SKY, WATER, Box, CameraRig, PinholeRadtan, SimCamera,
     default_cameras, get_cameras, get_render_style, horizon_dip_rad, horizon_pixels, record_cameras,
 )
 from companion.config import Extrinsics
+from companion.sim.config import SeaState, WaveConfig
+from companion.sim.world import WaveField
 
 
-class SineWaves:
-    """A small deterministic wave field with the World.waves interface."""
-
-    hs_m = 0.8
-
-    def eta_m(self, xy, t_s):
-        xy = np.asarray(xy, float)
-        out = np.zeros(len(xy))
-        for k, (amp, length, heading) in enumerate([(0.25, 35.0, 0.3), (0.12, 14.0, 1.1), (0.05, 5.0, -0.8)]):
-            kw = 2 * np.pi / length
-            omega = np.sqrt(9.81 * kw)
-            along = np.cos(heading) * xy[:, 0] + np.sin(heading) * xy[:, 1]
-            out += amp * np.sin(kw * along - omega * t_s + k)
-        return out
+def sine_waves() -> WaveField:
+    """A small deterministic wave field: three crests of 35, 14 and 5 m (0.25, 0.12, 0.05 m high)."""
+    amp, length, heading = np.array([0.25, 0.12, 0.05]), np.array([35.0, 14.0, 5.0]), np.array([0.3, 1.1, -0.8])
+    k = 2 * np.pi / length
+    k_xy = np.stack([k * np.cos(heading), k * np.sin(heading)], axis=1)
+    return WaveField(amp, k_xy, np.sqrt(9.81 * k), np.arange(3.0) - np.pi / 2)
 
 
 def make_world(ground_fn, canopy_fn=None, x0=-300.0, y1=300.0, size=(600, 600), res=1.0):
@@ -45,7 +40,7 @@ def make_world(ground_fn, canopy_fn=None, x0=-300.0, y1=300.0, size=(600, 600), 
     material = np.where(ground > 0, np.where(ground < 2, 1, 3), 0).astype(np.uint8)
     grid = SimpleNamespace(x0_m=x0, y1_m=y1, resolution_m=res, land=(ground > 0).astype(np.uint8))
     return SimpleNamespace(map=grid, ground_m=ground, canopy_bottom_m=bottom, canopy_top_m=top,
-                           material=material, waves=SineWaves())
+                           material=material, waves=sine_waves())
 
 
 def open_sea():
@@ -199,6 +194,85 @@ def test_image_has_texture_in_every_class_and_exposure_drifts():
     assert grey[lab == WATER].mean() < grey[lab == SKY].mean()
     means = [rig.render(t, T)[0].image_bgr.mean() for t in (0.0, 6.0, 12.0)]
     assert np.ptp(means) > 3.0
+
+
+def test_footprint_gradient_is_the_gaussian_average_of_the_slope_and_its_lost_variance():
+    waves, rng = sine_waves(), np.random.default_rng(5)
+    xy, along = np.array([[3.0, -2.0], [40.0, 10.0]]), np.array([[1.0, 0.0], [0.6, 0.8]])
+    sigma_along, sigma_across = np.array([0.5, 4.0]), np.array([0.2, 1.0])
+    slope, lost_sq = waves.footprint_gradient(xy, 7.0, along, sigma_along, sigma_across)
+    for i in range(2):  # Monte Carlo over the footprint
+        across = np.array([-along[i, 1], along[i, 0]])
+        g = rng.standard_normal((200_000, 2))
+        pts = xy[i] + g[:, :1] * sigma_along[i] * along[i] + g[:, 1:] * sigma_across[i] * across
+        s = waves.gradient(pts, 7.0)
+        np.testing.assert_allclose(slope[i], s.mean(axis=0), atol=3e-4)
+        # the lost variance is phase-averaged: compare with the spread averaged over many centres
+        assert lost_sq[i] == pytest.approx(_mean_footprint_variance(waves, along[i], sigma_along[i],
+                                                                    sigma_across[i], rng), rel=0.05)
+    assert lost_sq[1] > 3 * lost_sq[0]  # the wider footprint averages more away
+
+
+def _mean_footprint_variance(waves, along, sigma_along, sigma_across, rng, centres=400, n=2000):
+    across = np.array([-along[1], along[0]])
+    out = []
+    for c in rng.uniform(-500, 500, (centres, 2)):
+        g = rng.standard_normal((n, 2))
+        s = waves.gradient(c + g[:, :1] * sigma_along * along + g[:, 1:] * sigma_across * across, 7.0) @ along
+        out.append(s.var())
+    return np.mean(out)
+
+
+def _water_error_dn(frame, reference) -> float:
+    inner = cv2.erode((frame.labels == WATER).astype(np.uint8), np.ones((3, 3), np.uint8)) > 0
+    return float(np.abs(frame.image_bgr.astype(float) - reference)[inner].mean())
+
+
+def river_chop(world):
+    """The world with the river preset's short chop (Hs 4 cm, Tp 1.2 s: 0.3-2.3 m waves)."""
+    sea = SeaState(hs_m=0.04, tp_s=1.2, direction_deg=0.0, spread_deg=60.0)
+    world.waves = WaveField.from_config(WaveConfig(systems=[sea]), seed=3)
+    return world
+
+
+@pytest.mark.parametrize("preset, world_fn", [("kaneohe", open_sea), ("anahulu", lambda: river_chop(shore_world(35.0)))])
+def test_water_matches_a_supersampled_render(monkeypatch, preset, world_fn):
+    """A pixel sees the average of the water over its footprint: the rendered water is closer to
+    a point-sampled render with 16 rows per pixel, averaged, than a point-sampled render is."""
+    world, lens = world_fn(), PinholeRadtan().scaled(0.25)
+    style = get_render_style(preset, noise_dn=0.0, breaking_waves=False)
+    T = T_from_xyz_rpy(0.0, 0.0, 2.0, 0.0, np.radians(3.0), 0.0)
+
+    def render(model):
+        return CameraRig(world, [camera(model=model)], style, seed=1).render(4.0, T, frame_index=0)[0]
+
+    filtered = render(lens)
+    monkeypatch.setattr(sim_camera, "_pixel_footprint_m", lambda d, h, K: (0 * d, 0 * d))
+    point = render(lens)
+    rows = 16
+    fu, fv, pu, pv = lens.intrinsics
+    fine = lens.model_copy(update=dict(height=lens.height * rows, intrinsics=(fu, fv * rows, pu, rows * pv + (rows - 1) / 2)))
+    reference = render(fine).image_bgr.astype(float).reshape(lens.height, rows, lens.width, 3).mean(axis=1)
+    err_filtered, err_point = _water_error_dn(filtered, reference), _water_error_dn(point, reference)
+    assert err_filtered < min(0.6 * err_point, 5.0), (err_filtered, err_point)  # 1.4 / 5.7, 3.5 / 6.9 DN
+
+
+def test_calm_reflection_just_below_the_waterline_is_the_banks_foot():
+    """Rays leaving the water next to a bank meet the bank's foot (here sand, vegetation from 2 m up)
+    whatever the chop tilts them by; also the first water row under a land pixel gets the bank."""
+    world = river_chop(make_world(lambda X, Y: np.clip((X - 30.0) * 0.3, -6.0, 12.0)))
+    spec = camera(model=PinholeRadtan().scaled(0.5))
+    frame = CameraRig(world, [spec], get_render_style("anahulu", noise_dn=0.0), seed=2).render(
+        3.0, T_from_xyz_rpy(0.0, 0.0, 2.0, 0.0, np.radians(2.0), 0.0))[0]
+    rows = boundary_rows(frame.labels, WATER, (LAND,))
+    cols = np.nonzero(np.isfinite(rows))[0]
+    assert len(cols) > 0.8 * spec.model.width
+    bgr = frame.image_bgr.astype(float)
+    for below in (1, 2, 3):  # rows under the waterline: warm like the sand (R > G), not green or sky
+        px = bgr[(rows[cols] + below).astype(int), cols]
+        assert np.mean(px[:, 2] - px[:, 1]) > 5.0, below
+    sand = bgr[(rows[cols] - 3).astype(int), cols]
+    assert np.mean(sand[:, 2] - sand[:, 1]) > 10.0
 
 
 def test_same_seed_same_pixels_other_seed_other_noise():

@@ -10,8 +10,9 @@ the sphere of mean sea level (z = 0 with Earth curvature), so the horizon lies e
 angle arccos(R / (R + h)) below the horizontal (no refraction), see `horizon_dip_rad`.
 
 Labels (0 water, 1 sky, 2 land, 3 background) come from the same ray hits as the colours.
-Shading: sky gradient, sun and clouds; water with wave normals from `world.waves`, Fresnel
-reflection of the sky (or, in calm mode, of the shore), sun glint and depth-limited breaking foam;
+Shading: sky gradient, sun and clouds; water with the normals of `world.waves` and ripples averaged
+over each pixel's footprint (what they average away blurs the reflection), Fresnel reflection of the
+sky (or, in calm mode, of the shore), sun glint and depth-limited breaking foam;
 land albedo by material with texture noise, Lambert lighting and haze; exposure drift, vignetting
 and sensor noise. Frames and units: map ENU, vehicle FLU, camera optical (x right, y down, z ahead).
 """
@@ -21,7 +22,7 @@ import logging
 from collections import Counter
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Callable, Iterable
+from typing import Callable, Iterable, Literal
 
 import cv2
 import numpy as np
@@ -31,6 +32,7 @@ from scipy import ndimage
 
 from companion.config import Extrinsics, Section
 from companion.frames import invert_T, make_T
+from companion.sim.world import WaveField
 
 log = logging.getLogger(__name__)
 
@@ -48,7 +50,10 @@ WATER_BGR = np.array([0.32, 0.24, 0.08], dtype=np.float32)
 HORIZON_BGR = np.array([0.93, 0.88, 0.82], dtype=np.float32)
 ZENITH_BGR = np.array([0.80, 0.52, 0.28], dtype=np.float32)
 BACKGROUND_BGR = np.array([0.30, 0.30, 0.32], dtype=np.float32)
-WAVE_GRID_PX = 8  # wave slopes are evaluated every 8 pixels and interpolated
+# a box pixel's footprint as a Gaussian: std = width / sqrt(12)
+BOX_SIGMA = 1.0 / np.sqrt(12.0)
+GLINT_LOBE_SQ = 1.0 / 1500.0  # [rad^2] the sun glint's angular variance on a resolved facet
+REFLECTION_NODES = 5  # Gauss-Hermite nodes over the reflected ray's elevation spread
 
 
 def horizon_dip_rad(height_m: float) -> float:
@@ -134,6 +139,9 @@ class RenderStyle(Section):
     step_ratio: float = Field(0.02, gt=0.001, le=0.2)  # sample spacing / distance along each ray
     # canopy samples a ray may pass under before trunks (on land) stop it
     canopy_samples: int = Field(32, ge=2, le=256)
+    # rays per pixel, stacked in rows and averaged (odd: the middle one gives the labels); what
+    # the footprint averaging of the waves and ripples approximates within a row (1: off)
+    supersample_rows: Literal[1, 3, 5, 7, 9] = 1
 
 
 PRESET_STYLES: dict[str, dict] = {
@@ -231,6 +239,53 @@ def _remap(src: np.ndarray, col: np.ndarray, row: np.ndarray, border=cv2.BORDER_
             cv2.remap(src, c[sl].reshape(-1, w), r[sl].reshape(-1, w), cv2.INTER_LINEAR, dst=dst,
                       borderMode=border, borderValue=value)
     return out.reshape(*shape, *ch)
+
+
+def _pixel_footprint_m(d_m, h_m: float, intrinsics) -> tuple[np.ndarray, np.ndarray]:
+    """What one pixel spans on the water at horizontal distance d_m [m]: along the view (a row,
+    d^2 / (h fv)) and across it (a column, d / fu)."""
+    fu, fv = intrinsics[:2]
+    return d_m * d_m / (max(h_m, 0.1) * fv), d_m / fu
+
+
+def _mean_fresnel(cos_i: np.ndarray, cos_i_std: np.ndarray) -> np.ndarray:
+    """Schlick reflectance averaged over unresolved slopes: cos(incidence) ~ N(cos_i, cos_i_std^2)
+    (a slope change ds along the view changes it by ds cos(grazing)), 5-node Gauss-Hermite."""
+    nodes, weights = np.polynomial.hermite_e.hermegauss(5)
+    c = np.clip(cos_i[None, :] + nodes[:, None] * cos_i_std[None, :], 0.02, 1.0)
+    return (weights[:, None] * (0.02 + 0.98 * (1.0 - c) ** 5)).sum(axis=0) / weights.sum()
+
+
+def _with_slope(dirs: np.ndarray, slope: np.ndarray) -> np.ndarray:
+    """Unit rays with the azimuths of dirs (N, 3) and the slopes dz / |dxy| (N,)."""
+    u = dirs[:, :2] / np.maximum(np.hypot(dirs[:, 0], dirs[:, 1]), 1e-9)[:, None]
+    return (np.concatenate([u, slope[:, None]], axis=1) / np.sqrt(1.0 + slope**2)[:, None]).astype(dirs.dtype)
+
+
+def _rows_supersampled(spec: SimCamera, k: int) -> SimCamera:
+    """The camera with k rows of rays per pixel row, centred on the pixel's (row k // 2 on it)."""
+    m = spec.model
+    fu, fv, pu, pv = m.intrinsics
+    model = m.model_copy(update=dict(height=m.height * k, intrinsics=(fu, fv * k, pu, k * pv + (k - 1) / 2)))
+    return spec.model_copy(update=dict(model=model))
+
+
+def _average_rows(shape, labels, range_m, colour):
+    """Supersampled rows back to the pixel grid: colours averaged, labels and range of the middle row."""
+    H, W = shape
+    k = labels.size // (H * W)
+    middle = lambda x: x.reshape(H, k, W)[:, k // 2].ravel()  # noqa: E731
+    return middle(labels), middle(range_m), colour.reshape(H, k, W, 3).mean(axis=1).reshape(-1, 3)
+
+
+def _tilt_elevation(dirs: np.ndarray, delta_rad: np.ndarray) -> np.ndarray:
+    """Upward unit rays (N, 3) raised by delta_rad (N,) in elevation, azimuth kept (folded at 0)."""
+    if not np.any(delta_rad):
+        return dirs
+    el = np.abs(np.arcsin(np.clip(dirs[:, 2], -1.0, 1.0)) + delta_rad)
+    rho = np.maximum(np.hypot(dirs[:, 0], dirs[:, 1]), 1e-9)
+    k = (np.cos(el) / rho)[:, None]
+    return np.concatenate([dirs[:, :2] * k, np.sin(el)[:, None]], axis=1).astype(dirs.dtype)
 
 
 def _from_nearest(hole: np.ndarray, *rasters: np.ndarray) -> tuple[np.ndarray, ...]:
@@ -441,7 +496,6 @@ class _Camera:
         self.shape = (spec.model.height, spec.model.width)
         self.az_step = 0.5 / max(spec.model.intrinsics[0], 1.0)
         index = np.arange(self.rays_cam.shape[0]).reshape(self.shape)
-        self.coarse = index[::WAVE_GRID_PX, ::WAVE_GRID_PX].ravel()
         # 2x2 lattice for the calm-water mirror: each pixel's representative, and the representatives
         self.mirror_rep = index[::2, ::2].repeat(2, 0).repeat(2, 1)[: self.shape[0], : self.shape[1]].ravel()
         self.is_mirror_rep = self.mirror_rep == index.ravel()
@@ -467,14 +521,16 @@ class CameraRig:
         self.style = style or RenderStyle()
         self.seed = int(seed)
         self.counters: Counter = Counter()  # bad_pose: frames rendered black for a non-finite pose
-        rng = np.random.default_rng([self.seed, 0x51CA])
-        self.cameras = [_Camera(spec, rng) for spec in cameras]
-        self.terrain = _Terrain(world)
+        rng = np.random.default_rng([self.seed, 0x51CA])  # textures first: the same for any camera set
         self.noise = _fractal_noise(rng, 512, 4)
         self.detail = _fractal_noise(rng, 256, 4, beta=0.9)
-        n0 = self.noise[..., 0]  # its gradient (wrapping, so the texture stays tileable): ripple slopes
-        grad = np.stack([np.roll(n0, -1, 1) - np.roll(n0, 1, 1), np.roll(n0, 1, 0) - np.roll(n0, -1, 0)], -1)
-        self.noise_grad = np.ascontiguousarray(grad / grad.std(), dtype=np.float32)
+        self.cameras = [_Camera(spec, rng) for spec in cameras]
+        k = self.style.supersample_rows
+        fine_rng = np.random.default_rng([self.seed, 0xF1])
+        self.fine = [_Camera(_rows_supersampled(spec, k), fine_rng) if k > 1 else None for spec in cameras]
+        self.terrain = _Terrain(world)
+        self.ripples = WaveField.ripples(self.style.ripple_slope, np.random.default_rng([self.seed, 0x219]),
+                                         t0_s=world.waves.t0_s)
         self.d_m = _sample_distances(self.style)
         az, el = np.radians([self.style.sun_azimuth_enu_deg, self.style.sun_elevation_deg])
         self.sun = np.array([np.cos(el) * np.cos(az), np.cos(el) * np.sin(az), np.sin(el)], np.float32)
@@ -499,7 +555,10 @@ class CameraRig:
                                  np.zeros((*cam.shape, 3), np.uint8), np.full(cam.shape, BACKGROUND, np.uint8),
                                  np.full(cam.shape, np.nan, np.float32))
         T_map_cam = np.asarray(T_map_vehicle, float) @ cam.T_vehicle_cam
-        labels, range_m, colour = self._trace_and_shade(cam, T_map_cam, t_s)
+        fine = self.fine[index]
+        labels, range_m, colour = self._trace_and_shade(fine or cam, T_map_cam, t_s)
+        if fine is not None:
+            labels, range_m, colour = _average_rows(cam.shape, labels, range_m, colour)
         rng = np.random.default_rng([self.seed, index, frame_index])
         gain = self._exposure_gain(cam, t_s)
         img = colour * (255.0 * gain) * cam.vignette[:, None]
@@ -632,83 +691,115 @@ class CameraRig:
         col = albedo * coarse * (0.45 + 0.75 * lambert[:, None])
         return self._haze(col, d)
 
-    def _wave_slopes(self, cam: _Camera, c, h, rays: _Rays, d_water, t_s: float) -> np.ndarray:
-        """Water surface slopes (P, 2) d(eta)/dx, d(eta)/dy on a coarse pixel grid, upsampled bilinearly:
-        world.waves.gradient where it exists, else differences of eta_m with a step growing with range.
-        Slopes are attenuated by 1 / (1 + footprint / 10 m), footprint = d^2 / (h fu) the range a pixel
-        row spans, as averaging over a pixel does (no aliased blotches near the horizon)."""
-        H, W = cam.shape
-        d = np.minimum(d_water[cam.coarse], self.style.range_max_m).astype(np.float64)
-        p = np.stack(rays.ground_xy(c.astype(np.float64), cam.coarse, d), axis=1)
-        e = np.clip(d * 0.004, 0.2, 5.0)[:, None]
-        waves = getattr(self.world, "waves", None)
-        slopes = np.zeros_like(p)
-        if hasattr(waves, "gradient"):
-            slopes = np.asarray(waves.gradient(p, t_s), dtype=np.float64)
-        elif waves is not None:
-            eta0 = waves.eta_m(p, t_s)
-            slopes[:, 0] = (waves.eta_m(p + e * [1.0, 0.0], t_s) - eta0) / e[:, 0]
-            slopes[:, 1] = (waves.eta_m(p + e * [0.0, 1.0], t_s) - eta0) / e[:, 0]
-        footprint_m = d * d / (max(h, 0.1) * cam.spec.model.intrinsics[0])
-        slopes /= (1.0 + footprint_m / 10.0)[:, None]
-        g = WAVE_GRID_PX
-        gh, gw = (H + g - 1) // g, (W + g - 1) // g
-        up = cv2.resize(slopes.reshape(gh, gw, 2).astype(np.float32), (gw * g, gh * g),
-                        interpolation=cv2.INTER_LINEAR)
-        return up[:H, :W].reshape(-1, 2)
+    def _wave_slopes(self, cam: _Camera, c, h, rays: _Rays, idx, d_m, t_s: float) -> tuple[np.ndarray, np.ndarray]:
+        """Water slopes (N, 2) d(eta)/dx, d(eta)/dy that the pixels idx see, and (N,) the mean-square
+        slope along the view that their footprint averages away: the world's waves and the ripples,
+        each averaged over the pixel's footprint on the water (d^2 / (h fv) along the view, d / fu
+        across it, as Gaussians of the same variance), so waves shorter than a pixel blur the
+        reflection instead of being point-sampled into aliased blotches."""
+        d = d_m.astype(np.float64)
+        p = np.stack(rays.ground_xy(c.astype(np.float64), idx, d), axis=1)
+        along = rays.dirs[idx, :2].astype(np.float64) * rays.inv_rho[idx, None]
+        row_m, col_m = _pixel_footprint_m(d, h, cam.spec.model.intrinsics)
+        slope, lost_sq = 0.0, 0.0
+        for waves in (self.world.waves, self.ripples):
+            s, l = waves.footprint_gradient(p, t_s, along, BOX_SIGMA * row_m, BOX_SIGMA * col_m)
+            slope, lost_sq = slope + s, lost_sq + l
+        return slope.astype(np.float32), lost_sq.astype(np.float32)
 
     def _water(self, cam, c, h, rays: _Rays, mask, d_water, t_s, lay, a) -> np.ndarray:
-        """Fresnel mix of the water body and the reflected sky (or shore), glint, foam, haze."""
+        """Fresnel mix of the water body and the reflected sky (or shore), both averaged over the
+        slopes the pixel does not resolve; glint, foam, haze."""
         idx = np.nonzero(mask)[0]
         d = np.minimum(d_water[idx], self.style.range_max_m).astype(np.float32)
         xy = np.stack(rays.ground_xy(c, idx, d), axis=1)
-        slopes = self._wave_slopes(cam, c, h, rays, d_water, t_s)[idx]
-        ripple = self._tex(xy[:, 0] / 0.3 + _cycle(5.0 * t_s, 512), xy[:, 1] / 0.3, self.noise_grad)
-        slopes += ripple * (self.style.ripple_slope * np.exp(d / -150))[:, None]
+        slopes, lost_sq = self._wave_slopes(cam, c, h, rays, idx, d, t_s)
         nz = 1.0 / np.sqrt(1.0 + slopes[:, 0] ** 2 + slopes[:, 1] ** 2)  # unit normal (-sx, -sy, 1) nz
         nx, ny = -slopes[:, 0] * nz, -slopes[:, 1] * nz
         v = rays.dirs[idx]
         cos_i = -(v[:, 0] * nx + v[:, 1] * ny + v[:, 2] * nz)
-        fresnel = (0.02 + 0.98 * (1.0 - np.clip(cos_i, 0.02, 1.0)) ** 5)[:, None]
+        fresnel = _mean_fresnel(cos_i, np.sqrt(lost_sq) / rays.inv_rho[idx])[:, None]
         two_cos = 2.0 * cos_i  # mirror reflection: a unit vector again
         refl = np.stack([v[:, 0] + two_cos * nx, v[:, 1] + two_cos * ny, np.abs(v[:, 2] + two_cos * nz)], 1)
-        mirror = self._sky(refl, c, t_s, clouds=self.style.calm_mirror)
-        if self.style.calm_mirror:
-            mirror = self._mirror(cam, c, h, idx, refl, d, lay, a[idx], mirror)
+        spread_sq = 4.0 * lost_sq  # variance of the reflected ray's elevation [rad^2]
+        mirror = self._reflection(cam, c, h, idx, v, refl, d, lay, a[idx], t_s, np.sqrt(spread_sq))
         depth = -self.terrain.sample(self.terrain.ground, xy[:, 0], xy[:, 1], value=-10.0)
         shallow = np.exp(np.clip(depth, 0, None) / -2.5)[:, None]
         body = WATER_BGR * (0.7 + 0.3 * self.sun[2]) * (1 - 0.6 * shallow)
         body += (0.36 * shallow) * MATERIAL_BGR[1]  # sand shows through shallow water
         col = body + (mirror - body) * fresnel
-        glint = (refl @ self.sun - 1) * np.float32(1500)  # a lobe of about 2 deg
-        hot = np.nonzero(glint > -12)[0]
-        col[hot] += 1.6 * np.exp(glint[hot])[:, None]
+        col += self._glint(refl, spread_sq)
         if self.style.breaking_waves and self.hs_m > 0:
             col = self._foam(col, xy, depth, t_s)
         return self._haze(col, d)
 
-    def _mirror(self, cam, c, h, idx, refl, d_water, lay, a, sky_col) -> np.ndarray:
-        """Calm water: trace reflected rays from the mirror camera (height -h) against the shore, on
-        every other pixel and row (the reflection is ripple-blurred anyway), then spread 2x2."""
-        sel = np.nonzero(cam.is_mirror_rep[idx])[0]
-        r = refl[sel]
-        inv_rho = 1.0 / np.maximum(np.hypot(r[:, 0], r[:, 1]), np.float32(1e-9))
-        rays = _Rays(r, r[:, 2] * inv_rho, inv_rho)
+    def _reflection(self, cam, c, h, idx, v, refl, d_water, lay, a, t_s, spread_rad) -> np.ndarray:
+        """What the reflected rays see (sky, or in calm mode the shore), averaged over their
+        elevation spread (std spread_rad, 5 Gauss-Hermite nodes, each ray traced again)."""
+        nodes, weights = np.polynomial.hermite_e.hermegauss(REFLECTION_NODES)
+        shore = self._shore_tracer(cam, h, idx, v, d_water, lay, a) if self.style.calm_mirror else None
+        out = np.zeros_like(refl)
+        for x, w in zip(nodes, weights / weights.sum()):
+            r = _tilt_elevation(refl, x * spread_rad)
+            col = self._sky(r, c, t_s, clouds=self.style.calm_mirror)
+            if shore is not None:
+                col = shore(c, r, col)
+            out += np.float32(w) * col
+        return out
+
+    def _shore_tracer(self, cam, h, idx, v, d_water, lay, a):
+        """Calm water: a function (c, reflected rays, their sky colour) -> colour with the shore where
+        the rays meet it. Rays are traced from the mirror camera (height -h) on every other pixel
+        and row (spread 2x2), which is exact for the flat mirror ray; a tilted ray is traced as the
+        mirror-camera ray that meets the bank behind the flat one at the same height as the ray
+        leaving the pixel's own water point does (the bank is nearer to that point than to the
+        mirror camera: the reflection just below a waterline stays the bank's foot)."""
         prof = _profiles(lay[::2], -h, self.d_m, self.style, above_water_only=True)
-        no_limit = np.full(sel.shape, np.inf)
-        d_hit, canopy = _first_hit(prof, a[sel] // 2, rays.s, -h, no_limit)
-        hit = np.nonzero(np.isfinite(d_hit) & (d_hit > d_water[sel] * 0.999))[0]
-        if hit.size == 0:
+        on_water = np.zeros(cam.rays_cam.shape[0], bool)
+        on_water[idx] = True
+        own = cam.is_mirror_rep[idx] | ~on_water[cam.mirror_rep[idx]]  # these trace, the rest copy
+        sel = np.nonzero(own)[0]
+        pos = np.full(cam.rays_cam.shape[0], -1, np.int64)
+        pos[idx[sel]] = np.arange(sel.size)
+        source = pos[np.where(own, idx, cam.mirror_rep[idx])]  # row of sel whose trace a pixel takes
+        bin_sel, d_sel = a[sel] // 2, d_water[sel]
+
+        def trace(r):
+            inv_rho = 1.0 / np.maximum(np.hypot(r[:, 0], r[:, 1]), np.float32(1e-9))
+            rays = _Rays(r, r[:, 2] * inv_rho, inv_rho)
+            d_hit, canopy = _first_hit(prof, bin_sel, rays.s, -h, np.full(sel.shape, np.inf))
+            d_hit = np.where(np.isfinite(d_hit) & (d_hit > d_sel * 0.999), d_hit, np.inf)
+            return rays, d_hit, canopy
+
+        bank_m = trace((v[sel] * np.float32([1, 1, -1])).astype(np.float32))[1]  # the flat mirror ray's
+
+        def shade(c, refl, sky_col):
+            r = refl[sel]
+            s_own = r[:, 2] / np.maximum(np.hypot(r[:, 0], r[:, 1]), np.float32(1e-9))
+            with np.errstate(invalid="ignore"):
+                s_eye = np.where(np.isfinite(bank_m), (s_own * (bank_m - d_sel) + h) / bank_m, s_own)
+            rays, d_hit, canopy = trace(_with_slope(r, s_eye))
+            hit = np.isfinite(d_hit)
+            if not hit.any():
+                return sky_col
+            colour = np.zeros((sel.size, 3), np.float32)
+            colour[hit] = self._land(c, rays, hit, d_hit, canopy, -h)
+            got = (source >= 0) & hit[np.maximum(source, 0)]
+            sky_col[got] = colour[source[got]]
             return sky_col
-        slot = np.full(cam.rays_cam.shape[0], -1, np.int64)  # pixel -> row of `shore`
-        slot[idx[sel[hit]]] = np.arange(hit.size)
-        mask = np.zeros(len(sel), bool)
-        mask[hit] = True
-        shore = self._land(c, rays, mask, d_hit, canopy, -h)
-        src = slot[cam.mirror_rep[idx]]
-        got = np.nonzero(src >= 0)[0]
-        sky_col[got] = shore[src[got]]
-        return sky_col
+        return shade
+
+    def _glint(self, refl: np.ndarray, spread_sq: np.ndarray) -> np.ndarray:
+        """Sun glint: a lobe of about 1.5 deg std around the sun, widened in elevation by the
+        unresolved slopes' spread of the reflected ray, its energy kept."""
+        el_sq = (np.arcsin(np.clip(refl[:, 2], -1, 1)) - np.arcsin(self.sun[2])) ** 2
+        off_sq = 2.0 * np.maximum(1.0 - refl @ self.sun, 0.0)  # angle^2 to the sun
+        wide_sq = GLINT_LOBE_SQ + spread_sq
+        expo = -0.5 * (np.maximum(off_sq - el_sq, 0.0) / GLINT_LOBE_SQ + el_sq / wide_sq)
+        out = np.zeros_like(refl)
+        hot = np.nonzero(expo > -12)[0]
+        out[hot] = (1.6 * np.sqrt(GLINT_LOBE_SQ / wide_sq[hot]) * np.exp(expo[hot]))[:, None]
+        return out
 
     def _foam(self, col, xy, depth, t_s) -> np.ndarray:
         """Depth-limited breakers where depth < Hs: narrow white bands along the isobaths moving

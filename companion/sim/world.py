@@ -11,6 +11,7 @@ from __future__ import annotations
 from dataclasses import dataclass, field
 from functools import cached_property
 
+import numba
 import numpy as np
 from scipy import ndimage
 
@@ -45,6 +46,18 @@ class WaveField:
             return cls(*(np.zeros((0,) + shape) for shape in ((), (2,), (), ())), t0_s=t0_s)
         return cls(*(np.concatenate(p) for p in zip(*parts)), t0_s=t0_s)
 
+    @classmethod
+    def ripples(cls, rms_slope: float, rng: np.random.Generator, count: int = 24, shortest_m: float = 0.3,
+                longest_m: float = 3.0, t0_s: float = 0.0) -> WaveField:
+        """Short wind ripples: `count` components of equal slope amplitude, wavelengths log-uniform in
+        [shortest_m, longest_m], directions uniform, deep-water dispersion; rms slope `rms_slope` along
+        any horizontal direction."""
+        k = 2.0 * np.pi / np.exp(rng.uniform(np.log(shortest_m), np.log(longest_m), count))
+        theta = rng.uniform(0.0, 2.0 * np.pi, count)
+        a = (2.0 * rms_slope / np.sqrt(count)) / k  # sum of (a k)^2 / 4 over directions = rms_slope^2
+        k_xy = np.stack([k * np.cos(theta), k * np.sin(theta)], axis=1)
+        return cls(a, k_xy, np.sqrt(GRAVITY_MPS2 * k), rng.uniform(0.0, 2.0 * np.pi, count), t0_s=t0_s)
+
     @property
     def hs_m(self) -> float:
         """Significant wave height 4 sqrt(m0)."""
@@ -67,6 +80,39 @@ class WaveField:
     def gradient(self, xy_m: np.ndarray, t_s) -> np.ndarray:
         """(N, 2) surface slope d(eta)/d(x, y)."""
         return -np.sin(self._phase(xy_m, t_s)) @ (self.amplitude_m[:, None] * self.k_radpm)
+
+    def footprint_gradient(self, xy_m: np.ndarray, t_s, along_xy: np.ndarray, sigma_along_m: np.ndarray,
+                           sigma_across_m: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """The slope a camera pixel sees: the surface slope (N, 2) averaged over a Gaussian footprint
+        of std sigma_along_m (N,) along the unit vectors along_xy (N, 2) and sigma_across_m (N,) across
+        them (each component's amplitude times exp(-(k sigma)^2 / 2)), and (N,) the mean-square slope
+        along along_xy that the averaging removed (phase-averaged), which blurs the reflection."""
+        xy = np.ascontiguousarray(np.asarray(xy_m, dtype=float).reshape(-1, 2))
+        t = float(np.asarray(t_s, dtype=float)) - self.t0_s
+        return _footprint_gradient(xy, np.ascontiguousarray(along_xy, dtype=float),
+                                   np.ascontiguousarray(sigma_along_m, dtype=float),
+                                   np.ascontiguousarray(sigma_across_m, dtype=float), self.amplitude_m,
+                                   np.ascontiguousarray(self.k_radpm), self.phase_rad - self.omega_radps * t)
+
+
+@numba.njit(cache=True, parallel=True)
+def _footprint_gradient(xy, along, sigma_along, sigma_across, amp, k_xy, phase0):
+    """WaveField.footprint_gradient for one time: phase0 = phase - omega t per component."""
+    slope = np.zeros((len(xy), 2))
+    lost_sq = np.zeros(len(xy))
+    for n in numba.prange(len(xy)):
+        ax, ay = along[n, 0], along[n, 1]
+        for i in range(len(amp)):
+            kx, ky = k_xy[i, 0], k_xy[i, 1]
+            k_along, k_across = ax * kx + ay * ky, ax * ky - ay * kx
+            expo = 0.5 * ((k_along * sigma_along[n]) ** 2 + (k_across * sigma_across[n]) ** 2)
+            kept = np.exp(-expo) if expo < 20.0 else 0.0  # below 2e-9: averaged away
+            if kept > 0.0:
+                s = -amp[i] * kept * np.sin(kx * xy[n, 0] + ky * xy[n, 1] + phase0[i])
+                slope[n, 0] += s * kx
+                slope[n, 1] += s * ky
+            lost_sq[n] += 0.5 * (amp[i] * k_along) ** 2 * (1.0 - kept * kept)
+    return slope, lost_sq
 
 
 def _jonswap_components(sea, count: int, rng: np.random.Generator):
