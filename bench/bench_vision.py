@@ -1,7 +1,7 @@
 """Vision front-end benchmark: the paper's segmentation table and the geometry accuracy.
 
   PYTHONPATH=. python bench/bench_vision.py [--sim DIR ...] [--backend cpu|grounded-sam2] [--config C]
-      [--sim-frames N --sim-start-s T --sim-span-s S --sim-presets P ...]
+      [--sim-frames N --sim-start-s T --sim-span-s S --sim-presets P ... --sim-supersample-rows K]
 
 The default simulator instants (4 per preset, 5 s + k * 15 s) are the tuning set; a held-out set of
 other instants: --sim-frames 7 --sim-start-s 12.5 --sim-span-s 70 (12.5 s + k * 10 s, none of them
@@ -112,7 +112,8 @@ SIM_PRESETS = ("makalii-short", "kaneohe-short", "anahulu-short")
 RANGE_BINS_M = (0.0, 25.0, 50.0, 100.0, 200.0, 400.0, np.inf)
 
 
-def render_sim(out: Path, preset: str, frames: int, start_s: float = 5.0, span_s: float = 60.0) -> list[dict]:
+def render_sim(out: Path, preset: str, frames: int, start_s: float = 5.0, span_s: float = 60.0,
+               supersample_rows: int = 1) -> list[dict]:
     """Render `frames` instants (all cameras) of a preset, start_s + k * span_s / frames after the
     mission start (span clipped to end 5 s before the mission does), into out/images|labels; returns
     per image the truth needed for attitude and range: camera model, T_map_optical, hit range image."""
@@ -123,7 +124,8 @@ def render_sim(out: Path, preset: str, frames: int, start_s: float = 5.0, span_s
 
     config = load_sim_config(preset)
     mission = build_mission(config)
-    rig = CameraRig(mission.world, default_cameras(3), get_render_style(config.preset), seed=config.seed)
+    style = get_render_style(config.preset, supersample_rows=supersample_rows)
+    rig = CameraRig(mission.world, default_cameras(3), style, seed=config.seed)
     (out / "images").mkdir(parents=True, exist_ok=True)
     (out / "labels").mkdir(exist_ok=True)
     truth = []
@@ -191,7 +193,8 @@ def sim_geometry(vision, folder: Path, truth: list[dict]) -> dict:
     return out
 
 
-def bench_sim(vision, seg, frames: int, presets=SIM_PRESETS, start_s: float = 5.0, span_s: float = 60.0) -> dict:
+def bench_sim(vision, seg, frames: int, presets=SIM_PRESETS, start_s: float = 5.0, span_s: float = 60.0,
+              supersample_rows: int = 1) -> dict:
     import tempfile
 
     try:
@@ -204,7 +207,7 @@ def bench_sim(vision, seg, frames: int, presets=SIM_PRESETS, start_s: float = 5.
     with tempfile.TemporaryDirectory() as tmp:
         for preset in presets:
             folder = Path(tmp) / preset
-            truth = render_sim(folder, preset, frames, start_s, span_s)
+            truth = render_sim(folder, preset, frames, start_s, span_s, supersample_rows)
             summary, _ = evaluate_dir(folder, seg, vision.horizon)
             results[preset] = {"summary": summary, **sim_geometry(vision, folder, truth)}
             print(format_table(f"simulator {preset} ({frames} instants x 3 cameras from {start_s:g} s)", summary))
@@ -225,6 +228,8 @@ def main() -> int:
     parser.add_argument("--sim-start-s", type=float, default=5.0, help="first rendered instant after the mission start")
     parser.add_argument("--sim-span-s", type=float, default=60.0, help="rendered instants spread over this span")
     parser.add_argument("--sim-presets", nargs="+", default=list(SIM_PRESETS), help="simulator presets to render")
+    parser.add_argument("--sim-supersample-rows", type=int, default=1, choices=(1, 3, 5, 7, 9),
+                        help="rays per pixel of the rendered frames (RenderStyle.supersample_rows)")
     args = parser.parse_args()
     vision = load_config(args.config).vision
     if args.backend:
@@ -238,7 +243,8 @@ def main() -> int:
         for name, row in per_image.items():
             print(f"  {name}: {row}")
     if args.sim_frames > 0:
-        results["sim_rendered"] = bench_sim(vision, seg, args.sim_frames, args.sim_presets, args.sim_start_s, args.sim_span_s)
+        results["sim_rendered"] = bench_sim(vision, seg, args.sim_frames, args.sim_presets, args.sim_start_s,
+                                            args.sim_span_s, args.sim_supersample_rows)
     for folder in args.sim:
         summary, _ = evaluate_dir(folder, seg, vision.horizon, sequence=True)
         results.setdefault("sim", {})[folder.name] = summary

@@ -335,6 +335,9 @@ class CpuSegmenterConfig(Section):
     reflection_max_gain: float = Field(0.6, ge=0, lt=1)  # most Fresnel mix of the mirrored scene into the water body
     reflection_cost: float = Field(0.5, ge=0)  # log prior cost of a pixel being a mirror image rather than water
     reflection_max_misfit: float = Field(4.5, gt=0)  # most half squared (water-whitened) residual of a mirror image
+    reflection_refine_px: int = Field(10, ge=0)  # full-res rows under the refined waterline scored as its mirror image (0: off)
+    reflection_keeps_waterline: float = Field(40.0, ge=0)  # mirror gain (log-lik) at the waterline above which the wet-beach step leaves it ...
+    reflection_min_roughness: float = Field(2.5, ge=0)  # ... if the rows under it are also this rough (mean |dL*| row to row; a wet beach is a smooth ramp)
     reflection_share: float = Field(0.5, ge=0, lt=1)  # prior share of bank-coloured mirror images in the water at the waterline
     water_fit_max_b: float = 17.0  # Lab b* above which a pixel of the water layer is left out of the water model's refit (sand)
     waterline_opening_px: int = Field(121, ge=0)  # coarse waterline: downward excursions narrower than this are cut (mirror images; <2: off)

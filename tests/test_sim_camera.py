@@ -1,13 +1,12 @@
 """Simulated cameras: geometry against analytic projections, labels, texture, determinism, writers."""
 from __future__ import annotations
 
-from types import SimpleNamespace
-
 import cv2
 import numpy as np
 import pytest
 import yaml
 
+from camera_scenes import make_world, river_chop, sine_waves
 from companion.frames import T_from_xyz_rpy, invert_T
 from companion.sim import camera as sim_camera
 from companion.sim.camera import (
@@ -15,32 +14,6 @@ from companion.sim.camera import (
     default_cameras, get_cameras, get_render_style, horizon_dip_rad, horizon_pixels, record_cameras,
 )
 from companion.config import Extrinsics
-from companion.sim.config import SeaState, WaveConfig
-from companion.sim.world import WaveField
-
-
-def sine_waves() -> WaveField:
-    """A small deterministic wave field: three crests of 35, 14 and 5 m (0.25, 0.12, 0.05 m high)."""
-    amp, length, heading = np.array([0.25, 0.12, 0.05]), np.array([35.0, 14.0, 5.0]), np.array([0.3, 1.1, -0.8])
-    k = 2 * np.pi / length
-    k_xy = np.stack([k * np.cos(heading), k * np.sin(heading)], axis=1)
-    return WaveField(amp, k_xy, np.sqrt(9.81 * k), np.arange(3.0) - np.pi / 2)
-
-
-def make_world(ground_fn, canopy_fn=None, x0=-300.0, y1=300.0, size=(600, 600), res=1.0):
-    """A World duck: layers on a grid whose top-left corner is (x0, y1), row 0 north."""
-    rows, cols = size
-    X, Y = np.meshgrid(x0 + (np.arange(cols) + 0.5) * res, y1 - (np.arange(rows) + 0.5) * res)
-    ground = ground_fn(X, Y)
-    bottom = np.full_like(ground, np.nan)
-    top = np.full_like(ground, np.nan)
-    if canopy_fn is not None:
-        mask, b, t = canopy_fn(X, Y)
-        bottom[mask], top[mask] = b, t
-    material = np.where(ground > 0, np.where(ground < 2, 1, 3), 0).astype(np.uint8)
-    grid = SimpleNamespace(x0_m=x0, y1_m=y1, resolution_m=res, land=(ground > 0).astype(np.uint8))
-    return SimpleNamespace(map=grid, ground_m=ground, canopy_bottom_m=bottom, canopy_top_m=top,
-                           material=material, waves=sine_waves())
 
 
 def open_sea():
@@ -226,13 +199,6 @@ def _mean_footprint_variance(waves, along, sigma_along, sigma_across, rng, centr
 def _water_error_dn(frame, reference) -> float:
     inner = cv2.erode((frame.labels == WATER).astype(np.uint8), np.ones((3, 3), np.uint8)) > 0
     return float(np.abs(frame.image_bgr.astype(float) - reference)[inner].mean())
-
-
-def river_chop(world):
-    """The world with the river preset's short chop (Hs 4 cm, Tp 1.2 s: 0.3-2.3 m waves)."""
-    sea = SeaState(hs_m=0.04, tp_s=1.2, direction_deg=0.0, spread_deg=60.0)
-    world.waves = WaveField.from_config(WaveConfig(systems=[sea]), seed=3)
-    return world
 
 
 @pytest.mark.parametrize("preset, world_fn", [("kaneohe", open_sea), ("anahulu", lambda: river_chop(shore_world(35.0)))])

@@ -276,3 +276,26 @@ def test_cut_excursions_removes_narrow_drops_and_keeps_wide_steps():
     notched[150:160] -= 20.0
     assert np.all(cut_excursions(notched, valid, 15, notches=True)[valid] == 300.0)
     assert np.array_equal(cut_excursions(rows, valid, 0), rows)
+
+
+
+def test_waterline_under_a_calm_banks_mirror_image():
+    """On the river the bank's foot continues below the waterline as its darkened mirror image; the
+    full-res mirror term puts the waterline at the symmetry axis, not at the bottom of the image."""
+    from companion.config import CpuSegmenterConfig
+    from companion.sim.camera import CameraRig, default_cameras, get_render_style
+    from companion.sim.config import load_sim_config
+    from companion.sim.mission import build_mission
+    from companion.vision.seg_metrics import shoreline_errors_px
+
+    config = load_sim_config("anahulu-short")
+    mission = build_mission(config)
+    t_s = config.t0_s + 20.0  # a tuning instant of bench/bench_vision.py
+    rig = CameraRig(mission.world, default_cameras(1), get_render_style(config.preset), seed=config.seed)
+    frame = rig.render(t_s, mission.vessel.pose_at(t_s))[0]
+    p95 = {}
+    for reach in (0, 10):
+        seg = get_segmenter(SegmenterConfig(cpu=CpuSegmenterConfig(reflection_refine_px=reach)))
+        err, _ = shoreline_errors_px(seg.segment(frame.image_bgr), frame.labels)
+        p95[reach] = float(np.percentile(err, 95))
+    assert p95[10] <= 8.0 and p95[0] >= 2 * p95[10], p95  # 4 and 40 px

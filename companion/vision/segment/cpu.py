@@ -479,10 +479,10 @@ class CpuSegmenter(Segmenter):
         cfg = self.config
         waterline = has_water & land_band
         w_full = cut_excursions(w_full, waterline, cfg.waterline_opening_px)
-        w_ref = self._refine_waterline(image_bgr, w_full, half, waterline, np.ceil(s_full), models, present)
+        w_ref, mirrored = self._refine_waterline(image_bgr, w_full, half, waterline, np.ceil(s_full), models, present)
         w_ref = cut_excursions(w_ref, waterline, cfg.waterline_fine_opening_px)
-        if cfg.waterline_step_ratio > 0:
-            w_ref = self._waterline_step(image_bgr, w_ref, waterline, 2 * half)
+        if cfg.waterline_step_ratio > 0:  # not under a mirror image: that is water, not a wet beach
+            w_ref = self._waterline_step(image_bgr, w_ref, waterline & ~mirrored, 2 * half)
             w_ref = cut_excursions(w_ref, waterline, cfg.waterline_closing_px, notches=True)
         # a sky-water horizon: bright far water looks like sky, so the layer split tends to lie below
         # the horizon; search from `horizon_search` of the height above it to `horizon_search_below` below
@@ -588,19 +588,25 @@ class CpuSegmenter(Segmenter):
         cfg = self.config
         return np.where(b_star >= cfg.land_colour_min_b, np.maximum(ll_land, cfg.land_colour_loglik), ll_land)
 
-    def _refine_waterline(self, image_bgr, boundary, half, valid, lowest_row, models, present) -> np.ndarray:
+    def _refine_waterline(self, image_bgr, boundary, half, valid, lowest_row, models,
+                          present) -> tuple[np.ndarray, np.ndarray]:
         """Water-land boundary on the full-res column: the split of each window with the highest
         likelihood of land (the frame's land model, its colour floor and warmth prior, on Lab) above
         and water below. A colour change point would take the strongest edge, e.g. vegetation over a
         thin beach, instead of where the water begins. Water is a mixture: with `reflection_share`
         a pixel is a mirror image of the bank, which far off (Fresnel reflectance near 1) has the
         bank's colour, so land-like pixels below the split cost little and the split is the top of
-        the clearly-water pixels (the reflected sky between the ripple-broken images) under the bank."""
+        the clearly-water pixels (the reflected sky between the ripple-broken images) under the bank.
+        The `reflection_refine_px` rows under a split also gain where they are the Fresnel-darkened
+        mirror image of the rows above it (`reflection_gain` at full resolution: on calm water the
+        bank's foot continues below the waterline, and only its mirror symmetry places the split).
+        Returns the rows and, per column, whether the mirror gain at the split exceeds
+        `reflection_keeps_waterline`."""
         window = self._windows(image_bgr, boundary, half, valid, lowest_row)
-        if window is None:
-            return boundary
-        cols, start, rows, lab = window
         height, width = image_bgr.shape[:2]
+        if window is None:
+            return boundary, np.zeros(width, bool)
+        cols, start, rows, lab = window
         n, k, _ = lab.shape
         q = np.column_stack([((rows + 0.5) / height).ravel(), np.repeat((cols + 0.5) / width - 0.5, k)])
         x = lab.reshape(-1, 3).astype(np.float64)
@@ -612,6 +618,22 @@ class CpuSegmenter(Segmenter):
             share = self.config.reflection_share
             ll_water = np.logaddexp(np.log(share) + ll_land, np.log1p(-share) + ll_water)
         gain = np.cumsum((ll_land - ll_water).reshape(n, k), axis=1)  # land over water in rows [0, b]
+        reach = self.config.reflection_refine_px
+        if reach > 0:  # the rows under the split may be the bank's mirror image about it
+            w_lab = water.mean(q).reshape(n, k, 3)
+            mirror = reflection_gain(np.swapaxes(lab, 0, 1), np.swapaxes(w_lab, 0, 1), np.linalg.cholesky(water.cov),
+                                     self.config.reflection_max_gain, self.config.reflection_cost, reach,
+                                     np.swapaxes(lab[..., 2] >= self.config.land_colour_min_b, 0, 1),
+                                     self.config.reflection_max_misfit)
+            gain = gain + mirror[1:].T
+        best = np.argmax(gain[:, :-1], axis=1)
         refined = boundary.copy()
-        refined[cols] = start + 1 + np.argmax(gain[:, :-1], axis=1)
-        return refined
+        refined[cols] = start + 1 + best
+        mirrored = np.zeros(width, bool)
+        if reach > 0:  # a strong mirror image, broken up row by row by the ripples (a wet beach is a smooth ramp)
+            below = np.arange(k - 1)[None, :] - best[:, None]
+            below = (below > 0) & (below <= reach)
+            roughness = (np.abs(np.diff(lab[..., 0], axis=1)) * below).sum(axis=1) / np.maximum(below.sum(axis=1), 1)
+            mirrored[cols] = ((mirror[1 + best, np.arange(n)] > self.config.reflection_keeps_waterline)
+                              & (roughness > self.config.reflection_min_roughness))
+        return refined, mirrored
