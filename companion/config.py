@@ -322,6 +322,7 @@ class CpuSegmenterConfig(Section):
     min_water_separation: float = Field(1.0, ge=0)  # Mahalanobis distance water vs land model, below: no water
     max_sky_texture: float = 3.5  # log local contrast above which the top layer is land, not sky
     max_sky_b: float = 8.0  # Lab b* above which the top layer is land (vegetation, sand), not sky
+    min_sky_lightness: float = 35.0  # Lab L* below which the top layer is land (a shadowed cliff), not sky; daylight skies 53-88 here
     min_land_warmth: float = 4.0  # land must exceed sky and water in Lab b* by this, else no land layer
     geometry_margin: float = Field(0.1, ge=0, le=0.4)  # no water in the top, no sky in the bottom fraction
     horizon_search: float = Field(0.35, ge=0, le=0.5)  # height fraction above the layer split searched for a horizon

@@ -12,7 +12,7 @@ from companion.vision.camera_model import pinhole_camera
 from companion.vision.horizon import HorizonEstimator, horizon_dip_rad
 from companion.vision.segment.cpu import _smooth_argmax, column_layers, reflection_gain
 from companion.vision.segment.base import get_segmenter
-from companion.vision.segment.base import LAND, WATER
+from companion.vision.segment.base import LAND, SKY, WATER
 from companion.vision.synthetic import level_rays, render_scene
 
 CAMERA = pinhole_camera(960, 600, 560.0, dist=(-0.2, 0.05, 1e-4, -2e-4))
@@ -299,3 +299,24 @@ def test_waterline_under_a_calm_banks_mirror_image():
         err, _ = shoreline_errors_px(seg.segment(frame.image_bgr), frame.labels)
         p95[reach] = float(np.percentile(err, 95))
     assert p95[10] <= 8.0 and p95[0] >= 2 * p95[10], p95  # 4 and 40 px
+
+
+def test_a_dark_cliff_filling_the_top_of_the_view_is_land_not_sky():
+    """A cliff face in its own shadow is smooth and grey like an overcast sky but far darker (a
+    makalii frame's: L* 17, the skies of the simulator and the photographs 53-88): it stays land."""
+    from camera_scenes import make_world
+    from companion.config import CpuSegmenterConfig
+    from companion.frames import T_from_xyz_rpy
+    from companion.sim.camera import CameraRig, PinholeRadtan, SimCamera, get_render_style
+
+    world = make_world(lambda X, Y: np.clip((X - 14.0) * 6.0, -6.0, 80.0))
+    world.material = np.where(world.ground_m > 0, 4, 0).astype(np.uint8)  # cliff rock
+    spec = SimCamera(name="cam0", model=PinholeRadtan().scaled(0.5))
+    style = get_render_style("makalii", sun_azimuth_enu_deg=0.0, sun_elevation_deg=20.0)  # behind the cliff
+    frame = CameraRig(world, [spec], style, seed=3).render(2.0, T_from_xyz_rpy(0.0, 0.0, 2.0, 0.0, 0.0, 0.0))[0]
+    cliff = frame.labels == LAND
+    assert cliff.mean() > 0.4
+    for lightness, most in ((35.0, 0.01), (0.0, 1.0)):  # the rule on, and off
+        labels = get_segmenter(SegmenterConfig(cpu=CpuSegmenterConfig(min_sky_lightness=lightness))).segment(frame.image_bgr)
+        share = float((labels[cliff] == SKY).mean())
+        assert share <= most, (lightness, share)  # 0.0 and 1.0 (all sky without the rule)

@@ -443,8 +443,9 @@ class CpuSegmenter(Segmenter):
 
     def _plausible(self, models, s, w, work_h) -> dict[int, bool]:
         """Which layers the frame really has:
-        water not sand/vegetation coloured and distinct from land; daylight sky smooth and blue to
-        white (else it is land filling the top of the view); land warmer (Lab b*) than sky and water
+        water not sand/vegetation coloured and distinct from land; daylight sky smooth, blue to
+        white and bright (else it is land filling the top of the view, e.g. a cliff in its own
+        shadow); land warmer (Lab b*) than sky and water
         (else the 'land' layer is a band of far water or haze on an open horizon)."""
         cfg = self.config
         sky, land, water = models
@@ -453,7 +454,8 @@ class CpuSegmenter(Segmenter):
         if water_ok and ((w - s) > 0).any():
             diff = water.pixel_mean - land.pixel_mean
             water_ok = float(np.sqrt(diff @ np.linalg.solve(0.5 * (water.cov + land.cov), diff))) >= cfg.min_water_separation
-        sky_ok = (s > 0).any() and sky.pixel_mean[3] <= cfg.max_sky_texture and sky.pixel_mean[b] <= cfg.max_sky_b
+        sky_ok = ((s > 0).any() and sky.pixel_mean[3] <= cfg.max_sky_texture and sky.pixel_mean[b] <= cfg.max_sky_b
+                  and sky.pixel_mean[0] >= cfg.min_sky_lightness)
         cool = [m.pixel_mean[b] for m, ok in ((sky, sky_ok), (water, water_ok)) if ok]
         land_ok = not cool or land.pixel_mean[b] - max(cool) >= cfg.min_land_warmth
         return {_SKY: bool(sky_ok), _LAND: bool(land_ok), _WATER: bool(water_ok)}
