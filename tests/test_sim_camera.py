@@ -216,8 +216,7 @@ def test_water_matches_a_supersampled_render(monkeypatch, preset, world_fn):
     monkeypatch.setattr(sim_camera, "_pixel_footprint_m", lambda d, h, K: (0 * d, 0 * d))
     point = render(lens)
     rows = 16
-    fu, fv, pu, pv = lens.intrinsics
-    fine = lens.model_copy(update=dict(height=lens.height * rows, intrinsics=(fu, fv * rows, pu, rows * pv + (rows - 1) / 2)))
+    fine = sim_camera._rows_supersampled(camera(model=lens), rows).model
     reference = render(fine).image_bgr.astype(float).reshape(lens.height, rows, lens.width, 3).mean(axis=1)
     err_filtered, err_point = _water_error_dn(filtered, reference), _water_error_dn(point, reference)
     assert err_filtered < min(0.6 * err_point, 5.0), (err_filtered, err_point)  # 1.4 / 5.7, 3.5 / 6.9 DN

@@ -316,7 +316,8 @@ def test_a_dark_cliff_filling_the_top_of_the_view_is_land_not_sky():
     frame = CameraRig(world, [spec], style, seed=3).render(2.0, T_from_xyz_rpy(0.0, 0.0, 2.0, 0.0, 0.0, 0.0))[0]
     cliff = frame.labels == LAND
     assert cliff.mean() > 0.4
-    for lightness, most in ((35.0, 0.01), (0.0, 1.0)):  # the rule on, and off
-        labels = get_segmenter(SegmenterConfig(cpu=CpuSegmenterConfig(min_sky_lightness=lightness))).segment(frame.image_bgr)
-        share = float((labels[cliff] == SKY).mean())
-        assert share <= most, (lightness, share)  # 0.0 and 1.0 (all sky without the rule)
+    def sky_share(min_sky_lightness):
+        seg = get_segmenter(SegmenterConfig(cpu=CpuSegmenterConfig(min_sky_lightness=min_sky_lightness)))
+        return float((seg.segment(frame.image_bgr)[cliff] == SKY).mean())
+    assert sky_share(35.0) <= 0.01  # 0.0
+    assert sky_share(0.0) > 0.5  # the rule off: 1.0, all sky

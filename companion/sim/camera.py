@@ -53,7 +53,10 @@ BACKGROUND_BGR = np.array([0.30, 0.30, 0.32], dtype=np.float32)
 # a box pixel's footprint as a Gaussian: std = width / sqrt(12)
 BOX_SIGMA = 1.0 / np.sqrt(12.0)
 GLINT_LOBE_SQ = 1.0 / 1500.0  # [rad^2] the sun glint's angular variance on a resolved facet
-REFLECTION_NODES = 5  # Gauss-Hermite nodes over the reflected ray's elevation spread
+# 5-node Gauss-Hermite rule for a standard normal (nodes, weights summing to 1): averages over the
+# unresolved slopes (the reflected ray's elevation, the Fresnel factor)
+NORMAL_NODES, NORMAL_WEIGHTS = np.polynomial.hermite_e.hermegauss(5)
+NORMAL_WEIGHTS = NORMAL_WEIGHTS / NORMAL_WEIGHTS.sum()
 
 
 def horizon_dip_rad(height_m: float) -> float:
@@ -250,10 +253,9 @@ def _pixel_footprint_m(d_m, h_m: float, intrinsics) -> tuple[np.ndarray, np.ndar
 
 def _mean_fresnel(cos_i: np.ndarray, cos_i_std: np.ndarray) -> np.ndarray:
     """Schlick reflectance averaged over unresolved slopes: cos(incidence) ~ N(cos_i, cos_i_std^2)
-    (a slope change ds along the view changes it by ds cos(grazing)), 5-node Gauss-Hermite."""
-    nodes, weights = np.polynomial.hermite_e.hermegauss(5)
-    c = np.clip(cos_i[None, :] + nodes[:, None] * cos_i_std[None, :], 0.02, 1.0)
-    return (weights[:, None] * (0.02 + 0.98 * (1.0 - c) ** 5)).sum(axis=0) / weights.sum()
+    (a slope change ds along the view changes it by ds cos(grazing))."""
+    c = np.clip(cos_i[None, :] + NORMAL_NODES[:, None] * cos_i_std[None, :], 0.02, 1.0)
+    return (NORMAL_WEIGHTS[:, None] * (0.02 + 0.98 * (1.0 - c) ** 5)).sum(axis=0)
 
 
 def _with_slope(dirs: np.ndarray, slope: np.ndarray) -> np.ndarray:
@@ -735,11 +737,10 @@ class CameraRig:
 
     def _reflection(self, cam, c, h, idx, v, refl, d_water, lay, a, t_s, spread_rad) -> np.ndarray:
         """What the reflected rays see (sky, or in calm mode the shore), averaged over their
-        elevation spread (std spread_rad, 5 Gauss-Hermite nodes, each ray traced again)."""
-        nodes, weights = np.polynomial.hermite_e.hermegauss(REFLECTION_NODES)
+        elevation spread (std spread_rad; Gauss-Hermite nodes, each ray traced again)."""
         shore = self._shore_tracer(cam, h, idx, v, d_water, lay, a) if self.style.calm_mirror else None
         out = np.zeros_like(refl)
-        for x, w in zip(nodes, weights / weights.sum()):
+        for x, w in zip(NORMAL_NODES, NORMAL_WEIGHTS):
             r = _tilt_elevation(refl, x * spread_rad)
             col = self._sky(r, c, t_s, clouds=self.style.calm_mirror)
             if shore is not None:
@@ -761,7 +762,8 @@ class CameraRig:
         sel = np.nonzero(own)[0]
         pos = np.full(cam.rays_cam.shape[0], -1, np.int64)
         pos[idx[sel]] = np.arange(sel.size)
-        source = pos[np.where(own, idx, cam.mirror_rep[idx])]  # row of sel whose trace a pixel takes
+        source = pos[np.where(own, idx, cam.mirror_rep[idx])]  # row of sel whose trace a pixel takes (a
+        # representative of a water pixel that copies is water and traces)
         bin_sel, d_sel = a[sel] // 2, d_water[sel]
 
         def trace(r):
@@ -784,7 +786,7 @@ class CameraRig:
                 return sky_col
             colour = np.zeros((sel.size, 3), np.float32)
             colour[hit] = self._land(c, rays, hit, d_hit, canopy, -h)
-            got = (source >= 0) & hit[np.maximum(source, 0)]
+            got = hit[source]
             sky_col[got] = colour[source[got]]
             return sky_col
         return shade
