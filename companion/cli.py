@@ -1,6 +1,8 @@
 """`companion` command line: a thin dispatcher over one module per subcommand.
 
-Each module named below provides `add_arguments(parser)` and `run(args) -> int`.
+Each module named below provides `add_arguments(parser)` and `run(args) -> int`. A bad input
+(companion.config.InputError, ConfigError among them) is printed as `companion: error: <message>`
+and exits 2; `run` first checks its config as `companion config check` does.
 """
 from __future__ import annotations
 
@@ -56,8 +58,17 @@ def main(argv: list[str] | None = None) -> int:
         level=logging.DEBUG if args.verbose else logging.INFO,
         format="%(asctime)s %(levelname)s %(name)s: %(message)s",
     )
+    from companion.config import InputError
+
     try:
+        if args.command == "run":
+            from companion.tools.config_check import check_run
+
+            check_run(args)
         return int(args._run(args) or 0)
+    except InputError as exc:
+        print(f"companion: error: {exc}", file=sys.stderr)
+        return 2
     except KeyboardInterrupt:
         return 130
 

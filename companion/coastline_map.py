@@ -30,6 +30,7 @@ import rasterio.features
 import shapefile
 import shapely
 from pyproj import CRS, Transformer
+from rasterio.errors import RasterioError
 from rasterio.transform import Affine
 from scipy import ndimage
 
@@ -133,13 +134,18 @@ class CoastlineMap:
         Any other CRS is resampled (nearest) onto an ENU grid at `origin` (default: the raster's
         centre) with `resolution_m` (default: the source pixel's ground size).
         """
-        with rasterio.open(path) as src:
-            if src.crs is None:
-                raise ValueError(f"{path}: the raster has no CRS (not georeferenced)")
-            data = src.read(1)
-            land = (data != 0) if src.nodata is None else (data != 0) & (data != src.nodata)
-            crs, transform = CRS.from_wkt(src.crs.to_wkt()), src.transform
-            alt_m = float(src.tags().get(ORIGIN_ALT_TAG, origin.alt_m if origin else 0.0))
+        if not pathlib.Path(path).is_file():
+            raise FileNotFoundError(f"{path}: no such map file")
+        try:
+            with rasterio.open(path) as src:
+                if src.crs is None:
+                    raise ValueError(f"{path}: the raster has no CRS (not georeferenced)")
+                data = src.read(1)
+                land = (data != 0) if src.nodata is None else (data != 0) & (data != src.nodata)
+                crs, transform = CRS.from_wkt(src.crs.to_wkt()), src.transform
+                alt_m = float(src.tags().get(ORIGIN_ALT_TAG, origin.alt_m if origin else 0.0))
+        except RasterioError as exc:
+            raise ValueError(f"{path}: not a readable GeoTIFF ({exc})") from None
         native = _native_origin(crs, transform, alt_m)
         if native is not None and (origin is None or _same_origin(native, origin)) and (
                 resolution_m is None or math.isclose(resolution_m, transform.a)):

@@ -6,6 +6,9 @@ that names the key path, the value and what is allowed.
 """
 from __future__ import annotations
 
+import contextlib
+import logging
+from collections.abc import Iterator
 from pathlib import Path
 from typing import Any, Literal
 
@@ -17,8 +20,35 @@ class Section(BaseModel):
     model_config = ConfigDict(extra="forbid", validate_assignment=True)
 
 
-class ConfigError(ValueError):
+log = logging.getLogger(__name__)
+
+
+class InputError(ValueError):
+    """A bad file or value from the user: `companion` prints it as one line and exits 2."""
+
+
+class ConfigError(InputError):
     """A config file that does not validate; str() lists one line per problem."""
+
+
+def failure_reason(exc: Exception, path) -> str:
+    """Why reading `path` failed, in one line that does not repeat the path."""
+    if isinstance(exc, OSError) and exc.strerror:
+        return exc.strerror
+    return " ".join(str(exc).split()).removeprefix(f"{path}: ")
+
+
+@contextlib.contextmanager
+def user_file(path, purpose: str = "") -> Iterator[None]:
+    """Turn a failure to read or parse the user's file `path` (OSError, ValueError) into an
+    InputError naming it, and what it is needed for when `purpose` is given."""
+    try:
+        yield
+    except InputError:
+        raise
+    except (OSError, ValueError) as exc:
+        suffix = f" ({purpose})" if purpose else ""
+        raise InputError(f"{path}: {failure_reason(exc, path)}{suffix}") from None
 
 
 # ----- shared pieces ------------------------------------------------------------------------------
@@ -112,6 +142,20 @@ class InitialPose(Section):
     gps_settle_s: float = Field(8.0, ge=0)
 
 
+ENDPOINT_FORMS = "serial:DEVICE:BAUD, udpout:HOST:PORT, udpin:HOST:PORT, tcp:HOST:PORT (also udp:, tcpin:)"
+_ENDPOINT_MAX = {"serial": 2**31 - 1, "udpout": 65535, "udpin": 65535, "udp": 65535, "tcp": 65535, "tcpin": 65535}
+
+
+def split_endpoint(endpoint: str) -> tuple[str, str, int]:
+    """(scheme, device or host, baud or port) of a MAVLink endpoint, the forms that
+    companion.output.mavlink.connection_url opens; ValueError listing them otherwise."""
+    scheme, _, rest = endpoint.partition(":")
+    where, _, number = rest.rpartition(":")
+    if not where or not number.isdigit() or not 1 <= int(number) <= _ENDPOINT_MAX.get(scheme, 0):
+        raise ValueError(f"not a MAVLink endpoint; allowed: {ENDPOINT_FORMS}")
+    return scheme, where, int(number)
+
+
 class MavlinkConfig(Section):
     endpoint: str = "udpout:127.0.0.1:14550"  # serial:/dev/ttyAMA0:921600, udpout:H:P, tcp:H:P
     source_system: int = Field(1, ge=1, le=255)
@@ -129,6 +173,12 @@ class MavlinkConfig(Section):
     max_propagation_s: float = Field(1.0, gt=0, le=5.0)  # output stops this long after the last estimate
     origin_wait_gps_s: float = Field(5.0, ge=0)  # with GPS, give the autopilot this long to set its own origin
     gps_recover_s: float = Field(3.0, ge=0)  # GPS must stay good this long before switching back to it
+
+    @field_validator("endpoint")
+    @classmethod
+    def _endpoint_parses(cls, endpoint: str) -> str:
+        split_endpoint(endpoint)
+        return endpoint
 
 
 class DaemonConfig(Section):
@@ -430,7 +480,16 @@ def _format_error(err: dict[str, Any]) -> str:
         return f"{key}: unknown key (value {err['input']!r}); remove it or check its spelling"
     if err["type"] == "missing":
         return f"{key}: required key is missing"
-    return f"{key} = {err['input']!r}: {err['msg']}"
+    msg = str(err["ctx"]["error"]) if err["type"] == "value_error" else err["msg"]
+    return f"{key} = {err['input']!r}: {msg}"
+
+
+def config_error(source: str, problems: list[str]) -> ConfigError:
+    """One line for one problem, else a line per problem under a heading."""
+    if len(problems) == 1:
+        return ConfigError(f"{source}: {problems[0]}")
+    lines = "\n".join(f"  {problem}" for problem in problems)
+    return ConfigError(f"{source}: invalid configuration:\n{lines}")
 
 
 def validate_model(model: type[BaseModel], data: dict[str, Any] | None, source: str):
@@ -438,8 +497,7 @@ def validate_model(model: type[BaseModel], data: dict[str, Any] | None, source: 
     try:
         return model.model_validate(data or {})
     except ValidationError as exc:
-        lines = "\n".join(f"  {_format_error(e)}" for e in exc.errors())
-        raise ConfigError(f"{source}: invalid configuration:\n{lines}") from None
+        raise config_error(source, [_format_error(e) for e in exc.errors()]) from None
 
 
 def config_from_dict(data: dict[str, Any] | None, source: str = "config") -> Config:
@@ -452,10 +510,12 @@ def load_config(path: str | Path | None) -> Config:
         return Config()
     path = Path(path)
     try:
-        data = yaml.safe_load(path.read_text())
-    except (OSError, yaml.YAMLError) as exc:
-        raise ConfigError(f"{path}: cannot read configuration: {exc}") from None
-    if data is not None and not isinstance(data, dict):
+        data = yaml.safe_load(path.read_text(encoding="utf-8"))
+    except (OSError, UnicodeDecodeError, yaml.YAMLError) as exc:
+        raise ConfigError(f"{path}: cannot read configuration: {failure_reason(exc, path)}") from None
+    if data is None:
+        log.warning("%s is empty: all defaults are used", path)
+    elif not isinstance(data, dict):
         raise ConfigError(f"{path}: the top level must be a mapping of sections, got {type(data).__name__}")
     return config_from_dict(data, str(path))
 

@@ -21,10 +21,10 @@ import numpy as np
 from scipy.spatial.transform import Rotation, Slerp
 from tqdm import tqdm
 
-from companion.config import CoastalKissConfig, load_config
+from companion.config import CoastalKissConfig, InputError, load_config, user_file
 from companion.eval.trajectory import Trajectory, write_tum
 from companion.lidar.coastal_kiss import get_estimator
-from companion.types import PoseEstimate, feed_inertial
+from companion.types import ImuSample, PoseEstimate, feed_inertial
 
 log = logging.getLogger(__name__)
 
@@ -63,14 +63,49 @@ def interpolate_pose(truth: Trajectory, t_s: float) -> np.ndarray:
 def replay(recording_dir, config: CoastalKissConfig, duration_s: float | None = None,
            progress: bool = True, imu: bool = False) -> ReplayResult:
     """Run one estimator mode over a recording (the first duration_s seconds of scans when given),
-    with the recording's IMU stream when imu is set."""
-    from drivers.recording import open_recording  # imported here: `companion --help` works without it
+    with the recording's IMU stream when imu is set. A recording it cannot use raises InputError."""
+    # imported here: `companion --help` works without it
+    from drivers.recording import META_FILE, open_recording
 
-    rec = open_recording(recording_dir)
-    estimator = get_estimator(config, rec.coastline_map() if config.mode == "coastal-kiss" else None,
-                              T_vehicle_lidar(rec), T_vehicle_imu(rec))
+    with user_file(Path(recording_dir) / META_FILE):
+        rec = open_recording(recording_dir)
+    if imu:
+        check_imu(rec)
+    cmap = None
+    if config.mode == "coastal-kiss":
+        from companion.recording_map import recording_coastline_map  # a builtin: map needs companion.sim
+
+        with user_file(rec.dir / rec.meta.map.path, "the coastline map of the recording"):
+            cmap = recording_coastline_map(rec)
+    estimator = get_estimator(config, cmap, T_vehicle_lidar(rec), T_vehicle_imu(rec))
     return run_estimators(rec, {config.mode: estimator}, duration_s, progress,
                           {config.mode} if imu else ())[config.mode]
+
+
+def check_imu(rec) -> None:
+    """Refuse an IMU replay without IMU samples (no stream, an empty or undecodable file) rather
+    than run LiDAR only."""
+    stream = rec.meta.streams.imu
+    if stream is None:
+        raise InputError(f"{rec.dir}: the recording has no IMU stream; replay without --imu for LiDAR only")
+    path = rec.dir / stream.file
+    with user_file(path):
+        usable = any(isinstance(m, ImuSample) for m in rec.imu_samples())
+    if not usable:
+        raise InputError(f"{path}: 0 usable IMU samples; replay without --imu for LiDAR only")
+
+
+def load_truth(rec) -> Trajectory:
+    """The recording's truth poses; replay starts every estimator at the first one."""
+    path = rec.dir / (rec.meta.truth or "truth.tum")
+    purpose = "replay initialises the estimator from the first truth pose"
+    if not rec.meta.truth or not path.is_file():
+        raise InputError(f"{path}: no truth trajectory ({purpose})")
+    with user_file(path, purpose):
+        truth = Trajectory(*rec.truth())
+    if not len(truth):
+        raise InputError(f"{path}: no valid poses ({purpose})")
+    return truth
 
 
 def T_vehicle_lidar(rec) -> np.ndarray:
@@ -99,7 +134,7 @@ def run_estimators(rec, estimators: dict, duration_s: float | None = None,
     """Feed every scan of an open recording to each estimator in turn (dict order), all initialised
     from the truth pose at the first scan, the estimators named in imu_for with the IMU stream too;
     per-estimator results with per-scan timing rows."""
-    truth = Trajectory(*rec.truth())
+    truth = load_truth(rec)
     estimates = {name: [] for name in estimators}
     rows = {name: [] for name in estimators}
     t_first = None
@@ -168,9 +203,6 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
 
 def run(args: argparse.Namespace) -> int:
     config = load_config(args.config).estimator.coastal_kiss.model_copy(update={"mode": args.estimator})
-    if not (args.recording / "recording.yaml").is_file():
-        log.error("%s is not a recording directory (no recording.yaml)", args.recording)
-        return 2
     result = replay(args.recording, config, args.duration, progress=not args.no_progress, imu=args.imu)
     if not result.estimates:
         log.error("no pose estimates: the recording has no usable LiDAR scans")

@@ -1,11 +1,16 @@
 """config.yaml validation: every error names the key path, the value and what is allowed."""
+import subprocess
+import sys
 from pathlib import Path
 
 import pytest
+import shapely
 import yaml
 
 from companion.cli import main
+from companion.coastline_map import CoastlineMap
 from companion.config import Config, ConfigError, config_from_dict, load_config
+from companion.frames import GeodeticOrigin
 
 ROOT = Path(__file__).resolve().parents[1]
 
@@ -68,7 +73,7 @@ def test_extrinsics_matrix_is_a_rigid_transform():
 def test_cli_check_prints_defaulted_config_and_fails_on_bad_file(tmp_path, capsys):
     good = tmp_path / "good.yaml"
     good.write_text("mavlink: {rate_hz: 25}\n")
-    assert main(["config", "check", str(good)]) == 0
+    assert main(["config", "check", "--offline", str(good)]) == 0
     printed = yaml.safe_load(capsys.readouterr().out)
     assert printed["mavlink"]["rate_hz"] == 25.0
     assert printed["mavlink"]["source_component"] == 197  # default filled in
@@ -95,3 +100,122 @@ def test_estimator_parameters_are_range_checked():
         config_from_dict(bad)
     assert "estimator.coastal_kiss.odometry.voxel_size_m = 0: Input should be greater than 0" in str(exc.value)
     assert "estimator.coastal_kiss.water_plane.ransac_iterations = -1" in str(exc.value)
+
+
+# ----- what `companion run` would reject, `config check` rejects first (issue 19, findings 1 and 4) --
+
+KEY_HEX = "00112233445566778899aabbccddeeff" * 2  # 32 bytes as 64 hex digits
+
+
+def _check(tmp_path, capsys, text: str | bytes, *options: str) -> tuple[int, str]:
+    """`companion config check` on a config file holding text: (exit code, stderr)."""
+    path = tmp_path / "config.yaml"
+    path.write_bytes(text if isinstance(text, bytes) else text.encode())
+    capsys.readouterr()
+    code = main(["config", "check", *options, str(path)])
+    return code, capsys.readouterr().err
+
+
+def _map_file(tmp_path) -> Path:
+    path = tmp_path / "map.tif"
+    CoastlineMap.from_polygons(shapely.box(-50, 40, 200, 300), (-100, -100, 200, 100), 1.0,
+                               GeodeticOrigin(21.5975, -158.104)).to_geotiff(path)
+    return path
+
+
+def test_coastal_kiss_without_a_map_is_refused_on_live_sensors(tmp_path, capsys):
+    code, err = _check(tmp_path, capsys, "estimator: {primary: coastal-kiss}\nmap: {path: null}\n")
+    assert code == 2 and "Traceback" not in err
+    assert "map.path = None: estimator 'coastal-kiss'" in err and "GeoTIFF" in err
+    assert len(err.strip().splitlines()) == 1
+    assert _check(tmp_path, capsys, "map: {path: null}\n", "--offline")[0] == 0  # a recording brings its map
+    no_map_mode = "estimator: {coastal_kiss: {mode: kiss-icp}}\nsensors: {imu: {enabled: false}}\n"
+    assert _check(tmp_path, capsys, no_map_mode)[0] == 0
+    assert _check(tmp_path, capsys, f"map: {{path: {_map_file(tmp_path)}}}\nsensors: {{imu: {{enabled: false}}}}\n"
+                  )[0] == 0
+
+
+@pytest.mark.parametrize("key", ["primary", "fallback"])
+def test_the_unimplemented_visual_estimator_is_refused(tmp_path, capsys, key):
+    code, err = _check(tmp_path, capsys, f"estimator: {{{key}: visual}}\n", "--offline")
+    assert code == 2 and "Traceback" not in err
+    assert f"estimator.{key} = 'visual': not implemented yet; allowed: coastal-kiss" in err
+
+
+@pytest.mark.parametrize("config_text, message", [
+    ("map: {path: null}\n", "map.path = None: estimator 'coastal-kiss'"),
+    ("estimator: {primary: visual}\n", "estimator.primary = 'visual': not implemented yet"),
+    ("mavlink: {signing: {key_file: KEY}}\n", "mavlink.signing.key_file = 'KEY': a signing key is 32 raw bytes"),
+    ("mavlink: {endpoint: 'udp2:127.0.0.1:14550'}\n", "mavlink.endpoint = 'udp2:127.0.0.1:14550'"),
+])
+def test_run_refuses_a_config_it_cannot_run_before_starting(tmp_path, config_text, message):
+    key = tmp_path / "short.key"
+    key.write_text("0011223344")
+    path = tmp_path / "config.yaml"
+    path.write_text(config_text.replace("KEY", str(key)))
+    done = subprocess.run([sys.executable, "-m", "companion", "run", "--config", str(path)],
+                          capture_output=True, text=True, timeout=60, check=False)
+    assert done.returncode == 2 and "Traceback" not in done.stderr
+    assert f"companion: error: {path}: " in done.stderr and message.replace("KEY", str(key)) in done.stderr
+
+
+def test_non_utf8_config_is_one_clear_error(tmp_path, capsys):
+    code, err = _check(tmp_path, capsys, b"mavlink: {endpoint: '\xff\xfe'}\n")
+    assert code == 2 and "Traceback" not in err
+    assert f"{tmp_path / 'config.yaml'}: cannot read configuration: 'utf-8' codec can't decode byte 0xff" in err
+
+
+@pytest.mark.parametrize("endpoint", ["udp2:127.0.0.1:14550", "udpout:127.0.0.1", "udpout:127.0.0.1:70000",
+                                      "tcp::5760", "serial:/dev/ttyAMA0", "serial:/dev/ttyAMA0:fast", "14550"])
+def test_bad_mavlink_endpoint_is_refused(tmp_path, capsys, endpoint):
+    code, err = _check(tmp_path, capsys, f"mavlink: {{endpoint: '{endpoint}'}}\n", "--offline")
+    assert code == 2 and "Traceback" not in err
+    assert f"mavlink.endpoint = '{endpoint}': not a MAVLink endpoint; allowed: serial:DEVICE:BAUD, " in err
+
+
+@pytest.mark.parametrize("endpoint", ["udpout:127.0.0.1:14550", "udpin:0.0.0.0:14550", "tcp:127.0.0.1:5760"])
+def test_good_mavlink_endpoints_pass(tmp_path, capsys, endpoint):
+    assert _check(tmp_path, capsys, f"mavlink: {{endpoint: '{endpoint}'}}\n", "--offline") == (0, "")
+
+
+def test_missing_serial_device_is_a_warning_not_an_error(tmp_path, capsys, caplog):
+    code, err = _check(tmp_path, capsys, "mavlink: {endpoint: 'serial:/dev/no-such-tty:921600'}\n", "--offline")
+    assert code == 0 and err == ""
+    assert "mavlink.endpoint: serial device /dev/no-such-tty does not exist now" in caplog.text
+
+
+@pytest.mark.parametrize("content, reason", [
+    (None, "No such file or directory"),
+    (b"0011223344", "a signing key is 32 raw bytes or 64 hex digits"),
+    (bytes(16), "a signing key is 32 raw bytes or 64 hex digits"),
+])
+def test_missing_or_short_signing_key_is_refused(tmp_path, capsys, content, reason):
+    key = tmp_path / "signing.key"
+    if content is not None:
+        key.write_bytes(content)
+    code, err = _check(tmp_path, capsys, f"mavlink: {{signing: {{key_file: {key}}}}}\n", "--offline")
+    assert code == 2 and "Traceback" not in err
+    assert f"mavlink.signing.key_file = '{key}': {reason}" in err
+
+
+def test_valid_signing_key_passes(tmp_path, capsys):
+    key = tmp_path / "signing.key"
+    key.write_text(KEY_HEX + "\n")
+    assert _check(tmp_path, capsys, f"mavlink: {{signing: {{key_file: {key}}}}}\n", "--offline") == (0, "")
+
+
+@pytest.mark.parametrize("content, reason", [(None, "no such map file"), (b"not a tiff", "not a readable GeoTIFF")])
+def test_unreadable_map_file_is_refused(tmp_path, capsys, content, reason):
+    path = tmp_path / "land.tif"
+    if content is not None:
+        path.write_bytes(content)
+    code, err = _check(tmp_path, capsys, f"map: {{path: {path}}}\n")
+    assert code == 2 and "Traceback" not in err
+    assert f"map.path = '{path}': {reason}" in err
+
+
+@pytest.mark.parametrize("text", ["", "# only a comment\n"])
+def test_empty_config_is_accepted_with_a_warning(tmp_path, capsys, caplog, text):
+    code, err = _check(tmp_path, capsys, text, "--offline")
+    assert code == 0 and err == ""
+    assert f"{tmp_path / 'config.yaml'} is empty: all defaults are used" in caplog.text

@@ -7,6 +7,7 @@ import numpy as np
 import pytest
 import shapely
 
+from companion.cli import main
 from companion.coastline_map import CoastlineMap
 from companion.eval.metrics import error_over_time, evaluate
 from companion.eval.trajectory import Trajectory, read_tum, write_tum
@@ -120,11 +121,13 @@ def test_tum_reader_tolerates_bad_lines(tmp_path, caplog):
                     "0.3 1 2 3 0 0 0 0\n"          # zero quaternion
                     "garbage\n"
                     "0.4 4 5 6 0 0 0.7071068 0.7071068\n"
-                    "0.35 1 2 3 0 0 0 1\n")        # backwards in time
+                    "0.35 1 2 3 0 0 0 1\n"        # backwards in time: sorted in
+                    "0.4 7 8 9 0 0 0 1\n")        # a repeated timestamp: the first pose is kept
     traj = read_tum(path)
-    np.testing.assert_allclose(traj.t_s, [0.0, 0.4])
-    np.testing.assert_allclose(traj.T[1, :3, :3], rot_from_rpy(0.0, 0.0, np.pi / 2), atol=1e-6)
-    assert "dropped 5" in caplog.text
+    np.testing.assert_allclose(traj.t_s, [0.0, 0.35, 0.4])
+    np.testing.assert_allclose(traj.T[2, :3, :3], rot_from_rpy(0.0, 0.0, np.pi / 2), atol=1e-6)
+    assert "dropped 4 malformed lines, kept 4 poses" in caplog.text
+    assert "sorted 3 poses by time, dropped 1 with a repeated timestamp" in caplog.text
 
 
 def test_cli_writes_results_and_plots(tmp_path, ref, capsys):
@@ -153,3 +156,78 @@ def test_cli_reports_unreadable_input(tmp_path):
 
     assert main(["eval", str(tmp_path / "missing.tum"), "--ref", str(tmp_path / "missing.tum"),
                  "--out", str(tmp_path / "eval")]) == 2
+
+
+# ----- `companion eval` refuses what it cannot evaluate, sorts what it can (issue 19, findings 4, 5) ---
+
+def _eval(tmp_path, capsys, est: Trajectory | str, ref: Trajectory) -> tuple[int, str, dict | None]:
+    """`companion eval` of est (a trajectory, or a TUM file's text) against ref: (code, stderr, results)."""
+    est_path, out = tmp_path / "est.tum", tmp_path / "eval"
+    write_tum(tmp_path / "ref.tum", ref)
+    if isinstance(est, str):
+        est_path.write_text(est)
+    else:
+        write_tum(est_path, est)
+    capsys.readouterr()
+    code = main(["eval", str(est_path), "--ref", str(tmp_path / "ref.tum"), "--out", str(out)])
+    err = capsys.readouterr().err
+    results = out / "results.json"
+    return code, err, json.loads(results.read_text(), parse_constant=_no_constant) if results.exists() else None
+
+
+def _no_constant(name: str):
+    raise AssertionError(f"results.json holds a bare {name}: not strict JSON")
+
+
+def _reordered(traj: Trajectory, order: np.ndarray) -> Trajectory:
+    return Trajectory(traj.t_s[order], traj.T[order])
+
+
+@pytest.mark.parametrize("text", ["", "# t x y z qx qy qz qw\n", "garbage\n\x00\x01 not a pose\n1 2 3\n"])
+def test_cli_refuses_an_empty_header_only_or_garbage_tum_file(tmp_path, capsys, ref, text):
+    code, err, results = _eval(tmp_path, capsys, text, ref)
+    assert code == 2 and results is None and "Traceback" not in err
+    assert f"companion: error: {tmp_path / 'est.tum'}: no poses (empty, header-only" in err
+
+
+def test_cli_refuses_a_binary_tum_file(tmp_path, capsys, ref):
+    (tmp_path / "binary.tum").write_bytes(bytes(range(256)))
+    code = main(["eval", str(tmp_path / "binary.tum"), "--ref", str(tmp_path / "binary.tum")])
+    err = capsys.readouterr().err
+    assert code == 2 and "Traceback" not in err
+    assert f"companion: error: {tmp_path / 'binary.tum'}: 'utf-8' codec can't decode" in err
+
+
+@pytest.mark.parametrize("order", ["shuffled", "reversed"])
+def test_cli_sorts_shuffled_or_reversed_timestamps(tmp_path, capsys, caplog, ref, order):
+    est = shifted(ref, (0.6, 0.8, 0.1), rot_from_rpy(0.0, 0.0, np.radians(2.0)))
+    for name in ("sorted", order):
+        (tmp_path / name).mkdir()
+    _, _, expected = _eval(tmp_path / "sorted", capsys, est, ref)
+    assert "out of order" not in caplog.text
+    index = np.random.default_rng(3).permutation(len(est)) if order == "shuffled" else np.arange(len(est))[::-1]
+    code, err, results = _eval(tmp_path / order, capsys, _reordered(est, index), ref)
+    assert code == 0 and err == ""
+    assert results["n"] == expected["n"] == 600
+    for key in ("T_xy_m", "T_z_m", "R_deg", "rpe_trans_m", "rpe_rot_deg"):
+        assert results[key] == pytest.approx(expected[key], abs=1e-9), key
+    assert results["T_xy_m"] == pytest.approx(1.0, abs=1e-5) and results["R_deg"] == pytest.approx(2.0, abs=1e-6)
+    assert f"{tmp_path / order / 'est.tum'}: timestamps out of order: sorted 600 poses by time\n" in caplog.text
+
+
+@pytest.mark.parametrize("n_poses, step_s", [(1, 0.1), (9, 0.2), (30, 0.02)])  # too few poses; 0.58 s
+def test_cli_refuses_a_trajectory_too_short_to_mean_anything(tmp_path, capsys, ref, n_poses, step_s):
+    est = mission(np.arange(n_poses) * step_s)
+    code, err, results = _eval(tmp_path, capsys, est, mission(np.arange(0.0, 10.0, 0.02)))
+    assert code == 2 and results is None and "Traceback" not in err
+    duration_s = (n_poses - 1) * step_s
+    assert f"est.tum: only {n_poses} poses over {duration_s:.2f} s associate with" in err
+    assert "an ATE needs at least 10 poses over 1.0 s" in err
+
+
+def test_cli_writes_strict_json(tmp_path, capsys, ref):
+    code, _, results = _eval(tmp_path, capsys, mission(np.arange(0.0, 1.0, 0.1)), ref)  # 10 poses, 0.9 s
+    assert code == 2 and results is None
+    code, _, results = _eval(tmp_path, capsys, mission(np.arange(0.0, 1.05, 0.1)), ref)  # 11 poses, 1.0 s
+    assert code == 0 and results["n"] == 11 and results["T_xy_m"] == pytest.approx(0.0, abs=1e-6)
+    assert np.isfinite(results["rpe_trans_m"]) and np.isfinite(results["rpe_rot_deg"])

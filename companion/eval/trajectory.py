@@ -49,8 +49,8 @@ class Trajectory:
 
 
 def read_tum(path) -> Trajectory:
-    """Read a TUM file, skipping comments; malformed or non-finite lines and repeated or
-    backward timestamps are dropped with a warning (the poses stay sorted by time)."""
+    """Read a TUM file, skipping comments; malformed or non-finite lines are dropped with a warning,
+    poses out of time order are sorted by time (one log line) and a repeated timestamp keeps its first pose."""
     rows, bad = [], 0
     for line in pathlib.Path(path).read_text().splitlines():
         line = line.strip()
@@ -63,13 +63,21 @@ def read_tum(path) -> Trajectory:
         if len(values) != 8 or not np.isfinite(values).all() or np.linalg.norm(values[4:]) < 1e-9:
             bad += 1
             continue
-        if rows and values[0] <= rows[-1][0]:
-            bad += 1
-            continue
         rows.append(values)
     if bad:
-        log.warning("%s: dropped %d malformed or out-of-order lines, kept %d poses", path, bad, len(rows))
-    return Trajectory.from_tum_array(np.array(rows).reshape(-1, 8))
+        log.warning("%s: dropped %d malformed lines, kept %d poses", path, bad, len(rows))
+    return Trajectory.from_tum_array(_sorted_by_time(np.array(rows).reshape(-1, 8), path))
+
+
+def _sorted_by_time(rows: np.ndarray, path) -> np.ndarray:
+    """(N, 8) TUM rows in increasing time, logging once when they were not."""
+    if np.all(np.diff(rows[:, 0]) > 0):
+        return rows
+    _, first = np.unique(rows[:, 0], return_index=True)  # sorted times, each one's first row
+    repeated = len(rows) - len(first)
+    log.warning("%s: timestamps out of order: sorted %d poses by time%s", path, len(first),
+                f", dropped {repeated} with a repeated timestamp" if repeated else "")
+    return rows[first]
 
 
 def write_tum(path, traj: Trajectory) -> None:

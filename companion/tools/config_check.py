@@ -1,23 +1,115 @@
-"""`companion config check FILE`: validate a config and print it with every default filled in."""
+"""`companion config check FILE`: validate a config and print it with every default filled in.
+
+The same checks run before `companion run` starts anything (`check_run`): a config the daemon
+cannot run (an estimator not implemented, no map for Coastal-KISS on live sensors, a missing or
+bad signing key or map file) is refused here with the key, its value and what is allowed.
+"""
 from __future__ import annotations
 
 import argparse
+import logging
 import sys
+from pathlib import Path
 
-from companion.config import ConfigError, dump_config, load_config
+from companion.config import (
+    Config,
+    config_error,
+    dump_config,
+    failure_reason,
+    load_config,
+    split_endpoint,
+)
+
+log = logging.getLogger(__name__)
+IMPLEMENTED_ESTIMATORS = ("coastal-kiss",)  # companion.daemon.get_estimator; there is no visual estimator yet
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
     sub = parser.add_subparsers(dest="action", required=True)
     check = sub.add_parser("check", help="validate FILE and print the defaulted config")
     check.add_argument("file")
+    check.add_argument("--offline", action="store_true",
+                       help="check for `run --replay/--sim` (the recording brings its map) rather than live sensors")
 
 
 def run(args: argparse.Namespace) -> int:
-    try:
-        config = load_config(args.file)
-    except ConfigError as exc:
-        print(exc, file=sys.stderr)
-        return 2
+    config = load_config(args.file)
+    check_runnable(config, args.file, live=not args.offline)
     sys.stdout.write(dump_config(config))
     return 0
+
+
+def check_run(args: argparse.Namespace) -> None:
+    """`companion run`'s check before it starts: raises ConfigError as `config check` would."""
+    check_runnable(load_config(args.config), args.config or "default config",
+                   live=args.replay is None and args.sim is None)
+
+
+def check_runnable(config: Config, source, live: bool = True) -> None:
+    """Raise one ConfigError listing what `companion run` would reject; log what may be transient
+    (a serial device that is not plugged in now)."""
+    problems = _estimator_problems(config) + _key_file_problems(config)
+    if live:
+        problems += _map_problems(config) + _lidar_problems(config)
+    if problems:
+        raise config_error(str(source), problems)
+    for warning in _serial_warnings(config, live):
+        log.warning("%s: %s", source, warning)
+
+
+def _estimator_problems(config: Config) -> list[str]:
+    allowed = {"primary": IMPLEMENTED_ESTIMATORS, "fallback": (*IMPLEMENTED_ESTIMATORS, "none")}
+    problems = []
+    for key, choices in allowed.items():
+        value = getattr(config.estimator, key)
+        if value not in choices:
+            problems.append(f"estimator.{key} = {value!r}: not implemented yet; allowed: {', '.join(choices)}")
+    return problems
+
+
+def _map_problems(config: Config) -> list[str]:
+    """Coastal-KISS registers against the map: on live sensors map.path must name one that loads."""
+    from companion.coastline_map import get_coastline_map
+
+    uses_map = "coastal-kiss" in (config.estimator.primary, config.estimator.fallback)
+    if config.map.path is None:
+        if uses_map and config.estimator.coastal_kiss.mode == "coastal-kiss":
+            return [("map.path = None: estimator 'coastal-kiss' (estimator.coastal_kiss.mode 'coastal-kiss') needs a "
+                     "coastline map on live sensors; allowed: a GeoTIFF, GeoJSON or shapefile path (or mode "
+                     "kiss-icp / water-plane, or `run --replay / --sim`, whose recording brings its map)")]
+        return []
+    return _load_problems("map.path", config.map.path, lambda _: get_coastline_map(config))
+
+
+def _key_file_problems(config: Config) -> list[str]:
+    key_file = config.mavlink.signing.key_file
+    if key_file is None:
+        return []
+    from companion.output.mavlink import load_signing_key
+
+    return _load_problems("mavlink.signing.key_file", key_file, load_signing_key)
+
+
+def _lidar_problems(config: Config) -> list[str]:
+    lidar = config.sensors.lidar
+    if not lidar.enabled or lidar.metadata is None or lidar.metadata.is_file():
+        return []
+    return [f"sensors.lidar.metadata = {str(lidar.metadata)!r}: no such file"]
+
+
+def _load_problems(key: str, path: Path, load) -> list[str]:
+    try:
+        load(path)
+    except (OSError, ValueError) as exc:
+        return [f"{key} = {str(path)!r}: {failure_reason(exc, path)}"]
+    return []
+
+
+def _serial_warnings(config: Config, live: bool) -> list[str]:
+    """Serial devices that do not exist now: not errors, a USB link comes and goes."""
+    scheme, device, _ = split_endpoint(config.mavlink.endpoint)
+    ports = {"mavlink.endpoint": device} if scheme == "serial" else {}
+    if live and config.sensors.imu.enabled:
+        ports["sensors.imu.port"] = config.sensors.imu.port
+    return [f"{key}: serial device {port} does not exist now (it may be plugged in later)"
+            for key, port in ports.items() if not Path(port).exists()]

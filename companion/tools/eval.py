@@ -3,17 +3,18 @@ from __future__ import annotations
 
 import argparse
 import json
-import logging
 import pathlib
 
 import numpy as np
 
 from companion.coastline_map import CoastlineMap
+from companion.config import InputError, user_file
 from companion.eval.metrics import error_over_time, evaluate
-from companion.eval.trajectory import read_tum
+from companion.eval.trajectory import Trajectory, read_tum
 from companion.tools.map import save_map_figure
 
-log = logging.getLogger(__name__)
+MIN_POSES = 10  # associated pose pairs below which an ATE means nothing
+MIN_DURATION_S = 1.0  # ... or the time they span
 HEADER = f"{'Dataset':<24} {'T_xy':>7} {'T_z':>7} {'R':>6}   (ATE RMSE: T [m], R [deg])"
 
 
@@ -35,14 +36,15 @@ def table_row(label: str, result: dict) -> str:
 
 def run(args: argparse.Namespace) -> int:
     label = args.label or pathlib.Path(args.est).stem
-    try:
-        est, ref = read_tum(args.est), read_tum(args.ref)
-        result = evaluate(est, ref, align=args.align, max_diff_s=args.max_diff)
+    est, ref = read_trajectory(args.est), read_trajectory(args.ref)
+    with user_file(args.est, f"against {args.ref}"):
         t_s, err_xy_m = error_over_time(est, ref, max_diff_s=args.max_diff)
-        cmap = CoastlineMap.from_geotiff(args.map) if args.map else None
-    except (OSError, ValueError) as exc:
-        log.error("eval failed: %s", exc)
-        return 2
+        _check_long_enough(t_s, args)
+        result = evaluate(est, ref, align=args.align, max_diff_s=args.max_diff)
+    cmap = None
+    if args.map:
+        with user_file(args.map):
+            cmap = CoastlineMap.from_geotiff(args.map)
     out = pathlib.Path(args.out)
     out.mkdir(parents=True, exist_ok=True)
     save_map_figure(out / "trajectories.png", cmap,
@@ -51,10 +53,29 @@ def run(args: argparse.Namespace) -> int:
                           f"R {result['R_deg']:.1f} deg (ATE RMSE, n={result['n']})")
     _save_error_plot(out / "error_over_time.png", t_s - ref.t_s[0], err_xy_m, label)
     (out / "results.json").write_text(json.dumps(
-        {"label": label, "est": str(args.est), "ref": str(args.ref), "map": args.map, **result}, indent=2))
+        {"label": label, "est": str(args.est), "ref": str(args.ref), "map": args.map, **result},
+        indent=2, allow_nan=False))
     print(HEADER)
     print(table_row(label, result))
     return 0
+
+
+def read_trajectory(path) -> Trajectory:
+    """A TUM file with at least one pose, else an InputError naming it."""
+    with user_file(path):
+        traj = read_tum(path)
+    if not len(traj):
+        raise InputError(f"{path}: no poses (empty, header-only or no valid 't x y z qx qy qz qw' line)")
+    return traj
+
+
+def _check_long_enough(t_s: np.ndarray, args: argparse.Namespace) -> None:
+    """Refuse an ATE over too few associated poses (t_s: their times) to mean anything."""
+    duration_s = float(t_s[-1] - t_s[0])
+    if len(t_s) < MIN_POSES or duration_s < MIN_DURATION_S:
+        raise InputError(
+            f"{args.est}: only {len(t_s)} poses over {duration_s:.2f} s associate with {args.ref} "
+            f"(--max-diff {args.max_diff} s); an ATE needs at least {MIN_POSES} poses over {MIN_DURATION_S} s")
 
 
 def _save_error_plot(path, t_s: np.ndarray, err_xy_m: np.ndarray, label: str) -> None:

@@ -2,16 +2,15 @@
 from __future__ import annotations
 
 import argparse
-import logging
 import pathlib
 import time
 
 import numpy as np
 
 from companion.coastline_map import CoastlineMap
+from companion.config import user_file
 from companion.frames import GeodeticOrigin
 
-log = logging.getLogger(__name__)
 MAX_SHOWN_PX = 2000  # per axis; larger maps are shown strided
 
 
@@ -49,12 +48,9 @@ def run(args: argparse.Namespace) -> int:
 
 def _build(args: argparse.Namespace) -> int:
     start = time.perf_counter()
-    try:
+    with user_file(args.vector):
         cmap = CoastlineMap.from_vector(args.vector, GeodeticOrigin(*args.origin), args.resolution,
                                          args.bounds, args.margin)
-    except (OSError, ValueError) as exc:
-        log.error("map build failed: %s", exc)
-        return 2
     cmap.to_geotiff(args.out)
     rows, cols = cmap.shape
     print(f"{args.out}: {cols} x {rows} cells at {cmap.resolution_m} m, ENU bounds "
@@ -64,10 +60,11 @@ def _build(args: argparse.Namespace) -> int:
 
 
 def _show(args: argparse.Namespace) -> int:
-    from companion.eval.trajectory import read_tum
+    from companion.tools.eval import read_trajectory
 
-    cmap = CoastlineMap.from_geotiff(args.map)
-    trajectories = {pathlib.Path(p).stem: read_tum(p).positions_m for p in args.trajectory}
+    with user_file(args.map):
+        cmap = CoastlineMap.from_geotiff(args.map)
+    trajectories = {pathlib.Path(p).stem: read_trajectory(p).positions_m for p in args.trajectory}
     save_map_figure(args.out, cmap, trajectories, title=pathlib.Path(args.map).name)
     print(args.out)
     return 0
