@@ -31,6 +31,7 @@ from companion.frames import rpy_from_rot
 from companion.eval.trajectory import Trajectory, write_tum
 from companion.lidar.coastal_kiss import get_estimator
 from companion.lidar.odometry import SharedOdometry
+from companion.recording_map import recording_coastline_map
 from companion.replay import STAGES, ReplayResult, T_vehicle_imu, T_vehicle_lidar, interpolate_pose, run_estimators
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -109,7 +110,7 @@ def bench_preset(preset: str, recordings: Path, duration_s: float | None, trajec
 
     rec = open_recording(ensure_recording(preset, recordings, duration_s))
     T_vl, T_vi = T_vehicle_lidar(rec), T_vehicle_imu(rec)
-    full = get_estimator(CoastalKissConfig(mode="coastal-kiss"), rec.coastline_map(), T_vl, T_vi)
+    full = get_estimator(CoastalKissConfig(mode="coastal-kiss"), recording_coastline_map(rec), T_vl, T_vi)
     water = get_estimator(CoastalKissConfig(mode="water-plane"), None, T_vl, T_vi)
     water.odometry = SharedOdometry(full.odometry)
     stock = get_estimator(CoastalKissConfig(mode="kiss-icp", odometry=LidarOdometryConfig(prediction_window=1)), None, T_vl)

@@ -43,7 +43,7 @@ from companion.vision.boundary import COASTLINE, extract_boundary  # noqa: E402
 from companion.vision.camera_model import T_vehicle_optical_from_body, pinhole_camera  # noqa: E402
 from companion.vision.eval_seg import evaluate_dir, format_table  # noqa: E402
 from companion.vision.horizon import HorizonEstimator  # noqa: E402
-from companion.vision.segment.base import get_segmenter  # noqa: E402
+from companion.vision.segment import get_segmenter  # noqa: E402
 from companion.vision.shoreline import ShorelineProjector  # noqa: E402
 from companion.vision.synthetic import render_scene  # noqa: E402
 

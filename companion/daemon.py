@@ -36,7 +36,7 @@ from companion.config import Config, ConfigError, load_config
 from companion.frames import GeodeticOrigin
 from companion.output.mavlink import MavlinkLink, MavlinkOutput, exchange
 from companion.output.propagate import PosePropagator
-from companion.types import AttitudeSample, ImuSample, LidarScan, PoseEstimate, feed_inertial
+from companion.types import AttitudeSample, ImuSample, LidarScan, feed_inertial
 
 log = logging.getLogger("companion.daemon")
 
@@ -127,6 +127,7 @@ async def iterate_in_thread(iterable: Iterable, maxsize: int = 64) -> AsyncItera
 
 def replay_inputs(path: Path, config: Config) -> Inputs:
     """A recording directory (contract E) replayed at real time."""
+    from companion.recording_map import recording_coastline_map
     from drivers.recording import open_recording
 
     rec = open_recording(path)
@@ -134,7 +135,7 @@ def replay_inputs(path: Path, config: Config) -> Inputs:
     streams, o = rec.meta.streams, rec.meta.origin
     return Inputs(
         measurements=lambda: iterate_in_thread(rec.measurements()), paced=True, finite=True,
-        coastline_map=rec.coastline_map(),
+        coastline_map=recording_coastline_map(rec),
         T_vehicle_lidar=np.array(streams.lidar.T_vehicle_sensor) if streams.lidar else np.eye(4),
         T_vehicle_imu=np.array(streams.imu.T_vehicle_sensor) if streams.imu else None, truth=truth,
         origin=GeodeticOrigin(float(o.lat_deg), float(o.lon_deg), float(o.alt_m)))

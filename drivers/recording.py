@@ -15,7 +15,7 @@ from __future__ import annotations
 import heapq
 import logging
 from pathlib import Path
-from typing import Annotated, Iterator, Literal
+from typing import TYPE_CHECKING, Annotated, Callable, Iterator, Literal
 
 import cv2
 import numpy as np
@@ -24,6 +24,9 @@ from pydantic import AfterValidator, BaseModel, ConfigDict, Field
 
 from companion.frames import GeodeticOrigin
 from companion.types import CameraFrame
+
+if TYPE_CHECKING:
+    from companion.coastline_map import CoastlineMap
 
 log = logging.getLogger(__name__)
 RECORDING_VERSION = 1
@@ -157,17 +160,21 @@ class Recording:
         traj = read_tum(self.dir / self.meta.truth)
         return traj.t_s, traj.T
 
-    def coastline_map(self):
-        """The recording's coastline map (overhead view); a builtin map is regenerated from its preset."""
+    def coastline_map(self, resolve_builtin: Callable[[str, int | None, float], CoastlineMap] | None = None
+                      ) -> CoastlineMap:
+        """The recording's coastline map (overhead view) from its GeoTIFF.
+
+        A `builtin:<preset>` map (a simulator preset's world, not a file) is resolved above this
+        driver: `resolve_builtin(preset, seed, duration_s)` builds it, and
+        `companion.recording_map.recording_coastline_map(rec)` passes the simulator's."""
         from companion.coastline_map import CoastlineMap
 
         ref = self.meta.map.path
         if ref.startswith("builtin:"):
-            from companion.sim.config import load_sim_config
-            from companion.sim.mission import build_mission
-
-            config = load_sim_config(ref.split(":", 1)[1], seed=self.meta.seed, duration_s=self.meta.duration_s)
-            return build_mission(config).world.map
+            if resolve_builtin is None:
+                raise ValueError(f"{self.dir}: map {ref!r} is a simulator preset's built-in map, not a file; "
+                                 "open it with companion.recording_map.recording_coastline_map")
+            return resolve_builtin(ref.split(":", 1)[1], self.meta.seed, self.meta.duration_s)
         origin = GeodeticOrigin(self.meta.origin.lat_deg, self.meta.origin.lon_deg, self.meta.origin.alt_m)
         return CoastlineMap.from_geotiff(self.dir / ref, origin)
 
@@ -184,10 +191,20 @@ def _camera_times(directory: Path, cam: CameraStream) -> np.ndarray:
 
 
 def load_meta(directory: str | Path) -> RecordingMeta:
+    """recording.yaml, validated; a ValueError of one line naming the file and its problems otherwise."""
     path = Path(directory) / META_FILE
-    return RecordingMeta.model_validate(yaml.safe_load(path.read_text()))
+    try:
+        return RecordingMeta.model_validate(yaml.safe_load(path.read_text(encoding="utf-8")))
+    except (yaml.YAMLError, ValueError) as exc:  # ValueError: pydantic's ValidationError, UnicodeDecodeError
+        raise ValueError(f"{path}: invalid recording metadata: {_one_line(exc)}") from None
+
+
+def _one_line(exc: Exception) -> str:
+    if hasattr(exc, "errors"):  # pydantic's ValidationError: key path and message of each problem
+        return "; ".join(f"{'.'.join(map(str, e['loc'])) or '<top level>'}: {e['msg']}" for e in exc.errors())
+    return " ".join(str(exc).split())
 
 
 def open_recording(directory: str | Path) -> Recording:
-    """Open a recording directory; raises FileNotFoundError / pydantic.ValidationError on a bad one."""
+    """Open a recording directory; raises FileNotFoundError / ValueError on a bad one."""
     return Recording(directory, load_meta(directory))

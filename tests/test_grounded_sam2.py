@@ -11,7 +11,8 @@ import numpy as np
 import pytest
 
 from companion.config import GroundedSam2Config, SegmenterConfig
-from companion.vision.segment.base import BACKGROUND, LAND, SKY, WATER, get_segmenter
+from companion.vision.segment import get_segmenter
+from companion.vision.segment.base import BACKGROUND, LAND, SKY, WATER
 
 
 def test_module_imports_without_torch_and_names_the_extra():
@@ -19,7 +20,7 @@ def test_module_imports_without_torch_and_names_the_extra():
         "import sys; sys.modules['torch'] = None; sys.modules['transformers'] = None\n"
         "import companion.vision.segment.grounded_sam2 as g\n"
         "from companion.config import SegmenterConfig\n"
-        "from companion.vision.segment.base import get_segmenter\n"
+        "from companion.vision.segment import get_segmenter\n"
         "try:\n    get_segmenter(SegmenterConfig(backend='grounded-sam2'))\n"
         "except ImportError as e:\n    print('IMPORT-ERROR', e)\n"
     )

@@ -16,7 +16,8 @@ from companion.vision.boundary import COASTLINE, HORIZON, extract_boundary
 from companion.vision.camera_model import R_FLU_OPTICAL, T_vehicle_optical_from_body, pinhole_camera
 from companion.vision.horizon import HorizonEstimator, check_fit, fit_line_ransac, horizon_dip_rad
 from companion.vision.seg_metrics import SegScores, horizon_rows_from_mask
-from companion.vision.segment.base import BACKGROUND, LAND, SKY, WATER, get_segmenter, labels_from_water_sky
+from companion.vision.segment import get_segmenter
+from companion.vision.segment.base import BACKGROUND, LAND, SKY, WATER, labels_from_water_sky
 from companion.vision.shoreline import ShorelineProjector, vehicle_attitude_from_camera
 from companion.vision.synthetic import LAND_BGR, SKY_BGR, render_scene
 

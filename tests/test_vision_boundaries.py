@@ -11,7 +11,7 @@ from companion.vision.boundary import HORIZON, extract_boundary
 from companion.vision.camera_model import pinhole_camera
 from companion.vision.horizon import HorizonEstimator, horizon_dip_rad
 from companion.vision.segment.cpu import _smooth_argmax, column_layers, reflection_gain
-from companion.vision.segment.base import get_segmenter
+from companion.vision.segment import get_segmenter
 from companion.vision.segment.base import LAND, SKY, WATER
 from companion.vision.synthetic import level_rays, render_scene
 

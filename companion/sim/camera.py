@@ -428,7 +428,7 @@ def _solid_hit(p: _Profiles, a, s, h_m, j_lim):
 
 def _canopy_hit(p: _Profiles, a, s, j_before, d_hit, canopy) -> None:
     """Rays that enter the canopy slab at a sample before j_before: updates d_hit, canopy in place."""
-    n, K = len(p.d_m), p.can_j.shape[1]
+    K = p.can_j.shape[1]
     lo_min, hi_max = p.can_lo.min(axis=1), p.can_hi.max(axis=1)
     rem = np.nonzero((p.can_j[a, 0] < j_before) & (s >= lo_min[a]) & (s <= hi_max[a]))[0]
     for k in range(K):

@@ -14,7 +14,7 @@ from pathlib import Path
 import cv2
 
 from companion.config import HorizonConfig, load_config
-from companion.vision.segment.base import Segmenter, get_segmenter
+from companion.vision.segment import Segmenter, get_segmenter
 from companion.vision.seg_metrics import SegScores
 
 log = logging.getLogger(__name__)

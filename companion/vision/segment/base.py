@@ -1,11 +1,9 @@
-"""The one segmenter interface, its label values and the factory over the backends."""
+"""The one segmenter interface and its label values (the factory is `segment.factory`)."""
 from __future__ import annotations
 
 from abc import ABC, abstractmethod
 
 import numpy as np
-
-from companion.config import SegmenterConfig
 
 # Label values of every label image in the project (simulator labels, evaluation files, segmenters).
 WATER, SKY, LAND, BACKGROUND = 0, 1, 2, 3
@@ -52,16 +50,3 @@ def labels_from_water_sky(water: np.ndarray, sky: np.ndarray, strip_max_px: int)
         run = length > k
         labels[start[run] + k, col[run]] = BACKGROUND
     return labels
-
-
-def get_segmenter(config: SegmenterConfig) -> Segmenter:
-    """The backend named by `config.backend`; grounded-sam2 imports torch lazily."""
-    if config.backend == "cpu":
-        from companion.vision.segment.cpu import CpuSegmenter
-
-        return CpuSegmenter(config.cpu, strip_max_px=config.strip_max_px)
-    if config.backend == "grounded-sam2":
-        from companion.vision.segment.grounded_sam2 import GroundedSam2Segmenter
-
-        return GroundedSam2Segmenter(config.grounded_sam2, strip_max_px=config.strip_max_px)
-    raise ValueError(f"unknown segmenter backend {config.backend!r}")
