@@ -1,0 +1,458 @@
+"""Render the results pages from the benchmarks' JSON, so no figure is ever typed by hand.
+
+    python bench/report.py            # rewrite docs/results.md and the README's marked tables
+    python bench/report.py --check    # exit 1 if either differs from what would be rendered (CI)
+
+Inputs: `bench/results/*.json`, as the `bench/bench_*.py` scripts write them. Outputs:
+`docs/results.md` (every table), and in `README.md` the blocks between `<!-- results:NAME -->` and
+`<!-- /results:NAME -->` (one compact table each; NAME is a key of README_BLOCKS). A JSON file that
+is missing leaves its section out; a figure that is missing reads "n/a". Where a JSON records the
+commit, date or machine a bench ran at, the table says so; where it does not, it says "not recorded".
+"""
+from __future__ import annotations
+
+import argparse
+import difflib
+import json
+import math
+import re
+import sys
+import textwrap
+from pathlib import Path
+from typing import Any, Callable
+
+ROOT = Path(__file__).resolve().parents[1]
+RESULTS_DIR = ROOT / "bench" / "results"
+DOCS_PATH = ROOT / "docs" / "results.md"
+README_PATH = ROOT / "README.md"
+NA = "n/a"
+
+COMMIT_KEYS = ("commit", "git_commit", "git_sha", "revision")
+DATE_KEYS = ("date", "date_utc", "timestamp", "run_at")
+MACHINE_KEYS = ("machine", "host", "cpus", "python", "machine_load_1min", "load_average_1min_at_start",
+                "loadavg_before")  # in MACHINE_LABELS' wording below
+PRESETS = ("kaneohe", "makalii", "anahulu")
+# The vision sets: which bench_vision.py run wrote which file (the JSON does not say).
+VISION_SETS = {
+    "vision": "tuning instants (the default: 4 instants x 3 cameras per short preset)",
+    "vision_heldout": "held-out instants (`--sim-frames 7 --sim-start-s 12.5 --sim-span-s 70`)",
+    "vision_fresh": "fresh instants (`--sim-frames 7 --sim-start-s 17.5 --sim-span-s 70`)",
+    "vision_full_missions": "full missions (`--sim-presets anahulu kaneohe makalii --sim-start-s 100 "
+                            "--sim-span-s 700`)",
+    "vision_river_supersampled": "river held-out, 5 rays per pixel row (`--sim-supersample-rows 5`)",
+}
+
+
+# ----- helpers ------------------------------------------------------------------------------------
+
+def get(data: Any, *path: str | int, default: Any = None) -> Any:
+    """data[path[0]][path[1]]..., or default where any step is missing."""
+    for key in path:
+        try:
+            data = data[key]
+        except (KeyError, IndexError, TypeError):
+            return default
+    return data
+
+
+def num(value: Any, digits: int = 2) -> str:
+    """A number with `digits` decimals (thousands separated), or n/a."""
+    if isinstance(value, bool) or not isinstance(value, (int, float)) or not math.isfinite(value):
+        return NA
+    text = f"{value:,.{digits}f}"
+    return text[1:] if text.startswith("-") and not text.strip("-0.,") else text  # no "-0.00"
+
+
+def pair(a: Any, b: Any, digits: int = 2, sep: str = " / ") -> str:
+    return f"{num(a, digits)}{sep}{num(b, digits)}"
+
+
+def wrap(text: str) -> str:
+    """Prose for the README, whose lines stay within 100 characters."""
+    return textwrap.fill(text, width=100, break_on_hyphens=False, break_long_words=False)
+
+
+def table(header: list[str], rows: list[list[str]]) -> str:
+    lines = ["| " + " | ".join(header) + " |", "|" + "---|" * len(header)]
+    lines += ["| " + " | ".join(row) + " |" for row in rows]
+    return "\n".join(lines)
+
+
+def recorded(data: dict, keys: tuple[str, ...]) -> str | None:
+    """The first of `keys` the JSON records at its top level or under "conditions"."""
+    places = [data, data.get("conditions") or {}]
+    return next((str(p[k]) for p in places for k in keys if k in p), None)
+
+
+def provenance(data: dict, name: str) -> str:
+    """Where the figures come from: the file, the commit and date, the machine, any note."""
+    commit = recorded(data, COMMIT_KEYS) or "not recorded"
+    date = recorded(data, DATE_KEYS) or "not recorded"
+    lines = [f"Source `bench/results/{name}.json`; commit: {commit}; date: {date}; machine: {machine(data)}."]
+    note = recorded(data, ("note",))
+    if note:
+        lines.append(f"The bench's note: \"{note}\"")
+    return "\n".join(lines)
+
+
+def commit_and_date(data: dict) -> str:
+    commit, date = recorded(data, COMMIT_KEYS), recorded(data, DATE_KEYS)
+    if not (commit or date):
+        return "not recorded"
+    return f"{commit or 'commit not recorded'}, {date or 'date not recorded'}"
+
+
+def stat(d: Any, digits: int = 1) -> str:
+    """"median / p95" of a {median_ms, p95_ms} entry."""
+    return pair(get(d, "median_ms"), get(d, "p95_ms"), digits)
+
+
+def scaled(value: Any, factor: float) -> Any:
+    return value * factor if isinstance(value, (int, float)) and not isinstance(value, bool) else None
+
+
+MACHINE_LABELS = {"machine": "{}", "host": "host {}", "cpus": "{} CPUs", "python": "Python {}",
+                  "machine_load_1min": "1-min load {}", "load_average_1min_at_start": "1-min load {} at start",
+                  "loadavg_before": "load {} at start"}
+
+
+def machine(data: dict) -> str:
+    """The machine a bench ran on, as far as its JSON records it."""
+    places = [data, data.get("conditions") or {}]
+    parts = [MACHINE_LABELS[k].format(_short(p[k])) for p in places for k in MACHINE_KEYS if k in p]
+    return ", ".join(parts) or "not recorded"
+
+
+def _short(value: Any) -> str:
+    if isinstance(value, float):
+        return num(value, 1)
+    if isinstance(value, list):
+        return "/".join(_short(v) for v in value)
+    return str(value)
+
+
+# ----- LiDAR --------------------------------------------------------------------------------------
+
+ATE_MODES = (("coastal-kiss", "Coastal-KISS"), ("water-plane", "water plane only"),
+             ("odometry", "odometry (averaged prediction)"), ("kiss-icp", "KISS-ICP (stock)"))
+
+
+def _presets(data: dict) -> list[tuple[str, dict]]:
+    results = data.get("results") or {}
+    order = [p for p in PRESETS if p in results] + sorted(p for p in results if p not in PRESETS)
+    return [(p, results[p]) for p in order]
+
+
+def _ate(run: dict, mode: str) -> str:
+    ate = get(run, mode, "ate") or {}
+    return f"{num(ate.get('T_xy_m'))} / {num(ate.get('T_z_m'))} / {num(ate.get('R_deg'))}"
+
+
+def _trend(trend: dict) -> str:
+    return f"{pair(trend.get('first_third_rms_m'), trend.get('last_third_rms_m'))} ({num(trend.get('max_m'))})"
+
+
+def _mean_std(d: dict, quantity: str, digits: int) -> str:
+    return f"{num(d.get(quantity + '_mean'), digits)} ± {num(d.get(quantity + '_std'), digits)}"
+
+
+def _preset_label(preset: str, run: dict) -> str:
+    return f"{preset} ({num(run.get('replayed_s'), 0)} s, {num(run.get('scans'), 0)} scans)"
+
+
+def _ratio(a: Any, b: Any) -> str:
+    ok = all(isinstance(v, (int, float)) and math.isfinite(v) for v in (a, b)) and b
+    return num(a / b, 2) if ok else NA
+
+
+def render_lidar(data: dict, name: str, title: str) -> str:
+    presets = _presets(data)
+    ate_rows = [[_preset_label(p, r)] + [_ate(r, mode) for mode, _ in ATE_MODES]
+                + [_ratio(get(r, "coastal-kiss", "ate", "T_xy_m"), get(r, "kiss-icp", "ate", "T_xy_m"))]
+                for p, r in presets]
+    trend_rows = [[p] + [_trend(get(r, m, "error_trend") or {}) for m, _ in ATE_MODES] for p, r in presets]
+    stages = ("odometry", "water_plane", "satellite_view", "registration", "smoother")
+    cpu_rows = [[p, stat(get(r, "cpu", "total")), stat(get(r, "cpu", "kiss_icp_odometry")),
+                 num(get(r, "cpu", "ratio_to_kiss_icp_median")), num(get(r, "cpu", "real_time_factor"), 1)]
+                + [num(get(r, "cpu", s, "median_ms"), 1) for s in stages] for p, r in presets]
+    plane_rows = [[p, f"{num(get(r, 'water_plane', 'n'), 0)} / {num(get(r, 'water_plane', 'scans'), 0)}"]
+                  + [_mean_std(r.get("water_plane") or {}, q, d)
+                     for q, d in (("roll_deg", 2), ("pitch_deg", 2), ("heave_m", 3))] for p, r in presets]
+    count_rows = [[p] + [num(get(r, "stats", "coastal-kiss", k), 0) for k in
+                         ("registrations", "registrations_accepted", "registrations_degenerate", "water_fits",
+                          "water_missing", "odometry_thinned", "gyro_predictions", "velocity_imu")]
+                  for p, r in presets]
+    return "\n\n".join([
+        f"## {title}", provenance(data, name),
+        "Trajectory error, ATE RMSE without alignment, T_xy / T_z [m] / R [deg], every estimator "
+        "initialised from the first truth pose; last column: Coastal-KISS T_xy over KISS-ICP's.",
+        table(["preset (replayed)"] + [label for _, label in ATE_MODES] + ["CK / KISS T_xy"], ate_rows),
+        "Horizontal error RMS in the first / last third of the mission (max) [m]:",
+        table(["preset"] + [label for _, label in ATE_MODES], trend_rows),
+        "Cost per scan, process CPU time [ms]: the whole Coastal-KISS pipeline and stock KISS-ICP in "
+        "the same pass (median / p95), their ratio (medians), the real-time factor by CPU, and each "
+        "stage's median (the satellite view and the registration run on every 10th scan).",
+        table(["preset", "pipeline", "KISS-ICP", "ratio", "real-time x"] + list(stages), cpu_rows),
+        "Water plane per scan (water-plane mode), error against the truth at the sweep's end, "
+        "mean ± std; accepted / scans:",
+        table(["preset", "accepted", "roll [deg]", "pitch [deg]", "heave [m]"], plane_rows),
+        "Coastal-KISS counters:",
+        table(["preset", "registrations", "accepted", "degenerate", "water fits", "no water fit",
+               "scans thinned", "gyro predictions", "IMU velocity"], count_rows),
+    ])
+
+
+def readme_lidar(results: dict[str, dict]) -> str:
+    lidar, imu = results.get("lidar", {}), results.get("lidar_imu", {})
+    rows = []
+    for preset, run in _presets(lidar):
+        imu_run = get(imu, "results", preset) or {}
+        rows.append([f"{preset} ({num(scaled(run.get('replayed_s'), 1 / 60), 0)} min)",
+                     _ate(run, "coastal-kiss"), _ate(imu_run, "coastal-kiss"),
+                     num(get(run, "kiss-icp", "ate", "T_xy_m")), stat(get(run, "cpu", "total"))])
+    return "\n".join([
+        table(["mission", "Coastal-KISS, LiDAR only", "Coastal-KISS + IMU", "KISS-ICP T_xy",
+               "CPU/scan [ms]"], rows),
+        "",
+        wrap("ATE RMSE T_xy / T_z [m] / R [deg] on the simulated full missions; CPU time per scan "
+             f"(median / p95) of the LiDAR-only pipeline. Measured on: {machine(lidar)}; commit and date: "
+             f"{commit_and_date(lidar)} (`bench/results/lidar.json`, `lidar_imu.json`)."),
+    ])
+
+
+# ----- vision -------------------------------------------------------------------------------------
+
+def _vision_rows(data: dict) -> list[list[str]]:
+    rows = []
+    for preset, entry in (data.get("sim_rendered") or {}).items():
+        s = entry.get("summary") or {}
+        horizon = (f"{num(entry.get('horizon_rejected'), 0)} / {num(entry.get('horizon_frames'), 0)}"
+                   if entry.get("horizon_frames") else "no sea horizon")
+        rows.append([preset, num(s.get("images"), 0), num(s.get("miou"), 3),
+                     " / ".join(num(s.get(k), 3) for k in ("water_iou", "sky_iou", "land_iou")),
+                     pair(s.get("shoreline_p95_px"), s.get("shoreline_median_px"), 0),
+                     num(s.get("failure_rate"), 2), horizon,
+                     pair(entry.get("roll_err_std_deg"), entry.get("pitch_err_std_deg"), 3)
+                     if entry.get("horizon_frames") else NA])
+    return rows
+
+
+VISION_HEADER = ["preset", "frames", "mIoU", "water / sky / land IoU", "shoreline p95 / median [px]",
+                 "failure rate", "horizons rejected", "horizon roll / pitch err std [deg]"]
+
+
+def render_vision(results: dict[str, dict]) -> str:
+    parts = ["## Vision front-end, CPU segmenter",
+             "Frames rendered by the camera simulator (960 x 600, 3 cameras); shoreline error in pixels "
+             "against the rendered labels; horizon attitude against the true camera attitude."]
+    for name, label in VISION_SETS.items():
+        if name in results:
+            parts += [f"### {label[0].upper() + label[1:]}", provenance(results[name], name),
+                      table(VISION_HEADER, _vision_rows(results[name]))]
+    base = results.get("vision")
+    if base:
+        photos = [[image, "failure" if get(row, "failure") else "ok",
+                   str(row["horizon"]) if "horizon" in row else
+                   f"row p95 {num(row.get('horizon_row_p95_px'), 1)} px, roll error "
+                   f"{num(row.get('horizon_roll_err_deg'), 2)} deg"]
+                  for image, row in (get(base, "maritime", "images") or {}).items()]
+        fps, att = base.get("fps_960x600_one_core") or {}, base.get("horizon_attitude") or {}
+        bins = {preset: {str(b.get("range_m")): b.get("median_err_m") for b in e.get("shoreline_range") or []}
+                for preset, e in (base.get("sim_rendered") or {}).items()}
+        labels = list(dict.fromkeys(label for per in bins.values() for label in per))
+        ranges = [[preset] + [num(per.get(label), 1) for label in labels] for preset, per in bins.items()]
+        parts += [
+            "### Real photographs (`../shared/data/maritime`, tuning run)",
+            "Horizon against the boat's IMU horizon; a photo without a visible sea horizon should be "
+            "rejected.", table(["image", "segmentation", "horizon"], photos),
+            "### Frame rate and geometry (tuning run)",
+            f"CPU backend at 960 x 600 on one core, frames/s by CPU time: cold "
+            f"{num(fps.get('cold_fps_cpu_time'), 1)}, warm {num(fps.get('warm_fps_cpu_time'), 1)} "
+            f"(by wall clock: {num(fps.get('cold_fps_wall'), 1)} / {num(fps.get('warm_fps_wall'), 1)}).",
+            f"Horizon attitude on {num(att.get('frames'), 0)} rendered scenes of known attitude: roll / "
+            f"pitch error std {pair(att.get('roll_err_std_deg'), att.get('pitch_err_std_deg'), 3)} deg, "
+            f"{num(att.get('rejected'), 0)} rejected.",
+            "Shoreline range error, median [m], by range from the camera (true attitude):",
+            table(["preset"] + [f"{label} m" for label in labels], ranges),
+        ]
+    return "\n\n".join(parts)
+
+
+def readme_vision(results: dict[str, dict]) -> str:
+    data = results.get("vision", {})
+    rows = [[r[0], r[2], r[4], r[6], r[7]] for r in _vision_rows(data)]
+    return "\n".join([
+        table(["preset", "mIoU", "shoreline p95 / median [px]", "horizons rejected",
+               "horizon roll / pitch std [deg]"], rows), "",
+        wrap(f"Simulated frames at 960 x 600, tuning instants. Measured on: {machine(data)}; commit and "
+             f"date: {commit_and_date(data)} (`bench/results/vision.json`)."),
+    ])
+
+
+# ----- daemon, drivers, simulator -----------------------------------------------------------------
+
+def render_daemon(data: dict) -> str:
+    d, emu = data.get("daemon") or {}, data.get("autopilot_emulator") or {}
+    lat, iv = d.get("latency_newest_input_to_write_ms") or {}, d.get("write_interval_ms") or {}
+    rows = [
+        ["mission", f"{num(data.get('duration_s'), 0)} s, stand-in estimator of "
+                    f"{num(data.get('stand_in_compute_ms'), 0)} ms, {num(data.get('rate_hz'), 0)} Hz output"],
+        ["newest input -> MAVLink write", f"median {num(lat.get('median'), 1)} ms, "
+                                          f"p99 {num(lat.get('p99'), 1)} ms, max {num(lat.get('max'), 1)} ms"],
+        ["write interval", f"median {num(iv.get('median'), 1)} ms, std {num(iv.get('std'), 1)} ms, "
+                           f"p99 {num(iv.get('p99'), 1)} ms"],
+        ["CPU", f"{num(d.get('cpu_percent_of_one_core'), 1)} % of one core"],
+        ["RSS", f"{num(d.get('rss_mb_start'), 0)} -> {num(d.get('rss_mb_end'), 0)} MB "
+                f"({num(d.get('rss_growth_mb_per_h'), 2)} MB/h)"],
+        ["autopilot emulator", f"{num(emu.get('samples'), 0)} samples, rule violations: "
+                               f"{emu.get('violations') or 'none'}, "
+                               f"gaps over 300 ms: {num(emu.get('gaps_over_300ms'), 0)}"],
+        ["scans dropped while busy", num(get(d, "counters", "scan_dropped_busy"), 0)],
+    ]
+    return "\n\n".join(["## Daemon and MAVLink output", provenance(data, "daemon"),
+                        table(["what", "measured"], rows)])
+
+
+def render_drivers(results: dict[str, dict]) -> str:
+    parts = ["## Drivers"]
+    drivers = results.get("drivers")
+    if drivers:
+        rows = [[case, num(c.get("cpu_percent_of_one_core"), 1), num(c.get("rate_per_s"), 1)]
+                for case, c in (drivers.get("cases") or {}).items()]
+        parts += ["### Live sources and the recorder", provenance(drivers, "drivers"),
+                  table(["case", "CPU [% of one core]", "rate [/s]"], rows)]
+    sbg = results.get("sbg_decoder")
+    if sbg:
+        rows = [[k, num(t.get("per_s"), 0), num(t.get("x_real_rate"), 0)]
+                for k, t in (get(sbg, "throughput") or {}).items()]
+        parts += ["### sbgECom decoder", provenance(sbg, "sbg_decoder"),
+                  table(["stage", "items/s on one core", "x the Ellipse's real rate"], rows),
+                  f"Fuzzing: {num(get(sbg, 'fuzz', 'inputs'), 0)} inputs, "
+                  f"{num(get(sbg, 'fuzz', 'exceptions'), 0)} exceptions. Live serial source: "
+                  f"{num(get(sbg, 'live_serial', 'cpu_share_pct'), 1)} % of a core."]
+    ouster = results.get("ouster_io")
+    if ouster:
+        rows = [[fmt, num(scaled(f.get("bytes_per_scan"), 1e-6), 2),
+                 num(f.get("write_scans_per_s"), 0), num(f.get("read_scans_per_s"), 0)]
+                for fmt, f in (ouster.get("formats") or {}).items()]
+        replay = [[k, pair(get(ouster, k, "latency_ms_median"), get(ouster, k, "latency_ms_p95"), 1)]
+                  for k in ("replay_sim_pcap", "replay_real_os1_128") if k in ouster]
+        parts += ["### Ouster files", provenance(ouster, "ouster_io"),
+                  table(["format", "MB per scan", "write scans/s", "read scans/s"], rows),
+                  table(["replay", "packet-to-scan latency median / p95 [ms]"], replay)]
+    return "\n\n".join(parts)
+
+
+def render_sim(data: dict) -> str:
+    rows, extrapolated = [], []
+    for run in data.get("runs") or []:
+        sizes = run.get("bytes") or {}
+        total = sizes.get("total") or (sum(v for v in sizes.values() if isinstance(v, (int, float))) or None)
+        rows.append([str(run.get("preset")), str(run.get("format", NA)),
+                     "yes" if run.get("camera_frames") or run.get("cameras") else "no",
+                     num(run.get("duration_s"), 0), num(scaled(run.get("wall_s"), 1 / 60), 1),
+                     num(scaled(run.get("cpu_s"), 1 / 60), 1), num(scaled(total, 1e-6), 0),
+                     str(run.get("date_utc", "not recorded"))])
+        full = run.get("full_mission")
+        if full:
+            extrapolated.append([str(run.get("preset")), num(full.get("duration_s"), 0),
+                                 num(full.get("wall_min"), 1), num(full.get("cpu_min"), 1),
+                                 num(full.get("lidar_gb"), 2)])
+    parts = ["## Simulator", provenance(data, "sim"),
+             table(["preset", "LiDAR format", "cameras", "simulated [s]", "wall [min]", "CPU [min]",
+                    "written [MB]", "date (UTC)"], rows)]
+    if extrapolated:
+        parts += ["LiDAR-only full missions extrapolated from their first seconds (no cameras):",
+                  table(["preset", "mission [s]", "wall [min]", "CPU [min]", "LiDAR [GB]"], extrapolated)]
+    return "\n\n".join(parts)
+
+
+# ----- pages --------------------------------------------------------------------------------------
+
+README_BLOCKS: dict[str, Callable[[dict[str, dict]], str]] = {"lidar": readme_lidar, "vision": readme_vision}
+
+
+def load_results(results_dir: Path) -> dict[str, dict]:
+    return {path.stem: json.loads(path.read_text()) for path in sorted(Path(results_dir).glob("*.json"))}
+
+
+def render_docs(results: dict[str, dict]) -> str:
+    parts = [
+        "# Results",
+        "<!-- generated by bench/report.py from bench/results/*.json: do not edit, run "
+        "`python bench/report.py` -->",
+        "Every figure on this page is rendered from the JSON the benchmarks in `bench/` wrote, by "
+        "`python bench/report.py`; `python bench/report.py --check` fails where this page or the "
+        "README's tables differ from the JSON. All of them are measured on simulated missions "
+        "(`companion sim`): no real boat data is available yet. Elapsed times on a shared machine are "
+        "inflated; CPU times are the fairer cost figure.",
+    ]
+    if "lidar" in results:
+        parts.append(render_lidar(results["lidar"], "lidar",
+                                  "LiDAR: Coastal-KISS against KISS-ICP (LiDAR only)"))
+    if "lidar_imu" in results:
+        parts.append(render_lidar(results["lidar_imu"], "lidar_imu",
+                                  "LiDAR with the IMU, as on the boat (`bench_lidar.py --imu`; stock KISS-ICP "
+                                  "still without)"))
+    if any(name in results for name in VISION_SETS):
+        parts.append(render_vision(results))
+    if "daemon" in results:
+        parts.append(render_daemon(results["daemon"]))
+    if any(name in results for name in ("drivers", "sbg_decoder", "ouster_io")):
+        parts.append(render_drivers(results))
+    if "sim" in results:
+        parts.append(render_sim(results["sim"]))
+    return "\n\n".join(parts) + "\n"
+
+
+def block_pattern(name: str) -> re.Pattern:
+    return re.compile(rf"(<!-- results:{name} -->\n)(.*?)(<!-- /results:{name} -->)", re.S)
+
+
+def render_readme(readme: str, results: dict[str, dict]) -> str:
+    """The README with every marked block that it holds re-rendered (other text unchanged)."""
+    for name, render in README_BLOCKS.items():
+        pattern = block_pattern(name)
+        if pattern.search(readme):
+            body = render(results).rstrip("\n") + "\n"
+            readme = pattern.sub(lambda m: m.group(1) + body + m.group(3), readme)
+    return readme
+
+
+def outputs(results_dir: Path, docs_path: Path, readme_path: Path) -> dict[Path, str]:
+    """{path: the text it should hold}."""
+    results = load_results(results_dir)
+    out = {docs_path: render_docs(results)}
+    if readme_path.is_file():
+        out[readme_path] = render_readme(readme_path.read_text(), results)
+    return out
+
+
+def main(argv: list[str] | None = None) -> int:
+    parser = argparse.ArgumentParser(description=__doc__.split("\n")[0])
+    parser.add_argument("--check", action="store_true", help="exit 1 where a file differs from its rendering")
+    parser.add_argument("--results", type=Path, default=RESULTS_DIR, help="folder of the bench JSON files")
+    parser.add_argument("--docs", type=Path, default=DOCS_PATH, help="results page to write")
+    parser.add_argument("--readme", type=Path, default=README_PATH, help="README with marked blocks")
+    args = parser.parse_args(argv)
+    stale = []
+    for path, text in outputs(args.results, args.docs, args.readme).items():
+        current = path.read_text() if path.is_file() else ""
+        if current == text:
+            continue
+        if args.check:
+            stale.append(path)
+            sys.stdout.writelines(difflib.unified_diff(current.splitlines(True), text.splitlines(True),
+                                                       str(path), f"{path} (rendered)", n=1))
+        else:
+            path.parent.mkdir(parents=True, exist_ok=True)
+            path.write_text(text)
+            print(f"wrote {path}")
+    if stale:
+        print(f"\nout of date: {', '.join(map(str, stale))}; run `python bench/report.py`", file=sys.stderr)
+        return 1
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,62 @@
+"""bench/report.py: the results pages are what the bench JSON says, and cannot drift from it."""
+import importlib.util
+import json
+import pathlib
+
+import pytest
+
+ROOT = pathlib.Path(__file__).resolve().parents[1]
+
+
+@pytest.fixture(scope="module")
+def report():
+    spec = importlib.util.spec_from_file_location("bench_report", ROOT / "bench" / "report.py")
+    module = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(module)
+    return module
+
+
+def test_docs_and_readme_match_the_bench_json(report, capsys):
+    """`python bench/report.py --check` on the repository: run `python bench/report.py` if it fails."""
+    assert report.main(["--check"]) == 0, capsys.readouterr().out
+
+
+def _fake_lidar(t_xy_m: float, **conditions) -> dict:
+    run = {"replayed_s": 900.0, "scans": 9000,
+           "coastal-kiss": {"ate": {"T_xy_m": t_xy_m, "T_z_m": 0.05, "R_deg": 0.7}},
+           "kiss-icp": {"ate": {"T_xy_m": 50.0, "T_z_m": 4.0, "R_deg": 5.0}},
+           "cpu": {"total": {"median_ms": 25.0, "p95_ms": 45.0}}}
+    return {"conditions": {"machine": "test-box", "cpus": 2, **conditions}, "results": {"kaneohe": run}}
+
+
+def test_renders_a_fake_bench_json(report, tmp_path):
+    results = tmp_path / "results"
+    results.mkdir()
+    (results / "lidar.json").write_text(json.dumps(_fake_lidar(12.3456)))
+    docs, readme = tmp_path / "docs" / "results.md", tmp_path / "README.md"
+    readme.write_text("# x\n\n<!-- results:lidar -->\nstale\n<!-- /results:lidar -->\n\ntail\n")
+    args = ["--results", str(results), "--docs", str(docs), "--readme", str(readme)]
+
+    assert report.main(args + ["--check"]) == 1  # nothing rendered yet
+    assert report.main(args) == 0
+    page, front = docs.read_text(), readme.read_text()
+    assert "| kaneohe (900 s, 9,000 scans) | 12.35 / 0.05 / 0.70 |" in page
+    assert "0.25" in page  # Coastal-KISS T_xy over KISS-ICP's: 12.35 / 50
+    assert "commit: not recorded; date: not recorded; machine: test-box, 2 CPUs" in page
+    assert "12.35 / 0.05 / 0.70" in front and "stale" not in front and front.endswith("tail\n")
+    assert "vision" not in page.lower()  # a section without its JSON is left out
+    assert report.main(args + ["--check"]) == 0
+
+    readme.write_text(front.replace("12.35", "12.34"))  # a figure typed by hand
+    assert report.main(args + ["--check"]) == 1
+
+
+def test_a_recorded_commit_and_date_are_shown(report, tmp_path):
+    (tmp_path / "lidar.json").write_text(json.dumps(_fake_lidar(1.0, commit="abc1234", date="2026-01-02")))
+    page = report.render_docs(report.load_results(tmp_path))
+    assert "commit: abc1234; date: 2026-01-02" in page
+
+
+def test_missing_figures_read_na(report):
+    assert report.num(None) == report.NA and report.num(float("nan")) == report.NA
+    assert report.num(-0.001) == "0.00" and report.num(1234.5, 0) == "1,234"
