@@ -170,3 +170,24 @@ class LocalFrame:
 
     def ned_to_geodetic(self, p_ned_m: np.ndarray) -> np.ndarray:
         return self.enu_to_geodetic(ned_to_enu(p_ned_m))
+
+
+# ArduPilot's own local frame (AP_Common/Location.cpp): flat earth, 0.011131884502145034 m per 1e-7
+# degree of latitude (a sphere of 6378137 m), longitude scaled by the cosine of the mean latitude. The
+# EKF's NED is this; it differs from the exact tangent frame by 0.5 % of the northing at 21 deg N.
+ARDUPILOT_M_PER_DEG = 0.011131884502145034 * 1e7
+
+
+def ardupilot_ne_m(lat_deg, lon_deg, origin: GeodeticOrigin) -> np.ndarray:
+    """(..., 2) NE metres from `origin` of WGS84 positions as ArduPilot computes them
+    (Location::get_distance_NE: origin.get_distance_NE(position))."""
+    lat, lon = np.asarray(lat_deg, dtype=float), np.asarray(lon_deg, dtype=float)
+    dlon = (lon - origin.lon_deg + 180.0) % 360.0 - 180.0
+    scale = np.maximum(np.cos(np.radians(0.5 * (lat + origin.lat_deg))), 0.01)
+    return np.stack([(lat - origin.lat_deg) * ARDUPILOT_M_PER_DEG, dlon * ARDUPILOT_M_PER_DEG * scale], axis=-1)
+
+
+def ardupilot_ned_m(lat_deg, lon_deg, alt_m, origin: GeodeticOrigin) -> np.ndarray:
+    """(..., 3) NED metres from `origin` as ArduPilot's EKF holds them (flat: down = origin - altitude)."""
+    ne = ardupilot_ne_m(lat_deg, lon_deg, origin)
+    return np.concatenate([ne, (origin.alt_m - np.asarray(alt_m, dtype=float))[..., None]], axis=-1)

@@ -19,7 +19,7 @@ import pytest
 
 from companion.config import Config
 from companion.daemon import Daemon, Inputs, SdNotify, iterate_in_thread
-from companion.frames import GeodeticOrigin, LocalFrame
+from companion.frames import GeodeticOrigin, LocalFrame, ardupilot_ne_m
 from companion.sitl.emulator import AutopilotEmulator, AutopilotRules
 from companion.sitl.synthetic import T_VEHICLE_IMU, Arc, TruthEstimator
 from companion.tools.service import render_unit
@@ -86,12 +86,11 @@ def test_daemon_streams_truthful_odometry_at_a_steady_rate(tmp_path):
     np.testing.assert_allclose(T0[:2, 3], ARC.T_map_vehicle(t0)[:2, 3], atol=0.5)
     assert est.imu_seen > 300  # the IMU reaches the estimator too
     # positions NED from the EKF origin (set by the emulated GPS, not our map origin)
-    ekf_frame = LocalFrame(rules.origin)
     errs = []
     for s in rules.samples:
         t = s.usec * 1e-6 - daemon.clock_offset_s
         lat, lon, alt = LocalFrame(HOME).enu_to_geodetic(ARC.T_map_vehicle(t)[:3, 3])
-        errs.append(np.linalg.norm((s.p_ned_m - ekf_frame.geodetic_to_ned(lat, lon, alt))[:2]))
+        errs.append(np.linalg.norm(s.p_ned_m[:2] - ardupilot_ne_m(lat, lon, rules.origin)))
     assert len(errs) > 60 and max(errs) < 0.1  # IMU propagation between 10 Hz estimates keeps up
     usec = np.array([s.usec for s in rules.samples]) * 1e-6
     assert np.diff(usec).min() >= 0.02 and np.diff(usec).max() < 0.3
@@ -148,7 +147,7 @@ def test_recovered_primary_is_taken_back_from_the_fallback():
     last = rules.samples[-1]
     t = last.usec * 1e-6 - daemon.clock_offset_s
     lat, lon, alt = LocalFrame(HOME).enu_to_geodetic(ARC.T_map_vehicle(t)[:3, 3])
-    assert np.linalg.norm((last.p_ned_m - LocalFrame(rules.origin).geodetic_to_ned(lat, lon, alt))[:2]) < 0.3
+    assert np.linalg.norm(last.p_ned_m[:2] - ardupilot_ne_m(lat, lon, rules.origin)) < 0.3
 
 
 def test_estimator_crash_is_counted_and_output_degrades_to_lost():

@@ -208,3 +208,17 @@ def test_altitude_is_up():
     frame = F.LocalFrame(F.GeodeticOrigin(21.6, -158.1, 10.0))
     np.testing.assert_allclose(frame.geodetic_to_enu(21.6, -158.1, 25.0), [0.0, 0.0, 15.0], atol=MM)
     np.testing.assert_allclose(frame.geodetic_to_ned(21.6, -158.1, 25.0), [0.0, 0.0, -15.0], atol=MM)
+
+
+def test_ardupilot_flat_earth_frame():
+    """ArduPilot's Location::get_distance_NE: 1e-7 deg of latitude is 0.011131884502145034 m, east
+    scaled by the cosine of the mean latitude; within 0.6 % of the exact frame a few km out."""
+    o = F.GeodeticOrigin(21.6, -158.1, 0.0)
+    np.testing.assert_allclose(F.ardupilot_ne_m(21.6 + 1e-7, -158.1, o), [0.011131884502145034, 0.0], rtol=1e-6)
+    ne = F.ardupilot_ne_m(21.6, -158.1 + 0.01, o)
+    assert ne[1] == pytest.approx(0.01 * 1e7 * 0.011131884502145034 * np.cos(np.radians(21.6)), rel=1e-12)
+    exact = F.LocalFrame(o).geodetic_to_ned(21.64, -158.06, 0.0)[:2]
+    ap = F.ardupilot_ne_m(21.64, -158.06, o)
+    assert 0.003 < abs(ap[0] / exact[0] - 1) < 0.006 and abs(ap[1] / exact[1] - 1) < 0.001
+    np.testing.assert_allclose(F.ardupilot_ne_m(0.0, 179.99, F.GeodeticOrigin(0.0, -179.99)), [0.0, -0.02 * 1.1131884502145034e5])
+    np.testing.assert_allclose(F.ardupilot_ned_m(21.6, -158.1, 3.0, o), [0.0, 0.0, -3.0], atol=1e-12)

@@ -13,7 +13,7 @@ from companion.frames import (
     GeodeticOrigin,
     LocalFrame,
     T_from_xyz_rpy,
-    enu_to_ned,
+    ardupilot_ned_m,
     make_T,
     rot_from_rpy,
     rpy_from_rot,
@@ -198,6 +198,12 @@ def simulate(output: MavlinkOutput, rules: AutopilotRules, until_s: float, t0_s:
     return sent
 
 
+def ardupilot_ned(p_map_enu_m, origin=HOME) -> np.ndarray:
+    """A map ENU position as NED metres in ArduPilot's own frame from `origin` (the EKF origin)."""
+    lat, lon, _ = LocalFrame(HOME).enu_to_geodetic(np.asarray(p_map_enu_m, dtype=float))
+    return ardupilot_ned_m(lat, lon, HOME.alt_m + p_map_enu_m[2], origin)
+
+
 def moving_source(v_enu=(1.0, 0.5, 0.0), p0=(100.0, 200.0, 0.0), latency_s=0.08, period_s=0.1):
     """A propagator fed like a 10 Hz estimator with latency: estimates appear latency_s after capture."""
     prop = PosePropagator(reset_jump_m=2.0)
@@ -231,7 +237,7 @@ def test_origin_sent_only_after_ekf_ready_and_stream_consistent():
     # the stream: NED from the origin, body FRD velocity, q body->local (yaw 0.4 rad ENU)
     s = rules.samples[-1]
     t_s = s.usec * 1e-6
-    np.testing.assert_allclose(s.p_ned_m, enu_to_ned(truth_enu(t_s)), atol=1e-3)
+    np.testing.assert_allclose(s.p_ned_m, ardupilot_ned(truth_enu(t_s)), atol=1e-3)
     heading = math.pi / 2 - 0.4
     np.testing.assert_allclose(s.q_wxyz, [math.cos(heading / 2), 0, 0, math.sin(heading / 2)], atol=1e-6)
     v_flu = rot_from_rpy(0, 0, 0.4).T @ np.array([1.0, 0.5, 0.0])
@@ -358,7 +364,7 @@ def test_vision_position_estimate_mode():
     assert len(speeds) == len(positions) > 30
     np.testing.assert_allclose([speeds[-1].x, speeds[-1].y, speeds[-1].z], [0.5, 1.0, 0.0], atol=1e-6)
     p = positions[-1]
-    np.testing.assert_allclose([p.x, p.y], enu_to_ned(truth_enu(p.usec * 1e-6))[:2], atol=1e-3)
+    np.testing.assert_allclose([p.x, p.y], ardupilot_ned(truth_enu(p.usec * 1e-6))[:2], atol=1e-3)
     assert p.yaw == pytest.approx(math.pi / 2 - 0.4)
 
 
@@ -481,3 +487,20 @@ def test_brief_gps_glitch_flags_do_not_flap_the_source_set():
     assert all(flagged[100:1000]) and flagged[-1]  # settling after the first fix and after the switch back
     assert 18.0 <= switches[1][0] <= 18.7  # after 2 s of glitching
     assert 22.0 <= switches[2][0] <= 22.7  # clear for gps_recover_s
+
+
+def test_position_is_sent_in_ardupilots_own_frame_far_from_the_origin():
+    """EKF3's NED is ArduPilot's flat earth (a 6378137 m sphere, cos(mean latitude) east), which its GPS
+    and waypoints are in; the exact tangent frame is 0.54 % shorter north-south at 21.6 deg N, 27 m at
+    5 km. The pose 5 km north-east of the origin must land where ArduPilot's GPS would put it."""
+    out = MavlinkOutput(MavlinkConfig(), HOME, lambda t: None)
+    p_enu = np.array([3000.0, 4000.0, 0.0])
+    lat, lon, _ = LocalFrame(HOME).enu_to_geodetic(p_enu)
+    p_ned = out.position_ned_m(p_enu)
+    north_ap = (lat - HOME.lat_deg) * 1e7 * 0.011131884502145034  # AP_Common/Location.cpp
+    east_ap = (lon - HOME.lon_deg) * 1e7 * 0.011131884502145034 * math.cos(math.radians((lat + HOME.lat_deg) / 2))
+    np.testing.assert_allclose(p_ned, [north_ap, east_ap, 0.0], atol=1e-3)
+    assert abs(p_ned[0] - 4000.0) > 20.0  # the exact frame's northing would be 21 m off
+    out.ekf_origin = GeodeticOrigin(HOME.lat_deg + 0.01, HOME.lon_deg, 2.0)  # a GPS set it elsewhere
+    np.testing.assert_allclose(out.position_ned_m(p_enu)[:2], ardupilot_ned_m(lat, lon, 0.0, out.ekf_origin)[:2])
+    assert out.position_ned_m(p_enu)[2] == pytest.approx(2.0)  # 2 m below that origin

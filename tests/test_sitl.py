@@ -1,7 +1,9 @@
-"""Closed loop against ArduPilot Rover SITL (opt-in): ARDUPILOT_SITL names an `ardurover` binary built
-outside this repository (../shared/docs/ardupilot-external-nav.md says how); ARDUPILOT_DEFAULTS
-optionally names its default parameter files (comma-separated, e.g. rover.parm,motorboat.parm), loaded
-before companion/sitl/external_nav.parm. Runs in a private network namespace on loopback only."""
+"""Closed loop against ArduPilot Rover SITL: ARDUPILOT_SITL names an `ardurover` binary built outside
+this repository (../shared/docs/ardupilot-external-nav.md says how); ARDUPILOT_DEFAULTS optionally names
+its default parameter files (comma-separated, e.g. rover.parm,motorboat.parm), loaded before
+companion/sitl/external_nav.parm. Without ARDUPILOT_SITL, the prebuilt binary and ArduPilot's own
+defaults beside the checkout (../shared/sitl/) are used when present, so CI runs the loop on every
+change. Runs in a private network namespace on loopback only."""
 from __future__ import annotations
 
 import json
@@ -28,10 +30,16 @@ def _netns_command() -> list[str]:
     pytest.skip(f"cannot create a network namespace: {'; '.join(errors)}")
 
 
+SHARED_SITL = ROOT.parent / "shared" / "sitl"
+
+
 def _sitl_binary() -> str:
-    binary = os.environ.get("ARDUPILOT_SITL")
+    binary = os.environ.get("ARDUPILOT_SITL") or (str(SHARED_SITL / "ardurover") if (SHARED_SITL / "ardurover").exists()
+                                                   else "")
     if not binary:
-        pytest.skip("ARDUPILOT_SITL is not set (the path of an ardurover SITL binary built outside the repo)")
+        pytest.skip(f"ARDUPILOT_SITL is not set and {SHARED_SITL}/ardurover does not exist (an ardurover SITL "
+                    "binary built outside the repo)")
+    binary = str(Path(binary).resolve())
     if not os.access(binary, os.X_OK):
         pytest.skip(f"ARDUPILOT_SITL={binary} is not an executable")
     if shutil.which("unshare") is None or shutil.which("ip") is None:
@@ -39,11 +47,21 @@ def _sitl_binary() -> str:
     return binary
 
 
+def _sitl_defaults(binary: str) -> str:
+    """ARDUPILOT_DEFAULTS (absolute paths), else rover.parm,motorboat.parm beside the binary if there."""
+    names = os.environ.get("ARDUPILOT_DEFAULTS")
+    if names is None:
+        beside = [Path(binary).with_name(n) for n in ("rover.parm", "motorboat.parm")]
+        return ",".join(str(p) for p in beside) if all(p.exists() for p in beside) else ""
+    return ",".join(str(Path(n).resolve()) for n in names.split(",") if n)
+
+
 def _run_harness(tmp_path, *options: str) -> dict:
     binary = _sitl_binary()
     out = tmp_path / "sitl.json"
+    harness_defaults = _sitl_defaults(binary)
     harness = (f"ip link set lo up && exec {sys.executable} -m companion.sitl.harness --ardurover {binary} "
-               f"--defaults '{os.environ.get('ARDUPILOT_DEFAULTS', '')}' --out {out} {' '.join(options)}")
+               f"--defaults '{harness_defaults}' --out {out} {' '.join(options)}")
     env = {**os.environ, "PYTHONPATH": str(ROOT)}
     proc = subprocess.run([*_netns_command(), "sh", "-c", harness], env=env, capture_output=True, text=True,
                           timeout=900)
@@ -53,6 +71,7 @@ def _run_harness(tmp_path, *options: str) -> dict:
                                  "external_nav_after_gps_off_s", "ekf_error_after_gps_off_rms_m",
                                  "ekf_error_after_gps_off_max_m", "estimator_error_after_gps_off_rms_m",
                                  "estimator_error_after_gps_off_max_m", "output_error_after_gps_off_rms_m",
+                                 "fed_error_autopilot_time_after_gps_off_rms_m",
                                  "failsafe_texts", "scans", "cpu")})
     return r
 
@@ -62,7 +81,11 @@ def _assert_gps_denied_mission_ok(r: dict) -> None:
     assert r["waypoints_reached"] == r["waypoints"], r["statustexts"]
     assert r["ekf_abs_position_kept"], r["statustexts"]
     assert r["failsafe_texts"] == [] and not r["hold_after_gps_off"]
-    assert r["ekf_error_after_gps_off_rms_m"] <= 1.5 * r["estimator_error_after_gps_off_rms_m"], r
+    fed_rms = r["fed_error_autopilot_time_after_gps_off_rms_m"]
+    assert fed_rms is not None, r["autopilot_time"]
+    # no time-base loss between our clock and the autopilot's, and the EKF follows what it is fed
+    assert fed_rms <= 1.1 * r["estimator_error_after_gps_off_rms_m"], r["autopilot_time"]
+    assert r["ekf_error_after_gps_off_rms_m"] <= 1.2 * fed_rms, r["autopilot_time"]
 
 
 def test_gps_denied_mission_keeps_absolute_position(tmp_path):

@@ -35,6 +35,7 @@ from companion.frames import (  # noqa: E402
     GeodeticOrigin,
     LocalFrame,
     R_ned_frd_from_R_enu_flu,
+    ardupilot_ned_m,
     enu_to_ned,
     flu_to_frd,
     heading_ned_to_yaw_enu,
@@ -107,11 +108,6 @@ def yaw_ned_rad(R_ned_frd: np.ndarray) -> float:
     return math.atan2(R_ned_frd[1, 0], R_ned_frd[0, 0])
 
 
-def _same_origin(a: GeodeticOrigin, b: GeodeticOrigin) -> bool:
-    """Equal to MAVLink's resolution (1e-7 deg, 1 mm)."""
-    return abs(a.lat_deg - b.lat_deg) < 5e-8 and abs(a.lon_deg - b.lon_deg) < 5e-8 and abs(a.alt_m - b.alt_m) < 1e-3
-
-
 @dataclass
 class RateLimiter:
     """Steady sample times: one every 1/rate_hz, never two under MIN_INTERVAL_S apart."""
@@ -163,7 +159,6 @@ class MavlinkOutput:
         self.ekf_ready = False
         self.ekf_flags = 0
         self.ekf_origin: GeodeticOrigin | None = None
-        self._ekf_frame: LocalFrame | None = None
         self.gps_fix_type = 0
         self.gps_last_s = -math.inf
         self.gps_good_since_s: float | None = None
@@ -236,10 +231,12 @@ class MavlinkOutput:
         return make_T(rot_from_rpy(0.0, 0.0, yaw), p_enu)
 
     def position_ned_m(self, p_map_enu_m: np.ndarray) -> np.ndarray:
-        """Map ENU position -> NED metres from the EKF origin."""
-        if self._ekf_frame is None or _same_origin(self.ekf_origin, self.map_origin):
-            return enu_to_ned(p_map_enu_m)
-        return self._ekf_frame.geodetic_to_ned(*self.map_frame.enu_to_geodetic(p_map_enu_m))
+        """Map ENU position -> NED metres from the EKF origin, in ArduPilot's own flat-earth frame
+        (frames.ardupilot_ne_m), which its GPS and waypoints are in; the map's exact tangent frame is
+        0.5 % longer north-south at 21 deg N (25 m at 5 km). Down: the height below the origin."""
+        lat, lon, _ = self.map_frame.enu_to_geodetic(p_map_enu_m)
+        height_m = self.map_origin.alt_m + p_map_enu_m[2]  # above the map's water plane, not the ellipsoid
+        return ardupilot_ned_m(lat, lon, height_m, self.ekf_origin or self.map_origin)
 
     # ----- output ---------------------------------------------------------------------------------
 
@@ -278,7 +275,7 @@ class MavlinkOutput:
 
     def _set_ekf_origin(self, origin: GeodeticOrigin) -> None:
         if origin != self.ekf_origin:
-            self.ekf_origin, self._ekf_frame = origin, LocalFrame(origin)
+            self.ekf_origin = origin
             log.info("EKF origin %.7f %.7f %.2f m", origin.lat_deg, origin.lon_deg, origin.alt_m)
             self._statustext(f"CC origin {origin.lat_deg:.5f} {origin.lon_deg:.5f}")
 

@@ -33,7 +33,7 @@ os.environ.setdefault("MAVLINK20", "1")
 from pymavlink import mavutil  # noqa: E402
 from pymavlink.dialects.v20 import ardupilotmega as mavlink  # noqa: E402
 
-from companion.frames import GeodeticOrigin, LocalFrame  # noqa: E402
+from companion.frames import GeodeticOrigin, ardupilot_ned_m  # noqa: E402
 from companion.output.mavlink import (  # noqa: E402
     EKF3_READY_TEXT,
     MAV_CMD_DO_SET_GLOBAL_ORIGIN,
@@ -144,7 +144,7 @@ class AutopilotRules:
         if on_external:
             return self.samples[-1].p_ned_m if self.samples else None
         t = self.truth(now_s) if self.truth else None
-        return None if t is None else LocalFrame(self.origin).geodetic_to_ned(t.lat_deg, t.lon_deg, self.origin.alt_m)
+        return None if t is None else ardupilot_ned_m(t.lat_deg, t.lon_deg, self.origin.alt_m, self.origin)
 
     # ----- outputs --------------------------------------------------------------------------------
 

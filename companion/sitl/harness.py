@@ -61,6 +61,7 @@ from pymavlink import mavutil  # noqa: E402
 
 from companion.config import Config  # noqa: E402
 from companion.daemon import Daemon, Inputs, SdNotify  # noqa: E402
+from companion.sitl.dataflash import autopilot_view  # noqa: E402
 from companion.frames import GeodeticOrigin, LocalFrame, wrap_angle_rad, yaw_enu_to_heading_ned  # noqa: E402
 from companion.sitl.live_lidar import LidarRenderProcess, TruthSample, truth_from_sim_state  # noqa: E402
 from companion.sitl.synthetic import T_VEHICLE_IMU  # noqa: E402
@@ -68,6 +69,7 @@ from companion.types import ImuSample, LidarScan, PoseEstimate  # noqa: E402
 
 log = logging.getLogger("companion.sitl")
 PARM = Path(__file__).with_name("external_nav.parm")
+LINK_PARM = Path(__file__).with_name("sitl_link.parm")
 HOME = GeodeticOrigin(21.5975, -158.104, 0.0)  # off the O'ahu north shore, the map origin
 ROVER_GUIDED, ROVER_HOLD = 15, 4
 IMU_POLL_S = 0.01  # how often the LiDAR stream passes on new SIM_STATE IMU samples
@@ -203,7 +205,7 @@ async def scan_markers():
 
 
 def start_sitl(binary: str, defaults: list[str], workdir: Path, scenario: Scenario) -> subprocess.Popen:
-    parms = ",".join([*defaults, str(PARM)])
+    parms = ",".join([*defaults, str(PARM), str(LINK_PARM)])
     home = scenario.home
     cmd = [binary, "--model", "motorboat", "--defaults", parms,
            "--home", f"{home.lat_deg:.8f},{home.lon_deg:.8f},0,{scenario.home_heading_deg:.1f}", "-I0", "--wipe"]
@@ -461,7 +463,7 @@ def build_loop(estimator: str, scenario: Scenario, gcs: Gcs, sigma_m: float, ren
     if estimator == "noisy-truth":
         stand_in = NoisyTruth(truth, sigma_m=sigma_m)
         inputs = Inputs(measurements=scan_markers, paced=False, finite=False, origin=scenario.map_origin)
-        daemon = Daemon(config, inputs, estimator_factory=lambda name: stand_in, notifier=SdNotify(""))
+        daemon = Daemon(config, inputs, estimator_factory=lambda name: stand_in, notifier=SdNotify(""), record_output=True)
         return Loop(daemon, lambda: stand_in.errors_m)
     config.estimator.primary, config.estimator.fallback = "coastal-kiss", "none"
     config.estimator.coastal_kiss.odometry.deskew = kiss_deskew
@@ -551,6 +553,17 @@ async def run_loop(binary: str, defaults: list[str], timeout_s: float, sigma_m: 
         "daemon": daemon.stats(), "statustexts": gcs.texts[-40:], "workdir": str(workdir),
         "autopilot_texts": [t for t in gcs.texts if not t.startswith("CC ")][:80],
     }
+    series = {"truth": ([x.t_s for x in truth.samples], [x.p_map_m for x in truth.samples])}
+    if daemon.output_log:
+        series["output"] = ([t for t, T, q in daemon.output_log if q > 0], [T[:3, 3] for t, T, q in daemon.output_log if q > 0])
+    good = [e for e in getattr(daemon, "estimates", []) if e.quality > 0]
+    if good:
+        series["estimates"] = ([e.t_s for e in good], [e.position_map_m for e in good])
+    view = autopilot_view(workdir / "logs", scenario.map_origin, result["gps_off_s"], series)
+    report["autopilot_time"] = view
+    fed = view.get("fed_after_gps_off", {})
+    report["fed_error_autopilot_time_after_gps_off_rms_m"] = fed.get("rms_m")
+    report["fed_error_autopilot_time_after_gps_off_max_m"] = fed.get("max_m")
     t_ref = off if math.isfinite(off) else result["mission_start_s"]
     report["ekf_error_trace_s_m"] = _trace(gcs.ekf_errors, t_ref)
     report["estimator_error_trace_s_m"] = _trace(own, t_ref)
