@@ -8,6 +8,7 @@ stand-in's compute), the interval between pose writes, the daemon process's CPU 
 
     python bench/bench_daemon.py --duration 1800        # 30 minutes, JSON to bench/results/daemon.json
 """
+
 from __future__ import annotations
 
 import argparse
@@ -52,18 +53,28 @@ def emulator_process(port_queue, result_queue, stop_event):
         stop_event.wait()
     usec = np.array([s.usec for s in rules.samples], dtype=np.int64)
     arrivals = np.array([s.arrival_s for s in rules.samples])
-    result_queue.put({
-        "samples": len(rules.samples), "violations": dict(rules.violations),
-        "gaps_over_300ms": len(rules.close_gaps()), "resets_accepted": rules.resets_accepted,
-        "usec_interval_ms": _pct(np.diff(usec) * 1e-3) if len(usec) > 1 else {},
-        "arrival_interval_ms": _pct(np.diff(arrivals) * 1e3) if len(arrivals) > 1 else {},
-    })
+    result_queue.put(
+        {
+            "samples": len(rules.samples),
+            "violations": dict(rules.violations),
+            "gaps_over_300ms": len(rules.close_gaps()),
+            "resets_accepted": rules.resets_accepted,
+            "usec_interval_ms": _pct(np.diff(usec) * 1e-3) if len(usec) > 1 else {},
+            "arrival_interval_ms": _pct(np.diff(arrivals) * 1e3) if len(arrivals) > 1 else {},
+        }
+    )
 
 
 def _pct(v_ms: np.ndarray) -> dict:
     v = np.asarray(v_ms, dtype=float)
-    return {"median": float(np.median(v)), "p99": float(np.percentile(v, 99)), "max": float(v.max()),
-            "min": float(v.min()), "std": float(v.std()), "n": int(v.size)}
+    return {
+        "median": float(np.median(v)),
+        "p99": float(np.percentile(v, 99)),
+        "max": float(v.max()),
+        "min": float(v.min()),
+        "std": float(v.std()),
+        "n": int(v.size),
+    }
 
 
 async def _aiter(it):
@@ -76,8 +87,14 @@ async def run_daemon(endpoint: str, duration_s: float, compute_s: float, window_
     config.mavlink.endpoint = endpoint
     config.mavlink.initial_pose.gps_settle_s = 0.0  # the emulator's heading is right from the first fix
     config.daemon.status_interval_s = 60.0
-    inputs = Inputs(measurements=lambda: _aiter(ARC.measurements(duration_s, imu_rate_hz=200)), paced=True,
-                    finite=True, T_vehicle_imu=T_VEHICLE_IMU, truth=ARC.T_map_vehicle, origin=HOME)
+    inputs = Inputs(
+        measurements=lambda: _aiter(ARC.measurements(duration_s, imu_rate_hz=200)),
+        paced=True,
+        finite=True,
+        T_vehicle_imu=T_VEHICLE_IMU,
+        truth=ARC.T_map_vehicle,
+        origin=HOME,
+    )
     estimator = TruthEstimator(ARC.T_map_vehicle, compute_s=compute_s)
     daemon = Daemon(config, inputs, estimator_factory=lambda name: estimator, notifier=SdNotify(""))
     kept = {"latency": [], "age": [], "interval": []}
@@ -87,8 +104,11 @@ async def run_daemon(endpoint: str, duration_s: float, compute_s: float, window_
         t0, cpu0 = time.monotonic(), time.process_time()
         while True:
             await asyncio.sleep(window_s)
-            for key, dq in (("latency", daemon.latency_s), ("age", daemon.estimate_age_s),
-                            ("interval", daemon.intervals_s)):
+            for key, dq in (
+                ("latency", daemon.latency_s),
+                ("age", daemon.estimate_age_s),
+                ("interval", daemon.intervals_s),
+            ):
                 kept[key].append(np.asarray(dq, dtype=np.float32))
                 dq.clear()
             usage.append((time.monotonic() - t0, time.process_time() - cpu0, rss_mb()))
@@ -97,8 +117,10 @@ async def run_daemon(endpoint: str, duration_s: float, compute_s: float, window_
     code = await daemon.run()
     sampler.cancel()
     stats = daemon.stats()
-    ms = {k: np.concatenate(v + [np.asarray(dq, np.float32)]) * 1e3
-          for (k, v), dq in zip(kept.items(), (daemon.latency_s, daemon.estimate_age_s, daemon.intervals_s))}
+    ms = {
+        k: np.concatenate(v + [np.asarray(dq, np.float32)]) * 1e3
+        for (k, v), dq in zip(kept.items(), (daemon.latency_s, daemon.estimate_age_s, daemon.intervals_s))
+    }
     u = np.array(usage) if usage else np.zeros((0, 3))
     warm = u[u[:, 0] > min(120.0, duration_s / 4)] if len(u) else u
     growth = float(np.polyfit(warm[:, 0] / 3600.0, warm[:, 2], 1)[0]) if len(warm) >= 3 else None
@@ -108,9 +130,13 @@ async def run_daemon(endpoint: str, duration_s: float, compute_s: float, window_
         "latency_estimate_capture_to_write_ms": _pct(ms["age"]),
         "write_interval_ms": _pct(ms["interval"]),
         "cpu_percent_of_one_core": float(100 * u[-1, 1] / u[-1, 0]) if len(u) else None,
-        "rss_mb_start": float(u[0, 2]) if len(u) else None, "rss_mb_end": float(u[-1, 2]) if len(u) else None,
-        "rss_growth_mb_per_h": growth, "max_rss_mb": resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024,
-        "counters": stats["counters"], "resets": stats["resets"], "estimator_compute": stats["estimator_compute"],
+        "rss_mb_start": float(u[0, 2]) if len(u) else None,
+        "rss_mb_end": float(u[-1, 2]) if len(u) else None,
+        "rss_growth_mb_per_h": growth,
+        "max_rss_mb": resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024,
+        "counters": stats["counters"],
+        "resets": stats["resets"],
+        "estimator_compute": stats["estimator_compute"],
     }
 
 
@@ -130,21 +156,33 @@ def main() -> int:
     stop.set()
     autopilot = results.get(timeout=60)
     emu.join(timeout=10)
-    report = {"duration_s": args.duration, "stand_in_compute_ms": args.compute_ms, "rate_hz": 20.0,
-              "host": platform.node(), "cpus": os.cpu_count(), "loadavg_before": load_before,
-              "loadavg_after": os.getloadavg(), "daemon": daemon, "autopilot_emulator": autopilot}
+    report = {
+        "duration_s": args.duration,
+        "stand_in_compute_ms": args.compute_ms,
+        "rate_hz": 20.0,
+        "host": platform.node(),
+        "cpus": os.cpu_count(),
+        "loadavg_before": load_before,
+        "loadavg_after": os.getloadavg(),
+        "daemon": daemon,
+        "autopilot_emulator": autopilot,
+    }
     args.out.parent.mkdir(parents=True, exist_ok=True)
     args.out.write_text(json.dumps(report, indent=2))
-    lat, age, iv = (daemon[k] for k in ("latency_newest_input_to_write_ms", "latency_estimate_capture_to_write_ms",
-                                        "write_interval_ms"))
+    lat, age, iv = (
+        daemon[k]
+        for k in ("latency_newest_input_to_write_ms", "latency_estimate_capture_to_write_ms", "write_interval_ms")
+    )
     print(f"{'metric':<44} {'median':>8} {'p99':>8} {'max':>8}")
     print(f"{'latency newest input -> write [ms]':<44} {lat['median']:8.2f} {lat['p99']:8.2f} {lat['max']:8.2f}")
     print(f"{'latency estimate capture -> write [ms]':<44} {age['median']:8.2f} {age['p99']:8.2f} {age['max']:8.2f}")
     label = f"write interval [ms] (std {iv['std']:.2f})"
     print(f"{label:<44} {iv['median']:8.2f} {iv['p99']:8.2f} {iv['max']:8.2f}")
-    print(f"CPU {daemon['cpu_percent_of_one_core']:.1f} % of a core, RSS {daemon['rss_mb_start']:.0f} -> "
-          f"{daemon['rss_mb_end']:.0f} MB ({daemon['rss_growth_mb_per_h']} MB/h), autopilot: "
-          f"{autopilot['samples']} samples, violations {autopilot['violations']}, gaps {autopilot['gaps_over_300ms']}")
+    print(
+        f"CPU {daemon['cpu_percent_of_one_core']:.1f} % of a core, RSS {daemon['rss_mb_start']:.0f} -> "
+        f"{daemon['rss_mb_end']:.0f} MB ({daemon['rss_growth_mb_per_h']} MB/h), autopilot: "
+        f"{autopilot['samples']} samples, violations {autopilot['violations']}, gaps {autopilot['gaps_over_300ms']}"
+    )
     print(f"wrote {args.out}")
     return 0
 

@@ -13,6 +13,7 @@ consumed and dropped) and the recorder (companion.tools.record.Recorder with onl
 CPU share = process CPU time (all threads) / wall time, in % of one core. The machine is shared:
 the load average is recorded with the results.
 """
+
 from __future__ import annotations
 
 import argparse
@@ -44,6 +45,7 @@ REAL = (SHARED / "OS-1-128_v2.3.0_1024x10_lb_n3.pcap", SHARED / "OS-1-128_v2.3.0
 
 # ----- feeders (run as subprocesses) --------------------------------------------------------------
 
+
 def feed_udp(pcap_path: str, meta_path: str, lidar_port: int, imu_port: int, seconds: float) -> None:
     """Send the capture at 10 sweeps/s, looped; each loop moves frame ids and column times on."""
     from ouster.sdk import core, pcap
@@ -51,8 +53,9 @@ def feed_udp(pcap_path: str, meta_path: str, lidar_port: int, imu_port: int, sec
     info = core.SensorInfo(Path(meta_path).read_text())
     fmt = core.PacketFormat.from_info(info)
     crc = core.Version.from_string(info.fw_rev).major >= 3
-    packets = [(bytes(p.buf), isinstance(p, core.LidarPacket))
-               for _, p in pcap.PcapPacketSource(pcap_path, meta=[meta_path])]
+    packets = [
+        (bytes(p.buf), isinstance(p, core.LidarPacket)) for _, p in pcap.PcapPacketSource(pcap_path, meta=[meta_path])
+    ]
     sweeps = sum(is_lidar for _, is_lidar in packets) * fmt.columns_per_packet // info.w
     period_s = sweeps * 0.1 / len(packets)
 
@@ -118,6 +121,7 @@ def feed_sbg(seconds: float) -> None:
 
 # ----- measured cases -----------------------------------------------------------------------------
 
+
 def _run_fed(main, feeder: subprocess.Popen, counts: dict) -> dict:
     """asyncio.run(main()) while the feeder process plays the sensor; stop it whatever happens."""
     try:
@@ -159,8 +163,18 @@ async def _measure(consume, seconds: float, count) -> dict:
 def run_lidar_case(capture: tuple[Path, Path], record_dir: Path | None, seconds: float) -> dict:
     lidar_port, imu_port = _free_udp_ports()
     config = LidarSensor(hostname="127.0.0.1", udp_port_lidar=lidar_port, udp_port_imu=imu_port, metadata=capture[1])
-    feeder = subprocess.Popen([sys.executable, __file__, "--feed-udp", str(capture[0]), str(capture[1]),
-                               str(lidar_port), str(imu_port), str(seconds + 60)])
+    feeder = subprocess.Popen(
+        [
+            sys.executable,
+            __file__,
+            "--feed-udp",
+            str(capture[0]),
+            str(capture[1]),
+            str(lidar_port),
+            str(imu_port),
+            str(seconds + 60),
+        ]
+    )
     counts: dict = {}
 
     async def main():
@@ -173,11 +187,11 @@ def run_lidar_case(capture: tuple[Path, Path], record_dir: Path | None, seconds:
                         pass
                 finally:
                     source.close()
+
             result = await _measure(consume, seconds, lambda: source.counters["scans"])
             counts.update(source.counters)
             return result
-        recorder = Recorder(Config(sensors=Sensors(lidar=config, imu=ImuSensor(enabled=False), cameras=[])),
-                            record_dir)
+        recorder = Recorder(Config(sensors=Sensors(lidar=config, imu=ImuSensor(enabled=False), cameras=[])), record_dir)
         result = await _measure(recorder.run, seconds, lambda: recorder.spans["lidar"].n)
         counts.update(recorder.lidar.counters)
         counts["pcap_bytes"] = recorder.lidar.writer.counters["bytes"]
@@ -188,8 +202,12 @@ def run_lidar_case(capture: tuple[Path, Path], record_dir: Path | None, seconds:
 
 
 def run_sbg_case(record_dir: Path | None, seconds: float) -> dict:
-    feeder = subprocess.Popen([sys.executable, __file__, "--feed-sbg", str(seconds + 60)],
-                              stdin=subprocess.PIPE, stdout=subprocess.PIPE, text=True)
+    feeder = subprocess.Popen(
+        [sys.executable, __file__, "--feed-sbg", str(seconds + 60)],
+        stdin=subprocess.PIPE,
+        stdout=subprocess.PIPE,
+        text=True,
+    )
     port = feeder.stdout.readline().strip()
     config = ImuSensor(port=port)
     counts: dict = {}
@@ -201,11 +219,13 @@ def run_sbg_case(record_dir: Path | None, seconds: float) -> dict:
             async def consume():
                 async for _ in source:
                     pass
+
             opened = lambda: source.counters["opens"]  # noqa: E731
             logs = lambda: source.counters["logs"]  # noqa: E731
         else:
-            recorder = Recorder(Config(sensors=Sensors(lidar=LidarSensor(enabled=False), imu=config, cameras=[])),
-                                record_dir)
+            recorder = Recorder(
+                Config(sensors=Sensors(lidar=LidarSensor(enabled=False), imu=config, cameras=[])), record_dir
+            )
             consume = recorder.run
             opened = lambda: recorder.imu is not None and recorder.imu.counters["opens"]  # noqa: E731
             logs = lambda: recorder.imu.counters["logs"] if recorder.imu is not None else 0  # noqa: E731
@@ -254,8 +274,12 @@ def main() -> int:
     if args.feed_sbg:
         feed_sbg(args.feed_sbg)
         return 0
-    results: dict = {"seconds_per_case": args.seconds, "load_average_1min_at_start": os.getloadavg()[0],
-                     "cpus": os.cpu_count(), "cases": {}}  # rate_per_s: scans or sbgECom logs per second
+    results: dict = {
+        "seconds_per_case": args.seconds,
+        "load_average_1min_at_start": os.getloadavg()[0],
+        "cpus": os.cpu_count(),
+        "cases": {},
+    }  # rate_per_s: scans or sbgECom logs per second
     print(f"load average {results['load_average_1min_at_start']:.1f} on {results['cpus']} CPUs")
     with tempfile.TemporaryDirectory() as tmp:
         tmp = Path(tmp)

@@ -13,6 +13,7 @@ tables, writes JSON. LiDAR only, as in the paper; with --imu, Coastal-KISS and t
 get the recording's SBG stream (gyro prediction, inertial velocity, the EKF's roll/pitch levelling the
 satellite view) as the daemon hands it over, stock KISS-ICP still none.
 """
+
 from __future__ import annotations
 
 import argparse
@@ -81,9 +82,12 @@ def latency(result: ReplayResult, kiss: ReplayResult, suffix: str) -> dict:
     for stage in STAGES:
         ms = np.array([r[f"{stage}{suffix}"] for r in result.timing_rows])
         ran = ms[ms > 0]
-        out[stage] = {"median_ms": float(np.median(ran)) if len(ran) else 0.0,
-                      "p95_ms": float(np.percentile(ran, 95)) if len(ran) else 0.0,
-                      "max_ms": float(ran.max()) if len(ran) else 0.0, "runs": int(len(ran))}
+        out[stage] = {
+            "median_ms": float(np.median(ran)) if len(ran) else 0.0,
+            "p95_ms": float(np.percentile(ran, 95)) if len(ran) else 0.0,
+            "max_ms": float(ran.max()) if len(ran) else 0.0,
+            "runs": int(len(ran)),
+        }
     total = np.array([r[f"total{suffix}"] for r in result.timing_rows])
     odom = np.array([r[f"odometry{suffix}"] for r in kiss.timing_rows])
     out["ratio_to_kiss_icp_median"] = float(np.median(total) / np.median(odom))
@@ -97,12 +101,16 @@ def error_trend(est: Trajectory, truth: Trajectory) -> dict:
     """Horizontal error in the first and last thirds of the run: bounded error shows no growth."""
     err = np.array([np.linalg.norm(T[:2, 3] - interpolate_pose(truth, t)[:2, 3]) for t, T in zip(est.t_s, est.T)])
     n = max(len(err) // 3, 1)
-    return {"first_third_rms_m": float(np.sqrt(np.mean(err[:n] ** 2))),
-            "last_third_rms_m": float(np.sqrt(np.mean(err[-n:] ** 2))), "max_m": float(err.max())}
+    return {
+        "first_third_rms_m": float(np.sqrt(np.mean(err[:n] ** 2))),
+        "last_third_rms_m": float(np.sqrt(np.mean(err[-n:] ** 2))),
+        "max_m": float(err.max()),
+    }
 
 
-def bench_preset(preset: str, recordings: Path, duration_s: float | None, trajectories_dir: Path | None = None,
-                 imu: bool = False) -> dict:
+def bench_preset(
+    preset: str, recordings: Path, duration_s: float | None, trajectories_dir: Path | None = None, imu: bool = False
+) -> dict:
     """One pass over the recording: Coastal-KISS, beside it the water-plane mode on the same odometry
     (SharedOdometry) and that odometry composed onto the initial pose, and stock KISS-ICP; with imu the
     first two get the IMU stream."""
@@ -113,26 +121,43 @@ def bench_preset(preset: str, recordings: Path, duration_s: float | None, trajec
     full = get_estimator(CoastalKissConfig(mode="coastal-kiss"), recording_coastline_map(rec), T_vl, T_vi)
     water = get_estimator(CoastalKissConfig(mode="water-plane"), None, T_vl, T_vi)
     water.odometry = SharedOdometry(full.odometry)
-    stock = get_estimator(CoastalKissConfig(mode="kiss-icp", odometry=LidarOdometryConfig(prediction_window=1)), None, T_vl)
-    results = run_estimators(rec, {"coastal-kiss": full, "water-plane": water, "kiss-icp": stock}, duration_s,
-                             sys.stderr.isatty(), {"coastal-kiss", "water-plane"} if imu else ())
+    stock = get_estimator(
+        CoastalKissConfig(mode="kiss-icp", odometry=LidarOdometryConfig(prediction_window=1)), None, T_vl
+    )
+    results = run_estimators(
+        rec,
+        {"coastal-kiss": full, "water-plane": water, "kiss-icp": stock},
+        duration_s,
+        sys.stderr.isatty(),
+        {"coastal-kiss", "water-plane"} if imu else (),
+    )
     ck = results["coastal-kiss"]
     trajectories = {
         "coastal-kiss": ck.trajectory,
         "water-plane": results["water-plane"].trajectory,
-        "odometry": Trajectory(ck.trajectory.t_s, np.array([e.diagnostics["T_map_vehicle_odometry"] for e in ck.estimates])),
+        "odometry": Trajectory(
+            ck.trajectory.t_s, np.array([e.diagnostics["T_map_vehicle_odometry"] for e in ck.estimates])
+        ),
         "kiss-icp": results["kiss-icp"].trajectory,
     }
-    row = {"recording": str(ensure_recording(preset, recordings, duration_s)),
-           "replayed_s": ck.span_s, "scans": len(ck.estimates), "wall_s": ck.wall_s, "imu": imu}
+    row = {
+        "recording": str(ensure_recording(preset, recordings, duration_s)),
+        "replayed_s": ck.span_s,
+        "scans": len(ck.estimates),
+        "wall_s": ck.wall_s,
+        "imu": imu,
+    }
     for mode, traj in trajectories.items():
         if trajectories_dir is not None:
             trajectories_dir.mkdir(parents=True, exist_ok=True)
             write_tum(trajectories_dir / f"{preset}_{mode}.tum", traj)
         metrics = evaluate(traj, ck.truth, align=False)
         row[mode] = {"ate": metrics, "error_trend": error_trend(traj, ck.truth)}
-        print(f"  {preset} {mode}: T_xy {metrics['T_xy_m']:.2f} m, T_z {metrics['T_z_m']:.2f} m, "
-              f"R {metrics['R_deg']:.2f} deg", flush=True)
+        print(
+            f"  {preset} {mode}: T_xy {metrics['T_xy_m']:.2f} m, T_z {metrics['T_z_m']:.2f} m, "
+            f"R {metrics['R_deg']:.2f} deg",
+            flush=True,
+        )
     row["latency"] = latency(ck, results["kiss-icp"], "_ms")
     row["cpu"] = latency(ck, results["kiss-icp"], "_cpu_ms")
     row["stats"] = {"coastal-kiss": ck.stats, "water-plane": results["water-plane"].stats}
@@ -149,48 +174,73 @@ def print_tables(results: dict) -> None:
         cells = [" ".join(f"{row[m]['ate'][k]:6.2f}" for k in ("T_xy_m", "T_z_m", "R_deg")) for m in MODES]
         p = PAPER.get(preset.split("-")[0], {})
         ratio = row["coastal-kiss"]["ate"]["T_xy_m"] / row["kiss-icp"]["ate"]["T_xy_m"]
-        print(f"{preset:10s} | " + " | ".join(f"{c:>20s}" for c in cells) +
-              f" | {p.get('T_xy_sat')}/{p.get('T_xy_wp')}/{p.get('T_xy_kiss')} | {ratio:.2f}")
+        print(
+            f"{preset:10s} | "
+            + " | ".join(f"{c:>20s}" for c in cells)
+            + f" | {p.get('T_xy_sat')}/{p.get('T_xy_wp')}/{p.get('T_xy_kiss')} | {ratio:.2f}"
+        )
     print("\nWater plane per scan (error mean +- std; accepted planes / scans)")
     for preset, row in results.items():
         w = row["water_plane"]
         if not w["n"]:
             print(f"{preset:10s} no accepted planes")
             continue
-        print(f"{preset:10s} roll {w['roll_deg_mean']:+.2f} +- {w['roll_deg_std']:.2f} deg, pitch "
-              f"{w['pitch_deg_mean']:+.2f} +- {w['pitch_deg_std']:.2f} deg, heave {w['heave_m_mean']:+.3f} +- "
-              f"{w['heave_m_std']:.3f} m  ({w['n']}/{w['scans']}; paper roll std "
-              f"{PAPER.get(preset.split('-')[0], {}).get('roll_std_deg')} deg)")
+        print(
+            f"{preset:10s} roll {w['roll_deg_mean']:+.2f} +- {w['roll_deg_std']:.2f} deg, pitch "
+            f"{w['pitch_deg_mean']:+.2f} +- {w['pitch_deg_std']:.2f} deg, heave {w['heave_m_mean']:+.3f} +- "
+            f"{w['heave_m_std']:.3f} m  ({w['n']}/{w['scans']}; paper roll std "
+            f"{PAPER.get(preset.split('-')[0], {}).get('roll_std_deg')} deg)"
+        )
     for key, title in (("latency", "Elapsed time"), ("cpu", "Process CPU time")):
         print(f"\n{title} per scan [ms] median / p95 / max (KISS-ICP alone = stock KISS-ICP in the same run)")
         for preset, row in results.items():
             lat = row[key]
-            print(f"{preset:10s} " + ", ".join(
-                f"{s} {lat[s]['median_ms']:.1f}/{lat[s]['p95_ms']:.1f}/{lat[s]['max_ms']:.1f}" for s in STAGES))
-            print(f"{'':10s} total / KISS-ICP: {lat['ratio_to_kiss_icp_median']:.2f} (medians), "
-                  f"{lat['ratio_to_kiss_icp_sum']:.2f} (sums; KISS-ICP {lat['kiss_icp_odometry']['median_ms']:.1f}/"
-                  f"{lat['kiss_icp_odometry']['p95_ms']:.1f}); real-time factor {lat['real_time_factor']:.2f}; "
-                  f"{row['scans']} scans, {row['replayed_s']:.0f} s replayed")
+            print(
+                f"{preset:10s} "
+                + ", ".join(
+                    f"{s} {lat[s]['median_ms']:.1f}/{lat[s]['p95_ms']:.1f}/{lat[s]['max_ms']:.1f}" for s in STAGES
+                )
+            )
+            print(
+                f"{'':10s} total / KISS-ICP: {lat['ratio_to_kiss_icp_median']:.2f} (medians), "
+                f"{lat['ratio_to_kiss_icp_sum']:.2f} (sums; KISS-ICP {lat['kiss_icp_odometry']['median_ms']:.1f}/"
+                f"{lat['kiss_icp_odometry']['p95_ms']:.1f}); real-time factor {lat['real_time_factor']:.2f}; "
+                f"{row['scans']} scans, {row['replayed_s']:.0f} s replayed"
+            )
 
 
 def main(argv: list[str] | None = None) -> int:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--presets", nargs="+", default=["makalii", "kaneohe", "anahulu"])
     parser.add_argument("--duration", type=float, default=None, help="seconds per preset (default: full length)")
-    parser.add_argument("--recordings", type=Path, default=Path(os.environ.get("TMPDIR", "/tmp")) / "coastal-recordings",
-                        help="where generated recordings are kept (outside the repository)")
+    parser.add_argument(
+        "--recordings",
+        type=Path,
+        default=Path(os.environ.get("TMPDIR", "/tmp")) / "coastal-recordings",
+        help="where generated recordings are kept (outside the repository)",
+    )
     parser.add_argument("--out", type=Path, default=ROOT / "bench" / "results" / "lidar.json")
-    parser.add_argument("--trajectories", type=Path, default=None,
-                        help="also write each mode's trajectory as DIR/<preset>_<mode>.tum (for companion eval)")
-    parser.add_argument("--imu", action="store_true", help="Coastal-KISS and the water-plane mode get the IMU stream too")
+    parser.add_argument(
+        "--trajectories",
+        type=Path,
+        default=None,
+        help="also write each mode's trajectory as DIR/<preset>_<mode>.tum (for companion eval)",
+    )
+    parser.add_argument(
+        "--imu", action="store_true", help="Coastal-KISS and the water-plane mode get the IMU stream too"
+    )
     args = parser.parse_args(argv)
     results = {}
     for preset in args.presets:
         results[preset] = bench_preset(preset, args.recordings, args.duration, args.trajectories, args.imu)
     print_tables(results)
-    conditions = {"machine": platform.platform(), "cpus": os.cpu_count(), "python": platform.python_version(),
-                  "note": "shared 2-core machine, other jobs running; timings are indicative",
-                  "config": CoastalKissConfig().model_dump(mode="json")}
+    conditions = {
+        "machine": platform.platform(),
+        "cpus": os.cpu_count(),
+        "python": platform.python_version(),
+        "note": "shared 2-core machine, other jobs running; timings are indicative",
+        "config": CoastalKissConfig().model_dump(mode="json"),
+    }
     args.out.parent.mkdir(parents=True, exist_ok=True)
     if args.out.is_file():  # presets benchmarked by earlier (or parallel) invocations are kept
         results = {**json.loads(args.out.read_text()).get("results", {}), **results}

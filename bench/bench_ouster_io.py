@@ -9,6 +9,7 @@ on those files and on the real OS-1-128 capture in ../shared/data/ouster. Latenc
 handing the packet that completes a frame to the FrameAssembler until the LidarScan (destaggered
 range, xyz, times) is ready, on one core of this machine.
 """
+
 from __future__ import annotations
 
 import argparse
@@ -24,9 +25,9 @@ import numpy as np
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
-from ouster.sdk import core, pcap  # noqa: E402
+from ouster.sdk import core, pcap
 
-from drivers.ouster import (  # noqa: E402
+from drivers.ouster import (
     FrameAssembler,
     ScanConverter,
     ScanReader,
@@ -62,9 +63,11 @@ def write_files(directory: Path, n: int) -> dict:
     scans = [coastal_scan(info_full, rng, k) for k in range(n)]
     t0_ns = 1_700_000_000_000_000_000
     files = {}
-    for label, info, fmt in (("pcap RNG19_RFL8_SIG16_NIR16", info_full, "pcap"),
-                             ("pcap RNG15_RFL8_NIR8 (low bandwidth)", info_lb, "pcap"),
-                             ("osf RANGE+REFLECTIVITY", info_full, "osf")):
+    for label, info, fmt in (
+        ("pcap RNG19_RFL8_SIG16_NIR16", info_full, "pcap"),
+        ("pcap RNG15_RFL8_NIR8 (low bandwidth)", info_lb, "pcap"),
+        ("osf RANGE+REFLECTIVITY", info_full, "osf"),
+    ):
         path = directory / f"{label.split()[0]}_{label.split()[1]}.{fmt}"
         start = time.perf_counter()
         with ScanWriter(path, info, fmt) as writer:
@@ -72,8 +75,7 @@ def write_files(directory: Path, n: int) -> dict:
                 writer.write(range_m, t0_ns + k * 100_000_000 + np.arange(info.w) * 97_656, refl)
         write_seconds = time.perf_counter() - start
         write_metadata(info, path.with_suffix(".json"))
-        files[label] = {"path": path, "bytes_per_scan": path.stat().st_size / n,
-                        "write_scans_per_s": n / write_seconds}
+        files[label] = {"path": path, "bytes_per_scan": path.stat().st_size / n, "write_scans_per_s": n / write_seconds}
     returns = np.mean([np.mean(r > 0) for r, _ in scans])
     return {"files": files, "return_fraction": float(returns)}
 
@@ -103,10 +105,13 @@ def replay_latency(path: Path, metadata: Path, repeat: int = 5) -> dict:
                 latencies.append(time.perf_counter() - start)
             else:
                 per_packet.append(time.perf_counter() - start)
-    return {"scans": len(latencies), "latency_ms_median": 1e3 * float(np.median(latencies)),
-            "latency_ms_p95": 1e3 * float(np.percentile(latencies, 95)),
-            "latency_ms_max": 1e3 * float(np.max(latencies)),
-            "batch_us_per_packet_median": 1e6 * float(np.median(per_packet))}
+    return {
+        "scans": len(latencies),
+        "latency_ms_median": 1e3 * float(np.median(latencies)),
+        "latency_ms_p95": 1e3 * float(np.percentile(latencies, 95)),
+        "latency_ms_max": 1e3 * float(np.max(latencies)),
+        "batch_us_per_packet_median": 1e6 * float(np.median(per_packet)),
+    }
 
 
 def main() -> int:
@@ -114,10 +119,15 @@ def main() -> int:
     parser.add_argument("--scans", type=int, default=30)
     parser.add_argument("--out", default=str(Path(__file__).parent / "results" / "ouster_io.json"))
     args = parser.parse_args()
-    results: dict = {"synthetic_scans": args.scans, "load_average_1min_at_start": os.getloadavg()[0],
-                     "cpus": os.cpu_count()}
-    print(f"load average {results['load_average_1min_at_start']:.1f} on {results['cpus']} CPUs "
-          "(a loaded machine inflates the times)")
+    results: dict = {
+        "synthetic_scans": args.scans,
+        "load_average_1min_at_start": os.getloadavg()[0],
+        "cpus": os.cpu_count(),
+    }
+    print(
+        f"load average {results['load_average_1min_at_start']:.1f} on {results['cpus']} CPUs "
+        "(a loaded machine inflates the times)"
+    )
     with tempfile.TemporaryDirectory() as tmp:
         written = write_files(Path(tmp), args.scans)
         results["return_fraction"] = written["return_fraction"]
@@ -126,22 +136,28 @@ def main() -> int:
         for label, f in written["files"].items():
             f["read_scans_per_s"] = read_speed(f["path"])
             f.pop("path")
-            print(f"{label:<38} {f['bytes_per_scan']:>12.0f} {f['bytes_per_scan'] * 10 / 1e6:>11.2f} "
-                  f"{f['write_scans_per_s']:>14.1f} {f['read_scans_per_s']:>13.1f}")
+            print(
+                f"{label:<38} {f['bytes_per_scan']:>12.0f} {f['bytes_per_scan'] * 10 / 1e6:>11.2f} "
+                f"{f['write_scans_per_s']:>14.1f} {f['read_scans_per_s']:>13.1f}"
+            )
         results["formats"] = written["files"]
         sim_pcap = Path(tmp) / "pcap_RNG19_RFL8_SIG16_NIR16.pcap"
         results["replay_sim_pcap"] = replay_latency(sim_pcap, sim_pcap.with_suffix(".json"))
     if REAL[0].is_file():
         results["real_os1_128_read_scans_per_s"] = read_speed(*REAL, repeat=10)
         results["replay_real_os1_128"] = replay_latency(*REAL, repeat=20)
-        print(f"real OS-1-128 capture (RNG15 profile, 3 scans, reopened 10x): read "
-              f"{results['real_os1_128_read_scans_per_s']:.1f} scans/s")
+        print(
+            f"real OS-1-128 capture (RNG15 profile, 3 scans, reopened 10x): read "
+            f"{results['real_os1_128_read_scans_per_s']:.1f} scans/s"
+        )
     for name in ("replay_sim_pcap", "replay_real_os1_128"):
         if name in results:
             r = results[name]
-            print(f"{name}: packet-to-scan latency median {r['latency_ms_median']:.2f} ms, p95 "
-                  f"{r['latency_ms_p95']:.2f} ms, max {r['latency_ms_max']:.2f} ms over {r['scans']} scans; batching "
-                  f"{r['batch_us_per_packet_median']:.1f} us/packet")
+            print(
+                f"{name}: packet-to-scan latency median {r['latency_ms_median']:.2f} ms, p95 "
+                f"{r['latency_ms_p95']:.2f} ms, max {r['latency_ms_max']:.2f} ms over {r['scans']} scans; batching "
+                f"{r['batch_us_per_packet_median']:.1f} us/packet"
+            )
     Path(args.out).parent.mkdir(parents=True, exist_ok=True)
     Path(args.out).write_text(json.dumps(results, indent=2))
     print(f"wrote {args.out}")

@@ -11,6 +11,7 @@ throughput, the CPU share of one core at the real rate, and the CPU share of the
 beside the floor of the same wake-ups with a bare asyncio reader. The fuzz run feeds random and
 mutated streams in random chunks and checks that nothing raises and every byte is accounted for.
 """
+
 from __future__ import annotations
 
 import argparse
@@ -27,9 +28,9 @@ from pathlib import Path
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
-from companion.config import ImuSensor  # noqa: E402
-from drivers import sbgecom as s  # noqa: E402
-from drivers.sbg import DeviceClock, SbgConverter, SbgSerialSource  # noqa: E402
+from companion.config import ImuSensor
+from drivers import sbgecom as s
+from drivers.sbg import DeviceClock, SbgConverter, SbgSerialSource
 
 RATES_HZ = {"IMU_SHORT": 200, "MAG": 50, "EKF_EULER": 50, "STATUS": 1, "UTC_TIME": 1}
 FRAMES_PER_S = sum(RATES_HZ.values())
@@ -45,8 +46,9 @@ def synthetic_stream(seconds: int, rng: random.Random) -> bytes:
         frames.append(s.encode_log(s.ImuShort(t, 0x3FF, a, w, 25.0)))
         if k % 4 == 0:
             frames.append(s.encode_log(s.Mag(t, 0x1FF, (0.3, 0.1, 0.9), a)))
-            frames.append(s.encode_log(s.EkfEuler(t, (0.01, -0.02, rng.uniform(-3, 3)), (0.01, 0.01, 0.05), 0x37,
-                                                  0.17, 0.6)))
+            frames.append(
+                s.encode_log(s.EkfEuler(t, (0.01, -0.02, rng.uniform(-3, 3)), (0.01, 0.01, 0.05), 0x37, 0.17, 0.6))
+            )
         if k % 200 == 0:
             frames.append(s.encode_log(s.Status(t, 0x7F, 0, 0x1F, 0, k // 200, 12)))
             frames.append(s.encode_log(s.UtcTime(t, 1 << 1, 2025, 2, 17, 0, 0, k // 200 % 60, 0, 0)))
@@ -93,9 +95,11 @@ def throughput(stream: bytes, chunk_bytes: int) -> dict:
 def crc_throughput(stream: bytes) -> dict:
     data = stream[: 1 << 20]
     out = {}
-    for name, fn, repeat in (("crc16_kermit (binascii)", s.crc16_kermit, 20),
-                             ("crc16_kermit_table (Python)", s.crc16_kermit_table, 1)):
-        wall, cpu, _ = timed(lambda: [fn(data) for _ in range(repeat)] and 0)
+    for name, fn, repeat in (
+        ("crc16_kermit (binascii)", s.crc16_kermit, 20),
+        ("crc16_kermit_table (Python)", s.crc16_kermit_table, 1),
+    ):
+        wall, cpu, _ = timed(lambda fn=fn, repeat=repeat: [fn(data) for _ in range(repeat)] and 0)
         out[name] = {"MB_per_s": repeat * len(data) / cpu / 1e6}
     return out
 
@@ -142,20 +146,28 @@ def fuzz(stream: bytes, n_inputs: int, rng: random.Random) -> dict:
                 persistent.feed(data[pos : pos + step])
                 pos += step
             dec.finish()
-        except Exception:  # noqa: BLE001 - counting what must never happen
+        except Exception:
             exceptions += 1
             continue
         fed_persistent += len(data)
         c = dec.counters
-        if (c["frame_bytes"] + c["skipped_bytes"] + c["truncated_bytes"] != len(data)
-                or c["logs"] != c["frames"] - c["unknown_logs"] - c["short_payload"]):
+        if (
+            c["frame_bytes"] + c["skipped_bytes"] + c["truncated_bytes"] != len(data)
+            or c["logs"] != c["frames"] - c["unknown_logs"] - c["short_payload"]
+        ):
             violations += 1
     persistent.finish()
     c = persistent.counters
     persistent_ok = c["frame_bytes"] + c["skipped_bytes"] + c["truncated_bytes"] == fed_persistent
-    return {"inputs": n_inputs, "exceptions": exceptions, "accounting_violations": violations,
-            "persistent_decoder_accounting_ok": persistent_ok, "logs_decoded": logs,
-            "persistent_counters": dict(c), "wall_s": time.perf_counter() - wall}
+    return {
+        "inputs": n_inputs,
+        "exceptions": exceptions,
+        "accounting_violations": violations,
+        "persistent_decoder_accounting_ok": persistent_ok,
+        "logs_decoded": logs,
+        "persistent_counters": dict(c),
+        "wall_s": time.perf_counter() - wall,
+    }
 
 
 _PACED_WRITER = """
@@ -172,8 +184,9 @@ while sent < len(data):
 
 
 def _paced_writer(master: int, path: str, bytes_per_s: float) -> subprocess.Popen:
-    return subprocess.Popen([sys.executable, "-c", _PACED_WRITER, str(master), path, str(bytes_per_s)],
-                            pass_fds=(master,))
+    return subprocess.Popen(
+        [sys.executable, "-c", _PACED_WRITER, str(master), path, str(bytes_per_s)], pass_fds=(master,)
+    )
 
 
 def live_cpu_share(stream: bytes, stream_seconds: int, live_seconds: float) -> dict:
@@ -202,8 +215,14 @@ def live_cpu_share(stream: bytes, stream_seconds: int, live_seconds: float) -> d
         n = await asyncio.wait_for(task, live_seconds + 30)
         wall, cpu = time.perf_counter() - wall, time.process_time() - cpu
         writer.wait()
-        return {"seconds": wall, "measurements": n, "cpu_s": cpu, "cpu_share_pct": 100.0 * cpu / wall,
-                "reads": source.counters["reads"], "counters": dict(source.counters)}
+        return {
+            "seconds": wall,
+            "measurements": n,
+            "cpu_s": cpu,
+            "cpu_share_pct": 100.0 * cpu / wall,
+            "reads": source.counters["reads"],
+            "counters": dict(source.counters),
+        }
 
     async def bare(path: str) -> dict:
         loop = asyncio.get_running_loop()
@@ -238,8 +257,12 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--seconds", type=int, default=600, help="device seconds of synthetic output")
     parser.add_argument("--chunk-bytes", type=int, default=512, help="bytes per feed() (one serial read)")
     parser.add_argument("--fuzz-inputs", type=int, default=100_000)
-    parser.add_argument("--live-seconds", type=float, default=10.0,
-                        help="seconds of real-rate streaming through a pty for the driver's CPU share (0: skip)")
+    parser.add_argument(
+        "--live-seconds",
+        type=float,
+        default=10.0,
+        help="seconds of real-rate streaming through a pty for the driver's CPU share (0: skip)",
+    )
     parser.add_argument("--seed", type=int, default=1)
     parser.add_argument("--out", type=Path, default=Path(__file__).parent / "results" / "sbg_decoder.json")
     args = parser.parse_args(argv)
@@ -251,31 +274,51 @@ def main(argv: list[str] | None = None) -> int:
     fuzz_result = fuzz(stream, args.fuzz_inputs, rng)
     live = live_cpu_share(stream, args.seconds, args.live_seconds) if args.live_seconds > 0 else None
 
-    print(f"synthetic stream: {args.seconds} s of device time, {len(stream)} bytes, {FRAMES_PER_S} frames/s "
-          f"({', '.join(f'{k} {v} Hz' for k, v in RATES_HZ.items())}), fed in {args.chunk_bytes}-byte chunks")
+    print(
+        f"synthetic stream: {args.seconds} s of device time, {len(stream)} bytes, {FRAMES_PER_S} frames/s "
+        f"({', '.join(f'{k} {v} Hz' for k, v in RATES_HZ.items())}), fed in {args.chunk_bytes}-byte chunks"
+    )
     print(f"{'stage':<14}{'items':>10}{'CPU s':>9}{'items/s (1 core)':>19}{'x real rate':>13}{'CPU share':>11}")
     for name, r in rows.items():
         real = FRAMES_PER_S if name != "measurements" else 300  # STATUS and UTC_TIME yield no measurement
         r["x_real_rate"] = r["per_s"] / real
         r["cpu_share_at_real_rate_pct"] = 100.0 * real / r["per_s"]
-        print(f"{name:<14}{r['items']:>10}{r['cpu_s']:>9.3f}{r['per_s']:>19,.0f}{r['x_real_rate']:>13,.0f}"
-              f"{r['cpu_share_at_real_rate_pct']:>10.3f}%")
+        print(
+            f"{name:<14}{r['items']:>10}{r['cpu_s']:>9.3f}{r['per_s']:>19,.0f}{r['x_real_rate']:>13,.0f}"
+            f"{r['cpu_share_at_real_rate_pct']:>10.3f}%"
+        )
     for name, r in crc.items():
         print(f"{name:<30}{r['MB_per_s']:>10.2f} MB/s")
     if live:
         floor = live["bare_reader"]
-        print(f"SbgSerialSource on a pty at the real rate: {live['measurements']} measurements, {live['reads']} reads"
-              f" in {live['seconds']:.1f} s, CPU {live['cpu_s']:.3f} s = {live['cpu_share_pct']:.2f}% of one core"
-              f" (bare asyncio reader, {floor['reads']} reads: {floor['cpu_share_pct']:.2f}%)")
+        print(
+            f"SbgSerialSource on a pty at the real rate: {live['measurements']} measurements, {live['reads']} reads"
+            f" in {live['seconds']:.1f} s, CPU {live['cpu_s']:.3f} s = {live['cpu_share_pct']:.2f}% of one core"
+            f" (bare asyncio reader, {floor['reads']} reads: {floor['cpu_share_pct']:.2f}%)"
+        )
     f = fuzz_result
-    print(f"fuzz: {f['inputs']} inputs in {f['wall_s']:.1f} s, exceptions {f['exceptions']}, "
-          f"accounting violations {f['accounting_violations']}, persistent decoder consistent "
-          f"{f['persistent_decoder_accounting_ok']}, logs decoded {f['logs_decoded']}")
+    print(
+        f"fuzz: {f['inputs']} inputs in {f['wall_s']:.1f} s, exceptions {f['exceptions']}, "
+        f"accounting violations {f['accounting_violations']}, persistent decoder consistent "
+        f"{f['persistent_decoder_accounting_ok']}, logs decoded {f['logs_decoded']}"
+    )
 
-    result = {"stream": {"seconds": args.seconds, "bytes": len(stream), "frames_per_s": FRAMES_PER_S,
-                         "rates_hz": RATES_HZ, "chunk_bytes": args.chunk_bytes, "synthetic": True},
-              "throughput": rows, "crc": crc, "fuzz": fuzz_result, "live_serial": live,
-              "python": sys.version.split()[0], "seed": args.seed}
+    result = {
+        "stream": {
+            "seconds": args.seconds,
+            "bytes": len(stream),
+            "frames_per_s": FRAMES_PER_S,
+            "rates_hz": RATES_HZ,
+            "chunk_bytes": args.chunk_bytes,
+            "synthetic": True,
+        },
+        "throughput": rows,
+        "crc": crc,
+        "fuzz": fuzz_result,
+        "live_serial": live,
+        "python": sys.version.split()[0],
+        "seed": args.seed,
+    }
     args.out.parent.mkdir(parents=True, exist_ok=True)
     args.out.write_text(json.dumps(result, indent=2) + "\n")
     print(f"wrote {args.out}")

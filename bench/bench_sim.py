@@ -6,6 +6,7 @@ Times are wall clock on a shared machine; CPU seconds of this process are given 
 
     PYTHONPATH=$PWD python bench/bench_sim.py [--presets makalii-short ...] [--full-seconds 30]
 """
+
 from __future__ import annotations
 
 import argparse
@@ -19,9 +20,15 @@ from companion.sim.config import load_sim_config
 from companion.sim.recording import write_recording
 
 RESULTS = Path(__file__).with_name("results") / "sim.json"
-DEFAULT_RUNS = [("makalii-short", None, "pcap"), ("kaneohe-short", None, "pcap"), ("anahulu-short", None, "pcap"),
-                ("makalii-short", 20.0, "osf"), ("makalii", "full", "pcap"), ("kaneohe", "full", "pcap"),
-                ("anahulu", "full", "pcap")]
+DEFAULT_RUNS = [
+    ("makalii-short", None, "pcap"),
+    ("kaneohe-short", None, "pcap"),
+    ("anahulu-short", None, "pcap"),
+    ("makalii-short", 20.0, "osf"),
+    ("makalii", "full", "pcap"),
+    ("kaneohe", "full", "pcap"),
+    ("anahulu", "full", "pcap"),
+]
 
 
 def run_one(preset: str, duration_s: float | None, fmt: str, scratch: Path) -> dict:
@@ -35,19 +42,33 @@ def run_one(preset: str, duration_s: float | None, fmt: str, scratch: Path) -> d
     shutil.rmtree(out)
     scans = int(config.duration_s * config.lidar.fps)
     scan_s = timings.get("lidar_scans", 0.0) + timings.get("lidar_encode", 0.0)
-    return {"preset": preset, "format": fmt, "duration_s": config.duration_s, "scans": scans,
-            "wall_s": round(wall, 2), "cpu_s": round(cpu, 2), "scans_per_s_wall": round(scans / max(scan_s, 1e-9), 2),
-            "stages_s": {k: round(v, 2) for k, v in timings.items()}, "bytes": sizes,
-            "lidar_mb_per_s": round(sum(v for k, v in sizes.items() if k.startswith("lidar.")) / 1e6 / config.duration_s, 2)}
+    return {
+        "preset": preset,
+        "format": fmt,
+        "duration_s": config.duration_s,
+        "scans": scans,
+        "wall_s": round(wall, 2),
+        "cpu_s": round(cpu, 2),
+        "scans_per_s_wall": round(scans / max(scan_s, 1e-9), 2),
+        "stages_s": {k: round(v, 2) for k, v in timings.items()},
+        "bytes": sizes,
+        "lidar_mb_per_s": round(
+            sum(v for k, v in sizes.items() if k.startswith("lidar.")) / 1e6 / config.duration_s, 2
+        ),
+    }
 
 
 def extrapolate(partial: dict, full_duration_s: float) -> dict:
     per_s = (partial["wall_s"] - partial["stages_s"].get("world", 0.0)) / partial["duration_s"]
     wall = partial["stages_s"].get("world", 0.0) + per_s * full_duration_s
-    return {"extrapolated_from_s": partial["duration_s"], "duration_s": full_duration_s,
-            "wall_s": round(wall, 1), "wall_min": round(wall / 60, 1),
-            "cpu_min": round((partial["cpu_s"] / partial["duration_s"]) * full_duration_s / 60, 1),
-            "lidar_gb": round(partial["lidar_mb_per_s"] * full_duration_s / 1e3, 2)}
+    return {
+        "extrapolated_from_s": partial["duration_s"],
+        "duration_s": full_duration_s,
+        "wall_s": round(wall, 1),
+        "wall_min": round(wall / 60, 1),
+        "cpu_min": round((partial["cpu_s"] / partial["duration_s"]) * full_duration_s / 60, 1),
+        "lidar_gb": round(partial["lidar_mb_per_s"] * full_duration_s / 1e3, 2),
+    }
 
 
 def main() -> None:
@@ -65,10 +86,17 @@ def main() -> None:
             if full:
                 row["full_mission"] = extrapolate(row, load_sim_config(preset).duration_s)
             rows.append(row)
-            print(f"{preset:14s} {fmt:4s} {row['duration_s']:6.0f} s  {row['scans']:5d} scans  wall {row['wall_s']:7.1f} s"
-                  f"  cpu {row['cpu_s']:7.1f} s  {row['scans_per_s_wall']:5.2f} scans/s  lidar {row['lidar_mb_per_s']:5.2f} MB/s"
-                  + (f"  -> full {row['full_mission']['wall_min']} min, {row['full_mission']['lidar_gb']} GB"
-                     if full else ""), flush=True)
+            print(
+                f"{preset:14s} {fmt:4s} {row['duration_s']:6.0f} s  {row['scans']:5d} scans"
+                f"  wall {row['wall_s']:7.1f} s  cpu {row['cpu_s']:7.1f} s"
+                f"  {row['scans_per_s_wall']:5.2f} scans/s  lidar {row['lidar_mb_per_s']:5.2f} MB/s"
+                + (
+                    f"  -> full {row['full_mission']['wall_min']} min, {row['full_mission']['lidar_gb']} GB"
+                    if full
+                    else ""
+                ),
+                flush=True,
+            )
     RESULTS.parent.mkdir(parents=True, exist_ok=True)
     RESULTS.write_text(json.dumps({"machine": "2 shared cores (other helpers running)", "runs": rows}, indent=1))
     print(f"wrote {RESULTS}")

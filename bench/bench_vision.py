@@ -22,6 +22,7 @@ Sections (printed as tables, all written to bench/results/vision.json):
 - shoreline_range: range error of the reconstructed coastline against a wall at known distance,
   with the predicted 1-sigma, as a function of range.
 """
+
 from __future__ import annotations
 
 import os
@@ -29,23 +30,23 @@ import os
 os.environ.setdefault("OMP_NUM_THREADS", "1")
 os.environ.setdefault("OPENBLAS_NUM_THREADS", "1")
 
-import argparse  # noqa: E402
-import json  # noqa: E402
-import time  # noqa: E402
-from pathlib import Path  # noqa: E402
+import argparse
+import json
+import time
+from pathlib import Path
 
-import cv2  # noqa: E402
-import numpy as np  # noqa: E402
+import cv2
+import numpy as np
 
-from companion.config import load_config  # noqa: E402
-from companion.frames import T_from_xyz_rpy  # noqa: E402
-from companion.vision.boundary import COASTLINE, extract_boundary  # noqa: E402
-from companion.vision.camera_model import T_vehicle_optical_from_body, pinhole_camera  # noqa: E402
-from companion.vision.eval_seg import evaluate_dir, format_table  # noqa: E402
-from companion.vision.horizon import HorizonEstimator  # noqa: E402
-from companion.vision.segment import get_segmenter  # noqa: E402
-from companion.vision.shoreline import ShorelineProjector  # noqa: E402
-from companion.vision.synthetic import render_scene  # noqa: E402
+from companion.config import load_config
+from companion.frames import T_from_xyz_rpy
+from companion.vision.boundary import COASTLINE, extract_boundary
+from companion.vision.camera_model import T_vehicle_optical_from_body, pinhole_camera
+from companion.vision.eval_seg import evaluate_dir, format_table
+from companion.vision.horizon import HorizonEstimator
+from companion.vision.segment import get_segmenter
+from companion.vision.shoreline import ShorelineProjector
+from companion.vision.synthetic import render_scene
 
 ROOT = Path(__file__).resolve().parents[1]
 MARITIME = ROOT.parent / "shared" / "data" / "maritime"
@@ -86,15 +87,23 @@ def bench_horizon(vision, n: int = 16, seed: int = 7) -> dict:
             continue
         errors.append([est.roll_rad - roll, est.pitch_rad - pitch, *np.sqrt(np.diag(est.cov_rp_rad2))])
     e = np.degrees(np.array(errors))
-    return {"frames": n, "rejected": rejected, "roll_err_std_deg": float(e[:, 0].std()),
-            "pitch_err_std_deg": float(e[:, 1].std()), "roll_err_max_deg": float(np.abs(e[:, 0]).max()),
-            "pitch_err_max_deg": float(np.abs(e[:, 1]).max()), "roll_sigma_mean_deg": float(e[:, 2].mean()),
-            "pitch_sigma_mean_deg": float(e[:, 3].mean())}
+    return {
+        "frames": n,
+        "rejected": rejected,
+        "roll_err_std_deg": float(e[:, 0].std()),
+        "pitch_err_std_deg": float(e[:, 1].std()),
+        "roll_err_max_deg": float(np.abs(e[:, 0]).max()),
+        "pitch_err_max_deg": float(np.abs(e[:, 1]).max()),
+        "roll_sigma_mean_deg": float(e[:, 2].mean()),
+        "pitch_sigma_mean_deg": float(e[:, 3].mean()),
+    }
 
 
 def bench_shoreline(vision, ranges_m=(15.0, 30.0, 60.0, 120.0, 240.0), height_m: float = 2.0) -> list[dict]:
     seg = get_segmenter(vision.segmenter)
-    projector = ShorelineProjector(vision.shoreline, CAMERA, T_vehicle_optical_from_body(T_from_xyz_rpy(0, 0, height_m, 0, 0, 0)))
+    projector = ShorelineProjector(
+        vision.shoreline, CAMERA, T_vehicle_optical_from_body(T_from_xyz_rpy(0, 0, height_m, 0, 0, 0))
+    )
     rows = []
     for i, wall_x in enumerate(ranges_m):
         image, _ = render_scene(CAMERA, 0.0, np.radians(1.0), height_m, wall_x_m=wall_x, seed=i)
@@ -102,9 +111,15 @@ def bench_shoreline(vision, ranges_m=(15.0, 30.0, 60.0, 120.0, 240.0), height_m:
         coast = extract_boundary(seg.segment(image)).select(COASTLINE)
         pts = projector.project(coast.uv, 0.0, np.radians(1.0))
         err = pts.p_level_m[:, 0] - wall_x
-        rows.append({"range_m": wall_x, "points": len(pts), "median_err_m": float(np.median(err)) if len(err) else None,
-                     "p95_abs_err_m": float(np.percentile(np.abs(err), 95)) if len(err) else None,
-                     "predicted_sigma_m": float(np.median(pts.range_sigma_m)) if len(err) else None})
+        rows.append(
+            {
+                "range_m": wall_x,
+                "points": len(pts),
+                "median_err_m": float(np.median(err)) if len(err) else None,
+                "p95_abs_err_m": float(np.percentile(np.abs(err), 95)) if len(err) else None,
+                "predicted_sigma_m": float(np.median(pts.range_sigma_m)) if len(err) else None,
+            }
+        )
     return rows
 
 
@@ -112,8 +127,9 @@ SIM_PRESETS = ("makalii-short", "kaneohe-short", "anahulu-short")
 RANGE_BINS_M = (0.0, 25.0, 50.0, 100.0, 200.0, 400.0, np.inf)
 
 
-def render_sim(out: Path, preset: str, frames: int, start_s: float = 5.0, span_s: float = 60.0,
-               supersample_rows: int = 1) -> list[dict]:
+def render_sim(
+    out: Path, preset: str, frames: int, start_s: float = 5.0, span_s: float = 60.0, supersample_rows: int = 1
+) -> list[dict]:
     """Render `frames` instants (all cameras) of a preset, start_s + k * span_s / frames after the
     mission start (span clipped to end 5 s before the mission does), into out/images|labels; returns
     per image the truth needed for attitude and range: camera model, T_map_optical, hit range image."""
@@ -138,10 +154,18 @@ def render_sim(out: Path, preset: str, frames: int, start_s: float = 5.0, span_s
             cv2.imwrite(str(out / "images" / f"{name}.png"), frame.image_bgr)
             cv2.imwrite(str(out / "labels" / f"{name}.png"), frame.labels)
             lens = rig.cameras[i].spec.model
-            camera = CameraModel(name=name, K=lens.K(), dist=np.asarray(lens.distortion_coeffs, float),
-                                 size=(lens.width, lens.height))
-            truth.append({"name": name, "camera": camera, "T_map_optical": T_map_vehicle @ rig.cameras[i].T_vehicle_cam,
-                          "range_m": frame.range_m, "labels": frame.labels})
+            camera = CameraModel(
+                name=name, K=lens.K(), dist=np.asarray(lens.distortion_coeffs, float), size=(lens.width, lens.height)
+            )
+            truth.append(
+                {
+                    "name": name,
+                    "camera": camera,
+                    "T_map_optical": T_map_vehicle @ rig.cameras[i].T_vehicle_cam,
+                    "range_m": frame.range_m,
+                    "labels": frame.labels,
+                }
+            )
     return truth
 
 
@@ -167,7 +191,9 @@ def sim_geometry(vision, folder: Path, truth: list[dict]) -> dict:
             else:
                 rejected += 1
         coast = boundary.select(COASTLINE)
-        projector = ShorelineProjector(vision.shoreline, item["camera"], T_vehicle_optical_from_body(np.eye(4)), height_m)
+        projector = ShorelineProjector(
+            vision.shoreline, item["camera"], T_vehicle_optical_from_body(np.eye(4)), height_m
+        )
         pts = projector.project(coast.uv, roll, pitch)
         gt = extract_boundary(item["labels"]).select(COASTLINE)
         gt_rows = gt.rows_by_column()
@@ -179,26 +205,38 @@ def sim_geometry(vision, folder: Path, truth: list[dict]) -> dict:
     out = {"horizon_frames": len(attitude_err) + rejected, "horizon_rejected": rejected}
     if attitude_err:
         e = np.degrees(np.array(attitude_err))
-        out.update({"roll_err_std_deg": float(e[:, 0].std()), "pitch_err_std_deg": float(e[:, 1].std()),
-                    "roll_err_mean_deg": float(e[:, 0].mean()), "pitch_err_mean_deg": float(e[:, 1].mean())})
+        out.update(
+            {
+                "roll_err_std_deg": float(e[:, 0].std()),
+                "pitch_err_std_deg": float(e[:, 1].std()),
+                "roll_err_mean_deg": float(e[:, 0].mean()),
+                "pitch_err_mean_deg": float(e[:, 1].mean()),
+            }
+        )
     rows = np.array(range_rows).reshape(-1, 2)
     out["shoreline_range"] = []
     for lo, hi in zip(RANGE_BINS_M[:-1], RANGE_BINS_M[1:]):
         sel = (rows[:, 0] >= lo) & (rows[:, 0] < hi)
         if sel.any():
             err = rows[sel, 1] - rows[sel, 0]
-            out["shoreline_range"].append({"range_m": f"{lo:.0f}-{hi:.0f}", "points": int(sel.sum()),
-                                           "median_err_m": float(np.median(err)),
-                                           "p90_abs_err_m": float(np.percentile(np.abs(err), 90))})
+            out["shoreline_range"].append(
+                {
+                    "range_m": f"{lo:.0f}-{hi:.0f}",
+                    "points": int(sel.sum()),
+                    "median_err_m": float(np.median(err)),
+                    "p90_abs_err_m": float(np.percentile(np.abs(err), 90)),
+                }
+            )
     return out
 
 
-def bench_sim(vision, seg, frames: int, presets=SIM_PRESETS, start_s: float = 5.0, span_s: float = 60.0,
-              supersample_rows: int = 1) -> dict:
+def bench_sim(
+    vision, seg, frames: int, presets=SIM_PRESETS, start_s: float = 5.0, span_s: float = 60.0, supersample_rows: int = 1
+) -> dict:
     import tempfile
 
     try:
-        import companion.sim.camera  # noqa: F401
+        import companion.sim.camera
         import companion.sim.mission  # noqa: F401
     except ImportError as exc:
         print(f"simulator frames: skipped, the simulator is not available ({exc})")
@@ -228,8 +266,13 @@ def main() -> int:
     parser.add_argument("--sim-start-s", type=float, default=5.0, help="first rendered instant after the mission start")
     parser.add_argument("--sim-span-s", type=float, default=60.0, help="rendered instants spread over this span")
     parser.add_argument("--sim-presets", nargs="+", default=list(SIM_PRESETS), help="simulator presets to render")
-    parser.add_argument("--sim-supersample-rows", type=int, default=1, choices=(1, 3, 5, 7, 9),
-                        help="rays per pixel of the rendered frames (RenderStyle.supersample_rows)")
+    parser.add_argument(
+        "--sim-supersample-rows",
+        type=int,
+        default=1,
+        choices=(1, 3, 5, 7, 9),
+        help="rays per pixel of the rendered frames (RenderStyle.supersample_rows)",
+    )
     args = parser.parse_args()
     vision = load_config(args.config).vision
     if args.backend:
@@ -243,8 +286,9 @@ def main() -> int:
         for name, row in per_image.items():
             print(f"  {name}: {row}")
     if args.sim_frames > 0:
-        results["sim_rendered"] = bench_sim(vision, seg, args.sim_frames, args.sim_presets, args.sim_start_s,
-                                            args.sim_span_s, args.sim_supersample_rows)
+        results["sim_rendered"] = bench_sim(
+            vision, seg, args.sim_frames, args.sim_presets, args.sim_start_s, args.sim_span_s, args.sim_supersample_rows
+        )
     for folder in args.sim:
         summary, _ = evaluate_dir(folder, seg, vision.horizon, sequence=True)
         results.setdefault("sim", {})[folder.name] = summary

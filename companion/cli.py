@@ -4,6 +4,7 @@ Each module named below provides `add_arguments(parser)` and `run(args) -> int`.
 (companion.config.InputError, ConfigError among them) is printed as `companion: error: <message>`
 and exits 2; `run` first checks its config as `companion config check` does.
 """
+
 from __future__ import annotations
 
 import argparse

@@ -15,6 +15,7 @@ map origin (``+proj=ortho +lat_0 +lon_0 +ellps=WGS84``): its easting/northing eq
 x/y of points on the ellipsoid (the tangent plane of ``companion.frames.LocalFrame``), so the grid
 is stored without resampling and any GIS can display it. See maps/README.md.
 """
+
 from __future__ import annotations
 
 import json
@@ -93,8 +94,7 @@ class CoastlineMap:
     # ----- construction ------------------------------------------------------------------------
 
     @classmethod
-    def from_polygons(cls, land_polygons_enu, bounds_enu, resolution_m: float,
-                      origin: GeodeticOrigin) -> CoastlineMap:
+    def from_polygons(cls, land_polygons_enu, bounds_enu, resolution_m: float, origin: GeodeticOrigin) -> CoastlineMap:
         """Rasterise shapely land geometry (ENU metres) over bounds (xmin, ymin, xmax, ymax).
 
         A cell is land when its centre lies inside the geometry.
@@ -108,14 +108,16 @@ class CoastlineMap:
         land = np.zeros((rows, cols), dtype=np.uint8)
         if polygons:
             rasterio.features.rasterize(
-                polygons, out=land,
+                polygons,
+                out=land,
                 transform=Affine(resolution_m, 0.0, x0, 0.0, -resolution_m, y1),
             )
         return cls(land, float(resolution_m), x0, y1, origin)
 
     @classmethod
-    def from_vector(cls, path, origin: GeodeticOrigin, resolution_m: float = 1.0,
-                    bounds_enu=None, margin_m: float = 200.0) -> CoastlineMap:
+    def from_vector(
+        cls, path, origin: GeodeticOrigin, resolution_m: float = 1.0, bounds_enu=None, margin_m: float = 200.0
+    ) -> CoastlineMap:
         """Rasterise the Polygon/MultiPolygon features of a GeoJSON file or shapefile (land polygons).
 
         bounds_enu: the region needed (xmin, ymin, xmax, ymax) in ENU metres, default the land
@@ -126,8 +128,9 @@ class CoastlineMap:
         return cls.from_polygons(land_enu, _expand(bounds, margin_m), resolution_m, origin)
 
     @classmethod
-    def from_geotiff(cls, path, origin: GeodeticOrigin | None = None,
-                     resolution_m: float | None = None) -> CoastlineMap:
+    def from_geotiff(
+        cls, path, origin: GeodeticOrigin | None = None, resolution_m: float | None = None
+    ) -> CoastlineMap:
         """Load a land raster (0 water, any other value land; nodata is water) in any CRS.
 
         A file written by `to_geotiff` (orthographic CRS at `origin`, or origin=None) loads as is.
@@ -147,19 +150,30 @@ class CoastlineMap:
         except RasterioError as exc:
             raise ValueError(f"{path}: not a readable GeoTIFF ({exc})") from None
         native = _native_origin(crs, transform, alt_m)
-        if native is not None and (origin is None or _same_origin(native, origin)) and (
-                resolution_m is None or math.isclose(resolution_m, transform.a)):
-            return cls(land.astype(np.uint8), float(transform.a), float(transform.c), float(transform.f),
-                       origin or native)
+        if (
+            native is not None
+            and (origin is None or _same_origin(native, origin))
+            and (resolution_m is None or math.isclose(resolution_m, transform.a))
+        ):
+            return cls(
+                land.astype(np.uint8), float(transform.a), float(transform.c), float(transform.f), origin or native
+            )
         return _resample_to_enu(land, crs, transform, origin, resolution_m)
 
     def to_geotiff(self, path) -> None:
         """Write the land mask as a deflate-compressed uint8 GeoTIFF in the orthographic CRS."""
         rows, cols = self.land.shape
         with rasterio.open(
-            path, "w", driver="GTiff", height=rows, width=cols, count=1, dtype="uint8",
+            path,
+            "w",
+            driver="GTiff",
+            height=rows,
+            width=cols,
+            count=1,
+            dtype="uint8",
             crs=rasterio.crs.CRS.from_wkt(ortho_crs(self.origin).to_wkt()),
-            transform=self.transform, compress="deflate",
+            transform=self.transform,
+            compress="deflate",
         ) as dst:
             dst.write(self.land, 1)
             dst.update_tags(**{ORIGIN_ALT_TAG: repr(float(self.origin.alt_m))}, CLASSES="0=water,1=land")
@@ -179,8 +193,7 @@ class CoastlineMap:
     def bounds_enu(self) -> tuple[float, float, float, float]:
         """(xmin, ymin, xmax, ymax) of the grid's outer edges, ENU metres."""
         rows, cols = self.land.shape
-        return (self.x0_m, self.y1_m - rows * self.resolution_m,
-                self.x0_m + cols * self.resolution_m, self.y1_m)
+        return (self.x0_m, self.y1_m - rows * self.resolution_m, self.x0_m + cols * self.resolution_m, self.y1_m)
 
     @property
     def frame(self) -> LocalFrame:
@@ -272,12 +285,17 @@ class CoastlineMap:
         if r1 <= r0 or c1 <= c0:
             raise ValueError(f"window at {(cx, cy)} of {size_m} m lies outside the map {self.bounds_enu}")
         return CoastlineMap(
-            self.land[r0:r1, c0:c1].copy(), res, self.x0_m + c0 * res, self.y1_m - r0 * res, self.origin,
+            self.land[r0:r1, c0:c1].copy(),
+            res,
+            self.x0_m + c0 * res,
+            self.y1_m - r0 * res,
+            self.origin,
             self.signed_distance_m[r0:r1, c0:c1].copy(),
         )
 
 
 # ----- helpers ---------------------------------------------------------------------------------
+
 
 def _signed_distance(land: np.ndarray, resolution_m: float) -> np.ndarray:
     """Signed distance at cell centres to the cell-edge boundary (exact Euclidean transform)."""
@@ -306,8 +324,9 @@ def read_land_polygons_enu(path, frame: LocalFrame) -> shapely.Geometry:
         geometries, crs_name = _read_geojson(path)
     polygons = [shapely.make_valid(g) for g in geometries if g.geom_type in ("Polygon", "MultiPolygon")]
     if len(polygons) < len(geometries):
-        log.info("%s: ignored %d non-polygon features (only polygons define land)",
-                 path, len(geometries) - len(polygons))
+        log.info(
+            "%s: ignored %d non-polygon features (only polygons define land)", path, len(geometries) - len(polygons)
+        )
     if not polygons:
         raise ValueError(f"{path}: no Polygon/MultiPolygon land features")
     to_lonlat = _to_lonlat(crs_name)
@@ -329,8 +348,11 @@ def _read_geojson(path) -> tuple[list[shapely.Geometry], str | None]:
 def _read_shapefile(path) -> tuple[list[shapely.Geometry], str | None]:
     prj = pathlib.Path(path).with_suffix(".prj")
     with shapefile.Reader(str(path)) as reader:
-        geometries = [shapely.geometry.shape(shape.__geo_interface__) for shape in reader.iterShapes()
-                      if shape.shapeType != shapefile.NULL]
+        geometries = [
+            shapely.geometry.shape(shape.__geo_interface__)
+            for shape in reader.iterShapes()
+            if shape.shapeType != shapefile.NULL
+        ]
     return geometries, prj.read_text() if prj.is_file() else None
 
 
@@ -351,16 +373,18 @@ def _native_origin(crs: CRS, transform: Affine, alt_m: float) -> GeodeticOrigin 
         return None
     if transform.b != 0 or transform.d != 0 or not math.isclose(transform.a, -transform.e):
         return None
-    return GeodeticOrigin(float(params["Latitude of natural origin"]),
-                          float(params["Longitude of natural origin"]), alt_m)
+    return GeodeticOrigin(
+        float(params["Latitude of natural origin"]), float(params["Longitude of natural origin"]), alt_m
+    )
 
 
 def _same_origin(a: GeodeticOrigin, b: GeodeticOrigin) -> bool:
     return abs(a.lat_deg - b.lat_deg) < 1e-12 and abs(a.lon_deg - b.lon_deg) < 1e-12
 
 
-def _resample_to_enu(land: np.ndarray, crs: CRS, transform: Affine, origin: GeodeticOrigin | None,
-                     resolution_m: float | None) -> CoastlineMap:
+def _resample_to_enu(
+    land: np.ndarray, crs: CRS, transform: Affine, origin: GeodeticOrigin | None, resolution_m: float | None
+) -> CoastlineMap:
     """Nearest-neighbour resampling of a raster in any CRS onto an ENU grid at origin."""
     rows, cols = land.shape
     to_src = Transformer.from_crs("OGC:CRS84", crs, always_xy=True)
@@ -382,7 +406,8 @@ def _resample_to_enu(land: np.ndarray, crs: CRS, transform: Affine, origin: Geod
     ring_r = np.concatenate([np.zeros(65), edge * rows, np.full(65, rows), edge[::-1] * rows])
     footprint = pixel_to_enu(ring_c, ring_r)
     grid = CoastlineMap.from_polygons(
-        shapely.Polygon(), (*footprint.min(axis=0), *footprint.max(axis=0)), resolution_m, origin)
+        shapely.Polygon(), (*footprint.min(axis=0), *footprint.max(axis=0)), resolution_m, origin
+    )
     inverse = ~transform
     flat = grid.land.reshape(-1)
     for start in range(0, flat.size, _CHUNK_CELLS):
@@ -396,8 +421,9 @@ def _resample_to_enu(land: np.ndarray, crs: CRS, transform: Affine, origin: Geod
     return grid
 
 
-def load_coastline_map(path, origin: GeodeticOrigin, resolution_m: float = 1.0,
-                       bounds_enu=None, margin_m: float = 200.0) -> CoastlineMap:
+def load_coastline_map(
+    path, origin: GeodeticOrigin, resolution_m: float = 1.0, bounds_enu=None, margin_m: float = 200.0
+) -> CoastlineMap:
     """A map from a GeoTIFF land mask, or GeoJSON / shapefile land polygons, chosen by file suffix.
 
     A GeoTIFF loads at its own resolution (resampled onto `origin`'s ENU grid unless already on
@@ -416,5 +442,6 @@ def get_coastline_map(config, bounds_enu=None) -> CoastlineMap | None:
     if config.map.path is None:
         return None
     o = config.origin
-    return load_coastline_map(config.map.path, GeodeticOrigin(o.lat_deg, o.lon_deg, o.alt_m),
-                              config.map.resolution_m, bounds_enu)
+    return load_coastline_map(
+        config.map.path, GeodeticOrigin(o.lat_deg, o.lon_deg, o.alt_m), config.map.resolution_m, bounds_enu
+    )

@@ -4,6 +4,7 @@ Each section is a model of its own so estimators and drivers take only their par
 (`get_*(config.section)` factories). `load_config` turns a validation failure into a `ConfigError`
 that names the key path, the value and what is allowed.
 """
+
 from __future__ import annotations
 
 import contextlib
@@ -53,6 +54,7 @@ def user_file(path, purpose: str = "") -> Iterator[None]:
 
 # ----- shared pieces ------------------------------------------------------------------------------
 
+
 class Extrinsics(Section):
     """T_vehicle_sensor: the sensor's pose in the vehicle frame (FLU), translation then RPY."""
 
@@ -76,6 +78,7 @@ class Origin(Section):
 
 
 # ----- sensors ------------------------------------------------------------------------------------
+
 
 class LidarSensor(Section):
     enabled: bool = True
@@ -118,6 +121,7 @@ class Sensors(Section):
 
 # ----- map ----------------------------------------------------------------------------------------
 
+
 class MapConfig(Section):
     path: Path | None = None  # GeoTIFF raster or GeoJSON / shapefile land polygons; None = sim's map
     resolution_m: float = Field(1.0, gt=0, le=1.0)
@@ -125,6 +129,7 @@ class MapConfig(Section):
 
 
 # ----- MAVLink output -----------------------------------------------------------------------------
+
 
 class Signing(Section):
     key_file: Path | None = None  # 32-byte secret; hex or raw
@@ -193,6 +198,7 @@ class DaemonConfig(Section):
 
 # ----- Coastal-KISS LiDAR estimator ---------------------------------------------------------------
 
+
 class WaterPlaneConfig(Section):
     min_range_m: float = Field(2.0, ge=0)  # hull / deck self-returns closer than this are ignored
     max_range_m: float = Field(150.0, gt=0)
@@ -245,7 +251,9 @@ class ShoreRegistrationConfig(Section):
     fitness_gate_m: float = Field(3.0, gt=0)  # a scan point within this of the map coast counts as explained
     min_fitness: float = Field(0.5, ge=0, le=1)  # fraction of scan points explained by the map after alignment
     sigma_floor_m: float = Field(0.35, ge=0)  # 1 m map cells: residuals below this are quantisation, not precision
-    degenerate_ratio: float = Field(1e-3, gt=0, lt=1)  # min/max information eigenvalue (scaled to metres) below: degenerate
+    degenerate_ratio: float = Field(
+        1e-3, gt=0, lt=1
+    )  # min/max information eigenvalue (scaled to metres) below: degenerate
     max_step_m: float = Field(10.0, gt=0)  # a total correction beyond this from the prior is rejected
     # the shoreline's errors (levelling, surf, beach height) are correlated along the shore and do not
     # average down with the number of rays (50-120): the covariance counts at most this many points.
@@ -348,6 +356,7 @@ class CoastalKissConfig(Section):
     odometry: LidarOdometryConfig = LidarOdometryConfig()
     smoother: SmootherConfig = SmootherConfig()
 
+
 # ----- end Coastal-KISS ---------------------------------------------------------------------------
 
 
@@ -359,6 +368,7 @@ class EstimatorConfig(Section):
 
 
 # ----- vision front-end ---------------------------------------------------------------------------
+
 
 class CpuSegmenterConfig(Section):
     """Colour/texture statistics + column-wise sky/land/water layering (no weights)."""
@@ -372,30 +382,52 @@ class CpuSegmenterConfig(Section):
     min_water_separation: float = Field(1.0, ge=0)  # Mahalanobis distance water vs land model, below: no water
     max_sky_texture: float = 3.5  # log local contrast above which the top layer is land, not sky
     max_sky_b: float = 8.0  # Lab b* above which the top layer is land (vegetation, sand), not sky
-    min_sky_lightness: float = 35.0  # Lab L* below which the top layer is land (a shadowed cliff), not sky; daylight skies 53-88 here
+    min_sky_lightness: float = (
+        35.0  # Lab L* below which the top layer is land (a shadowed cliff), not sky; daylight skies 53-88 here
+    )
     min_land_warmth: float = 4.0  # land must exceed sky and water in Lab b* by this, else no land layer
     geometry_margin: float = Field(0.1, ge=0, le=0.4)  # no water in the top, no sky in the bottom fraction
     horizon_search: float = Field(0.35, ge=0, le=0.5)  # height fraction above the layer split searched for a horizon
     horizon_search_below: float = Field(0.1, ge=0, le=0.5)  # ... and below it (the bright haze over
     # the horizon can pull the split up to 100 px above it)
-    boundary_jump_cost: float = Field(1.0, ge=0)  # log-likelihood per work row of waterline step between columns (0: independent columns)
+    boundary_jump_cost: float = Field(
+        1.0, ge=0
+    )  # log-likelihood per work row of waterline step between columns (0: independent columns)
     boundary_break_cost: float = Field(15.0, gt=0)  # most a step costs (occlusion edges)
     land_colour_min_b: float = 3.0  # Lab b* from which a pixel is land-coloured (sky and water are blue to grey)
     land_colour_loglik: float = -20.0  # least land log-likelihood (Gaussian units) of a land-coloured pixel
-    reflection_reach: float = Field(0.2, ge=0, le=0.5)  # height fraction below the waterline searched for mirror images (0: off)
+    reflection_reach: float = Field(
+        0.2, ge=0, le=0.5
+    )  # height fraction below the waterline searched for mirror images (0: off)
     reflection_max_gain: float = Field(0.6, ge=0, lt=1)  # most Fresnel mix of the mirrored scene into the water body
     reflection_cost: float = Field(0.5, ge=0)  # log prior cost of a pixel being a mirror image rather than water
     reflection_max_misfit: float = Field(4.5, gt=0)  # most half squared (water-whitened) residual of a mirror image
-    reflection_refine_px: int = Field(10, ge=0)  # full-res rows under the refined waterline scored as its mirror image (0: off)
-    reflection_keeps_waterline: float = Field(40.0, ge=0)  # mirror gain (log-lik) at the waterline above which the wet-beach step leaves it ...
-    reflection_min_roughness: float = Field(2.5, ge=0)  # ... if the rows under it are also this rough (mean |dL*| row to row; a wet beach is a smooth ramp)
-    reflection_share: float = Field(0.5, ge=0, lt=1)  # prior share of bank-coloured mirror images in the water at the waterline
-    water_fit_max_b: float = 17.0  # Lab b* above which a pixel of the water layer is left out of the water model's refit (sand)
-    waterline_opening_px: int = Field(121, ge=0)  # coarse waterline: downward excursions narrower than this are cut (mirror images; <2: off)
+    reflection_refine_px: int = Field(
+        10, ge=0
+    )  # full-res rows under the refined waterline scored as its mirror image (0: off)
+    reflection_keeps_waterline: float = Field(
+        40.0, ge=0
+    )  # mirror gain (log-lik) at the waterline above which the wet-beach step leaves it ...
+    reflection_min_roughness: float = Field(
+        2.5, ge=0
+    )  # ... if the rows under it are also this rough (mean |dL*| row to row; a wet beach is a smooth ramp)
+    reflection_share: float = Field(
+        0.5, ge=0, lt=1
+    )  # prior share of bank-coloured mirror images in the water at the waterline
+    water_fit_max_b: float = (
+        17.0  # Lab b* above which a pixel of the water layer is left out of the water model's refit (sand)
+    )
+    waterline_opening_px: int = Field(
+        121, ge=0
+    )  # coarse waterline: downward excursions narrower than this are cut (mirror images; <2: off)
     waterline_fine_opening_px: int = Field(15, ge=0)  # the same on the refined waterline
-    waterline_step_ratio: float = Field(3.0, ge=0)  # a colour step below the waterline this much stronger than at it moves it down (wet beach; 0: off)
+    waterline_step_ratio: float = Field(
+        3.0, ge=0
+    )  # a colour step below the waterline this much stronger than at it moves it down (wet beach; 0: off)
     waterline_step_min_lab: float = Field(8.0, ge=0)  # least such step, Lab distance of the 3-row means either side
-    waterline_closing_px: int = Field(31, ge=0)  # after the step: upward notches narrower than this are filled (<2: off)
+    waterline_closing_px: int = Field(
+        31, ge=0
+    )  # after the step: upward notches narrower than this are filled (<2: off)
 
 
 class GroundedSam2Config(Section):

@@ -13,6 +13,7 @@ One event loop moves data between the sensors and the autopilot:
 Clocks: every measurement's t_s is the data clock; companion monotonic = t_s + clock_offset_s
 (0 for live sensors; for replay and simulation the offset is fixed by the first measurement).
 """
+
 from __future__ import annotations
 
 import asyncio
@@ -28,7 +29,7 @@ import threading
 import time
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import AsyncIterator, Callable, Iterable
+from collections.abc import AsyncIterator, Callable, Iterable
 
 import numpy as np
 
@@ -42,6 +43,7 @@ log = logging.getLogger("companion.daemon")
 
 
 # ----- systemd notification -------------------------------------------------------------------------
+
 
 class SdNotify:
     """sd_notify(3) without libsystemd: one datagram to $NOTIFY_SOCKET (no-op when unset)."""
@@ -66,6 +68,7 @@ class SdNotify:
 
 
 # ----- inputs -------------------------------------------------------------------------------------
+
 
 @dataclass
 class Inputs:
@@ -134,11 +137,15 @@ def replay_inputs(path: Path, config: Config) -> Inputs:
     truth = _truth_lookup(*rec.truth()) if (Path(path) / "truth.tum").exists() else None
     streams, o = rec.meta.streams, rec.meta.origin
     return Inputs(
-        measurements=lambda: iterate_in_thread(rec.measurements()), paced=True, finite=True,
+        measurements=lambda: iterate_in_thread(rec.measurements()),
+        paced=True,
+        finite=True,
         coastline_map=recording_coastline_map(rec),
         T_vehicle_lidar=np.array(streams.lidar.T_vehicle_sensor) if streams.lidar else np.eye(4),
-        T_vehicle_imu=np.array(streams.imu.T_vehicle_sensor) if streams.imu else None, truth=truth,
-        origin=GeodeticOrigin(float(o.lat_deg), float(o.lon_deg), float(o.alt_m)))
+        T_vehicle_imu=np.array(streams.imu.T_vehicle_sensor) if streams.imu else None,
+        truth=truth,
+        origin=GeodeticOrigin(float(o.lat_deg), float(o.lon_deg), float(o.alt_m)),
+    )
 
 
 def sim_inputs(preset: str, config: Config, out_dir: Path | None = None, **overrides) -> Inputs:
@@ -171,10 +178,14 @@ def live_inputs(config: Config) -> Inputs:
         from drivers.ouster import OusterUdpSource
 
         sources.append(lambda: OusterUdpSource(config.sensors.lidar))
-    return Inputs(measurements=lambda: merge_async([make() for make in sources]), paced=False, finite=False,
-                  coastline_map=get_coastline_map(config),
-                  T_vehicle_lidar=config.sensors.lidar.T_vehicle_sensor.matrix(),
-                  T_vehicle_imu=config.sensors.imu.T_vehicle_sensor.matrix())
+    return Inputs(
+        measurements=lambda: merge_async([make() for make in sources]),
+        paced=False,
+        finite=False,
+        coastline_map=get_coastline_map(config),
+        T_vehicle_lidar=config.sensors.lidar.T_vehicle_sensor.matrix(),
+        T_vehicle_imu=config.sensors.imu.T_vehicle_sensor.matrix(),
+    )
 
 
 async def merge_async(sources: list) -> AsyncIterator:
@@ -219,13 +230,15 @@ def _truth_lookup(t_s: np.ndarray, T: np.ndarray) -> Callable[[float], np.ndarra
 
 # ----- estimators ---------------------------------------------------------------------------------
 
+
 def get_estimator(name: str, config: Config, inputs: Inputs):
     """The estimator called `name` (config.estimator.primary/fallback) for these inputs."""
     if name == "coastal-kiss":
         from companion.lidar.coastal_kiss import get_estimator as get_coastal_kiss
 
-        return get_coastal_kiss(config.estimator.coastal_kiss, inputs.coastline_map, inputs.T_vehicle_lidar,
-                                inputs.T_vehicle_imu)
+        return get_coastal_kiss(
+            config.estimator.coastal_kiss, inputs.coastline_map, inputs.T_vehicle_lidar, inputs.T_vehicle_imu
+        )
     if name == "visual":
         from companion.vision import get_estimator as get_visual
 
@@ -293,8 +306,13 @@ class EstimatorWorker:
 def _estimator_process(conn, name: str, config: Config, coastline_map, T_vehicle_lidar) -> None:
     """Child process: build the estimator, then answer (job, args) requests until None."""
     signal.signal(signal.SIGINT, signal.SIG_IGN)  # the parent decides when to stop
-    inputs = Inputs(measurements=lambda: None, paced=False, finite=False, coastline_map=coastline_map,
-                    T_vehicle_lidar=T_vehicle_lidar)
+    inputs = Inputs(
+        measurements=lambda: None,
+        paced=False,
+        finite=False,
+        coastline_map=coastline_map,
+        T_vehicle_lidar=T_vehicle_lidar,
+    )
     estimator = get_estimator(name, config, inputs)
     conn.send(("ready", None))
     while (request := conn.recv()) is not None:
@@ -313,8 +331,12 @@ class ProcessEstimatorWorker(EstimatorWorker):
 
         ctx = multiprocessing.get_context("spawn")
         self._conn, child = ctx.Pipe()
-        self._process = ctx.Process(target=_estimator_process, name=f"estimator-{name}", daemon=True,
-                                    args=(child, name, config, inputs.coastline_map, inputs.T_vehicle_lidar))
+        self._process = ctx.Process(
+            target=_estimator_process,
+            name=f"estimator-{name}",
+            daemon=True,
+            args=(child, name, config, inputs.coastline_map, inputs.T_vehicle_lidar),
+        )
         self._process.start()
         status, error = self._conn.recv()  # its start-up (imports, map) happens before the daemon runs
         if status != "ready":
@@ -339,20 +361,30 @@ class ProcessEstimatorWorker(EstimatorWorker):
 
 # ----- the daemon ---------------------------------------------------------------------------------
 
+
 def _percentiles_ms(values) -> dict:
     if not values:
         return {"median_ms": None, "p99_ms": None, "max_ms": None, "n": 0}
     v = np.asarray(values) * 1e3
-    return {"median_ms": float(np.median(v)), "p99_ms": float(np.percentile(v, 99)), "max_ms": float(v.max()),
-            "n": int(v.size)}
+    return {
+        "median_ms": float(np.median(v)),
+        "p99_ms": float(np.percentile(v, 99)),
+        "max_ms": float(v.max()),
+        "n": int(v.size),
+    }
 
 
 class Daemon:
     """The asyncio shell: inputs -> estimator worker -> propagator -> MAVLink, supervised."""
 
-    def __init__(self, config: Config, inputs: Inputs,
-                 estimator_factory: Callable[[str], object] | None = None,
-                 notifier: SdNotify | None = None, record_output: bool = False):
+    def __init__(
+        self,
+        config: Config,
+        inputs: Inputs,
+        estimator_factory: Callable[[str], object] | None = None,
+        notifier: SdNotify | None = None,
+        record_output: bool = False,
+    ):
         self.config = config
         self.inputs = inputs
         self.estimator_factory = estimator_factory  # None: get_estimator(config) in a process or thread
@@ -361,8 +393,9 @@ class Daemon:
         self.map_origin = o
         self.clock_offset_s = None if inputs.paced else 0.0
         self.t_first_s: float | None = None  # data time of the first measurement (paced inputs)
-        self.propagator = PosePropagator(inputs.T_vehicle_imu, reset_jump_m=config.mavlink.reset_jump_m,
-                                         max_age_s=config.mavlink.max_propagation_s)
+        self.propagator = PosePropagator(
+            inputs.T_vehicle_imu, reset_jump_m=config.mavlink.reset_jump_m, max_age_s=config.mavlink.max_propagation_s
+        )
         self.output = MavlinkOutput(config.mavlink, o, self.propagator.sample, clock_offset_s=0.0)
         self.link: MavlinkLink | None = None
         self.counters: collections.Counter = collections.Counter()
@@ -504,8 +537,9 @@ class Daemon:
             return
         fresh = now - self._last_good_s[primary] < self.config.daemon.estimator_timeout_s
         if fresh and now - since >= self.config.estimator.recover_s:
-            log.warning("estimator %s healthy again for %.1f s: switching back from %s", primary, now - since,
-                        self.active)
+            log.warning(
+                "estimator %s healthy again for %.1f s: switching back from %s", primary, now - since, self.active
+            )
             self.active = primary
             self.counters["estimator_taken_back"] += 1
 
@@ -673,12 +707,17 @@ class Daemon:
             "state": self.output.state.value,
             "latency_input_to_write": _percentiles_ms(self.latency_s),
             "latency_estimate_capture_to_write": _percentiles_ms(self.estimate_age_s),
-            "interval": {**_percentiles_ms(self.intervals_s), "std_ms": float(iv.std() * 1e3) if iv.size else None,
-                         "min_ms": float(iv.min() * 1e3) if iv.size else None},
+            "interval": {
+                **_percentiles_ms(self.intervals_s),
+                "std_ms": float(iv.std() * 1e3) if iv.size else None,
+                "min_ms": float(iv.min() * 1e3) if iv.size else None,
+            },
             "estimator_compute": {n: _percentiles_ms(w.compute_s) for n, w in self.workers.items()},
-            "counters": dict(self.counters), "output": dict(self.output.counters),
+            "counters": dict(self.counters),
+            "output": dict(self.output.counters),
             "link": dict(self.link.counters) if self.link else {},
-            "resets": dict(self.propagator.resets), "restarts": dict(self.restarts),
+            "resets": dict(self.propagator.resets),
+            "restarts": dict(self.restarts),
         }
 
     def _status_line(self) -> str:
@@ -687,9 +726,14 @@ class Daemon:
         recent = [d for d in list(self.intervals_s)[-200:]]
         rate = f"{1.0 / np.mean(recent):.1f}Hz" if recent else "-"
         lat = _percentiles_ms(list(self.latency_s)[-2000:])
-        parts = [f"[{self.output.state.value}]", where, f"rate={rate}",
-                 f"lat50/99={lat['median_ms'] or 0:.1f}/{lat['p99_ms'] or 0:.1f}ms",
-                 f"reset={self.propagator.reset_counter}", f"est={self.active}"]
+        parts = [
+            f"[{self.output.state.value}]",
+            where,
+            f"rate={rate}",
+            f"lat50/99={lat['median_ms'] or 0:.1f}/{lat['p99_ms'] or 0:.1f}ms",
+            f"reset={self.propagator.reset_counter}",
+            f"est={self.active}",
+        ]
         if self.output.gps_error_m is not None:
             parts.append(f"err_gps={self.output.gps_error_m:.2f}m")
         if (err := self.truth_error_m()) is not None:
@@ -702,11 +746,14 @@ class Daemon:
 
 # ----- CLI ----------------------------------------------------------------------------------------
 
+
 def add_arguments(parser) -> None:
     parser.add_argument("--config", type=Path, default=None, help="config.yaml (defaults when omitted)")
     source = parser.add_mutually_exclusive_group()
     source.add_argument("--replay", type=Path, metavar="DIR", help="replay a recording directory at real time")
-    source.add_argument("--sim", metavar="PRESET", help="simulate a preset mission (rendered first, then replayed at real time)")
+    source.add_argument(
+        "--sim", metavar="PRESET", help="simulate a preset mission (rendered first, then replayed at real time)"
+    )
 
 
 def get_inputs(config: Config, replay: Path | None = None, sim: str | None = None) -> Inputs:

@@ -10,6 +10,7 @@ estimate, its error against the truth and the message rate; at the end come the 
 `--synthetic` runs a synthetic arc mission with a truth stand-in estimator instead: it exercises
 everything but the estimator (in seconds, no rendering), and says so.
 """
+
 from __future__ import annotations
 
 import argparse
@@ -31,8 +32,12 @@ log = logging.getLogger("companion.demo")
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--preset", default="kaneohe-short", help="simulator preset (default kaneohe-short)")
-    parser.add_argument("--duration", type=float, default=30.0,
-                        help="mission length [s] (default 30; the simulator renders it first, ~5x real time)")
+    parser.add_argument(
+        "--duration",
+        type=float,
+        default=30.0,
+        help="mission length [s] (default 30; the simulator renders it first, ~5x real time)",
+    )
     parser.add_argument("--out", type=Path, default=Path("demo-output"), help="where the results go")
     parser.add_argument("--gps-off-at", type=float, default=0.5, help="fraction of the mission when GPS is lost")
     parser.add_argument("--synthetic", action="store_true", help="synthetic mission + truth stand-in estimator")
@@ -41,8 +46,9 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
 def _inputs(args, config: Config) -> tuple[Inputs, object | None, str]:
     """(inputs, estimator override or None for the configured one, description)."""
     if not args.synthetic:
-        inputs = sim_inputs(args.preset, config, out_dir=args.out / "recording", duration_s=args.duration,
-                            cameras=False)  # the demo runs the LiDAR estimator
+        inputs = sim_inputs(
+            args.preset, config, out_dir=args.out / "recording", duration_s=args.duration, cameras=False
+        )  # the demo runs the LiDAR estimator
         return inputs, None, f"simulated '{args.preset}' with {config.estimator.primary}"
     from companion.sitl.synthetic import T_VEHICLE_IMU, Arc, TruthEstimator
 
@@ -53,8 +59,14 @@ def _inputs(args, config: Config) -> tuple[Inputs, object | None, str]:
             yield m
 
     o = config.origin
-    inputs = Inputs(measurements=measurements, paced=True, finite=True, T_vehicle_imu=T_VEHICLE_IMU,
-                    truth=arc.T_map_vehicle, origin=GeodeticOrigin(o.lat_deg, o.lon_deg, o.alt_m))
+    inputs = Inputs(
+        measurements=measurements,
+        paced=True,
+        finite=True,
+        T_vehicle_imu=T_VEHICLE_IMU,
+        truth=arc.T_map_vehicle,
+        origin=GeodeticOrigin(o.lat_deg, o.lon_deg, o.alt_m),
+    )
     return inputs, TruthEstimator(arc.T_map_vehicle), "synthetic arc with a truth stand-in estimator"
 
 
@@ -117,21 +129,28 @@ def _report(daemon: Daemon, rules: AutopilotRules, inputs: Inputs, out: Path, la
     write_tum(out / "truth.tum", ref)
     result = evaluate(est, ref)
     stats = daemon.stats()
-    save_map_figure(out / "trajectory.png", inputs.coastline_map,
-                    {"truth": ref.positions_m, "companion (sent to the autopilot)": est.positions_m},
-                    title=f"{label}\nT_xy {result['T_xy_m']:.2f} m ATE RMSE over {result['n']} poses")
+    save_map_figure(
+        out / "trajectory.png",
+        inputs.coastline_map,
+        {"truth": ref.positions_m, "companion (sent to the autopilot)": est.positions_m},
+        title=f"{label}\nT_xy {result['T_xy_m']:.2f} m ATE RMSE over {result['n']} poses",
+    )
     print()
     print(HEADER)
     print(table_row("demo (MAVLink output)", result))
     lat, iv = stats["latency_input_to_write"], stats["interval"]
-    print(f"MAVLink: {rules.counters['rx_ODOMETRY']} ODOMETRY at median interval {iv['median_ms']:.1f} ms "
-          f"(p99 {iv['p99_ms']:.1f}), capture->write latency median {lat['median_ms']:.1f} ms / p99 "
-          f"{lat['p99_ms']:.1f} ms; autopilot rule violations: {dict(rules.violations) or 'none'}; "
-          f"source set now {rules.source_set}; resets accepted {rules.resets_accepted}")
+    print(
+        f"MAVLink: {rules.counters['rx_ODOMETRY']} ODOMETRY at median interval {iv['median_ms']:.1f} ms "
+        f"(p99 {iv['p99_ms']:.1f}), capture->write latency median {lat['median_ms']:.1f} ms / p99 "
+        f"{lat['p99_ms']:.1f} ms; autopilot rule violations: {dict(rules.violations) or 'none'}; "
+        f"source set now {rules.source_set}; resets accepted {rules.resets_accepted}"
+    )
     for name, c in stats["estimator_compute"].items():
         if c["n"]:
-            print(f"estimator {name}: {c['n']} scans, compute median {c['median_ms']:.0f} ms / p99 {c['p99_ms']:.0f} ms, "
-                  f"{daemon.counters['scan_dropped_busy']} scans dropped while it was busy")
+            print(
+                f"estimator {name}: {c['n']} scans, compute median {c['median_ms']:.0f} ms / p99 {c['p99_ms']:.0f} ms, "
+                f"{daemon.counters['scan_dropped_busy']} scans dropped while it was busy"
+            )
     print(f"wrote {out / 'trajectory.png'}, {out / 'companion.tum'}, {out / 'truth.tum'}")
     return 0
 

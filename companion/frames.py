@@ -8,6 +8,7 @@ Conventions:
   clockwise. heading = pi/2 - yaw.
 - Poses are 4x4 homogeneous matrices named T_target_source (maps source coordinates to target).
 """
+
 from __future__ import annotations
 
 from dataclasses import dataclass
@@ -62,14 +63,16 @@ def R_enu_flu_from_R_ned_frd(R_ned_frd: np.ndarray) -> np.ndarray:
     return R_NED_ENU @ R_ned_frd @ R_FLU_FRD
 
 
-def R_enu_vehicle_from_imu_euler(roll_rad: float, pitch_rad: float, yaw_ned_rad: float,
-                                 R_vehicle_imu: np.ndarray) -> np.ndarray:
+def R_enu_vehicle_from_imu_euler(
+    roll_rad: float, pitch_rad: float, yaw_ned_rad: float, R_vehicle_imu: np.ndarray
+) -> np.ndarray:
     """Vehicle attitude (ENU <- vehicle FLU) from an IMU's own attitude: NED Euler angles of its
     measurement axes (FRD, as the SBG EKF reports them), mounted with R_vehicle_imu (vehicle <- IMU)."""
     return R_NED_ENU @ rot_from_rpy(roll_rad, pitch_rad, yaw_ned_rad) @ np.asarray(R_vehicle_imu, dtype=float).T
 
 
 # ----- SE(3) / SE(2) -----------------------------------------------------------------------------
+
 
 def make_T(R: np.ndarray, t: np.ndarray) -> np.ndarray:
     T = np.eye(4)
@@ -126,6 +129,7 @@ def transform_points(T: np.ndarray, p: np.ndarray) -> np.ndarray:
 
 
 # ----- geodesy -----------------------------------------------------------------------------------
+
 
 @dataclass(frozen=True)
 class GeodeticOrigin:

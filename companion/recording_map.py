@@ -5,6 +5,7 @@ nothing of the simulator. A recording whose `recording.yaml` names `map.path: bu
 refers to a simulator preset's world instead of a file; that map is regenerated here, with
 companion.sim, from the preset, the recording's seed and its duration.
 """
+
 from __future__ import annotations
 
 

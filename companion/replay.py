@@ -7,6 +7,7 @@ estimator is initialised from the recording's first truth pose at the first scan
 the initial pose from GPS at the start). Writes the trajectory as TUM, a per-scan timing log
 `<out>.timing.csv` and a summary `<out>.summary.json`.
 """
+
 from __future__ import annotations
 
 import argparse
@@ -44,8 +45,10 @@ class ReplayResult:
 
     @property
     def trajectory(self) -> Trajectory:
-        return Trajectory(np.array([e.t_s for e in self.estimates]),
-                          np.array([e.T_map_vehicle for e in self.estimates]).reshape(-1, 4, 4))
+        return Trajectory(
+            np.array([e.t_s for e in self.estimates]),
+            np.array([e.T_map_vehicle for e in self.estimates]).reshape(-1, 4, 4),
+        )
 
 
 def interpolate_pose(truth: Trajectory, t_s: float) -> np.ndarray:
@@ -56,12 +59,13 @@ def interpolate_pose(truth: Trajectory, t_s: float) -> np.ndarray:
     a = 0.0 if t1 <= t0 else (t - t0) / (t1 - t0)
     T = np.eye(4)
     T[:3, 3] = (1 - a) * truth.T[i - 1, :3, 3] + a * truth.T[i, :3, 3]
-    T[:3, :3] = Slerp([0.0, 1.0], Rotation.from_matrix(truth.T[i - 1:i + 1, :3, :3]))(a).as_matrix()
+    T[:3, :3] = Slerp([0.0, 1.0], Rotation.from_matrix(truth.T[i - 1 : i + 1, :3, :3]))(a).as_matrix()
     return T
 
 
-def replay(recording_dir, config: CoastalKissConfig, duration_s: float | None = None,
-           progress: bool = True, imu: bool = False) -> ReplayResult:
+def replay(
+    recording_dir, config: CoastalKissConfig, duration_s: float | None = None, progress: bool = True, imu: bool = False
+) -> ReplayResult:
     """Run one estimator mode over a recording (the first duration_s seconds of scans when given),
     with the recording's IMU stream when imu is set. A recording it cannot use raises InputError."""
     # imported here: `companion --help` works without it
@@ -78,8 +82,9 @@ def replay(recording_dir, config: CoastalKissConfig, duration_s: float | None = 
         with user_file(rec.dir / rec.meta.map.path, "the coastline map of the recording"):
             cmap = recording_coastline_map(rec)
     estimator = get_estimator(config, cmap, T_vehicle_lidar(rec), T_vehicle_imu(rec))
-    return run_estimators(rec, {config.mode: estimator}, duration_s, progress,
-                          {config.mode} if imu else ())[config.mode]
+    return run_estimators(rec, {config.mode: estimator}, duration_s, progress, {config.mode} if imu else ())[
+        config.mode
+    ]
 
 
 def check_imu(rec) -> None:
@@ -129,8 +134,9 @@ def scans_with_imu(rec, imu: bool):
         yield scan, batch
 
 
-def run_estimators(rec, estimators: dict, duration_s: float | None = None,
-                   progress: bool = True, imu_for=()) -> dict[str, ReplayResult]:
+def run_estimators(
+    rec, estimators: dict, duration_s: float | None = None, progress: bool = True, imu_for=()
+) -> dict[str, ReplayResult]:
     """Feed every scan of an open recording to each estimator in turn (dict order), all initialised
     from the truth pose at the first scan, the estimators named in imu_for with the IMU stream too;
     per-estimator results with per-scan timing rows."""
@@ -154,10 +160,15 @@ def run_estimators(rec, estimators: dict, duration_s: float | None = None,
             out = estimator.add_scan(scan)
             estimates[name].extend(out)
             wall, cpu = estimator.stats["timing_ms"], estimator.stats["cpu_ms"]
-            rows[name].append({"t_s": scan.t_s, "n_points": estimator.odometry.last_n_points,
-                               "quality": out[-1].quality if out else 0,
-                               **{f"{s}_ms": round(wall.get(s, 0.0), 3) for s in STAGES},
-                               **{f"{s}_cpu_ms": round(cpu.get(s, 0.0), 3) for s in STAGES}})
+            rows[name].append(
+                {
+                    "t_s": scan.t_s,
+                    "n_points": estimator.odometry.last_n_points,
+                    "quality": out[-1].quality if out else 0,
+                    **{f"{s}_ms": round(wall.get(s, 0.0), 3) for s in STAGES},
+                    **{f"{s}_cpu_ms": round(cpu.get(s, 0.0), 3) for s in STAGES},
+                }
+            )
         bar.update(round(min(scan.t_s - t_first, total) - bar.n, 1))
     bar.close()
     wall_s = time.perf_counter() - wall0
@@ -166,8 +177,9 @@ def run_estimators(rec, estimators: dict, duration_s: float | None = None,
         r = rows[name]
         span_s = (r[-1]["t_s"] - r[0]["t_s"] + 0.1) if r else 0.0
         stats = {k: v for k, v in estimator.stats.items() if k not in ("timing_ms", "cpu_ms")}
-        results[name] = ReplayResult(estimates[name], r, stats, truth, wall_s, span_s,
-                                     {"preset": getattr(rec.meta, "preset", "")})
+        results[name] = ReplayResult(
+            estimates[name], r, stats, truth, wall_s, span_s, {"preset": getattr(rec.meta, "preset", "")}
+        )
     return results
 
 
@@ -180,13 +192,22 @@ def write_outputs(result: ReplayResult, out: Path) -> None:
             writer = csv.DictWriter(f, fieldnames=list(result.timing_rows[0]))
             writer.writeheader()
             writer.writerows(result.timing_rows)
-    summary = {"scans": len(result.timing_rows), "wall_s": result.wall_s, "span_s": result.span_s,
-               "real_time_factor": result.span_s / result.wall_s if result.wall_s > 0 else None,
-               "stats": result.stats}
+    summary = {
+        "scans": len(result.timing_rows),
+        "wall_s": result.wall_s,
+        "span_s": result.span_s,
+        "real_time_factor": result.span_s / result.wall_s if result.wall_s > 0 else None,
+        "stats": result.stats,
+    }
     for key in ("total_ms", "total_cpu_ms"):
         ms = np.array([r[key] for r in result.timing_rows]) if result.timing_rows else np.zeros(1)
-        summary.update({f"{key}_median": float(np.median(ms)), f"{key}_p95": float(np.percentile(ms, 95)),
-                        f"{key}_max": float(ms.max())})
+        summary.update(
+            {
+                f"{key}_median": float(np.median(ms)),
+                f"{key}_p95": float(np.percentile(ms, 95)),
+                f"{key}_max": float(ms.max()),
+            }
+        )
     out.with_suffix(".summary.json").write_text(json.dumps(summary, indent=2, default=str))
 
 
@@ -196,8 +217,11 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--out", type=Path, default=Path("est.tum"), help="TUM trajectory to write")
     parser.add_argument("--config", type=Path, default=None, help="config.yaml (estimator.coastal_kiss)")
     parser.add_argument("--duration", type=float, default=None, help="replay only the first N seconds")
-    parser.add_argument("--imu", action="store_true",
-                        help="feed the recording's IMU too (gyro prediction, inertial velocity, vertical reference)")
+    parser.add_argument(
+        "--imu",
+        action="store_true",
+        help="feed the recording's IMU too (gyro prediction, inertial velocity, vertical reference)",
+    )
     parser.add_argument("--no-progress", action="store_true")
 
 
@@ -208,6 +232,10 @@ def run(args: argparse.Namespace) -> int:
         log.error("no pose estimates: the recording has no usable LiDAR scans")
         return 1
     write_outputs(result, args.out)
-    log.info("%d poses -> %s (timing: %s); initialised from the first truth pose", len(result.estimates),
-             args.out, args.out.with_suffix(".timing.csv"))
+    log.info(
+        "%d poses -> %s (timing: %s); initialised from the first truth pose",
+        len(result.estimates),
+        args.out,
+        args.out.with_suffix(".timing.csv"),
+    )
     return 0

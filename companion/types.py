@@ -4,6 +4,7 @@ Every measurement carries `t_s`, the host-monotonic capture time in seconds (the
 clock; in replay and simulation, the recording's clock), and its source timestamp as the sensor
 reported it. Frames are part of the field names.
 """
+
 from __future__ import annotations
 
 from dataclasses import dataclass, field

@@ -7,6 +7,7 @@ CAP_PROP_POS_MSEC, the position in a file or the driver's timestamp; NaN where t
 Dropped frames are counted from gaps in the source time (frame index for files). A device that
 does not open or stops delivering frames gets a log line, a counter and `healthy = False`.
 """
+
 from __future__ import annotations
 
 import asyncio
@@ -115,6 +116,7 @@ def load_camchain(path: str | Path) -> dict[str, CameraModel]:
 
 # ----- capture ------------------------------------------------------------------------------------
 
+
 def device_kind(device: str) -> str:
     """'v4l2' (index, /dev/videoN or a udev link to one), 'gstreamer' (a pipeline with '!') or 'file'."""
     if device.isdigit() or device.startswith("/dev/"):
@@ -134,8 +136,9 @@ def open_capture(device: str) -> cv2.VideoCapture:
 
 
 def _has_gstreamer() -> bool:
-    return any(line.split(":")[0].strip() == "GStreamer" and "YES" in line
-               for line in cv2.getBuildInformation().splitlines())
+    return any(
+        line.split(":")[0].strip() == "GStreamer" and "YES" in line for line in cv2.getBuildInformation().splitlines()
+    )
 
 
 class CameraSource:
@@ -146,8 +149,13 @@ class CameraSource:
     (then `healthy` is False).
     """
 
-    def __init__(self, config, model: CameraModel | None = None, max_failures: int = 30,
-                 opener: Callable[[str], cv2.VideoCapture] = open_capture):
+    def __init__(
+        self,
+        config,
+        model: CameraModel | None = None,
+        max_failures: int = 30,
+        opener: Callable[[str], cv2.VideoCapture] = open_capture,
+    ):
         self.config, self.model = config, model
         self.name = config.name
         self.max_failures = max_failures
@@ -195,8 +203,7 @@ class CameraSource:
                 return None
             self.counters["read_failures"] += 1
         self.healthy = False
-        log.error("camera %s: %d reads in a row returned no frame; marking unhealthy", self.name,
-                  self.max_failures)
+        log.error("camera %s: %d reads in a row returned no frame; marking unhealthy", self.name, self.max_failures)
         return None
 
     def _frame(self, image: np.ndarray, t_s: float) -> CameraFrame:
@@ -211,8 +218,7 @@ class CameraSource:
         self._check_size(image)
         self._last_source_s = source_s
         self.counters["frames"] += 1
-        frame = CameraFrame(t_s=t_s, t_source_s=source_s, camera=self.name, image_bgr=image,
-                            frame_index=self._index)
+        frame = CameraFrame(t_s=t_s, t_source_s=source_s, camera=self.name, image_bgr=image, frame_index=self._index)
         self._index += 1
         return frame
 
@@ -224,15 +230,25 @@ class CameraSource:
     def _count_dropped(self, n: int) -> None:
         if n > 0:
             self.counters["dropped_frames"] += n
-            log.warning("camera %s: %d frames dropped before frame %d (%d so far)", self.name, n,
-                        self._index + n, self.counters["dropped_frames"])
+            log.warning(
+                "camera %s: %d frames dropped before frame %d (%d so far)",
+                self.name,
+                n,
+                self._index + n,
+                self.counters["dropped_frames"],
+            )
 
     def _check_size(self, image: np.ndarray) -> None:
         if self.model is not None and (image.shape[1], image.shape[0]) != self.model.size:
             self.counters["size_mismatch"] += 1
             if self.counters["size_mismatch"] == 1:
-                log.warning("camera %s: frames are %dx%d but the calibration is %dx%d", self.name,
-                            image.shape[1], image.shape[0], *self.model.size)
+                log.warning(
+                    "camera %s: frames are %dx%d but the calibration is %dx%d",
+                    self.name,
+                    image.shape[1],
+                    image.shape[0],
+                    *self.model.size,
+                )
 
     def __iter__(self) -> Iterator[CameraFrame]:
         while (frame := self.read()) is not None:

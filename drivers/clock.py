@@ -16,6 +16,7 @@ compared directly: `clock_disagreement_s` = difference of their offsets.
 
 Pure: no clock reads, no I/O; the caller passes the arrival times and logs `summary_line()`.
 """
+
 from __future__ import annotations
 
 import collections
@@ -51,8 +52,7 @@ class SkewMonitor:
         self._seen: collections.Counter = collections.Counter()
         self._epochs: dict[str, str] = {}
 
-    def observe(self, stream: str, source_s: float, t_s: float, arrival_s: float,
-                epoch: str | None = None) -> None:
+    def observe(self, stream: str, source_s: float, t_s: float, arrival_s: float, epoch: str | None = None) -> None:
         """One measurement: source time [s, its own clock], mapped host time t_s and host arrival [s].
 
         `epoch` names the source clock's epoch (e.g. "utc") when it is comparable across streams.
@@ -79,8 +79,14 @@ class SkewMonitor:
         span_s = source_s[-1] - source_s[0]
         if len(samples) >= 2 and span_s > 0:
             drift_ppm = float(np.polyfit(source_s - source_s[0], offset_s - offset_s[0], 1)[0] * 1e6)
-        return StreamSkew(self._seen[name], float(latency_s.min()), float(np.median(latency_s)),
-                          float(latency_s.max()), float(offset_s[-1]), drift_ppm)
+        return StreamSkew(
+            self._seen[name],
+            float(latency_s.min()),
+            float(np.median(latency_s)),
+            float(latency_s.max()),
+            float(offset_s[-1]),
+            drift_ppm,
+        )
 
     def skew_s(self, a: str, b: str) -> float:
         """Latency floor of a minus that of b [s] (NaN until both streams have samples)."""
@@ -100,11 +106,17 @@ class SkewMonitor:
         names = sorted(self._samples)
         for name in names:
             s = self.stream(name)
-            out.update({f"{name}_n": float(s.n), f"{name}_latency_min_ms": s.latency_min_s * 1e3,
-                        f"{name}_latency_median_ms": s.latency_median_s * 1e3,
-                        f"{name}_latency_max_ms": s.latency_max_s * 1e3, f"{name}_drift_ppm": s.drift_ppm})
+            out.update(
+                {
+                    f"{name}_n": float(s.n),
+                    f"{name}_latency_min_ms": s.latency_min_s * 1e3,
+                    f"{name}_latency_median_ms": s.latency_median_s * 1e3,
+                    f"{name}_latency_max_ms": s.latency_max_s * 1e3,
+                    f"{name}_drift_ppm": s.drift_ppm,
+                }
+            )
         for i, a in enumerate(names):
-            for b in names[i + 1:]:
+            for b in names[i + 1 :]:
                 out[f"skew_{a}_{b}_ms"] = self.skew_s(a, b) * 1e3
                 if math.isfinite(d := self.clock_disagreement_s(a, b)):
                     out[f"clock_{a}_{b}_ms"] = d * 1e3
@@ -115,9 +127,12 @@ class SkewMonitor:
         parts = []
         for name in sorted(self._samples):
             s = self.stream(name)
-            parts.append(f"{name} n={s.n} latency min/med {s.latency_min_s * 1e3:.2f}/"
-                         f"{s.latency_median_s * 1e3:.2f} ms drift {s.drift_ppm:+.1f} ppm")
+            parts.append(
+                f"{name} n={s.n} latency min/med {s.latency_min_s * 1e3:.2f}/"
+                f"{s.latency_median_s * 1e3:.2f} ms drift {s.drift_ppm:+.1f} ppm"
+            )
         names = sorted(self._samples)
-        parts += [f"skew {a}-{b} {self.skew_s(a, b) * 1e3:+.2f} ms"
-                  for i, a in enumerate(names) for b in names[i + 1:]]
+        parts += [
+            f"skew {a}-{b} {self.skew_s(a, b) * 1e3:+.2f} ms" for i, a in enumerate(names) for b in names[i + 1 :]
+        ]
         return "; ".join(parts) if parts else "no measurements yet"

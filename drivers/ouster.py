@@ -15,6 +15,7 @@ Two ouster-sdk 1.0.1 binding modules are used directly: the pcap record handle (
 takes a finite iterable, the writer streams scan by scan) and the sensor client's Sensor and
 ClientEventType (no public alias).
 """
+
 from __future__ import annotations
 
 import asyncio
@@ -47,6 +48,7 @@ _FIRST_FW_WITH_CRC = 3  # packet footers of firmware 2.x hold no CRC
 
 # ----- metadata -----------------------------------------------------------------------------------
 
+
 def load_sensor_info(path: str | Path) -> core.SensorInfo:
     """Parse an Ouster metadata JSON (any firmware's format); raises OSError/RuntimeError."""
     return core.SensorInfo(Path(path).read_text())
@@ -57,8 +59,9 @@ def write_metadata(info: core.SensorInfo, path: str | Path) -> None:
     Path(path).write_text(info.to_json_string())
 
 
-def simulated_sensor_info(columns: int = 1024, fps: int = 10, beams: int = 128, vfov_deg: float = 45.0,
-                          profile: str = SIM_PROFILE) -> core.SensorInfo:
+def simulated_sensor_info(
+    columns: int = 1024, fps: int = 10, beams: int = 128, vfov_deg: float = 45.0, profile: str = SIM_PROFILE
+) -> core.SensorInfo:
     """An OS1-128-like SensorInfo: `beams` uniform over +vfov/2..-vfov/2, RNG19_RFL8_SIG16_NIR16.
 
     `profile="RNG15_RFL8_NIR8"` (low bandwidth, 8 mm range steps) gives a third of the pcap size.
@@ -70,17 +73,43 @@ def simulated_sensor_info(columns: int = 1024, fps: int = 10, beams: int = 128, 
     azimuth_deg = [OS1_BEAM_AZIMUTH_DEG[i % 4] for i in range(beams)]
     altitude_deg = np.linspace(vfov_deg / 2, -vfov_deg / 2, beams).round(4).tolist()
     shift = [round((az - min(azimuth_deg)) / 360.0 * columns) for az in azimuth_deg]
-    meta["beam_intrinsics"].update(beam_altitude_angles=altitude_deg, beam_azimuth_angles=azimuth_deg,
-                                   lidar_origin_to_beam_origin_mm=OS1_LIDAR_ORIGIN_TO_BEAM_ORIGIN_MM)
+    meta["beam_intrinsics"].update(
+        beam_altitude_angles=altitude_deg,
+        beam_azimuth_angles=azimuth_deg,
+        lidar_origin_to_beam_origin_mm=OS1_LIDAR_ORIGIN_TO_BEAM_ORIGIN_MM,
+    )
     meta["beam_intrinsics"]["beam_to_lidar_transform"][3] = OS1_LIDAR_ORIGIN_TO_BEAM_ORIGIN_MM
     meta["lidar_intrinsics"]["lidar_to_sensor_transform"] = [
-        -1, 0, 0, 0, 0, -1, 0, 0, 0, 0, 1, OS1_LIDAR_TO_SENSOR_Z_MM, 0, 0, 0, 1]
-    meta["lidar_data_format"].update(pixels_per_column=beams, pixel_shift_by_row=shift,
-                                     udp_profile_lidar=profile, columns_per_packet=16)
-    meta["config_params"].update(lidar_mode=f"{columns}x{fps}", udp_port_lidar=7502, udp_port_imu=7503,
-                                 timestamp_mode="TIME_FROM_PTP_1588", udp_profile_lidar=profile)
-    meta["sensor_info"].update(prod_line=f"OS-1-{beams}", prod_sn="992400000001", initialization_id=1,
-                               build_rev="v3.1.0", status="RUNNING")
+        -1,
+        0,
+        0,
+        0,
+        0,
+        -1,
+        0,
+        0,
+        0,
+        0,
+        1,
+        OS1_LIDAR_TO_SENSOR_Z_MM,
+        0,
+        0,
+        0,
+        1,
+    ]
+    meta["lidar_data_format"].update(
+        pixels_per_column=beams, pixel_shift_by_row=shift, udp_profile_lidar=profile, columns_per_packet=16
+    )
+    meta["config_params"].update(
+        lidar_mode=f"{columns}x{fps}",
+        udp_port_lidar=7502,
+        udp_port_imu=7503,
+        timestamp_mode="TIME_FROM_PTP_1588",
+        udp_profile_lidar=profile,
+    )
+    meta["sensor_info"].update(
+        prod_line=f"OS-1-{beams}", prod_sn="992400000001", initialization_id=1, build_rev="v3.1.0", status="RUNNING"
+    )
     return core.SensorInfo(json.dumps(meta))
 
 
@@ -97,6 +126,7 @@ def ray_lut(info: core.SensorInfo) -> tuple[np.ndarray, np.ndarray]:
 
 
 # ----- packets -> frames -> scans -----------------------------------------------------------------
+
 
 class _ClockMap:
     """Sensor clock -> host clock: offset = the lowest (host - sensor) seen over recent scans."""
@@ -134,8 +164,12 @@ class FrameAssembler:
         if self._check_crc and packet.crc() not in (None, packet.calculate_crc()):
             self.counters["bad_packets"] += 1
             self.counters["crc_errors"] += 1
-            _warn_every(self.counters["crc_errors"], "%s: lidar packet with a bad CRC dropped (%d so far)",
-                        self.name, self.counters["crc_errors"])
+            _warn_every(
+                self.counters["crc_errors"],
+                "%s: lidar packet with a bad CRC dropped (%d so far)",
+                self.name,
+                self.counters["crc_errors"],
+            )
             return None
         self._pending += 1
         if not self._batcher.batch(packet, self._frame):
@@ -145,8 +179,7 @@ class FrameAssembler:
     def flush(self) -> core.LidarFrame | None:
         """The frame in progress at the end of the stream, if it holds any column."""
         if self._pending and np.any(self._frame.status & _COLUMN_VALID):
-            log.warning("%s: stream ended inside frame %d (capture cut off mid-sweep)",
-                        self.name, self._frame.frame_id)
+            log.warning("%s: stream ended inside frame %d (capture cut off mid-sweep)", self.name, self._frame.frame_id)
             self.counters["cut_off_scans"] += 1
             return self._take()
         return None
@@ -164,8 +197,14 @@ class FrameAssembler:
                 self.counters["frame_gaps"] += 1
                 self.counters["dropped_frames"] += skipped
                 self.counters["dropped_packets"] += skipped * packets_per_frame
-                _warn_every(self.counters["frame_gaps"], "%s: %d whole frames missing before frame %d "
-                            "(%d gaps so far)", self.name, skipped, frame_id, self.counters["frame_gaps"])
+                _warn_every(
+                    self.counters["frame_gaps"],
+                    "%s: %d whole frames missing before frame %d (%d gaps so far)",
+                    self.name,
+                    skipped,
+                    frame_id,
+                    self.counters["frame_gaps"],
+                )
         self._last_frame_id = frame_id
 
 
@@ -202,8 +241,11 @@ class ScanConverter:
             range_m=(destagger(range_mm) * 1e-3).astype(np.float32),
             xyz_lidar_m=destagger(self._xyz_lut(frame)),
             column_t_s=column_t_ns * 1e-9 + clock_offset_s,
-            reflectivity=(destagger(frame.field(core.ChanField.REFLECTIVITY))
-                          if frame.has_field(core.ChanField.REFLECTIVITY) else None),
+            reflectivity=(
+                destagger(frame.field(core.ChanField.REFLECTIVITY))
+                if frame.has_field(core.ChanField.REFLECTIVITY)
+                else None
+            ),
             beam_altitude_rad=self._beam_altitude_rad,
             frame_id=int(frame.frame_id),
             complete=complete,
@@ -212,9 +254,15 @@ class ScanConverter:
     def _count_partial(self, frame_id: int, missing_columns: int) -> None:
         self.counters["partial_scans"] += 1
         self.counters["dropped_packets"] += math.ceil(missing_columns / self._columns_per_packet)
-        _warn_every(self.counters["partial_scans"], "%s: frame %d is partial, %d of %d columns missing "
-                    "(%d partial so far)", self.name, frame_id, missing_columns, int(self._window.sum()),
-                    self.counters["partial_scans"])
+        _warn_every(
+            self.counters["partial_scans"],
+            "%s: frame %d is partial, %d of %d columns missing (%d partial so far)",
+            self.name,
+            frame_id,
+            missing_columns,
+            int(self._window.sum()),
+            self.counters["partial_scans"],
+        )
 
 
 def _warn_every(count: int, message: str, *args) -> None:
@@ -238,6 +286,7 @@ def _fill_missing_times(column_t_ns: np.ndarray, valid: np.ndarray) -> np.ndarra
 
 
 # ----- files --------------------------------------------------------------------------------------
+
 
 class ScanReader:
     """Iterate the LidarScans of a pcap (+ metadata JSON) or an OSF file.
@@ -276,8 +325,7 @@ class ScanReader:
         try:
             source = pcap.PcapPacketSource(str(self.path), meta=[str(self.metadata_path)])
         except (RuntimeError, OSError, ValueError) as exc:
-            return self._fail("open_errors", "%s: cannot open with metadata %s: %s",
-                              self.path, self.metadata_path, exc)
+            return self._fail("open_errors", "%s: cannot open with metadata %s: %s", self.path, self.metadata_path, exc)
         self.info = source.sensor_info[0]
         assembler = FrameAssembler(self.info, self.counters, self.path.name)
         converter = ScanConverter(self.info, self.counters, self.path.name)
@@ -292,8 +340,9 @@ class ScanReader:
                 if frame is not None:
                     yield from self._emit(converter, frame, clock)
         except RuntimeError as exc:
-            self._fail("read_errors", "%s: read error after %d packets: %s", self.path,
-                       self.counters["lidar_packets"], exc)
+            self._fail(
+                "read_errors", "%s: read error after %d packets: %s", self.path, self.counters["lidar_packets"], exc
+            )
         frame = assembler.flush()
         if frame is not None:
             yield from self._emit(converter, frame, clock)
@@ -311,15 +360,23 @@ class ScanReader:
         bad = source.size_error_count + source.id_error_count
         self.counters["bad_packets"] += bad
         fmt = self.info.format
-        expected = (f"{fmt.udp_profile_lidar} {self.info.h}x{self.info.w}, "
-                    f"{core.PacketFormat.from_info(self.info).lidar_packet_size} B lidar packets, "
-                    f"init_id {self.info.init_id}")
+        expected = (
+            f"{fmt.udp_profile_lidar} {self.info.h}x{self.info.w}, "
+            f"{core.PacketFormat.from_info(self.info).lidar_packet_size} B lidar packets, "
+            f"init_id {self.info.init_id}"
+        )
         if bad or self.counters["lidar_packets"] == 0:
-            self._fail("metadata_mismatch",
-                       "%s: metadata %s does not match the packets (expects %s): %d of wrong size, "
-                       "%d with another init_id, %d lidar packets read", self.path, self.metadata_path,
-                       expected, source.size_error_count, source.id_error_count,
-                       self.counters["lidar_packets"])
+            self._fail(
+                "metadata_mismatch",
+                "%s: metadata %s does not match the packets (expects %s): %d of wrong size, "
+                "%d with another init_id, %d lidar packets read",
+                self.path,
+                self.metadata_path,
+                expected,
+                source.size_error_count,
+                source.id_error_count,
+                self.counters["lidar_packets"],
+            )
 
     def _read_osf(self) -> Iterator[LidarScan]:
         try:
@@ -338,13 +395,11 @@ class ScanReader:
                 if scan is not None:
                     yield scan
         except RuntimeError as exc:
-            self._fail("read_errors", "%s: OSF read error after %d scans: %s", self.path,
-                       self.counters["scans"], exc)
+            self._fail("read_errors", "%s: OSF read error after %d scans: %s", self.path, self.counters["scans"], exc)
         source.close()
 
 
-def read_scans(path: str | Path, metadata_path: str | Path | None = None,
-               clock: str = "sensor") -> Iterator[LidarScan]:
+def read_scans(path: str | Path, metadata_path: str | Path | None = None, clock: str = "sensor") -> Iterator[LidarScan]:
     """The LidarScans of a pcap (metadata defaults to PATH.json) or an OSF file; see ScanReader."""
     return iter(ScanReader(path, metadata_path, clock))
 
@@ -355,6 +410,7 @@ def _last_column_time_ns(packet: core.LidarPacket) -> int:
 
 
 # ----- writer (simulator) -------------------------------------------------------------------------
+
 
 class ScanWriter:
     """Encode destaggered scans as real Ouster packets into a pcap, or as frames into an OSF.
@@ -370,7 +426,7 @@ class ScanWriter:
         self.path, self.info, self.fmt = Path(path), info, fmt
         self._packet_format = core.PacketFormat.from_info(info)
         self._next_frame_id = 0
-        self._ports = (info.config.udp_port_lidar or 7502)
+        self._ports = info.config.udp_port_lidar or 7502
         if fmt == "pcap":
             self._pcap = _pcap_io.record_initialize(str(self.path), pcap.pcap.MTU_SIZE, False)
         else:
@@ -383,29 +439,38 @@ class ScanWriter:
     def __exit__(self, *exc) -> None:
         self.close()
 
-    def write(self, range_m: np.ndarray, column_t_ns: np.ndarray, reflectivity: np.ndarray | None = None,
-              frame_id: int | None = None) -> None:
+    def write(
+        self,
+        range_m: np.ndarray,
+        column_t_ns: np.ndarray,
+        reflectivity: np.ndarray | None = None,
+        frame_id: int | None = None,
+    ) -> None:
         frame = self._frame(range_m, column_t_ns, reflectivity, frame_id)
         if self.fmt == "osf":
             self._osf.save(0, frame, int(column_t_ns[0]))
             return
         for packet in core.frame_to_packets(frame, self._packet_format, self.info.init_id, self.info.sn):
-            _pcap_io.record_packet(self._pcap, "127.0.0.1", "127.0.0.1", self._ports, self._ports,
-                                   packet.buf, packet.host_timestamp * 1e-9)
+            _pcap_io.record_packet(
+                self._pcap, "127.0.0.1", "127.0.0.1", self._ports, self._ports, packet.buf, packet.host_timestamp * 1e-9
+            )
 
     def _frame(self, range_m, column_t_ns, reflectivity, frame_id) -> core.LidarFrame:
         info = self.info
         if range_m.shape != (info.h, info.w) or np.shape(column_t_ns) != (info.w,):
-            raise ValueError(f"expected range ({info.h}, {info.w}) and column_t_ns ({info.w},), "
-                             f"got {range_m.shape} and {np.shape(column_t_ns)}")
+            raise ValueError(
+                f"expected range ({info.h}, {info.w}) and column_t_ns ({info.w},), "
+                f"got {range_m.shape} and {np.shape(column_t_ns)}"
+            )
         frame = core.LidarFrame(info)
         frame.frame_id = self._next_frame_id if frame_id is None else frame_id
         self._next_frame_id = (frame.frame_id + 1) % (self._packet_format.max_frame_id + 1)
         mask = self._packet_format.field_value_mask("RANGE")
         lsb_mm = mask & -mask  # 1 mm, or 8 mm for the low-bandwidth RNG15 profile
         mm = np.clip(np.round(np.nan_to_num(range_m) * (1000.0 / lsb_mm)) * lsb_mm, 0, mask)
-        frame.field(core.ChanField.RANGE)[:] = core.destagger(info, np.ascontiguousarray(mm.astype(np.uint32)),
-                                                              inverse=True)
+        frame.field(core.ChanField.RANGE)[:] = core.destagger(
+            info, np.ascontiguousarray(mm.astype(np.uint32)), inverse=True
+        )
         if reflectivity is not None:
             refl = np.ascontiguousarray(np.clip(reflectivity, 0, 255).astype(np.uint8))
             frame.field(core.ChanField.REFLECTIVITY)[:] = core.destagger(info, refl, inverse=True)
@@ -425,6 +490,7 @@ class ScanWriter:
 
 
 # ----- live sensor --------------------------------------------------------------------------------
+
 
 class OusterUdpSource:
     """Async iterator of LidarScans from a live sensor over UDP, through ouster-sdk's sensor source.
@@ -458,8 +524,9 @@ class OusterUdpSource:
         if cfg.metadata is not None:
             info = load_sensor_info(cfg.metadata)
             info.config.udp_port_lidar, info.config.udp_port_imu = cfg.udp_port_lidar, cfg.udp_port_imu
-            return SensorPacketSource([Sensor(cfg.hostname, sensor_config)], [info],
-                                      config_timeout=self.config_timeout_s)
+            return SensorPacketSource(
+                [Sensor(cfg.hostname, sensor_config)], [info], config_timeout=self.config_timeout_s
+            )
         sensor_config.lidar_mode = core.LidarMode(cfg.lidar_mode)
         sensor_config.timestamp_mode = getattr(core.TimestampMode, cfg.timestamp_mode)
         return SensorPacketSource([Sensor(cfg.hostname, sensor_config)], config_timeout=self.config_timeout_s)
@@ -492,8 +559,14 @@ class OusterUdpSource:
             emit(None)
             return
         self.info = source.sensor_info[0]
-        log.info("%s: reading %s %dx%d on UDP port %d", self.name, self.info.format.udp_profile_lidar,
-                 self.info.h, self.info.w, self.config.udp_port_lidar)
+        log.info(
+            "%s: reading %s %dx%d on UDP port %d",
+            self.name,
+            self.info.format.udp_profile_lidar,
+            self.info.h,
+            self.info.w,
+            self.config.udp_port_lidar,
+        )
         try:
             self._read(source, emit)
         finally:

@@ -10,12 +10,14 @@ map.tif          the coastline map (overhead view) the mission uses
 ```
 `open_recording(dir)` reads it through the real parsers (drivers.ouster, drivers.sbg).
 """
+
 from __future__ import annotations
 
 import heapq
 import logging
 from pathlib import Path
-from typing import TYPE_CHECKING, Annotated, Callable, Iterator, Literal
+from typing import TYPE_CHECKING, Annotated, Literal
+from collections.abc import Callable, Iterator
 
 import cv2
 import numpy as np
@@ -160,8 +162,9 @@ class Recording:
         traj = read_tum(self.dir / self.meta.truth)
         return traj.t_s, traj.T
 
-    def coastline_map(self, resolve_builtin: Callable[[str, int | None, float], CoastlineMap] | None = None
-                      ) -> CoastlineMap:
+    def coastline_map(
+        self, resolve_builtin: Callable[[str, int | None, float], CoastlineMap] | None = None
+    ) -> CoastlineMap:
         """The recording's coastline map (overhead view) from its GeoTIFF.
 
         A `builtin:<preset>` map (a simulator preset's world, not a file) is resolved above this
@@ -172,8 +175,10 @@ class Recording:
         ref = self.meta.map.path
         if ref.startswith("builtin:"):
             if resolve_builtin is None:
-                raise ValueError(f"{self.dir}: map {ref!r} is a simulator preset's built-in map, not a file; "
-                                 "open it with companion.recording_map.recording_coastline_map")
+                raise ValueError(
+                    f"{self.dir}: map {ref!r} is a simulator preset's built-in map, not a file; "
+                    "open it with companion.recording_map.recording_coastline_map"
+                )
             return resolve_builtin(ref.split(":", 1)[1], self.meta.seed, self.meta.duration_s)
         origin = GeodeticOrigin(self.meta.origin.lat_deg, self.meta.origin.lon_deg, self.meta.origin.alt_m)
         return CoastlineMap.from_geotiff(self.dir / ref, origin)

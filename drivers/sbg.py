@@ -8,6 +8,7 @@ Output-rate configuration is not sent: the layout of the sbgECom output-configur
 among the protocol facts this driver was written from (../shared/docs/sbgecom-protocol.md), so rates
 are set with SBG's own tools; `ImuSensor.configure_outputs: true` logs a warning.
 """
+
 from __future__ import annotations
 
 import asyncio
@@ -18,7 +19,7 @@ import logging
 import os
 import time
 from pathlib import Path
-from typing import AsyncIterator, Callable, Iterator, Union
+from collections.abc import AsyncIterator, Callable, Iterator
 
 import gtsam
 import numpy as np
@@ -32,12 +33,13 @@ from drivers.sbgecom import EkfEuler, EkfQuat, FastImuData, ImuData, ImuShort, L
 
 log = logging.getLogger(__name__)
 
-Measurement = Union[ImuSample, MagSample, AttitudeSample]
+Measurement = ImuSample | MagSample | AttitudeSample
 WRAP_US = 1 << 32
 DROP_COUNTERS = ("bad_crc", "bad_etx", "bad_length", "skipped_bytes", "short_payload", "truncated_bytes")
 
 
 # ----- device clock -------------------------------------------------------------------------------
+
 
 class DeviceClock:
     """Device microseconds -> host seconds: host_s = offset_s + scale * unwrapped_us * 1e-6.
@@ -51,8 +53,17 @@ class DeviceClock:
     predicts (a reboot that looks like a wrap), restarts the estimate (counted as `resets`).
     """
 
-    def __init__(self, offset_s: float = 0.0, scale: float = 1.0, *, estimate: bool = False,
-                 bin_s: float = 1.0, history_bins: int = 300, min_span_s: float = 5.0, reset_s: float = 1.0):
+    def __init__(
+        self,
+        offset_s: float = 0.0,
+        scale: float = 1.0,
+        *,
+        estimate: bool = False,
+        bin_s: float = 1.0,
+        history_bins: int = 300,
+        min_span_s: float = 5.0,
+        reset_s: float = 1.0,
+    ):
         self.offset_s = offset_s
         self.scale = scale
         self.estimate = estimate
@@ -155,6 +166,7 @@ class DeviceClock:
 
 # ----- logs -> measurements -----------------------------------------------------------------------
 
+
 class SbgConverter:
     """Logs to companion.types. STATUS and UTC_TIME produce no measurement; they update `last_status`
     and the clock's UTC alignment."""
@@ -166,21 +178,36 @@ class SbgConverter:
     def convert(self, entry: sbgecom.Log, host_arrival_s: float | None = None) -> Measurement | None:
         device_us, t_s = self.clock.update(entry.time_stamp_us, host_arrival_s)
         if isinstance(entry, (ImuShort, ImuData)):
-            return ImuSample(t_s, device_us, np.array(entry.accel_mps2), np.array(entry.gyro_radps),
-                             entry.temperature_c, entry.status)
+            return ImuSample(
+                t_s,
+                device_us,
+                np.array(entry.accel_mps2),
+                np.array(entry.gyro_radps),
+                entry.temperature_c,
+                entry.status,
+            )
         if isinstance(entry, FastImuData):
-            return ImuSample(t_s, device_us, np.array(entry.accel_mps2), np.array(entry.gyro_radps),
-                             status=entry.status)
+            return ImuSample(
+                t_s, device_us, np.array(entry.accel_mps2), np.array(entry.gyro_radps), status=entry.status
+            )
         if isinstance(entry, Mag):
             return MagSample(t_s, device_us, np.array(entry.mag), entry.status)
         if isinstance(entry, EkfEuler):
             roll, pitch, yaw = entry.euler_rad
-            return AttitudeSample(t_s, device_us, roll, pitch, yaw, np.array(entry.euler_std_rad),
-                                  entry.solution_status)
+            return AttitudeSample(
+                t_s, device_us, roll, pitch, yaw, np.array(entry.euler_std_rad), entry.solution_status
+            )
         if isinstance(entry, EkfQuat):
             roll, pitch, yaw = rpy_from_rot(gtsam.Rot3.Quaternion(*entry.quat_wxyz).matrix())
-            return AttitudeSample(t_s, device_us, float(roll), float(pitch), float(yaw),
-                                  np.array(entry.euler_std_rad), entry.solution_status)
+            return AttitudeSample(
+                t_s,
+                device_us,
+                float(roll),
+                float(pitch),
+                float(yaw),
+                np.array(entry.euler_std_rad),
+                entry.solution_status,
+            )
         if isinstance(entry, UtcTime):
             self.clock.observe_utc(entry, device_us)
         elif isinstance(entry, Status):
@@ -188,8 +215,9 @@ class SbgConverter:
         return None
 
 
-def read_sbg_measurements(path: str | Path, clock: DeviceClock,
-                          decoder: LogDecoder | None = None) -> Iterator[Measurement]:
+def read_sbg_measurements(
+    path: str | Path, clock: DeviceClock, decoder: LogDecoder | None = None
+) -> Iterator[Measurement]:
     """The measurements of an sbgECom file in host time (`clock` is usually the recording's fixed map)."""
     converter = SbgConverter(clock)
     for entry in sbgecom.read_sbg_file(path, decoder=decoder):
@@ -199,6 +227,7 @@ def read_sbg_measurements(path: str | Path, clock: DeviceClock,
 
 
 # ----- serial source ------------------------------------------------------------------------------
+
 
 class SbgSerialSource:
     """Async source of measurements from an SBG Ellipse on a serial port.
@@ -210,9 +239,16 @@ class SbgSerialSource:
     every `log_every_s`.
     """
 
-    def __init__(self, config: ImuSensor, clock: DeviceClock | None = None, *, reconnect_s: float = 1.0,
-                 silence_s: float = 1.0, log_every_s: float = 5.0,
-                 monotonic: Callable[[], float] = time.monotonic):
+    def __init__(
+        self,
+        config: ImuSensor,
+        clock: DeviceClock | None = None,
+        *,
+        reconnect_s: float = 1.0,
+        silence_s: float = 1.0,
+        log_every_s: float = 5.0,
+        monotonic: Callable[[], float] = time.monotonic,
+    ):
         self.config = config
         self.clock = clock or DeviceClock.online()
         self.decoder = LogDecoder()
@@ -226,8 +262,7 @@ class SbgSerialSource:
         self._dropped_logged = 0
         self._last_drop_log_s = -float("inf")
         if config.configure_outputs:
-            log.warning("%s: configure_outputs is not supported; set the SBG output rates with sbgCenter",
-                        config.port)
+            log.warning("%s: configure_outputs is not supported; set the SBG output rates with sbgCenter", config.port)
 
     def __aiter__(self) -> AsyncIterator[Measurement]:
         return self.measurements()
@@ -251,7 +286,8 @@ class SbgSerialSource:
             except (serial.SerialException, OSError, ValueError) as exc:
                 self.counters["open_failures"] += 1
                 (log.debug if attempt else log.warning)(
-                    "%s: cannot open (%s); retrying every %g s", self.config.port, exc, self._reconnect_s)
+                    "%s: cannot open (%s); retrying every %g s", self.config.port, exc, self._reconnect_s
+                )
                 await asyncio.sleep(self._reconnect_s)
                 continue
             self.counters["opens"] += 1
@@ -320,8 +356,11 @@ class SbgSerialSource:
         dropped = sum(self.counters[k] for k in DROP_COUNTERS)
         now = self._monotonic()
         if dropped > self._dropped_logged and now - self._last_drop_log_s >= self._log_every_s:
-            log.warning("%s: dropped input so far: %s", self.config.port,
-                        ", ".join(f"{k}={self.counters[k]}" for k in DROP_COUNTERS if self.counters[k]))
+            log.warning(
+                "%s: dropped input so far: %s",
+                self.config.port,
+                ", ".join(f"{k}={self.counters[k]}" for k in DROP_COUNTERS if self.counters[k]),
+            )
             self._dropped_logged, self._last_drop_log_s = dropped, now
 
 

@@ -15,6 +15,7 @@ large_frames, logs, short_payload, unknown_logs, truncated_bytes). Every byte fe
 one of: a good frame (`frame_bytes`), `skipped_bytes`, or `pending` (and `truncated_bytes` after
 `finish()`).
 """
+
 from __future__ import annotations
 
 import binascii
@@ -23,7 +24,7 @@ import collections
 import struct
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Iterator, Union
+from collections.abc import Iterator
 
 SYNC = b"\xff\x5a"
 ETX = 0x33
@@ -182,7 +183,7 @@ class FrameDecoder:
         If a complete, valid frame starts inside the span it claims, its LEN is taken to be corrupt.
         """
         nxt = buf.find(SYNC, start + 2)
-        while 0 <= nxt:
+        while nxt >= 0:
             if self._frame_end(buf, nxt, n, count=False) > 0:
                 self.counters["bad_length"] += 1
                 return True
@@ -239,8 +240,11 @@ class ImuShort:
         g = _GYRO_SCALE_HIGH if status & IMU_STATUS_GYRO_HIGH_SCALE else _GYRO_SCALE
         temp = max(-32768, min(32767, round(self.temperature_c * 256.0)))
         return self._S.pack(
-            self.time_stamp_us, status, *(_fixed_i32(v, _ACCEL_SCALE) for v in self.accel_mps2),
-            *(_fixed_i32(w, g) for w in self.gyro_radps), temp,
+            self.time_stamp_us,
+            status,
+            *(_fixed_i32(v, _ACCEL_SCALE) for v in self.accel_mps2),
+            *(_fixed_i32(w, g) for w in self.gyro_radps),
+            temp,
         )
 
 
@@ -268,8 +272,15 @@ class ImuData:
         return cls(v[0], v[1], v[2:5], v[5:8], v[8])
 
     def to_payload(self) -> bytes:
-        return self._S.pack(self.time_stamp_us, self.status, *self.accel_mps2, *self.gyro_radps,
-                            self.temperature_c, *self.accel_mps2, *self.gyro_radps)
+        return self._S.pack(
+            self.time_stamp_us,
+            self.status,
+            *self.accel_mps2,
+            *self.gyro_radps,
+            self.temperature_c,
+            *self.accel_mps2,
+            *self.gyro_radps,
+        )
 
 
 @dataclass(frozen=True, slots=True)
@@ -295,8 +306,12 @@ class FastImuData:
         def i16(x: float) -> int:
             return max(-32768, min(32767, round(x)))
 
-        return self._S.pack(self.time_stamp_us, self.status, *(i16(a * 100.0) for a in self.accel_mps2),
-                            *(i16(w * 1000.0) for w in self.gyro_radps))
+        return self._S.pack(
+            self.time_stamp_us,
+            self.status,
+            *(i16(a * 100.0) for a in self.accel_mps2),
+            *(i16(w * 1000.0) for w in self.gyro_radps),
+        )
 
 
 SOLUTION_MODE_MASK = 0x0F
@@ -330,7 +345,8 @@ class EkfEuler:
 
     def to_payload(self) -> bytes:
         return self._S.pack(self.time_stamp_us, *self.euler_rad, *self.euler_std_rad, self.solution_status) + (
-            self._MAG.pack(self.mag_declination_rad, self.mag_inclination_rad))
+            self._MAG.pack(self.mag_declination_rad, self.mag_inclination_rad)
+        )
 
 
 @dataclass(frozen=True, slots=True)
@@ -357,7 +373,8 @@ class EkfQuat:
 
     def to_payload(self) -> bytes:
         return self._S.pack(self.time_stamp_us, *self.quat_wxyz, *self.euler_std_rad, self.solution_status) + (
-            self._MAG.pack(self.mag_declination_rad, self.mag_inclination_rad))
+            self._MAG.pack(self.mag_declination_rad, self.mag_inclination_rad)
+        )
 
 
 @dataclass(frozen=True, slots=True)
@@ -438,9 +455,18 @@ class UtcTime:
         return cls(*cls._S.unpack_from(p), *_tail(cls._CLOCK, p, cls._S.size, (NAN, NAN, NAN)))
 
     def to_payload(self) -> bytes:
-        return self._S.pack(self.time_stamp_us, self.clock_status, self.year, self.month, self.day, self.hour,
-                            self.minute, self.second, self.nanosecond, self.gps_tow_ms) + self._CLOCK.pack(
-            self.clock_bias_std_s, self.clock_sf_error_std, self.clock_residual_s)
+        return self._S.pack(
+            self.time_stamp_us,
+            self.clock_status,
+            self.year,
+            self.month,
+            self.day,
+            self.hour,
+            self.minute,
+            self.second,
+            self.nanosecond,
+            self.gps_tow_ms,
+        ) + self._CLOCK.pack(self.clock_bias_std_s, self.clock_sf_error_std, self.clock_residual_s)
 
 
 @dataclass(frozen=True, slots=True)
@@ -473,12 +499,16 @@ class Status:
         return cls(t, general, com2, com, aiding, uptime, cpu)
 
     def to_payload(self) -> bytes:
-        return self._S.pack(self.time_stamp_us, self.general_status, self.com_status2, self.com_status,
-                            self.aiding_status, 0, 0) + self._UPTIME.pack(self.uptime_s) + self._CPU.pack(
-            self.cpu_usage)
+        return (
+            self._S.pack(
+                self.time_stamp_us, self.general_status, self.com_status2, self.com_status, self.aiding_status, 0, 0
+            )
+            + self._UPTIME.pack(self.uptime_s)
+            + self._CPU.pack(self.cpu_usage)
+        )
 
 
-Log = Union[ImuShort, ImuData, FastImuData, EkfEuler, EkfQuat, Mag, UtcTime, Status]
+Log = ImuShort | ImuData | FastImuData | EkfEuler | EkfQuat | Mag | UtcTime | Status
 LOG_TYPES: tuple[type, ...] = (ImuShort, ImuData, FastImuData, EkfEuler, EkfQuat, Mag, UtcTime, Status)
 _BY_KEY = {(t.MSG_CLASS, t.MSG_ID): t for t in LOG_TYPES}
 
@@ -519,8 +549,7 @@ class LogDecoder:
         self.frames.finish()
 
 
-def read_sbg_file(path: str | Path, chunk_bytes: int = 1 << 16,
-                  decoder: LogDecoder | None = None) -> Iterator[Log]:
+def read_sbg_file(path: str | Path, chunk_bytes: int = 1 << 16, decoder: LogDecoder | None = None) -> Iterator[Log]:
     """Stream the logs of an sbgECom byte file; garbage is skipped and a truncated tail counted.
 
     Pass `decoder` to read its counters afterwards.
@@ -530,4 +559,3 @@ def read_sbg_file(path: str | Path, chunk_bytes: int = 1 << 16,
         while chunk := f.read(chunk_bytes):
             yield from decoder.feed(chunk)
     decoder.finish()
-

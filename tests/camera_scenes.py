@@ -1,4 +1,5 @@
 """Small camera-simulator worlds for the tests: a World duck on a grid, a wave field, river chop."""
+
 from __future__ import annotations
 
 from types import SimpleNamespace
@@ -29,8 +30,9 @@ def make_world(ground_fn, canopy_fn=None, x0=-300.0, y1=300.0, size=(600, 600), 
         bottom[mask], top[mask] = b, t
     material = np.where(ground > 0, np.where(ground < 2, 1, 3), 0).astype(np.uint8)
     grid = SimpleNamespace(x0_m=x0, y1_m=y1, resolution_m=res, land=(ground > 0).astype(np.uint8))
-    return SimpleNamespace(map=grid, ground_m=ground, canopy_bottom_m=bottom, canopy_top_m=top,
-                           material=material, waves=sine_waves())
+    return SimpleNamespace(
+        map=grid, ground_m=ground, canopy_bottom_m=bottom, canopy_top_m=top, material=material, waves=sine_waves()
+    )
 
 
 def river_chop(world):

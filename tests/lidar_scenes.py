@@ -1,5 +1,6 @@
 """Synthetic OS1-128-like scans for the LiDAR tests: a ray caster over a flat sea with a wake patch and
 vertical shore walls, with optional specular (mirror) returns off calm water."""
+
 from __future__ import annotations
 
 import numpy as np
@@ -37,8 +38,21 @@ def _wall_hits(o, u, walls):
     return best
 
 
-def make_scan(roll_rad, pitch_rad, height_m, walls, x_m=0.0, y_m=0.0, yaw_rad=0.0, calm=False,
-              wake_radius_m=12.0, noise_m=0.02, seed=0, t_s=0.0, T_vehicle_lidar=T_VEHICLE_LIDAR):
+def make_scan(
+    roll_rad,
+    pitch_rad,
+    height_m,
+    walls,
+    x_m=0.0,
+    y_m=0.0,
+    yaw_rad=0.0,
+    calm=False,
+    wake_radius_m=12.0,
+    noise_m=0.02,
+    seed=0,
+    t_s=0.0,
+    T_vehicle_lidar=T_VEHICLE_LIDAR,
+):
     """Scan of vehicle pose (x, y, height, roll, pitch, yaw) in the map ENU; water at z = 0.
 
     Water returns only in the wake (a V astern, within wake_radius_m); with calm=True rays that
@@ -68,8 +82,11 @@ def make_scan(roll_rad, pitch_rad, height_m, walls, x_m=0.0, y_m=0.0, yaw_rad=0.
     xyz = (dirs_l * rng_m[:, None]).astype(np.float32)
     W = COLUMNS
     return LidarScan(
-        t_s=t_s, t_source_ns=int(t_s * 1e9), range_m=rng_m.reshape(BEAMS, W),
-        xyz_lidar_m=xyz.reshape(BEAMS, W, 3), column_t_s=t_s + np.arange(W) * 0.1 / W,
+        t_s=t_s,
+        t_source_ns=int(t_s * 1e9),
+        range_m=rng_m.reshape(BEAMS, W),
+        xyz_lidar_m=xyz.reshape(BEAMS, W, 3),
+        column_t_s=t_s + np.arange(W) * 0.1 / W,
     )
 
 

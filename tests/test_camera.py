@@ -1,4 +1,5 @@
 """Kalibr camchain parsing, projection against the closed-form models, and OpenCV capture."""
+
 from __future__ import annotations
 
 import asyncio
@@ -15,13 +16,23 @@ from drivers.camera import CameraSource, _has_gstreamer, get_camera_source, load
 
 T_CAM_IMU = [[0.0, -1.0, 0.0, 0.05], [0.0, 0.0, -1.0, 0.10], [1.0, 0.0, 0.0, -0.02], [0.0, 0.0, 0.0, 1.0]]
 CAMCHAIN = {
-    "cam0": {"camera_model": "pinhole", "intrinsics": [461.6, 460.3, 363.0, 248.1],
-             "distortion_model": "radtan", "distortion_coeffs": [-0.2917, 0.08228, 5.333e-05, -1.578e-04],
-             "resolution": [752, 480], "T_cam_imu": T_CAM_IMU, "timeshift_cam_imu": 0.0042,
-             "rostopic": "/cam0/image_raw"},
-    "cam1": {"camera_model": "pinhole", "intrinsics": [380.0, 381.0, 480.0, 300.0],
-             "distortion_model": "equidistant", "distortion_coeffs": [0.012, -0.004, 0.0011, -0.0002],
-             "resolution": [960, 600]},
+    "cam0": {
+        "camera_model": "pinhole",
+        "intrinsics": [461.6, 460.3, 363.0, 248.1],
+        "distortion_model": "radtan",
+        "distortion_coeffs": [-0.2917, 0.08228, 5.333e-05, -1.578e-04],
+        "resolution": [752, 480],
+        "T_cam_imu": T_CAM_IMU,
+        "timeshift_cam_imu": 0.0042,
+        "rostopic": "/cam0/image_raw",
+    },
+    "cam1": {
+        "camera_model": "pinhole",
+        "intrinsics": [380.0, 381.0, 480.0, 300.0],
+        "distortion_model": "equidistant",
+        "distortion_coeffs": [0.012, -0.004, 0.0011, -0.0002],
+        "resolution": [960, 600],
+    },
 }
 
 
@@ -155,8 +166,9 @@ class _FakeLiveCapture:
 def test_live_gaps_count_dropped_frames_and_silence_is_unhealthy(caplog):
     period_ms = 1000 / 15
     times_ms = [1000 + k * period_ms for k in (0, 1, 2, 5, 6)]  # frames 3 and 4 never arrive
-    source = CameraSource(CameraSensor(name="port", device="0", fps=15), max_failures=5,
-                          opener=lambda device: _FakeLiveCapture(times_ms))
+    source = CameraSource(
+        CameraSensor(name="port", device="0", fps=15), max_failures=5, opener=lambda device: _FakeLiveCapture(times_ms)
+    )
     with caplog.at_level(logging.WARNING):
         frames = list(source)
     assert len(frames) == 5 and source.counters["dropped_frames"] == 2

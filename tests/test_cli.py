@@ -1,4 +1,5 @@
 """The `companion` dispatcher: every listed subcommand exists and parses its --help."""
+
 import importlib
 
 import pytest

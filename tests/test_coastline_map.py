@@ -1,4 +1,5 @@
 """CoastlineMap: rasterisation, distance field, windows, GeoTIFF/GeoJSON I/O, the real O'ahu coast."""
+
 from __future__ import annotations
 
 import json
@@ -21,8 +22,9 @@ OAHU = "coastline/north_shore_haleiwa_waialua.geojson"
 
 def disc_map(radius_m=50.0, resolution_m=0.5, half_size_m=200.0) -> CoastlineMap:
     island = shapely.Point(0.0, 0.0).buffer(radius_m, quad_segs=256)
-    return CoastlineMap.from_polygons(island, (-half_size_m, -half_size_m, half_size_m, half_size_m),
-                                      resolution_m, ORIGIN)
+    return CoastlineMap.from_polygons(
+        island, (-half_size_m, -half_size_m, half_size_m, half_size_m), resolution_m, ORIGIN
+    )
 
 
 def test_half_plane_distance_is_exact_for_a_cell_aligned_coast():
@@ -144,8 +146,17 @@ def test_geotiff_in_wgs84_is_resampled_to_enu(tmp_path):
     enu = LocalFrame(ORIGIN).geodetic_to_enu(lat_g, lon_g, 0.0)
     island = (np.hypot(enu[..., 0] - 10.0, enu[..., 1] + 20.0) < 60.0).astype(np.uint8)
     path = tmp_path / "labelled_wgs84.tif"
-    with rasterio.open(path, "w", driver="GTiff", height=rows, width=cols, count=1, dtype="uint8",
-                       crs="EPSG:4326", transform=Affine(step_deg, 0.0, lon0, 0.0, -step_deg, lat0)) as dst:
+    with rasterio.open(
+        path,
+        "w",
+        driver="GTiff",
+        height=rows,
+        width=cols,
+        count=1,
+        dtype="uint8",
+        crs="EPSG:4326",
+        transform=Affine(step_deg, 0.0, lon0, 0.0, -step_deg, lat0),
+    ) as dst:
         dst.write(island, 1)
     m = CoastlineMap.from_geotiff(path, origin=ORIGIN, resolution_m=0.5)
     assert m.origin == ORIGIN and m.resolution_m == 0.5
@@ -159,12 +170,21 @@ def test_from_geojson_lonlat_polygon(tmp_path):
     frame = LocalFrame(ORIGIN)
     ring_enu = np.array(shapely.Point(100.0, 50.0).buffer(80.0, quad_segs=64).exterior.coords)
     ring_lla = frame.enu_to_geodetic(np.column_stack([ring_enu, np.zeros(len(ring_enu))]))
-    doc = {"type": "FeatureCollection", "features": [
-        {"type": "Feature", "properties": {}, "geometry": {"type": "Polygon",
-                                                            "coordinates": [ring_lla[:, [1, 0]].tolist()]}},
-        {"type": "Feature", "properties": {}, "geometry": {"type": "LineString",
-                                                            "coordinates": ring_lla[:3, [1, 0]].tolist()}},
-    ]}
+    doc = {
+        "type": "FeatureCollection",
+        "features": [
+            {
+                "type": "Feature",
+                "properties": {},
+                "geometry": {"type": "Polygon", "coordinates": [ring_lla[:, [1, 0]].tolist()]},
+            },
+            {
+                "type": "Feature",
+                "properties": {},
+                "geometry": {"type": "LineString", "coordinates": ring_lla[:3, [1, 0]].tolist()},
+            },
+        ],
+    }
     path = tmp_path / "island.geojson"
     path.write_text(json.dumps(doc))
     m = CoastlineMap.from_vector(path, ORIGIN, resolution_m=1.0, margin_m=50.0)
@@ -196,19 +216,25 @@ def test_from_shapefile_matches_the_polygon(tmp_path, crs):
 
 def test_geojson_without_polygons_is_an_error(tmp_path):
     path = tmp_path / "lines.geojson"
-    path.write_text(json.dumps({"type": "FeatureCollection", "features": [
-        {"type": "Feature", "geometry": {"type": "LineString", "coordinates": [[0, 0], [1, 1]]}}]}))
+    path.write_text(
+        json.dumps(
+            {
+                "type": "FeatureCollection",
+                "features": [{"type": "Feature", "geometry": {"type": "LineString", "coordinates": [[0, 0], [1, 1]]}}],
+            }
+        )
+    )
     with pytest.raises(ValueError, match="no Polygon"):
         CoastlineMap.from_vector(path, ORIGIN)
 
 
 # ----- real O'ahu north shore --------------------------------------------------------------------
 
+
 @pytest.fixture(scope="module")
 def haleiwa(shared_data):
     origin = GeodeticOrigin(21.5975, -158.1040, 0.0)
-    return CoastlineMap.from_vector(shared_data / OAHU, origin, resolution_m=1.0,
-                                     bounds_enu=(-1000, -1000, 1000, 1000))
+    return CoastlineMap.from_vector(shared_data / OAHU, origin, resolution_m=1.0, bounds_enu=(-1000, -1000, 1000, 1000))
 
 
 def test_haleiwa_harbour_is_water_39m_from_coast(haleiwa, shared_data):
@@ -237,7 +263,9 @@ def test_load_by_suffix(tmp_path):
     again = load_coastline_map(tmp_path / "m.tif", moved)
     assert again.origin == moved and again.resolution_m == pytest.approx(0.5)
     shift = LocalFrame(moved).geodetic_to_enu(ORIGIN.lat_deg, ORIGIN.lon_deg)[:2]  # old origin, new frame
-    assert again.is_land([shift])[0] and again.distance_to_coast_m([shift + [80.0, 0.0]])[0] == pytest.approx(30.0, abs=0.5)
+    assert again.is_land([shift])[0] and again.distance_to_coast_m([shift + [80.0, 0.0]])[0] == pytest.approx(
+        30.0, abs=0.5
+    )
     with pytest.raises(ValueError, match="unknown map format '.kml'"):
         load_coastline_map(tmp_path / "land.kml", ORIGIN)
 
@@ -247,8 +275,23 @@ def test_cli_build_and_show(tmp_path, shared_data):
 
     tif, png, tum = tmp_path / "haleiwa.tif", tmp_path / "haleiwa.png", tmp_path / "track.tum"
     tum.write_text("0 0 0 0 0 0 0 1\n10 -50 100 0 0 0 0 1\n")
-    assert main(["map", "build", str(shared_data / OAHU), "--out", str(tif), "--origin", "21.5975,-158.1040",
-                 "--bounds=-300,-300,300,300", "--margin", "100"]) == 0
+    assert (
+        main(
+            [
+                "map",
+                "build",
+                str(shared_data / OAHU),
+                "--out",
+                str(tif),
+                "--origin",
+                "21.5975,-158.1040",
+                "--bounds=-300,-300,300,300",
+                "--margin",
+                "100",
+            ]
+        )
+        == 0
+    )
     m = CoastlineMap.from_geotiff(tif)
     assert m.bounds_enu == (-400.0, -400.0, 400.0, 400.0) and m.resolution_m == 1.0
     assert m.distance_to_coast_m([[0.0, 0.0]])[0] == pytest.approx(39.0, abs=2.0)
@@ -261,8 +304,12 @@ def test_get_coastline_map_from_config(tmp_path):
 
     assert get_coastline_map(Config()) is None
     disc_map().to_geotiff(tmp_path / "m.tif")
-    config = Config.model_validate({"origin": {"lat_deg": ORIGIN.lat_deg, "lon_deg": ORIGIN.lon_deg,
-                                               "alt_m": ORIGIN.alt_m}, "map": {"path": str(tmp_path / "m.tif")}})
+    config = Config.model_validate(
+        {
+            "origin": {"lat_deg": ORIGIN.lat_deg, "lon_deg": ORIGIN.lon_deg, "alt_m": ORIGIN.alt_m},
+            "map": {"path": str(tmp_path / "m.tif")},
+        }
+    )
     m = get_coastline_map(config)
     assert m.origin == ORIGIN and m.resolution_m == 0.5 and m.is_land([[0.0, 0.0]])[0]
 
@@ -281,9 +328,18 @@ def test_geojson_self_intersecting_polygon_is_repaired(tmp_path):
     path = tmp_path / "bowtie.geojson"
     box_enu = np.array([(-50, 40), (20, 40), (20, 60), (-50, 60), (-50, 40)], dtype=float)  # overlaps it
     box = frame.enu_to_geodetic(np.column_stack([box_enu, np.zeros(5)]))
-    path.write_text(json.dumps({"type": "FeatureCollection", "features": [
-        {"type": "Feature", "geometry": {"type": "Polygon", "coordinates": [ring[:, [1, 0]].tolist()]}}
-        for ring in (lla, box)]}))
+    path.write_text(
+        json.dumps(
+            {
+                "type": "FeatureCollection",
+                "features": [
+                    {"type": "Feature", "geometry": {"type": "Polygon", "coordinates": [ring[:, [1, 0]].tolist()]}}
+                    for ring in (lla, box)
+                ],
+            }
+        )
+    )
     m = CoastlineMap.from_vector(path, ORIGIN, margin_m=10.0)
-    np.testing.assert_array_equal(m.is_land([[10.0, 50.0], [90.0, 50.0], [50.0, 10.0], [50.0, 90.0], [-40, 50]]),
-                                  [True, True, False, False, True])
+    np.testing.assert_array_equal(
+        m.is_land([[10.0, 50.0], [90.0, 50.0], [50.0, 10.0], [50.0, 90.0], [-40, 50]]), [True, True, False, False, True]
+    )

@@ -1,4 +1,5 @@
 """config.yaml validation: every error names the key path, the value and what is allowed."""
+
 import subprocess
 import sys
 from pathlib import Path
@@ -118,8 +119,9 @@ def _check(tmp_path, capsys, text: str | bytes, *options: str) -> tuple[int, str
 
 def _map_file(tmp_path) -> Path:
     path = tmp_path / "map.tif"
-    CoastlineMap.from_polygons(shapely.box(-50, 40, 200, 300), (-100, -100, 200, 100), 1.0,
-                               GeodeticOrigin(21.5975, -158.104)).to_geotiff(path)
+    CoastlineMap.from_polygons(
+        shapely.box(-50, 40, 200, 300), (-100, -100, 200, 100), 1.0, GeodeticOrigin(21.5975, -158.104)
+    ).to_geotiff(path)
     return path
 
 
@@ -131,8 +133,10 @@ def test_coastal_kiss_without_a_map_is_refused_on_live_sensors(tmp_path, capsys)
     assert _check(tmp_path, capsys, "map: {path: null}\n", "--offline")[0] == 0  # a recording brings its map
     no_map_mode = "estimator: {coastal_kiss: {mode: kiss-icp}}\nsensors: {imu: {enabled: false}}\n"
     assert _check(tmp_path, capsys, no_map_mode)[0] == 0
-    assert _check(tmp_path, capsys, f"map: {{path: {_map_file(tmp_path)}}}\nsensors: {{imu: {{enabled: false}}}}\n"
-                  )[0] == 0
+    assert (
+        _check(tmp_path, capsys, f"map: {{path: {_map_file(tmp_path)}}}\nsensors: {{imu: {{enabled: false}}}}\n")[0]
+        == 0
+    )
 
 
 @pytest.mark.parametrize("key", ["primary", "fallback"])
@@ -142,19 +146,27 @@ def test_the_unimplemented_visual_estimator_is_refused(tmp_path, capsys, key):
     assert f"estimator.{key} = 'visual': not implemented yet; allowed: coastal-kiss" in err
 
 
-@pytest.mark.parametrize("config_text, message", [
-    ("map: {path: null}\n", "map.path = None: estimator 'coastal-kiss'"),
-    ("estimator: {primary: visual}\n", "estimator.primary = 'visual': not implemented yet"),
-    ("mavlink: {signing: {key_file: KEY}}\n", "mavlink.signing.key_file = 'KEY': a signing key is 32 raw bytes"),
-    ("mavlink: {endpoint: 'udp2:127.0.0.1:14550'}\n", "mavlink.endpoint = 'udp2:127.0.0.1:14550'"),
-])
+@pytest.mark.parametrize(
+    "config_text, message",
+    [
+        ("map: {path: null}\n", "map.path = None: estimator 'coastal-kiss'"),
+        ("estimator: {primary: visual}\n", "estimator.primary = 'visual': not implemented yet"),
+        ("mavlink: {signing: {key_file: KEY}}\n", "mavlink.signing.key_file = 'KEY': a signing key is 32 raw bytes"),
+        ("mavlink: {endpoint: 'udp2:127.0.0.1:14550'}\n", "mavlink.endpoint = 'udp2:127.0.0.1:14550'"),
+    ],
+)
 def test_run_refuses_a_config_it_cannot_run_before_starting(tmp_path, config_text, message):
     key = tmp_path / "short.key"
     key.write_text("0011223344")
     path = tmp_path / "config.yaml"
     path.write_text(config_text.replace("KEY", str(key)))
-    done = subprocess.run([sys.executable, "-m", "companion", "run", "--config", str(path)],
-                          capture_output=True, text=True, timeout=60, check=False)
+    done = subprocess.run(
+        [sys.executable, "-m", "companion", "run", "--config", str(path)],
+        capture_output=True,
+        text=True,
+        timeout=60,
+        check=False,
+    )
     assert done.returncode == 2 and "Traceback" not in done.stderr
     assert f"companion: error: {path}: " in done.stderr and message.replace("KEY", str(key)) in done.stderr
 
@@ -165,8 +177,18 @@ def test_non_utf8_config_is_one_clear_error(tmp_path, capsys):
     assert f"{tmp_path / 'config.yaml'}: cannot read configuration: 'utf-8' codec can't decode byte 0xff" in err
 
 
-@pytest.mark.parametrize("endpoint", ["udp2:127.0.0.1:14550", "udpout:127.0.0.1", "udpout:127.0.0.1:70000",
-                                      "tcp::5760", "serial:/dev/ttyAMA0", "serial:/dev/ttyAMA0:fast", "14550"])
+@pytest.mark.parametrize(
+    "endpoint",
+    [
+        "udp2:127.0.0.1:14550",
+        "udpout:127.0.0.1",
+        "udpout:127.0.0.1:70000",
+        "tcp::5760",
+        "serial:/dev/ttyAMA0",
+        "serial:/dev/ttyAMA0:fast",
+        "14550",
+    ],
+)
 def test_bad_mavlink_endpoint_is_refused(tmp_path, capsys, endpoint):
     code, err = _check(tmp_path, capsys, f"mavlink: {{endpoint: '{endpoint}'}}\n", "--offline")
     assert code == 2 and "Traceback" not in err
@@ -184,11 +206,14 @@ def test_missing_serial_device_is_a_warning_not_an_error(tmp_path, capsys, caplo
     assert "mavlink.endpoint: serial device /dev/no-such-tty does not exist now" in caplog.text
 
 
-@pytest.mark.parametrize("content, reason", [
-    (None, "No such file or directory"),
-    (b"0011223344", "a signing key is 32 raw bytes or 64 hex digits"),
-    (bytes(16), "a signing key is 32 raw bytes or 64 hex digits"),
-])
+@pytest.mark.parametrize(
+    "content, reason",
+    [
+        (None, "No such file or directory"),
+        (b"0011223344", "a signing key is 32 raw bytes or 64 hex digits"),
+        (bytes(16), "a signing key is 32 raw bytes or 64 hex digits"),
+    ],
+)
 def test_missing_or_short_signing_key_is_refused(tmp_path, capsys, content, reason):
     key = tmp_path / "signing.key"
     if content is not None:

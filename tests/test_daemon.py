@@ -1,5 +1,6 @@
 """The asyncio daemon end to end on loopback: a synthetic paced mission (IMU + scan markers), a stand-in
 estimator that reports the truth after a compute delay, the MAVLink output and the emulated autopilot."""
+
 from __future__ import annotations
 
 import asyncio
@@ -30,8 +31,14 @@ ARC = Arc()
 
 
 def inputs(duration_s: float) -> Inputs:
-    return Inputs(measurements=lambda: _aiter(ARC.measurements(duration_s)), paced=True, finite=True,
-                  T_vehicle_imu=T_VEHICLE_IMU, truth=ARC.T_map_vehicle, origin=HOME)
+    return Inputs(
+        measurements=lambda: _aiter(ARC.measurements(duration_s)),
+        paced=True,
+        finite=True,
+        T_vehicle_imu=T_VEHICLE_IMU,
+        truth=ARC.T_map_vehicle,
+        origin=HOME,
+    )
 
 
 async def _aiter(it):
@@ -50,8 +57,7 @@ def run_daemon(duration_s, estimators, config_changes=None, gps=True, notify_add
         d = holder.get("d")
         return now_s - d.clock_offset_s if d is not None and d.clock_offset_s is not None else 0.0
 
-    rules = AutopilotRules(home=HOME, truth=ARC.gps(HOME, data_time),
-                           ekf_init_s=ekf_init_s, gps_enabled=gps)
+    rules = AutopilotRules(home=HOME, truth=ARC.gps(HOME, data_time), ekf_init_s=ekf_init_s, gps_enabled=gps)
     with AutopilotEmulator(rules) as emu:
         config.mavlink.endpoint = emu.endpoint
         config.mavlink.initial_pose.gps_settle_s = 0.0  # the emulator's heading is right from the first fix
@@ -61,8 +67,13 @@ def run_daemon(duration_s, estimators, config_changes=None, gps=True, notify_add
             config.mavlink.initial_pose.lat_deg, config.mavlink.initial_pose.lon_deg = lat, lon
             config.mavlink.initial_pose.heading_deg = 90.0
         config.daemon.status_interval_s = 1.0
-        daemon = Daemon(config, inputs(duration_s), estimator_factory=lambda name: estimators[name],
-                        notifier=SdNotify(notify_address or ""), record_output=True)
+        daemon = Daemon(
+            config,
+            inputs(duration_s),
+            estimator_factory=lambda name: estimators[name],
+            notifier=SdNotify(notify_address or ""),
+            record_output=True,
+        )
         holder["d"] = daemon
         code = asyncio.run(asyncio.wait_for(daemon.run(), duration_s + 10))
     return code, daemon, rules
@@ -100,8 +111,9 @@ def test_daemon_streams_truthful_odometry_at_a_steady_rate(tmp_path):
     assert stats["latency_input_to_write"]["median_ms"] < 20 and stats["latency_input_to_write"]["p99_ms"] < 300
     assert 30 <= stats["latency_estimate_capture_to_write"]["median_ms"] < 200  # includes 30 ms compute
     assert any("READY=1" in d for d in datagrams) and sum("WATCHDOG=1" in d for d in datagrams) >= 3
-    assert datagrams.index(next(d for d in datagrams if "READY=1" in d)) < \
-        datagrams.index(next(d for d in datagrams if "WATCHDOG=1" in d))
+    assert datagrams.index(next(d for d in datagrams if "READY=1" in d)) < datagrams.index(
+        next(d for d in datagrams if "WATCHDOG=1" in d)
+    )
     assert daemon.output.gps_error_m is not None and daemon.output.gps_error_m < 0.5
 
 
@@ -120,8 +132,12 @@ def test_slow_estimator_never_blocks_the_output():
 def test_lost_estimator_stops_output_and_fallback_resets():
     primary = TruthEstimator(ARC.T_map_vehicle, lost_from_s=2.0)
     fallback = TruthEstimator(ARC.T_map_vehicle, name="visual", jump_at_s=0.0, jump_m=5.0)  # frame 5 m off
-    code, daemon, rules = run_daemon(6.0, {"coastal-kiss": primary, "visual": fallback},
-                                     config_changes={"estimator": {"fallback": "visual"}}, gps=False)
+    code, daemon, rules = run_daemon(
+        6.0,
+        {"coastal-kiss": primary, "visual": fallback},
+        config_changes={"estimator": {"fallback": "visual"}},
+        gps=False,
+    )
     assert code == 0
     texts = [t for _, t in rules.statustexts]
     assert "CC estimator lost" in texts and texts[-1] == "CC tracking"
@@ -135,9 +151,12 @@ def test_lost_estimator_stops_output_and_fallback_resets():
 def test_recovered_primary_is_taken_back_from_the_fallback():
     primary = TruthEstimator(ARC.T_map_vehicle, lost_from_s=2.0, lost_to_s=6.5)
     fallback = TruthEstimator(ARC.T_map_vehicle, name="visual", jump_at_s=0.0, jump_m=5.0)  # frame 5 m off
-    code, daemon, rules = run_daemon(10.0, {"coastal-kiss": primary, "visual": fallback},
-                                     config_changes={"estimator": {"fallback": "visual", "recover_s": 1.0}},
-                                     gps=False)
+    code, daemon, rules = run_daemon(
+        10.0,
+        {"coastal-kiss": primary, "visual": fallback},
+        config_changes={"estimator": {"fallback": "visual", "recover_s": 1.0}},
+        gps=False,
+    )
     assert code == 0 and rules.violations == {}
     assert daemon.active == "coastal-kiss" and daemon.counters["estimator_taken_back"] == 1
     assert primary.initialized_at[0] < 1.0  # it kept running behind the fallback: never re-initialised
@@ -184,8 +203,13 @@ CHILD = textwrap.dedent("""
 
 def test_sigterm_shuts_down_within_two_seconds():
     env = {**os.environ, "PYTHONPATH": str(ROOT)}
-    proc = subprocess.Popen([sys.executable, "-c", CHILD.format(tests=str(ROOT / "tests"))], env=env,
-                            stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    proc = subprocess.Popen(
+        [sys.executable, "-c", CHILD.format(tests=str(ROOT / "tests"))],
+        env=env,
+        stdout=subprocess.PIPE,
+        stderr=subprocess.PIPE,
+        text=True,
+    )
     try:
         assert proc.stdout.readline().strip() == "started"
         time.sleep(1.5)
@@ -204,10 +228,17 @@ def test_sigterm_shuts_down_within_two_seconds():
 def test_systemd_unit_is_the_installers_output():
     unit = (ROOT / "systemd" / "coastal-companion.service").read_text()
     assert unit == render_unit(Path("/opt/coastal-companion/.venv"))
-    for line in ("Type=notify", "WatchdogSec=5", "Restart=on-failure", "SupplementaryGroups=dialout video",
-                 "NoNewPrivileges=yes", "ProtectSystem=strict", "ReadWritePaths=/var/lib/coastal-companion/recordings",
-                 "StandardOutput=journal",
-                 "ExecStart=/opt/coastal-companion/.venv/bin/companion run --config /etc/coastal-companion/config.yaml"):
+    for line in (
+        "Type=notify",
+        "WatchdogSec=5",
+        "Restart=on-failure",
+        "SupplementaryGroups=dialout video",
+        "NoNewPrivileges=yes",
+        "ProtectSystem=strict",
+        "ReadWritePaths=/var/lib/coastal-companion/recordings",
+        "StandardOutput=journal",
+        "ExecStart=/opt/coastal-companion/.venv/bin/companion run --config /etc/coastal-companion/config.yaml",
+    ):
         assert line in unit.splitlines()
 
 
@@ -261,8 +292,9 @@ def test_crashed_source_task_is_restarted():
         config = Config()
         config.mavlink.endpoint = "udpout:127.0.0.1:9"
         inp = Inputs(measurements=flaky, paced=True, finite=True, origin=HOME)
-        daemon = Daemon(config, inp, estimator_factory=lambda name: TruthEstimator(ARC.T_map_vehicle),
-                        notifier=SdNotify(""))
+        daemon = Daemon(
+            config, inp, estimator_factory=lambda name: TruthEstimator(ARC.T_map_vehicle), notifier=SdNotify("")
+        )
         return await asyncio.wait_for(daemon.run(), 20), daemon
 
     code, daemon = asyncio.run(main())
@@ -294,8 +326,9 @@ def test_replays_a_simulated_recording_through_the_output(tmp_path):
         init.source, init.lat_deg, init.lon_deg = "config", inp.origin.lat_deg, inp.origin.lon_deg
         init.heading_deg = 0.0
         estimator = _AttitudeCounting(inp.truth)
-        daemon = Daemon(config, inp, estimator_factory=lambda name: estimator, notifier=SdNotify(""),
-                        record_output=True)
+        daemon = Daemon(
+            config, inp, estimator_factory=lambda name: estimator, notifier=SdNotify(""), record_output=True
+        )
         asyncio.run(asyncio.wait_for(daemon.run(), 30))
     assert rules.violations == {} and len(rules.samples) > 20
     assert daemon.counters["ImuSample"] > 400 and daemon.counters["LidarScan"] >= 25

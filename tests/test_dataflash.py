@@ -1,5 +1,6 @@
 """The autopilot-time view of the external-nav stream (companion/sitl/dataflash.py) on synthetic logs:
 a known time-base error and a known lateral offset must come out as what they are."""
+
 from __future__ import annotations
 
 import numpy as np

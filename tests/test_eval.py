@@ -1,4 +1,5 @@
 """Trajectory I/O and ATE/RPE metrics against known offsets; the `companion eval` CLI."""
+
 from __future__ import annotations
 
 import json
@@ -16,8 +17,17 @@ from companion.frames import GeodeticOrigin, T_from_xyz_rpy, make_T, rot_from_rp
 
 def mission(t_s: np.ndarray) -> Trajectory:
     """A boat running along a wavy shoreline at 2 m/s, yawing with the shore, rolling in waves."""
-    poses = [T_from_xyz_rpy(2.0 * t, 30.0 * np.sin(t / 10.0), 0.2 * np.sin(t), 0.05 * np.sin(1.3 * t),
-                            0.03 * np.cos(0.7 * t), np.arctan(3.0 * np.cos(t / 10.0))) for t in t_s]
+    poses = [
+        T_from_xyz_rpy(
+            2.0 * t,
+            30.0 * np.sin(t / 10.0),
+            0.2 * np.sin(t),
+            0.05 * np.sin(1.3 * t),
+            0.03 * np.cos(0.7 * t),
+            np.arctan(3.0 * np.cos(t / 10.0)),
+        )
+        for t in t_s
+    ]
     return Trajectory(t_s, poses)
 
 
@@ -26,8 +36,9 @@ def ref() -> Trajectory:
     return mission(np.arange(0.0, 60.0, 0.1))
 
 
-def shifted(traj: Trajectory, dx_world=(0.0, 0.0, 0.0), R_body=np.eye(3)) -> Trajectory:
+def shifted(traj: Trajectory, dx_world=(0.0, 0.0, 0.0), R_body=None) -> Trajectory:
     """Translate every pose in the world frame and rotate it in its body frame."""
+    R_body = np.eye(3) if R_body is None else R_body
     T = traj.T.copy()
     T[:, :3, 3] += dx_world
     T = T @ make_T(R_body, np.zeros(3))
@@ -114,15 +125,17 @@ def test_tum_round_trip(tmp_path, ref):
 
 def test_tum_reader_tolerates_bad_lines(tmp_path, caplog):
     path = tmp_path / "bad.tum"
-    path.write_text("# comment\n"
-                    "0.0 1 2 3 0 0 0 1\n"
-                    "0.1 1 2 nan 0 0 0 1\n"        # non-finite
-                    "0.2 1 2 3 0 0 0\n"            # truncated
-                    "0.3 1 2 3 0 0 0 0\n"          # zero quaternion
-                    "garbage\n"
-                    "0.4 4 5 6 0 0 0.7071068 0.7071068\n"
-                    "0.35 1 2 3 0 0 0 1\n"        # backwards in time: sorted in
-                    "0.4 7 8 9 0 0 0 1\n")        # a repeated timestamp: the first pose is kept
+    path.write_text(
+        "# comment\n"
+        "0.0 1 2 3 0 0 0 1\n"
+        "0.1 1 2 nan 0 0 0 1\n"  # non-finite
+        "0.2 1 2 3 0 0 0\n"  # truncated
+        "0.3 1 2 3 0 0 0 0\n"  # zero quaternion
+        "garbage\n"
+        "0.4 4 5 6 0 0 0.7071068 0.7071068\n"
+        "0.35 1 2 3 0 0 0 1\n"  # backwards in time: sorted in
+        "0.4 7 8 9 0 0 0 1\n"
+    )  # a repeated timestamp: the first pose is kept
     traj = read_tum(path)
     np.testing.assert_allclose(traj.t_s, [0.0, 0.35, 0.4])
     np.testing.assert_allclose(traj.T[2, :3, :3], rot_from_rpy(0.0, 0.0, np.pi / 2), atol=1e-6)
@@ -135,12 +148,25 @@ def test_cli_writes_results_and_plots(tmp_path, ref, capsys):
 
     write_tum(tmp_path / "ref.tum", ref)
     write_tum(tmp_path / "est.tum", shifted(ref, (0.6, 0.8, 0.1)))
-    cmap = CoastlineMap.from_polygons(shapely.box(-50, 40, 200, 300), (-100, -100, 200, 100), 1.0,
-                                      GeodeticOrigin(21.5975, -158.104))
+    cmap = CoastlineMap.from_polygons(
+        shapely.box(-50, 40, 200, 300), (-100, -100, 200, 100), 1.0, GeodeticOrigin(21.5975, -158.104)
+    )
     cmap.to_geotiff(tmp_path / "map.tif")
     out = tmp_path / "eval"
-    rc = main(["eval", str(tmp_path / "est.tum"), "--ref", str(tmp_path / "ref.tum"),
-               "--map", str(tmp_path / "map.tif"), "--out", str(out), "--label", "shifted"])
+    rc = main(
+        [
+            "eval",
+            str(tmp_path / "est.tum"),
+            "--ref",
+            str(tmp_path / "ref.tum"),
+            "--map",
+            str(tmp_path / "map.tif"),
+            "--out",
+            str(out),
+            "--label",
+            "shifted",
+        ]
+    )
     assert rc == 0
     results = json.loads((out / "results.json").read_text())
     assert results["label"] == "shifted" and results["T_xy_m"] == pytest.approx(1.0, abs=1e-5)
@@ -154,11 +180,23 @@ def test_cli_writes_results_and_plots(tmp_path, ref, capsys):
 def test_cli_reports_unreadable_input(tmp_path):
     from companion.cli import main
 
-    assert main(["eval", str(tmp_path / "missing.tum"), "--ref", str(tmp_path / "missing.tum"),
-                 "--out", str(tmp_path / "eval")]) == 2
+    assert (
+        main(
+            [
+                "eval",
+                str(tmp_path / "missing.tum"),
+                "--ref",
+                str(tmp_path / "missing.tum"),
+                "--out",
+                str(tmp_path / "eval"),
+            ]
+        )
+        == 2
+    )
 
 
 # ----- `companion eval` refuses what it cannot evaluate, sorts what it can (issue 19, findings 4, 5) ---
+
 
 def _eval(tmp_path, capsys, est: Trajectory | str, ref: Trajectory) -> tuple[int, str, dict | None]:
     """`companion eval` of est (a trajectory, or a TUM file's text) against ref: (code, stderr, results)."""

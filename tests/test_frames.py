@@ -1,4 +1,5 @@
 """Property and known-value tests for companion.frames (conventions, SE(3), geodesy)."""
+
 from __future__ import annotations
 
 import numpy as np
@@ -19,7 +20,8 @@ lon = st.floats(-180.0, 180.0)
 origins = st.builds(F.GeodeticOrigin, lat, lon, st.floats(-100.0, 3000.0))
 # ENU offsets within 50 km horizontally of the origin, +-1 km vertically.
 enu_offsets = st.tuples(st.floats(0.0, 50e3), angle, st.floats(-1e3, 1e3)).map(
-    lambda r: np.array([r[0] * np.cos(r[1]), r[0] * np.sin(r[1]), r[2]]))
+    lambda r: np.array([r[0] * np.cos(r[1]), r[0] * np.sin(r[1]), r[2]])
+)
 MM = 1e-3
 
 
@@ -107,8 +109,11 @@ def test_se2_of_level_pose(r, t):
     x, y, yaw2 = F.se2_from_T(T)
     assert (x, y) == (t[0], t[1])
     assert abs(F.wrap_angle_rad(yaw2 - yaw)) < 1e-9
-    np.testing.assert_allclose(F.transform_points(F.T2_from_se2(x, y, yaw), [[1.0, 0.0]]),
-                               F.transform_points(T, [[1.0, 0.0, 0.0]])[:, :2], atol=1e-9)
+    np.testing.assert_allclose(
+        F.transform_points(F.T2_from_se2(x, y, yaw), [[1.0, 0.0]]),
+        F.transform_points(T, [[1.0, 0.0, 0.0]])[:, :2],
+        atol=1e-9,
+    )
 
 
 @given(rpy)
@@ -131,8 +136,9 @@ def test_vehicle_attitude_from_a_mounted_imus_own_euler_angles(r_vehicle, r_moun
     R_ned_imu = F.R_NED_ENU @ R_enu_vehicle @ R_vehicle_imu
     euler = F.rpy_from_rot(R_ned_imu)
     np.testing.assert_allclose(F.R_enu_vehicle_from_imu_euler(*euler, R_vehicle_imu), R_enu_vehicle, atol=1e-9)
-    np.testing.assert_allclose(F.R_enu_vehicle_from_imu_euler(*euler, F.R_FLU_FRD),
-                               F.R_enu_flu_from_R_ned_frd(R_ned_imu), atol=1e-9)
+    np.testing.assert_allclose(
+        F.R_enu_vehicle_from_imu_euler(*euler, F.R_FLU_FRD), F.R_enu_flu_from_R_ned_frd(R_ned_imu), atol=1e-9
+    )
 
 
 @given(rpy)
@@ -159,6 +165,7 @@ def test_boat_heading_north_east():
 
 # ----- geodesy ---------------------------------------------------------------------------------
 
+
 @settings(max_examples=60, deadline=None)
 @given(origins, enu_offsets)
 def test_enu_geodetic_round_trip_mm(origin, p_enu):
@@ -174,8 +181,9 @@ def test_enu_geodetic_round_trip_mm(origin, p_enu):
 @given(origins)
 def test_origin_maps_to_zero(origin):
     frame = F.LocalFrame(origin)
-    np.testing.assert_allclose(frame.geodetic_to_enu(origin.lat_deg, origin.lon_deg, origin.alt_m),
-                               [0.0, 0.0, 0.0], atol=MM)
+    np.testing.assert_allclose(
+        frame.geodetic_to_enu(origin.lat_deg, origin.lon_deg, origin.alt_m), [0.0, 0.0, 0.0], atol=MM
+    )
 
 
 def test_origin_with_numpy_scalars():
@@ -200,7 +208,7 @@ def test_known_distances_at_north_shore():
     # the parallel curves north of the tangent plane's east axis: d^2 tan(lat) / (2N) = 3.3 cm
     assert east[1] == pytest.approx(east[0] ** 2 * np.tan(np.radians(21.6)) / (2 * 6381034.0), abs=MM)
     # and the surface drops below the tangent plane: u ~ -d^2 / (2R)
-    assert east[2] == pytest.approx(-east[0] ** 2 / (2 * 6.38e6), rel=0.01)
+    assert east[2] == pytest.approx(-(east[0] ** 2) / (2 * 6.38e6), rel=0.01)
     np.testing.assert_allclose(frame.geodetic_to_ned(21.61, -158.1, 0.0), F.enu_to_ned(north))
 
 
@@ -220,5 +228,7 @@ def test_ardupilot_flat_earth_frame():
     exact = F.LocalFrame(o).geodetic_to_ned(21.64, -158.06, 0.0)[:2]
     ap = F.ardupilot_ne_m(21.64, -158.06, o)
     assert 0.003 < abs(ap[0] / exact[0] - 1) < 0.006 and abs(ap[1] / exact[1] - 1) < 0.001
-    np.testing.assert_allclose(F.ardupilot_ne_m(0.0, 179.99, F.GeodeticOrigin(0.0, -179.99)), [0.0, -0.02 * 1.1131884502145034e5])
+    np.testing.assert_allclose(
+        F.ardupilot_ne_m(0.0, 179.99, F.GeodeticOrigin(0.0, -179.99)), [0.0, -0.02 * 1.1131884502145034e5]
+    )
     np.testing.assert_allclose(F.ardupilot_ned_m(21.6, -158.1, 3.0, o), [0.0, 0.0, -3.0], atol=1e-12)

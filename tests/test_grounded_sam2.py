@@ -1,6 +1,7 @@
 """Grounded-SAM 2 backend on tiny randomly initialised models (saved with save_pretrained and loaded
 through the real loading code): loading, prompting, tracking schedule and label semantics. Accuracy
 is not tested here (random weights); the real checkpoints run through bench/bench_vision.py."""
+
 from __future__ import annotations
 
 import contextlib
@@ -43,41 +44,89 @@ def model_dirs(tmp_path_factory):
     vocab_file.write_text("\n".join(VOCAB) + "\n")
     tokenizer = transformers.BertTokenizerFast(str(vocab_file))  # 4.x: vocab_file, 5.x: vocab path
     detector_config = transformers.GroundingDinoConfig(
-        backbone_config=dict(model_type="swin", embed_dim=16, depths=[1, 1, 1, 1], num_heads=[1, 1, 2, 2],
-                             window_size=4, image_size=64, out_features=["stage2", "stage3", "stage4"]),
-        text_config=dict(model_type="bert", vocab_size=len(VOCAB), hidden_size=32, num_hidden_layers=1,
-                         num_attention_heads=2, intermediate_size=64, max_position_embeddings=64),
-        num_queries=20, encoder_layers=1, decoder_layers=2, encoder_ffn_dim=64, decoder_ffn_dim=64,
-        encoder_attention_heads=2, decoder_attention_heads=2, d_model=32, encoder_n_points=2,
-        decoder_n_points=2, max_text_len=16)
+        backbone_config=dict(
+            model_type="swin",
+            embed_dim=16,
+            depths=[1, 1, 1, 1],
+            num_heads=[1, 1, 2, 2],
+            window_size=4,
+            image_size=64,
+            out_features=["stage2", "stage3", "stage4"],
+        ),
+        text_config=dict(
+            model_type="bert",
+            vocab_size=len(VOCAB),
+            hidden_size=32,
+            num_hidden_layers=1,
+            num_attention_heads=2,
+            intermediate_size=64,
+            max_position_embeddings=64,
+        ),
+        num_queries=20,
+        encoder_layers=1,
+        decoder_layers=2,
+        encoder_ffn_dim=64,
+        decoder_ffn_dim=64,
+        encoder_attention_heads=2,
+        decoder_attention_heads=2,
+        d_model=32,
+        encoder_n_points=2,
+        decoder_n_points=2,
+        max_text_len=16,
+    )
     transformers.GroundingDinoForObjectDetection(detector_config).save_pretrained(root / "gdino")
     transformers.GroundingDinoProcessor(
         image_processor=transformers.GroundingDinoImageProcessor(size={"shortest_edge": 64, "longest_edge": 96}),
-        tokenizer=tokenizer).save_pretrained(root / "gdino")
+        tokenizer=tokenizer,
+    ).save_pretrained(root / "gdino")
     hidden = 128  # >= 2 x the 64-channel memory (transformers' pointer split needs hidden > mem_dim)
     tracker_config = transformers.Sam2VideoConfig(
         vision_config=dict(
             model_type="sam2_vision_model",
-            backbone_config=dict(model_type="sam2_hiera_det_model", hidden_size=16, image_size=[128, 128],
-                                 blocks_per_stage=[1, 1, 2, 1], embed_dim_per_stage=[16, 32, 64, 128],
-                                 num_attention_heads_per_stage=[1, 1, 2, 2], window_size_per_stage=[4, 4, 4, 4],
-                                 global_attention_blocks=[3], window_positional_embedding_background_size=[2, 2]),
-            backbone_channel_list=[128, 64, 32, 16], backbone_feature_sizes=[[32, 32], [16, 16], [8, 8]],
-            fpn_hidden_size=hidden),
+            backbone_config=dict(
+                model_type="sam2_hiera_det_model",
+                hidden_size=16,
+                image_size=[128, 128],
+                blocks_per_stage=[1, 1, 2, 1],
+                embed_dim_per_stage=[16, 32, 64, 128],
+                num_attention_heads_per_stage=[1, 1, 2, 2],
+                window_size_per_stage=[4, 4, 4, 4],
+                global_attention_blocks=[3],
+                window_positional_embedding_background_size=[2, 2],
+            ),
+            backbone_channel_list=[128, 64, 32, 16],
+            backbone_feature_sizes=[[32, 32], [16, 16], [8, 8]],
+            fpn_hidden_size=hidden,
+        ),
         prompt_encoder_config=dict(hidden_size=hidden, image_size=128, patch_size=16, mask_input_channels=4),
         mask_decoder_config=dict(hidden_size=hidden, mlp_dim=64, num_attention_heads=2, iou_head_hidden_dim=32),
-        image_size=128, num_maskmem=3, memory_attention_hidden_size=hidden, memory_attention_num_layers=1,
-        memory_attention_feed_forward_hidden_size=64, memory_attention_rope_feat_sizes=[8, 8],
-        memory_encoder_hidden_size=hidden, memory_encoder_output_channels=64, mask_downsampler_embed_dim=hidden,
-        memory_fuser_embed_dim=hidden, memory_fuser_intermediate_dim=64, memory_fuser_num_layers=1,
-        max_object_pointers_in_encoder=4)
+        image_size=128,
+        num_maskmem=3,
+        memory_attention_hidden_size=hidden,
+        memory_attention_num_layers=1,
+        memory_attention_feed_forward_hidden_size=64,
+        memory_attention_rope_feat_sizes=[8, 8],
+        memory_encoder_hidden_size=hidden,
+        memory_encoder_output_channels=64,
+        mask_downsampler_embed_dim=hidden,
+        memory_fuser_embed_dim=hidden,
+        memory_fuser_intermediate_dim=64,
+        memory_fuser_num_layers=1,
+        max_object_pointers_in_encoder=4,
+    )
     transformers.Sam2VideoModel(tracker_config).save_pretrained(root / "sam2")
     return root / "gdino", root / "sam2"
 
 
 def make(model_dirs, **overrides):
-    config = GroundedSam2Config(grounding_dino_dir=model_dirs[0], sam2_dir=model_dirs[1], device="cpu",
-                                box_threshold=0.0, text_threshold=0.0, **overrides)
+    config = GroundedSam2Config(
+        grounding_dino_dir=model_dirs[0],
+        sam2_dir=model_dirs[1],
+        device="cpu",
+        box_threshold=0.0,
+        text_threshold=0.0,
+        **overrides,
+    )
     return get_segmenter(SegmenterConfig(backend="grounded-sam2", strip_max_px=3, grounded_sam2=config))
 
 
@@ -157,8 +206,6 @@ def test_lost_mask_triggers_reinitialisation(loaded):
     seg.reset()
     seg.segment(frames(1)[0])
     assert seg.counters["detector_runs"] == 4  # a reset starts with a detection
-
-
 
 
 @contextlib.contextmanager

@@ -1,5 +1,6 @@
 """Regression test for the gtsam 4.3.0 wheel trap (../shared/repro/gtsam_imu_chain.py, kept here so a
 user's clone has it): iSAM2 over a well-posed IMU chain must never report an indeterminant system."""
+
 import gtsam
 import numpy as np
 import pytest
@@ -65,8 +66,12 @@ def test_final_estimate_matches_constant_velocity_truth():
     graph, values = gtsam.NonlinearFactorGraph(), gtsam.Values()
     graph.add(gtsam.PriorFactorPose3(X(0), gtsam.Pose3(), gtsam.noiseModel.Isotropic.Sigma(6, 0.01)))
     graph.add(gtsam.PriorFactorVector(V(0), np.array([2.0, 0, 0]), gtsam.noiseModel.Isotropic.Sigma(3, 0.01)))
-    graph.add(gtsam.PriorFactorConstantBias(B(0), gtsam.imuBias.ConstantBias(), gtsam.noiseModel.Isotropic.Sigma(6, 0.01)))
-    values.insert(X(0), gtsam.Pose3()); values.insert(V(0), np.array([2.0, 0, 0])); values.insert(B(0), gtsam.imuBias.ConstantBias())
+    graph.add(
+        gtsam.PriorFactorConstantBias(B(0), gtsam.imuBias.ConstantBias(), gtsam.noiseModel.Isotropic.Sigma(6, 0.01))
+    )
+    values.insert(X(0), gtsam.Pose3())
+    values.insert(V(0), np.array([2.0, 0, 0]))
+    values.insert(B(0), gtsam.imuBias.ConstantBias())
     pim = gtsam.PreintegratedImuMeasurements(params, gtsam.imuBias.ConstantBias())
     for _ in range(200):
         pim.integrateMeasurement(np.array([0.0, 0.0, 9.81]), np.zeros(3), 0.005)

@@ -1,6 +1,7 @@
 """Bad inputs to `companion replay` and `companion map show` give one clear error line and exit 2,
 never a traceback or a run on less than was asked for (issue 19, findings 4 and 5). Every input is
 made here: a 2 s simulated recording (real pcap, sbgECom stream, truth, map), then damaged."""
+
 from __future__ import annotations
 
 import shutil
@@ -38,8 +39,16 @@ def write_bad_map(path, kind: str) -> None:
     if kind == "garbage":
         path.write_bytes(b"II*\x00 this is not a tiff")
     elif kind == TIFF_NO_CRS:
-        with rasterio.open(path, "w", driver="GTiff", height=8, width=8, count=1, dtype="uint8",
-                           transform=Affine(1.0, 0.0, 0.0, 0.0, -1.0, 8.0)) as dst:
+        with rasterio.open(
+            path,
+            "w",
+            driver="GTiff",
+            height=8,
+            width=8,
+            count=1,
+            dtype="uint8",
+            transform=Affine(1.0, 0.0, 0.0, 0.0, -1.0, 8.0),
+        ) as dst:
             dst.write(np.ones((1, 8, 8), np.uint8))
 
 
@@ -51,7 +60,7 @@ def replay(capsys, recording, *options: str) -> tuple[int, str]:
 
 def assert_one_error_line(code: int, err: str, *fragments: str) -> None:
     assert code == 2 and "Traceback" not in err
-    line, = [line for line in err.splitlines() if line.startswith("companion: error: ")]
+    (line,) = [line for line in err.splitlines() if line.startswith("companion: error: ")]
     for fragment in fragments:
         assert fragment in line
 
@@ -59,8 +68,12 @@ def assert_one_error_line(code: int, err: str, *fragments: str) -> None:
 def test_replay_without_truth_says_it_needs_the_first_truth_pose(recording, capsys):
     (recording / "truth.tum").unlink()
     code, err = replay(capsys, recording, "--estimator", "kiss-icp")
-    assert_one_error_line(code, err, f"{recording / 'truth.tum'}: no truth trajectory",
-                          "replay initialises the estimator from the first truth pose")
+    assert_one_error_line(
+        code,
+        err,
+        f"{recording / 'truth.tum'}: no truth trajectory",
+        "replay initialises the estimator from the first truth pose",
+    )
     assert not (recording / "est.tum").exists()
 
 
@@ -70,19 +83,28 @@ def test_replay_with_a_garbage_truth_file_names_it(recording, capsys):
     assert_one_error_line(code, err, f"{recording / 'truth.tum'}: no valid poses")
 
 
-@pytest.mark.parametrize("kind, reason", [("missing", "no such map file"), ("garbage", "not a readable GeoTIFF"),
-                                          (TIFF_NO_CRS, "the raster has no CRS (not georeferenced)")])
+@pytest.mark.parametrize(
+    "kind, reason",
+    [
+        ("missing", "no such map file"),
+        ("garbage", "not a readable GeoTIFF"),
+        (TIFF_NO_CRS, "the raster has no CRS (not georeferenced)"),
+    ],
+)
 def test_replay_with_a_bad_map_names_the_map_and_why(recording, capsys, kind, reason):
     write_bad_map(recording / "map.tif", kind)
     code, err = replay(capsys, recording)
     assert_one_error_line(code, err, f"{recording / 'map.tif'}: {reason}", "the coastline map of the recording")
 
 
-@pytest.mark.parametrize("keys, value, fragment", [
-    (("origin", "lat_deg"), 123.0, "origin.lat_deg: Input should be less than or equal to 90"),
-    (("streams", "lidar", "format"), "mp3", "streams.lidar.format: Input should be 'pcap' or 'osf'"),
-    (("map",), None, "map: Field required"),
-])
+@pytest.mark.parametrize(
+    "keys, value, fragment",
+    [
+        (("origin", "lat_deg"), 123.0, "origin.lat_deg: Input should be less than or equal to 90"),
+        (("streams", "lidar", "format"), "mp3", "streams.lidar.format: Input should be 'pcap' or 'osf'"),
+        (("map",), None, "map: Field required"),
+    ],
+)
 def test_replay_with_an_invalid_recording_yaml_names_the_file_and_key(recording, capsys, keys, value, fragment):
     path = recording / "recording.yaml"
     meta = yaml.safe_load(path.read_text())
@@ -96,11 +118,14 @@ def test_replay_with_an_invalid_recording_yaml_names_the_file_and_key(recording,
     assert_one_error_line(code, err, f"{path}: invalid recording metadata: {fragment}")
 
 
-@pytest.mark.parametrize("content, fragment", [
-    (b"origin: {lat_deg: [", "expected the node content"),
-    (b"- a\n- list\n", "<top level>: Input should be a valid dictionary"),
-    (b"origin: \xff\n", "'utf-8' codec can't decode byte 0xff"),
-])
+@pytest.mark.parametrize(
+    "content, fragment",
+    [
+        (b"origin: {lat_deg: [", "expected the node content"),
+        (b"- a\n- list\n", "<top level>: Input should be a valid dictionary"),
+        (b"origin: \xff\n", "'utf-8' codec can't decode byte 0xff"),
+    ],
+)
 def test_replay_with_an_unparsable_recording_yaml_names_the_file(recording, capsys, content, fragment):
     path = recording / "recording.yaml"
     path.write_bytes(content)
@@ -117,8 +142,9 @@ def test_replay_of_a_directory_without_recording_yaml(tmp_path, capsys):
 def test_replay_imu_refuses_an_empty_or_garbage_imu_stream(recording, capsys, content):
     (recording / "imu.sbg").write_bytes(content)
     code, err = replay(capsys, recording, "--imu")
-    assert_one_error_line(code, err, f"{recording / 'imu.sbg'}: 0 usable IMU samples",
-                          "replay without --imu for LiDAR only")
+    assert_one_error_line(
+        code, err, f"{recording / 'imu.sbg'}: 0 usable IMU samples", "replay without --imu for LiDAR only"
+    )
     assert not (recording / "est.tum").exists()
 
 
@@ -139,8 +165,14 @@ def test_replay_runs_on_the_undamaged_recording(recording, capsys):
     assert 15 <= len(poses) <= 21
 
 
-@pytest.mark.parametrize("kind, reason", [("missing", "no such map file"), ("garbage", "not a readable GeoTIFF"),
-                                          (TIFF_NO_CRS, "the raster has no CRS (not georeferenced)")])
+@pytest.mark.parametrize(
+    "kind, reason",
+    [
+        ("missing", "no such map file"),
+        ("garbage", "not a readable GeoTIFF"),
+        (TIFF_NO_CRS, "the raster has no CRS (not georeferenced)"),
+    ],
+)
 def test_map_show_on_a_bad_map_names_it(tmp_path, capsys, kind, reason):
     path = tmp_path / "map.tif"
     write_bad_map(path, kind)
@@ -152,11 +184,24 @@ def test_map_show_on_a_bad_map_names_it(tmp_path, capsys, kind, reason):
 def test_map_show_on_a_bad_trajectory_names_it(simulated, tmp_path, capsys):
     track = tmp_path / "track.tum"
     track.write_text("# header only\n")
-    code = main(["map", "show", str(simulated / "map.tif"), "--out", str(tmp_path / "map.png"),
-                 "--trajectory", str(track)])
+    code = main(
+        ["map", "show", str(simulated / "map.tif"), "--out", str(tmp_path / "map.png"), "--trajectory", str(track)]
+    )
     assert_one_error_line(code, capsys.readouterr().err, f"{track}: no poses")
-    assert main(["map", "show", str(simulated / "map.tif"), "--out", str(tmp_path / "map.png"),
-                 "--trajectory", str(simulated / "truth.tum")]) == 0
+    assert (
+        main(
+            [
+                "map",
+                "show",
+                str(simulated / "map.tif"),
+                "--out",
+                str(tmp_path / "map.png"),
+                "--trajectory",
+                str(simulated / "truth.tum"),
+            ]
+        )
+        == 0
+    )
     assert (tmp_path / "map.png").read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
 
 

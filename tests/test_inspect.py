@@ -1,4 +1,5 @@
 """`companion inspect` on real captures, a damaged pcap, a generated recording and an sbgECom file."""
+
 from __future__ import annotations
 
 import json
@@ -58,8 +59,10 @@ def _write_recording(directory, with_imu, truth="truth.tum"):
     video.release()
     t = 5.0 + np.arange(50) * 0.02
     np.savetxt(directory / "truth.tum", np.column_stack([t, np.zeros((50, 6)), np.ones(50)]))
-    streams = {"lidar": {"file": "lidar.pcap", "metadata": "lidar.json", "format": "pcap"},
-               "cameras": [{"name": "cam0", "file": "cam0.mp4", "camchain": "camchain.yaml"}]}
+    streams = {
+        "lidar": {"file": "lidar.pcap", "metadata": "lidar.json", "format": "pcap"},
+        "cameras": [{"name": "cam0", "file": "cam0.mp4", "camchain": "camchain.yaml"}],
+    }
     if with_imu:
         streams["imu"] = {"file": "imu.sbg", "format": "sbgecom"}
     (directory / "recording.yaml").write_text(yaml.safe_dump({"version": 1, "streams": streams, "truth": truth}))

@@ -1,5 +1,6 @@
 """Layering that reads from the file tree: drivers/ sits below the estimators and the simulator, and
 the segmenter interface does not import its own backends."""
+
 import ast
 import pathlib
 import subprocess
@@ -49,9 +50,11 @@ def test_segment_base_imports_none_of_its_backends():
 
 
 def test_importing_the_segmenter_interface_loads_no_backend():
-    code = ("import sys, companion.vision.segment.base, companion.vision.segment as s; "
-            "assert callable(s.get_segmenter); "
-            "print(sorted(m for m in sys.modules if m.startswith('companion.vision.segment.')))")
+    code = (
+        "import sys, companion.vision.segment.base, companion.vision.segment as s; "
+        "assert callable(s.get_segmenter); "
+        "print(sorted(m for m in sys.modules if m.startswith('companion.vision.segment.')))"
+    )
     out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=120, cwd=ROOT)
     assert out.returncode == 0, out.stderr
     loaded = ast.literal_eval(out.stdout.strip())
@@ -59,8 +62,13 @@ def test_importing_the_segmenter_interface_loads_no_backend():
 
 
 def _recording(tmp_path, map_path: str) -> Recording:
-    meta = RecordingMeta(origin={"lat_deg": 21.5975, "lon_deg": -158.104}, seed=1, duration_s=10.0,
-                         t0_s=0.0, map={"path": map_path, "resolution_m": 1.0})
+    meta = RecordingMeta(
+        origin={"lat_deg": 21.5975, "lon_deg": -158.104},
+        seed=1,
+        duration_s=10.0,
+        t0_s=0.0,
+        map={"path": map_path, "resolution_m": 1.0},
+    )
     return Recording(tmp_path, meta)
 
 

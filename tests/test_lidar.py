@@ -1,5 +1,6 @@
 """Coastal-KISS stages on synthetic scans (tests/lidar_scenes.py), and a short replay on a simulator
 recording where the simulator is available."""
+
 from __future__ import annotations
 
 import dataclasses
@@ -104,7 +105,8 @@ def _register(walls, x_m, y_m, yaw_rad):
     returns = water.returns_mask(scan)
     plane = water.estimate(scan, returns=returns)
     shore = SatelliteView(SatelliteViewConfig(), T_VEHICLE_LIDAR).shoreline_level_m(
-        scan.xyz_lidar_m[returns], plane.roll_rad, plane.pitch_rad, plane.height_m)
+        scan.xyz_lidar_m[returns], plane.roll_rad, plane.pitch_rad, plane.height_m
+    )
     matcher = CoastlineMatcher(ShoreRegistrationConfig(), raster_coastline_points(walls))
     return shore, matcher.register(shore, np.zeros(3))
 
@@ -122,13 +124,16 @@ def test_first_hits_keep_the_near_shore_between_its_cell_centres():
     view = SatelliteView(SatelliteViewConfig(), T_VEHICLE_LIDAR)
     grid = np.zeros((2 * view._half_cells + 1,) * 2, np.uint8)
     h = view._half_cells
-    grid[h + 20:h + 61, h - 40:h + 41] = 1  # rows = +x, cols = +y
+    grid[h + 20 : h + 61, h - 40 : h + 41] = 1  # rows = +x, cols = +y
     hits = view.first_hits_m(view.contour_cells(grid))
     assert np.all(hits[:, 0] == 20.0)  # the front face only
     assert len(hits) == 81  # every front cell, once
 
 
-def _shore_ahead(ground_z, x_m=np.arange(5.0, 80.0, 1.5), seed: int = 3) -> np.ndarray:
+SHORE_X_M = np.arange(5.0, 80.0, 1.5)
+
+
+def _shore_ahead(ground_z, x_m=SHORE_X_M, seed: int = 3) -> np.ndarray:
     """Level-frame returns (N,3) of ground z = ground_z(x) ahead, 40 m wide, beams 1.5 m apart in x."""
     rng = np.random.default_rng(seed)
     x, y = np.meshgrid(x_m, np.arange(-20.0, 20.0, 0.25))
@@ -179,7 +184,9 @@ def test_registration_covariance_does_not_shrink_with_the_ray_count():
     shore, _ = _register(CURVED, 3.0, 2.0, np.radians(3.0))
     assert len(shore) > 100
     for independent, ratio in ((5, (0.8, 1.25)), (1_000_000, (1.6, 2.5))):
-        matcher = CoastlineMatcher(ShoreRegistrationConfig(independent_points=independent), raster_coastline_points(CURVED))
+        matcher = CoastlineMatcher(
+            ShoreRegistrationConfig(independent_points=independent), raster_coastline_points(CURVED)
+        )
         every, other = (matcher.register(pts, np.zeros(3)) for pts in (shore, shore[::2]))
         got = np.trace(other.cov_3x3[:2, :2]) / np.trace(every.cov_3x3[:2, :2])
         assert ratio[0] < got < ratio[1], (independent, got)
@@ -249,8 +256,9 @@ def test_odometry_deskew_moves_each_column_by_its_age_after_a_skipped_scan():
     column_t_s = 20.0 + 0.1 * np.arange(W) / W  # sweep ends at 20.0875
     xyz = np.zeros((2, W, 3), dtype=np.float32)
     xyz[:, :, 1] = 30.0  # a wall 30 m to the left
-    scan = LidarScan(t_s=20.0, t_source_ns=0, range_m=np.full((2, W), 30.0, np.float32), xyz_lidar_m=xyz,
-                     column_t_s=column_t_s)
+    scan = LidarScan(
+        t_s=20.0, t_source_ns=0, range_m=np.full((2, W), 30.0, np.float32), xyz_lidar_m=xyz, column_t_s=column_t_s
+    )
     points = odometry.points(scan, delta_span_s=0.2).reshape(2, W // 2, 3)
     tau_s = column_t_s[-1] - column_t_s[::2]
     np.testing.assert_allclose(points[0, :, 0], -1.8 * tau_s, atol=1e-6)  # 1.8 m/s forward
@@ -317,8 +325,9 @@ def test_registrations_without_water_planes_hold_the_boat_level():
         if k == 1:  # the one wrong plane
             sm.add_water(np.array([0.0, np.radians(1.2), 0.4]), np.diag([1e-6, 1e-6, 1e-4]))
         if k % 10 == 0:
-            reg = Registration(np.array([float(k), 0.0, 0.0]), np.diag([0.01, 0.01, 1e-4]), 1.0, 0.1, 100,
-                               np.ones(3), False, True)
+            reg = Registration(
+                np.array([float(k), 0.0, 0.0]), np.diag([0.01, 0.01, 1e-4]), 1.0, 0.1, 100, np.ones(3), False, True
+            )
             sm.add_pose(*est._pose_measurement(reg, None))
         sm.update()
     T = sm.latest_pose().matrix()
@@ -435,16 +444,21 @@ def test_replay_cli_writes_trajectory_and_timing_log(short_recording, tmp_path):
     parser = argparse.ArgumentParser()
     replay.add_arguments(parser)
     out = tmp_path / "est.tum"
-    args = parser.parse_args([str(short_recording), "--estimator", "water-plane", "--out", str(out),
-                              "--duration", "1.0", "--no-progress"])
+    args = parser.parse_args(
+        [str(short_recording), "--estimator", "water-plane", "--out", str(out), "--duration", "1.0", "--no-progress"]
+    )
     assert replay.run(args) == 0
     est = read_tum(out)
     timing = (tmp_path / "est.timing.csv").read_text().splitlines()
     assert len(est) >= 9 and len(timing) == len(est) + 1
     assert "water_plane_ms" in timing[0] and "odometry_ms" in timing[0]
     assert json.loads((tmp_path / "est.summary.json").read_text())["stats"]["imu"] == 0  # LiDAR only
-    assert replay.run(parser.parse_args([str(short_recording), "--out", str(out), "--duration", "1.0",
-                                         "--no-progress", "--imu"])) == 0
+    assert (
+        replay.run(
+            parser.parse_args([str(short_recording), "--out", str(out), "--duration", "1.0", "--no-progress", "--imu"])
+        )
+        == 0
+    )
     stats = json.loads((tmp_path / "est.summary.json").read_text())["stats"]
     assert stats["imu"] >= 190 and stats["attitude"] >= 45  # the EKF's attitude arrives ...
     assert stats["levelled_by_imu"] == 0 and stats["registrations"] >= 1  # ... but levels only when enabled
@@ -537,7 +551,7 @@ def test_dense_scans_reach_kiss_icp_thinned_to_the_point_budget():
     def scan(rows: int) -> LidarScan:
         rng = np.zeros((128, 1024), np.float32)
         rng[:rows] = 30.0
-        rng[rows:rows + 10] = 3.0  # inside min_range_m: not counted
+        rng[rows : rows + 10] = 3.0  # inside min_range_m: not counted
         xyz = np.zeros((128, 1024, 3), np.float32)
         xyz[..., 0] = np.arange(128)[:, None]  # beam index, to see which beams are kept
         xyz[..., 1] = np.arange(1024)[None, :]  # column index

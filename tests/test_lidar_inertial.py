@@ -1,4 +1,5 @@
 """ImuHistory and the gyro-predicted KISS-ICP rotation; the IMU attitude as the satellite view's vertical reference."""
+
 import numpy as np
 import pytest
 from scipy.spatial.transform import Rotation
@@ -13,7 +14,9 @@ from companion.types import AttitudeSample, ImuSample
 
 
 def _imu(t_s: float, gyro_frd_radps, accel_frd_mps2=(0.0, 0.0, -9.80665)) -> ImuSample:
-    return ImuSample(t_s, int(t_s * 1e6), np.asarray(accel_frd_mps2, dtype=float), np.asarray(gyro_frd_radps, dtype=float))
+    return ImuSample(
+        t_s, int(t_s * 1e6), np.asarray(accel_frd_mps2, dtype=float), np.asarray(gyro_frd_radps, dtype=float)
+    )
 
 
 def test_rotation_integrates_a_ramping_yaw_rate_in_the_vehicle_frame():
@@ -116,8 +119,9 @@ def test_odometry_predicts_with_the_mean_velocity_of_the_last_sweeps():
 R_VEHICLE_IMU = rot_from_rpy(np.pi, 0.0, np.pi / 2)
 
 
-def _attitude(t_s: float, roll_deg: float, pitch_deg: float, status: int = ATTITUDE_VALID | 2,
-              std_deg: float = 0.1) -> AttitudeSample:
+def _attitude(
+    t_s: float, roll_deg: float, pitch_deg: float, status: int = ATTITUDE_VALID | 2, std_deg: float = 0.1
+) -> AttitudeSample:
     """The EKF_EULER sample such a unit reports for the vehicle at roll/pitch (FLU/ENU), heading 30 deg."""
     R_enu_vehicle = rot_from_rpy(np.radians(roll_deg), np.radians(pitch_deg), np.radians(60.0))
     roll, pitch, yaw = rpy_from_rot(R_NED_ENU @ R_enu_vehicle @ R_VEHICLE_IMU)
@@ -146,8 +150,12 @@ def test_satellite_view_is_levelled_by_the_imu_where_its_attitude_is_fresh():
     """With fresh IMU attitude the shoreline is levelled by its roll/pitch, not by the wave-tilted
     water plane; 0.2 s after the last sample, by the plane again; without either, by the prediction.
     The height is always the smoother's."""
-    est = get_estimator(CoastalKissConfig(mode="water-plane", vertical_reference={"enabled": True}), None, np.eye(4),
-                        T_from_xyz_rpy(0, 0, 0, *rpy_from_rot(R_VEHICLE_IMU)))
+    est = get_estimator(
+        CoastalKissConfig(mode="water-plane", vertical_reference={"enabled": True}),
+        None,
+        np.eye(4),
+        T_from_xyz_rpy(0, 0, 0, *rpy_from_rot(R_VEHICLE_IMU)),
+    )
     for t in np.arange(0.0, 1.0, 0.02):
         est.add_attitude(_attitude(t, 1.5, -0.5))
     est.add_attitude(_attitude(1.0, 1.5, -0.5, status=2))

@@ -1,4 +1,5 @@
 """WindowVelocity: the velocity Coastal-KISS reports, from a line through 3 s of odometry poses."""
+
 import numpy as np
 
 from companion.frames import T_from_xyz_rpy

@@ -1,5 +1,6 @@
 """The output layer: pose propagation, the MAVLink protocol against the emulated autopilot's rules,
 and the real pymavlink stream over loopback UDP (rates, signing, resets, frames)."""
+
 from __future__ import annotations
 
 import math
@@ -51,6 +52,7 @@ def imu(t_s, gyro_frd=(0.0, 0.0, 0.0), accel_frd=(0.0, 0.0, -G)):
 
 
 # ----- propagation --------------------------------------------------------------------------------
+
 
 def test_constant_velocity_without_imu():
     prop = PosePropagator()
@@ -141,6 +143,7 @@ def test_bad_input_is_counted_not_raised():
 
 # ----- message contents ---------------------------------------------------------------------------
 
+
 def test_covariance_goes_to_ned_frd_upper_triangle():
     cov = np.diag([1.0, 4.0, 9.0, 0.1, 0.2, 0.3])
     cov[0, 1] = cov[1, 0] = 0.5  # east-north
@@ -165,6 +168,7 @@ def test_signing_key_file_formats(tmp_path):
 
 # ----- the protocol against the emulator's rules, in simulated time (bytes through pymavlink) ------
 
+
 class Bus:
     """Pack every message to bytes and parse it back, as a link would, between two pure endpoints."""
 
@@ -182,8 +186,9 @@ class Bus:
         return out
 
 
-def simulate(output: MavlinkOutput, rules: AutopilotRules, until_s: float, t0_s: float = 0.0,
-             on_step=None, dt_s: float = 0.005):
+def simulate(
+    output: MavlinkOutput, rules: AutopilotRules, until_s: float, t0_s: float = 0.0, on_step=None, dt_s: float = 0.005
+):
     bus = Bus()
     sent = []
     for now in np.arange(t0_s, until_s, dt_s):
@@ -400,6 +405,7 @@ def test_emulator_drops_wrong_frames_and_early_origin():
 
 
 # ----- the real thing over loopback UDP -----------------------------------------------------------
+
 
 def run_loopback(emulator: AutopilotEmulator, config: MavlinkConfig, duration_s: float, with_estimates=True):
     """Drive MavlinkOutput + MavlinkLink against the emulator in real time from this thread."""

@@ -1,4 +1,5 @@
 """Ouster reader on real captures, bad input, and the simulator's writer round trip."""
+
 from __future__ import annotations
 
 import asyncio
@@ -40,11 +41,14 @@ def _paths(shared_data, capture):
 
 
 # Valid-return counts measured on these captures (see the report): 107k, 16.7k, 27.3k.
-@pytest.mark.parametrize("capture, beams, n_scans, min_valid, median_range_m", [
-    (OS128, 128, 3, 100_000, (5.0, 20.0)),   # low-bandwidth RNG15_RFL8_NIR8, fw 2.3
-    (OS64, 64, 1, 15_000, (1.0, 5.0)),        # legacy profile, fw 2.0, indoor
-    (OS32, 32, 1, 25_000, (5.0, 25.0)),       # legacy profile, fw 2.1
-])
+@pytest.mark.parametrize(
+    "capture, beams, n_scans, min_valid, median_range_m",
+    [
+        (OS128, 128, 3, 100_000, (5.0, 20.0)),  # low-bandwidth RNG15_RFL8_NIR8, fw 2.3
+        (OS64, 64, 1, 15_000, (1.0, 5.0)),  # legacy profile, fw 2.0, indoor
+        (OS32, 32, 1, 25_000, (5.0, 25.0)),  # legacy profile, fw 2.1
+    ],
+)
 def test_real_captures(shared_data, capture, beams, n_scans, min_valid, median_range_m):
     reader = ScanReader(*_paths(shared_data, capture))
     scans = list(reader)
@@ -154,6 +158,7 @@ def test_default_metadata_path_beside_pcap(shared_data, tmp_path):
 
 # ----- simulator writer --------------------------------------------------------------------------
 
+
 def test_simulated_sensor_info_is_os1_128_like(tmp_path):
     info = simulated_sensor_info()
     assert (info.h, info.w, info.format.fps) == (128, 1024, 10)
@@ -199,8 +204,9 @@ def test_writer_round_trip(tmp_path, fmt):
         expected_xyz = np.where(scan.range_m[..., None] > 0, origin_m + scan.range_m[..., None] * direction, 0)
         assert np.abs(scan.xyz_lidar_m - expected_xyz).max() < 1e-3
     # and ouster-sdk's own reader sees 128 x 1024 LidarFrames with our column timestamps
-    frame_sets = list(open_source(str(path), meta=[str(tmp_path / "lidar.json")]) if fmt == "pcap"
-                      else open_source(str(path)))
+    frame_sets = list(
+        open_source(str(path), meta=[str(tmp_path / "lidar.json")]) if fmt == "pcap" else open_source(str(path))
+    )
     assert len(frame_sets) == 3 and (frame_sets[0][0].h, frame_sets[0][0].w) == (128, 1024)
     assert np.array_equal(frame_sets[2][0].timestamp, written[2][1])
 
@@ -212,7 +218,7 @@ def test_ray_lut_unit_directions_and_geometry():
     elevation_deg = np.degrees(np.arcsin(direction[:, 512, 2]))
     assert elevation_deg[0] == pytest.approx(22.5, abs=0.1) and elevation_deg[-1] == pytest.approx(-22.5, abs=0.1)
     # beam origins: 36.18 mm above the sensor origin, offset by the 15.8 mm beam-origin radius (metres)
-    assert np.all((0.02 < np.linalg.norm(origin_m, axis=2)) & (np.linalg.norm(origin_m, axis=2) < 0.05))
+    assert np.all((np.linalg.norm(origin_m, axis=2) > 0.02) & (np.linalg.norm(origin_m, axis=2) < 0.05))
 
 
 def test_corrupted_packet_counts_crc_error(tmp_path):
@@ -244,12 +250,12 @@ def test_low_bandwidth_profile_quantises_to_8_mm(tmp_path):
 
 # ----- live UDP source (loopback replay of a real capture) ---------------------------------------
 
+
 def test_udp_source_replays_capture_over_loopback(shared_data):
     pcap_path, meta_path = _paths(shared_data, OS128)
     packets = capture_packets(pcap_path, meta_path)
     lidar_port, imu_port = free_udp_ports()
-    config = LidarSensor(hostname="127.0.0.1", udp_port_lidar=lidar_port, udp_port_imu=imu_port,
-                         metadata=meta_path)
+    config = LidarSensor(hostname="127.0.0.1", udp_port_lidar=lidar_port, udp_port_imu=imu_port, metadata=meta_path)
     lidar_index = [i for i, (_, is_lidar) in enumerate(packets) if is_lidar]
     dropped = {lidar_index[70], lidar_index[71]}  # two packets of the second sweep
 
@@ -317,6 +323,11 @@ async def main():
 asyncio.run(main())
 """)
     root = Path(__file__).resolve().parents[1]
-    done = subprocess.run([sys.executable, str(script)], cwd=root, env={**os.environ, "PYTHONPATH": str(root)},
-                          capture_output=True, timeout=60)
+    done = subprocess.run(
+        [sys.executable, str(script)],
+        cwd=root,
+        env={**os.environ, "PYTHONPATH": str(root)},
+        capture_output=True,
+        timeout=60,
+    )
     assert done.returncode == 0, done.stderr.decode()[-500:]

@@ -4,6 +4,7 @@ Cheap checks only: every `companion ...` command in a fenced shell block is pars
 command-line parser (no command is run), every `companion SUBCOMMAND` named in the text exists and
 answers --help, and every repository path the README names is there.
 """
+
 import contextlib
 import io
 import pathlib
@@ -87,9 +88,8 @@ def repo_paths(text: str) -> set[str]:
     for chunk in words:
         for word in re.split(r"[\s,=]+", chunk):
             word = word.strip("`'\"();:")
-            if "/" in word or "." in word:
-                if word.split("/")[0] in TOP_LEVEL and not word.startswith(("../", "/")):
-                    paths.add(word)
+            if ("/" in word or "." in word) and word.split("/")[0] in TOP_LEVEL and not word.startswith(("../", "/")):
+                paths.add(word)
     return paths
 
 

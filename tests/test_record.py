@@ -3,6 +3,7 @@
 The SBG byte stream is SYNTHETIC (drivers.sbgecom's encoder into a pty); the LiDAR stream is the
 real OS-1-128 capture in ../shared/data/ouster replayed over UDP to 127.0.0.1.
 """
+
 from __future__ import annotations
 
 import math
@@ -14,6 +15,7 @@ from drivers.clock import SkewMonitor
 
 
 # ----- drivers.clock ------------------------------------------------------------------------------
+
 
 def test_skew_monitor_latency_offset_drift_and_pairwise_skew():
     rng = np.random.default_rng(1)
@@ -84,7 +86,7 @@ class Pty:
     def write(self, data: bytes) -> None:
         view = memoryview(data)
         while view:
-            view = view[os.write(self.master, view):]
+            view = view[os.write(self.master, view) :]
 
     def close(self) -> None:
         os.close(self.master)
@@ -127,11 +129,18 @@ def test_record_sbg_pty_and_ouster_udp_replays_through_open_recording(shared_dat
     packets = capture_packets(pcap_path, meta_path)
     lidar_port, imu_port = free_udp_ports()
     pty = Pty()
-    config = Config(sensors=Sensors(
-        lidar=LidarSensor(hostname="127.0.0.1", udp_port_lidar=lidar_port, udp_port_imu=imu_port, metadata=meta_path),
-        imu=ImuSensor(port=pty.port), cameras=[]))
-    recorder = rec.Recorder(config, tmp_path / "rec", sbg_options={"reconnect_s": 0.02},
-                            lidar_options={"silence_timeout_s": 0.3})
+    config = Config(
+        sensors=Sensors(
+            lidar=LidarSensor(
+                hostname="127.0.0.1", udp_port_lidar=lidar_port, udp_port_imu=imu_port, metadata=meta_path
+            ),
+            imu=ImuSensor(port=pty.port),
+            cameras=[],
+        )
+    )
+    recorder = rec.Recorder(
+        config, tmp_path / "rec", sbg_options={"reconnect_s": 0.02}, lidar_options={"silence_timeout_s": 0.3}
+    )
     n_imu = 300  # 1.5 s at 200 Hz
 
     async def scenario():
@@ -154,12 +163,15 @@ def test_record_sbg_pty_and_ouster_udp_replays_through_open_recording(shared_dat
     recording = open_recording(tmp_path / "rec")
     # SBG: the byte stream exactly as written to the port
     assert (tmp_path / "rec" / "imu.sbg").read_bytes() == b"".join(
-        s.encode_log(entry) for i in range(n_imu) for entry in sbg_logs(i))
+        s.encode_log(entry) for i in range(n_imu) for entry in sbg_logs(i)
+    )
     imu = [m for m in recording.imu_samples() if isinstance(m, ImuSample)]
     attitude = [m for m in recording.imu_samples() if isinstance(m, AttitudeSample)]
     assert len(imu) == n_imu and len(attitude) == n_imu // 4
     assert [m.t_source_us for m in imu] == [DEVICE_T0_US + 5000 * i for i in range(n_imu)]
-    assert imu[37].accel_frd_mps2.tolist() == [37 / 64, -9.8125, 0.5] and attitude[10].yaw_ned_rad == pytest.approx(0.504)
+    assert imu[37].accel_frd_mps2.tolist() == [37 / 64, -9.8125, 0.5] and attitude[10].yaw_ned_rad == pytest.approx(
+        0.504
+    )
     # device -> host map of the recording (minimum-latency envelope): never after a sample was sent,
     # mostly within a few ms of it (the feeder thread is late now and then on a loaded machine)
     t_imu = np.array([m.t_s for m in imu])
@@ -174,7 +186,9 @@ def test_record_sbg_pty_and_ouster_udp_replays_through_open_recording(shared_dat
     # the replayed times are the live ones up to the packet latency jitter: the first sweep is mapped with
     # its first packet's offset, later sweeps with the live source's offset after the sweep before
     live = recorder.spans["lidar"]
-    assert scans[0].t_s == pytest.approx(live.first_s, abs=0.01) and scans[-1].t_s == pytest.approx(live.last_s, abs=0.01)
+    assert scans[0].t_s == pytest.approx(live.first_s, abs=0.01) and scans[-1].t_s == pytest.approx(
+        live.last_s, abs=0.01
+    )
     assert np.diff([sc.t_s for sc in scans]) == pytest.approx(0.1, abs=0.01)
     original = list(read_original(pcap_path, meta_path))
     for mine, theirs in zip(scans, original):
@@ -199,13 +213,13 @@ class FailingFile:
     """A file system that fills up: writes raise ENOSPC once `capacity` bytes are written."""
 
     def __init__(self, path, capacity: int):
-        self._file, self.capacity = open(path, "wb"), capacity
+        self._file, self.capacity = open(path, "wb"), capacity  # noqa: SIM115 (closed by close())
         self.closed = False
 
     def write(self, data: bytes) -> int:
         room = self.capacity - self._file.tell()
         if len(data) > room:
-            self._file.write(data[:max(room, 0)])
+            self._file.write(data[: max(room, 0)])
             raise OSError(errno.ENOSPC, os.strerror(errno.ENOSPC))
         return self._file.write(data)
 
@@ -228,8 +242,9 @@ def test_disk_full_stops_cleanly_with_a_readable_partial_recording(tmp_path, mon
     try:
         from companion.cli import main
 
-        status = main(["record", "--config", str(tmp_path / "config.yaml"), "--out", str(tmp_path / "rec"),
-                       "--duration", "6"])
+        status = main(
+            ["record", "--config", str(tmp_path / "config.yaml"), "--out", str(tmp_path / "rec"), "--duration", "6"]
+        )
     finally:
         stop.set()
         feeder.join()
@@ -269,9 +284,15 @@ def test_lidar_write_error_stops_cleanly_and_the_partial_pcap_reads(shared_data,
 
     monkeypatch.setattr(rec.LidarPcapWriter, "_record", fill_up)
     lidar_port, imu_port = free_udp_ports()
-    config = Config(sensors=Sensors(
-        lidar=LidarSensor(hostname="127.0.0.1", udp_port_lidar=lidar_port, udp_port_imu=imu_port, metadata=meta_path),
-        imu=ImuSensor(enabled=False), cameras=[]))
+    config = Config(
+        sensors=Sensors(
+            lidar=LidarSensor(
+                hostname="127.0.0.1", udp_port_lidar=lidar_port, udp_port_imu=imu_port, metadata=meta_path
+            ),
+            imu=ImuSensor(enabled=False),
+            cameras=[],
+        )
+    )
     recorder = rec.Recorder(config, tmp_path / "rec", lidar_options={"silence_timeout_s": 0.3})
 
     async def scenario():
@@ -329,11 +350,26 @@ def test_camera_recorded_as_video_times_and_camchain(tmp_path):
         writer.write(np.full((48, 64, 3), 10 * k, np.uint8))
     writer.release()
     camchain = tmp_path / "kalibr.yaml"
-    camchain.write_text(yaml.safe_dump({"cam3": {
-        "camera_model": "pinhole", "distortion_model": "radtan", "distortion_coeffs": [0.1, -0.05, 0.0, 0.0],
-        "intrinsics": [50.0, 51.0, 32.0, 24.0], "resolution": [64, 48]}}))
-    config = Config(sensors=Sensors(lidar=LidarSensor(enabled=False), imu=ImuSensor(enabled=False), cameras=[
-        CameraSensor(name="bow", device=str(video), camchain=camchain, camchain_key="cam3")]))
+    camchain.write_text(
+        yaml.safe_dump(
+            {
+                "cam3": {
+                    "camera_model": "pinhole",
+                    "distortion_model": "radtan",
+                    "distortion_coeffs": [0.1, -0.05, 0.0, 0.0],
+                    "intrinsics": [50.0, 51.0, 32.0, 24.0],
+                    "resolution": [64, 48],
+                }
+            }
+        )
+    )
+    config = Config(
+        sensors=Sensors(
+            lidar=LidarSensor(enabled=False),
+            imu=ImuSensor(enabled=False),
+            cameras=[CameraSensor(name="bow", device=str(video), camchain=camchain, camchain_key="cam3")],
+        )
+    )
     result = rec.record(config, tmp_path / "rec")
     assert result.stop_reason == "every stream ended" and result.error is None
     recording = open_recording(tmp_path / "rec")

@@ -2,6 +2,7 @@
 
 No real SBG capture exists: every byte stream here is SYNTHETIC, written by drivers.sbgecom's encoder.
 """
+
 from __future__ import annotations
 
 import asyncio
@@ -48,7 +49,7 @@ class FakeSbgPort:
     def write(self, data: bytes) -> None:
         view = memoryview(data)
         while view:
-            view = view[os.write(self.master, view):]
+            view = view[os.write(self.master, view) :]
 
 
 @pytest.fixture
@@ -60,8 +61,9 @@ def port(tmp_path):
 
 
 def make_source(port: FakeSbgPort, clock: DeviceClock | None = None, **kwargs) -> SbgSerialSource:
-    return SbgSerialSource(ImuSensor(port=str(port.link), baud=921600), clock or DeviceClock.fixed(),
-                           reconnect_s=0.02, **kwargs)
+    return SbgSerialSource(
+        ImuSensor(port=str(port.link), baud=921600), clock or DeviceClock.fixed(), reconnect_s=0.02, **kwargs
+    )
 
 
 async def until(condition, timeout_s: float = 5.0) -> None:
@@ -88,6 +90,7 @@ def run(coro, timeout_s: float = 15.0):
 
 # ----- the serial source on a pty -----------------------------------------------------------------
 
+
 def test_samples_come_through_in_order_with_values(port):
     """SYNTHETIC 200 Hz IMU_SHORT + 50 Hz MAG and EKF_EULER + STATUS and UTC_TIME, written in bursts."""
     logs = [s.Status(0, 0x7F, 0, 0x1F, 0, 12, 7), s.UtcTime(0, 1 << 1, 2025, 2, 17, 0, 0, 0, 0, 0)]
@@ -113,8 +116,9 @@ def test_samples_come_through_in_order_with_values(port):
 
     out = run(scenario())
     expected = [x for x in logs if not isinstance(x, (s.Status, s.UtcTime))]
-    assert [type(m) for m in out] == [{s.ImuShort: ImuSample, s.Mag: MagSample, s.EkfEuler: AttitudeSample}[type(x)]
-                                      for x in expected]
+    assert [type(m) for m in out] == [
+        {s.ImuShort: ImuSample, s.Mag: MagSample, s.EkfEuler: AttitudeSample}[type(x)] for x in expected
+    ]
     for m, x in zip(out, expected):
         assert m.t_source_us == x.time_stamp_us and m.t_s == pytest.approx(100.0 + x.time_stamp_us * 1e-6, abs=1e-9)
         if isinstance(x, s.ImuShort):
@@ -235,8 +239,10 @@ def test_silence_marks_the_stream_unhealthy_and_data_revives_it(port):
 
 # ----- device clock -------------------------------------------------------------------------------
 
-def simulated_arrivals(rng: np.random.Generator, dev_s: np.ndarray, offset_s: float, drift_ppm: float,
-                       min_latency_s: float = 0.0005) -> tuple[np.ndarray, np.ndarray]:
+
+def simulated_arrivals(
+    rng: np.random.Generator, dev_s: np.ndarray, offset_s: float, drift_ppm: float, min_latency_s: float = 0.0005
+) -> tuple[np.ndarray, np.ndarray]:
     """True host times and SYNTHETIC arrival times: min latency + exponential jitter + 2 % 50 ms stalls."""
     true_s = offset_s + (1 + drift_ppm * 1e-6) * dev_s
     jitter = rng.exponential(0.002, dev_s.size) + (rng.random(dev_s.size) < 0.02) * 0.05
@@ -282,6 +288,7 @@ def test_utc_alignment_only_when_valid():
 
 
 # ----- conversion and file reading ----------------------------------------------------------------
+
 
 def test_quaternion_attitude_matches_euler():
     """SYNTHETIC EKF_QUAT built from known roll, pitch, yaw (NED/FRD, z-y-x)."""

@@ -1,6 +1,7 @@
 """sbgECom codec. No real SBG capture exists: every frame here is SYNTHETIC, built from the protocol
 facts in ../shared/docs/sbgecom-protocol.md (by the encoder or, for layout checks, by hand with struct).
 """
+
 from __future__ import annotations
 
 import collections
@@ -29,8 +30,7 @@ def synthetic_logs() -> list:
         s.EkfEuler(3000, (0.25, -0.125, 3.0), (0.0625, 0.0625, 0.5), 0x37, 0.125, 1.0),
         s.EkfQuat(4000, (0.5, 0.5, -0.5, 0.5), (0.0625, 0.0625, 0.5), 0x32, -0.25, 0.75),
         s.Mag(5000, 0x1FF, (0.25, -0.5, 0.75), (0.0, 0.5, -9.75)),
-        s.UtcTime(6000, (2 << 6) | (3 << 1) | 1, 2025, 2, 17, 23, 59, 60, 999_999_999, 604_799_999,
-                  0.5, 0.25, 0.125),
+        s.UtcTime(6000, (2 << 6) | (3 << 1) | 1, 2025, 2, 17, 23, 59, 60, 999_999_999, 604_799_999, 0.5, 0.25, 0.125),
         s.Status(7000, 0x7F, 0x3FF, 0x7FFF_FFFF, 0x1FFFF, 4_000_000_000, 42),
     ]
 
@@ -45,6 +45,7 @@ def check_byte_accounting(dec: s.FrameDecoder, fed: int) -> None:
 
 
 # ----- CRC and framing ----------------------------------------------------------------------------
+
 
 def test_crc_check_values():
     assert s.crc16_kermit(b"123456789") == 0x2189
@@ -75,6 +76,7 @@ def test_encode_rejects_oversized_payload():
 
 # ----- logs ---------------------------------------------------------------------------------------
 
+
 def test_round_trip_every_log():
     """SYNTHETIC frames of every log type decode to exactly what was encoded."""
     logs = synthetic_logs()
@@ -100,8 +102,13 @@ def test_round_trip_ekf_quat(t, q, std, sol, decl, incl):
 
 
 @settings(deadline=None)
-@given(U32, st.integers(0, 2**10 - 1),
-       st.tuples(*[st.floats(-2000, 2000)] * 3), st.tuples(*[st.floats(-30, 30)] * 3), st.floats(-100, 100))
+@given(
+    U32,
+    st.integers(0, 2**10 - 1),
+    st.tuples(*[st.floats(-2000, 2000)] * 3),
+    st.tuples(*[st.floats(-30, 30)] * 3),
+    st.floats(-100, 100),
+)
 def test_imu_short_quantisation(t, status, accel, gyro, temp):
     """SYNTHETIC IMU_SHORT: fixed point 2^-20 m/s^2, 2^-26 rad/s, 1/256 degC."""
     (log,) = s.LogDecoder().feed(s.encode_log(s.ImuShort(t, status, accel, gyro, temp)))
@@ -128,7 +135,11 @@ def test_status_wire_order_and_cpu_offset_by_hand():
     assert len(raw) == 27 and raw[26] == 0x42
     log = s.decode_log(s.Frame(0, 1, raw))
     assert (log.general_status, log.com_status2, log.com_status, log.aiding_status) == (
-        0x0011, 0x2233, 0x44556677, 0x000F0001)
+        0x0011,
+        0x2233,
+        0x44556677,
+        0x000F0001,
+    )
     assert (log.uptime_s, log.cpu_usage) == (3600, 0x42)
 
 
@@ -174,6 +185,7 @@ def test_utc_time_fields():
 
 
 # ----- resynchronisation --------------------------------------------------------------------------
+
 
 @settings(max_examples=60, deadline=None)
 @given(st.lists(st.binary(max_size=80), min_size=9, max_size=9), st.integers(1, 97))
@@ -276,10 +288,20 @@ def test_truncated_stream(tmp_path):
 
 # ----- fuzz ---------------------------------------------------------------------------------------
 
+
 @settings(max_examples=300, deadline=None)
-@given(st.lists(st.one_of(st.binary(max_size=64), st.sampled_from([s.encode_log(x) for x in synthetic_logs()]),
-                          st.just(b"\xff\x5a"), st.just(b"\xff")), max_size=20),
-       st.integers(1, 50))
+@given(
+    st.lists(
+        st.one_of(
+            st.binary(max_size=64),
+            st.sampled_from([s.encode_log(x) for x in synthetic_logs()]),
+            st.just(b"\xff\x5a"),
+            st.just(b"\xff"),
+        ),
+        max_size=20,
+    ),
+    st.integers(1, 50),
+)
 def test_fuzz_never_raises_and_counts_consistently(pieces, chunk):
     """SYNTHETIC: random bytes, sync fragments and valid frames in any order, in any chunking."""
     data = b"".join(pieces)

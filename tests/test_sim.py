@@ -1,4 +1,5 @@
 """Coastal mission simulator: recordings read back through the real parsers, against ground truth."""
+
 from __future__ import annotations
 
 import hashlib
@@ -154,12 +155,16 @@ def _solid_near(world, xy, z, tolerance_m: float = 0.3) -> np.ndarray:
             r = np.clip(rc[:, 0] + dr, 0, world.shape[0] - 1)
             c = np.clip(rc[:, 1] + dc, 0, world.shape[1] - 1)
             ground, bottom, top = world.ground_m[r, c], world.canopy_bottom_m[r, c], world.canopy_top_m[r, c]
-            out |= (z <= ground + tolerance_m) & (z >= ground - 1.0) | ((z >= bottom - tolerance_m) & (z <= top + tolerance_m))
+            out |= (z <= ground + tolerance_m) & (z >= ground - 1.0) | (
+                (z >= bottom - tolerance_m) & (z <= top + tolerance_m)
+            )
     return out
 
 
-@pytest.mark.parametrize("preset, roll_deg, heave_m", [("makalii-short", (2.0, 5.0), (0.1, 0.4)),
-                                                       ("anahulu-short", (0.05, 1.0), (0.0, 0.02))])
+@pytest.mark.parametrize(
+    "preset, roll_deg, heave_m",
+    [("makalii-short", (2.0, 5.0), (0.1, 0.4)), ("anahulu-short", (0.05, 1.0), (0.0, 0.02))],
+)
 def test_wave_driven_motion_in_the_presets_range(preset, roll_deg, heave_m):
     mission = build_mission(load_sim_config(preset))
     stats = mission_stats(mission)
@@ -181,8 +186,20 @@ def test_river_route_keeps_the_mast_out_from_under_the_overhanging_canopy():
 
 def _generate(out, seed: int) -> None:
     """`companion sim` in a fresh process (ouster-sdk's pcap writer numbers IP packets per process)."""
-    cmd = [sys.executable, "-m", "companion", "sim", "makalii-short", "--out", str(out), "--seed", str(seed),
-           "--duration", "0.5", "--no-cameras"]
+    cmd = [
+        sys.executable,
+        "-m",
+        "companion",
+        "sim",
+        "makalii-short",
+        "--out",
+        str(out),
+        "--seed",
+        str(seed),
+        "--duration",
+        "0.5",
+        "--no-cameras",
+    ]
     subprocess.run(cmd, check=True, capture_output=True, cwd=ROOT, env={**os.environ, "PYTHONPATH": str(ROOT)})
 
 
@@ -211,12 +228,14 @@ def test_damaged_recording_degrades_gracefully(makalii, tmp_path):
     for name in ("recording.yaml", "lidar.pcap", "lidar.json", "truth.tum", "map.tif"):
         (tmp_path / name).write_bytes((out / name).read_bytes())
     data = (out / "imu.sbg").read_bytes()
-    (tmp_path / "imu.sbg").write_bytes(data[: len(data) // 2] + b"\x00garbage" * 50 + data[len(data) // 2 + 7:])
+    (tmp_path / "imu.sbg").write_bytes(data[: len(data) // 2] + b"\x00garbage" * 50 + data[len(data) // 2 + 7 :])
     rec = open_recording(tmp_path)
     imu = [s for s in rec.imu_samples() if isinstance(s, ImuSample)]
     assert 0.9 * DURATION_S * 200 < len(imu) < DURATION_S * 200  # one damaged frame lost, the rest read
     with pytest.raises(KeyError, match="no camera"):
         next(rec.camera_frames("cam7"))
-    (tmp_path / "recording.yaml").write_text((out / "recording.yaml").read_text().replace("format: pcap", "format: mp3"))
+    (tmp_path / "recording.yaml").write_text(
+        (out / "recording.yaml").read_text().replace("format: pcap", "format: mp3")
+    )
     with pytest.raises(ValueError, match="format"):
         open_recording(tmp_path)

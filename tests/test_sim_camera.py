@@ -1,4 +1,5 @@
 """Simulated cameras: geometry against analytic projections, labels, texture, determinism, writers."""
+
 from __future__ import annotations
 
 import cv2
@@ -10,8 +11,21 @@ from camera_scenes import make_world, river_chop, sine_waves
 from companion.frames import T_from_xyz_rpy, invert_T
 from companion.sim import camera as sim_camera
 from companion.sim.camera import (
-    BACKGROUND, EARTH_RADIUS_M, LAND, SKY, WATER, Box, CameraRig, PinholeRadtan, SimCamera,
-    default_cameras, get_cameras, get_render_style, horizon_dip_rad, horizon_pixels, record_cameras,
+    BACKGROUND,
+    EARTH_RADIUS_M,
+    LAND,
+    SKY,
+    WATER,
+    Box,
+    CameraRig,
+    PinholeRadtan,
+    SimCamera,
+    default_cameras,
+    get_cameras,
+    get_render_style,
+    horizon_dip_rad,
+    horizon_pixels,
+    record_cameras,
 )
 from companion.config import Extrinsics
 
@@ -95,12 +109,14 @@ def test_horizon_row_matches_analytic_dip_within_one_pixel(height_m, rpy_deg):
 def shore_world(shore_x=20.0, overhang_m=4.0):
     """Straight north-south shore at x = shore_x (slope 0.3 through the waterline, linear across it so
     that the bilinear raster crosses z = 0 exactly there), canopy overhanging the water."""
+
     def ground(X, Y):
         return np.clip((X - shore_x) * 0.3, -6.0, 12.0)
 
     def canopy(X, Y):
-        mask = (X > shore_x - overhang_m) & (X < shore_x + 40.0)
+        mask = (shore_x - overhang_m < X) & (shore_x + 40.0 > X)
         return mask, 4.5, 16.0 + 2.0 * np.sin(Y[mask] / 5.0)
+
     return make_world(ground, canopy)
 
 
@@ -112,7 +128,7 @@ def test_shoreline_under_overhanging_canopy_appears_at_the_waterline():
     y = np.linspace(-200, 200, 40001)
     for x_line, name in [(20.0, "waterline"), (16.0, "canopy edge")]:
         d = np.hypot(x_line, y)
-        pts = np.stack([np.full_like(y, x_line), y, -d ** 2 / (2 * EARTH_RADIUS_M)], 1)
+        pts = np.stack([np.full_like(y, x_line), y, -(d**2) / (2 * EARTH_RADIUS_M)], 1)
         uv, _ = project_map_points(spec, T, pts)
         rows = analytic_curve_rows(uv, spec.model.width)
         if name == "waterline":
@@ -139,11 +155,15 @@ def test_beach_keeps_its_colour_down_to_the_waterline():
     spec = camera(model=PinholeRadtan().scaled(0.5))
     world = make_world(lambda X, Y: np.clip((X - 8.0) * 0.05, -3.0, 1.5))  # a 1:20 sand beach at x = 8 m
     frame = CameraRig(world, [spec], get_render_style("kaneohe", breaking_waves=False), seed=4).render(
-        0.0, T_from_xyz_rpy(0.0, 0.0, 2.0, 0.0, np.radians(8.0), 0.0))[0]
+        0.0, T_from_xyz_rpy(0.0, 0.0, 2.0, 0.0, np.radians(8.0), 0.0)
+    )[0]
     lab = cv2.cvtColor(frame.image_bgr, cv2.COLOR_BGR2Lab).astype(float)  # b* + 128
     rows = boundary_rows(frame.labels, WATER, (LAND,))
     cols = np.nonzero(np.isfinite(rows))[0][::4]
-    b_star = lambda dr: np.median([lab[int(rows[u]) - dr, u, 2] for u in cols])
+
+    def b_star(dr):
+        return np.median([lab[int(rows[u]) - dr, u, 2] for u in cols])
+
     assert len(cols) > 0.2 * spec.model.width
     assert max(abs(b_star(0) - b_star(12)), abs(b_star(1) - b_star(12))) < 3.0  # was 13 and 6 lower
 
@@ -181,8 +201,9 @@ def test_footprint_gradient_is_the_gaussian_average_of_the_slope_and_its_lost_va
         s = waves.gradient(pts, 7.0)
         np.testing.assert_allclose(slope[i], s.mean(axis=0), atol=3e-4)
         # the lost variance is phase-averaged: compare with the spread averaged over many centres
-        assert lost_sq[i] == pytest.approx(_mean_footprint_variance(waves, along[i], sigma_along[i],
-                                                                    sigma_across[i], rng), rel=0.05)
+        assert lost_sq[i] == pytest.approx(
+            _mean_footprint_variance(waves, along[i], sigma_along[i], sigma_across[i], rng), rel=0.05
+        )
     assert lost_sq[1] > 3 * lost_sq[0]  # the wider footprint averages more away
 
 
@@ -201,7 +222,9 @@ def _water_error_dn(frame, reference) -> float:
     return float(np.abs(frame.image_bgr.astype(float) - reference)[inner].mean())
 
 
-@pytest.mark.parametrize("preset, world_fn", [("kaneohe", open_sea), ("anahulu", lambda: river_chop(shore_world(35.0)))])
+@pytest.mark.parametrize(
+    "preset, world_fn", [("kaneohe", open_sea), ("anahulu", lambda: river_chop(shore_world(35.0)))]
+)
 def test_water_matches_a_supersampled_render(monkeypatch, preset, world_fn):
     """A pixel sees the average of the water over its footprint: the rendered water is closer to
     a point-sampled render with 16 rows per pixel, averaged, than a point-sampled render is."""
@@ -228,7 +251,8 @@ def test_calm_reflection_just_below_the_waterline_is_the_banks_foot():
     world = river_chop(make_world(lambda X, Y: np.clip((X - 30.0) * 0.3, -6.0, 12.0)))
     spec = camera(model=PinholeRadtan().scaled(0.5))
     frame = CameraRig(world, [spec], get_render_style("anahulu", noise_dn=0.0), seed=2).render(
-        3.0, T_from_xyz_rpy(0.0, 0.0, 2.0, 0.0, np.radians(2.0), 0.0))[0]
+        3.0, T_from_xyz_rpy(0.0, 0.0, 2.0, 0.0, np.radians(2.0), 0.0)
+    )[0]
     rows = boundary_rows(frame.labels, WATER, (LAND,))
     cols = np.nonzero(np.isfinite(rows))[0]
     assert len(cols) > 0.8 * spec.model.width
@@ -274,9 +298,12 @@ def test_pixel_rays_invert_the_radtan_projection():
 
 
 def test_own_boat_box_is_background():
-    spec = SimCamera(name="cam0", model=PinholeRadtan().scaled(0.25),
-                     mount=Extrinsics(xyz_m=(0.0, 0.0, 2.0), rpy_deg=(0.0, 25.0, 0.0)),
-                     own_boat=[Box(min_m=(0.5, -1.0, 0.0), max_m=(2.5, 1.0, 0.6))])
+    spec = SimCamera(
+        name="cam0",
+        model=PinholeRadtan().scaled(0.25),
+        mount=Extrinsics(xyz_m=(0.0, 0.0, 2.0), rpy_deg=(0.0, 25.0, 0.0)),
+        own_boat=[Box(min_m=(0.5, -1.0, 0.0), max_m=(2.5, 1.0, 0.6))],
+    )
     frame = CameraRig(open_sea(), [spec], seed=0).render(0.0, np.eye(4))[0]
     bg = frame.labels == BACKGROUND
     assert 0.02 < bg.mean() < 0.6
@@ -296,8 +323,9 @@ def test_record_cameras_writes_video_labels_times_and_camchain(tmp_path):
     outs = []
     for run in range(2):
         out = tmp_path / f"run{run}"
-        entries = record_cameras(CameraRig(world, cams, get_render_style("makalii"), seed=5), pose, t0, 0.4,
-                                 out, T_vehicle_imu)
+        entries = record_cameras(
+            CameraRig(world, cams, get_render_style("makalii"), seed=5), pose, t0, 0.4, out, T_vehicle_imu
+        )
         outs.append(out)
     assert [e["name"] for e in entries] == ["cam0", "cam1"]
     for e in entries:

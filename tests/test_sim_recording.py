@@ -1,4 +1,5 @@
 """write_recording's camera process: same bytes as an in-process render, progress and errors come back."""
+
 from __future__ import annotations
 
 import pytest
@@ -17,8 +18,9 @@ def test_cameras_from_the_child_process_match_an_in_process_render(tmp_path):
     config = _cameras_only(0.3)
     counts: dict[str, int] = {}
     timings: dict[str, float] = {}
-    meta = write_recording(config, tmp_path / "child", progress=lambda n, s: counts.update({s: counts.get(s, 0) + n}),
-                           timings=timings)
+    meta = write_recording(
+        config, tmp_path / "child", progress=lambda n, s: counts.update({s: counts.get(s, 0) + n}), timings=timings
+    )
     entries = _write_cameras(build_mission(config), tmp_path / "ref", None)
     assert meta.streams.cameras and len(meta.streams.cameras) == len(entries) >= 1
     assert [c.name for c in meta.streams.cameras] == [e["name"] for e in entries]

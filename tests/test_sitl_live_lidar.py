@@ -1,4 +1,5 @@
 """LiDAR rendered live for an externally driven boat (companion/sitl/live_lidar.py), without ArduPilot."""
+
 from __future__ import annotations
 
 import math
@@ -44,8 +45,19 @@ def _sim_state(frame: LocalFrame, p_enu, roll, pitch, yaw_enu, v_enu, omega_flu)
     r, p, y = rpy_from_rot(R_ned_frd_from_R_enu_flu(rot_from_rpy(roll, pitch, yaw_enu)))
     vn, ve, vd = enu_to_ned(np.asarray(v_enu, dtype=float))
     gx, gy, gz = flu_to_frd(np.asarray(omega_flu, dtype=float))
-    return SimpleNamespace(lat_int=int(round(lat * 1e7)), lon_int=int(round(lon * 1e7)), roll=r, pitch=p, yaw=y,
-                           vn=vn, ve=ve, vd=vd, xgyro=gx, ygyro=gy, zgyro=gz)
+    return SimpleNamespace(
+        lat_int=int(round(lat * 1e7)),
+        lon_int=int(round(lon * 1e7)),
+        roll=r,
+        pitch=p,
+        yaw=y,
+        vn=vn,
+        ve=ve,
+        vd=vd,
+        xgyro=gx,
+        ygyro=gy,
+        zgyro=gz,
+    )
 
 
 def test_sim_state_becomes_the_map_frame_pose(lidar):
@@ -100,8 +112,9 @@ def test_scan_matches_what_a_recording_of_it_reads_back(lidar, route_pose, tmp_p
     live = scan_from_frame(frame, lidar.simulator)
     write_metadata(lidar.simulator.info, tmp_path / "lidar.json")
     with ScanWriter(tmp_path / "lidar.pcap", lidar.simulator.info) as writer:
-        writer.write(frame.range_m, np.rint(frame.column_t_s * 1e9).astype(np.int64), frame.reflectivity,
-                     frame_id=frame.frame_id)
+        writer.write(
+            frame.range_m, np.rint(frame.column_t_s * 1e9).astype(np.int64), frame.reflectivity, frame_id=frame.frame_id
+        )
     (recorded,) = list(read_scans(tmp_path / "lidar.pcap", tmp_path / "lidar.json"))
     np.testing.assert_allclose(live.range_m, recorded.range_m, atol=1e-6)
     np.testing.assert_allclose(live.xyz_lidar_m, recorded.xyz_lidar_m, atol=1e-4)

@@ -1,5 +1,6 @@
 """Vision front-end: segmentation, boundary, horizon attitude and shoreline range on images with
 known geometry (rendered here from a pinhole camera), and the horizon on the real photographs."""
+
 from __future__ import annotations
 
 import json
@@ -7,6 +8,7 @@ import time
 
 import cv2
 import numpy as np
+import pydantic
 import pytest
 
 from companion.config import CpuSegmenterConfig, HorizonConfig, SegmenterConfig, ShorelineConfig, VisionConfig
@@ -26,6 +28,7 @@ render = render_scene
 
 
 # ----- labels and boundary ------------------------------------------------------------------------
+
 
 def test_background_strip_rule_keeps_thin_water_sky_gaps_only():
     water = np.zeros((20, 3), bool)
@@ -52,6 +55,7 @@ def test_boundary_is_midpoint_and_labelled_coast_or_horizon():
 
 
 # ----- horizon attitude ---------------------------------------------------------------------------
+
 
 @pytest.mark.parametrize("roll_deg, pitch_deg", [(4.0, -2.0), (-7.5, 3.0)])
 def test_horizon_gives_known_roll_and_pitch(roll_deg, pitch_deg):
@@ -111,12 +115,15 @@ def test_straight_run_over_part_of_a_ragged_edge_is_rejected_by_the_inlier_fract
 
 # ----- shoreline ------------------------------------------------------------------------------------
 
+
 def test_shoreline_range_of_exact_coast_pixels():
     height_m, wall_x_m = 2.0, 60.0
     roll, pitch = np.radians(2.0), np.radians(1.5)
     _, truth = render(CAMERA, roll, pitch, height_m, wall_x_m=wall_x_m)
     coast = extract_boundary(truth).select(COASTLINE)
-    projector = ShorelineProjector(ShorelineConfig(), CAMERA, T_vehicle_optical_from_body(T_from_xyz_rpy(0, 0, height_m, 0, 0, 0)))
+    projector = ShorelineProjector(
+        ShorelineConfig(), CAMERA, T_vehicle_optical_from_body(T_from_xyz_rpy(0, 0, height_m, 0, 0, 0))
+    )
     pts = projector.project(coast.uv, roll, pitch)
     assert len(pts) > 900
     # the half-pixel boundary sits on the wall foot within the range change of half a pixel
@@ -149,6 +156,7 @@ def test_vehicle_attitude_from_a_pitched_camera_mount():
 
 # ----- failures -----------------------------------------------------------------------------------
 
+
 def test_image_without_water_is_a_failure_not_a_crash():
     rng = np.random.default_rng(1)
     image = np.empty((600, 960, 3), np.uint8)
@@ -179,6 +187,7 @@ def test_wrong_input_is_a_clear_error_and_a_tiny_image_is_background():
 
 # ----- evaluation command ----------------------------------------------------------------------------
 
+
 def test_eval_seg_on_rendered_frames(tmp_path, capsys):
     (tmp_path / "images").mkdir()
     (tmp_path / "labels").mkdir()
@@ -196,6 +205,7 @@ def test_eval_seg_on_rendered_frames(tmp_path, capsys):
 
 
 # ----- real photographs ---------------------------------------------------------------------------
+
 
 def test_cpu_horizon_on_real_photographs(shared_data):
     """The IMU horizon of the ViCoS photos against the water's upper edge: where the far edge is a
@@ -221,8 +231,9 @@ def test_cpu_finds_a_hazy_sea_horizon_far_below_its_layer_split():
 
     config = load_sim_config("makalii-short")
     mission = build_mission(config)
-    rig = sim_camera.CameraRig(mission.world, sim_camera.default_cameras(3), sim_camera.get_render_style(config.preset),
-                               seed=config.seed)
+    rig = sim_camera.CameraRig(
+        mission.world, sim_camera.default_cameras(3), sim_camera.get_render_style(config.preset), seed=config.seed
+    )
     t_s = config.t0_s + 62.5
     frame = rig.render(t_s, mission.vessel.pose_at(t_s))[2]
     assert (extract_boundary(frame.labels).kind == HORIZON).mean() > 0.99  # sky on water only
@@ -259,5 +270,5 @@ def test_cpu_frame_rate_960x600():
 def test_vision_config_defaults_validate():
     config = VisionConfig.model_validate({"segmenter": {"backend": "cpu", "cpu": {"work_width_px": 128}}})
     assert isinstance(config.segmenter.cpu, CpuSegmenterConfig)
-    with pytest.raises(Exception):
+    with pytest.raises(pydantic.ValidationError):
         VisionConfig.model_validate({"segmenter": {"backend": "yolo"}})

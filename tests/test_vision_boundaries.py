@@ -1,5 +1,6 @@
 """CPU segmenter boundaries: the sea horizon on the sky-water step when the water darkens and roughens
 below it (as the simulator and real seas render it), and the waterline as one curve across columns."""
+
 from __future__ import annotations
 
 import cv2
@@ -98,10 +99,14 @@ def test_waterline_one_curve_across_columns_but_occlusion_steps_stay():
     assert np.array_equal(w_smooth, coast)
 
 
-@pytest.mark.parametrize("foot_bgr, foot_top_m, water_bgr", [
-    ((50.0, 60.0, 72.0), 2.0, None),  # dark rock under vegetation, deep blue water
-    ((125.0, 150.0, 160.0), 0.6, (160.0, 150.0, 140.0)),  # thin beach over bright far water
-], ids=["dark-rock", "thin-beach"])
+@pytest.mark.parametrize(
+    "foot_bgr, foot_top_m, water_bgr",
+    [
+        ((50.0, 60.0, 72.0), 2.0, None),  # dark rock under vegetation, deep blue water
+        ((125.0, 150.0, 160.0), 0.6, (160.0, 150.0, 140.0)),  # thin beach over bright far water
+    ],
+    ids=["dark-rock", "thin-beach"],
+)
 def test_waterline_at_the_foot_of_rock_or_beach(foot_bgr, foot_top_m, water_bgr):
     """A band of dark grey-brown rock (Lab b* about +5: far from the vegetation colour, yet no
     daylight water is yellowish) or a thin sand beach above bright water (the vegetation-sand edge
@@ -164,7 +169,9 @@ def test_waterline_above_the_calm_water_mirror_image_of_the_bank():
     labels = get_segmenter(SegmenterConfig()).segment(image)
     err = extract_boundary(labels).rows_by_column() - extract_boundary(truth).rows_by_column()
     assert np.isfinite(err).mean() > 0.95
-    assert np.nanmedian(np.abs(err)) <= 3.0 and np.nanpercentile(np.abs(err), 95) <= 16.0, np.nanpercentile(err, [5, 50, 95])
+    assert np.nanmedian(np.abs(err)) <= 3.0 and np.nanpercentile(np.abs(err), 95) <= 16.0, np.nanpercentile(
+        err, [5, 50, 95]
+    )
     assert np.mean(np.abs(err) <= 3.0) >= 0.6
 
 
@@ -252,7 +259,9 @@ def test_dark_wet_beach_band_above_the_waterline_stays_land():
     labels = get_segmenter(SegmenterConfig()).segment(image)
     err = extract_boundary(labels).rows_by_column() - gt
     assert np.isfinite(err).mean() > 0.95
-    assert np.nanmedian(np.abs(err)) <= 1.0 and np.nanpercentile(np.abs(err), 95) <= 3.0, np.nanpercentile(err, [5, 50, 95])
+    assert np.nanmedian(np.abs(err)) <= 1.0 and np.nanpercentile(np.abs(err), 95) <= 3.0, np.nanpercentile(
+        err, [5, 50, 95]
+    )
     no_step = SegmenterConfig(cpu={"waterline_step_ratio": 0.0})
     err_no_step = extract_boundary(get_segmenter(no_step).segment(image)).rows_by_column() - gt
     assert np.nanmedian(err_no_step) < -5.0
@@ -276,7 +285,6 @@ def test_cut_excursions_removes_narrow_drops_and_keeps_wide_steps():
     notched[150:160] -= 20.0
     assert np.all(cut_excursions(notched, valid, 15, notches=True)[valid] == 300.0)
     assert np.array_equal(cut_excursions(rows, valid, 0), rows)
-
 
 
 def test_waterline_under_a_calm_banks_mirror_image():
@@ -316,8 +324,10 @@ def test_a_dark_cliff_filling_the_top_of_the_view_is_land_not_sky():
     frame = CameraRig(world, [spec], style, seed=3).render(2.0, T_from_xyz_rpy(0.0, 0.0, 2.0, 0.0, 0.0, 0.0))[0]
     cliff = frame.labels == LAND
     assert cliff.mean() > 0.4
+
     def sky_share(min_sky_lightness):
         seg = get_segmenter(SegmenterConfig(cpu=CpuSegmenterConfig(min_sky_lightness=min_sky_lightness)))
         return float((seg.segment(frame.image_bgr)[cliff] == SKY).mean())
+
     assert sky_share(35.0) <= 0.01  # 0.0
     assert sky_share(0.0) > 0.5  # the rule off: 1.0, all sky

@@ -2,6 +2,7 @@
 
 Shared by the tests of the live Ouster source and of the recorder.
 """
+
 from __future__ import annotations
 
 import asyncio
@@ -23,12 +24,19 @@ def free_udp_ports(n: int = 2) -> list[int]:
 
 def capture_packets(pcap_path: Path, meta_path: Path) -> list[tuple[bytes, bool]]:
     """(payload, is_lidar) of every packet of a capture, in order."""
-    return [(bytes(p.buf), isinstance(p, core.LidarPacket))
-            for _, p in pcap.PcapPacketSource(str(pcap_path), meta=[str(meta_path)])]
+    return [
+        (bytes(p.buf), isinstance(p, core.LidarPacket))
+        for _, p in pcap.PcapPacketSource(str(pcap_path), meta=[str(meta_path)])
+    ]
 
 
-async def send_packets(packets: list[tuple[bytes, bool]], lidar_port: int, imu_port: int,
-                       dropped: set[int] = frozenset(), pace_s: float = 0.001) -> None:
+async def send_packets(
+    packets: list[tuple[bytes, bool]],
+    lidar_port: int,
+    imu_port: int,
+    dropped: set[int] = frozenset(),
+    pace_s: float = 0.001,
+) -> None:
     """Send them to 127.0.0.1, one every pace_s (the loopback socket buffer holds ~25 packets)."""
     with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as sock:
         for i, (buf, is_lidar) in enumerate(packets):

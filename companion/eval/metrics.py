@@ -4,6 +4,7 @@ ATE: absolute errors of time-associated poses in the common (map) frame, RMSE ov
 T_xy (horizontal), T_z (vertical) [m] and R (rotation angle of T_ref^-1 T_est) [deg].
 RPE: errors of consecutive-pose motions (1 frame apart) [m, deg].
 """
+
 from __future__ import annotations
 
 import numpy as np
@@ -19,8 +20,7 @@ def to_evo(traj: Trajectory) -> PoseTrajectory3D:
     return PoseTrajectory3D(poses_se3=list(traj.T), timestamps=traj.t_s)
 
 
-def associate(est: Trajectory, ref: Trajectory, max_diff_s: float = 0.01
-              ) -> tuple[PoseTrajectory3D, PoseTrajectory3D]:
+def associate(est: Trajectory, ref: Trajectory, max_diff_s: float = 0.01) -> tuple[PoseTrajectory3D, PoseTrajectory3D]:
     """(ref, est) evo trajectories of the pose pairs whose timestamps differ by <= max_diff_s."""
     try:
         return sync.associate_trajectories(to_evo(ref), to_evo(est), max_diff=max_diff_s)
@@ -70,8 +70,7 @@ def evaluate(est: Trajectory, ref: Trajectory, align: bool = False, max_diff_s: 
     }
 
 
-def error_over_time(est: Trajectory, ref: Trajectory, max_diff_s: float = 0.01
-                    ) -> tuple[np.ndarray, np.ndarray]:
+def error_over_time(est: Trajectory, ref: Trajectory, max_diff_s: float = 0.01) -> tuple[np.ndarray, np.ndarray]:
     """(t_s, err_xy_m) horizontal position error at each associated pose (est timestamps)."""
     ref_e, est_e = associate(est, ref, max_diff_s)
     err_xy = np.linalg.norm(est_e.positions_xyz[:, :2] - ref_e.positions_xyz[:, :2], axis=1)

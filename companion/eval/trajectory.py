@@ -1,4 +1,5 @@
 """Timestamped pose trajectories and TUM files ("t x y z qx qy qz qw" per line)."""
+
 from __future__ import annotations
 
 import logging
@@ -75,12 +76,15 @@ def _sorted_by_time(rows: np.ndarray, path) -> np.ndarray:
         return rows
     _, first = np.unique(rows[:, 0], return_index=True)  # sorted times, each one's first row
     repeated = len(rows) - len(first)
-    log.warning("%s: timestamps out of order: sorted %d poses by time%s", path, len(first),
-                f", dropped {repeated} with a repeated timestamp" if repeated else "")
+    log.warning(
+        "%s: timestamps out of order: sorted %d poses by time%s",
+        path,
+        len(first),
+        f", dropped {repeated} with a repeated timestamp" if repeated else "",
+    )
     return rows[first]
 
 
 def write_tum(path, traj: Trajectory) -> None:
     """Write t [s] with ns digits, positions [m] with um digits, unit quaternions."""
-    np.savetxt(path, traj.to_tum_array(), fmt=["%.9f"] + ["%.6f"] * 3 + ["%.9f"] * 4,
-               header="t x y z qx qy qz qw")
+    np.savetxt(path, traj.to_tum_array(), fmt=["%.9f"] + ["%.6f"] * 3 + ["%.9f"] * 4, header="t x y z qx qy qz qw")

@@ -15,6 +15,7 @@ the local water surface, taken as map z = 0 (mean water level; tide is not model
 time.perf_counter() / process_time() are read only to fill stats["timing_ms"] / stats["cpu_ms"]; no
 result depends on them.
 """
+
 from __future__ import annotations
 
 import logging
@@ -42,8 +43,13 @@ ODOM_DRIFT_PER_M = 0.03  # kiss-icp mode: horizontal 1-sigma grows by this fract
 
 
 class CoastalKiss:
-    def __init__(self, config: CoastalKissConfig, coastline_map, T_vehicle_lidar: np.ndarray,
-                 T_vehicle_imu: np.ndarray | None = None):
+    def __init__(
+        self,
+        config: CoastalKissConfig,
+        coastline_map,
+        T_vehicle_lidar: np.ndarray,
+        T_vehicle_imu: np.ndarray | None = None,
+    ):
         self.config = config
         self.T_vehicle_lidar = np.asarray(T_vehicle_lidar, dtype=float)
         self.odometry = LidarOdometry(config.odometry, self.T_vehicle_lidar)
@@ -58,9 +64,23 @@ class CoastalKiss:
         self.imu = ImuHistory(T_vehicle_imu)
         self.vertical = VerticalReference(config.vertical_reference, T_vehicle_imu)
         self.stats: dict = {"timing_ms": {}, "cpu_ms": {}}
-        self._count_keys = ("scans", "scans_bad", "scans_before_initialize", "imu", "water_fits", "water_missing", "water_gated", "water_reacquired",
-                            "registrations", "registrations_accepted", "registrations_degenerate", "velocity_imu",
-                            "attitude", "attitude_rejected", "levelled_by_imu")
+        self._count_keys = (
+            "scans",
+            "scans_bad",
+            "scans_before_initialize",
+            "imu",
+            "water_fits",
+            "water_missing",
+            "water_gated",
+            "water_reacquired",
+            "registrations",
+            "registrations_accepted",
+            "registrations_degenerate",
+            "velocity_imu",
+            "attitude",
+            "attitude_rejected",
+            "levelled_by_imu",
+        )
         self.stats.update(dict.fromkeys(self._count_keys, 0))
         self.reset_counter = 0
         self._initial: tuple[float, np.ndarray] | None = None
@@ -115,7 +135,9 @@ class CoastalKiss:
         t_s = float(scan.column_t_s[-1])
         with self._timed("total"):
             with self._timed("odometry"):
-                T_odom_vehicle = self.odometry.register(scan, self.imu if self.config.odometry.gyro_prediction else None)
+                T_odom_vehicle = self.odometry.register(
+                    scan, self.imu if self.config.odometry.gyro_prediction else None
+                )
             self.stats["gyro_predictions"] = self.odometry.gyro_predictions
             self.stats["gyro_fallbacks"] = self.odometry.gyro_fallbacks
             self.stats["odometry_speed_capped"] = self.odometry.speed_capped
@@ -135,8 +157,12 @@ class CoastalKiss:
         if self._plane is not None:
             # the plane's time: the sweep's end once it is deskewed (from the second scan), else its middle
             plane_s = t_s if self._step is not None else 0.5 * float(scan.column_t_s[0] + scan.column_t_s[-1])
-            estimate.diagnostics["water_plane"] = {"t_s": plane_s, "roll_rad": self._plane.roll_rad,
-                                                   "pitch_rad": self._plane.pitch_rad, "height_m": self._plane.height_m}
+            estimate.diagnostics["water_plane"] = {
+                "t_s": plane_s,
+                "roll_rad": self._plane.roll_rad,
+                "pitch_rad": self._plane.pitch_rad,
+                "height_m": self._plane.height_m,
+            }
         return [estimate]
 
     # ----- modes ------------------------------------------------------------------------------------
@@ -252,7 +278,9 @@ class CoastalKiss:
         roll, pitch, _ = rpy_from_rot(T_pred[:3, :3])
         return roll, pitch, height_m
 
-    def _register(self, xyz_lidar_m: np.ndarray, level: tuple[float, float, float], T_pred: np.ndarray) -> Registration | None:
+    def _register(
+        self, xyz_lidar_m: np.ndarray, level: tuple[float, float, float], T_pred: np.ndarray
+    ) -> Registration | None:
         """Shoreline registration of the scan's (opened) returns, levelled by (roll, pitch, height)."""
         with self._timed("satellite_view"):
             shore = self.satellite_view.shoreline_level_m(xyz_lidar_m, *level)
@@ -260,8 +288,13 @@ class CoastalKiss:
             reg = self.matcher.register(shore, se2_from_T(T_pred))
         self.stats["registrations"] += 1
         self.stats["registrations_degenerate"] += int(reg.degenerate)
-        self.stats["last_registration"] = {"fitness": reg.fitness, "rmse_m": reg.rmse_m, "n": reg.n_points,
-                                           "degenerate": reg.degenerate, "reason": reg.reason}
+        self.stats["last_registration"] = {
+            "fitness": reg.fitness,
+            "rmse_m": reg.rmse_m,
+            "n": reg.n_points,
+            "degenerate": reg.degenerate,
+            "reason": reg.reason,
+        }
         if not reg.accepted:
             return None
         self.stats["registrations_accepted"] += 1
@@ -315,9 +348,16 @@ class CoastalKiss:
         self._last_output = (t_s, T)
         sigma_xy = float(np.sqrt(np.max(np.linalg.eigvalsh(cov[:2, :2]))))
         quality = int(np.clip(round(100.0 - 10.0 * sigma_xy), 0, 100))
-        return PoseEstimate(t_s=t_s, T_map_vehicle=T, velocity_map_mps=velocity, cov_6x6=cov, quality=quality,
-                            reset_counter=self.reset_counter, source=f"coastal-kiss/{self.config.mode}",
-                            diagnostics={"sigma_xy_m": sigma_xy})
+        return PoseEstimate(
+            t_s=t_s,
+            T_map_vehicle=T,
+            velocity_map_mps=velocity,
+            cov_6x6=cov,
+            quality=quality,
+            reset_counter=self.reset_counter,
+            source=f"coastal-kiss/{self.config.mode}",
+            diagnostics={"sigma_xy_m": sigma_xy},
+        )
 
     @contextmanager
     def _timed(self, stage: str):
@@ -333,17 +373,28 @@ class CoastalKiss:
 
 def _innovation(plane: WaterPlane, predicted: WaterPlane) -> np.ndarray:
     """(roll, pitch, height) of a measured plane minus the predicted one [rad, rad, m]."""
-    return np.array([plane.roll_rad - predicted.roll_rad, plane.pitch_rad - predicted.pitch_rad,
-                     plane.height_m - predicted.height_m])
+    return np.array(
+        [
+            plane.roll_rad - predicted.roll_rad,
+            plane.pitch_rad - predicted.pitch_rad,
+            plane.height_m - predicted.height_m,
+        ]
+    )
 
 
 def _scan_ok(scan: LidarScan) -> bool:
     r = scan.range_m
-    return (scan.complete and r.ndim == 2 and scan.xyz_lidar_m.shape == (*r.shape, 3)
-            and len(scan.column_t_s) == r.shape[1] and bool(np.isfinite(scan.column_t_s).all())
-            and bool(np.isfinite(r).all()))
+    return (
+        scan.complete
+        and r.ndim == 2
+        and scan.xyz_lidar_m.shape == (*r.shape, 3)
+        and len(scan.column_t_s) == r.shape[1]
+        and bool(np.isfinite(scan.column_t_s).all())
+        and bool(np.isfinite(r).all())
+    )
 
 
-def get_estimator(config: CoastalKissConfig, coastline_map, T_vehicle_lidar: np.ndarray,
-                  T_vehicle_imu: np.ndarray | None = None) -> CoastalKiss:
+def get_estimator(
+    config: CoastalKissConfig, coastline_map, T_vehicle_lidar: np.ndarray, T_vehicle_imu: np.ndarray | None = None
+) -> CoastalKiss:
     return CoastalKiss(config, coastline_map, T_vehicle_lidar, T_vehicle_imu)

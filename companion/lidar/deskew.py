@@ -8,14 +8,20 @@ constant velocity: the twist of the last odometry increment, open loop (nothing 
 deskewed points feeds back into that twist), first order in time (rotation vector scaled, translation
 linear), which is exact to millimetres over one sweep.
 """
+
 from __future__ import annotations
 
 import numpy as np
 from scipy.spatial.transform import Rotation
 
 
-def deskew_to_end(xyz_lidar_m: np.ndarray, column_t_s: np.ndarray, T_prev_curr_lidar: np.ndarray,
-                  dt_s: float, end_s: float | None = None) -> np.ndarray:
+def deskew_to_end(
+    xyz_lidar_m: np.ndarray,
+    column_t_s: np.ndarray,
+    T_prev_curr_lidar: np.ndarray,
+    dt_s: float,
+    end_s: float | None = None,
+) -> np.ndarray:
     """(H, W, 3) points of column c moved to the sensor frame at end_s (default column_t_s[-1]).
 
     T_prev_curr_lidar: the sensor's motion over dt_s seconds (previous sweep end -> this sweep end,

@@ -8,6 +8,7 @@
 - Velocity and position increments between two times (gyro + accelerometer) in a fixed frame, for
   the velocity filter (companion/lidar/velocity.py).
 """
+
 from __future__ import annotations
 
 import collections
@@ -55,8 +56,9 @@ class ImuHistory:
         steps = self._steps(t0_s, t1_s)
         return None if steps is None else steps[0][-1]
 
-    def increments(self, t0_s: float, t1_s: float, R_frame_vehicle_t0: np.ndarray,
-                   g_frame_mps2: np.ndarray) -> tuple[np.ndarray, np.ndarray] | None:
+    def increments(
+        self, t0_s: float, t1_s: float, R_frame_vehicle_t0: np.ndarray, g_frame_mps2: np.ndarray
+    ) -> tuple[np.ndarray, np.ndarray] | None:
         """(dv, dp): the velocity change v(t1) - v(t0) [m/s] and the position change beyond v(t0) (t1 - t0)
         [m] that the IMU measured, in a fixed frame in which the vehicle's attitude at t0 is
         R_frame_vehicle_t0 and gravity is g_frame_mps2; None where the samples do not cover [t0, t1]."""
@@ -93,5 +95,5 @@ class ImuHistory:
         t = np.asarray(self._t_s)
         i0 = int(np.searchsorted(t, t0_s, side="right")) - 1  # the last sample at or before t0
         i1 = int(np.searchsorted(t, t1_s, side="left"))  # the first at or after t1
-        knots = np.concatenate([[t0_s] if i0 < 0 else [], t[max(i0, 0):i1 + 1], [t1_s] if i1 == len(t) else []])
+        knots = np.concatenate([[t0_s] if i0 < 0 else [], t[max(i0, 0) : i1 + 1], [t1_s] if i1 == len(t) else []])
         return bool(np.max(np.diff(knots)) <= MAX_GAP_S)

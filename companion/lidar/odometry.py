@@ -9,6 +9,7 @@ Poses are turned from the sensor's odometry frame to the vehicle's: T_odom_vehic
 T_vehicle_lidar T_lidar0_lidar(k) T_vehicle_lidar^-1, so the odometry frame is the vehicle frame at the
 first scan.
 """
+
 from __future__ import annotations
 
 
@@ -40,7 +41,9 @@ class LidarOdometry:
         self.thinned = 0  # sweeps thinned to max_points
         self._t_end_s: float | None = None  # end of the last registered sweep
         self._dt_last_s: float | None = None  # time KISS-ICP's last_delta spans
-        self._recent_velocities: list[np.ndarray] = []  # KISS-ICP's last registered steps / their spans [m/s], sensor frame
+        self._recent_velocities: list[
+            np.ndarray
+        ] = []  # KISS-ICP's last registered steps / their spans [m/s], sensor frame
 
     def register(self, scan: LidarScan, gyro: ImuHistory | None = None) -> np.ndarray:
         """Register one scan; returns T_odom_vehicle (4x4) at the scan's last column time. With a gyro
@@ -71,14 +74,16 @@ class LidarOdometry:
         ratio = gap_s / self._dt_last_s
         if abs(ratio - 1.0) <= 0.05:
             return self._dt_last_s
-        self.kiss.last_delta = gtsam.Pose3.Expmap(ratio * gtsam.Pose3.Logmap(gtsam.Pose3(self.kiss.last_delta))).matrix()
+        self.kiss.last_delta = gtsam.Pose3.Expmap(
+            ratio * gtsam.Pose3.Logmap(gtsam.Pose3(self.kiss.last_delta))
+        ).matrix()
         return gap_s
 
     def _remember_velocity(self) -> None:
         """Keep the last prediction_window registered translational velocities [m/s]."""
         if self._dt_last_s and self._dt_last_s > 0:
             v_mps = np.array(self.kiss.last_delta[:3, 3], dtype=float) / self._dt_last_s
-            self._recent_velocities = (self._recent_velocities + [v_mps])[-self.params.prediction_window:]
+            self._recent_velocities = (self._recent_velocities + [v_mps])[-self.params.prediction_window :]
 
     def _smooth_translation(self) -> None:
         """Predict the translation with the mean velocity of the last prediction_window sweeps over the
@@ -134,7 +139,7 @@ class LidarOdometry:
         """The smallest stride n (every n-th beam and column) that brings the returns within KISS-ICP's
         range down to max_points: KISS-ICP's cost grows with them (a river corridor: ~90k)."""
         p = self.params
-        kept = range_m[:, ::p.column_stride]
+        kept = range_m[:, :: p.column_stride]
         n = int(np.count_nonzero((kept > p.min_range_m) & (kept < p.max_range_m)))
         return max(1, int(np.ceil(np.sqrt(n / p.max_points))))
 

@@ -8,6 +8,7 @@ information matrix give the degeneracy verdict. The shoreline's errors are corre
 (levelling, surf, the beach's height), so the covariance counts at most `independent_points`
 points, not every ray's: it is scaled by n / independent_points.
 """
+
 from __future__ import annotations
 
 from dataclasses import dataclass
@@ -102,8 +103,17 @@ class CoastlineMatcher:
             reason = f"fitness {fitness:.2f} < {p.min_fitness}"
         elif step > p.max_step_m:
             reason = f"correction {step:.1f} m > {p.max_step_m} m"
-        return Registration(x, cov, fitness, rmse, int(matched.sum()), np.linalg.eigvalsh(H), degenerate,
-                            accepted=not reason, reason=reason)
+        return Registration(
+            x,
+            cov,
+            fitness,
+            rmse,
+            int(matched.sum()),
+            np.linalg.eigvalsh(H),
+            degenerate,
+            accepted=not reason,
+            reason=reason,
+        )
 
     def _rejected(self, x, n, reason) -> Registration:
         return Registration(x, np.diag([1e6, 1e6, 1e2]), 0.0, np.inf, n, np.zeros(3), True, False, reason)

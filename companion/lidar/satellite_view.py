@@ -10,6 +10,7 @@ cell is kept. On a flat beach that first cell lies min_height_m / slope inland o
 for 0.3 m on a 1:14 beach, more where the beams are metres apart), so a hit on a ramp of low returns
 is moved down the ramp's line fit to z = 0. Output: (N,2) shoreline points in the level frame [m].
 """
+
 from __future__ import annotations
 
 
@@ -35,8 +36,9 @@ class SatelliteView:
         self._half_cells = int(np.ceil(params.max_range_m / params.cell_m))
         self._close_kernel = np.ones((params.close_px, params.close_px), np.uint8)
 
-    def shoreline_level_m(self, xyz_lidar_m: np.ndarray, roll_rad: float, pitch_rad: float,
-                          height_m: float) -> np.ndarray:
+    def shoreline_level_m(
+        self, xyz_lidar_m: np.ndarray, roll_rad: float, pitch_rad: float, height_m: float
+    ) -> np.ndarray:
         """(N,2) first-hit shoreline points [m] in the level frame from sensor-frame returns (..., 3)
         (best the water-plane stage's opened returns mask: isolated crest and spray hits removed)."""
         pts = np.asarray(xyz_lidar_m, dtype=float).reshape(-1, 3)

@@ -6,6 +6,7 @@ plane + shoreline registration) on every n-th scan. All measurement factors use 
 Covariances leave the smoother as PoseEstimate.cov_6x6: (x_e, y_n, z_u) in the map frame, then the
 rotation as a right perturbation.
 """
+
 from __future__ import annotations
 
 
@@ -126,4 +127,3 @@ class PoseSmoother:
     def _new_key(self, t_s: float, guess: gtsam.Pose3) -> None:
         self._values.insert(X(self.k), guess)
         self._stamps.insert((X(self.k), t_s))
-

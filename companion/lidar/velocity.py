@@ -8,6 +8,7 @@
 - InertialVelocity (with IMU samples): a Kalman filter over position, velocity and accelerometer bias
   with the IMU's increments between poses as input, which follows a change of speed at once.
 """
+
 from __future__ import annotations
 
 import collections
@@ -66,8 +67,13 @@ class InertialVelocity:
     once, where the line fit is late by half its window; the bias state takes up gravity leaking
     through the tilt of the odometry frame and the accelerometer's own bias."""
 
-    def __init__(self, imu: ImuHistory, position_sigma_m: float, accel_noise_mps2_per_sqrt_hz: float,
-                 bias_walk_mps2_per_sqrt_s: float):
+    def __init__(
+        self,
+        imu: ImuHistory,
+        position_sigma_m: float,
+        accel_noise_mps2_per_sqrt_hz: float,
+        bias_walk_mps2_per_sqrt_s: float,
+    ):
         self.imu = imu
         self.r_m2 = position_sigma_m**2
         self.q_accel = accel_noise_mps2_per_sqrt_hz**2

@@ -6,6 +6,7 @@ off along its ray (50 m away on a 1:12 beach, 0.64 deg: 6.7 m). The unit's EKF a
 its own FRD axes into the vehicle frame, is interpolated at the scan's end; a sample without the
 attitude-valid flag, with a roll/pitch sigma over max_std_deg or non-finite is not used.
 """
+
 from __future__ import annotations
 
 import collections
@@ -33,9 +34,12 @@ class VerticalReference:
         """Keep a valid sample; False (not kept) for an invalid, uncertain, non-finite or late one."""
         angles = np.array([sample.roll_rad, sample.pitch_rad, sample.yaw_ned_rad], dtype=float)
         std_rad = np.asarray(sample.std_rad, dtype=float)[:2]
-        if (not sample.solution_status & ATTITUDE_VALID or not np.all(np.isfinite(angles))
-                or not np.all(std_rad <= np.radians(self.params.max_std_deg))
-                or (self._t_s and sample.t_s <= self._t_s[-1])):
+        if (
+            not sample.solution_status & ATTITUDE_VALID
+            or not np.all(np.isfinite(angles))
+            or not np.all(std_rad <= np.radians(self.params.max_std_deg))
+            or (self._t_s and sample.t_s <= self._t_s[-1])
+        ):
             return False
         roll, pitch, _ = rpy_from_rot(R_enu_vehicle_from_imu_euler(*angles, self.R_vehicle_imu))
         self._t_s.append(float(sample.t_s))

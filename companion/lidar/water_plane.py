@@ -13,6 +13,7 @@ cos(roll)cos(pitch)), hence roll = atan2(n_y, n_z), pitch = asin(-n_x), and the 
 origin above the water is the perpendicular distance h; the paper's z = d cos(roll) cos(pitch), with d
 the plane's intercept along the body z axis, is the same quantity.
 """
+
 from __future__ import annotations
 
 from dataclasses import dataclass
@@ -62,8 +63,13 @@ class WaterPlaneEstimator:
         self.T_vehicle_lidar = np.asarray(T_vehicle_lidar, dtype=float)
         self._kernel = np.ones((3, 3), np.int16)
 
-    def estimate(self, scan: LidarScan, prior: WaterPlane | None = None,
-                 returns: np.ndarray | None = None, motion: tuple[np.ndarray, float] | None = None) -> WaterPlane | None:
+    def estimate(
+        self,
+        scan: LidarScan,
+        prior: WaterPlane | None = None,
+        returns: np.ndarray | None = None,
+        motion: tuple[np.ndarray, float] | None = None,
+    ) -> WaterPlane | None:
         """The plane of this scan, or None when too few consistent water/shore returns are found.
 
         returns: the scan's returns_mask() when the caller already has it. motion: the sensor's last
@@ -131,8 +137,9 @@ class WaterPlaneEstimator:
         keep = any_valid & (np.abs(raw - smooth) <= self.params.max_boundary_jump_rows)
         return np.where(keep, raw, -1)
 
-    def boundary_points_vehicle(self, scan: LidarScan, mask: np.ndarray,
-                                motion: tuple[np.ndarray, float] | None = None) -> np.ndarray:
+    def boundary_points_vehicle(
+        self, scan: LidarScan, mask: np.ndarray, motion: tuple[np.ndarray, float] | None = None
+    ) -> np.ndarray:
         """(N,3) vehicle-frame points of the filtered first-return boundary of a returns mask, at the
         end of the sweep when the sensor's motion (T_prev_curr_lidar, dt_s) is given."""
         rows = self.boundary_rows(mask)
@@ -146,8 +153,9 @@ class WaterPlaneEstimator:
         pts[:, 2] -= lowered_m
         return pts
 
-    def _half_step_m(self, scan: LidarScan, mask: np.ndarray, rows: np.ndarray, cols: np.ndarray,
-                     first_l: np.ndarray) -> np.ndarray:
+    def _half_step_m(
+        self, scan: LidarScan, mask: np.ndarray, rows: np.ndarray, cols: np.ndarray, first_l: np.ndarray
+    ) -> np.ndarray:
         """(N,) expected height [m] of each first return above the surface crossing below it.
 
         The beam under a first return passed over water, so the crossing lies between the two beams'
@@ -203,8 +211,9 @@ class WaterPlaneEstimator:
         dof = max(len(pts) - 3, 1)
         scale2 = float(np.sum(w * r**2)) / dof  # about 1 when the noise model fits
         cov = max(scale2, 1.0) * np.linalg.inv(J.T @ (w[:, None] * J))
-        return WaterPlane(float(x[0]), float(x[1]), float(x[2]), cov, len(pts), n_candidates,
-                          float(np.sqrt(np.mean(r**2))))
+        return WaterPlane(
+            float(x[0]), float(x[1]), float(x[2]), cov, len(pts), n_candidates, float(np.sqrt(np.mean(r**2)))
+        )
 
 
 def _residuals_and_jacobian(pts: np.ndarray, x: np.ndarray) -> tuple[np.ndarray, np.ndarray]:

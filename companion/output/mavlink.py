@@ -10,6 +10,7 @@ metres from its EKF origin and body FRD. Positions go map ENU -> WGS84 -> EKF-or
 (companion.frames.LocalFrame); attitude and velocity are rotated with the map's axes (the two
 tangent planes differ by distance / earth radius, 1.6e-4 rad at 1 km).
 """
+
 from __future__ import annotations
 
 import collections
@@ -19,17 +20,17 @@ import math
 import os
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Callable
+from collections.abc import Callable
 
 import numpy as np
 from scipy.spatial.transform import Rotation
 
 os.environ.setdefault("MAVLINK20", "1")  # before mavutil picks its dialect
-from pymavlink import mavutil  # noqa: E402
-from pymavlink.dialects.v20 import ardupilotmega as mavlink  # noqa: E402
+from pymavlink import mavutil
+from pymavlink.dialects.v20 import ardupilotmega as mavlink
 
-from companion.config import MavlinkConfig  # noqa: E402
-from companion.frames import (  # noqa: E402
+from companion.config import MavlinkConfig
+from companion.frames import (
     R_FLU_FRD,
     R_NED_ENU,
     GeodeticOrigin,
@@ -43,7 +44,7 @@ from companion.frames import (  # noqa: E402
     rot_from_rpy,
     rpy_from_rot,
 )
-from companion.output.propagate import PropagatedPose  # noqa: E402
+from companion.output.propagate import PropagatedPose
 
 log = logging.getLogger(__name__)
 
@@ -145,8 +146,13 @@ class MavlinkOutput:
     data time + clock_offset_s = the companion's monotonic clock, which every `now_s` is in.
     """
 
-    def __init__(self, config: MavlinkConfig, map_origin: GeodeticOrigin,
-                 pose_at: Callable[[float], PropagatedPose | None], clock_offset_s: float = 0.0):
+    def __init__(
+        self,
+        config: MavlinkConfig,
+        map_origin: GeodeticOrigin,
+        pose_at: Callable[[float], PropagatedPose | None],
+        clock_offset_s: float = 0.0,
+    ):
         self.config = config
         self.map_origin = map_origin
         self.map_frame = LocalFrame(map_origin)
@@ -244,9 +250,16 @@ class MavlinkOutput:
         """Everything to send at now_s (monotonic seconds): heartbeat, handshake, commands, pose."""
         out, self._outbox = self._outbox, []
         if now_s >= self._next_heartbeat_s:
-            out.append(mavlink.MAVLink_heartbeat_message(
-                mavlink.MAV_TYPE_ONBOARD_CONTROLLER, mavlink.MAV_AUTOPILOT_INVALID, 0, 0,
-                mavlink.MAV_STATE_ACTIVE if self.state == LinkState.TRACKING else mavlink.MAV_STATE_STANDBY, 3))
+            out.append(
+                mavlink.MAVLink_heartbeat_message(
+                    mavlink.MAV_TYPE_ONBOARD_CONTROLLER,
+                    mavlink.MAV_AUTOPILOT_INVALID,
+                    0,
+                    0,
+                    mavlink.MAV_STATE_ACTIVE if self.state == LinkState.TRACKING else mavlink.MAV_STATE_STANDBY,
+                    3,
+                )
+            )
             self._next_heartbeat_s = now_s + 1.0
         if self.target_system is None:
             return out + self._update_state(now_s)
@@ -345,10 +358,16 @@ class MavlinkOutput:
         self._outbox.append(mavlink.MAVLink_statustext_message(severity, text[:50].encode()))
 
     def _stream_requests(self) -> list:
-        rates_hz = {mavlink.MAVLINK_MSG_ID_GPS_RAW_INT: 5.0, mavlink.MAVLINK_MSG_ID_GLOBAL_POSITION_INT: 5.0,
-                    mavlink.MAVLINK_MSG_ID_EKF_STATUS_REPORT: 2.0, mavlink.MAVLINK_MSG_ID_GPS_GLOBAL_ORIGIN: 1.0}
-        return [self._command_long(mavlink.MAV_CMD_SET_MESSAGE_INTERVAL, (msg_id, 1e6 / hz))
-                for msg_id, hz in rates_hz.items()]
+        rates_hz = {
+            mavlink.MAVLINK_MSG_ID_GPS_RAW_INT: 5.0,
+            mavlink.MAVLINK_MSG_ID_GLOBAL_POSITION_INT: 5.0,
+            mavlink.MAVLINK_MSG_ID_EKF_STATUS_REPORT: 2.0,
+            mavlink.MAVLINK_MSG_ID_GPS_GLOBAL_ORIGIN: 1.0,
+        }
+        return [
+            self._command_long(mavlink.MAV_CMD_SET_MESSAGE_INTERVAL, (msg_id, 1e6 / hz))
+            for msg_id, hz in rates_hz.items()
+        ]
 
     def _command_long(self, command: int, params: tuple):
         p = list(params) + [0.0] * (7 - len(params))
@@ -366,8 +385,9 @@ class MavlinkOutput:
         self.counters["origin_sent"] += 1
         return [
             mavlink.MAVLink_set_gps_global_origin_message(self.target_system, lat, lon, alt_mm, 0),
-            mavlink.MAVLink_command_int_message(self.target_system, 1, 0, MAV_CMD_DO_SET_GLOBAL_ORIGIN, 0, 0,
-                                                0, 0, 0, 0, lat, lon, o.alt_m),
+            mavlink.MAVLink_command_int_message(
+                self.target_system, 1, 0, MAV_CMD_DO_SET_GLOBAL_ORIGIN, 0, 0, 0, 0, 0, 0, lat, lon, o.alt_m
+            ),
             request,
         ]
 
@@ -447,26 +467,41 @@ class MavlinkOutput:
             v_frd = flu_to_frd(pose.T_map_vehicle[:3, :3].T @ pose.velocity_map_mps)
             w_frd = flu_to_frd(pose.angular_rate_flu_radps)
             vel_cov = [math.nan] + [0.0] * 20
-            return [mavlink.MAVLink_odometry_message(
-                usec, MAV_FRAME_LOCAL_FRD, MAV_FRAME_BODY_FRD, *map(float, p_ned), quaternion_wxyz(R_ned_frd),
-                *map(float, v_frd), *map(float, w_frd), cov, vel_cov, pose.reset_counter,
-                mavlink.MAV_ESTIMATOR_TYPE_LIDAR, quality)]
+            return [
+                mavlink.MAVLink_odometry_message(
+                    usec,
+                    MAV_FRAME_LOCAL_FRD,
+                    MAV_FRAME_BODY_FRD,
+                    *map(float, p_ned),
+                    quaternion_wxyz(R_ned_frd),
+                    *map(float, v_frd),
+                    *map(float, w_frd),
+                    cov,
+                    vel_cov,
+                    pose.reset_counter,
+                    mavlink.MAV_ESTIMATOR_TYPE_LIDAR,
+                    quality,
+                )
+            ]
         roll, pitch, yaw = rpy_from_rot(R_ned_frd)
         v_ned = enu_to_ned(pose.velocity_map_mps)
         return [
-            mavlink.MAVLink_vision_position_estimate_message(usec, *map(float, p_ned), float(roll), float(pitch),
-                                                             float(yaw), cov, pose.reset_counter),
-            mavlink.MAVLink_vision_speed_estimate_message(usec, *map(float, v_ned), [math.nan] + [0.0] * 8,
-                                                          pose.reset_counter),
+            mavlink.MAVLink_vision_position_estimate_message(
+                usec, *map(float, p_ned), float(roll), float(pitch), float(yaw), cov, pose.reset_counter
+            ),
+            mavlink.MAVLink_vision_speed_estimate_message(
+                usec, *map(float, v_ned), [math.nan] + [0.0] * 8, pose.reset_counter
+            ),
         ]
 
 
 # ----- transport ----------------------------------------------------------------------------------
 
+
 def connection_url(endpoint: str) -> tuple[str, dict]:
     """config endpoint -> (pymavlink device, kwargs): serial:DEV:BAUD, udpout:H:P, udpin:H:P, tcp:H:P."""
     if endpoint.startswith("serial:"):
-        device, _, baud = endpoint[len("serial:"):].rpartition(":")
+        device, _, baud = endpoint[len("serial:") :].rpartition(":")
         if not device or not baud.isdigit():
             raise ValueError(f"serial endpoint must be serial:DEVICE:BAUD, got {endpoint!r}")
         return device, {"baud": int(baud)}
@@ -481,15 +516,24 @@ class MavlinkLink:
     def __init__(self, config: MavlinkConfig):
         device, kwargs = connection_url(config.endpoint)
         self.conn = mavutil.mavlink_connection(
-            device, source_system=config.source_system, source_component=config.source_component,
-            dialect="ardupilotmega", autoreconnect=True, **kwargs)
+            device,
+            source_system=config.source_system,
+            source_component=config.source_component,
+            dialect="ardupilotmega",
+            autoreconnect=True,
+            **kwargs,
+        )
         self.conn.mav.robust_parsing = True
         self.counters: collections.Counter = collections.Counter()
         self.signed = config.signing.key_file is not None
         if self.signed:
             allow = None if config.signing.require_signed else (lambda mav, msg_id: True)
-            self.conn.setup_signing(load_signing_key(config.signing.key_file), sign_outgoing=True,
-                                    allow_unsigned_callback=allow, link_id=config.signing.link_id)
+            self.conn.setup_signing(
+                load_signing_key(config.signing.key_file),
+                sign_outgoing=True,
+                allow_unsigned_callback=allow,
+                link_id=config.signing.link_id,
+            )
 
     def send(self, msg) -> None:
         try:

@@ -12,6 +12,7 @@ estimator, a resume after the output went stale).
 
 Pure, synchronous and deterministic: the caller passes every time explicitly.
 """
+
 from __future__ import annotations
 
 import collections
@@ -155,9 +156,16 @@ class PosePropagator:
         cov[[0, 1, 2], [0, 1, 2]] += (self.velocity_noise_mps * age_s) ** 2
         newest = max(a.t_s, self._imu[-1].t_s if self._imu else a.t_s)
         return PropagatedPose(
-            t_s=t_s, T_map_vehicle=T, velocity_map_mps=v, angular_rate_flu_radps=s.omega_flu_radps.copy(),
-            cov_6x6=cov, quality=a.quality, reset_counter=self.reset_counter, source=a.source,
-            anchor_t_s=a.t_s, newest_input_t_s=min(newest, t_s),
+            t_s=t_s,
+            T_map_vehicle=T,
+            velocity_map_mps=v,
+            angular_rate_flu_radps=s.omega_flu_radps.copy(),
+            cov_6x6=cov,
+            quality=a.quality,
+            reset_counter=self.reset_counter,
+            source=a.source,
+            anchor_t_s=a.t_s,
+            newest_input_t_s=min(newest, t_s),
         )
 
     # ----- internals ------------------------------------------------------------------------------

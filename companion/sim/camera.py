@@ -16,13 +16,15 @@ sky (or, in calm mode, of the shore), sun glint and depth-limited breaking foam;
 land albedo by material with texture noise, Lambert lighting and haze; exposure drift, vignetting
 and sensor noise. Frames and units: map ENU, vehicle FLU, camera optical (x right, y down, z ahead).
 """
+
 from __future__ import annotations
 
 import logging
 from collections import Counter
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Callable, Iterable, Literal
+from typing import Literal
+from collections.abc import Callable, Iterable
 
 import cv2
 import numpy as np
@@ -67,6 +69,7 @@ def horizon_dip_rad(height_m: float) -> float:
 
 # ----- configuration ------------------------------------------------------------------------------
 
+
 class PinholeRadtan(Section):
     """Kalibr `pinhole` + `radtan`: intrinsics [fu fv pu pv] px, distortion [k1 k2 p1 p2]."""
 
@@ -99,9 +102,13 @@ class PinholeRadtan(Section):
     def scaled(self, factor: float) -> PinholeRadtan:
         """The same lens at another resolution (pixel centres at integer coordinates)."""
         fu, fv, pu, pv = self.intrinsics
-        return self.model_copy(update=dict(
-            width=int(round(self.width * factor)), height=int(round(self.height * factor)),
-            intrinsics=(fu * factor, fv * factor, (pu + 0.5) * factor - 0.5, (pv + 0.5) * factor - 0.5)))
+        return self.model_copy(
+            update=dict(
+                width=int(round(self.width * factor)),
+                height=int(round(self.height * factor)),
+                intrinsics=(fu * factor, fv * factor, (pu + 0.5) * factor - 0.5, (pv + 0.5) * factor - 0.5),
+            )
+        )
 
 
 class Box(Section):
@@ -150,8 +157,9 @@ class RenderStyle(Section):
 PRESET_STYLES: dict[str, dict] = {
     "makalii": dict(breaking_waves=True, significant_wave_height_m=1.2, ripple_slope=0.09, cloud_cover=0.3),
     "kaneohe": dict(breaking_waves=True, significant_wave_height_m=0.5, ripple_slope=0.06, cloud_cover=0.5),
-    "anahulu": dict(calm_mirror=True, significant_wave_height_m=0.05, ripple_slope=0.012, cloud_cover=0.6,
-                    sun_elevation_deg=50.0),
+    "anahulu": dict(
+        calm_mirror=True, significant_wave_height_m=0.05, ripple_slope=0.012, cloud_cover=0.6, sun_elevation_deg=50.0
+    ),
 }
 
 
@@ -165,9 +173,10 @@ def default_cameras(count: int = 3, scale: float = 1.0, fps: float = 15.0) -> li
     """Forward, port and starboard cameras on a 1.9 m mast, pitched 3 deg down."""
     model = PinholeRadtan().scaled(scale) if scale != 1.0 else PinholeRadtan()
     mounts = [((1.2, 0.0, 1.9), 0.0), ((0.2, 0.5, 1.9), 90.0), ((0.2, -0.5, 1.9), -90.0)]
-    return [SimCamera(name=f"cam{i}", model=model, fps=fps,
-                      mount=Extrinsics(xyz_m=xyz, rpy_deg=(0.0, 3.0, yaw)))
-            for i, (xyz, yaw) in enumerate(mounts[:count])]
+    return [
+        SimCamera(name=f"cam{i}", model=model, fps=fps, mount=Extrinsics(xyz_m=xyz, rpy_deg=(0.0, 3.0, yaw)))
+        for i, (xyz, yaw) in enumerate(mounts[:count])
+    ]
 
 
 LONG_MISSION_S = 300.0  # missions longer than this get the reduced camera setting
@@ -202,12 +211,14 @@ def horizon_pixels(camera: SimCamera, T_map_vehicle: np.ndarray, count: int = 72
     dirs = np.stack([np.cos(az) * np.cos(dip), np.sin(az) * np.cos(dip), np.full_like(az, -np.sin(dip))], 1)
     uv, front = project_map_points(camera, T_map_vehicle, T[:3, 3] + 1e7 * dirs)
     m = camera.model
-    inside = front & (uv[:, 0] >= -0.5) & (uv[:, 0] <= m.width - 0.5) & (uv[:, 1] >= -0.5) & (
-        uv[:, 1] <= m.height - 0.5)
+    inside = (
+        front & (uv[:, 0] >= -0.5) & (uv[:, 0] <= m.width - 0.5) & (uv[:, 1] >= -0.5) & (uv[:, 1] <= m.height - 0.5)
+    )
     return uv[inside]
 
 
 # ----- world rasters ------------------------------------------------------------------------------
+
 
 def _fractal_noise(rng: np.random.Generator, size: int, channels: int, beta: float = 1.8) -> np.ndarray:
     """Tileable 1/f^beta noise (size, size, channels) float32 in [0, 1]."""
@@ -239,8 +250,15 @@ def _remap(src: np.ndarray, col: np.ndarray, row: np.ndarray, border=cv2.BORDER_
     for sl, w in ((slice(0, split), width), (slice(split, c.size), 1)):
         if sl.stop > sl.start:
             dst = out[sl].reshape(-1, w, *ch)
-            cv2.remap(src, c[sl].reshape(-1, w), r[sl].reshape(-1, w), cv2.INTER_LINEAR, dst=dst,
-                      borderMode=border, borderValue=value)
+            cv2.remap(
+                src,
+                c[sl].reshape(-1, w),
+                r[sl].reshape(-1, w),
+                cv2.INTER_LINEAR,
+                dst=dst,
+                borderMode=border,
+                borderValue=value,
+            )
     return out.reshape(*shape, *ch)
 
 
@@ -334,17 +352,18 @@ class _Terrain:
 
 # ----- ray marching -------------------------------------------------------------------------------
 
+
 @dataclass
 class _Profiles:
     """Layers sampled along a fan of azimuths: heights (n_az, N) relative to the curved sea level."""
 
-    d_m: np.ndarray        # (N,) sample distances
-    solid_m: np.ndarray    # (n_az, N) ground, or canopy top where rays have gone past canopy_samples
+    d_m: np.ndarray  # (N,) sample distances
+    solid_m: np.ndarray  # (n_az, N) ground, or canopy top where rays have gone past canopy_samples
     slope_max: np.ndarray  # (n_az, N) running max of (solid - h) / d
     from_canopy: np.ndarray  # (n_az, N) bool: solid_m there is canopy (trunks), not ground
-    can_j: np.ndarray      # (n_az, K) indices of the first K canopy samples (N = none)
-    can_lo: np.ndarray     # (n_az, K) slope of canopy bottom at them (+inf none)
-    can_hi: np.ndarray     # (n_az, K) slope of canopy top
+    can_j: np.ndarray  # (n_az, K) indices of the first K canopy samples (N = none)
+    can_lo: np.ndarray  # (n_az, K) slope of canopy bottom at them (+inf none)
+    can_hi: np.ndarray  # (n_az, K) slope of canopy top
 
 
 def _sample_distances(style: RenderStyle) -> np.ndarray:
@@ -362,7 +381,7 @@ def _fan_layers(terrain: _Terrain, c_m, az_rad, d_m) -> np.ndarray:
 def _profiles(lay: np.ndarray, h_m, d_m, style, above_water_only=False) -> _Profiles:
     """Slope profiles of fan layers for an eye at height h (the mirror eye: h < 0, above water only)."""
     d32 = d_m.astype(np.float32)
-    drop = d32 ** 2 / np.float32(2.0 * EARTH_RADIUS_M)
+    drop = d32**2 / np.float32(2.0 * EARTH_RADIUS_M)
     ground, bottom, top = lay[..., 0] - drop, lay[..., 1] - drop, lay[..., 2] - drop
     if above_water_only:
         ground = np.where(lay[..., 0] > 0.0, ground, -1e3)
@@ -417,8 +436,8 @@ def _solid_hit(p: _Profiles, a, s, h_m, j_lim):
     j = hi
     jp = np.maximum(j - 1, 0)
     solid = p.solid_m.ravel()
-    f1 = h_m + sc * p.d_m[j] - solid[ac + j]      # <= 0: ray at or below the surface
-    f0 = h_m + sc * p.d_m[jp] - solid[ac + jp]    # > 0 before it
+    f1 = h_m + sc * p.d_m[j] - solid[ac + j]  # <= 0: ray at or below the surface
+    f0 = h_m + sc * p.d_m[jp] - solid[ac + jp]  # > 0 before it
     t = np.where(j > 0, np.clip(f0 / np.maximum(f0 - f1, 1e-12), 0.0, 1.0), 0.0)
     d_hit[cand] = p.d_m[jp] + t * (p.d_m[j] - p.d_m[jp])
     j_hit[cand] = j
@@ -460,7 +479,7 @@ def _box_hit(o: np.ndarray, dirs: np.ndarray, box: Box) -> np.ndarray:
         t2 = (np.asarray(box.max_m) - o) / dirs
     t_near = np.nanmax(np.minimum(t1, t2), axis=1)
     t_far = np.nanmin(np.maximum(t1, t2), axis=1)
-    return (t_far >= np.maximum(t_near, 0.0))
+    return t_far >= np.maximum(t_near, 0.0)
 
 
 @dataclass
@@ -478,7 +497,7 @@ class RenderedFrame:
 @dataclass
 class _Rays:
     dirs: np.ndarray  # (P, 3) unit, map frame
-    s: np.ndarray     # dz / |dxy|
+    s: np.ndarray  # dz / |dxy|
     inv_rho: np.ndarray  # 1 / |dxy|: range along the ray per metre of horizontal distance
 
     def ground_xy(self, c_m: np.ndarray, idx: np.ndarray, d_m: np.ndarray):
@@ -531,8 +550,9 @@ class CameraRig:
         fine_rng = np.random.default_rng([self.seed, 0xF1])
         self.fine = [_Camera(_rows_supersampled(spec, k), fine_rng) if k > 1 else None for spec in cameras]
         self.terrain = _Terrain(world)
-        self.ripples = WaveField.ripples(self.style.ripple_slope, np.random.default_rng([self.seed, 0x219]),
-                                         t0_s=world.waves.t0_s)
+        self.ripples = WaveField.ripples(
+            self.style.ripple_slope, np.random.default_rng([self.seed, 0x219]), t0_s=world.waves.t0_s
+        )
         self.d_m = _sample_distances(self.style)
         az, el = np.radians([self.style.sun_azimuth_enu_deg, self.style.sun_elevation_deg])
         self.sun = np.array([np.cos(el) * np.cos(az), np.cos(el) * np.sin(az), np.sin(el)], np.float32)
@@ -541,21 +561,26 @@ class CameraRig:
 
     # -- public API --------------------------------------------------------------------------------
 
-    def render(self, t_s: float, T_map_vehicle: np.ndarray,
-               frame_index: int | None = None) -> list[RenderedFrame]:
+    def render(self, t_s: float, T_map_vehicle: np.ndarray, frame_index: int | None = None) -> list[RenderedFrame]:
         return [self.render_camera(i, t_s, T_map_vehicle, frame_index) for i in range(len(self.cameras))]
 
-    def render_camera(self, index: int, t_s: float, T_map_vehicle: np.ndarray,
-                      frame_index: int | None = None) -> RenderedFrame:
+    def render_camera(
+        self, index: int, t_s: float, T_map_vehicle: np.ndarray, frame_index: int | None = None
+    ) -> RenderedFrame:
         cam = self.cameras[index]
         if frame_index is None:
             frame_index = int(round(t_s * cam.spec.fps))
         if not np.isfinite(np.asarray(T_map_vehicle, float)).all():
             self.counters["bad_pose"] += 1
             log.warning("camera %s: non-finite pose at t=%.3f s; writing a black frame", cam.spec.name, t_s)
-            return RenderedFrame(cam.spec.name, float(t_s), frame_index,
-                                 np.zeros((*cam.shape, 3), np.uint8), np.full(cam.shape, BACKGROUND, np.uint8),
-                                 np.full(cam.shape, np.nan, np.float32))
+            return RenderedFrame(
+                cam.spec.name,
+                float(t_s),
+                frame_index,
+                np.zeros((*cam.shape, 3), np.uint8),
+                np.full(cam.shape, BACKGROUND, np.uint8),
+                np.full(cam.shape, np.nan, np.float32),
+            )
         T_map_cam = np.asarray(T_map_vehicle, float) @ cam.T_vehicle_cam
         fine = self.fine[index]
         labels, range_m, colour = self._trace_and_shade(fine or cam, T_map_cam, t_s)
@@ -565,10 +590,11 @@ class CameraRig:
         gain = self._exposure_gain(cam, t_s)
         img = colour * (255.0 * gain) * cam.vignette[:, None]
         offset = int(rng.integers(0, cam.rays_cam.size))
-        img += cam.noise_bank[offset:offset + img.size].reshape(img.shape) * np.float32(self.style.noise_dn)
+        img += cam.noise_bank[offset : offset + img.size].reshape(img.shape) * np.float32(self.style.noise_dn)
         image = np.clip(img, 0, 255).astype(np.uint8).reshape(*cam.shape, 3)
-        return RenderedFrame(cam.spec.name, float(t_s), frame_index, image,
-                             labels.reshape(cam.shape), range_m.reshape(cam.shape))
+        return RenderedFrame(
+            cam.spec.name, float(t_s), frame_index, image, labels.reshape(cam.shape), range_m.reshape(cam.shape)
+        )
 
     def below_horizon(self, index: int, T_map_vehicle: np.ndarray) -> np.ndarray:
         """(H, W) bool: pixels whose ray meets the sea sphere (below the dip horizon), land ignored."""
@@ -660,8 +686,10 @@ class CameraRig:
         if clouds and self.style.cloud_cover > 0:
             up = np.maximum(dirs[:, 2], np.float32(0.02))
             reach = (np.float32(1000.0) - c[2]) / up
-            n = self._tex((c[0] + dirs[:, 0] * reach) / 6 + _cycle(4.0 * t_s / 6, 512),
-                          (c[1] + dirs[:, 1] * reach) / 6 + _cycle(3.0 * t_s / 6, 512))
+            n = self._tex(
+                (c[0] + dirs[:, 0] * reach) / 6 + _cycle(4.0 * t_s / 6, 512),
+                (c[1] + dirs[:, 1] * reach) / 6 + _cycle(3.0 * t_s / 6, 512),
+            )
             density = np.clip((n[:, 0] - (0.9 - 0.75 * self.style.cloud_cover)) * 5, 0, 1)
             density *= np.sqrt(np.clip((dirs[:, 2] - 0.01) * 20, 0, 1))
             cloud = np.float32(0.78) + np.float32(0.25) * n[:, 1:2]
@@ -687,8 +715,7 @@ class CameraRig:
         n = 0.5 * n + 0.5 * fine
         coarse = 0.8 + 0.4 * self._tex(x / 4, y / 4)[:, 1:2]
         is_can = canopy[idx]
-        albedo = np.where(is_can[:, None], CANOPY_BGR * (0.55 + 0.9 * n[:, 2:3]),
-                          albedo * (0.7 + 0.6 * n[:, 0:1]))
+        albedo = np.where(is_can[:, None], CANOPY_BGR * (0.55 + 0.9 * n[:, 2:3]), albedo * (0.7 + 0.6 * n[:, 0:1]))
         lambert = np.where(is_can, 0.35 + 0.65 * n[:, 3], np.clip(normal @ self.sun, 0, 1))
         col = albedo * coarse * (0.45 + 0.75 * lambert[:, None])
         return self._haze(col, d)
@@ -705,8 +732,8 @@ class CameraRig:
         row_m, col_m = _pixel_footprint_m(d, h, cam.spec.model.intrinsics)
         slope, lost_sq = 0.0, 0.0
         for waves in (self.world.waves, self.ripples):
-            s, l = waves.footprint_gradient(p, t_s, along, BOX_SIGMA * row_m, BOX_SIGMA * col_m)
-            slope, lost_sq = slope + s, lost_sq + l
+            s, lost = waves.footprint_gradient(p, t_s, along, BOX_SIGMA * row_m, BOX_SIGMA * col_m)
+            slope, lost_sq = slope + s, lost_sq + lost
         return slope.astype(np.float32), lost_sq.astype(np.float32)
 
     def _water(self, cam, c, h, rays: _Rays, mask, d_water, t_s, lay, a) -> np.ndarray:
@@ -789,6 +816,7 @@ class CameraRig:
             got = hit[source]
             sky_col[got] = colour[source[got]]
             return sky_col
+
         return shade
 
     def _glint(self, refl: np.ndarray, spread_sq: np.ndarray) -> np.ndarray:
@@ -824,14 +852,24 @@ class CameraRig:
 
 # ----- recording ----------------------------------------------------------------------------------
 
+
 def frame_times_s(t0_s: float, duration_s: float, fps: float) -> np.ndarray:
     """Frame timestamps of a camera running at fps from t0 for duration (t0 included, end excluded)."""
     return t0_s + np.arange(int(np.floor(duration_s * fps + 1e-9))) / fps
 
 
-def record_cameras(rig: CameraRig, T_map_vehicle_at: Callable[[float], np.ndarray], t0_s: float,
-                   duration_s: float, out_dir: str | Path, T_vehicle_imu: np.ndarray, *, video: str = "mp4",
-                   label_every: int = 1, progress: Callable[[int], None] | None = None) -> list[dict]:
+def record_cameras(
+    rig: CameraRig,
+    T_map_vehicle_at: Callable[[float], np.ndarray],
+    t0_s: float,
+    duration_s: float,
+    out_dir: str | Path,
+    T_vehicle_imu: np.ndarray,
+    *,
+    video: str = "mp4",
+    label_every: int = 1,
+    progress: Callable[[int], None] | None = None,
+) -> list[dict]:
     """Render every camera of the rig over [t0, t0 + duration) into out_dir.
 
     Frame k of a camera is exposed (global shutter, no motion blur) at t = t0 + k / fps, on the time
@@ -870,9 +908,16 @@ def record_cameras(rig: CameraRig, T_map_vehicle_at: Callable[[float], np.ndarra
         if video == "mp4":
             writer.release()
         (out / f"{name}_times.txt").write_text("".join(f"{t:.6f}\n" for t in times))
-        entries.append({
-            "name": name, "file": file, "camchain": "camchain.yaml", "camchain_key": f"cam{i}",
-            "labels_dir": labels_dir.name, "times": f"{name}_times.txt", "label_every": label_every,
-            "T_vehicle_sensor": [[float(v) for v in row] for row in cam.T_vehicle_cam],
-        })
+        entries.append(
+            {
+                "name": name,
+                "file": file,
+                "camchain": "camchain.yaml",
+                "camchain_key": f"cam{i}",
+                "labels_dir": labels_dir.name,
+                "times": f"{name}_times.txt",
+                "label_every": label_every,
+                "T_vehicle_sensor": [[float(v) for v in row] for row in cam.T_vehicle_cam],
+            }
+        )
     return entries

@@ -1,4 +1,5 @@
 """`companion sim PRESET_OR_YAML --out DIR`: generate a simulated coastal mission recording."""
+
 from __future__ import annotations
 
 import argparse
@@ -25,18 +26,27 @@ def run(args: argparse.Namespace) -> int:
     from companion.sim.recording import write_recording
 
     try:
-        config = load_sim_config(args.preset, seed=args.seed, duration_s=args.duration,
-                                 lidar_format=args.lidar_format, cameras=False if args.no_cameras else None)
+        config = load_sim_config(
+            args.preset,
+            seed=args.seed,
+            duration_s=args.duration,
+            lidar_format=args.lidar_format,
+            cameras=False if args.no_cameras else None,
+        )
     except (ValueError, OSError) as exc:
         log.error("%s", exc)
         return 2
     total = int(config.duration_s * config.lidar.fps) if config.lidar.enabled else 0
     bars: dict[str, tqdm] = {}
     try:
+
         def progress(n: int, stream: str) -> None:
             if stream not in bars:
-                bars[stream] = tqdm(total=total if stream == "lidar" else None, unit="scan" if stream == "lidar" else "frame",
-                                    desc=f"sim {config.preset} {stream}")
+                bars[stream] = tqdm(
+                    total=total if stream == "lidar" else None,
+                    unit="scan" if stream == "lidar" else "frame",
+                    desc=f"sim {config.preset} {stream}",
+                )
             bars[stream].update(n)
 
         meta = write_recording(config, args.out, progress=progress)
@@ -44,7 +54,15 @@ def run(args: argparse.Namespace) -> int:
         for bar in bars.values():
             bar.close()
     s = meta.stats
-    log.info("wrote %s: %.0f s, %.0f m at %.2f m/s, shore %.1f m mean / %.1f m max, roll %.1f deg, Hs %.2f m",
-             args.out, meta.duration_s, s["length_m"], s["speed_mps"], s["shore_distance_mean_m"],
-             s["shore_distance_max_m"], s["roll_std_deg"], s["hs_m"])
+    log.info(
+        "wrote %s: %.0f s, %.0f m at %.2f m/s, shore %.1f m mean / %.1f m max, roll %.1f deg, Hs %.2f m",
+        args.out,
+        meta.duration_s,
+        s["length_m"],
+        s["speed_mps"],
+        s["shore_distance_mean_m"],
+        s["shore_distance_max_m"],
+        s["roll_std_deg"],
+        s["hs_m"],
+    )
     return 0

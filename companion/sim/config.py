@@ -2,6 +2,7 @@
 
 Units are in the field names; angles in degrees where the name says `_deg`.
 """
+
 from __future__ import annotations
 
 from pathlib import Path
@@ -46,10 +47,16 @@ class ShoreType(Section):
 class TerrainConfig(Section):
     shores: list[ShoreType] = [
         ShoreType(name="sand", fraction=0.4, slope=0.08, height_m=3.0, vegetation_start_m=25.0),
-        ShoreType(name="rock", fraction=0.4, slope=0.5, height_m=5.0, seafloor_slope=0.15,
-                  vegetation_start_m=-3.0),
-        ShoreType(name="cliff", fraction=0.2, slope=3.0, height_m=15.0, seafloor_slope=0.4,
-                  vegetation_start_m=8.0, tree_height_m=6.0),
+        ShoreType(name="rock", fraction=0.4, slope=0.5, height_m=5.0, seafloor_slope=0.15, vegetation_start_m=-3.0),
+        ShoreType(
+            name="cliff",
+            fraction=0.2,
+            slope=3.0,
+            height_m=15.0,
+            seafloor_slope=0.4,
+            vegetation_start_m=8.0,
+            tree_height_m=6.0,
+        ),
     ]
     shore_scale_m: float = Field(250.0, gt=10.0)  # length scale of the changes between shore types
     max_depth_m: float = Field(15.0, gt=0.5)

@@ -7,6 +7,7 @@ wraps after 71.6 min of uptime, which a long power-up offset makes happen inside
 Inertial data are in the unit's FRD measurement axes (its T_vehicle_sensor); the specific force is
 that of the IMU's own position (lever arm included). Noise model and numbers: README.md.
 """
+
 from __future__ import annotations
 
 from dataclasses import dataclass
@@ -70,17 +71,31 @@ def simulate_imu(vessel: Vessel, config: ImuModel, t0_s: float, duration_s: floa
     T_vs = config.T_vehicle_sensor.matrix()
     accel, gyro, R_ned_sensor = _kinematics(vessel, T_vs, t)
     dt = step_us * 1e-6
-    gyro_bias = _bias(rng, len(t), dt, np.radians(config.gyro_bias_initial_deg_s),
-                      np.radians(config.gyro_bias_instability_deg_h) / 3600.0, config.bias_correlation_s)
-    accel_bias = _bias(rng, len(t), dt, config.accel_bias_initial_mg * 1e-3 * GRAVITY_MPS2,
-                       config.accel_bias_instability_mg * 1e-3 * GRAVITY_MPS2, config.bias_correlation_s)
+    gyro_bias = _bias(
+        rng,
+        len(t),
+        dt,
+        np.radians(config.gyro_bias_initial_deg_s),
+        np.radians(config.gyro_bias_instability_deg_h) / 3600.0,
+        config.bias_correlation_s,
+    )
+    accel_bias = _bias(
+        rng,
+        len(t),
+        dt,
+        config.accel_bias_initial_mg * 1e-3 * GRAVITY_MPS2,
+        config.accel_bias_instability_mg * 1e-3 * GRAVITY_MPS2,
+        config.bias_correlation_s,
+    )
     gyro_sigma = np.radians(config.gyro_arw_deg_rt_h) / 60.0 * np.sqrt(config.rate_hz)
     accel_sigma = config.accel_vrw_mps_rt_h / 60.0 * np.sqrt(config.rate_hz)
     gyro_m = gyro + gyro_bias + gyro_sigma * rng.standard_normal(gyro.shape)
     accel_m = accel + accel_bias + accel_sigma * rng.standard_normal(accel.shape)
     temperature = 38.0 + 2.0 * (1.0 - np.exp(-(t - t0_s) / 600.0)) + 0.05 * rng.standard_normal(len(t))
-    logs = [ImuShort(int(us % WRAP_US), 0, tuple(a), tuple(g), float(c))
-            for us, a, g, c in zip(device_us, accel_m.tolist(), gyro_m.tolist(), temperature)]
+    logs = [
+        ImuShort(int(us % WRAP_US), 0, tuple(a), tuple(g), float(c))
+        for us, a, g, c in zip(device_us, accel_m.tolist(), gyro_m.tolist(), temperature)
+    ]
     slow = _slow_logs(rng, config, device_us, accel_m, R_ned_sensor)
     ordered = _merge(device_us, logs, slow)
     return ordered, clock, ImuTruth(device_us, accel_m, gyro_m, gyro_bias, accel_bias)
@@ -91,16 +106,16 @@ def _kinematics(vessel: Vessel, T_vehicle_sensor: np.ndarray, t: np.ndarray):
     R_vs, r_v = T_vehicle_sensor[:3, :3], T_vehicle_sensor[:3, 3]
     out = [np.empty((len(t), 3)), np.empty((len(t), 3)), np.empty((len(t), 3, 3))]
     for i in range(0, len(t), CHUNK):
-        tc = t[i:i + CHUNK]
+        tc = t[i : i + CHUNK]
         s = vessel.state(tc)
         R = s.T_map_vehicle[:, :3, :3]
         lever = [vessel.state(tc + k * _LEVER_DT_S).T_map_vehicle[:, :3, :3] @ r_v for k in (-1, 1)]
         lever_accel = (lever[0] - 2.0 * (R @ r_v) + lever[1]) / _LEVER_DT_S**2
         f_map = s.accel_map_mps2 + lever_accel + [0.0, 0.0, GRAVITY_MPS2]
         R_ms = R @ R_vs
-        out[0][i:i + CHUNK] = np.einsum("nji,nj->ni", R_ms, f_map)
-        out[1][i:i + CHUNK] = s.omega_vehicle_radps @ R_vs  # R_vs^T omega_vehicle
-        out[2][i:i + CHUNK] = R_NED_ENU @ R_ms
+        out[0][i : i + CHUNK] = np.einsum("nji,nj->ni", R_ms, f_map)
+        out[1][i : i + CHUNK] = s.omega_vehicle_radps @ R_vs  # R_vs^T omega_vehicle
+        out[2][i : i + CHUNK] = R_NED_ENU @ R_ms
     return out
 
 
@@ -112,10 +127,10 @@ def _bias(rng, n: int, dt: float, initial: float, instability: float, tau_s: flo
     state = instability * rng.standard_normal(3)
     # exact AR(1) recursion, vectorised through a scaled cumulative sum in blocks
     for i in range(0, n, 4096):
-        block = drive[i:i + 4096]
+        block = drive[i : i + 4096]
         k = np.arange(1, len(block) + 1)[:, None]
         scaled = np.cumsum(block * phi ** (-k + 1), axis=0) * phi ** (k - 1)
-        drift[i:i + 4096] = state * phi**k + scaled
+        drift[i : i + 4096] = state * phi**k + scaled
         state = drift[i + len(block) - 1]
     return initial * np.clip(rng.standard_normal(3), -2.5, 2.5) + drift
 
@@ -129,8 +144,10 @@ def _slow_logs(rng, config: ImuModel, device_us, accel_m, R_ned_sensor) -> list[
     idx = np.arange(0, len(device_us), max(1, round(base_hz / config.mag_rate_hz)))
     field = np.einsum("nji,j->ni", R_ned_sensor[idx], b_ned) + config.mag_hard_iron
     field += config.mag_noise * rng.standard_normal(field.shape)
-    out += [(int(device_us[i]), Mag(int(device_us[i] % WRAP_US), 0, tuple(f), tuple(accel_m[i])))
-            for i, f in zip(idx, field.tolist())]
+    out += [
+        (int(device_us[i]), Mag(int(device_us[i] % WRAP_US), 0, tuple(f), tuple(accel_m[i])))
+        for i, f in zip(idx, field.tolist())
+    ]
     idx = np.arange(0, len(device_us), max(1, round(base_hz / config.ekf_rate_hz)))
     euler = _euler_frd_ned(R_ned_sensor[idx])
     rp_err = np.radians(config.ekf_roll_pitch_error_deg)
@@ -141,22 +158,54 @@ def _slow_logs(rng, config: ImuModel, device_us, accel_m, R_ned_sensor) -> list[
     euler = euler + err
     euler[:, 2] = (euler[:, 2] + np.pi) % (2 * np.pi) - np.pi
     std = (rp_err, rp_err, hd_err)
-    out += [(int(device_us[i]), EkfEuler(int(device_us[i] % WRAP_US), tuple(e), std, EKF_STATUS_AHRS,
-                                         float(np.radians(config.declination_deg)), float(inc)))
-            for i, e in zip(idx, euler.tolist())]
+    out += [
+        (
+            int(device_us[i]),
+            EkfEuler(
+                int(device_us[i] % WRAP_US),
+                tuple(e),
+                std,
+                EKF_STATUS_AHRS,
+                float(np.radians(config.declination_deg)),
+                float(inc),
+            ),
+        )
+        for i, e in zip(idx, euler.tolist())
+    ]
     for i in np.arange(0, len(device_us), max(1, round(base_hz))):
         us = int(device_us[i])
         up = us // 1_000_000
         out.append((us, Status(us % WRAP_US, STATUS_GENERAL_OK, 0, 0, 0, up, 20)))
-        out.append((us, UtcTime(us % WRAP_US, UTC_FREE_RUNNING_INVALID, 1970, 1, 1 + up // 86400,
-                                up // 3600 % 24, up // 60 % 60, up % 60, us % 1_000_000 * 1000, 0)))
+        out.append(
+            (
+                us,
+                UtcTime(
+                    us % WRAP_US,
+                    UTC_FREE_RUNNING_INVALID,
+                    1970,
+                    1,
+                    1 + up // 86400,
+                    up // 3600 % 24,
+                    up // 60 % 60,
+                    up % 60,
+                    us % 1_000_000 * 1000,
+                    0,
+                ),
+            )
+        )
     return out
 
 
 def _euler_frd_ned(R: np.ndarray) -> np.ndarray:
     """(N, 3) roll, pitch, yaw of R = Rz Ry Rx (NED <- FRD)."""
-    return np.stack([np.arctan2(R[:, 2, 1], R[:, 2, 2]), -np.arcsin(np.clip(R[:, 2, 0], -1, 1)),
-                     np.arctan2(R[:, 1, 0], R[:, 0, 0])], 1)
+    return np.stack(
+        [
+            np.arctan2(R[:, 2, 1], R[:, 2, 2]),
+            -np.arcsin(np.clip(R[:, 2, 0], -1, 1)),
+            np.arctan2(R[:, 1, 0], R[:, 0, 0]),
+        ],
+        1,
+    )
 
 
 def _merge(device_us, imu_logs, slow) -> list:

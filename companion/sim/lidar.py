@@ -14,6 +14,7 @@ are never marched; the rest sphere-trace the 2-D distance field to the solid foo
 land in coarse 8 m blocks while above the local maximum height and in fine steps otherwise, and
 only then test heights (bilinear ground, nearest canopy) and refine hits by bisection.
 """
+
 from __future__ import annotations
 
 from dataclasses import dataclass
@@ -99,8 +100,13 @@ class LidarSimulator:
         r_hit[lost], refl_hit[lost] = 0.0, 0.0
         kind[hit[lost]] = NONE
         rng_m[hit], refl[hit] = r_hit, refl_hit
-        return LidarFrame(frame_id, t_col, rng_m.reshape(H, W).astype(np.float32),
-                          np.rint(refl).astype(np.uint8).reshape(H, W), kind.reshape(H, W))
+        return LidarFrame(
+            frame_id,
+            t_col,
+            rng_m.reshape(H, W).astype(np.float32),
+            np.rint(refl).astype(np.uint8).reshape(H, W),
+            kind.reshape(H, W),
+        )
 
     # ----- land ---------------------------------------------------------------------------------
     def _cast_land(self, o, d, t_pix, rng_m, refl, kind, rng):
@@ -129,8 +135,9 @@ class LidarSimulator:
         if cand.size == 0:
             return
         t_start = entry_h[cand] / np.maximum(dh[cand], 1e-3)
-        t_hit, surface = g.march(o[cand], d[cand], dh[cand], t_start, t_flat[cand], reach_t[cand], cfg.specular,
-                                 self.world.surface_top_max_m)
+        t_hit, surface = g.march(
+            o[cand], d[cand], dh[cand], t_start, t_flat[cand], reach_t[cand], cfg.specular, self.world.surface_top_max_m
+        )
         ok = np.isfinite(t_hit)
         idx, t_hit, surface = cand[ok], t_hit[ok], surface[ok]
         mirrored = cfg.specular & (t_hit > t_flat[idx])
@@ -167,7 +174,9 @@ class LidarSimulator:
         cfg, waves = self.config, self.world.waves
         free = (kind == NONE) & (d[:, 2] < 0)
         t_flat = np.where(free, o[:, 2] / np.maximum(-d[:, 2], 1e-9), np.inf)
-        near = np.nonzero(free & (t_flat * np.hypot(d[:, 0], d[:, 1]) < max(cfg.crest_radius_m, cfg.wake_length_m + 3)))[0]
+        near = np.nonzero(
+            free & (t_flat * np.hypot(d[:, 0], d[:, 1]) < max(cfg.crest_radius_m, cfg.wake_length_m + 3))
+        )[0]
         if near.size == 0:
             return
         p0 = o[near] + t_flat[near, None] * d[near]
@@ -179,9 +188,17 @@ class LidarSimulator:
         half_width = 0.35 + 0.12 * np.maximum(behind, 0)
         in_track = np.minimum(np.abs(p_v[:, 1] - 0.6), np.abs(p_v[:, 1] + 0.6)) < half_width
         speed = np.linalg.norm(state.velocity_map_mps[col, :2], axis=1)
-        p_wake = cfg.wake_return_prob * np.clip(speed / 2.0, 0, 1) * np.exp(-np.maximum(behind, 0) / max(cfg.wake_length_m / 2, 1e-3))
+        p_wake = (
+            cfg.wake_return_prob
+            * np.clip(speed / 2.0, 0, 1)
+            * np.exp(-np.maximum(behind, 0) / max(cfg.wake_length_m / 2, 1e-3))
+        )
         wake = (behind > 0) & (behind < cfg.wake_length_m) & in_track & (rng.random(len(near)) < p_wake)
-        crest = ~wake & (rng.random(len(near)) < cfg.crest_return_prob) & (np.hypot(p_v[:, 0], p_v[:, 1]) < cfg.crest_radius_m)
+        crest = (
+            ~wake
+            & (rng.random(len(near)) < cfg.crest_return_prob)
+            & (np.hypot(p_v[:, 0], p_v[:, 1]) < cfg.crest_radius_m)
+        )
         sel = near[wake | crest]
         if sel.size == 0:
             return
@@ -198,9 +215,17 @@ class LidarSimulator:
 def _water_hit_t(waves, o, d, t_s, iterations: int = 3) -> np.ndarray:
     """Range where rays (going down) meet the wave surface: damped fixed point of z(t) = eta(xy(t))."""
     t_s = np.broadcast_to(np.asarray(t_s, dtype=float), (len(o),))
-    return _wave_hit_kernel(np.ascontiguousarray(o), np.ascontiguousarray(d), np.ascontiguousarray(t_s - waves.t0_s),
-                            waves.amplitude_m, np.ascontiguousarray(waves.k_radpm[:, 0]),
-                            np.ascontiguousarray(waves.k_radpm[:, 1]), waves.omega_radps, waves.phase_rad, iterations)
+    return _wave_hit_kernel(
+        np.ascontiguousarray(o),
+        np.ascontiguousarray(d),
+        np.ascontiguousarray(t_s - waves.t0_s),
+        waves.amplitude_m,
+        np.ascontiguousarray(waves.k_radpm[:, 0]),
+        np.ascontiguousarray(waves.k_radpm[:, 1]),
+        waves.omega_radps,
+        waves.phase_rad,
+        iterations,
+    )
 
 
 @numba.njit(cache=True, parallel=True)
@@ -269,7 +294,7 @@ class _Grid:
         near: conservative 2-D sphere tracing of the column's mean direction, widened by the
         angular spread of its rays (inf where the column meets nothing within max_range_m)."""
         H = d.shape[0]
-        rows = np.r_[0:4, H // 2 - 2:H // 2 + 2, H - 4:H]  # extreme elevations bound the spread
+        rows = np.r_[0:4, H // 2 - 2 : H // 2 + 2, H - 4 : H]  # extreme elevations bound the spread
         dx, dy = d[rows, :, 0], d[rows, :, 1]
         dh = np.maximum(np.hypot(dx, dy), 1e-9)
         ux, uy = dx / dh, dy / dh
@@ -301,22 +326,64 @@ class _Grid:
         n = len(o)
         t_hit = np.full(n, np.inf)
         surface = np.zeros(n, np.uint8)
-        _march_rays(np.ascontiguousarray(o), np.ascontiguousarray(d), np.maximum(dh, 1e-3), t_start, t_w, t_end,
-                    bool(specular), float(top_max_m), self.df, self.ground, self.cb, self.ct, self.block_max,
-                    self.rows, self.cols, self.x0, self.y1, self.res, max_iterations, t_hit, surface)
+        _march_rays(
+            np.ascontiguousarray(o),
+            np.ascontiguousarray(d),
+            np.maximum(dh, 1e-3),
+            t_start,
+            t_w,
+            t_end,
+            bool(specular),
+            float(top_max_m),
+            self.df,
+            self.ground,
+            self.cb,
+            self.ct,
+            self.block_max,
+            self.rows,
+            self.cols,
+            self.x0,
+            self.y1,
+            self.res,
+            max_iterations,
+            t_hit,
+            surface,
+        )
         return t_hit, surface
 
 
 @numba.njit(cache=True, parallel=True)
-def _march_rays(o, d, dh, t_start, t_w, t_end, specular, top_max, df, ground, cb, ct, block_max,
-                rows, cols, x0, y1, res, max_iterations, t_hit, surface):  # pragma: no cover (compiled)
+def _march_rays(
+    o,
+    d,
+    dh,
+    t_start,
+    t_w,
+    t_end,
+    specular,
+    top_max,
+    df,
+    ground,
+    cb,
+    ct,
+    block_max,
+    rows,
+    cols,
+    x0,
+    y1,
+    res,
+    max_iterations,
+    t_hit,
+    surface,
+):  # pragma: no cover (compiled)
     """Per ray: sphere-trace the clearance field, step 8 m blocks while above their maximum height,
     0.5 m otherwise with a height test; bisect the first hit on bilinear ground."""
     for n in numba.prange(len(o)):
         t = t_start[n]
         for _ in range(max_iterations):
-            z, dz, clear, above, hit, kind = _probe(o, d, n, t, t_w[n], specular, df, ground, cb, ct, block_max,
-                                                    rows, cols, x0, y1, res)
+            z, dz, clear, above, hit, kind = _probe(
+                o, d, n, t, t_w[n], specular, df, ground, cb, ct, block_max, rows, cols, x0, y1, res
+            )
             if clear < 0.0:  # off the map
                 break
             if hit:
@@ -354,8 +421,12 @@ def _probe(o, d, n, t, t_w, specular, df, ground, cb, ct, block_max, rows, cols,
     r0, c0 = int(rf), int(cf)
     fr, fc = rf - r0, cf - c0
     j = r0 * cols + c0
-    g = (ground[j] * (1 - fr) * (1 - fc) + ground[j + 1] * (1 - fr) * fc
-         + ground[j + cols] * fr * (1 - fc) + ground[j + cols + 1] * fr * fc)
+    g = (
+        ground[j] * (1 - fr) * (1 - fc)
+        + ground[j + 1] * (1 - fr) * fc
+        + ground[j + cols] * fr * (1 - fc)
+        + ground[j + cols + 1] * fr * fc
+    )
     if z <= g:
         return z, dz, clear, above, True, GROUND
     if cb[i] <= z <= ct[i]:

@@ -1,4 +1,5 @@
 """One simulated mission: scene -> world -> route -> vessel, all from a SimConfig and its seed."""
+
 from __future__ import annotations
 
 from dataclasses import dataclass
@@ -23,6 +24,7 @@ def build_mission(config: SimConfig) -> Mission:
     world = build_world(scene.waterline_map, config.terrain, config.waves, config.seed, config.t0_s)
     needed_m = config.route.speed_mps * config.duration_s * 1.1 + 40.0
     route = plan_route(scene.waterline_map, world.map, scene.nominal_route_xy_m, config.route, needed_m, config.seed)
-    vessel = Vessel(route, world.waves, config.motion, config.route.speed_mps, config.seed, config.duration_s,
-                    config.t0_s)
+    vessel = Vessel(
+        route, world.waves, config.motion, config.route.speed_mps, config.seed, config.duration_s, config.t0_s
+    )
     return Mission(config, scene, world, route, vessel)

@@ -5,6 +5,7 @@ times come from the simulated clocks, and nothing reads the wall clock. The came
 second (spawned) process that rebuilds the mission from the same SimConfig, concurrently with the
 LiDAR in this one; the two write disjoint files.
 """
+
 from __future__ import annotations
 
 import logging
@@ -13,7 +14,7 @@ import queue
 import time
 import traceback
 from pathlib import Path
-from typing import Callable
+from collections.abc import Callable
 
 import numpy as np
 
@@ -29,9 +30,12 @@ log = logging.getLogger(__name__)
 TRUTH_RATE_HZ = 50.0
 
 
-def write_recording(config: SimConfig, out_dir: str | Path,
-                    progress: Callable[[int, str], None] | None = None,
-                    timings: dict[str, float] | None = None) -> RecordingMeta:
+def write_recording(
+    config: SimConfig,
+    out_dir: str | Path,
+    progress: Callable[[int, str], None] | None = None,
+    timings: dict[str, float] | None = None,
+) -> RecordingMeta:
     """Generate the mission of `config` into out_dir; returns the metadata it wrote.
 
     `progress(n, stream)` is called (in this process) as LiDAR scans / camera frames are done. `timings`
@@ -56,9 +60,12 @@ def write_recording(config: SimConfig, out_dir: str | Path,
         if config.imu.enabled:
             logs, device, _ = simulate_imu(vessel, config.imu, t0, config.duration_s, config.seed)
             write_sbg(out / "imu.sbg", logs)
-            streams["imu"] = {"file": "imu.sbg", "format": "sbgecom",
-                              "clock": {"offset_s": device.offset_s, "scale": device.scale},
-                              "T_vehicle_sensor": config.imu.T_vehicle_sensor.matrix().tolist()}
+            streams["imu"] = {
+                "file": "imu.sbg",
+                "format": "sbgecom",
+                "clock": {"offset_s": device.offset_s, "scale": device.scale},
+                "T_vehicle_sensor": config.imu.T_vehicle_sensor.matrix().tolist(),
+            }
             clock.lap("imu")
         if config.lidar.enabled:
             streams["lidar"] = _write_lidar(mission, out, progress, clock, cameras)
@@ -71,9 +78,15 @@ def write_recording(config: SimConfig, out_dir: str | Path,
         if cameras is not None:
             cameras.close()
     meta = RecordingMeta(
-        seed=config.seed, preset=config.preset, origin=config.origin.model_dump(),
-        map={"path": "map.tif", "resolution_m": world.map.resolution_m}, duration_s=config.duration_s,
-        t0_s=t0, streams=streams, stats=mission_stats(mission))
+        seed=config.seed,
+        preset=config.preset,
+        origin=config.origin.model_dump(),
+        map={"path": "map.tif", "resolution_m": world.map.resolution_m},
+        duration_s=config.duration_s,
+        t0_s=t0,
+        streams=streams,
+        stats=mission_stats(mission),
+    )
     meta.save(out)
     return meta
 
@@ -91,8 +104,7 @@ class _StageClock:
         self.last = now
 
 
-def _write_lidar(mission: Mission, out: Path, progress, clock: _StageClock,
-                 cameras: _CameraProcess | None) -> dict:
+def _write_lidar(mission: Mission, out: Path, progress, clock: _StageClock, cameras: _CameraProcess | None) -> dict:
     config = mission.config
     sim = LidarSimulator(mission.world, mission.vessel, config.lidar, config.seed)
     n_scans = int(np.floor(config.duration_s * config.lidar.fps + 1e-9))
@@ -104,27 +116,43 @@ def _write_lidar(mission: Mission, out: Path, progress, clock: _StageClock,
         clock.lap("lidar_setup")
         for frame in map(sim.scan, range(n_scans)):
             clock.lap("lidar_scans")
-            writer.write(frame.range_m, np.rint(frame.column_t_s * 1e9).astype(np.int64), frame.reflectivity,
-                         frame_id=frame.frame_id)
+            writer.write(
+                frame.range_m,
+                np.rint(frame.column_t_s * 1e9).astype(np.int64),
+                frame.reflectivity,
+                frame_id=frame.frame_id,
+            )
             clock.lap("lidar_encode")
             if progress:
                 progress(1, "lidar")
             if cameras is not None:
                 cameras.poll()
-    return {"file": name, "metadata": "lidar.json" if fmt == "pcap" else None, "format": fmt,
-            "T_vehicle_sensor": sim.T_vehicle_sensor.tolist()}
+    return {
+        "file": name,
+        "metadata": "lidar.json" if fmt == "pcap" else None,
+        "format": fmt,
+        "T_vehicle_sensor": sim.T_vehicle_sensor.tolist(),
+    }
 
 
 def _write_cameras(mission: Mission, out: Path, progress) -> list[dict]:
     from companion.sim import camera
 
     config = mission.config
-    rig = camera.CameraRig(mission.world, camera.get_cameras(config.duration_s),
-                           camera.get_render_style(config.preset), seed=config.seed)
+    rig = camera.CameraRig(
+        mission.world, camera.get_cameras(config.duration_s), camera.get_render_style(config.preset), seed=config.seed
+    )
     long_mission = config.duration_s > camera.LONG_MISSION_S
-    return camera.record_cameras(rig, mission.vessel.pose_at, config.t0_s, config.duration_s, out,
-                                 config.imu.T_vehicle_sensor.matrix(), label_every=4 if long_mission else 1,
-                                 progress=(lambda n: progress(n, "camera")) if progress else None)
+    return camera.record_cameras(
+        rig,
+        mission.vessel.pose_at,
+        config.t0_s,
+        config.duration_s,
+        out,
+        config.imu.T_vehicle_sensor.matrix(),
+        label_every=4 if long_mission else 1,
+        progress=(lambda n: progress(n, "camera")) if progress else None,
+    )
 
 
 class _CameraProcess:
@@ -136,8 +164,12 @@ class _CameraProcess:
         ctx = multiprocessing.get_context("spawn")
         self.progress, self.result = progress, None
         self.queue = ctx.Queue()
-        self.process = ctx.Process(target=_camera_child, args=(config, out, self.queue, progress is not None),
-                                   name="companion-sim-cameras", daemon=True)
+        self.process = ctx.Process(
+            target=_camera_child,
+            args=(config, out, self.queue, progress is not None),
+            name="companion-sim-cameras",
+            daemon=True,
+        )
         self.process.start()
 
     def poll(self, timeout_s: float = 0.0) -> None:
@@ -185,7 +217,7 @@ def _camera_child(config: SimConfig, out: Path, messages, report_progress: bool)
         messages.put(("done", (entries, time.perf_counter() - wall0)))
     except BaseException:
         messages.put(("error", traceback.format_exc()))
-        raise SystemExit(1)
+        raise SystemExit(1) from None
 
 
 def mission_stats(mission: Mission) -> dict[str, float]:
@@ -200,8 +232,12 @@ def mission_stats(mission: Mission) -> dict[str, float]:
     return {
         "length_m": float(np.sum(np.linalg.norm(np.diff(xy, axis=0), axis=1))),
         "speed_mps": float(np.linalg.norm(state.velocity_map_mps[:, :2], axis=1).mean()),
-        "shore_distance_mean_m": float(np.nanmean(shore)), "shore_distance_max_m": float(np.nanmax(shore)),
-        "shore_distance_min_m": float(np.nanmin(shore)), "canopy_distance_min_m": float(np.nanmin(canopy)),
-        "roll_std_deg": float(rpy[:, 0].std()), "pitch_std_deg": float(rpy[:, 1].std()),
-        "heave_std_m": float(state.T_map_vehicle[:, 2, 3].std()), "hs_m": mission.world.waves.hs_m,
+        "shore_distance_mean_m": float(np.nanmean(shore)),
+        "shore_distance_max_m": float(np.nanmax(shore)),
+        "shore_distance_min_m": float(np.nanmin(shore)),
+        "canopy_distance_min_m": float(np.nanmin(canopy)),
+        "roll_std_deg": float(rpy[:, 0].std()),
+        "pitch_std_deg": float(rpy[:, 1].std()),
+        "heave_std_m": float(state.T_map_vehicle[:, 2, 3].std()),
+        "hs_m": mission.world.waves.hs_m,
     }

@@ -5,6 +5,7 @@ a nominal route along them; or a real coastline file.
 - bay: a sheltered, gently curved shore on one side, open water on the other (kaneohe).
 - river: a meandering channel 20-40 m wide with banks on both sides (anahulu).
 """
+
 from __future__ import annotations
 
 from dataclasses import dataclass
@@ -48,7 +49,9 @@ def get_scene(config: SimConfig) -> Scene:
 
 
 def _sines(x: np.ndarray, rng, wavelengths_m, amplitudes_m) -> np.ndarray:
-    return sum(a * np.sin(2 * np.pi * x / lam + rng.uniform(0, 2 * np.pi)) for lam, a in zip(wavelengths_m, amplitudes_m))
+    return sum(
+        a * np.sin(2 * np.pi * x / lam + rng.uniform(0, 2 * np.pi)) for lam, a in zip(wavelengths_m, amplitudes_m)
+    )
 
 
 def _shore_and_offset(x, f, mean_offset_m):
@@ -111,8 +114,9 @@ def _file_scene(config: SimConfig, origin: GeodeticOrigin) -> Scene:
         cmap = CoastlineMap.from_geotiff(path, origin)
     else:
         cmap = CoastlineMap.from_vector(path, origin, resolution_m=config.map.resolution_m, bounds_enu=bounds)
-    route = _offset_ring_route(cmap, (sx, sy), config.route.mean_shore_distance_m,
-                               1.3 * config.route.length_m, config.map.direction)
+    route = _offset_ring_route(
+        cmap, (sx, sy), config.route.mean_shore_distance_m, 1.3 * config.route.length_m, config.map.direction
+    )
     return Scene(cmap, route, str(path))
 
 
@@ -121,8 +125,11 @@ def _offset_ring_route(cmap: CoastlineMap, start_xy, standoff_m: float, length_m
     res = cmap.resolution_m
     water = cmap.land == 0
     transform = from_origin(cmap.x0_m, cmap.y1_m, res, res)
-    polygons = [shapely.geometry.shape(g) for g, v in
-                rasterio.features.shapes(water.astype(np.uint8), mask=water, transform=transform) if v == 1]
+    polygons = [
+        shapely.geometry.shape(g)
+        for g, v in rasterio.features.shapes(water.astype(np.uint8), mask=water, transform=transform)
+        if v == 1
+    ]
     shrunk = shapely.union_all(polygons).buffer(-standoff_m).simplify(res)
     rings = [r for p in getattr(shrunk, "geoms", [shrunk]) for r in [p.exterior, *p.interiors]]
     start = shapely.Point(start_xy)

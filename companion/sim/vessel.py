@@ -11,6 +11,7 @@ derivatives of the pose:
   (natural period, damping), scaled to the preset's standard deviation over the mission;
 - yaw = route heading + wave yaw + a slow autopilot hunt (the boat crabs: velocity stays on the route).
 """
+
 from __future__ import annotations
 
 from dataclasses import dataclass
@@ -38,13 +39,21 @@ class Route:
         return self.spline(np.clip(s_m, 0.0, self.length_m), nu=derivative)
 
 
-def plan_route(waterline_map: CoastlineMap, overhead_map: CoastlineMap, nominal_xy_m: np.ndarray,
-               config: RouteConfig, needed_m: float, seed: int) -> Route:
+def plan_route(
+    waterline_map: CoastlineMap,
+    overhead_map: CoastlineMap,
+    nominal_xy_m: np.ndarray,
+    config: RouteConfig,
+    needed_m: float,
+    seed: int,
+) -> Route:
     """Route of `needed_m` metres whose distance to the waterline follows the configured profile and
     which keeps out from under overhanging canopy (`overhead_map`: land or canopy seen from above)."""
     xy = _resample(nominal_xy_m, ROUTE_STEP_M)
     if len(xy) * ROUTE_STEP_M < needed_m:
-        raise ValueError(f"the scene's route is {len(xy) * ROUTE_STEP_M:.0f} m long, the mission needs {needed_m:.0f} m")
+        raise ValueError(
+            f"the scene's route is {len(xy) * ROUTE_STEP_M:.0f} m long, the mission needs {needed_m:.0f} m"
+        )
     profile = _standoff_profile(len(xy), config, np.random.default_rng([seed, 0x4077]))
     for _ in range(12):
         target = profile[np.minimum(np.arange(len(xy)), len(profile) - 1)]
@@ -71,8 +80,10 @@ def _resample(xy: np.ndarray, step_m: float) -> np.ndarray:
 def _standoff_profile(n: int, config: RouteConfig, rng) -> np.ndarray:
     """Smooth random distance profile with the configured mean and maximum (clipped at the minimum)."""
     s = np.arange(n) * ROUTE_STEP_M
-    z = sum(rng.uniform(0.5, 1.0) * np.sin(2 * np.pi * s / lam + rng.uniform(0, 2 * np.pi))
-            for lam in rng.uniform([500, 250, 120], [900, 400, 200]))
+    z = sum(
+        rng.uniform(0.5, 1.0) * np.sin(2 * np.pi * s / lam + rng.uniform(0, 2 * np.pi))
+        for lam in rng.uniform([500, 250, 120], [900, 400, 200])
+    )
     mean, peak, low = config.mean_shore_distance_m, config.max_shore_distance_m, config.min_shore_distance_m
     d = mean + (peak - mean) * (z - z.mean()) / (z.max() - z.mean() + 1e-9)
     for _ in range(6):  # re-centre after clipping at the minimum
@@ -117,13 +128,23 @@ class VesselState:
 class Vessel:
     """Ground-truth motion of the boat along a route through a wave field."""
 
-    def __init__(self, route: Route, waves: WaveField, motion: MotionConfig, speed_mps: float, seed: int,
-                 duration_s: float, t0_s: float = 0.0):
+    def __init__(
+        self,
+        route: Route,
+        waves: WaveField,
+        motion: MotionConfig,
+        speed_mps: float,
+        seed: int,
+        duration_s: float,
+        t0_s: float = 0.0,
+    ):
         rng = np.random.default_rng([seed, 0xB0A7])
         self.t0_s = t0_s
         self.route, self.waves, self.motion, self.speed_mps = route, waves, motion, speed_mps
-        self._surge = [(motion.surge_fraction * speed_mps / np.sqrt(2), 2 * np.pi / period, rng.uniform(0, 2 * np.pi))
-                       for period in rng.uniform([45.0, 17.0], [80.0, 30.0])]
+        self._surge = [
+            (motion.surge_fraction * speed_mps / np.sqrt(2), 2 * np.pi / period, rng.uniform(0, 2 * np.pi))
+            for period in rng.uniform([45.0, 17.0], [80.0, 30.0])
+        ]
         hunt = 2 * np.pi / motion.yaw_hunt_period_s
         amp = np.radians(motion.yaw_hunt_amplitude_deg)
         self._hunt = [(amp, hunt, rng.uniform(0, 2 * np.pi)), (0.5 * amp, hunt / 2.7, rng.uniform(0, 2 * np.pi))]
@@ -201,8 +222,9 @@ class Vessel:
         T[:, :2, 3], T[:, 2, 3] = p, z
         sr, cr, sp, cp = np.sin(roll), np.cos(roll), np.sin(pitch), np.cos(pitch)
         omega = np.stack([droll - dyaw * sp, dpitch * cr + dyaw * sr * cp, -dpitch * sr + dyaw * cr * cp], 1)
-        return VesselState(t_host, T, np.column_stack([vel, dz]), np.column_stack([acc, ddz]), omega,
-                           np.stack([roll, pitch, yaw], 1))
+        return VesselState(
+            t_host, T, np.column_stack([vel, dz]), np.column_stack([acc, ddz]), omega, np.stack([roll, pitch, yaw], 1)
+        )
 
     def pose_at(self, t_s) -> np.ndarray:
         """T_map_vehicle (4, 4) at a time, or (N, 4, 4) for an array of times."""
@@ -218,8 +240,11 @@ def _rao(omega, natural_period_s: float, damping: float) -> np.ndarray:
 def _rot_zyx(roll, pitch, yaw) -> np.ndarray:
     """(N, 3, 3) Rz(yaw) Ry(pitch) Rx(roll), as companion.frames.rot_from_rpy, vectorised."""
     cr, sr, cp, sp, cy, sy = np.cos(roll), np.sin(roll), np.cos(pitch), np.sin(pitch), np.cos(yaw), np.sin(yaw)
-    return np.stack([
-        np.stack([cy * cp, cy * sp * sr - sy * cr, cy * sp * cr + sy * sr], -1),
-        np.stack([sy * cp, sy * sp * sr + cy * cr, sy * sp * cr - cy * sr], -1),
-        np.stack([-sp, cp * sr, cp * cr], -1),
-    ], -2)
+    return np.stack(
+        [
+            np.stack([cy * cp, cy * sp * sr - sy * cr, cy * sp * cr + sy * sr], -1),
+            np.stack([sy * cp, sy * sp * sr + cy * cr, sy * sp * cr - cy * sr], -1),
+            np.stack([-sp, cp * sr, cp * cr], -1),
+        ],
+        -2,
+    )

@@ -6,6 +6,7 @@ down, the shore rises as a beach, rock or cliff, and vegetation grows behind it;
 says so its canopy overhangs the water by a few metres. `map` is the overhead (satellite) view,
 land or canopy, so it differs from `waterline_map` exactly as a satellite coastline does.
 """
+
 from __future__ import annotations
 
 from dataclasses import dataclass, field
@@ -24,6 +25,7 @@ _GROUND_MATERIAL = {"sand": SAND, "rock": ROCK, "cliff": CLIFF, "bank": SAND}
 
 
 # ----- waves --------------------------------------------------------------------------------------
+
 
 @dataclass(frozen=True)
 class WaveField:
@@ -47,8 +49,15 @@ class WaveField:
         return cls(*(np.concatenate(p) for p in zip(*parts)), t0_s=t0_s)
 
     @classmethod
-    def ripples(cls, rms_slope: float, rng: np.random.Generator, count: int = 24, shortest_m: float = 0.3,
-                longest_m: float = 3.0, t0_s: float = 0.0) -> WaveField:
+    def ripples(
+        cls,
+        rms_slope: float,
+        rng: np.random.Generator,
+        count: int = 24,
+        shortest_m: float = 0.3,
+        longest_m: float = 3.0,
+        t0_s: float = 0.0,
+    ) -> WaveField:
         """Short wind ripples: `count` components of equal slope amplitude, wavelengths log-uniform in
         [shortest_m, longest_m], directions uniform, deep-water dispersion; rms slope `rms_slope` along
         any horizontal direction."""
@@ -81,18 +90,24 @@ class WaveField:
         """(N, 2) surface slope d(eta)/d(x, y)."""
         return -np.sin(self._phase(xy_m, t_s)) @ (self.amplitude_m[:, None] * self.k_radpm)
 
-    def footprint_gradient(self, xy_m: np.ndarray, t_s, along_xy: np.ndarray, sigma_along_m: np.ndarray,
-                           sigma_across_m: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    def footprint_gradient(
+        self, xy_m: np.ndarray, t_s, along_xy: np.ndarray, sigma_along_m: np.ndarray, sigma_across_m: np.ndarray
+    ) -> tuple[np.ndarray, np.ndarray]:
         """The slope a camera pixel sees: the surface slope (N, 2) averaged over a Gaussian footprint
         of std sigma_along_m (N,) along the unit vectors along_xy (N, 2) and sigma_across_m (N,) across
         them (each component's amplitude times exp(-(k sigma)^2 / 2)), and (N,) the mean-square slope
         along along_xy that the averaging removed (phase-averaged), which blurs the reflection."""
         xy = np.ascontiguousarray(np.asarray(xy_m, dtype=float).reshape(-1, 2))
         t = float(np.asarray(t_s, dtype=float)) - self.t0_s
-        return _footprint_gradient(xy, np.ascontiguousarray(along_xy, dtype=float),
-                                   np.ascontiguousarray(sigma_along_m, dtype=float),
-                                   np.ascontiguousarray(sigma_across_m, dtype=float), self.amplitude_m,
-                                   np.ascontiguousarray(self.k_radpm), self.phase_rad - self.omega_radps * t)
+        return _footprint_gradient(
+            xy,
+            np.ascontiguousarray(along_xy, dtype=float),
+            np.ascontiguousarray(sigma_along_m, dtype=float),
+            np.ascontiguousarray(sigma_across_m, dtype=float),
+            self.amplitude_m,
+            np.ascontiguousarray(self.k_radpm),
+            self.phase_rad - self.omega_radps * t,
+        )
 
 
 @numba.njit(cache=True, parallel=True)
@@ -133,6 +148,7 @@ def _jonswap_components(sea, count: int, rng: np.random.Generator):
 
 # ----- terrain ------------------------------------------------------------------------------------
 
+
 @dataclass
 class World:
     map: CoastlineMap  # overhead (satellite-like) coastline: land or canopy
@@ -165,16 +181,20 @@ class World:
         """x (cols,) and y (rows,) of the cell centres."""
         rows, cols = self.shape
         res = self.resolution_m
-        return (self.waterline_map.x0_m + (np.arange(cols) + 0.5) * res,
-                self.waterline_map.y1_m - (np.arange(rows) + 0.5) * res)
+        return (
+            self.waterline_map.x0_m + (np.arange(cols) + 0.5) * res,
+            self.waterline_map.y1_m - (np.arange(rows) + 0.5) * res,
+        )
 
     def sample(self, xy_m: np.ndarray) -> dict[str, np.ndarray]:
         """The layers at points (N, 2): heights bilinear (NaN canopy where a neighbour has none),
         materials from the nearest cell."""
         row, col = self.fractional_cell(np.asarray(xy_m, dtype=float).reshape(-1, 2))
         coords = np.stack([row, col])
-        out = {name: ndimage.map_coordinates(getattr(self, name), coords, order=1, mode="nearest")
-               for name in ("ground_m", "canopy_bottom_m", "canopy_top_m", "shore_distance_m")}
+        out = {
+            name: ndimage.map_coordinates(getattr(self, name), coords, order=1, mode="nearest")
+            for name in ("ground_m", "canopy_bottom_m", "canopy_top_m", "shore_distance_m")
+        }
         r = np.clip(np.rint(row).astype(int), 0, self.shape[0] - 1)
         c = np.clip(np.rint(col).astype(int), 0, self.shape[1] - 1)
         out["material"] = self.material[r, c]
@@ -187,8 +207,9 @@ class World:
         return float(max(np.nanmax(self.ground_m), np.nanmax(np.nan_to_num(self.canopy_top_m, nan=-1e9))))
 
 
-def build_world(waterline_map: CoastlineMap, terrain: TerrainConfig, waves: WaveConfig, seed: int,
-                t0_s: float = 0.0) -> World:
+def build_world(
+    waterline_map: CoastlineMap, terrain: TerrainConfig, waves: WaveConfig, seed: int, t0_s: float = 0.0
+) -> World:
     """Terrain, canopy and waves (times: host seconds, mission start t0_s) around a true-waterline
     map; deterministic for a seed."""
     rng = np.random.default_rng([seed, 0x7E22])
@@ -206,10 +227,17 @@ def build_world(waterline_map: CoastlineMap, terrain: TerrainConfig, waves: Wave
     ground_material = np.where(ground <= 0, WATER, lut[dominant]).astype(np.uint8)
     material = np.where(np.isfinite(top), VEGETATION, ground_material).astype(np.uint8)
     overhead = _map_like(waterline_map, (ground > 0) | np.isfinite(top))
-    return World(map=overhead, waterline_map=waterline_map, ground_m=ground.astype(np.float32),
-                 canopy_bottom_m=bottom.astype(np.float32), canopy_top_m=top.astype(np.float32),
-                 material=material, ground_material=ground_material, shore_distance_m=s,
-                 waves=WaveField.from_config(waves, seed, t0_s))
+    return World(
+        map=overhead,
+        waterline_map=waterline_map,
+        ground_m=ground.astype(np.float32),
+        canopy_bottom_m=bottom.astype(np.float32),
+        canopy_top_m=top.astype(np.float32),
+        material=material,
+        ground_material=ground_material,
+        shore_distance_m=s,
+        waves=WaveField.from_config(waves, seed, t0_s),
+    )
 
 
 def _smooth_noise(rng: np.random.Generator, shape, scale_cells: float) -> np.ndarray:
@@ -251,7 +279,7 @@ def _canopy(s, ground, weights, terrain: TerrainConfig, res: float, rng):
     height = sum(w * sh.tree_height_m for w, sh in zip(weights, terrain.shores))
     clearance = sum(w * sh.canopy_clearance_m for w, sh in zip(weights, terrain.shores))
     gaps = _smooth_noise(rng, s.shape, 12.0 / res)
-    height = np.where(gaps < np.quantile(gaps[:: 7, :: 7], terrain.canopy_gap_fraction), 0.15 * height, height)
+    height = np.where(gaps < np.quantile(gaps[::7, ::7], terrain.canopy_gap_fraction), 0.15 * height, height)
     texture = _smooth_noise(rng, s.shape, 3.0 / res)
     base = np.maximum(ground, 0.0)
     ramp = np.clip(0.4 + 0.6 * (s - start) / 4.0, 0.4, 1.0)

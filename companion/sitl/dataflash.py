@@ -7,6 +7,7 @@ that time moved into the autopilot's clock by its jitter correction) and, in SIT
 time is the error the EKF was fed, in the autopilot's own time base. The harness's host-clock view
 cannot see a time-base error; this can.
 """
+
 from __future__ import annotations
 
 import math
@@ -57,8 +58,16 @@ def read_dataflash(path: Path) -> AutopilotLog | None:
     if not visp or len(sim) < 2 or origin is None:
         return None
     v, s = np.array(visp), np.array(sim)
-    return AutopilotLog(v[:, 0] * 1e-6, v[:, 1] * 1e-6, v[:, 2] * 1e-6, v[:, 3:5], s[:, 0] * 1e-6,
-                        ardupilot_ne_m(s[:, 1], s[:, 2], origin), origin, delay_ms * 1e-3)
+    return AutopilotLog(
+        v[:, 0] * 1e-6,
+        v[:, 1] * 1e-6,
+        v[:, 2] * 1e-6,
+        v[:, 3:5],
+        s[:, 0] * 1e-6,
+        ardupilot_ne_m(s[:, 1], s[:, 2], origin),
+        origin,
+        delay_ms * 1e-3,
+    )
 
 
 def host_to_autopilot_offset_s(log: AutopilotLog) -> float:
@@ -91,8 +100,11 @@ def fed_error_report(log: AutopilotLog, after_s: float) -> dict:
     port = err[moving, 0] * u[:, 1] - err[moving, 1] * u[:, 0]  # (N, E): left of the track is (uE, -uN)
     norms = np.linalg.norm(err, axis=1)
     return {
-        "n": int(sel.sum()), "rms_m": _rms(err), "max_m": float(norms.max()),
-        "best_shift_s": float(SHIFT_SEARCH_S[int(np.argmin(rms))]), "rms_at_best_shift_m": float(min(rms)),
+        "n": int(sel.sum()),
+        "rms_m": _rms(err),
+        "max_m": float(norms.max()),
+        "best_shift_s": float(SHIFT_SEARCH_S[int(np.argmin(rms))]),
+        "rms_at_best_shift_m": float(min(rms)),
         "along_track_mean_m": float(along.mean()) if moving.any() else None,
         "to_port_mean_m": float(port.mean()) if moving.any() else None,
         "median_speed_mps": float(np.median(speed)),
@@ -109,8 +121,12 @@ def truth_clock_report(log: AutopilotLog, host_t_s: np.ndarray, host_ne_m: np.nd
     if inside.sum() < 10:
         return {"n": int(inside.sum())}
     rms = [_rms(host_ne_m[inside] - log.truth_at(t[inside] + s)) for s in SHIFT_SEARCH_S]
-    return {"n": int(inside.sum()), "rms_m": _rms(host_ne_m[inside] - log.truth_at(t[inside])),
-            "best_shift_s": float(SHIFT_SEARCH_S[int(np.argmin(rms))]), "rms_at_best_shift_m": float(min(rms))}
+    return {
+        "n": int(inside.sum()),
+        "rms_m": _rms(host_ne_m[inside] - log.truth_at(t[inside])),
+        "best_shift_s": float(SHIFT_SEARCH_S[int(np.argmin(rms))]),
+        "rms_at_best_shift_m": float(min(rms)),
+    }
 
 
 def _ms_stats(values_s: np.ndarray) -> dict:
@@ -125,8 +141,12 @@ def map_to_autopilot_ne(p_map_m: np.ndarray, map_origin: GeodeticOrigin, log: Au
     return ardupilot_ne_m(lat, lon, log.origin)
 
 
-def autopilot_view(log_dir: Path, map_origin: GeodeticOrigin, gps_off_host_s: float | None,
-                   series: dict[str, tuple[np.ndarray, np.ndarray]]) -> dict:
+def autopilot_view(
+    log_dir: Path,
+    map_origin: GeodeticOrigin,
+    gps_off_host_s: float | None,
+    series: dict[str, tuple[np.ndarray, np.ndarray]],
+) -> dict:
     """The run seen in autopilot time, from the newest .BIN in log_dir: the fed error after GPS off (+2 s)
     and, for each named host-clock series (t_s, map positions), its fit to the autopilot's truth."""
     logs = sorted(Path(log_dir).glob("*.BIN"), key=lambda p: p.stat().st_mtime)
@@ -135,12 +155,17 @@ def autopilot_view(log_dir: Path, map_origin: GeodeticOrigin, gps_off_host_s: fl
         return {"error": f"no dataflash log with VISP, SIM and ORGN in {log_dir}"}
     offset_s = host_to_autopilot_offset_s(log)
     after_s = (gps_off_host_s + 2.0 + offset_s) if gps_off_host_s is not None else log.handled_s[0]
-    view = {"log": str(logs[-1]), "host_to_autopilot_s": offset_s, "viso_delay_s": log.viso_delay_s,
-            "fed_after_gps_off": fed_error_report(log, after_s)}
+    view = {
+        "log": str(logs[-1]),
+        "host_to_autopilot_s": offset_s,
+        "viso_delay_s": log.viso_delay_s,
+        "fed_after_gps_off": fed_error_report(log, after_s),
+    }
     for name, (t_s, p_map_m) in series.items():
         t_s = np.asarray(t_s, dtype=float)
         keep = t_s + offset_s > (after_s if name != "truth" else -np.inf)
         if keep.sum() >= 10:
             view[f"{name}_vs_autopilot_truth"] = truth_clock_report(
-                log, t_s[keep], map_to_autopilot_ne(np.asarray(p_map_m)[keep], map_origin, log))
+                log, t_s[keep], map_to_autopilot_ne(np.asarray(p_map_m)[keep], map_origin, log)
+            )
     return view

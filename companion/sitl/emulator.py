@@ -15,6 +15,7 @@ breach instead of silently misbehaving like the real one:
 `AutopilotRules` is the pure part (messages and times in, messages out); `AutopilotEmulator` runs it
 in a thread on a UDP socket.
 """
+
 from __future__ import annotations
 
 import collections
@@ -24,17 +25,17 @@ import os
 import threading
 import time
 from dataclasses import dataclass, field
-from typing import Callable
+from collections.abc import Callable
 
 import numpy as np
 from scipy.spatial.transform import Rotation
 
 os.environ.setdefault("MAVLINK20", "1")
-from pymavlink import mavutil  # noqa: E402
-from pymavlink.dialects.v20 import ardupilotmega as mavlink  # noqa: E402
+from pymavlink import mavutil
+from pymavlink.dialects.v20 import ardupilotmega as mavlink
 
-from companion.frames import GeodeticOrigin, ardupilot_ned_m  # noqa: E402
-from companion.output.mavlink import (  # noqa: E402
+from companion.frames import GeodeticOrigin, ardupilot_ned_m
+from companion.output.mavlink import (
     EKF3_READY_TEXT,
     MAV_CMD_DO_SET_GLOBAL_ORIGIN,
     MAV_FRAME_BODY_FRD,
@@ -159,8 +160,16 @@ class AutopilotRules:
                 origin = GeodeticOrigin(float(truth.lat_deg), float(truth.lon_deg), float(truth.alt_m))
                 self._accept_origin(origin, now_s, "gps")
         if self._every("heartbeat", now_s, 1.0):
-            out.append(mavlink.MAVLink_heartbeat_message(
-                mavlink.MAV_TYPE_SURFACE_BOAT, mavlink.MAV_AUTOPILOT_ARDUPILOTMEGA, 0, 0, mavlink.MAV_STATE_STANDBY, 3))
+            out.append(
+                mavlink.MAVLink_heartbeat_message(
+                    mavlink.MAV_TYPE_SURFACE_BOAT,
+                    mavlink.MAV_AUTOPILOT_ARDUPILOTMEGA,
+                    0,
+                    0,
+                    mavlink.MAV_STATE_STANDBY,
+                    3,
+                )
+            )
         if self._every("ekf", now_s, 0.5):
             out.append(self._ekf_status(now_s))
         if self._every("gps", now_s, 0.2):
@@ -213,21 +222,42 @@ class AutopilotRules:
     def _origin_message(self):
         o = self.origin
         return mavlink.MAVLink_gps_global_origin_message(
-            round(o.lat_deg * 1e7), round(o.lon_deg * 1e7), round(o.alt_m * 1e3), 0)
+            round(o.lat_deg * 1e7), round(o.lon_deg * 1e7), round(o.alt_m * 1e3), 0
+        )
 
     def _on_odometry(self, msg, now_s: float) -> None:
         if msg.frame_id != MAV_FRAME_LOCAL_FRD or msg.child_frame_id != MAV_FRAME_BODY_FRD:
             self.violations["odometry_bad_frame"] += 1  # ArduPilot drops it silently
             return
-        self._accept_sample(ExternalNavSample(
-            now_s, msg.time_usec, np.array([msg.x, msg.y, msg.z]), np.array(msg.q),
-            np.array([msg.vx, msg.vy, msg.vz]), msg.reset_counter, msg.quality, msg.pose_covariance[0]), now_s)
+        self._accept_sample(
+            ExternalNavSample(
+                now_s,
+                msg.time_usec,
+                np.array([msg.x, msg.y, msg.z]),
+                np.array(msg.q),
+                np.array([msg.vx, msg.vy, msg.vz]),
+                msg.reset_counter,
+                msg.quality,
+                msg.pose_covariance[0],
+            ),
+            now_s,
+        )
 
     def _on_vision_position(self, msg, now_s: float) -> None:
         x, y, z, w = Rotation.from_euler("ZYX", [msg.yaw, msg.pitch, msg.roll]).as_quat()
-        self._accept_sample(ExternalNavSample(
-            now_s, msg.usec, np.array([msg.x, msg.y, msg.z]), np.array([w, x, y, z]), np.zeros(3),
-            msg.reset_counter, 100, msg.covariance[0]), now_s)
+        self._accept_sample(
+            ExternalNavSample(
+                now_s,
+                msg.usec,
+                np.array([msg.x, msg.y, msg.z]),
+                np.array([w, x, y, z]),
+                np.zeros(3),
+                msg.reset_counter,
+                100,
+                msg.covariance[0],
+            ),
+            now_s,
+        )
 
     def _accept_sample(self, s: ExternalNavSample, now_s: float) -> None:
         if s.quality < 0:
@@ -272,8 +302,11 @@ class AutopilotRules:
                 flags |= mavlink.EKF_POS_HORIZ_ABS | mavlink.EKF_PRED_POS_HORIZ_ABS
         else:
             flags = mavlink.EKF_UNINITIALIZED
-        settling = (self.source_set == 1 and self._gps_settle_from_s is not None
-                    and now_s - self._gps_settle_from_s < self.gps_settle_s)
+        settling = (
+            self.source_set == 1
+            and self._gps_settle_from_s is not None
+            and now_s - self._gps_settle_from_s < self.gps_settle_s
+        )
         if self.gps_glitching or settling:
             flags |= mavlink.EKF_GPS_GLITCHING
         return mavlink.MAVLink_ekf_status_report_message(flags, 0.1, 0.1, 0.1, 0.1, 0.0, 0.0)
@@ -290,22 +323,33 @@ class AutopilotRules:
         lat, lon = round(t.lat_deg * 1e7), round(t.lon_deg * 1e7)
         cdeg = round(t.heading_deg % 360.0 * 100) % 36000
         return [
-            mavlink.MAVLink_gps_raw_int_message(int(now_s * 1e6), 3, lat, lon, round(t.alt_m * 1e3), 80, 120,
-                                                round(t.speed_mps * 100), cdeg, 12),
-            mavlink.MAVLink_global_position_int_message(int(now_s * 1e3) & 0xFFFFFFFF, lat, lon,
-                                                        round(t.alt_m * 1e3), 0, 0, 0, 0, cdeg),
+            mavlink.MAVLink_gps_raw_int_message(
+                int(now_s * 1e6), 3, lat, lon, round(t.alt_m * 1e3), 80, 120, round(t.speed_mps * 100), cdeg, 12
+            ),
+            mavlink.MAVLink_global_position_int_message(
+                int(now_s * 1e3) & 0xFFFFFFFF, lat, lon, round(t.alt_m * 1e3), 0, 0, 0, 0, cdeg
+            ),
         ]
 
 
 class AutopilotEmulator:
     """AutopilotRules served on a loopback UDP port from a background thread."""
 
-    def __init__(self, rules: AutopilotRules, port: int = 0, signing_key: bytes | None = None,
-                 require_signed: bool = False, host: str = "127.0.0.1"):
+    def __init__(
+        self,
+        rules: AutopilotRules,
+        port: int = 0,
+        signing_key: bytes | None = None,
+        require_signed: bool = False,
+        host: str = "127.0.0.1",
+    ):
         self.rules = rules
-        self.conn = mavutil.mavlink_connection(f"udpin:{host}:{port}", source_system=rules.system_id,
-                                               source_component=mavlink.MAV_COMP_ID_AUTOPILOT1,
-                                               dialect="ardupilotmega")
+        self.conn = mavutil.mavlink_connection(
+            f"udpin:{host}:{port}",
+            source_system=rules.system_id,
+            source_component=mavlink.MAV_COMP_ID_AUTOPILOT1,
+            dialect="ardupilotmega",
+        )
         self.port = self.conn.port.getsockname()[1]
         self.endpoint = f"udpout:{host}:{self.port}"
         if signing_key is not None:

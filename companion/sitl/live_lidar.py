@@ -9,6 +9,7 @@ path (ScanWriter -> pcap -> ScanReader) delivers: ranges quantised to the profil
 sensor's ray table. `LidarRenderProcess` runs all this in a spawned child process (about 0.07 s CPU
 per OS1-128 sweep), so the event loop of the harness and daemon never waits for a render.
 """
+
 from __future__ import annotations
 
 import logging
@@ -55,8 +56,13 @@ def truth_from_sim_state(msg, frame: LocalFrame, t_s: float) -> TruthSample:
     p = frame.geodetic_to_enu(msg.lat_int * 1e-7, msg.lon_int * 1e-7, 0.0)
     p[2] = 0.0
     R = R_enu_flu_from_R_ned_frd(rot_from_rpy(msg.roll, msg.pitch, msg.yaw))
-    return TruthSample(t_s, p, ned_to_enu(np.array([msg.vn, msg.ve, msg.vd])), R,
-                       frd_to_flu(np.array([msg.xgyro, msg.ygyro, msg.zgyro])))
+    return TruthSample(
+        t_s,
+        p,
+        ned_to_enu(np.array([msg.vn, msg.ve, msg.vd])),
+        R,
+        frd_to_flu(np.array([msg.xgyro, msg.ygyro, msg.zgyro])),
+    )
 
 
 class LiveVessel:
@@ -83,13 +89,20 @@ class LiveVessel:
         z = self.waves.eta_m(xy, t)
         step = HEAVE_DIFF_S * s.velocity_map_mps[:2]
         dz = (self.waves.eta_m(xy + step, t + HEAVE_DIFF_S) - self.waves.eta_m(xy - step, t - HEAVE_DIFF_S)) / (
-            2 * HEAVE_DIFF_S)
+            2 * HEAVE_DIFF_S
+        )
         T = np.tile(np.eye(4), (len(t), 1, 1))
         T[:, :3, :3] = rot.as_matrix()
         T[:, :2, 3], T[:, 2, 3] = xy, z
         velocity = np.column_stack([np.broadcast_to(s.velocity_map_mps[:2], xy.shape), dz])
-        return VesselState(t, T, velocity, np.zeros((len(t), 3)), np.tile(s.omega_vehicle_radps, (len(t), 1)),
-                           rot.as_euler("ZYX")[:, ::-1])
+        return VesselState(
+            t,
+            T,
+            velocity,
+            np.zeros((len(t), 3)),
+            np.tile(s.omega_vehicle_radps, (len(t), 1)),
+            rot.as_euler("ZYX")[:, ::-1],
+        )
 
 
 def scan_from_frame(frame, simulator) -> LidarScan:
@@ -105,10 +118,16 @@ def scan_from_frame(frame, simulator) -> LidarScan:
     xyz = simulator.origins_sensor.reshape(H, W, 3) + range_m[..., None] * simulator.dirs_sensor.reshape(H, W, 3)
     xyz[range_m <= 0] = 0.0
     t_col = np.asarray(frame.column_t_s, dtype=float)
-    return LidarScan(t_s=float(t_col[0]), t_source_ns=int(round(t_col[0] * 1e9)), range_m=range_m,
-                     xyz_lidar_m=xyz.astype(np.float32), column_t_s=t_col, reflectivity=frame.reflectivity,
-                     beam_altitude_rad=np.radians(np.asarray(simulator.info.beam_altitude_angles, dtype=float)),
-                     frame_id=int(frame.frame_id))
+    return LidarScan(
+        t_s=float(t_col[0]),
+        t_source_ns=int(round(t_col[0] * 1e9)),
+        range_m=range_m,
+        xyz_lidar_m=xyz.astype(np.float32),
+        column_t_s=t_col,
+        reflectivity=frame.reflectivity,
+        beam_altitude_rad=np.radians(np.asarray(simulator.info.beam_altitude_angles, dtype=float)),
+        frame_id=int(frame.frame_id),
+    )
 
 
 class LiveLidar:
@@ -154,8 +173,9 @@ class LidarRenderProcess:
         ctx = multiprocessing.get_context("spawn")
         self.fps, self.t0_s = sim_config.lidar.fps, t0_s
         self._conn, child = ctx.Pipe()
-        self._process = ctx.Process(target=_render_child, args=(child, sim_config, t0_s, threads),
-                                    name="companion-sitl-lidar", daemon=True)
+        self._process = ctx.Process(
+            target=_render_child, args=(child, sim_config, t0_s, threads), name="companion-sitl-lidar", daemon=True
+        )
         self._process.start()
         self._lock = threading.Lock()
         status, value = self._recv(start_timeout_s)

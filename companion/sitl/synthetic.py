@@ -6,12 +6,13 @@ default) reads its exact specific force and rate; "scans" are tiny LidarScan mar
 compute time, and can be told to get lost or to jump its frame. The tests and bench/bench_daemon.py
 use it to measure the output layer (propagation, rate, latency, protocol) in isolation.
 """
+
 from __future__ import annotations
 
 import math
 import time
 from dataclasses import dataclass
-from typing import Callable, Iterator
+from collections.abc import Callable, Iterator
 
 import numpy as np
 
@@ -51,8 +52,9 @@ class Arc:
             t = k / imu_rate_hz
             yield ImuSample(t, k * 1_000_000 // imu_rate_hz, accel_frd.copy(), gyro_frd.copy())
             if k % per_scan == 0:
-                yield LidarScan(t, int(t * 1e9), np.zeros((2, 4), np.float32), np.zeros((2, 4, 3), np.float32),
-                                np.full(4, t))
+                yield LidarScan(
+                    t, int(t * 1e9), np.zeros((2, 4), np.float32), np.zeros((2, 4, 3), np.float32), np.full(4, t)
+                )
 
     def gps(self, origin: GeodeticOrigin, data_time):
         """A Truth callable for the emulated autopilot's GPS; data_time() maps monotonic -> data time."""
@@ -72,10 +74,19 @@ class TruthEstimator:
     time-correlated position noise of `noise_m` (AR(1), 5 s); quality 0 in [lost_from_s, lost_to_s);
     its frame is shifted by jump_m east from jump_at_s."""
 
-    def __init__(self, T_map_vehicle_at: Callable[[float], np.ndarray | None], name: str = "coastal-kiss",
-                 compute_s: float = 0.03, lost_from_s: float = math.inf, lost_to_s: float = math.inf,
-                 jump_at_s: float = math.inf, jump_m: float = 0.0, sigma_m: float = 0.5, noise_m: float = 0.0,
-                 seed: int = 0):
+    def __init__(
+        self,
+        T_map_vehicle_at: Callable[[float], np.ndarray | None],
+        name: str = "coastal-kiss",
+        compute_s: float = 0.03,
+        lost_from_s: float = math.inf,
+        lost_to_s: float = math.inf,
+        jump_at_s: float = math.inf,
+        jump_m: float = 0.0,
+        sigma_m: float = 0.5,
+        noise_m: float = 0.0,
+        seed: int = 0,
+    ):
         self.truth, self.name, self.compute_s = T_map_vehicle_at, name, compute_s
         self.lost = (lost_from_s, lost_to_s)
         self.jump_at_s, self.jump_m, self.sigma_m, self.noise_m = jump_at_s, jump_m, sigma_m, noise_m
@@ -103,5 +114,5 @@ class TruthEstimator:
         if scan.t_s >= self.jump_at_s:
             T[0, 3] += self.jump_m
         quality = 0 if self.lost[0] <= scan.t_s < self.lost[1] else 70
-        cov = np.diag([self.sigma_m ** 2, self.sigma_m ** 2, 1.0, 1e-3, 1e-3, 1e-2])
+        cov = np.diag([self.sigma_m**2, self.sigma_m**2, 1.0, 1e-3, 1e-3, 1e-2])
         return [PoseEstimate(scan.t_s, T, velocity, cov, quality, 0, self.name)]

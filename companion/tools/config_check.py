@@ -4,6 +4,7 @@ The same checks run before `companion run` starts anything (`check_run`): a conf
 cannot run (an estimator not implemented, no map for Coastal-KISS on live sensors, a missing or
 bad signing key or map file) is refused here with the key, its value and what is allowed.
 """
+
 from __future__ import annotations
 
 import argparse
@@ -28,8 +29,11 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     sub = parser.add_subparsers(dest="action", required=True)
     check = sub.add_parser("check", help="validate FILE and print the defaulted config")
     check.add_argument("file")
-    check.add_argument("--offline", action="store_true",
-                       help="check for `run --replay/--sim` (the recording brings its map) rather than live sensors")
+    check.add_argument(
+        "--offline",
+        action="store_true",
+        help="check for `run --replay/--sim` (the recording brings its map) rather than live sensors",
+    )
 
 
 def run(args: argparse.Namespace) -> int:
@@ -41,8 +45,9 @@ def run(args: argparse.Namespace) -> int:
 
 def check_run(args: argparse.Namespace) -> None:
     """`companion run`'s check before it starts: raises ConfigError as `config check` would."""
-    check_runnable(load_config(args.config), args.config or "default config",
-                   live=args.replay is None and args.sim is None)
+    check_runnable(
+        load_config(args.config), args.config or "default config", live=args.replay is None and args.sim is None
+    )
 
 
 def check_runnable(config: Config, source, live: bool = True) -> None:
@@ -74,9 +79,13 @@ def _map_problems(config: Config) -> list[str]:
     uses_map = "coastal-kiss" in (config.estimator.primary, config.estimator.fallback)
     if config.map.path is None:
         if uses_map and config.estimator.coastal_kiss.mode == "coastal-kiss":
-            return [("map.path = None: estimator 'coastal-kiss' (estimator.coastal_kiss.mode 'coastal-kiss') needs a "
-                     "coastline map on live sensors; allowed: a GeoTIFF, GeoJSON or shapefile path (or mode "
-                     "kiss-icp / water-plane, or `run --replay / --sim`, whose recording brings its map)")]
+            return [
+                (
+                    "map.path = None: estimator 'coastal-kiss' (estimator.coastal_kiss.mode 'coastal-kiss') needs a "
+                    "coastline map on live sensors; allowed: a GeoTIFF, GeoJSON or shapefile path (or mode "
+                    "kiss-icp / water-plane, or `run --replay / --sim`, whose recording brings its map)"
+                )
+            ]
         return []
     return _load_problems("map.path", config.map.path, lambda _: get_coastline_map(config))
 
@@ -111,5 +120,8 @@ def _serial_warnings(config: Config, live: bool) -> list[str]:
     ports = {"mavlink.endpoint": device} if scheme == "serial" else {}
     if live and config.sensors.imu.enabled:
         ports["sensors.imu.port"] = config.sensors.imu.port
-    return [f"{key}: serial device {port} does not exist now (it may be plugged in later)"
-            for key, port in ports.items() if not Path(port).exists()]
+    return [
+        f"{key}: serial device {port} does not exist now (it may be plugged in later)"
+        for key, port in ports.items()
+        if not Path(port).exists()
+    ]

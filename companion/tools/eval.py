@@ -1,4 +1,5 @@
 """`companion eval EST.tum --ref REF.tum`: ATE/RPE table row, results.json and plots."""
+
 from __future__ import annotations
 
 import argparse
@@ -25,8 +26,12 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--out", default="eval", help="output directory (default ./eval)")
     parser.add_argument("--label", help="row name (default: the estimate's file name)")
     parser.add_argument("--align", action="store_true", help="SE(3)-align the estimate to the reference first")
-    parser.add_argument("--max-diff", type=float, default=0.01,
-                        help="largest timestamp difference of an associated pose pair [s] (default 0.01)")
+    parser.add_argument(
+        "--max-diff",
+        type=float,
+        default=0.01,
+        help="largest timestamp difference of an associated pose pair [s] (default 0.01)",
+    )
 
 
 def table_row(label: str, result: dict) -> str:
@@ -47,14 +52,21 @@ def run(args: argparse.Namespace) -> int:
             cmap = CoastlineMap.from_geotiff(args.map)
     out = pathlib.Path(args.out)
     out.mkdir(parents=True, exist_ok=True)
-    save_map_figure(out / "trajectories.png", cmap,
-                    {"reference": ref.positions_m, label: est.positions_m},
-                    title=f"{label}: T_xy {result['T_xy_m']:.1f} m, T_z {result['T_z_m']:.2f} m, "
-                          f"R {result['R_deg']:.1f} deg (ATE RMSE, n={result['n']})")
+    save_map_figure(
+        out / "trajectories.png",
+        cmap,
+        {"reference": ref.positions_m, label: est.positions_m},
+        title=f"{label}: T_xy {result['T_xy_m']:.1f} m, T_z {result['T_z_m']:.2f} m, "
+        f"R {result['R_deg']:.1f} deg (ATE RMSE, n={result['n']})",
+    )
     _save_error_plot(out / "error_over_time.png", t_s - ref.t_s[0], err_xy_m, label)
-    (out / "results.json").write_text(json.dumps(
-        {"label": label, "est": str(args.est), "ref": str(args.ref), "map": args.map, **result},
-        indent=2, allow_nan=False))
+    (out / "results.json").write_text(
+        json.dumps(
+            {"label": label, "est": str(args.est), "ref": str(args.ref), "map": args.map, **result},
+            indent=2,
+            allow_nan=False,
+        )
+    )
     print(HEADER)
     print(table_row(label, result))
     return 0
@@ -75,7 +87,8 @@ def _check_long_enough(t_s: np.ndarray, args: argparse.Namespace) -> None:
     if len(t_s) < MIN_POSES or duration_s < MIN_DURATION_S:
         raise InputError(
             f"{args.est}: only {len(t_s)} poses over {duration_s:.2f} s associate with {args.ref} "
-            f"(--max-diff {args.max_diff} s); an ATE needs at least {MIN_POSES} poses over {MIN_DURATION_S} s")
+            f"(--max-diff {args.max_diff} s); an ATE needs at least {MIN_POSES} poses over {MIN_DURATION_S} s"
+        )
 
 
 def _save_error_plot(path, t_s: np.ndarray, err_xy_m: np.ndarray, label: str) -> None:

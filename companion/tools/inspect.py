@@ -4,6 +4,7 @@ Per stream: message counts by type, rate, time span, gaps (intervals over 1.5 me
 at least one lost sample), partial scans, CRC and framing errors; printed as a table, or as JSON with --json.
 Exit status 0 when every stream reads cleanly, 1 when a stream has errors, 2 when PATH is unusable.
 """
+
 from __future__ import annotations
 
 import argparse
@@ -19,10 +20,19 @@ LIDAR_SUFFIXES = {".pcap", ".osf"}
 SBG_SUFFIXES = {".sbg", ".bin"}
 VIDEO_SUFFIXES = {".mp4", ".avi", ".mkv", ".mov"}
 _SBG_TIME_WRAP_US = 1 << 32
-_LIDAR_ERRORS = ("partial_scans", "dropped_packets", "dropped_frames", "frame_gaps", "bad_packets", "crc_errors",
-                 "metadata_mismatch", "open_errors", "read_errors", "empty_frames")
-_SBG_ERRORS = ("bad_crc", "bad_etx", "bad_length", "skipped_bytes", "short_payload", "unknown_logs",
-               "truncated_bytes")
+_LIDAR_ERRORS = (
+    "partial_scans",
+    "dropped_packets",
+    "dropped_frames",
+    "frame_gaps",
+    "bad_packets",
+    "crc_errors",
+    "metadata_mismatch",
+    "open_errors",
+    "read_errors",
+    "empty_frames",
+)
+_SBG_ERRORS = ("bad_crc", "bad_etx", "bad_length", "skipped_bytes", "short_payload", "unknown_logs", "truncated_bytes")
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
@@ -66,8 +76,11 @@ def inspect_recording(directory: Path) -> dict:
     """Every stream that recording.yaml names (or, without it, every file of a known type)."""
     meta_path = directory / "recording.yaml"
     if not meta_path.is_file():
-        return {p.name: inspect_file(p) for p in sorted(directory.iterdir())
-                if p.suffix.lower() in LIDAR_SUFFIXES | SBG_SUFFIXES | VIDEO_SUFFIXES}
+        return {
+            p.name: inspect_file(p)
+            for p in sorted(directory.iterdir())
+            if p.suffix.lower() in LIDAR_SUFFIXES | SBG_SUFFIXES | VIDEO_SUFFIXES
+        }
     meta = yaml.safe_load(meta_path.read_text()) or {}
     streams_meta = meta.get("streams") or {}
     streams = {}
@@ -87,6 +100,7 @@ def inspect_recording(directory: Path) -> dict:
 
 # ----- per stream ---------------------------------------------------------------------------------
 
+
 def timing(t_s: np.ndarray) -> dict:
     """count, first/last time, span, mean rate, median period, max gap and gaps (> 1.5 median periods)."""
     t_s = np.asarray(t_s, dtype=float)
@@ -97,16 +111,24 @@ def timing(t_s: np.ndarray) -> dict:
     if t_s.size >= 2:
         dt = np.diff(t_s)
         median = float(np.median(dt))
-        out.update(rate_hz=float((t_s.size - 1) / out["span_s"]) if out["span_s"] > 0 else None,
-                   median_period_s=median, max_gap_s=float(dt.max()),
-                   gaps=int(np.sum(dt > 1.5 * median)) if median > 0 else 0,
-                   backwards=int(np.sum(dt < 0)))
+        out.update(
+            rate_hz=float((t_s.size - 1) / out["span_s"]) if out["span_s"] > 0 else None,
+            median_period_s=median,
+            max_gap_s=float(dt.max()),
+            gaps=int(np.sum(dt > 1.5 * median)) if median > 0 else 0,
+            backwards=int(np.sum(dt < 0)),
+        )
     return out
 
 
 def _stream(kind: str, path: Path, messages: dict, errors: dict, **extra) -> dict:
-    return {"kind": kind, "file": str(path), "messages": messages,
-            "errors": {k: int(v) for k, v in errors.items() if v}, **extra}
+    return {
+        "kind": kind,
+        "file": str(path),
+        "messages": messages,
+        "errors": {k: int(v) for k, v in errors.items() if v},
+        **extra,
+    }
 
 
 def inspect_lidar(path: Path, metadata: str | Path | None = None) -> dict:
@@ -121,20 +143,29 @@ def inspect_lidar(path: Path, metadata: str | Path | None = None) -> dict:
     sensor = None
     if reader.info is not None:
         info = reader.info
-        sensor = f"{info.prod_line or 'Ouster'} {info.format.udp_profile_lidar} {info.h}x{info.w} " \
-                 f"{info.format.fps} Hz fw {info.fw_rev or '?'}"
-    messages = {"scan": timing(t_s), "complete_scans": len(t_s) - partial, "partial_scans": partial,
-                "lidar_packets": c["lidar_packets"], "imu_packets": c["imu_packets"]}
-    return _stream("ouster-" + path.suffix.lower().lstrip("."), path, messages,
-                   {k: c[k] for k in _LIDAR_ERRORS}, sensor=sensor)
+        sensor = (
+            f"{info.prod_line or 'Ouster'} {info.format.udp_profile_lidar} {info.h}x{info.w} "
+            f"{info.format.fps} Hz fw {info.fw_rev or '?'}"
+        )
+    messages = {
+        "scan": timing(t_s),
+        "complete_scans": len(t_s) - partial,
+        "partial_scans": partial,
+        "lidar_packets": c["lidar_packets"],
+        "imu_packets": c["imu_packets"],
+    }
+    return _stream(
+        "ouster-" + path.suffix.lower().lstrip("."), path, messages, {k: c[k] for k in _LIDAR_ERRORS}, sensor=sensor
+    )
 
 
 def inspect_sbg(path: Path) -> dict:
     try:
         from drivers.sbgecom import LogDecoder
     except ImportError:
-        return _stream("sbgecom", path, {}, {"decoder_unavailable": 1},
-                       note="drivers.sbgecom is not installed in this checkout")
+        return _stream(
+            "sbgecom", path, {}, {"decoder_unavailable": 1}, note="drivers.sbgecom is not installed in this checkout"
+        )
     decoder = LogDecoder()
     stamps: dict[str, list[int]] = {}
     with open(path, "rb") as f:
@@ -144,8 +175,9 @@ def inspect_sbg(path: Path) -> dict:
     decoder.finish()
     messages = {name: timing(_unwrap_us(us) * 1e-6) for name, us in sorted(stamps.items())}
     c = decoder.counters
-    return _stream("sbgecom", path, messages, {k: c[k] for k in _SBG_ERRORS},
-                   frames=int(c["frames"]), bytes=path.stat().st_size)
+    return _stream(
+        "sbgecom", path, messages, {k: c[k] for k in _SBG_ERRORS}, frames=int(c["frames"]), bytes=path.stat().st_size
+    )
 
 
 def _unwrap_us(time_us: list[int]) -> np.ndarray:
@@ -168,8 +200,14 @@ def inspect_video(path: Path) -> dict:
     declared = int(capture.get(cv2.CAP_PROP_FRAME_COUNT))
     capture.release()
     errors = {"missing_frames": max(0, declared - len(t_s))}
-    return _stream("video", path, {"frame": timing(t_s)}, errors, size=list(size),
-                   fps=float(len(t_s) and timing(t_s).get("rate_hz") or 0.0))
+    return _stream(
+        "video",
+        path,
+        {"frame": timing(t_s)},
+        errors,
+        size=list(size),
+        fps=float(len(t_s) and timing(t_s).get("rate_hz") or 0.0),
+    )
 
 
 def inspect_tum(path: Path) -> dict:
@@ -183,6 +221,7 @@ def inspect_tum(path: Path) -> dict:
 
 # ----- table --------------------------------------------------------------------------------------
 
+
 def format_table(summary: dict) -> str:
     """One row per stream and message type; a note line under each stream for its other facts."""
     header = ("stream", "type", "count", "rate Hz", "span s", "max gap s", "gaps", "problems")
@@ -191,9 +230,18 @@ def format_table(summary: dict) -> str:
         problems = ", ".join(f"{k}={v}" for k, v in stream["errors"].items()) or "-"
         typed = {k: v for k, v in stream["messages"].items() if isinstance(v, dict)} or {stream["kind"]: {}}
         for i, (kind, t) in enumerate(typed.items()):
-            rows.append((name if i == 0 else "", kind, str(t.get("count", "-")), _num(t.get("rate_hz"), 2),
-                         _num(t.get("span_s"), 2), _num(t.get("max_gap_s"), 3), str(t.get("gaps", "-")),
-                         problems if i == 0 else ""))
+            rows.append(
+                (
+                    name if i == 0 else "",
+                    kind,
+                    str(t.get("count", "-")),
+                    _num(t.get("rate_hz"), 2),
+                    _num(t.get("span_s"), 2),
+                    _num(t.get("max_gap_s"), 3),
+                    str(t.get("gaps", "-")),
+                    problems if i == 0 else "",
+                )
+            )
         facts = [f"{k} {v}" for k, v in stream["messages"].items() if not isinstance(v, dict)]
         facts += [str(stream[k]) for k in ("sensor", "note") if stream.get(k)]
         if facts:

@@ -1,4 +1,5 @@
 """`companion map build VECTOR --out map.tif ...` and `companion map show MAP --out map.png ...`."""
+
 from __future__ import annotations
 
 import argparse
@@ -20,7 +21,9 @@ def _floats(text: str, n: tuple[int, ...], what: str) -> tuple[float, ...]:
     except ValueError:
         values = ()
     if len(values) not in n:
-        raise argparse.ArgumentTypeError(f"{what}: expected {' or '.join(map(str, n))} comma-separated numbers, got {text!r}")
+        raise argparse.ArgumentTypeError(
+            f"{what}: expected {' or '.join(map(str, n))} comma-separated numbers, got {text!r}"
+        )
     return values
 
 
@@ -29,17 +32,29 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     build = sub.add_parser("build", help="rasterise GeoJSON or shapefile land polygons into a GeoTIFF land mask")
     build.add_argument("vector", help="GeoJSON or shapefile with land Polygon/MultiPolygon features")
     build.add_argument("--out", required=True, help="output GeoTIFF")
-    build.add_argument("--origin", required=True, type=lambda s: _floats(s, (2, 3), "--origin"),
-                       help="LAT,LON[,ALT] of the local ENU map frame [deg, deg, m]")
+    build.add_argument(
+        "--origin",
+        required=True,
+        type=lambda s: _floats(s, (2, 3), "--origin"),
+        help="LAT,LON[,ALT] of the local ENU map frame [deg, deg, m]",
+    )
     build.add_argument("--resolution", type=float, default=1.0, help="cell size [m] (default 1.0)")
-    build.add_argument("--bounds", type=lambda s: _floats(s, (4,), "--bounds"),
-                       help="XMIN,YMIN,XMAX,YMAX region in ENU metres (default: the polygons' extent)")
+    build.add_argument(
+        "--bounds",
+        type=lambda s: _floats(s, (4,), "--bounds"),
+        help="XMIN,YMIN,XMAX,YMAX region in ENU metres (default: the polygons' extent)",
+    )
     build.add_argument("--margin", type=float, default=200.0, help="grow the region by this [m] (default 200)")
     show = sub.add_parser("show", help="render a map (and trajectories) to PNG")
     show.add_argument("map", help="GeoTIFF land mask")
     show.add_argument("--out", required=True, help="output PNG")
-    show.add_argument("--trajectory", action="append", default=[], metavar="TUM",
-                      help="TUM trajectory in the map frame to overlay (repeatable)")
+    show.add_argument(
+        "--trajectory",
+        action="append",
+        default=[],
+        metavar="TUM",
+        help="TUM trajectory in the map frame to overlay (repeatable)",
+    )
 
 
 def run(args: argparse.Namespace) -> int:
@@ -49,13 +64,16 @@ def run(args: argparse.Namespace) -> int:
 def _build(args: argparse.Namespace) -> int:
     start = time.perf_counter()
     with user_file(args.vector):
-        cmap = CoastlineMap.from_vector(args.vector, GeodeticOrigin(*args.origin), args.resolution,
-                                         args.bounds, args.margin)
+        cmap = CoastlineMap.from_vector(
+            args.vector, GeodeticOrigin(*args.origin), args.resolution, args.bounds, args.margin
+        )
     cmap.to_geotiff(args.out)
     rows, cols = cmap.shape
-    print(f"{args.out}: {cols} x {rows} cells at {cmap.resolution_m} m, ENU bounds "
-          f"{tuple(round(b, 1) for b in cmap.bounds_enu)}, land {100 * cmap.land.mean():.1f} %, "
-          f"{time.perf_counter() - start:.1f} s")
+    print(
+        f"{args.out}: {cols} x {rows} cells at {cmap.resolution_m} m, ENU bounds "
+        f"{tuple(round(b, 1) for b in cmap.bounds_enu)}, land {100 * cmap.land.mean():.1f} %, "
+        f"{time.perf_counter() - start:.1f} s"
+    )
     return 0
 
 
@@ -75,8 +93,15 @@ def plot_map(ax, cmap: CoastlineMap | None, trajectories: dict[str, np.ndarray])
     if cmap is not None:
         step = max(1, int(np.ceil(max(cmap.shape) / MAX_SHOWN_PX)))
         xmin, ymin, xmax, ymax = cmap.bounds_enu
-        ax.imshow(cmap.land[::step, ::step], extent=(xmin, xmax, ymin, ymax), origin="upper",
-                  cmap=_land_cmap(), vmin=0, vmax=1, interpolation="nearest")
+        ax.imshow(
+            cmap.land[::step, ::step],
+            extent=(xmin, xmax, ymin, ymax),
+            origin="upper",
+            cmap=_land_cmap(),
+            vmin=0,
+            vmax=1,
+            interpolation="nearest",
+        )
     for name, xy in trajectories.items():
         ax.plot(xy[:, 0], xy[:, 1], lw=1.2, label=name)
         if len(xy):

@@ -16,6 +16,7 @@ A write error (disk full, I/O error) or free space under --min-free-mb stops the
 file is flushed and closed, recording.yaml lists what exists, and the message names the file and the
 error (exit status 1). SIGINT/SIGTERM and --duration stop it cleanly (exit status 0).
 """
+
 from __future__ import annotations
 
 import argparse
@@ -31,7 +32,8 @@ import sys
 import time
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import BinaryIO, Callable
+from typing import BinaryIO
+from collections.abc import Callable
 
 import cv2
 import numpy as np
@@ -98,12 +100,18 @@ class ByteSink:
 
 # ----- SBG: the raw byte stream -------------------------------------------------------------------
 
+
 class SbgRecordingSource(SbgSerialSource):
     """SbgSerialSource that hands every chunk read from the port to `on_bytes` before decoding it,
     and each measurement's (source, host, arrival) times to `on_times`."""
 
-    def __init__(self, config: ImuSensor, on_bytes: Callable[[bytes], None],
-                 on_times: Callable[[float, float, float], None], **kwargs):
+    def __init__(
+        self,
+        config: ImuSensor,
+        on_bytes: Callable[[bytes], None],
+        on_times: Callable[[float, float, float], None],
+        **kwargs,
+    ):
         super().__init__(config, DeviceClock.online(), **kwargs)
         self._on_bytes, self._on_times = on_bytes, on_times
 
@@ -117,6 +125,7 @@ class SbgRecordingSource(SbgSerialSource):
 
 # ----- Ouster: raw packets into a pcap ------------------------------------------------------------
 
+
 class LidarPcapWriter:
     """Packets -> pcap (ouster-sdk's record handle) with column timestamps on the host clock.
 
@@ -124,8 +133,9 @@ class LidarPcapWriter:
     every packet) and reported through `on_error`.
     """
 
-    def __init__(self, path: Path, metadata_path: Path, config: LidarSensor,
-                 on_error: Callable[[RecordWriteError], None]):
+    def __init__(
+        self, path: Path, metadata_path: Path, config: LidarSensor, on_error: Callable[[RecordWriteError], None]
+    ):
         self.path, self.metadata_path, self.config = path, metadata_path, config
         self.on_error = on_error
         self.counters: collections.Counter = collections.Counter()
@@ -138,8 +148,10 @@ class LidarPcapWriter:
     def start(self, info: core.SensorInfo) -> None:
         self._format = core.PacketFormat.from_info(info)
         self._crc = core.Version.from_string(info.fw_rev).major >= _FIRST_FW_WITH_CRC
-        for path, open_file in ((self.metadata_path, lambda: write_metadata(info, self.metadata_path)),
-                                (self.path, self._open_pcap)):
+        for path, open_file in (
+            (self.metadata_path, lambda: write_metadata(info, self.metadata_path)),
+            (self.path, self._open_pcap),
+        ):
             try:
                 open_file()
             except (OSError, RuntimeError) as exc:
@@ -229,6 +241,7 @@ class OusterRecordingSource(OusterUdpSource):
 
 # ----- cameras ------------------------------------------------------------------------------------
 
+
 class VideoSink:
     """Frames -> camN.mp4 (mp4v) + camN_times.txt (host capture time per frame, one a line)."""
 
@@ -242,8 +255,9 @@ class VideoSink:
     def write(self, image_bgr: np.ndarray, t_s: float) -> None:
         if self._writer is None:
             height, width = image_bgr.shape[:2]
-            self._writer = cv2.VideoWriter(str(self.video_path), cv2.VideoWriter_fourcc(*"mp4v"), self.fps,
-                                           (width, height))
+            self._writer = cv2.VideoWriter(
+                str(self.video_path), cv2.VideoWriter_fourcc(*"mp4v"), self.fps, (width, height)
+            )
             if not self._writer.isOpened():
                 raise RecordWriteError(self.video_path, OSError("OpenCV cannot open an mp4v video writer"))
         self._writer.write(image_bgr)
@@ -271,6 +285,7 @@ def write_camchain(cameras: list[CameraSensor], path: Path) -> dict[str, str]:
 
 # ----- the recorder -------------------------------------------------------------------------------
 
+
 @dataclass
 class _Span:
     """First and last host time [s] of a stream and its measurement count."""
@@ -295,8 +310,16 @@ class RecordResult:
 class Recorder:
     """Reads the configured live sensors and writes a recording directory; see the module docstring."""
 
-    def __init__(self, config: Config, out: Path, *, min_free_mb: float = 200.0, skew_log_s: float = 10.0,
-                 sbg_options: dict | None = None, lidar_options: dict | None = None):
+    def __init__(
+        self,
+        config: Config,
+        out: Path,
+        *,
+        min_free_mb: float = 200.0,
+        skew_log_s: float = 10.0,
+        sbg_options: dict | None = None,
+        lidar_options: dict | None = None,
+    ):
         self.config, self.out = config, Path(out)
         self.min_free_bytes = min_free_mb * 1e6
         self.skew_log_s = skew_log_s
@@ -367,8 +390,14 @@ class Recorder:
                 return self.stop(f"duration {duration_s:g} s reached")
             free = shutil.disk_usage(self.out).free
             if free < self.min_free_bytes:
-                return self._fail(RecordWriteError(self.out, OSError(
-                    errno.ENOSPC, f"only {free / 1e6:.0f} MB free (reserve {self.min_free_bytes / 1e6:.0f} MB)")))
+                return self._fail(
+                    RecordWriteError(
+                        self.out,
+                        OSError(
+                            errno.ENOSPC, f"only {free / 1e6:.0f} MB free (reserve {self.min_free_bytes / 1e6:.0f} MB)"
+                        ),
+                    )
+                )
             if self.imu_sink is not None:
                 try:
                     self.imu_sink.flush()  # at most 0.2 s of the byte stream lost if the process dies
@@ -407,14 +436,17 @@ class Recorder:
         self._imu_device_span.add(source_s)
 
     async def _record_lidar(self, config: LidarSensor, loop: asyncio.AbstractEventLoop) -> None:
-        writer = LidarPcapWriter(self.out / "lidar.pcap", self.out / "lidar.json", config,
-                                 lambda exc: loop.call_soon_threadsafe(self._fail, exc))
+        writer = LidarPcapWriter(
+            self.out / "lidar.pcap",
+            self.out / "lidar.json",
+            config,
+            lambda exc: loop.call_soon_threadsafe(self._fail, exc),
+        )
         self.lidar = OusterRecordingSource(config, writer, **self._lidar_options)
         async for scan in self.lidar:
             self.spans["lidar"].add(scan.t_s)
             last_col_s = float(scan.column_t_s[-1])
-            self.skew.observe("lidar", scan.t_source_ns * 1e-9 + (last_col_s - scan.t_s), last_col_s,
-                              time.monotonic())
+            self.skew.observe("lidar", scan.t_source_ns * 1e-9 + (last_col_s - scan.t_s), last_col_s, time.monotonic())
 
     async def _record_camera(self, config: CameraSensor) -> None:
         try:
@@ -453,12 +485,17 @@ class Recorder:
         if self.imu is not None and self.imu_sink.bytes_written and self.spans["imu"].n:
             streams["imu"] = self._imu_stream()
             device, clock = self._imu_device_span, self.imu.clock
-            self.spans["imu"] = _Span(clock.host_s(round(device.first_s * 1e6)),
-                                      clock.host_s(round(device.last_s * 1e6)), self.spans["imu"].n)
+            self.spans["imu"] = _Span(
+                clock.host_s(round(device.first_s * 1e6)), clock.host_s(round(device.last_s * 1e6)), self.spans["imu"].n
+            )
         lidar = self.lidar
         if lidar is not None and lidar.writer.counters["lidar_packets"] and lidar.writer.metadata_path.exists():
-            streams["lidar"] = {"file": "lidar.pcap", "metadata": "lidar.json", "format": "pcap",
-                                "T_vehicle_sensor": self.config.sensors.lidar.T_vehicle_sensor.matrix().tolist()}
+            streams["lidar"] = {
+                "file": "lidar.pcap",
+                "metadata": "lidar.json",
+                "format": "pcap",
+                "T_vehicle_sensor": self.config.sensors.lidar.T_vehicle_sensor.matrix().tolist(),
+            }
         for name in ("imu", "lidar"):
             if getattr(self.config.sensors, name).enabled and name not in streams:
                 log.warning("recording: %s enabled but nothing was recorded from it", name)
@@ -467,9 +504,14 @@ class Recorder:
         stats = {k: float(v) for k, v in self.skew.summary().items() if math.isfinite(v)}
         stats.update({f"{name}_count": float(s.n) for name, s in self.spans.items()})
         meta = RecordingMeta(
-            origin=self.config.origin.model_dump(), map=self._map_meta(),
-            duration_s=max((s.last_s for s in used), default=t0_s) - t0_s, t0_s=t0_s, truth=None,
-            streams=streams, stats=stats)
+            origin=self.config.origin.model_dump(),
+            map=self._map_meta(),
+            duration_s=max((s.last_s for s in used), default=t0_s) - t0_s,
+            t0_s=t0_s,
+            truth=None,
+            streams=streams,
+            stats=stats,
+        )
         try:
             meta.save(self.out)
         except OSError as exc:
@@ -480,11 +522,17 @@ class Recorder:
     def _imu_stream(self) -> dict:
         clock = self.imu.clock
         if clock.resets:
-            log.warning("recording: the SBG device clock restarted %d times (a reboot?); recording.yaml "
-                        "holds the clock map of the last segment only", clock.resets)
-        return {"file": "imu.sbg", "format": "sbgecom",
-                "clock": {"offset_s": clock.offset_s, "scale": clock.scale},
-                "T_vehicle_sensor": self.config.sensors.imu.T_vehicle_sensor.matrix().tolist()}
+            log.warning(
+                "recording: the SBG device clock restarted %d times (a reboot?); recording.yaml "
+                "holds the clock map of the last segment only",
+                clock.resets,
+            )
+        return {
+            "file": "imu.sbg",
+            "format": "sbgecom",
+            "clock": {"offset_s": clock.offset_s, "scale": clock.scale},
+            "T_vehicle_sensor": self.config.sensors.imu.T_vehicle_sensor.matrix().tolist(),
+        }
 
     def _camera_streams(self) -> list[dict]:
         recorded = [v for v in self.videos if v.frames]
@@ -496,9 +544,17 @@ class Recorder:
         except (OSError, KeyError, yaml.YAMLError) as exc:
             log.error("recording: cannot write camchain.yaml: %s", exc)
             keys = {}
-        return [{"name": v.name, "file": v.video_path.name, "camchain": "camchain.yaml",
-                 "camchain_key": keys.get(v.name), "times": v.times.path.name,
-                 "T_vehicle_sensor": configs[v.name].T_vehicle_sensor.matrix().tolist()} for v in recorded]
+        return [
+            {
+                "name": v.name,
+                "file": v.video_path.name,
+                "camchain": "camchain.yaml",
+                "camchain_key": keys.get(v.name),
+                "times": v.times.path.name,
+                "T_vehicle_sensor": configs[v.name].T_vehicle_sensor.matrix().tolist(),
+            }
+            for v in recorded
+        ]
 
     def _map_meta(self) -> dict:
         """The configured coastline map: a GeoTIFF is copied in as map.tif, other maps are referenced."""
@@ -537,12 +593,14 @@ def record(config: Config, out: str | Path, duration_s: float | None = None, **k
 
 # ----- CLI ----------------------------------------------------------------------------------------
 
+
 def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--config", default="config.yaml", help="config.yaml (sensors, origin, map)")
     parser.add_argument("--out", required=True, help="recording directory to write (created)")
     parser.add_argument("--duration", type=float, default=None, help="stop after S seconds (default: Ctrl-C)")
-    parser.add_argument("--min-free-mb", type=float, default=200.0,
-                        help="stop when the disk has less free space than this [MB]")
+    parser.add_argument(
+        "--min-free-mb", type=float, default=200.0, help="stop when the disk has less free space than this [MB]"
+    )
 
 
 def run(args: argparse.Namespace) -> int:
@@ -556,10 +614,15 @@ def run(args: argparse.Namespace) -> int:
         print(f"companion record: {out} exists and is not empty; choose a new directory", file=sys.stderr)
         return 2
     result = record(config, out, args.duration, min_free_mb=args.min_free_mb)
-    print(f"companion record: {out}: {result.stop_reason}; recorded "
-          + (", ".join(f"{k} {v}" for k, v in result.counters.items() if isinstance(v, int)) or "nothing"))
+    print(
+        f"companion record: {out}: {result.stop_reason}; recorded "
+        + (", ".join(f"{k} {v}" for k, v in result.counters.items() if isinstance(v, int)) or "nothing")
+    )
     if result.error is not None:
-        print(f"companion record: {result.error}; stopped. The files are closed and recording.yaml lists "
-              f"what was written.", file=sys.stderr)
+        print(
+            f"companion record: {result.error}; stopped. The files are closed and recording.yaml lists "
+            f"what was written.",
+            file=sys.stderr,
+        )
         return 1
     return 0

@@ -8,6 +8,7 @@ defaults below (`companion service install --print --prefix /opt/coastal-compani
 
 After `install`, finish with the steps in STEPS (printed by the command).
 """
+
 from __future__ import annotations
 
 import argparse
@@ -81,21 +82,30 @@ WantedBy=multi-user.target
 """
 
 
-def render_unit(prefix: Path, config_path: Path = DEFAULT_CONFIG, user: str = "companion",
-                recordings_dir: Path = Path("/var/lib/coastal-companion/recordings"), watchdog_s: int = 5) -> str:
+def render_unit(
+    prefix: Path,
+    config_path: Path = DEFAULT_CONFIG,
+    user: str = "companion",
+    recordings_dir: Path = Path("/var/lib/coastal-companion/recordings"),
+    watchdog_s: int = 5,
+) -> str:
     """The unit text for a companion installed under `prefix` (a virtualenv or /usr/local)."""
     exec_start = f"{Path(prefix) / 'bin' / 'companion'} run --config {config_path}"
-    return UNIT_TEMPLATE.format(exec_start=exec_start, user=user, recordings_dir=recordings_dir,
-                                watchdog_s=watchdog_s)
+    return UNIT_TEMPLATE.format(exec_start=exec_start, user=user, recordings_dir=recordings_dir, watchdog_s=watchdog_s)
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("action", choices=["install"], help="write the systemd unit")
     parser.add_argument("--user", default="companion", help="the dedicated service user (default companion)")
-    parser.add_argument("--prefix", type=Path, default=Path(sys.prefix),
-                        help="installation prefix holding bin/companion (default: this Python's prefix)")
-    parser.add_argument("--config", type=Path, default=DEFAULT_CONFIG,
-                        help=f"config.yaml path (default {DEFAULT_CONFIG})")
+    parser.add_argument(
+        "--prefix",
+        type=Path,
+        default=Path(sys.prefix),
+        help="installation prefix holding bin/companion (default: this Python's prefix)",
+    )
+    parser.add_argument(
+        "--config", type=Path, default=DEFAULT_CONFIG, help=f"config.yaml path (default {DEFAULT_CONFIG})"
+    )
     parser.add_argument("--unit-dir", type=Path, default=Path("/etc/systemd/system"))
     parser.add_argument("--print", action="store_true", help="print the unit instead of writing it")
 

@@ -1,4 +1,5 @@
 """Upper edge of the water mask, one point per image column, labelled coastline or horizon."""
+
 from __future__ import annotations
 
 from dataclasses import dataclass

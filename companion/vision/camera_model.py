@@ -1,4 +1,5 @@
 """Camera helpers of the vision front-end on top of drivers.camera.CameraModel (Kalibr pinhole)."""
+
 from __future__ import annotations
 
 import numpy as np

@@ -3,6 +3,7 @@
 DIR/images/*.jpg|png, with under the same stem DIR/labels/*.png (0 water, 1 sky, 2 land, 255 ignore)
 and/or DIR/horizon_masks/*.png (1 below the horizon, 0 above).
 """
+
 from __future__ import annotations
 
 import argparse
@@ -21,11 +22,16 @@ log = logging.getLogger(__name__)
 
 IMAGE_SUFFIXES = (".jpg", ".jpeg", ".png")
 COLUMNS = [
-    ("miou", "mIoU", "{:.3f}"), ("water_iou", "water", "{:.3f}"), ("sky_iou", "sky", "{:.3f}"),
-    ("land_iou", "land", "{:.3f}"), ("shoreline_p95_px", "shore p95 px", "{:.1f}"),
+    ("miou", "mIoU", "{:.3f}"),
+    ("water_iou", "water", "{:.3f}"),
+    ("sky_iou", "sky", "{:.3f}"),
+    ("land_iou", "land", "{:.3f}"),
+    ("shoreline_p95_px", "shore p95 px", "{:.1f}"),
     ("shoreline_median_px", "shore med px", "{:.1f}"),
-    ("failure_rate", "fail %", "{:.0%}"), ("fps", "FPS", "{:.1f}"),
-    ("horizon_row_p95_px", "hz row p95 px", "{:.1f}"), ("horizon_roll_err_max_deg", "hz roll max deg", "{:.2f}"),
+    ("failure_rate", "fail %", "{:.0%}"),
+    ("fps", "FPS", "{:.1f}"),
+    ("horizon_row_p95_px", "hz row p95 px", "{:.1f}"),
+    ("horizon_roll_err_max_deg", "hz roll max deg", "{:.2f}"),
     ("horizon_rejected", "hz rejected", "{}"),
 ]
 
@@ -41,8 +47,13 @@ def _read_gray(path: Path):
     return cv2.imread(str(path), cv2.IMREAD_UNCHANGED) if path.is_file() else None
 
 
-def evaluate_dir(root: str | Path, segmenter: Segmenter, horizon_config: HorizonConfig | None = None,
-                 sequence: bool = False, limit: int | None = None) -> tuple[dict, dict]:
+def evaluate_dir(
+    root: str | Path,
+    segmenter: Segmenter,
+    horizon_config: HorizonConfig | None = None,
+    sequence: bool = False,
+    limit: int | None = None,
+) -> tuple[dict, dict]:
     """Segment every image of root/images and score it. Returns (summary, per-image rows).
     Unrelated images (sequence=False) reset the segmenter's temporal state before each image."""
     root = Path(root)
@@ -101,5 +112,8 @@ def run(args: argparse.Namespace) -> int:
     else:
         print(format_table(f"{segmenter.name} on {args.dir}", summary))
         for name, row in rows.items():
-            print(f"  {name}: " + ", ".join(f"{k}={v:.3g}" if isinstance(v, float) else f"{k}={v}" for k, v in row.items()))
+            print(
+                f"  {name}: "
+                + ", ".join(f"{k}={v:.3g}" if isinstance(v, float) else f"{k}={v}" for k, v in row.items())
+            )
     return 0

@@ -5,6 +5,7 @@ of the camera body FLU frame in a gravity-aligned frame with the camera's headin
 right side down, pitch > 0 the nose (optical axis) down. The visible sea horizon lies the dip angle
 below the true horizontal (spherical Earth), which the pitch accounts for.
 """
+
 from __future__ import annotations
 
 from dataclasses import dataclass, field
@@ -175,5 +176,7 @@ class HorizonEstimator:
 
         base = rp(theta0, 0.0)
         steps = np.array([1e-4, 1e-2])
-        jac = np.column_stack([(rp(theta0 + steps[0], 0.0) - base) / steps[0], (rp(theta0, steps[1]) - base) / steps[1]])
+        jac = np.column_stack(
+            [(rp(theta0 + steps[0], 0.0) - base) / steps[0], (rp(theta0, steps[1]) - base) / steps[1]]
+        )
         return jac @ np.diag(var) @ jac.T

@@ -1,4 +1,5 @@
 """Segmentation metrics of the paper's table: IoU per class, shoreline error, failures, horizon error."""
+
 from __future__ import annotations
 
 from dataclasses import dataclass, field
@@ -64,8 +65,14 @@ class SegScores:
     horizon_roll_err_deg: list[float] = field(default_factory=list)
     seconds: float = 0.0
 
-    def add(self, pred: np.ndarray, seconds: float, truth: np.ndarray | None = None,
-            horizon_mask: np.ndarray | None = None, horizon_config: HorizonConfig | None = None) -> dict:
+    def add(
+        self,
+        pred: np.ndarray,
+        seconds: float,
+        truth: np.ndarray | None = None,
+        horizon_mask: np.ndarray | None = None,
+        horizon_config: HorizonConfig | None = None,
+    ) -> dict:
         """Score one prediction; returns the per-image numbers."""
         self.images += 1
         self.seconds += seconds
@@ -111,19 +118,25 @@ class SegScores:
             "failure_rate": self.failures / self.images if self.images else None,
         }
         if self.labelled_images:
-            out.update({
-                "miou": float(np.mean(scored)) if scored else None,
-                **{f"{k}_iou": v for k, v in iou.items()},
-                "shoreline_p95_px": float(np.percentile(err, 95)) if len(err) else None,
-                "shoreline_median_px": float(np.median(err)) if len(err) else None,
-                "shoreline_coverage": len(err) / self.shoreline_gt_columns if self.shoreline_gt_columns else None,
-            })
+            out.update(
+                {
+                    "miou": float(np.mean(scored)) if scored else None,
+                    **{f"{k}_iou": v for k, v in iou.items()},
+                    "shoreline_p95_px": float(np.percentile(err, 95)) if len(err) else None,
+                    "shoreline_median_px": float(np.median(err)) if len(err) else None,
+                    "shoreline_coverage": len(err) / self.shoreline_gt_columns if self.shoreline_gt_columns else None,
+                }
+            )
         if self.horizon_images:
-            out.update({
-                "horizon_images": self.horizon_images,
-                "horizon_rejected": self.horizon_rejected,
-                "horizon_row_p95_px": float(np.percentile(hz, 95)) if len(hz) else None,
-                "horizon_roll_err_max_deg": max(self.horizon_roll_err_deg) if self.horizon_roll_err_deg else None,
-                "horizon_roll_err_mean_deg": float(np.mean(self.horizon_roll_err_deg)) if self.horizon_roll_err_deg else None,
-            })
+            out.update(
+                {
+                    "horizon_images": self.horizon_images,
+                    "horizon_rejected": self.horizon_rejected,
+                    "horizon_row_p95_px": float(np.percentile(hz, 95)) if len(hz) else None,
+                    "horizon_roll_err_max_deg": max(self.horizon_roll_err_deg) if self.horizon_roll_err_deg else None,
+                    "horizon_roll_err_mean_deg": float(np.mean(self.horizon_roll_err_deg))
+                    if self.horizon_roll_err_deg
+                    else None,
+                }
+            )
         return out

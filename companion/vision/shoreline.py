@@ -5,6 +5,7 @@ Each undistorted pixel ray is rotated into a gravity-aligned frame with the vehi
 The horizontal distance d = h / tan(depression) = h tan(alpha) grows fast as the ray flattens, and
 so does its uncertainty: sigma_d^2 = (h / sin^2 eps)^2 sigma_eps^2 + (sigma_h / tan eps)^2.
 """
+
 from __future__ import annotations
 
 from dataclasses import dataclass
@@ -29,7 +30,9 @@ class ShorelinePoints:
         return len(self.range_m)
 
 
-def vehicle_attitude_from_camera(roll_cam_rad: float, pitch_cam_rad: float, R_vehicle_optical: np.ndarray) -> tuple[float, float]:
+def vehicle_attitude_from_camera(
+    roll_cam_rad: float, pitch_cam_rad: float, R_vehicle_optical: np.ndarray
+) -> tuple[float, float]:
     """Vehicle (roll, pitch) from the camera body's horizon attitude (horizon.py convention) and the
     rotation of the camera's optical frame in the vehicle frame."""
     R_vehicle_body = np.asarray(R_vehicle_optical) @ R_FLU_OPTICAL.T
@@ -43,8 +46,13 @@ class ShorelineProjector:
     frame, as recordings (T_vehicle_sensor) and Kalibr give it; camera_height_m: of the camera centre
     above the water (default: config, else the translation's z, i.e. vehicle origin at the waterline)."""
 
-    def __init__(self, config: ShorelineConfig, camera: CameraModel, T_vehicle_optical: np.ndarray,
-                 camera_height_m: float | None = None):
+    def __init__(
+        self,
+        config: ShorelineConfig,
+        camera: CameraModel,
+        T_vehicle_optical: np.ndarray,
+        camera_height_m: float | None = None,
+    ):
         self.config = config
         self.camera = camera
         self.R_vehicle_optical = np.asarray(T_vehicle_optical, dtype=float)[:3, :3]
@@ -54,7 +62,9 @@ class ShorelineProjector:
         if self.camera_height_m <= 0:
             raise ValueError(f"camera height above the water must be > 0, got {self.camera_height_m}")
 
-    def project(self, uv: np.ndarray, roll_rad: float, pitch_rad: float, attitude_sigma_rad: float = 0.0) -> ShorelinePoints:
+    def project(
+        self, uv: np.ndarray, roll_rad: float, pitch_rad: float, attitude_sigma_rad: float = 0.0
+    ) -> ShorelinePoints:
         """Pixels (N, 2) with the vehicle's roll/pitch (frames.rot_from_rpy convention) -> water-plane
         points; rays above the horizon, flatter than min_depression_deg or beyond max_range_m are dropped."""
         uv = np.asarray(uv, dtype=float).reshape(-1, 2)
@@ -74,6 +84,7 @@ class ShorelineProjector:
         p_vehicle = p_level3 @ R_level_vehicle  # R^T applied to each row
         f = 0.5 * (self.camera.K[0, 0] + self.camera.K[1, 1])
         var_eps = (self.config.pixel_sigma_px / f) ** 2 + attitude_sigma_rad**2
-        sigma = np.sqrt((h / np.sin(depression) ** 2) ** 2 * var_eps
-                        + (self.config.camera_height_sigma_m / np.tan(depression)) ** 2)
+        sigma = np.sqrt(
+            (h / np.sin(depression) ** 2) ** 2 * var_eps + (self.config.camera_height_sigma_m / np.tan(depression)) ** 2
+        )
         return ShorelinePoints(uv, p_vehicle, p_level3[:, :2], range_m, sigma)

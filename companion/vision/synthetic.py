@@ -1,5 +1,6 @@
 """Analytic scenes of known geometry for tests and benchmarks: a sea horizon at the dip angle and
 optionally a land wall across the view, seen by a drivers.camera.CameraModel at a given roll, pitch and height."""
+
 from __future__ import annotations
 
 import cv2
@@ -24,8 +25,15 @@ def level_rays(camera: CameraModel, roll_rad: float, pitch_rad: float) -> np.nda
     return (np.column_stack([xy, np.ones(len(xy))]) @ R.T).reshape(height, width, 3)
 
 
-def render_scene(camera: CameraModel, roll_rad: float, pitch_rad: float, height_m: float,
-                 wall_x_m: float | None = None, wall_top_m: float = 15.0, seed: int = 0) -> tuple[np.ndarray, np.ndarray]:
+def render_scene(
+    camera: CameraModel,
+    roll_rad: float,
+    pitch_rad: float,
+    height_m: float,
+    wall_x_m: float | None = None,
+    wall_top_m: float = 15.0,
+    seed: int = 0,
+) -> tuple[np.ndarray, np.ndarray]:
     """Sky (vertical gradient), textured water below the sea horizon and, optionally, a textured
     land wall standing on the water at x = wall_x_m ahead. Returns (image BGR uint8, labels)."""
     rng = np.random.default_rng(seed)

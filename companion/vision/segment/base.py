@@ -1,4 +1,5 @@
 """The one segmenter interface and its label values (the factory is `segment.factory`)."""
+
 from __future__ import annotations
 
 from abc import ABC, abstractmethod

@@ -27,6 +27,7 @@ colour; sea horizons (sky directly on water) are searched well above the layer s
 looks like sky) and below it (haze over the horizon looks like far water), made one smooth curve
 by a RANSAC quadratic and snapped onto the sky-water step, pooled along it.
 """
+
 from __future__ import annotations
 
 import logging
@@ -107,8 +108,9 @@ def positions(rows: np.ndarray, cols: np.ndarray, height: int, width: int) -> np
     return np.column_stack([yy.ravel(), xx.ravel()])
 
 
-def column_layers(ll: np.ndarray, jump_cost: float = 0.0, break_cost: float = np.inf,
-                  water_gain: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray]:
+def column_layers(
+    ll: np.ndarray, jump_cost: float = 0.0, break_cost: float = np.inf, water_gain: np.ndarray | None = None
+) -> tuple[np.ndarray, np.ndarray]:
     """Maximum-likelihood split of every column into sky [0, s), land [s, w), water [w, h).
 
     ll: (3, h, w) log-likelihoods in layer order sky, land, water. Returns s, w (w,) int, s <= w.
@@ -131,8 +133,16 @@ def column_layers(ll: np.ndarray, jump_cost: float = 0.0, break_cost: float = np
     return s, w
 
 
-def reflection_gain(x: np.ndarray, body: np.ndarray, chol: np.ndarray, max_gain: float, cost: float,
-                    reach: int, source_ok: np.ndarray, max_misfit: float = np.inf) -> np.ndarray:
+def reflection_gain(
+    x: np.ndarray,
+    body: np.ndarray,
+    chol: np.ndarray,
+    max_gain: float,
+    cost: float,
+    reach: int,
+    source_ok: np.ndarray,
+    max_misfit: float = np.inf,
+) -> np.ndarray:
     """Per column of x (k, n, c) and split row b in [0, k]: log-likelihood gained by the water rows
     [b, b + reach) when each may be the calm-water mirror image of the row reflected about b.
 
@@ -237,8 +247,9 @@ def ramp_changepoint(x: np.ndarray, var_floor: float = 1.0) -> np.ndarray:
     return b[np.argmin(cost, axis=1)]
 
 
-def snap_to_edge(image_bgr: np.ndarray, curve: np.ndarray, valid: np.ndarray, radius: int,
-                 along_px: int = 48, step_rows: int = 2) -> np.ndarray:
+def snap_to_edge(
+    image_bgr: np.ndarray, curve: np.ndarray, valid: np.ndarray, radius: int, along_px: int = 48, step_rows: int = 2
+) -> np.ndarray:
     """Move a boundary curve (first water row per column) onto the colour edge next to it.
 
     The Lab samples across the curve (rows round(curve) + j, |j| <= radius) of the valid columns are
@@ -311,7 +322,9 @@ class CpuSegmenter(Segmenter):
         work_w = min(self.config.work_width_px, width)
         work_h = max(8, round(height * work_w / width))
         x = features(image_bgr, (work_w, work_h)).reshape(work_h * work_w, -1).astype(np.float64)
-        s, w, models, present = self._layers(x, positions(np.arange(work_h), np.arange(work_w), work_h, work_w), (work_h, work_w))
+        s, w, models, present = self._layers(
+            x, positions(np.arange(work_h), np.arange(work_w), work_h, work_w), (work_h, work_w)
+        )
         s_full, w_full = self._upsample(s, w, work_h, height, width)
         if self.config.refine_boundaries:
             half = int(np.ceil(3.0 * height / work_h))
@@ -367,9 +380,16 @@ class CpuSegmenter(Segmenter):
         # mirrored sources are land: warmer (Lab b*) than the water (a sky or water gradient
         # darkening downwards would otherwise pass for its own Fresnel-darkened reflection)
         warm_b = models[_WATER].pixel_mean[2] + cfg.min_land_warmth
-        return reflection_gain(lab, body, np.linalg.cholesky(water.cov), cfg.reflection_max_gain,
-                               cfg.reflection_cost, reach, lab[..., 2] >= max(cfg.land_colour_min_b, warm_b),
-                               cfg.reflection_max_misfit)
+        return reflection_gain(
+            lab,
+            body,
+            np.linalg.cholesky(water.cov),
+            cfg.reflection_max_gain,
+            cfg.reflection_cost,
+            reach,
+            lab[..., 2] >= max(cfg.land_colour_min_b, warm_b),
+            cfg.reflection_max_misfit,
+        )
 
     def _initial_models(self, x, y, work_h) -> list[Gaussian]:
         """Sky from the top rows, water from the bottom rows (the pixels of both that look like sky /
@@ -453,9 +473,15 @@ class CpuSegmenter(Segmenter):
         water_ok = (w < work_h).any() and water.pixel_mean[b] <= cfg.max_water_b
         if water_ok and ((w - s) > 0).any():
             diff = water.pixel_mean - land.pixel_mean
-            water_ok = float(np.sqrt(diff @ np.linalg.solve(0.5 * (water.cov + land.cov), diff))) >= cfg.min_water_separation
-        sky_ok = ((s > 0).any() and sky.pixel_mean[3] <= cfg.max_sky_texture and sky.pixel_mean[b] <= cfg.max_sky_b
-                  and sky.pixel_mean[0] >= cfg.min_sky_lightness)
+            water_ok = (
+                float(np.sqrt(diff @ np.linalg.solve(0.5 * (water.cov + land.cov), diff))) >= cfg.min_water_separation
+            )
+        sky_ok = (
+            (s > 0).any()
+            and sky.pixel_mean[3] <= cfg.max_sky_texture
+            and sky.pixel_mean[b] <= cfg.max_sky_b
+            and sky.pixel_mean[0] >= cfg.min_sky_lightness
+        )
         cool = [m.pixel_mean[b] for m, ok in ((sky, sky_ok), (water, water_ok)) if ok]
         land_ok = not cool or land.pixel_mean[b] - max(cool) >= cfg.min_land_warmth
         return {_SKY: bool(sky_ok), _LAND: bool(land_ok), _WATER: bool(water_ok)}
@@ -491,8 +517,9 @@ class CpuSegmenter(Segmenter):
         up, down = self.config.horizon_search * height, self.config.horizon_search_below * height
         horizon = has_water & ~land_band
         sampled = horizon & (np.arange(len(w_ref)) % 4 == 0)  # the curve fit below fills the others in
-        shifted = self._refine_one(image_bgr, w_ref - 0.5 * (up - down), int(0.5 * (up + down)), sampled,
-                                   split=ramp_changepoint)
+        shifted = self._refine_one(
+            image_bgr, w_ref - 0.5 * (up - down), int(0.5 * (up + down)), sampled, split=ramp_changepoint
+        )
         w_ref = np.where(horizon, self._smooth_horizon(image_bgr, shifted, sampled, horizon, half), w_ref)
         s_ref = self._refine_one(image_bgr, s_full, half, land_band & (s_full > 0.5), highest_row=w_ref - 1)
         s_ref = np.where(land_band, np.minimum(s_ref, w_ref), w_ref)
@@ -527,8 +554,12 @@ class CpuSegmenter(Segmenter):
         ramp = np.where((rows > at + m) & (rows < best_row - m), step2, 0.0).max(axis=1) < 0.25 * top2
         band = (rows >= at) & (rows < best_row)
         band_b = (lab[:, split, 2] * band).sum(axis=1) / np.maximum(band.sum(axis=1), 1)
-        move = ((top2 > cfg.waterline_step_min_lab**2) & (top2 > cfg.waterline_step_ratio**2 * here2) & ramp
-                & (band_b >= cfg.land_colour_min_b))
+        move = (
+            (top2 > cfg.waterline_step_min_lab**2)
+            & (top2 > cfg.waterline_step_ratio**2 * here2)
+            & ramp
+            & (band_b >= cfg.land_colour_min_b)
+        )
         out = boundary.copy()
         out[cols[move]] = best_row[move, 0]
         return out
@@ -573,7 +604,9 @@ class CpuSegmenter(Segmenter):
         lab = cv2.cvtColor(image_bgr[rows, cols[:, None]].astype(np.float32) / 255.0, cv2.COLOR_BGR2Lab)
         return cols, start, rows, uniform_filter1d(lab, size=5, axis=0, mode="nearest")
 
-    def _refine_one(self, image_bgr, boundary, half, valid, lowest_row=None, highest_row=None, split=changepoint) -> np.ndarray:
+    def _refine_one(
+        self, image_bgr, boundary, half, valid, lowest_row=None, highest_row=None, split=changepoint
+    ) -> np.ndarray:
         """Colour change point (`split` of the Lab window) around `boundary` in each valid column."""
         window = self._windows(image_bgr, boundary, half, valid, lowest_row, highest_row)
         if window is None:
@@ -590,8 +623,9 @@ class CpuSegmenter(Segmenter):
         cfg = self.config
         return np.where(b_star >= cfg.land_colour_min_b, np.maximum(ll_land, cfg.land_colour_loglik), ll_land)
 
-    def _refine_waterline(self, image_bgr, boundary, half, valid, lowest_row, models,
-                          present) -> tuple[np.ndarray, np.ndarray]:
+    def _refine_waterline(
+        self, image_bgr, boundary, half, valid, lowest_row, models, present
+    ) -> tuple[np.ndarray, np.ndarray]:
         """Water-land boundary on the full-res column: the split of each window with the highest
         likelihood of land (the frame's land model, its colour floor and warmth prior, on Lab) above
         and water below. A colour change point would take the strongest edge, e.g. vegetation over a
@@ -623,10 +657,16 @@ class CpuSegmenter(Segmenter):
         reach = self.config.reflection_refine_px
         if reach > 0:  # the rows under the split may be the bank's mirror image about it
             w_lab = water.mean(q).reshape(n, k, 3)
-            mirror = reflection_gain(np.swapaxes(lab, 0, 1), np.swapaxes(w_lab, 0, 1), np.linalg.cholesky(water.cov),
-                                     self.config.reflection_max_gain, self.config.reflection_cost, reach,
-                                     np.swapaxes(lab[..., 2] >= self.config.land_colour_min_b, 0, 1),
-                                     self.config.reflection_max_misfit)
+            mirror = reflection_gain(
+                np.swapaxes(lab, 0, 1),
+                np.swapaxes(w_lab, 0, 1),
+                np.linalg.cholesky(water.cov),
+                self.config.reflection_max_gain,
+                self.config.reflection_cost,
+                reach,
+                np.swapaxes(lab[..., 2] >= self.config.land_colour_min_b, 0, 1),
+                self.config.reflection_max_misfit,
+            )
             gain = gain + mirror[1:].T
         best = np.argmax(gain[:, :-1], axis=1)
         refined = boundary.copy()
@@ -636,6 +676,7 @@ class CpuSegmenter(Segmenter):
             below = np.arange(k - 1)[None, :] - best[:, None]
             below = (below > 0) & (below <= reach)
             roughness = (np.abs(np.diff(lab[..., 0], axis=1)) * below).sum(axis=1) / np.maximum(below.sum(axis=1), 1)
-            mirrored[cols] = ((mirror[1 + best, np.arange(n)] > self.config.reflection_keeps_waterline)
-                              & (roughness > self.config.reflection_min_roughness))
+            mirrored[cols] = (mirror[1 + best, np.arange(n)] > self.config.reflection_keeps_waterline) & (
+                roughness > self.config.reflection_min_roughness
+            )
         return refined, mirrored

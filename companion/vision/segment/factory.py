@@ -4,6 +4,7 @@ The backends import `segment.base` (labels, the Segmenter interface); this facto
 and imports each backend only when it is chosen (grounded-sam2 pulls in torch), so `base.py`
 imports none of its own backends.
 """
+
 from __future__ import annotations
 
 from companion.config import SegmenterConfig

@@ -15,6 +15,7 @@ processors need torchvision, which the CPU torch build does not pair with.
 Written for transformers 4.56-4.57 (the `models` extra: transformers 5 needs a click that ouster-sdk
 excludes); the same code runs on 5.x.
 """
+
 from __future__ import annotations
 
 import json
@@ -65,15 +66,30 @@ class GroundedSam2Segmenter(Segmenter):
         self.strip_max_px = strip_max_px
         detector_dir = _model_dir(config.grounding_dino_dir, "grounding_dino_dir")
         tracker_dir = _model_dir(config.sam2_dir, "sam2_dir")
-        self.device = "cuda" if config.device == "auto" and torch.cuda.is_available() else (
-            "cpu" if config.device == "auto" else config.device)
-        self.detector = transformers.GroundingDinoForObjectDetection.from_pretrained(
-            detector_dir, local_files_only=True).to(self.device).eval()
+        self.device = (
+            "cuda"
+            if config.device == "auto" and torch.cuda.is_available()
+            else ("cpu" if config.device == "auto" else config.device)
+        )
+        self.detector = (
+            transformers.GroundingDinoForObjectDetection.from_pretrained(detector_dir, local_files_only=True)
+            .to(self.device)
+            .eval()
+        )
         self.detector_processor = transformers.AutoProcessor.from_pretrained(detector_dir, local_files_only=True)
-        self.tracker = transformers.Sam2VideoModel.from_pretrained(tracker_dir, local_files_only=True).to(self.device).eval()
+        self.tracker = (
+            transformers.Sam2VideoModel.from_pretrained(tracker_dir, local_files_only=True).to(self.device).eval()
+        )
         self._mean, self._std = self._normalisation(tracker_dir)
-        self.counters = {"frames": 0, "processed": 0, "skipped": 0, "detector_runs": 0,
-                         "reinit_scheduled": 0, "reinit_lost": 0, "no_prompt": 0}
+        self.counters = {
+            "frames": 0,
+            "processed": 0,
+            "skipped": 0,
+            "detector_runs": 0,
+            "reinit_scheduled": 0,
+            "reinit_lost": 0,
+            "no_prompt": 0,
+        }
         self.last_masks: dict[str, np.ndarray] = {}
         self.reset()
 
@@ -125,8 +141,12 @@ class GroundedSam2Segmenter(Segmenter):
             with torch.inference_mode():
                 outputs = self.detector(**inputs)
             result = self.detector_processor.post_process_grounded_object_detection(
-                outputs, inputs["input_ids"], threshold=cfg.box_threshold, text_threshold=cfg.text_threshold,
-                target_sizes=[rgb.shape[:2]])[0]
+                outputs,
+                inputs["input_ids"],
+                threshold=cfg.box_threshold,
+                text_threshold=cfg.text_threshold,
+                target_sizes=[rgb.shape[:2]],
+            )[0]
             if len(result["scores"]):
                 boxes[name] = result["boxes"][int(result["scores"].argmax())].float().cpu().numpy()
         return boxes
@@ -147,8 +167,13 @@ class GroundedSam2Segmenter(Segmenter):
             self.session = None
             return {name: np.zeros((height, width), bool) for name in OBJECT_IDS}
         self.session = Sam2VideoInferenceSession(
-            video_height=height, video_width=width, inference_device=self.device,
-            inference_state_device=self.device, video_storage_device=self.device, dtype=torch.float32)
+            video_height=height,
+            video_width=width,
+            inference_device=self.device,
+            inference_state_device=self.device,
+            video_storage_device=self.device,
+            dtype=torch.float32,
+        )
         size = self.tracker.config.image_size
         for name, box in boxes.items():
             obj_idx = self.session.obj_id_to_idx(OBJECT_IDS[name])
@@ -170,8 +195,9 @@ class GroundedSam2Segmenter(Segmenter):
         torch = self._torch
         with torch.inference_mode():
             out = self.tracker(inference_session=self.session, frame=pixels)
-            logits = torch.nn.functional.interpolate(out.pred_masks.float(), size=shape, mode="bilinear",
-                                                     align_corners=False)[:, 0]
+            logits = torch.nn.functional.interpolate(
+                out.pred_masks.float(), size=shape, mode="bilinear", align_corners=False
+            )[:, 0]
             masks = (logits > self.config.mask_threshold).cpu().numpy()
         self._since_init += 1
         by_id = dict(zip(self.session.obj_ids, masks))
@@ -188,5 +214,7 @@ class GroundedSam2Segmenter(Segmenter):
         """image_mean/std of the checkpoint's preprocessor_config.json, else ImageNet's."""
         path = tracker_dir / "preprocessor_config.json"
         conf = json.loads(path.read_text()) if path.is_file() else {}
-        return (np.asarray(conf.get("image_mean", IMAGENET_MEAN), np.float32),
-                np.asarray(conf.get("image_std", IMAGENET_STD), np.float32))
+        return (
+            np.asarray(conf.get("image_mean", IMAGENET_MEAN), np.float32),
+            np.asarray(conf.get("image_std", IMAGENET_STD), np.float32),
+        )
