@@ -4,11 +4,12 @@
     python bench/report.py --check    # exit 1 if either differs from what would be rendered (CI)
 
 Inputs: `bench/results/*.json`, as the `bench/bench_*.py` scripts write them. Outputs:
-`docs/results.md` (every table), and in `README.md` the blocks between `<!-- results:NAME -->` and
-`<!-- /results:NAME -->` (one compact table each; NAME is a key of README_BLOCKS). A JSON file that
+`docs/results.md` (every table), and in `README.md` and `docs/sitl.md` the blocks between `<!-- results:NAME -->` and
+`<!-- /results:NAME -->` (one compact table each; NAME is a key of BLOCKS). A JSON file that
 is missing leaves its section out; a figure that is missing reads "n/a". Where a JSON records the
 commit, date or machine a bench ran at, the table says so; where it does not, it says "not recorded".
 """
+
 from __future__ import annotations
 
 import argparse
@@ -19,7 +20,8 @@ import re
 import sys
 import textwrap
 from pathlib import Path
-from typing import Any, Callable
+from typing import Any
+from collections.abc import Callable
 
 ROOT = Path(__file__).resolve().parents[1]
 RESULTS_DIR = ROOT / "bench" / "results"
@@ -29,8 +31,15 @@ NA = "n/a"
 
 COMMIT_KEYS = ("commit", "git_commit", "git_sha", "revision")
 DATE_KEYS = ("date", "date_utc", "timestamp", "run_at")
-MACHINE_KEYS = ("machine", "host", "cpus", "python", "machine_load_1min", "load_average_1min_at_start",
-                "loadavg_before")  # in MACHINE_LABELS' wording below
+MACHINE_KEYS = (
+    "machine",
+    "host",
+    "cpus",
+    "python",
+    "machine_load_1min",
+    "load_average_1min_at_start",
+    "loadavg_before",
+)  # in MACHINE_LABELS' wording below
 PRESETS = ("kaneohe", "makalii", "anahulu")
 # The vision sets: which bench_vision.py run wrote which file (the JSON does not say).
 VISION_SETS = {
@@ -38,12 +47,13 @@ VISION_SETS = {
     "vision_heldout": "held-out instants (`--sim-frames 7 --sim-start-s 12.5 --sim-span-s 70`)",
     "vision_fresh": "fresh instants (`--sim-frames 7 --sim-start-s 17.5 --sim-span-s 70`)",
     "vision_full_missions": "full missions (`--sim-presets anahulu kaneohe makalii --sim-start-s 100 "
-                            "--sim-span-s 700`)",
+    "--sim-span-s 700`)",
     "vision_river_supersampled": "river held-out, 5 rays per pixel row (`--sim-supersample-rows 5`)",
 }
 
 
 # ----- helpers ------------------------------------------------------------------------------------
+
 
 def get(data: Any, *path: str | int, default: Any = None) -> Any:
     """data[path[0]][path[1]]..., or default where any step is missing."""
@@ -91,7 +101,7 @@ def provenance(data: dict, name: str) -> str:
     lines = [f"Source `bench/results/{name}.json`; commit: {commit}; date: {date}; machine: {machine(data)}."]
     note = recorded(data, ("note",))
     if note:
-        lines.append(f"The bench's note: \"{note}\"")
+        lines.append(f'The bench\'s note: "{note}"')
     return "\n".join(lines)
 
 
@@ -103,7 +113,7 @@ def commit_and_date(data: dict) -> str:
 
 
 def stat(d: Any, digits: int = 1) -> str:
-    """"median / p95" of a {median_ms, p95_ms} entry."""
+    """ "median / p95" of a {median_ms, p95_ms} entry."""
     return pair(get(d, "median_ms"), get(d, "p95_ms"), digits)
 
 
@@ -111,9 +121,15 @@ def scaled(value: Any, factor: float) -> Any:
     return value * factor if isinstance(value, (int, float)) and not isinstance(value, bool) else None
 
 
-MACHINE_LABELS = {"machine": "{}", "host": "host {}", "cpus": "{} CPUs", "python": "Python {}",
-                  "machine_load_1min": "1-min load {}", "load_average_1min_at_start": "1-min load {} at start",
-                  "loadavg_before": "load {} at start"}
+MACHINE_LABELS = {
+    "machine": "{}",
+    "host": "host {}",
+    "cpus": "{} CPUs",
+    "python": "Python {}",
+    "machine_load_1min": "1-min load {}",
+    "load_average_1min_at_start": "1-min load {} at start",
+    "loadavg_before": "load {} at start",
+}
 
 
 def machine(data: dict) -> str:
@@ -133,8 +149,12 @@ def _short(value: Any) -> str:
 
 # ----- LiDAR --------------------------------------------------------------------------------------
 
-ATE_MODES = (("coastal-kiss", "Coastal-KISS"), ("water-plane", "water plane only"),
-             ("odometry", "odometry (averaged prediction)"), ("kiss-icp", "KISS-ICP (stock)"))
+ATE_MODES = (
+    ("coastal-kiss", "Coastal-KISS"),
+    ("water-plane", "water plane only"),
+    ("odometry", "odometry (averaged prediction)"),
+    ("kiss-icp", "KISS-ICP (stock)"),
+)
 
 
 def _presets(data: dict) -> list[tuple[str, dict]]:
@@ -167,39 +187,80 @@ def _ratio(a: Any, b: Any) -> str:
 
 def render_lidar(data: dict, name: str, title: str) -> str:
     presets = _presets(data)
-    ate_rows = [[_preset_label(p, r)] + [_ate(r, mode) for mode, _ in ATE_MODES]
-                + [_ratio(get(r, "coastal-kiss", "ate", "T_xy_m"), get(r, "kiss-icp", "ate", "T_xy_m"))]
-                for p, r in presets]
+    ate_rows = [
+        [_preset_label(p, r)]
+        + [_ate(r, mode) for mode, _ in ATE_MODES]
+        + [_ratio(get(r, "coastal-kiss", "ate", "T_xy_m"), get(r, "kiss-icp", "ate", "T_xy_m"))]
+        for p, r in presets
+    ]
     trend_rows = [[p] + [_trend(get(r, m, "error_trend") or {}) for m, _ in ATE_MODES] for p, r in presets]
     stages = ("odometry", "water_plane", "satellite_view", "registration", "smoother")
-    cpu_rows = [[p, stat(get(r, "cpu", "total")), stat(get(r, "cpu", "kiss_icp_odometry")),
-                 num(get(r, "cpu", "ratio_to_kiss_icp_median")), num(get(r, "cpu", "real_time_factor"), 1)]
-                + [num(get(r, "cpu", s, "median_ms"), 1) for s in stages] for p, r in presets]
-    plane_rows = [[p, f"{num(get(r, 'water_plane', 'n'), 0)} / {num(get(r, 'water_plane', 'scans'), 0)}"]
-                  + [_mean_std(r.get("water_plane") or {}, q, d)
-                     for q, d in (("roll_deg", 2), ("pitch_deg", 2), ("heave_m", 3))] for p, r in presets]
-    count_rows = [[p] + [num(get(r, "stats", "coastal-kiss", k), 0) for k in
-                         ("registrations", "registrations_accepted", "registrations_degenerate", "water_fits",
-                          "water_missing", "odometry_thinned", "gyro_predictions", "velocity_imu")]
-                  for p, r in presets]
-    return "\n\n".join([
-        f"## {title}", provenance(data, name),
-        "Trajectory error, ATE RMSE without alignment, T_xy / T_z [m] / R [deg], every estimator "
-        "initialised from the first truth pose; last column: Coastal-KISS T_xy over KISS-ICP's.",
-        table(["preset (replayed)"] + [label for _, label in ATE_MODES] + ["CK / KISS T_xy"], ate_rows),
-        "Horizontal error RMS in the first / last third of the mission (max) [m]:",
-        table(["preset"] + [label for _, label in ATE_MODES], trend_rows),
-        "Cost per scan, process CPU time [ms]: the whole Coastal-KISS pipeline and stock KISS-ICP in "
-        "the same pass (median / p95), their ratio (medians), the real-time factor by CPU, and each "
-        "stage's median (the satellite view and the registration run on every 10th scan).",
-        table(["preset", "pipeline", "KISS-ICP", "ratio", "real-time x"] + list(stages), cpu_rows),
-        "Water plane per scan (water-plane mode), error against the truth at the sweep's end, "
-        "mean ± std; accepted / scans:",
-        table(["preset", "accepted", "roll [deg]", "pitch [deg]", "heave [m]"], plane_rows),
-        "Coastal-KISS counters:",
-        table(["preset", "registrations", "accepted", "degenerate", "water fits", "no water fit",
-               "scans thinned", "gyro predictions", "IMU velocity"], count_rows),
-    ])
+    cpu_rows = [
+        [
+            p,
+            stat(get(r, "cpu", "total")),
+            stat(get(r, "cpu", "kiss_icp_odometry")),
+            num(get(r, "cpu", "ratio_to_kiss_icp_median")),
+            num(get(r, "cpu", "real_time_factor"), 1),
+        ]
+        + [num(get(r, "cpu", s, "median_ms"), 1) for s in stages]
+        for p, r in presets
+    ]
+    plane_rows = [
+        [p, f"{num(get(r, 'water_plane', 'n'), 0)} / {num(get(r, 'water_plane', 'scans'), 0)}"]
+        + [_mean_std(r.get("water_plane") or {}, q, d) for q, d in (("roll_deg", 2), ("pitch_deg", 2), ("heave_m", 3))]
+        for p, r in presets
+    ]
+    count_rows = [
+        [p]
+        + [
+            num(get(r, "stats", "coastal-kiss", k), 0)
+            for k in (
+                "registrations",
+                "registrations_accepted",
+                "registrations_degenerate",
+                "water_fits",
+                "water_missing",
+                "odometry_thinned",
+                "gyro_predictions",
+                "velocity_imu",
+            )
+        ]
+        for p, r in presets
+    ]
+    return "\n\n".join(
+        [
+            f"## {title}",
+            provenance(data, name),
+            "Trajectory error, ATE RMSE without alignment, T_xy / T_z [m] / R [deg], every estimator "
+            "initialised from the first truth pose; last column: Coastal-KISS T_xy over KISS-ICP's.",
+            table(["preset (replayed)"] + [label for _, label in ATE_MODES] + ["CK / KISS T_xy"], ate_rows),
+            "Horizontal error RMS in the first / last third of the mission (max) [m]:",
+            table(["preset"] + [label for _, label in ATE_MODES], trend_rows),
+            "Cost per scan, process CPU time [ms]: the whole Coastal-KISS pipeline and stock KISS-ICP in "
+            "the same pass (median / p95), their ratio (medians), the real-time factor by CPU, and each "
+            "stage's median (the satellite view and the registration run on every 10th scan).",
+            table(["preset", "pipeline", "KISS-ICP", "ratio", "real-time x"] + list(stages), cpu_rows),
+            "Water plane per scan (water-plane mode), error against the truth at the sweep's end, "
+            "mean ± std; accepted / scans:",
+            table(["preset", "accepted", "roll [deg]", "pitch [deg]", "heave [m]"], plane_rows),
+            "Coastal-KISS counters:",
+            table(
+                [
+                    "preset",
+                    "registrations",
+                    "accepted",
+                    "degenerate",
+                    "water fits",
+                    "no water fit",
+                    "scans thinned",
+                    "gyro predictions",
+                    "IMU velocity",
+                ],
+                count_rows,
+            ),
+        ]
+    )
 
 
 def readme_lidar(results: dict[str, dict]) -> str:
@@ -207,64 +268,108 @@ def readme_lidar(results: dict[str, dict]) -> str:
     rows = []
     for preset, run in _presets(lidar):
         imu_run = get(imu, "results", preset) or {}
-        rows.append([f"{preset} ({num(scaled(run.get('replayed_s'), 1 / 60), 0)} min)",
-                     _ate(run, "coastal-kiss"), _ate(imu_run, "coastal-kiss"),
-                     num(get(run, "kiss-icp", "ate", "T_xy_m")), stat(get(run, "cpu", "total"))])
-    return "\n".join([
-        table(["mission", "Coastal-KISS, LiDAR only", "Coastal-KISS + IMU", "KISS-ICP T_xy",
-               "CPU/scan [ms]"], rows),
-        "",
-        wrap("ATE RMSE T_xy / T_z [m] / R [deg] on the simulated full missions; CPU time per scan "
-             f"(median / p95) of the LiDAR-only pipeline. Measured on: {machine(lidar)}; commit and date: "
-             f"{commit_and_date(lidar)} (`bench/results/lidar.json`, `lidar_imu.json`)."),
-    ])
+        rows.append(
+            [
+                f"{preset} ({num(scaled(run.get('replayed_s'), 1 / 60), 0)} min)",
+                _ate(run, "coastal-kiss"),
+                _ate(imu_run, "coastal-kiss"),
+                num(get(run, "kiss-icp", "ate", "T_xy_m")),
+                stat(get(run, "cpu", "total")),
+            ]
+        )
+    return "\n".join(
+        [
+            table(
+                ["mission", "Coastal-KISS, LiDAR only", "Coastal-KISS + IMU", "KISS-ICP T_xy", "CPU/scan [ms]"], rows
+            ),
+            "",
+            wrap(
+                "ATE RMSE T_xy / T_z [m] / R [deg] on the simulated full missions; CPU time per scan "
+                f"(median / p95) of the LiDAR-only pipeline. Measured on: {machine(lidar)}; commit and date: "
+                f"{commit_and_date(lidar)} (`bench/results/lidar.json`, `lidar_imu.json`)."
+            ),
+        ]
+    )
 
 
 # ----- vision -------------------------------------------------------------------------------------
+
 
 def _vision_rows(data: dict) -> list[list[str]]:
     rows = []
     for preset, entry in (data.get("sim_rendered") or {}).items():
         s = entry.get("summary") or {}
-        horizon = (f"{num(entry.get('horizon_rejected'), 0)} / {num(entry.get('horizon_frames'), 0)}"
-                   if entry.get("horizon_frames") else "no sea horizon")
-        rows.append([preset, num(s.get("images"), 0), num(s.get("miou"), 3),
-                     " / ".join(num(s.get(k), 3) for k in ("water_iou", "sky_iou", "land_iou")),
-                     pair(s.get("shoreline_p95_px"), s.get("shoreline_median_px"), 0),
-                     num(s.get("failure_rate"), 2), horizon,
-                     pair(entry.get("roll_err_std_deg"), entry.get("pitch_err_std_deg"), 3)
-                     if entry.get("horizon_frames") else NA])
+        horizon = (
+            f"{num(entry.get('horizon_rejected'), 0)} / {num(entry.get('horizon_frames'), 0)}"
+            if entry.get("horizon_frames")
+            else "no sea horizon"
+        )
+        rows.append(
+            [
+                preset,
+                num(s.get("images"), 0),
+                num(s.get("miou"), 3),
+                " / ".join(num(s.get(k), 3) for k in ("water_iou", "sky_iou", "land_iou")),
+                pair(s.get("shoreline_p95_px"), s.get("shoreline_median_px"), 0),
+                num(s.get("failure_rate"), 2),
+                horizon,
+                pair(entry.get("roll_err_std_deg"), entry.get("pitch_err_std_deg"), 3)
+                if entry.get("horizon_frames")
+                else NA,
+            ]
+        )
     return rows
 
 
-VISION_HEADER = ["preset", "frames", "mIoU", "water / sky / land IoU", "shoreline p95 / median [px]",
-                 "failure rate", "horizons rejected", "horizon roll / pitch err std [deg]"]
+VISION_HEADER = [
+    "preset",
+    "frames",
+    "mIoU",
+    "water / sky / land IoU",
+    "shoreline p95 / median [px]",
+    "failure rate",
+    "horizons rejected",
+    "horizon roll / pitch err std [deg]",
+]
 
 
 def render_vision(results: dict[str, dict]) -> str:
-    parts = ["## Vision front-end, CPU segmenter",
-             "Frames rendered by the camera simulator (960 x 600, 3 cameras); shoreline error in pixels "
-             "against the rendered labels; horizon attitude against the true camera attitude."]
+    parts = [
+        "## Vision front-end, CPU segmenter",
+        "Frames rendered by the camera simulator (960 x 600, 3 cameras); shoreline error in pixels "
+        "against the rendered labels; horizon attitude against the true camera attitude.",
+    ]
     for name, label in VISION_SETS.items():
         if name in results:
-            parts += [f"### {label[0].upper() + label[1:]}", provenance(results[name], name),
-                      table(VISION_HEADER, _vision_rows(results[name]))]
+            parts += [
+                f"### {label[0].upper() + label[1:]}",
+                provenance(results[name], name),
+                table(VISION_HEADER, _vision_rows(results[name])),
+            ]
     base = results.get("vision")
     if base:
-        photos = [[image, "failure" if get(row, "failure") else "ok",
-                   str(row["horizon"]) if "horizon" in row else
-                   f"row p95 {num(row.get('horizon_row_p95_px'), 1)} px, roll error "
-                   f"{num(row.get('horizon_roll_err_deg'), 2)} deg"]
-                  for image, row in (get(base, "maritime", "images") or {}).items()]
+        photos = [
+            [
+                image,
+                "failure" if get(row, "failure") else "ok",
+                str(row["horizon"])
+                if "horizon" in row
+                else f"row p95 {num(row.get('horizon_row_p95_px'), 1)} px, roll error "
+                f"{num(row.get('horizon_roll_err_deg'), 2)} deg",
+            ]
+            for image, row in (get(base, "maritime", "images") or {}).items()
+        ]
         fps, att = base.get("fps_960x600_one_core") or {}, base.get("horizon_attitude") or {}
-        bins = {preset: {str(b.get("range_m")): b.get("median_err_m") for b in e.get("shoreline_range") or []}
-                for preset, e in (base.get("sim_rendered") or {}).items()}
+        bins = {
+            preset: {str(b.get("range_m")): b.get("median_err_m") for b in e.get("shoreline_range") or []}
+            for preset, e in (base.get("sim_rendered") or {}).items()
+        }
         labels = list(dict.fromkeys(label for per in bins.values() for label in per))
         ranges = [[preset] + [num(per.get(label), 1) for label in labels] for preset, per in bins.items()]
         parts += [
             "### Real photographs (`../shared/data/maritime`, tuning run)",
-            "Horizon against the boat's IMU horizon; a photo without a visible sea horizon should be "
-            "rejected.", table(["image", "segmentation", "horizon"], photos),
+            "Horizon against the boat's IMU horizon; a photo without a visible sea horizon should be rejected.",
+            table(["image", "segmentation", "horizon"], photos),
             "### Frame rate and geometry (tuning run)",
             f"CPU backend at 960 x 600 on one core, frames/s by CPU time: cold "
             f"{num(fps.get('cold_fps_cpu_time'), 1)}, warm {num(fps.get('warm_fps_cpu_time'), 1)} "
@@ -281,65 +386,112 @@ def render_vision(results: dict[str, dict]) -> str:
 def readme_vision(results: dict[str, dict]) -> str:
     data = results.get("vision", {})
     rows = [[r[0], r[2], r[4], r[6], r[7]] for r in _vision_rows(data)]
-    return "\n".join([
-        table(["preset", "mIoU", "shoreline p95 / median [px]", "horizons rejected",
-               "horizon roll / pitch std [deg]"], rows), "",
-        wrap(f"Simulated frames at 960 x 600, tuning instants. Measured on: {machine(data)}; commit and "
-             f"date: {commit_and_date(data)} (`bench/results/vision.json`)."),
-    ])
+    return "\n".join(
+        [
+            table(
+                [
+                    "preset",
+                    "mIoU",
+                    "shoreline p95 / median [px]",
+                    "horizons rejected",
+                    "horizon roll / pitch std [deg]",
+                ],
+                rows,
+            ),
+            "",
+            wrap(
+                f"Simulated frames at 960 x 600, tuning instants. Measured on: {machine(data)}; commit and "
+                f"date: {commit_and_date(data)} (`bench/results/vision.json`)."
+            ),
+        ]
+    )
 
 
 # ----- daemon, drivers, simulator -----------------------------------------------------------------
+
 
 def render_daemon(data: dict) -> str:
     d, emu = data.get("daemon") or {}, data.get("autopilot_emulator") or {}
     lat, iv = d.get("latency_newest_input_to_write_ms") or {}, d.get("write_interval_ms") or {}
     rows = [
-        ["mission", f"{num(data.get('duration_s'), 0)} s, stand-in estimator of "
-                    f"{num(data.get('stand_in_compute_ms'), 0)} ms, {num(data.get('rate_hz'), 0)} Hz output"],
-        ["newest input -> MAVLink write", f"median {num(lat.get('median'), 1)} ms, "
-                                          f"p99 {num(lat.get('p99'), 1)} ms, max {num(lat.get('max'), 1)} ms"],
-        ["write interval", f"median {num(iv.get('median'), 1)} ms, std {num(iv.get('std'), 1)} ms, "
-                           f"p99 {num(iv.get('p99'), 1)} ms"],
+        [
+            "mission",
+            f"{num(data.get('duration_s'), 0)} s, stand-in estimator of "
+            f"{num(data.get('stand_in_compute_ms'), 0)} ms, {num(data.get('rate_hz'), 0)} Hz output",
+        ],
+        [
+            "newest input -> MAVLink write",
+            f"median {num(lat.get('median'), 1)} ms, p99 {num(lat.get('p99'), 1)} ms, max {num(lat.get('max'), 1)} ms",
+        ],
+        [
+            "write interval",
+            f"median {num(iv.get('median'), 1)} ms, std {num(iv.get('std'), 1)} ms, p99 {num(iv.get('p99'), 1)} ms",
+        ],
         ["CPU", f"{num(d.get('cpu_percent_of_one_core'), 1)} % of one core"],
-        ["RSS", f"{num(d.get('rss_mb_start'), 0)} -> {num(d.get('rss_mb_end'), 0)} MB "
-                f"({num(d.get('rss_growth_mb_per_h'), 2)} MB/h)"],
-        ["autopilot emulator", f"{num(emu.get('samples'), 0)} samples, rule violations: "
-                               f"{emu.get('violations') or 'none'}, "
-                               f"gaps over 300 ms: {num(emu.get('gaps_over_300ms'), 0)}"],
+        [
+            "RSS",
+            f"{num(d.get('rss_mb_start'), 0)} -> {num(d.get('rss_mb_end'), 0)} MB "
+            f"({num(d.get('rss_growth_mb_per_h'), 2)} MB/h)",
+        ],
+        [
+            "autopilot emulator",
+            f"{num(emu.get('samples'), 0)} samples, rule violations: "
+            f"{emu.get('violations') or 'none'}, "
+            f"gaps over 300 ms: {num(emu.get('gaps_over_300ms'), 0)}",
+        ],
         ["scans dropped while busy", num(get(d, "counters", "scan_dropped_busy"), 0)],
     ]
-    return "\n\n".join(["## Daemon and MAVLink output", provenance(data, "daemon"),
-                        table(["what", "measured"], rows)])
+    return "\n\n".join(["## Daemon and MAVLink output", provenance(data, "daemon"), table(["what", "measured"], rows)])
 
 
 def render_drivers(results: dict[str, dict]) -> str:
     parts = ["## Drivers"]
     drivers = results.get("drivers")
     if drivers:
-        rows = [[case, num(c.get("cpu_percent_of_one_core"), 1), num(c.get("rate_per_s"), 1)]
-                for case, c in (drivers.get("cases") or {}).items()]
-        parts += ["### Live sources and the recorder", provenance(drivers, "drivers"),
-                  table(["case", "CPU [% of one core]", "rate [/s]"], rows)]
+        rows = [
+            [case, num(c.get("cpu_percent_of_one_core"), 1), num(c.get("rate_per_s"), 1)]
+            for case, c in (drivers.get("cases") or {}).items()
+        ]
+        parts += [
+            "### Live sources and the recorder",
+            provenance(drivers, "drivers"),
+            table(["case", "CPU [% of one core]", "rate [/s]"], rows),
+        ]
     sbg = results.get("sbg_decoder")
     if sbg:
-        rows = [[k, num(t.get("per_s"), 0), num(t.get("x_real_rate"), 0)]
-                for k, t in (get(sbg, "throughput") or {}).items()]
-        parts += ["### sbgECom decoder", provenance(sbg, "sbg_decoder"),
-                  table(["stage", "items/s on one core", "x the Ellipse's real rate"], rows),
-                  f"Fuzzing: {num(get(sbg, 'fuzz', 'inputs'), 0)} inputs, "
-                  f"{num(get(sbg, 'fuzz', 'exceptions'), 0)} exceptions. Live serial source: "
-                  f"{num(get(sbg, 'live_serial', 'cpu_share_pct'), 1)} % of a core."]
+        rows = [
+            [k, num(t.get("per_s"), 0), num(t.get("x_real_rate"), 0)] for k, t in (get(sbg, "throughput") or {}).items()
+        ]
+        parts += [
+            "### sbgECom decoder",
+            provenance(sbg, "sbg_decoder"),
+            table(["stage", "items/s on one core", "x the Ellipse's real rate"], rows),
+            f"Fuzzing: {num(get(sbg, 'fuzz', 'inputs'), 0)} inputs, "
+            f"{num(get(sbg, 'fuzz', 'exceptions'), 0)} exceptions. Live serial source: "
+            f"{num(get(sbg, 'live_serial', 'cpu_share_pct'), 1)} % of a core.",
+        ]
     ouster = results.get("ouster_io")
     if ouster:
-        rows = [[fmt, num(scaled(f.get("bytes_per_scan"), 1e-6), 2),
-                 num(f.get("write_scans_per_s"), 0), num(f.get("read_scans_per_s"), 0)]
-                for fmt, f in (ouster.get("formats") or {}).items()]
-        replay = [[k, pair(get(ouster, k, "latency_ms_median"), get(ouster, k, "latency_ms_p95"), 1)]
-                  for k in ("replay_sim_pcap", "replay_real_os1_128") if k in ouster]
-        parts += ["### Ouster files", provenance(ouster, "ouster_io"),
-                  table(["format", "MB per scan", "write scans/s", "read scans/s"], rows),
-                  table(["replay", "packet-to-scan latency median / p95 [ms]"], replay)]
+        rows = [
+            [
+                fmt,
+                num(scaled(f.get("bytes_per_scan"), 1e-6), 2),
+                num(f.get("write_scans_per_s"), 0),
+                num(f.get("read_scans_per_s"), 0),
+            ]
+            for fmt, f in (ouster.get("formats") or {}).items()
+        ]
+        replay = [
+            [k, pair(get(ouster, k, "latency_ms_median"), get(ouster, k, "latency_ms_p95"), 1)]
+            for k in ("replay_sim_pcap", "replay_real_os1_128")
+            if k in ouster
+        ]
+        parts += [
+            "### Ouster files",
+            provenance(ouster, "ouster_io"),
+            table(["format", "MB per scan", "write scans/s", "read scans/s"], rows),
+            table(["replay", "packet-to-scan latency median / p95 [ms]"], replay),
+        ]
     return "\n\n".join(parts)
 
 
@@ -348,28 +500,114 @@ def render_sim(data: dict) -> str:
     for run in data.get("runs") or []:
         sizes = run.get("bytes") or {}
         total = sizes.get("total") or (sum(v for v in sizes.values() if isinstance(v, (int, float))) or None)
-        rows.append([str(run.get("preset")), str(run.get("format", NA)),
-                     "yes" if run.get("camera_frames") or run.get("cameras") else "no",
-                     num(run.get("duration_s"), 0), num(scaled(run.get("wall_s"), 1 / 60), 1),
-                     num(scaled(run.get("cpu_s"), 1 / 60), 1), num(scaled(total, 1e-6), 0),
-                     str(run.get("date_utc", "not recorded"))])
+        rows.append(
+            [
+                str(run.get("preset")),
+                str(run.get("format", NA)),
+                "yes" if run.get("camera_frames") or run.get("cameras") else "no",
+                num(run.get("duration_s"), 0),
+                num(scaled(run.get("wall_s"), 1 / 60), 1),
+                num(scaled(run.get("cpu_s"), 1 / 60), 1),
+                num(scaled(total, 1e-6), 0),
+                str(run.get("date_utc", "not recorded")),
+            ]
+        )
         full = run.get("full_mission")
         if full:
-            extrapolated.append([str(run.get("preset")), num(full.get("duration_s"), 0),
-                                 num(full.get("wall_min"), 1), num(full.get("cpu_min"), 1),
-                                 num(full.get("lidar_gb"), 2)])
-    parts = ["## Simulator", provenance(data, "sim"),
-             table(["preset", "LiDAR format", "cameras", "simulated [s]", "wall [min]", "CPU [min]",
-                    "written [MB]", "date (UTC)"], rows)]
+            extrapolated.append(
+                [
+                    str(run.get("preset")),
+                    num(full.get("duration_s"), 0),
+                    num(full.get("wall_min"), 1),
+                    num(full.get("cpu_min"), 1),
+                    num(full.get("lidar_gb"), 2),
+                ]
+            )
+    parts = [
+        "## Simulator",
+        provenance(data, "sim"),
+        table(
+            [
+                "preset",
+                "LiDAR format",
+                "cameras",
+                "simulated [s]",
+                "wall [min]",
+                "CPU [min]",
+                "written [MB]",
+                "date (UTC)",
+            ],
+            rows,
+        ),
+    ]
     if extrapolated:
-        parts += ["LiDAR-only full missions extrapolated from their first seconds (no cameras):",
-                  table(["preset", "mission [s]", "wall [min]", "CPU [min]", "LiDAR [GB]"], extrapolated)]
+        parts += [
+            "LiDAR-only full missions extrapolated from their first seconds (no cameras):",
+            table(["preset", "mission [s]", "wall [min]", "CPU [min]", "LiDAR [GB]"], extrapolated),
+        ]
     return "\n\n".join(parts)
 
 
 # ----- pages --------------------------------------------------------------------------------------
 
-README_BLOCKS: dict[str, Callable[[dict[str, dict]], str]] = {"lidar": readme_lidar, "vision": readme_vision}
+# ----- ArduPilot SITL -----------------------------------------------------------------------------
+
+
+def _sitl_row(name: str, m: dict) -> list[str]:
+    if "error" in m:
+        return [f"`{name}`", m["error"], *[NA] * 6]
+    return [
+        f"`{name}`",
+        f"{m.get('waypoints_reached')} / {m.get('waypoints')}",
+        num(m.get("gps_off_total_s"), 0),
+        pair(m.get("ekf_error_after_gps_off_rms_m"), m.get("ekf_error_after_gps_off_max_m")),
+        pair(
+            m.get("fed_error_autopilot_time_after_gps_off_rms_m"), m.get("fed_error_autopilot_time_after_gps_off_max_m")
+        ),
+        num(m.get("fed_best_shift_s"), 3),
+        pair(m.get("estimator_error_after_gps_off_rms_m"), m.get("estimator_error_after_gps_off_max_m")),
+        str(m.get("failsafes", NA)),
+    ]
+
+
+def render_sitl(results: dict[str, dict]) -> str:
+    """The closed-loop missions (bench/bench_sitl.py): one row each."""
+    data = results.get("sitl")
+    if not data:
+        return "No SITL results yet: run `python bench/bench_sitl.py`."
+    header = [
+        "mission",
+        "waypoints",
+        "GPS off [s]",
+        "EKF RMS / max [m]",
+        "fed, autopilot time, RMS / max [m]",
+        "fed time shift [s]",
+        "estimator RMS / max [m]",
+        "failsafes",
+    ]
+    missions = data.get("missions", {})
+    rows = [_sitl_row(name, m) for name, m in missions.items()]
+    titles = "\n".join(f"- `{name}`: {m.get('title', '')}" for name, m in missions.items())
+    return "\n\n".join(
+        [
+            table(header, rows),
+            titles,
+            wrap(
+                "Errors are horizontal, over the time the GPS was off (from 2 s after each loss). "
+                "'fed' is the position we sent, against SITL's truth at the time EKF3 fused it (the "
+                "autopilot's dataflash log); its time shift is how much later the truth fits it best "
+                "(positive: the stream leads). " + provenance(data, "sitl")
+            ),
+        ]
+    )
+
+
+BLOCKS: dict[str, Callable[[dict[str, dict]], str]] = {
+    "lidar": readme_lidar,
+    "vision": readme_vision,
+    "sitl": render_sitl,
+}
+SITL_DOC_PATH = ROOT / "docs" / "sitl.md"
 
 
 def load_results(results_dir: Path) -> dict[str, dict]:
@@ -379,8 +617,7 @@ def load_results(results_dir: Path) -> dict[str, dict]:
 def render_docs(results: dict[str, dict]) -> str:
     parts = [
         "# Results",
-        "<!-- generated by bench/report.py from bench/results/*.json: do not edit, run "
-        "`python bench/report.py` -->",
+        "<!-- generated by bench/report.py from bench/results/*.json: do not edit, run `python bench/report.py` -->",
         "Every figure on this page is rendered from the JSON the benchmarks in `bench/` wrote, by "
         "`python bench/report.py`; `python bench/report.py --check` fails where this page or the "
         "README's tables differ from the JSON. All of them are measured on simulated missions "
@@ -388,12 +625,15 @@ def render_docs(results: dict[str, dict]) -> str:
         "inflated; CPU times are the fairer cost figure.",
     ]
     if "lidar" in results:
-        parts.append(render_lidar(results["lidar"], "lidar",
-                                  "LiDAR: Coastal-KISS against KISS-ICP (LiDAR only)"))
+        parts.append(render_lidar(results["lidar"], "lidar", "LiDAR: Coastal-KISS against KISS-ICP (LiDAR only)"))
     if "lidar_imu" in results:
-        parts.append(render_lidar(results["lidar_imu"], "lidar_imu",
-                                  "LiDAR with the IMU, as on the boat (`bench_lidar.py --imu`; stock KISS-ICP "
-                                  "still without)"))
+        parts.append(
+            render_lidar(
+                results["lidar_imu"],
+                "lidar_imu",
+                "LiDAR with the IMU, as on the boat (`bench_lidar.py --imu`; stock KISS-ICP still without)",
+            )
+        )
     if any(name in results for name in VISION_SETS):
         parts.append(render_vision(results))
     if "daemon" in results:
@@ -402,6 +642,8 @@ def render_docs(results: dict[str, dict]) -> str:
         parts.append(render_drivers(results))
     if "sim" in results:
         parts.append(render_sim(results["sim"]))
+    if "sitl" in results:
+        parts.append("## ArduPilot SITL, closed loop\n\n" + render_sitl(results))
     return "\n\n".join(parts) + "\n"
 
 
@@ -409,22 +651,23 @@ def block_pattern(name: str) -> re.Pattern:
     return re.compile(rf"(<!-- results:{name} -->\n)(.*?)(<!-- /results:{name} -->)", re.S)
 
 
-def render_readme(readme: str, results: dict[str, dict]) -> str:
-    """The README with every marked block that it holds re-rendered (other text unchanged)."""
-    for name, render in README_BLOCKS.items():
+def render_blocks(readme: str, results: dict[str, dict]) -> str:
+    """A page with every marked block that it holds re-rendered (other text unchanged)."""
+    for name, render in BLOCKS.items():
         pattern = block_pattern(name)
         if pattern.search(readme):
             body = render(results).rstrip("\n") + "\n"
-            readme = pattern.sub(lambda m: m.group(1) + body + m.group(3), readme)
+            readme = pattern.sub(lambda m, body=body: m.group(1) + body + m.group(3), readme)
     return readme
 
 
-def outputs(results_dir: Path, docs_path: Path, readme_path: Path) -> dict[Path, str]:
+def outputs(results_dir: Path, docs_path: Path, readme_path: Path, sitl_path: Path) -> dict[Path, str]:
     """{path: the text it should hold}."""
     results = load_results(results_dir)
     out = {docs_path: render_docs(results)}
-    if readme_path.is_file():
-        out[readme_path] = render_readme(readme_path.read_text(), results)
+    for page in (readme_path, sitl_path):
+        if page.is_file():
+            out[page] = render_blocks(page.read_text(), results)
     return out
 
 
@@ -434,16 +677,20 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--results", type=Path, default=RESULTS_DIR, help="folder of the bench JSON files")
     parser.add_argument("--docs", type=Path, default=DOCS_PATH, help="results page to write")
     parser.add_argument("--readme", type=Path, default=README_PATH, help="README with marked blocks")
+    parser.add_argument("--sitl-doc", type=Path, default=SITL_DOC_PATH, help="SITL page with marked blocks")
     args = parser.parse_args(argv)
     stale = []
-    for path, text in outputs(args.results, args.docs, args.readme).items():
+    for path, text in outputs(args.results, args.docs, args.readme, args.sitl_doc).items():
         current = path.read_text() if path.is_file() else ""
         if current == text:
             continue
         if args.check:
             stale.append(path)
-            sys.stdout.writelines(difflib.unified_diff(current.splitlines(True), text.splitlines(True),
-                                                       str(path), f"{path} (rendered)", n=1))
+            sys.stdout.writelines(
+                difflib.unified_diff(
+                    current.splitlines(True), text.splitlines(True), str(path), f"{path} (rendered)", n=1
+                )
+            )
         else:
             path.parent.mkdir(parents=True, exist_ok=True)
             path.write_text(text)

@@ -1,4 +1,5 @@
 """bench/report.py: the results pages are what the bench JSON says, and cannot drift from it."""
+
 import importlib.util
 import json
 import pathlib
@@ -22,10 +23,13 @@ def test_docs_and_readme_match_the_bench_json(report, capsys):
 
 
 def _fake_lidar(t_xy_m: float, **conditions) -> dict:
-    run = {"replayed_s": 900.0, "scans": 9000,
-           "coastal-kiss": {"ate": {"T_xy_m": t_xy_m, "T_z_m": 0.05, "R_deg": 0.7}},
-           "kiss-icp": {"ate": {"T_xy_m": 50.0, "T_z_m": 4.0, "R_deg": 5.0}},
-           "cpu": {"total": {"median_ms": 25.0, "p95_ms": 45.0}}}
+    run = {
+        "replayed_s": 900.0,
+        "scans": 9000,
+        "coastal-kiss": {"ate": {"T_xy_m": t_xy_m, "T_z_m": 0.05, "R_deg": 0.7}},
+        "kiss-icp": {"ate": {"T_xy_m": 50.0, "T_z_m": 4.0, "R_deg": 5.0}},
+        "cpu": {"total": {"median_ms": 25.0, "p95_ms": 45.0}},
+    }
     return {"conditions": {"machine": "test-box", "cpus": 2, **conditions}, "results": {"kaneohe": run}}
 
 
@@ -35,7 +39,10 @@ def test_renders_a_fake_bench_json(report, tmp_path):
     (results / "lidar.json").write_text(json.dumps(_fake_lidar(12.3456)))
     docs, readme = tmp_path / "docs" / "results.md", tmp_path / "README.md"
     readme.write_text("# x\n\n<!-- results:lidar -->\nstale\n<!-- /results:lidar -->\n\ntail\n")
-    args = ["--results", str(results), "--docs", str(docs), "--readme", str(readme)]
+    sitl = tmp_path / "docs" / "sitl.md"
+    sitl.parent.mkdir()
+    sitl.write_text("# SITL\n<!-- results:sitl -->\nold\n<!-- /results:sitl -->\n")
+    args = ["--results", str(results), "--docs", str(docs), "--readme", str(readme), "--sitl-doc", str(sitl)]
 
     assert report.main(args + ["--check"]) == 1  # nothing rendered yet
     assert report.main(args) == 0
@@ -45,6 +52,7 @@ def test_renders_a_fake_bench_json(report, tmp_path):
     assert "commit: not recorded; date: not recorded; machine: test-box, 2 CPUs" in page
     assert "12.35 / 0.05 / 0.70" in front and "stale" not in front and front.endswith("tail\n")
     assert "vision" not in page.lower()  # a section without its JSON is left out
+    assert "No SITL results yet" in sitl.read_text()
     assert report.main(args + ["--check"]) == 0
 
     readme.write_text(front.replace("12.35", "12.34"))  # a figure typed by hand

@@ -4,75 +4,48 @@ its default parameter files (comma-separated, e.g. rover.parm,motorboat.parm), l
 companion/sitl/external_nav.parm. Without ARDUPILOT_SITL, the prebuilt binary and ArduPilot's own
 defaults beside the checkout (../shared/sitl/) are used when present, so CI runs the loop on every
 change. Runs in a private network namespace on loopback only."""
+
 from __future__ import annotations
 
 import json
-import os
-import shutil
-import subprocess
-import sys
-from pathlib import Path
 
 import pytest
 
-ROOT = Path(__file__).resolve().parents[1]
+from companion.sitl.launch import SitlUnavailable, find_sitl, run_harness
+
 pytestmark = pytest.mark.sitl
 
 
-def _netns_command() -> list[str]:
-    """`unshare -n` (root), else `unshare -rn` (an unprivileged user namespace); skip when neither works."""
-    errors = []
-    for cmd in (["unshare", "-n"], ["unshare", "-rn"]):
-        probe = subprocess.run([*cmd, "true"], capture_output=True)
-        if probe.returncode == 0:
-            return cmd
-        errors.append(probe.stderr.decode().strip())
-    pytest.skip(f"cannot create a network namespace: {'; '.join(errors)}")
-
-
-SHARED_SITL = ROOT.parent / "shared" / "sitl"
-
-
-def _sitl_binary() -> str:
-    binary = os.environ.get("ARDUPILOT_SITL") or (str(SHARED_SITL / "ardurover") if (SHARED_SITL / "ardurover").exists()
-                                                   else "")
-    if not binary:
-        pytest.skip(f"ARDUPILOT_SITL is not set and {SHARED_SITL}/ardurover does not exist (an ardurover SITL "
-                    "binary built outside the repo)")
-    binary = str(Path(binary).resolve())
-    if not os.access(binary, os.X_OK):
-        pytest.skip(f"ARDUPILOT_SITL={binary} is not an executable")
-    if shutil.which("unshare") is None or shutil.which("ip") is None:
-        pytest.skip("unshare/ip not available for a private network namespace")
-    return binary
-
-
-def _sitl_defaults(binary: str) -> str:
-    """ARDUPILOT_DEFAULTS (absolute paths), else rover.parm,motorboat.parm beside the binary if there."""
-    names = os.environ.get("ARDUPILOT_DEFAULTS")
-    if names is None:
-        beside = [Path(binary).with_name(n) for n in ("rover.parm", "motorboat.parm")]
-        return ",".join(str(p) for p in beside) if all(p.exists() for p in beside) else ""
-    return ",".join(str(Path(n).resolve()) for n in names.split(",") if n)
-
-
 def _run_harness(tmp_path, *options: str) -> dict:
-    binary = _sitl_binary()
+    try:
+        sitl = find_sitl()
+    except SitlUnavailable as why:
+        pytest.skip(str(why))
     out = tmp_path / "sitl.json"
-    harness_defaults = _sitl_defaults(binary)
-    harness = (f"ip link set lo up && exec {sys.executable} -m companion.sitl.harness --ardurover {binary} "
-               f"--defaults '{harness_defaults}' --out {out} {' '.join(options)}")
-    env = {**os.environ, "PYTHONPATH": str(ROOT)}
-    proc = subprocess.run([*_netns_command(), "sh", "-c", harness], env=env, capture_output=True, text=True,
-                          timeout=900)
+    proc = run_harness(sitl, out, list(options), timeout_s=900)
     assert proc.returncode == 0, proc.stderr[-4000:]
     r = json.loads(out.read_text())
-    print({k: r.get(k) for k in ("estimator", "waypoints_reached", "mission_s", "switch_delay_s",
-                                 "external_nav_after_gps_off_s", "ekf_error_after_gps_off_rms_m",
-                                 "ekf_error_after_gps_off_max_m", "estimator_error_after_gps_off_rms_m",
-                                 "estimator_error_after_gps_off_max_m", "output_error_after_gps_off_rms_m",
-                                 "fed_error_autopilot_time_after_gps_off_rms_m",
-                                 "failsafe_texts", "scans", "cpu")})
+    print(
+        {
+            k: r.get(k)
+            for k in (
+                "estimator",
+                "waypoints_reached",
+                "mission_s",
+                "switch_delay_s",
+                "external_nav_after_gps_off_s",
+                "ekf_error_after_gps_off_rms_m",
+                "ekf_error_after_gps_off_max_m",
+                "estimator_error_after_gps_off_rms_m",
+                "estimator_error_after_gps_off_max_m",
+                "output_error_after_gps_off_rms_m",
+                "fed_error_autopilot_time_after_gps_off_rms_m",
+                "failsafe_texts",
+                "scans",
+                "cpu",
+            )
+        }
+    )
     return r
 
 
@@ -95,8 +68,19 @@ def test_gps_denied_mission_keeps_absolute_position(tmp_path):
 
 def test_gps_denied_mission_on_coastal_kiss(tmp_path):
     """Coastal-KISS in the loop, on LiDAR rendered live for the SITL boat in the kaneohe-short world."""
-    r = _run_harness(tmp_path, "--estimator", "coastal-kiss", "--preset", "kaneohe-short", "--gps-off-delay", "8",
-                     "--render-every", "2", "--timeout", "300")
+    r = _run_harness(
+        tmp_path,
+        "--estimator",
+        "coastal-kiss",
+        "--preset",
+        "kaneohe-short",
+        "--gps-off-delay",
+        "8",
+        "--render-every",
+        "2",
+        "--timeout",
+        "300",
+    )
     scans = r["scans"]
     assert scans["render_errors"] == 0 and scans["without_truth"] <= 5, scans
     assert scans["rendered"] >= 0.8 * (scans["rendered"] + scans["dropped_render_busy"]), scans

@@ -35,6 +35,7 @@ Two estimators (`--estimator`):
 SITL runs at real time (no --speedup): the daemon stamps and propagates on the host clock, so a
 simulation running slower than the wall clock would make every velocity we send wrong by that factor.
 """
+
 from __future__ import annotations
 
 import argparse
@@ -52,20 +53,20 @@ import tempfile
 import time
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import AsyncIterator, Callable
+from collections.abc import AsyncIterator, Callable
 
 import numpy as np
 
 os.environ.setdefault("MAVLINK20", "1")
-from pymavlink import mavutil  # noqa: E402
+from pymavlink import mavutil
 
-from companion.config import Config  # noqa: E402
-from companion.daemon import Daemon, Inputs, SdNotify  # noqa: E402
-from companion.sitl.dataflash import autopilot_view  # noqa: E402
-from companion.frames import GeodeticOrigin, LocalFrame, wrap_angle_rad, yaw_enu_to_heading_ned  # noqa: E402
-from companion.sitl.live_lidar import LidarRenderProcess, TruthSample, truth_from_sim_state  # noqa: E402
-from companion.sitl.synthetic import T_VEHICLE_IMU  # noqa: E402
-from companion.types import ImuSample, LidarScan, PoseEstimate  # noqa: E402
+from companion.config import Config
+from companion.daemon import Daemon, Inputs, SdNotify
+from companion.sitl.dataflash import autopilot_view
+from companion.frames import GeodeticOrigin, LocalFrame, wrap_angle_rad, yaw_enu_to_heading_ned
+from companion.sitl.live_lidar import LidarRenderProcess, TruthSample, truth_from_sim_state
+from companion.sitl.synthetic import T_VEHICLE_IMU
+from companion.types import ImuSample, LidarScan, PoseEstimate
 
 log = logging.getLogger("companion.sitl")
 PARM = Path(__file__).with_name("external_nav.parm")
@@ -98,22 +99,46 @@ class Scenario:
 STAND_IN = Scenario(HOME, (0.0, 0.0), 90.0, WAYPOINTS_ENU)
 
 
-def preset_scenario(preset: str, leg_m: float = 40.0, legs: int = 5, lidar_columns: int = 512) -> Scenario:
-    """The SITL home at the start of the preset's planned route, waypoints every leg_m along it; the
-    preset's LiDAR in its `lidar_columns` x 10 Hz mode (512: half the render and odometry cost of 1024)."""
+def route_stations_m(legs: int, leg_m: float, out_and_back: bool) -> np.ndarray:
+    """Distances along the route [m] of home and each waypoint: `legs` legs of leg_m onward, or (out
+    and back) half of them onward and the rest back the way it came, the shore on the other side."""
+    if not out_and_back:
+        return np.arange(legs + 1) * leg_m
+    out = (legs + 1) // 2
+    return np.concatenate([np.arange(out + 1), out - np.arange(1, legs - out + 1)]) * leg_m
+
+
+def preset_scenario(
+    preset: str, leg_m: float = 40.0, legs: int = 5, lidar_columns: int = 512, out_and_back: bool = False
+) -> Scenario:
+    """The SITL home at the start of the preset's planned route, waypoints every leg_m along it (see
+    route_stations_m); the preset's LiDAR in its `lidar_columns` x 10 Hz mode (512: half the render and
+    odometry cost of 1024)."""
     from companion.sim.config import load_sim_config
     from companion.sim.mission import build_mission
 
+    stations_m = route_stations_m(legs, leg_m, out_and_back)
     probe = load_sim_config(preset)
-    sim_config = load_sim_config(preset, duration_s=(legs * leg_m + 100.0) / probe.route.speed_mps)
+    if stations_m.max() + 100.0 > probe.route.length_m:
+        raise ValueError(
+            f"{legs} legs of {leg_m:g} m reach {stations_m.max():.0f} m along {preset}'s "
+            f"{probe.route.length_m:.0f} m route (less 100 m); use fewer legs or --out-and-back"
+        )
+    sim_config = load_sim_config(preset, duration_s=(stations_m.max() + 100.0) / probe.route.speed_mps)
     sim_config = sim_config.model_copy(update={"lidar": sim_config.lidar.model_copy(update={"columns": lidar_columns})})
     mission = build_mission(sim_config)
-    xy = mission.route.xy(np.arange(legs + 1) * leg_m)
+    xy = mission.route.xy(stations_m)
     dx, dy = mission.route.xy(0.0, 1)
     heading = float(np.degrees(yaw_enu_to_heading_ned(math.atan2(dy, dx)))) % 360.0
     o = sim_config.origin
-    return Scenario(GeodeticOrigin(o.lat_deg, o.lon_deg, o.alt_m), tuple(map(float, xy[0])), heading,
-                    [tuple(map(float, p)) for p in xy[1:]], sim_config, mission.world.map)
+    return Scenario(
+        GeodeticOrigin(o.lat_deg, o.lon_deg, o.alt_m),
+        tuple(map(float, xy[0])),
+        heading,
+        [tuple(map(float, p)) for p in xy[1:]],
+        sim_config,
+        mission.world.map,
+    )
 
 
 class SharedTruth:
@@ -128,8 +153,14 @@ class SharedTruth:
     def update(self, msg, now_s: float) -> None:
         self.samples.append(truth_from_sim_state(msg, self.frame, now_s))
         self._times.append(now_s)
-        self.imu.append(ImuSample(now_s, int(now_s * 1e6), np.array([msg.xacc, msg.yacc, msg.zacc]),
-                                  np.array([msg.xgyro, msg.ygyro, msg.zgyro])))
+        self.imu.append(
+            ImuSample(
+                now_s,
+                int(now_s * 1e6),
+                np.array([msg.xacc, msg.yacc, msg.zacc]),
+                np.array([msg.xgyro, msg.ygyro, msg.zgyro]),
+            )
+        )
 
     @property
     def T_map_vehicle(self) -> np.ndarray | None:
@@ -168,8 +199,14 @@ class NoisyTruth:
     (velocity_sigma_mps per axis), the error of a velocity from scan-to-scan odometry (Coastal-KISS
     takes it from KISS-ICP's displacement over 1 s, not from the map-aligned pose)."""
 
-    def __init__(self, truth: SharedTruth, sigma_m: float = 0.5, tau_s: float = 5.0,
-                 velocity_sigma_mps: float = 0.1, seed: int = 1):
+    def __init__(
+        self,
+        truth: SharedTruth,
+        sigma_m: float = 0.5,
+        tau_s: float = 5.0,
+        velocity_sigma_mps: float = 0.1,
+        seed: int = 1,
+    ):
         self.truth, self.sigma_m, self.tau_s = truth, sigma_m, tau_s
         self.velocity_sigma_mps = velocity_sigma_mps
         self.rng = np.random.default_rng(seed)
@@ -192,7 +229,7 @@ class NoisyTruth:
         v = self.truth.v_map_mps.copy()
         v[:2] += self.velocity_sigma_mps * self.rng.standard_normal(2)
         self.errors_m.append((scan.t_s, float(np.linalg.norm(self.noise))))
-        cov = np.diag([self.sigma_m ** 2, self.sigma_m ** 2, 1.0, 1e-3, 1e-3, 1e-2])
+        cov = np.diag([self.sigma_m**2, self.sigma_m**2, 1.0, 1e-3, 1e-3, 1e-2])
         return [PoseEstimate(scan.t_s, T, v, cov, 80, 0, "noisy-truth")]
 
 
@@ -207,11 +244,26 @@ async def scan_markers():
 def start_sitl(binary: str, defaults: list[str], workdir: Path, scenario: Scenario) -> subprocess.Popen:
     parms = ",".join([*defaults, str(PARM), str(LINK_PARM)])
     home = scenario.home
-    cmd = [binary, "--model", "motorboat", "--defaults", parms,
-           "--home", f"{home.lat_deg:.8f},{home.lon_deg:.8f},0,{scenario.home_heading_deg:.1f}", "-I0", "--wipe"]
+    cmd = [
+        binary,
+        "--model",
+        "motorboat",
+        "--defaults",
+        parms,
+        "--home",
+        f"{home.lat_deg:.8f},{home.lon_deg:.8f},0,{scenario.home_heading_deg:.1f}",
+        "-I0",
+        "--wipe",
+    ]
     log.info("starting %s", " ".join(cmd))
-    return subprocess.Popen(cmd, cwd=workdir, stdin=subprocess.DEVNULL, stdout=open(workdir / "sitl.log", "w"),
-                            stderr=subprocess.STDOUT, start_new_session=True)
+    return subprocess.Popen(
+        cmd,
+        cwd=workdir,
+        stdin=subprocess.DEVNULL,
+        stdout=open(workdir / "sitl.log", "w"),
+        stderr=subprocess.STDOUT,
+        start_new_session=True,
+    )
 
 
 class Gcs:
@@ -274,18 +326,42 @@ class Gcs:
     def goto(self, p_enu) -> None:
         lat, lon, _ = self.truth.frame.enu_to_geodetic(np.array([p_enu[0], p_enu[1], 0.0]))
         self.conn.mav.set_position_target_global_int_send(
-            0, self.conn.target_system, self.conn.target_component,
-            mavutil.mavlink.MAV_FRAME_GLOBAL_RELATIVE_ALT_INT, 0b110111111000, int(lat * 1e7), int(lon * 1e7), 0,
-            0, 0, 0, 0, 0, 0, 0, 0)
+            0,
+            self.conn.target_system,
+            self.conn.target_component,
+            mavutil.mavlink.MAV_FRAME_GLOBAL_RELATIVE_ALT_INT,
+            0b110111111000,
+            int(lat * 1e7),
+            int(lon * 1e7),
+            0,
+            0,
+            0,
+            0,
+            0,
+            0,
+            0,
+            0,
+            0,
+        )
 
     def set_param(self, name: str, value: float) -> None:
-        self.conn.mav.param_set_send(self.conn.target_system, self.conn.target_component, name.encode(), value,
-                                     mavutil.mavlink.MAV_PARAM_TYPE_REAL32)
+        self.conn.mav.param_set_send(
+            self.conn.target_system,
+            self.conn.target_component,
+            name.encode(),
+            value,
+            mavutil.mavlink.MAV_PARAM_TYPE_REAL32,
+        )
 
 
-async def rendered_scans(renderer: LidarRenderProcess, truth: SharedTruth, counters: collections.Counter,
-                         render_every: int = 1, start: Callable[[], bool] = lambda: True,
-                         imu: bool = True) -> AsyncIterator[LidarScan | ImuSample]:
+async def rendered_scans(
+    renderer: LidarRenderProcess,
+    truth: SharedTruth,
+    counters: collections.Counter,
+    render_every: int = 1,
+    start: Callable[[], bool] = lambda: True,
+    imu: bool = True,
+) -> AsyncIterator[LidarScan | ImuSample]:
     """The simulated LiDAR's sweeps (every render_every-th of its fixed 10 Hz grid) from when start()
     is first true, each rendered once it has ended from the truth sample nearest its middle. Sweeps
     that end while a render is still running are dropped (counters["sweeps_dropped_render_busy"]);
@@ -337,16 +413,54 @@ class ObservedDaemon(Daemon):
         return T0
 
 
-async def mission(gcs: Gcs, daemon: Daemon, waypoints: list, timeout_s: float, gps_off_delay_s: float = 0.0) -> dict:
+@dataclass
+class GpsSchedule:
+    """When the simulated GPS goes off and on (host monotonic seconds): off `delay_s` after waypoint
+    `after_waypoint` (None: the middle one); with a cycle (recover_s, on_s), back on recover_s after
+    that and off again on_s later."""
+
+    delay_s: float = 0.0
+    cycle: tuple[float, float] | None = None
+    after_waypoint: int | None = None
+    switches: list[tuple[float, bool]] = field(default_factory=list)  # (t_s, enabled) as applied
+
+    def plan(self, first_off_s: float) -> list[tuple[float, bool]]:
+        if self.cycle is None:
+            return [(first_off_s, False)]
+        recover_s, on_s = self.cycle
+        return [(first_off_s, False), (first_off_s + recover_s, True), (first_off_s + recover_s + on_s, False)]
+
+    def off_intervals(self, end_s: float) -> list[tuple[float, float]]:
+        """The (start, end) host times the GPS was off, as applied."""
+        out, start = [], None
+        for t, enabled in self.switches:
+            if not enabled and start is None:
+                start = t
+            elif enabled and start is not None:
+                out.append((start, t))
+                start = None
+        return out + ([(start, end_s)] if start is not None else [])
+
+
+def in_gps_off(t_s: float, intervals: list[tuple[float, float]], settle_s: float = 2.0) -> bool:
+    """t_s lies in a GPS-off interval, settle_s or more after its start (the switch to external nav)."""
+    return any(a + settle_s < t_s <= b for a, b in intervals)
+
+
+async def mission(gcs: Gcs, daemon: Daemon, waypoints: list, timeout_s: float, gps: GpsSchedule) -> dict:
     t0 = time.monotonic()
     while daemon.output.state.value != "tracking" and time.monotonic() - t0 < 120:
         await asyncio.sleep(0.1)
     reached, gps_off_s, switched_s, held, next_arm_s, external_s = 0, None, None, False, 0.0, 0.0
-    gps_off_at_s = None
+    pending: list[tuple[float, bool]] = []
+    source_sets: list[tuple[float, int | None]] = []
     t_start = last = time.monotonic()
     while reached < len(waypoints) and time.monotonic() - t_start < timeout_s:
         now = time.monotonic()
-        if daemon.output.source_set == daemon.config.mavlink.ekf_source_set_external:
+        source = daemon.output.source_set
+        if not source_sets or source_sets[-1][1] != source:
+            source_sets.append((now, source))
+        if source == daemon.config.mavlink.ekf_source_set_external:
             external_s += now - last
             if gps_off_s is not None and switched_s is None:
                 switched_s = now
@@ -364,23 +478,33 @@ async def mission(gcs: Gcs, daemon: Daemon, waypoints: list, timeout_s: float, g
         if T is not None and math.dist(T[:2, 3], target) < 8.0:
             reached += 1
             log.info("waypoint %d reached", reached)
-            if reached == len(waypoints) // 2 and gps_off_at_s is None:
-                gps_off_at_s = now + gps_off_delay_s  # mid-leg, away from the turn at the waypoint
-        if gps_off_at_s is not None and gps_off_s is None and now >= gps_off_at_s:
-            gcs.set_param("SIM_GPS1_ENABLE", 0)
-            gps_off_s = now
-            log.info("GPS off")
+            off_after = len(waypoints) // 2 if gps.after_waypoint is None else gps.after_waypoint
+            if reached == off_after and not gps.switches and not pending:
+                pending = gps.plan(now + gps.delay_s)  # mid-leg, away from the turn at the waypoint
+        while pending and now >= pending[0][0]:
+            enabled = pending.pop(0)[1]
+            gcs.set_param("SIM_GPS1_ENABLE", int(enabled))
+            gps.switches.append((now, enabled))
+            gps_off_s = now if gps_off_s is None else gps_off_s
+            log.info("GPS %s", "on" if enabled else "off")
         if gps_off_s is not None and gcs.mode == ROVER_HOLD:
             held = held or now
             if now - held > HOLD_GIVE_UP_S:
                 log.warning("in HOLD for %.0f s after GPS off: mission failed", HOLD_GIVE_UP_S)
                 break
         await asyncio.sleep(0.2)
-    return {"waypoints_reached": reached, "gps_off_s": gps_off_s, "hold_after_gps_off": bool(held),
-            "mission_start_s": t_start,
-            "mission_s": time.monotonic() - t_start, "external_nav_s": external_s,
-            "switch_delay_s": None if switched_s is None else switched_s - gps_off_s,
-            "external_nav_after_gps_off_s": None if switched_s is None else time.monotonic() - switched_s}
+    return {
+        "waypoints_reached": reached,
+        "gps_off_s": gps_off_s,
+        "hold_after_gps_off": bool(held),
+        "mission_start_s": t_start,
+        "mission_s": time.monotonic() - t_start,
+        "external_nav_s": external_s,
+        "switch_delay_s": None if switched_s is None else switched_s - gps_off_s,
+        "external_nav_after_gps_off_s": None if switched_s is None else time.monotonic() - switched_s,
+        "gps_switches_s": [(t - t_start, enabled) for t, enabled in gps.switches],
+        "source_sets_s": [(t - t_start, source) for t, source in source_sets],
+    }
 
 
 def cpu_s(pid: int) -> float | None:
@@ -412,8 +536,11 @@ def _pose_error(t_s: float, T: np.ndarray, T_true: np.ndarray | None) -> dict:
     if T_true is None:
         return {"t_s": round(t_s, 1)}
     yaw_rad = wrap_angle_rad(math.atan2(T[1, 0], T[0, 0]) - math.atan2(T_true[1, 0], T_true[0, 0]))
-    return {"t_s": round(t_s, 1), "position_error_m": round(float(np.linalg.norm(T[:2, 3] - T_true[:2, 3])), 2),
-            "yaw_error_deg": round(math.degrees(float(yaw_rad)), 2)}
+    return {
+        "t_s": round(t_s, 1),
+        "position_error_m": round(float(np.linalg.norm(T[:2, 3] - T_true[:2, 3])), 2),
+        "yaw_error_deg": round(math.degrees(float(yaw_rad)), 2),
+    }
 
 
 def _velocity_yaw_errors(estimates: list[PoseEstimate], truth: SharedTruth) -> dict:
@@ -427,8 +554,13 @@ def _velocity_yaw_errors(estimates: list[PoseEstimate], truth: SharedTruth) -> d
         v_err.append(float(np.linalg.norm(e.velocity_map_mps[:2] - s.velocity_map_mps[:2])))
         yaw_err.append(abs(_pose_error(0.0, e.T_map_vehicle, s.T_map_vehicle)["yaw_error_deg"]))
     (v_rms, v_max), (y_rms, y_max) = _rms_max(v_err), _rms_max(yaw_err)
-    return {"velocity_error_rms_mps": v_rms, "velocity_error_max_mps": v_max, "yaw_error_rms_deg": y_rms,
-            "yaw_error_max_deg": y_max, "n": len(v_err)}
+    return {
+        "velocity_error_rms_mps": v_rms,
+        "velocity_error_max_mps": v_max,
+        "yaw_error_rms_deg": y_rms,
+        "yaw_error_max_deg": y_max,
+        "n": len(v_err),
+    }
 
 
 def _trace(errors: list[tuple[float, float]], t_ref_s: float, period_s: float = 2.0) -> list[tuple[float, float]]:
@@ -451,8 +583,16 @@ class Loop:
     counters: collections.Counter = field(default_factory=collections.Counter)
 
 
-def build_loop(estimator: str, scenario: Scenario, gcs: Gcs, sigma_m: float, render_every: int,
-               kiss_deskew: bool = True, imu: bool = True, settle_s: float = 8.0) -> Loop:
+def build_loop(
+    estimator: str,
+    scenario: Scenario,
+    gcs: Gcs,
+    sigma_m: float,
+    render_every: int,
+    kiss_deskew: bool = True,
+    imu: bool = True,
+    settle_s: float = 8.0,
+) -> Loop:
     """The daemon and its inputs. coastal-kiss: the LiDAR starts settle_s after the GPS's first 3D fix,
     so the daemon initialises Coastal-KISS from a heading with the magnetic declination applied (at the
     first fix GLOBAL_POSITION_INT.hdg was 9.6 degrees off SIM_STATE's yaw at Kane'ohe: the declination)."""
@@ -463,7 +603,9 @@ def build_loop(estimator: str, scenario: Scenario, gcs: Gcs, sigma_m: float, ren
     if estimator == "noisy-truth":
         stand_in = NoisyTruth(truth, sigma_m=sigma_m)
         inputs = Inputs(measurements=scan_markers, paced=False, finite=False, origin=scenario.map_origin)
-        daemon = Daemon(config, inputs, estimator_factory=lambda name: stand_in, notifier=SdNotify(""), record_output=True)
+        daemon = Daemon(
+            config, inputs, estimator_factory=lambda name: stand_in, notifier=SdNotify(""), record_output=True
+        )
         return Loop(daemon, lambda: stand_in.errors_m)
     config.estimator.primary, config.estimator.fallback = "coastal-kiss", "none"
     config.estimator.coastal_kiss.odometry.deskew = kiss_deskew
@@ -471,13 +613,23 @@ def build_loop(estimator: str, scenario: Scenario, gcs: Gcs, sigma_m: float, ren
     renderer = LidarRenderProcess(sim, t0_s=time.monotonic())
     counters: collections.Counter = collections.Counter()
     settled = lambda: gcs.gps_fix_s is not None and time.monotonic() - gcs.gps_fix_s > settle_s  # noqa: E731
-    inputs = Inputs(measurements=lambda: rendered_scans(renderer, truth, counters, render_every, settled, imu),
-                    paced=False, finite=False, coastline_map=scenario.coastline_map,
-                    T_vehicle_lidar=sim.lidar.T_vehicle_sensor.matrix(), T_vehicle_imu=T_VEHICLE_IMU,
-                    truth=truth.T_at, origin=scenario.map_origin)
+    inputs = Inputs(
+        measurements=lambda: rendered_scans(renderer, truth, counters, render_every, settled, imu),
+        paced=False,
+        finite=False,
+        coastline_map=scenario.coastline_map,
+        T_vehicle_lidar=sim.lidar.T_vehicle_sensor.matrix(),
+        T_vehicle_imu=T_VEHICLE_IMU,
+        truth=truth.T_at,
+        origin=scenario.map_origin,
+    )
     daemon = ObservedDaemon(config, inputs, notifier=SdNotify(""), record_output=True)
-    return Loop(daemon, lambda: _errors([(e.t_s, e.position_map_m) for e in daemon.estimates if e.quality > 0], truth),
-                renderer, counters)
+    return Loop(
+        daemon,
+        lambda: _errors([(e.t_s, e.position_map_m) for e in daemon.estimates if e.quality > 0], truth),
+        renderer,
+        counters,
+    )
 
 
 def _cpu_report(loop: Loop, sitl_pid: int, wall_s: float) -> dict:
@@ -494,20 +646,44 @@ def _cpu_report(loop: Loop, sitl_pid: int, wall_s: float) -> dict:
 
 def _scan_report(loop: Loop) -> dict:
     counters = loop.daemon.counters
-    out = {"to_estimator": counters["LidarScan"], "dropped_estimator_busy": counters["scan_dropped_busy"],
-           "estimates": len(getattr(loop.daemon, "estimates", []))}
+    out = {
+        "to_estimator": counters["LidarScan"],
+        "dropped_estimator_busy": counters["scan_dropped_busy"],
+        "estimates": len(getattr(loop.daemon, "estimates", [])),
+    }
     if loop.renderer is not None:
-        out.update(rendered=loop.renderer.counters["rendered"], render_errors=loop.renderer.counters["errors"],
-                   dropped_render_busy=loop.counters["sweeps_dropped_render_busy"],
-                   without_truth=loop.counters["sweeps_without_truth"])
+        out.update(
+            rendered=loop.renderer.counters["rendered"],
+            render_errors=loop.renderer.counters["errors"],
+            dropped_render_busy=loop.counters["sweeps_dropped_render_busy"],
+            without_truth=loop.counters["sweeps_without_truth"],
+        )
     return out
 
 
-async def run_loop(binary: str, defaults: list[str], timeout_s: float, sigma_m: float, estimator: str = "noisy-truth",
-                   preset: str = "kaneohe-short", render_every: int = 1, speed_mps: float | None = None,
-                   lidar_columns: int = 512, kiss_deskew: bool = True, params: dict | None = None,
-                   gps_off_delay_s: float = 0.0, imu: bool = True) -> dict:
-    scenario = STAND_IN if estimator == "noisy-truth" else preset_scenario(preset, lidar_columns=lidar_columns)
+async def run_loop(
+    binary: str,
+    defaults: list[str],
+    timeout_s: float,
+    sigma_m: float,
+    estimator: str = "noisy-truth",
+    preset: str = "kaneohe-short",
+    render_every: int = 1,
+    speed_mps: float | None = None,
+    lidar_columns: int = 512,
+    kiss_deskew: bool = True,
+    params: dict | None = None,
+    gps: GpsSchedule | None = None,
+    imu: bool = True,
+    legs: int = 5,
+    out_and_back: bool = False,
+) -> dict:
+    gps = gps or GpsSchedule()
+    scenario = (
+        STAND_IN
+        if estimator == "noisy-truth"
+        else preset_scenario(preset, legs=legs, lidar_columns=lidar_columns, out_and_back=out_and_back)
+    )
     if speed_mps is None and scenario.sim_config is not None:
         speed_mps = scenario.sim_config.route.speed_mps  # the preset's own boat speed
     workdir = Path(tempfile.mkdtemp(prefix="companion-sitl-"))
@@ -527,7 +703,7 @@ async def run_loop(binary: str, defaults: list[str], timeout_s: float, sigma_m: 
         stop = asyncio.Event()
         pump = asyncio.create_task(gcs.pump())
         daemon_task = asyncio.create_task(daemon.run(stop))
-        result = await mission(gcs, daemon, scenario.waypoints_enu, timeout_s, gps_off_delay_s)
+        result = await mission(gcs, daemon, scenario.waypoints_enu, timeout_s, gps)
         cpu = _cpu_report(loop, sitl.pid, time.monotonic() - wall0)
         stop.set()
         await daemon_task
@@ -538,24 +714,37 @@ async def run_loop(binary: str, defaults: list[str], timeout_s: float, sigma_m: 
         if loop.renderer is not None:
             loop.renderer.close()
     off = result["gps_off_s"] or math.inf
-    ekf_rms, ekf_max = _rms_max([e for t, e in gcs.ekf_errors if t > off + 2.0])
+    denied = gps.off_intervals(time.monotonic())
+    ekf_rms, ekf_max = _rms_max([e for t, e in gcs.ekf_errors if in_gps_off(t, denied)])
     own = loop.estimator_errors()
-    own_rms, own_max = _rms_max([e for t, e in own if t > off + 2.0])
+    own_rms, own_max = _rms_max([e for t, e in own if in_gps_off(t, denied)])
     abs_flag = mavutil.mavlink.EKF_POS_HORIZ_ABS
     report = {
-        **result, "estimator": estimator, "waypoints": len(scenario.waypoints_enu),
+        **result,
+        "estimator": estimator,
+        "waypoints": len(scenario.waypoints_enu),
         "ekf_abs_position_kept": all(f & abs_flag for t, f in gcs.ekf_flags if t > off),
+        "gps_off_total_s": sum(b - a for a, b in denied),
         "failsafe_texts": [t for t in gcs.texts if "failsafe" in t.lower() or "variance" in t.lower()],
-        "ekf_error_after_gps_off_rms_m": ekf_rms, "ekf_error_after_gps_off_max_m": ekf_max,
-        "estimator_error_after_gps_off_rms_m": own_rms, "estimator_error_after_gps_off_max_m": own_max,
+        "ekf_error_after_gps_off_rms_m": ekf_rms,
+        "ekf_error_after_gps_off_max_m": ekf_max,
+        "estimator_error_after_gps_off_rms_m": own_rms,
+        "estimator_error_after_gps_off_max_m": own_max,
         "estimator_error_before_gps_off_rms_m": _rms_max([e for t, e in own if t <= off])[0],
-        "scans": _scan_report(loop), "cpu": cpu, "params": params or {},
-        "daemon": daemon.stats(), "statustexts": gcs.texts[-40:], "workdir": str(workdir),
+        "scans": _scan_report(loop),
+        "cpu": cpu,
+        "params": params or {},
+        "daemon": daemon.stats(),
+        "statustexts": gcs.texts[-40:],
+        "workdir": str(workdir),
         "autopilot_texts": [t for t in gcs.texts if not t.startswith("CC ")][:80],
     }
     series = {"truth": ([x.t_s for x in truth.samples], [x.p_map_m for x in truth.samples])}
     if daemon.output_log:
-        series["output"] = ([t for t, T, q in daemon.output_log if q > 0], [T[:3, 3] for t, T, q in daemon.output_log if q > 0])
+        series["output"] = (
+            [t for t, T, q in daemon.output_log if q > 0],
+            [T[:3, 3] for t, T, q in daemon.output_log if q > 0],
+        )
     good = [e for e in getattr(daemon, "estimates", []) if e.quality > 0]
     if good:
         series["estimates"] = ([e.t_s for e in good], [e.position_map_m for e in good])
@@ -572,16 +761,23 @@ async def run_loop(binary: str, defaults: list[str], timeout_s: float, sigma_m: 
     if isinstance(daemon, ObservedDaemon):
         report["initialisations"] = [_pose_error(t - t_ref, T, truth.T_at(t)) for t, T in daemon.initial_poses]
         report["estimator_after_gps_off"] = _velocity_yaw_errors(
-            [e for e in daemon.estimates if e.quality > 0 and e.t_s > off + 2.0], truth)
+            [e for e in daemon.estimates if e.quality > 0 and in_gps_off(e.t_s, denied)], truth
+        )
     if daemon.output_log is not None:  # what the EKF was fed: the propagated 20 Hz output stream
         sent = [(t, T[:3, 3]) for t, T, q in daemon.output_log if q > 0]
         report["output_error_after_gps_off_rms_m"], report["output_error_after_gps_off_max_m"] = _rms_max(
-            [e for t, e in _errors(sent, truth) if t > off + 2.0])
+            [e for t, e in _errors(sent, truth) if in_gps_off(t, denied)]
+        )
     if scenario.sim_config is not None:
-        report["scenario"] = {"preset": scenario.sim_config.preset, "home_enu": scenario.home_enu,
-                              "home_heading_deg": scenario.home_heading_deg, "waypoints_enu": scenario.waypoints_enu,
-                              "shore_distance_m": [float(d) for d in scenario.coastline_map.distance_to_coast_m(
-                                  np.array(scenario.waypoints_enu))]}
+        report["scenario"] = {
+            "preset": scenario.sim_config.preset,
+            "home_enu": scenario.home_enu,
+            "home_heading_deg": scenario.home_heading_deg,
+            "waypoints_enu": scenario.waypoints_enu,
+            "shore_distance_m": [
+                float(d) for d in scenario.coastline_map.distance_to_coast_m(np.array(scenario.waypoints_enu))
+            ],
+        }
     return report
 
 
@@ -592,29 +788,83 @@ def main() -> int:
     parser.add_argument("--estimator", choices=("noisy-truth", "coastal-kiss"), default="noisy-truth")
     parser.add_argument("--preset", default="kaneohe-short", help="coastal-kiss: the simulated world")
     parser.add_argument("--render-every", type=int, default=1, help="coastal-kiss: render every n-th 10 Hz sweep")
-    parser.add_argument("--columns", type=int, choices=(512, 1024, 2048), default=512,
-                        help="coastal-kiss: LiDAR columns per 10 Hz sweep")
-    parser.add_argument("--no-kiss-deskew", dest="kiss_deskew", action="store_false",
-                        help="coastal-kiss: the odometry's deskew off (the product default; fast turns smear the sweep)")
-    parser.add_argument("--no-imu", dest="imu", action="store_false",
-                        help="coastal-kiss: no IMU samples (from SIM_STATE) to the daemon: KISS-ICP predicts at "
-                             "constant velocity, the output is propagated at constant velocity")
-    parser.add_argument("--speed", type=float, default=None,
-                        help="WP_SPEED / CRUISE_SPEED [m/s] (default: the preset's speed; noisy-truth: SITL's)")
-    parser.add_argument("--param", action="append", default=[], metavar="NAME=VALUE",
-                        help="an autopilot parameter set at start (e.g. VISO_POS_M_NSE=1.0); repeatable")
-    parser.add_argument("--gps-off-delay", type=float, default=0.0,
-                        help="switch the GPS off this long after the middle waypoint [s]")
+    parser.add_argument(
+        "--columns",
+        type=int,
+        choices=(512, 1024, 2048),
+        default=512,
+        help="coastal-kiss: LiDAR columns per 10 Hz sweep",
+    )
+    parser.add_argument(
+        "--no-kiss-deskew",
+        dest="kiss_deskew",
+        action="store_false",
+        help="coastal-kiss: the odometry's deskew off (the product default; fast turns smear the sweep)",
+    )
+    parser.add_argument(
+        "--no-imu",
+        dest="imu",
+        action="store_false",
+        help="coastal-kiss: no IMU samples (from SIM_STATE) to the daemon: KISS-ICP predicts at "
+        "constant velocity, the output is propagated at constant velocity",
+    )
+    parser.add_argument(
+        "--speed",
+        type=float,
+        default=None,
+        help="WP_SPEED / CRUISE_SPEED [m/s] (default: the preset's speed; noisy-truth: SITL's)",
+    )
+    parser.add_argument(
+        "--param",
+        action="append",
+        default=[],
+        metavar="NAME=VALUE",
+        help="an autopilot parameter set at start (e.g. VISO_POS_M_NSE=1.0); repeatable",
+    )
+    parser.add_argument(
+        "--gps-off-delay", type=float, default=0.0, help="switch the GPS off this long after the middle waypoint [s]"
+    )
+    parser.add_argument(
+        "--gps-cycle",
+        type=lambda text: tuple(float(v) for v in text.split(",")),
+        default=None,
+        metavar="RECOVER_S,ON_S",
+        help="after the GPS goes off: back on RECOVER_S later, off again ON_S after that",
+    )
+    parser.add_argument(
+        "--gps-off-after", type=int, default=None, help="the waypoint the GPS goes off after (default: the middle)"
+    )
+    parser.add_argument("--legs", type=int, default=5, help="coastal-kiss: waypoints, one every 40 m of route")
+    parser.add_argument(
+        "--out-and-back",
+        action="store_true",
+        help="coastal-kiss: half the legs along the route, the rest back (turns both ways, shore on both sides)",
+    )
     parser.add_argument("--timeout", type=float, default=400.0, help="mission time limit [s]")
     parser.add_argument("--sigma", type=float, default=0.5, help="noisy-truth: stand-in estimator error [m]")
     parser.add_argument("--out", type=Path, required=True)
     args = parser.parse_args()
     logging.basicConfig(level=logging.INFO, format="%(asctime)s %(name)s: %(message)s")
     defaults = [d for d in args.defaults.split(",") if d]
-    result = asyncio.run(run_loop(args.ardurover, defaults, args.timeout, args.sigma, args.estimator, args.preset,
-                                  args.render_every, args.speed, args.columns, args.kiss_deskew,
-                                  {k: float(v) for k, v in (p.split("=", 1) for p in args.param)}, args.gps_off_delay,
-                                  args.imu))
+    result = asyncio.run(
+        run_loop(
+            args.ardurover,
+            defaults,
+            args.timeout,
+            args.sigma,
+            args.estimator,
+            args.preset,
+            args.render_every,
+            args.speed,
+            args.columns,
+            args.kiss_deskew,
+            {k: float(v) for k, v in (p.split("=", 1) for p in args.param)},
+            GpsSchedule(args.gps_off_delay, args.gps_cycle, args.gps_off_after),
+            args.imu,
+            args.legs,
+            args.out_and_back,
+        )
+    )
     args.out.write_text(json.dumps(result, indent=2, default=str))
     return 0
 
