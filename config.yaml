@@ -79,10 +79,11 @@ mavlink:
   endpoint: udpout:127.0.0.1:14550   # serial:/dev/ttyAMA0:921600 | udpout:HOST:PORT | tcp:HOST:PORT
   source_system: 1
   source_component: 197        # MAV_COMP_ID_VISUAL_INERTIAL_ODOMETRY
+  autopilot_system: null       # the autopilot's system id; null: the first autopilot HEARTBEAT's, then pinned
   message: odometry            # odometry (ODOMETRY) | vision_position (VISION_POSITION/SPEED_ESTIMATE)
   rate_hz: 20.0                # steady output rate, 10..30 Hz (EKF3 drops samples < 20 ms apart)
   reset_jump_m: 2.0            # a correction larger than this increments reset_counter
-  lost_action: stop            # estimator lost: stop sending | quality (keep sending with quality -1)
+  lost_action: stop            # estimator lost: stop sending | quality (quality -1 for max_propagation_s, then stop)
   max_propagation_s: 1.0       # output stops this long after the last estimate
   origin_wait_gps_s: 5.0       # with GPS, give the autopilot this long to set its own origin
   gps_recover_s: 3.0           # GPS must stay good this long before switching back to it

@@ -165,6 +165,9 @@ class MavlinkConfig(Section):
     endpoint: str = "udpout:127.0.0.1:14550"  # serial:/dev/ttyAMA0:921600, udpout:H:P, tcp:H:P
     source_system: int = Field(1, ge=1, le=255)
     source_component: int = Field(197, ge=1, le=255)  # MAV_COMP_ID_VISUAL_INERTIAL_ODOMETRY
+    # the autopilot's system id; null: the first autopilot HEARTBEAT's (component 1), then pinned.
+    # Messages from any other system or component are counted (rx_foreign) and ignored.
+    autopilot_system: int | None = Field(None, ge=1, le=255)
     message: Literal["odometry", "vision_position"] = "odometry"
     rate_hz: float = Field(20.0, ge=10.0, le=30.0)
     reset_jump_m: float = Field(2.0, gt=0)
@@ -174,7 +177,9 @@ class MavlinkConfig(Section):
     signing: Signing = Signing()
     initial_pose: InitialPose = InitialPose()
     # output behaviour:
-    lost_action: Literal["stop", "quality"] = "stop"  # estimator lost: stop sending, or send quality -1
+    # estimator lost: stop sending, or keep sending with quality -1 (failed) while the last pose can
+    # still be propagated (max_propagation_s), then stop
+    lost_action: Literal["stop", "quality"] = "stop"
     max_propagation_s: float = Field(1.0, gt=0, le=5.0)  # output stops this long after the last estimate
     origin_wait_gps_s: float = Field(5.0, ge=0)  # with GPS, give the autopilot this long to set its own origin
     gps_recover_s: float = Field(3.0, ge=0)  # GPS must stay good this long before switching back to it

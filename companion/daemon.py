@@ -40,6 +40,7 @@ from companion.output.propagate import PosePropagator
 from companion.types import AttitudeSample, ImuSample, LidarScan, feed_inertial
 
 log = logging.getLogger("companion.daemon")
+STATUS_RATE_WINDOW_S = 5.0  # the status line's output rate is over this many seconds
 
 
 # ----- systemd notification -------------------------------------------------------------------------
@@ -402,6 +403,7 @@ class Daemon:
         self.latency_s: collections.deque = collections.deque(maxlen=100_000)  # newest input -> write
         self.estimate_age_s: collections.deque = collections.deque(maxlen=100_000)  # estimate capture -> write
         self.intervals_s: collections.deque = collections.deque(maxlen=100_000)  # between pose writes
+        self._write_times_s: collections.deque = collections.deque(maxlen=200)  # the newest pose writes
         self.output_log: list | None = [] if record_output else None  # (t_s, T_map_vehicle, quality)
         self.workers: dict[str, EstimatorWorker] = {}
         self.active: str | None = None
@@ -679,6 +681,7 @@ class Daemon:
         if self._last_write_s is not None:
             self.intervals_s.append(write_s - self._last_write_s)
         self._last_write_s = write_s
+        self._write_times_s.append(write_s)
         if self.output_log is not None:
             self.output_log.append((pose.t_s, pose.T_map_vehicle, self.output.last_sent["quality"]))
 
@@ -720,11 +723,14 @@ class Daemon:
             "restarts": dict(self.restarts),
         }
 
+    def write_rate_hz(self, now_s: float, window_s: float = STATUS_RATE_WINDOW_S) -> float:
+        """Pose messages written per second over the last window_s (0 while nothing is sent)."""
+        return sum(1 for t in self._write_times_s if t > now_s - window_s) / window_s
+
     def _status_line(self) -> str:
         pose = self.propagator.sample(self.data_now())
         where = f"pos=({pose.position_map_m[0]:.1f},{pose.position_map_m[1]:.1f}) q={pose.quality}" if pose else "pos=-"
-        recent = [d for d in list(self.intervals_s)[-200:]]
-        rate = f"{1.0 / np.mean(recent):.1f}Hz" if recent else "-"
+        rate = f"{self.write_rate_hz(time.monotonic()):.1f}Hz"
         lat = _percentiles_ms(list(self.latency_s)[-2000:])
         parts = [
             f"[{self.output.state.value}]",

@@ -510,3 +510,72 @@ def test_position_is_sent_in_ardupilots_own_frame_far_from_the_origin():
     out.ekf_origin = GeodeticOrigin(HOME.lat_deg + 0.01, HOME.lon_deg, 2.0)  # a GPS set it elsewhere
     np.testing.assert_allclose(out.position_ned_m(p_enu)[:2], ardupilot_ned_m(lat, lon, 0.0, out.ekf_origin)[:2])
     assert out.position_ned_m(p_enu)[2] == pytest.approx(2.0)  # 2 m below that origin
+
+
+# ----- who is listened to: the pinned autopilot only; bad signatures said once ----------------------
+
+
+def _from(system: int, component: int, *msgs):
+    """Messages as they arrive from (system, component): packed by that sender, parsed back."""
+    return Bus.carry(msgs, mavlink.MAVLink(None, srcSystem=system, srcComponent=component), mavlink.MAVLink(None))
+
+
+def _heartbeat(autopilot=mavlink.MAV_AUTOPILOT_ARDUPILOTMEGA):
+    return mavlink.MAVLink_heartbeat_message(mavlink.MAV_TYPE_SURFACE_BOAT, autopilot, 0, 0, 3, 3)
+
+
+def _gps(lat_deg: float, lon_deg: float):
+    return mavlink.MAVLink_gps_raw_int_message(0, 3, int(lat_deg * 1e7), int(lon_deg * 1e7), 0, 100, 100, 0, 0, 10)
+
+
+def test_only_the_first_autopilot_is_listened_to_and_strangers_are_logged_once(caplog):
+    out = MavlinkOutput(MavlinkConfig(), HOME, lambda t: None)
+    for m in _from(255, 190, _heartbeat(mavlink.MAV_AUTOPILOT_INVALID)) + _from(77, 1, _gps(21.0, -157.0)):
+        out.handle(m, 0.0)  # a GCS heartbeat, and a stranger's GPS before any autopilot: neither is used
+    assert out.target_system is None and out.gps_lat_lon_deg is None
+    assert out.counters["rx_before_autopilot"] == 2
+    for m in _from(1, 1, _heartbeat(), _gps(21.6, -158.1)):
+        out.handle(m, 1.0)
+    assert out.target_system == 1 and out.gps_lat_lon_deg == pytest.approx((21.6, -158.1))
+    with caplog.at_level("WARNING", logger="companion.output.mavlink"):
+        for k in range(5):  # a third party's unsigned HEARTBEAT and GPS, again and again
+            for m in _from(77, 1, _heartbeat(), _gps(21.0, -157.0)) + _from(1, 42, _gps(20.0, -156.0)):
+                out.handle(m, 2.0 + k)
+    assert out.target_system == 1 and out.gps_lat_lon_deg == pytest.approx((21.6, -158.1))
+    assert out.counters["rx_foreign"] == 15 and out.counters["rx_HEARTBEAT"] == 1
+    warnings = [r.getMessage() for r in caplog.records if r.levelname == "WARNING"]
+    assert len(warnings) == 2 and "system 77 component 1" in warnings[0] and "system 1 component 42" in warnings[1]
+
+
+def test_a_configured_autopilot_system_is_the_only_one_pinned():
+    out = MavlinkOutput(MavlinkConfig(autopilot_system=5), HOME, lambda t: None)
+    for m in _from(1, 1, _heartbeat()):
+        out.handle(m, 0.0)
+    assert out.target_system is None
+    for m in _from(5, 1, _heartbeat()):
+        out.handle(m, 1.0)
+    assert out.target_system == 5
+
+
+def test_a_wrong_key_is_dropped_and_said_once_even_when_unsigned_is_allowed(tmp_path, caplog):
+    (tmp_path / "ours.key").write_text(bytes(range(1, 33)).hex())
+    rules = AutopilotRules(home=HOME, truth=None, ekf_init_s=0.3, gps_enabled=False)
+    with AutopilotEmulator(rules, signing_key=bytes(range(2, 34))) as emu:  # the autopilot has another key
+        config = MavlinkConfig(endpoint=emu.endpoint)
+        config.signing.key_file = tmp_path / "ours.key"
+        config.signing.require_signed = False
+        with caplog.at_level("WARNING", logger="companion.output.mavlink"):
+            out, link = run_loopback(emu, config, 2.0)
+    assert out.target_system is None and out.counters["rx_HEARTBEAT"] == 0  # nothing badly signed is used
+    assert link.counters["rx_bad_signature"] >= 5
+    warnings = [r.getMessage() for r in caplog.records if "bad signature" in r.getMessage()]
+    assert len(warnings) == 1 and "key_file" in warnings[0]
+
+
+def test_silence_from_the_autopilot_is_said_once(caplog):
+    out = MavlinkOutput(MavlinkConfig(endpoint="udpout:192.0.2.1:14550"), HOME, lambda t: None)
+    with caplog.at_level("WARNING", logger="companion.output.mavlink"):
+        for now in np.arange(100.0, 125.0, 0.05):
+            out.poll(now)
+    warnings = [r.getMessage() for r in caplog.records if r.levelname == "WARNING"]
+    assert len(warnings) == 1 and "no autopilot HEARTBEAT on udpout:192.0.2.1:14550 after 10 s" in warnings[0]

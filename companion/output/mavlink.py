@@ -47,6 +47,7 @@ from companion.frames import (
 from companion.output.propagate import PropagatedPose
 
 log = logging.getLogger(__name__)
+NO_AUTOPILOT_WARN_S = 10.0  # how long without an autopilot HEARTBEAT before saying so
 
 MAV_FRAME_LOCAL_FRD = 20
 MAV_FRAME_BODY_FRD = 12
@@ -161,7 +162,10 @@ class MavlinkOutput:
         self.state = LinkState.WAIT_AUTOPILOT
         self.limiter = RateLimiter(config.rate_hz)
         self.counters: collections.Counter = collections.Counter()
-        self.target_system: int | None = None
+        self.target_system: int | None = None  # the autopilot's system id, pinned at its first HEARTBEAT
+        self._foreign_sources: set[tuple[int, int]] = set()
+        self._first_poll_s: float | None = None
+        self._no_autopilot_warned = False
         self.ekf_ready = False
         self.ekf_flags = 0
         self.ekf_origin: GeodeticOrigin | None = None
@@ -188,12 +192,12 @@ class MavlinkOutput:
     # ----- inputs ---------------------------------------------------------------------------------
 
     def handle(self, msg, now_s: float) -> None:
-        """Take one message from the autopilot (the caller filters by system id)."""
+        """Take one message from the link: only the autopilot's (see _from_autopilot) are used."""
+        if not self._from_autopilot(msg):
+            return
         kind = msg.get_type()
         self.counters[f"rx_{kind}"] += 1
-        if kind == "HEARTBEAT" and msg.get_srcComponent() == mavlink.MAV_COMP_ID_AUTOPILOT1:
-            self.target_system = msg.get_srcSystem()
-        elif kind == "STATUSTEXT" and EKF3_READY_TEXT in str(msg.text):
+        if kind == "STATUSTEXT" and EKF3_READY_TEXT in str(msg.text):
             self._set_ekf_ready(now_s)
         elif kind == "EKF_STATUS_REPORT":
             self.ekf_flags = msg.flags
@@ -208,6 +212,50 @@ class MavlinkOutput:
             self.gps_heading_deg = msg.hdg * 0.01
         elif kind == "COMMAND_ACK" and msg.command in self._pending:
             self._on_ack(msg, now_s)
+
+    def _warn_if_no_autopilot(self, now_s: float) -> None:
+        """Say, once, when no autopilot HEARTBEAT has come NO_AUTOPILOT_WARN_S after the first poll."""
+        self._first_poll_s = now_s if self._first_poll_s is None else self._first_poll_s
+        waited_s = now_s - self._first_poll_s
+        if self.target_system is None and not self._no_autopilot_warned and waited_s >= NO_AUTOPILOT_WARN_S:
+            self._no_autopilot_warned = True
+            log.warning(
+                "no autopilot HEARTBEAT on %s after %.0f s (%d messages from other systems): "
+                "is the autopilot there, and is the endpoint's host/port/baud right? (still waiting)",
+                self.config.endpoint,
+                NO_AUTOPILOT_WARN_S,
+                self.counters["rx_before_autopilot"],
+            )
+
+    def _from_autopilot(self, msg) -> bool:
+        """The autopilot is the system of the first autopilot HEARTBEAT (component 1, a real autopilot
+        type), or mavlink.autopilot_system; it stays pinned. Everything else (a GCS, another vehicle,
+        a stranger on the link) is counted in rx_foreign and logged once per source."""
+        source = (msg.get_srcSystem(), msg.get_srcComponent())
+        if self.target_system is None:
+            wanted = self.config.autopilot_system
+            if not (
+                msg.get_type() == "HEARTBEAT"
+                and source[1] == mavlink.MAV_COMP_ID_AUTOPILOT1
+                and msg.autopilot != mavlink.MAV_AUTOPILOT_INVALID
+                and wanted in (None, source[0])
+            ):
+                self.counters["rx_before_autopilot"] += 1
+                return False
+            self.target_system = source[0]
+            log.info("autopilot: MAVLink system %d (pinned; other systems are ignored)", source[0])
+        if source == (self.target_system, mavlink.MAV_COMP_ID_AUTOPILOT1):
+            return True
+        self.counters["rx_foreign"] += 1
+        if source not in self._foreign_sources:
+            self._foreign_sources.add(source)
+            log.warning(
+                "ignoring MAVLink from system %d component %d (%s): the autopilot is system %d component 1",
+                *source,
+                msg.get_type(),
+                self.target_system,
+            )
+        return False
 
     def set_estimator_healthy(self, healthy: bool) -> None:
         self.estimator_healthy = healthy
@@ -249,6 +297,7 @@ class MavlinkOutput:
     def poll(self, now_s: float) -> list:
         """Everything to send at now_s (monotonic seconds): heartbeat, handshake, commands, pose."""
         out, self._outbox = self._outbox, []
+        self._warn_if_no_autopilot(now_s)
         if now_s >= self._next_heartbeat_s:
             out.append(
                 mavlink.MAVLink_heartbeat_message(
@@ -510,6 +559,12 @@ def connection_url(endpoint: str) -> tuple[str, dict]:
     return endpoint, {}
 
 
+def carries_signature(msg) -> bool:
+    """A MAVLink 2 frame with its signature block (incompat flag 0x01)."""
+    buf = msg.get_msgbuf()
+    return len(buf) > 2 and buf[0] == 0xFD and bool(buf[2] & 0x01)
+
+
 class MavlinkLink:
     """A pymavlink MAVLink 2 connection: non-blocking receive, signed send."""
 
@@ -541,7 +596,7 @@ class MavlinkLink:
             self.counters["tx"] += 1
         except OSError as exc:  # a UDP peer not there yet, a serial hiccup: count and go on
             self.counters["tx_error"] += 1
-            log.debug("send failed: %s", exc)
+            self._warn_once("tx_error", f"MAVLink send failed: {exc} (retrying; counted in tx_error)")
 
     def receive(self) -> list:
         """All messages waiting now; bad data (CRC, signature) is counted and dropped."""
@@ -549,17 +604,39 @@ class MavlinkLink:
         while True:
             try:
                 msg = self.conn.recv_match(blocking=False)
-            except (OSError, mavlink.MAVError) as exc:
+            except (OSError, mavlink.MAVError) as exc:  # e.g. ECONNREFUSED: nothing listens at a udpout port
                 self.counters["rx_error"] += 1
-                log.debug("receive failed: %s", exc)
+                self._warn_once("rx_error", f"MAVLink receive failed: {exc} (retrying; counted in rx_error)")
                 break
             if msg is None:
                 break
             if msg.get_type() == "BAD_DATA":
-                self.counters["rx_bad_signature" if "signature" in str(getattr(msg, "reason", "")) else "rx_bad"] += 1
+                if "signature" in str(getattr(msg, "reason", "")):
+                    self._bad_signature("unsigned or badly signed")
+                else:
+                    self.counters["rx_bad"] += 1
+                continue
+            if self.signed and carries_signature(msg) and not msg.get_signed():
+                # pymavlink lets a badly signed message through when unsigned ones are allowed
+                self._bad_signature(f"system {msg.get_srcSystem()}, badly signed")
                 continue
             out.append(msg)
         return out
+
+    def _warn_once(self, counter: str, text: str) -> None:
+        if self.counters[counter] == 1:
+            log.warning(text)
+        else:
+            log.debug(text)
+
+    def _bad_signature(self, what: str) -> None:
+        self.counters["rx_bad_signature"] += 1
+        if self.counters["rx_bad_signature"] == 1:
+            log.warning(
+                "MAVLink: dropped a message with a bad signature (%s; counted in rx_bad_signature): "
+                "is mavlink.signing.key_file the autopilot's key?",
+                what,
+            )
 
     def close(self) -> None:
         self.conn.close()
