@@ -24,7 +24,9 @@ from pathlib import Path
 import numpy as np
 
 from companion.config import Config
-from companion.daemon import Daemon, Inputs, SdNotify
+from companion.daemon import Daemon
+from companion.health import SdNotify
+from companion.inputs import Inputs
 from companion.frames import GeodeticOrigin
 from companion.sitl.emulator import AutopilotEmulator, AutopilotRules
 from companion.sitl.synthetic import T_VEHICLE_IMU, Arc, TruthEstimator

@@ -197,6 +197,10 @@ class DaemonConfig(Section):
     status_interval_s: float = Field(5.0, gt=0)
     estimator_timeout_s: float = Field(2.0, gt=0)  # no estimate this long: the estimator is unhealthy
     max_restarts: int = Field(5, ge=0)  # a task that crashes more often than this is given up
+    # systemd's watchdog is fed only while a trusted position has gone out within this long (since
+    # READY=1 at first); then systemd restarts a daemon that cannot navigate. null: never starve it
+    watchdog_no_position_s: float | None = Field(120.0, gt=0)
+    reinit_max_age_s: float = Field(10.0, ge=0)  # a restarted estimator may start from a pose this old
     estimator_process: bool = True  # run the estimator in its own process (else a thread)
     recordings_dir: Path = Path("/var/lib/coastal-companion/recordings")
 

@@ -1,14 +1,17 @@
 """`companion run`: the asyncio navigation daemon.
 
 One event loop moves data between the sensors and the autopilot:
-- a source task: live drivers, a recording replayed at real time (--replay DIR), or the simulator
-  generating the mission on the fly (--sim PRESET);
-- the estimator in a worker thread (a slow scan never blocks MAVLink I/O; a scan arriving while it is
-  busy is dropped and counted), with a primary and a fallback estimator from config.estimator;
+- the source task (companion/inputs.py): live drivers, each retried while it fails, a recording
+  replayed at real time (--replay DIR), or a simulated mission (--sim PRESET);
+- the estimator in its own process or a thread (companion/workers.py): a slow scan never blocks
+  MAVLink I/O, a scan arriving while it is busy is dropped and counted, a dead estimator process is
+  restarted with backoff and re-initialised; a primary and a fallback from config.estimator;
 - the MAVLink task: PosePropagator -> MavlinkOutput -> MavlinkLink at the configured steady rate;
 - a status line every daemon.status_interval_s, and the supervision loop: crashed tasks are logged
-  and restarted (up to daemon.max_restarts, then the daemon degrades), sd_notify READY=1 once
-  sensors and link are up, WATCHDOG=1 only while healthy, SIGTERM/SIGINT shut down within 2 s.
+  and restarted (up to daemon.max_restarts, then the daemon degrades); sd_notify (companion/health.py)
+  READY=1 once the primary estimator's sensor and the autopilot are up, WATCHDOG=1 only while the
+  loop runs and a trusted position has gone out within daemon.watchdog_no_position_s (so systemd
+  restarts a daemon that cannot navigate); SIGTERM/SIGINT shut down within 2 s.
 
 Clocks: every measurement's t_s is the data clock; companion monotonic = t_s + clock_offset_s
 (0 for live sensors; for replay and simulation the offset is fixed by the first measurement).
@@ -21,343 +24,27 @@ import collections
 import contextlib
 import logging
 import os
-import queue
 import signal
-import socket
 import sys
-import threading
 import time
-from dataclasses import dataclass, field
+from collections.abc import AsyncIterator, Callable
 from pathlib import Path
-from collections.abc import AsyncIterator, Callable, Iterable
 
 import numpy as np
 
 from companion.config import Config, ConfigError, load_config
 from companion.frames import GeodeticOrigin
+from companion.health import SdNotify
+from companion.inputs import Inputs, get_inputs
 from companion.output.mavlink import MavlinkLink, MavlinkOutput, exchange
 from companion.output.propagate import PosePropagator
-from companion.types import AttitudeSample, ImuSample, LidarScan, feed_inertial
+from companion.types import AttitudeSample, ImuSample, LidarScan
+from companion.workers import EstimatorDied, EstimatorWorker, ProcessEstimatorWorker, get_estimator
 
 log = logging.getLogger("companion.daemon")
 STATUS_RATE_WINDOW_S = 5.0  # the status line's output rate is over this many seconds
-
-
-# ----- systemd notification -------------------------------------------------------------------------
-
-
-class SdNotify:
-    """sd_notify(3) without libsystemd: one datagram to $NOTIFY_SOCKET (no-op when unset)."""
-
-    def __init__(self, address: str | None = None):
-        address = os.environ.get("NOTIFY_SOCKET") if address is None else address
-        self.address = ("\0" + address[1:]) if address and address.startswith("@") else address
-        watchdog_usec = os.environ.get("WATCHDOG_USEC")
-        self.watchdog_interval_s = int(watchdog_usec) * 1e-6 / 2 if watchdog_usec else 1.0
-
-    def notify(self, **fields) -> bool:
-        if not self.address:
-            return False
-        text = "\n".join(f"{k.upper()}={v}" for k, v in fields.items())
-        try:
-            with socket.socket(socket.AF_UNIX, socket.SOCK_DGRAM) as sock:
-                sock.sendto(text.encode(), socket.MSG_DONTWAIT, self.address)  # never block the loop
-            return True
-        except OSError as exc:
-            log.debug("sd_notify failed: %s", exc)
-            return False
-
-
-# ----- inputs -------------------------------------------------------------------------------------
-
-
-@dataclass
-class Inputs:
-    """Where the measurements come from and what the estimators need to know about the vehicle."""
-
-    measurements: Callable[[], AsyncIterator]  # called again when the source task is restarted
-    paced: bool  # True: t_s is a recording/simulation clock, replay at real time
-    finite: bool  # True: the daemon stops when the data ends
-    coastline_map: object | None = None
-    T_vehicle_lidar: np.ndarray = field(default_factory=lambda: np.eye(4))
-    T_vehicle_imu: np.ndarray | None = None
-    truth: Callable[[float], np.ndarray | None] | None = None  # data time -> T_map_vehicle (sim/replay)
-    origin: GeodeticOrigin | None = None  # map origin when the data brings its own
-
-
-async def iterate_in_thread(iterable: Iterable, maxsize: int = 64) -> AsyncIterator:
-    """Run a blocking iterator (file decoding, simulation) in a thread, yield its items here.
-
-    Closing this generator (cancellation, shutdown) stops the thread, which closes the iterator
-    (and with it the recording's files) after the item it is decoding, waited for up to 0.5 s.
-    """
-    loop = asyncio.get_running_loop()
-    items: asyncio.Queue = asyncio.Queue()
-    room = threading.Semaphore(maxsize)  # backpressure without the producer waiting on the loop
-    stop = threading.Event()
-    end = object()
-
-    def produce():
-        iterator = iter(iterable)
-        result = end
-        try:
-            for item in iterator:
-                while not room.acquire(timeout=0.1):
-                    if stop.is_set():
-                        return
-                if stop.is_set():
-                    return
-                loop.call_soon_threadsafe(items.put_nowait, item)
-        except Exception as exc:  # handed to the consumer, which raises it in its task
-            result = exc
-        finally:
-            with contextlib.suppress(Exception):
-                getattr(iterator, "close", lambda: None)()  # closes the recording's files
-        with contextlib.suppress(RuntimeError):
-            loop.call_soon_threadsafe(items.put_nowait, result)
-
-    thread = threading.Thread(target=produce, name="source-reader", daemon=True)
-    thread.start()
-    try:
-        while (item := await items.get()) is not end:
-            if isinstance(item, Exception):
-                raise item
-            room.release()
-            yield item
-    finally:
-        stop.set()
-        thread.join(timeout=0.5)
-
-
-def replay_inputs(path: Path, config: Config) -> Inputs:
-    """A recording directory (contract E) replayed at real time."""
-    from companion.recording_map import recording_coastline_map
-    from drivers.recording import open_recording
-
-    rec = open_recording(path)
-    truth = _truth_lookup(*rec.truth()) if (Path(path) / "truth.tum").exists() else None
-    streams, o = rec.meta.streams, rec.meta.origin
-    return Inputs(
-        measurements=lambda: iterate_in_thread(rec.measurements()),
-        paced=True,
-        finite=True,
-        coastline_map=recording_coastline_map(rec),
-        T_vehicle_lidar=np.array(streams.lidar.T_vehicle_sensor) if streams.lidar else np.eye(4),
-        T_vehicle_imu=np.array(streams.imu.T_vehicle_sensor) if streams.imu else None,
-        truth=truth,
-        origin=GeodeticOrigin(float(o.lat_deg), float(o.lon_deg), float(o.alt_m)),
-    )
-
-
-def sim_inputs(preset: str, config: Config, out_dir: Path | None = None, **overrides) -> Inputs:
-    """A simulated preset mission (companion.sim; `overrides` of its SimConfig, e.g. duration_s),
-    rendered into out_dir (a temporary directory when None) ahead of the run, then replayed at real
-    time like a recording."""
-    from companion.sim.config import load_sim_config
-    from companion.sim.recording import write_recording
-
-    sim_config = load_sim_config(preset, **overrides)
-    if out_dir is None:
-        import tempfile
-
-        out_dir = Path(tempfile.mkdtemp(prefix=f"companion-sim-{preset}-"))
-    log.info("simulating %s (%.0f s) into %s", preset, sim_config.duration_s, out_dir)
-    write_recording(sim_config, out_dir)
-    return replay_inputs(out_dir, config)
-
-
-def live_inputs(config: Config) -> Inputs:
-    """Live sensors: the SBG IMU (drivers.sbg) and the Ouster over UDP (drivers.ouster)."""
-    from companion.coastline_map import get_coastline_map
-
-    sources = []
-    if config.sensors.imu.enabled:
-        from drivers.sbg import get_sbg_source
-
-        sources.append(lambda: get_sbg_source(config.sensors.imu))
-    if config.sensors.lidar.enabled:
-        from drivers.ouster import OusterUdpSource
-
-        sources.append(lambda: OusterUdpSource(config.sensors.lidar))
-    return Inputs(
-        measurements=lambda: merge_async([make() for make in sources]),
-        paced=False,
-        finite=False,
-        coastline_map=get_coastline_map(config),
-        T_vehicle_lidar=config.sensors.lidar.T_vehicle_sensor.matrix(),
-        T_vehicle_imu=config.sensors.imu.T_vehicle_sensor.matrix(),
-    )
-
-
-async def merge_async(sources: list) -> AsyncIterator:
-    """Interleave several async iterables as their items arrive."""
-    out: asyncio.Queue = asyncio.Queue(256)
-
-    async def pump(src):
-        async for item in src:
-            await out.put(item)
-
-    tasks = [asyncio.create_task(pump(s)) for s in sources]
-    try:
-        while tasks:
-            getter = asyncio.create_task(out.get())
-            done, _ = await asyncio.wait([getter, *tasks], return_when=asyncio.FIRST_COMPLETED)
-            for t in done - {getter}:
-                tasks.remove(t)
-                t.result()  # a crashed driver crashes the source task, which is restarted
-            if getter in done:
-                yield getter.result()
-            else:
-                getter.cancel()
-    finally:
-        for t in tasks:
-            t.cancel()
-
-
-def _truth_lookup(t_s: np.ndarray, T: np.ndarray) -> Callable[[float], np.ndarray | None]:
-    """Nearest-earlier truth pose, linearly interpolated in position."""
-
-    def at(t: float):
-        i = int(np.searchsorted(t_s, t))
-        if i <= 0 or i >= len(t_s):
-            return None
-        a = (t - t_s[i - 1]) / (t_s[i] - t_s[i - 1])
-        out = np.array(T[i - 1], dtype=float, copy=True)
-        out[:3, 3] = (1 - a) * T[i - 1][:3, 3] + a * T[i][:3, 3]
-        return out
-
-    return at
-
-
-# ----- estimators ---------------------------------------------------------------------------------
-
-
-def get_estimator(name: str, config: Config, inputs: Inputs):
-    """The estimator called `name` (config.estimator.primary/fallback) for these inputs."""
-    if name == "coastal-kiss":
-        from companion.lidar.coastal_kiss import get_estimator as get_coastal_kiss
-
-        return get_coastal_kiss(
-            config.estimator.coastal_kiss, inputs.coastline_map, inputs.T_vehicle_lidar, inputs.T_vehicle_imu
-        )
-    if name == "visual":
-        from companion.vision import get_estimator as get_visual
-
-        return get_visual(config, inputs.coastline_map)
-    raise ValueError(f"unknown estimator {name!r}")
-
-
-def run_job(estimator, job: str, args: tuple):
-    """One estimator call: ("initialize", (t_s, T)) or ("scan", (imu_samples, scan)) -> estimates."""
-    if job == "initialize":
-        return estimator.initialize(*args)
-    imu, scan = args
-    feed_inertial(estimator, imu)
-    return estimator.add_scan(scan)
-
-
-class EstimatorWorker:
-    """One daemon thread that owns an estimator object; calls are serialised and never block the loop
-    (as long as the estimator releases the GIL; ProcessEstimatorWorker when it may not)."""
-
-    def __init__(self, name: str, estimator):
-        self.name, self.estimator = name, estimator
-        self.busy = False
-        self.initialized = False
-        self.compute_s: collections.deque = collections.deque(maxlen=2000)
-        self._jobs: queue.SimpleQueue = queue.SimpleQueue()
-        self._thread = threading.Thread(target=self._work, name=f"estimator-{name}", daemon=True)
-        self._thread.start()
-
-    def submit(self, job: str, *args) -> asyncio.Future:
-        loop = asyncio.get_running_loop()
-        future = loop.create_future()
-        self.busy = True
-        self._jobs.put((loop, future, job, args))
-        return future
-
-    def stop(self) -> None:
-        self._jobs.put(None)
-
-    def _work(self) -> None:
-        while (item := self._jobs.get()) is not None:
-            loop, future, job, args = item
-            t0 = time.perf_counter()
-            try:
-                result, error = self._call(job, args), None
-            except Exception as exc:
-                result, error = None, exc
-            self.compute_s.append(time.perf_counter() - t0)
-            with contextlib.suppress(RuntimeError):  # the loop closed while this job ran (shutdown)
-                loop.call_soon_threadsafe(self._done, future, result, error)
-
-    def _call(self, job: str, args: tuple):
-        return run_job(self.estimator, job, args)
-
-    def _done(self, future: asyncio.Future, result, error) -> None:
-        self.busy = False
-        if future.cancelled():
-            return
-        if error is not None:
-            future.set_exception(error)
-        else:
-            future.set_result(result)
-
-
-def _estimator_process(conn, name: str, config: Config, coastline_map, T_vehicle_lidar) -> None:
-    """Child process: build the estimator, then answer (job, args) requests until None."""
-    signal.signal(signal.SIGINT, signal.SIG_IGN)  # the parent decides when to stop
-    inputs = Inputs(
-        measurements=lambda: None,
-        paced=False,
-        finite=False,
-        coastline_map=coastline_map,
-        T_vehicle_lidar=T_vehicle_lidar,
-    )
-    estimator = get_estimator(name, config, inputs)
-    conn.send(("ready", None))
-    while (request := conn.recv()) is not None:
-        try:
-            conn.send(("ok", run_job(estimator, *request)))
-        except Exception as exc:
-            conn.send(("error", exc))
-
-
-class ProcessEstimatorWorker(EstimatorWorker):
-    """The estimator in its own process: the GIL it holds in C++ (gtsam, kiss-icp) or Python never
-    delays the event loop. Scans go over a pipe (about 2 MB and 1 ms each for an OS1-128)."""
-
-    def __init__(self, name: str, config: Config, inputs: Inputs):
-        import multiprocessing
-
-        ctx = multiprocessing.get_context("spawn")
-        self._conn, child = ctx.Pipe()
-        self._process = ctx.Process(
-            target=_estimator_process,
-            name=f"estimator-{name}",
-            daemon=True,
-            args=(child, name, config, inputs.coastline_map, inputs.T_vehicle_lidar),
-        )
-        self._process.start()
-        status, error = self._conn.recv()  # its start-up (imports, map) happens before the daemon runs
-        if status != "ready":
-            raise RuntimeError(f"estimator process {name} failed: {error!r}")
-        super().__init__(name, None)
-
-    def _call(self, job: str, args: tuple):
-        self._conn.send((job, args))
-        status, result = self._conn.recv()
-        if status == "error":
-            raise result
-        return result
-
-    def stop(self) -> None:
-        super().stop()
-        with contextlib.suppress(OSError):
-            self._conn.send(None)
-        self._process.join(timeout=0.3)
-        if self._process.is_alive():
-            self._process.kill()
+SENSOR_OF = {"coastal-kiss": "LidarScan"}  # the measurement an estimator cannot work without
+WORKER_RESTART_S = (1.0, 30.0)  # a dead estimator process is made again after 1 s, doubling to 30 s
 
 
 # ----- the daemon ---------------------------------------------------------------------------------
@@ -420,6 +107,12 @@ class Daemon:
         self._last_link_tick_s = -np.inf
         self._unhealthy_since_s: float | None = None
         self._last_write_s: float | None = None
+        self._last_trusted_write_s: float | None = None
+        self._last_kind_mono_s: dict[str, float] = {}
+        self._ready_s: float | None = None
+        self._watchdog_fed = True
+        self._restarting: set[str] = set()  # estimators whose dead process is being made again
+        self._restart_tasks: set[asyncio.Future] = set()
 
     # ----- clock ----------------------------------------------------------------------------------
 
@@ -444,8 +137,11 @@ class Daemon:
         self.link = MavlinkLink(self.config.mavlink)
         self.output.map_frame.geodetic_to_enu(self.map_origin.lat_deg, self.map_origin.lon_deg)  # PROJ set-up: ~0.4 s
         fallback = self.config.estimator.fallback
-        for name in {self.config.estimator.primary, fallback} - {"none"}:  # start-up may take seconds: now
-            self._add_worker(name)
+        for name in sorted({self.config.estimator.primary, fallback} - {"none"}):  # seconds each: before the tasks
+            await self._add_worker(name)
+            if self._stop.is_set():  # SIGTERM during start-up
+                self._close_workers()
+                return 0
         self._start_estimator(self.config.estimator.primary)
         tasks = {
             "source": asyncio.create_task(self._supervise("source", self._source_task)),
@@ -467,19 +163,20 @@ class Daemon:
             self._update_health()
             if not self.ready_sent and self._sensors_up() and self.output.target_system is not None:
                 self.ready_sent = self.notifier.notify(ready=1, status="sensors and link up") or True
+                self._ready_s = time.monotonic()
                 log.info("ready: sensors and autopilot link up")
-            if self.ready_sent and self.healthy():
+            if self.ready_sent and self._feed_watchdog():
                 self.notifier.notify(watchdog=1)
             with contextlib.suppress(asyncio.TimeoutError):
                 await asyncio.wait_for(self._stop.wait(), interval)
 
     async def _shutdown(self, tasks: dict) -> None:
         self.notifier.notify(stopping=1)
-        for task in tasks.values():
+        everything = [*tasks.values(), *self._restart_tasks]
+        for task in everything:
             task.cancel()
-        await asyncio.wait(tasks.values(), timeout=1.0)
-        for worker in self.workers.values():
-            worker.stop()
+        await asyncio.wait(everything, timeout=1.0)
+        self._close_workers()
         if self.link is not None:
             self.link.close()
         log.info("stopped: %s", self._status_line())
@@ -503,12 +200,39 @@ class Daemon:
     # ----- health ---------------------------------------------------------------------------------
 
     def _sensors_up(self) -> bool:
-        return time.monotonic() - self._last_data_mono_s < 2.0
+        """The primary estimator's own sensor (any data for one without) delivered in the last 2 s."""
+        kind = SENSOR_OF.get(self.config.estimator.primary)
+        last = self._last_data_mono_s if kind is None else self._last_kind_mono_s.get(kind, -np.inf)
+        return time.monotonic() - last < 2.0
 
     def healthy(self) -> bool:
         """The daemon is doing its job: data arriving, MAVLink loop running, no task given up."""
         link_alive = time.monotonic() - self._last_link_tick_s < 1.0
-        return self._sensors_up() and link_alive and not self.given_up
+        return time.monotonic() - self._last_data_mono_s < 2.0 and link_alive and not self.given_up
+
+    def navigating(self, now_s: float) -> bool:
+        """A trusted position went out within daemon.watchdog_no_position_s (counted from READY=1
+        until the first one)."""
+        limit_s = self.config.daemon.watchdog_no_position_s
+        since_s = max(self._last_trusted_write_s or -np.inf, self._ready_s or -np.inf)
+        return limit_s is None or now_s - since_s < limit_s
+
+    def _feed_watchdog(self) -> bool:
+        """WATCHDOG=1 while healthy and navigating; says so, once, when it stops and when it resumes."""
+        feed = self.healthy() and self.navigating(time.monotonic())
+        if feed != self._watchdog_fed:
+            self._watchdog_fed = feed
+            if feed:
+                log.warning("healthy and navigating again: feeding the systemd watchdog")
+            else:
+                self.counters["watchdog_starved"] += 1
+                log.error(
+                    "%s: no longer feeding the systemd watchdog (systemd restarts the daemon)",
+                    f"no trusted position sent for {self.config.daemon.watchdog_no_position_s:.0f} s"
+                    if self.healthy()
+                    else "unhealthy (no data, MAVLink loop stalled or a task given up)",
+                )
+        return feed
 
     def estimator_healthy(self) -> bool:
         last = self._last_good_estimate_s
@@ -561,12 +285,25 @@ class Daemon:
             return ProcessEstimatorWorker(name, self.config, self.inputs)
         return EstimatorWorker(name, get_estimator(name, self.config, self.inputs))
 
-    def _add_worker(self, name: str) -> None:
+    async def _add_worker(self, name: str) -> None:
+        """Make the worker in a thread, so SIGTERM is heard while an estimator process starts up."""
+        stop = self._stop or asyncio.Event()
+        making = asyncio.get_running_loop().run_in_executor(None, self._make_worker, name)
+        stopping = asyncio.ensure_future(stop.wait())
+        await asyncio.wait([making, stopping], return_when=asyncio.FIRST_COMPLETED)
+        stopping.cancel()
+        if not making.done():
+            making.add_done_callback(_stop_unwanted_worker)
+            return
         try:
-            self.workers[name] = self._make_worker(name)
+            self.workers[name] = making.result()
         except Exception as exc:
             log.error("estimator %s unavailable: %r", name, exc)
             self.counters[f"estimator_unavailable_{name}"] += 1
+
+    def _close_workers(self) -> None:
+        for worker in self.workers.values():
+            worker.stop()
 
     def _start_estimator(self, name: str) -> None:
         if name not in self.workers:
@@ -595,6 +332,7 @@ class Daemon:
     def _dispatch(self, m) -> None:
         self._last_data_mono_s = time.monotonic()
         kind = type(m).__name__
+        self._last_kind_mono_s[kind] = self._last_data_mono_s
         self.counters[kind] += 1
         if isinstance(m, ImuSample):
             self.propagator.add_imu(m)
@@ -612,8 +350,9 @@ class Daemon:
             return
         self._feed(worker, scan)
         primary = self.workers.get(self.config.estimator.primary)
-        if primary is not None and primary is not worker and primary.initialized:
-            self._feed(primary, scan)  # it keeps running behind the fallback, to be taken back when it recovers
+        if primary is not None and primary is not worker:
+            self._feed(primary, scan)  # it keeps running behind the fallback (or starts again after a
+            # restart), to be taken back when it recovers
 
     def _feed(self, worker: EstimatorWorker, scan: LidarScan) -> None:
         if worker.busy:
@@ -624,7 +363,7 @@ class Daemon:
             if T0 is None:
                 self.counters["scan_waiting_initial_pose"] += 1
                 return
-            worker.submit("initialize", scan.t_s, T0).add_done_callback(self._log_failure)
+            worker.submit("initialize", scan.t_s, T0).add_done_callback(lambda f, w=worker: self._log_failure(f, w))
             worker.initialized = True
             self._imu_pending[worker.name].clear()
             return
@@ -633,19 +372,68 @@ class Daemon:
         future.add_done_callback(lambda f, w=worker: self._on_estimates(w, f))
 
     def _initial_pose(self, t_s: float) -> np.ndarray | None:
-        """At (re)initialisation: the last trusted output pose, else the autopilot's GPS or config."""
+        """At (re)initialisation: the last trusted output pose, else the autopilot's GPS or config,
+        else (a restarted estimator without GPS) the last trusted estimate moved on at its velocity,
+        if it is at most daemon.reinit_max_age_s old."""
         pose = self.propagator.sample(t_s)
         if pose is not None and pose.quality > 0:
             return pose.T_map_vehicle
-        return self.output.initial_T_map_vehicle()
+        T = self.output.initial_T_map_vehicle()
+        anchor = self.propagator.anchor
+        if T is not None or anchor is None or anchor.quality <= 0:
+            return T
+        age_s = t_s - anchor.t_s
+        if not 0.0 <= age_s <= self.config.daemon.reinit_max_age_s:
+            return None
+        T = np.array(anchor.T_map_vehicle, dtype=float, copy=True)
+        T[:3, 3] += np.asarray(anchor.velocity_map_mps, dtype=float) * age_s
+        self.counters["reinit_from_last_estimate"] += 1
+        log.warning("re-initialising from the last trusted estimate, %.1f s old, moved on at its velocity", age_s)
+        return T
 
-    def _log_failure(self, future: asyncio.Future) -> None:
-        if not future.cancelled() and future.exception() is not None:
-            log.error("estimator call failed: %r", future.exception())
-            self.counters["estimator_errors"] += 1
+    def _log_failure(self, future: asyncio.Future, worker: EstimatorWorker) -> None:
+        if future.cancelled() or future.exception() is None:
+            return
+        if isinstance(future.exception(), EstimatorDied):
+            self._on_worker_died(worker, future.exception())
+            return
+        log.error("estimator call failed: %r", future.exception())
+        self.counters["estimator_errors"] += 1
+
+    def _on_worker_died(self, worker: EstimatorWorker, why: Exception) -> None:
+        """Drop the dead worker (its scans are counted as scan_no_estimator meanwhile) and make it
+        again with backoff; it is re-initialised like a new one (see _initial_pose)."""
+        if self.workers.get(worker.name) is not worker:
+            return  # already handled
+        del self.workers[worker.name]
+        self._good_since_s[worker.name] = None
+        self.restarts[f"estimator-{worker.name}"] += 1
+        n = self.restarts[f"estimator-{worker.name}"]
+        delay_s = min(WORKER_RESTART_S[0] * 2 ** (n - 1), WORKER_RESTART_S[1])
+        log.error("%s; restarting it in %.0f s (restart %d)", why, delay_s, n)
+        self._restarting.add(worker.name)
+        self._restart_tasks.add(asyncio.ensure_future(self._restart_worker(worker.name, delay_s)))
+
+    async def _restart_worker(self, name: str, delay_s: float) -> None:
+        loop = asyncio.get_running_loop()
+        while not self._stop.is_set():
+            await asyncio.sleep(delay_s)
+            try:  # seconds of start-up (imports, map): off the event loop
+                worker = await loop.run_in_executor(None, self._make_worker, name)
+            except Exception as exc:
+                delay_s = min(2 * delay_s, WORKER_RESTART_S[1])
+                log.error("estimator %s could not be restarted (%r); trying again in %.0f s", name, exc, delay_s)
+                continue
+            self.workers[name] = worker
+            self._restarting.discard(name)
+            log.warning("estimator %s restarted", name)
+            return
 
     def _on_estimates(self, worker: EstimatorWorker, future: asyncio.Future) -> None:
         if future.cancelled():
+            return
+        if isinstance(future.exception(), EstimatorDied):
+            self._on_worker_died(worker, future.exception())
             return
         if future.exception() is not None:
             self.counters["estimator_errors"] += 1
@@ -674,7 +462,10 @@ class Daemon:
             await asyncio.sleep(self.output.sleep_s(time.monotonic()))
 
     def _record_write(self, write_s: float) -> None:
-        pose = self.output.last_sent["pose"]
+        sent = self.output.last_sent
+        if sent is None:
+            return
+        pose, quality = sent["pose"], sent["quality"]
         offset = self.clock_offset_s or 0.0
         self.latency_s.append(write_s - (pose.newest_input_t_s + offset))
         self.estimate_age_s.append(write_s - (pose.anchor_t_s + offset))
@@ -682,8 +473,10 @@ class Daemon:
             self.intervals_s.append(write_s - self._last_write_s)
         self._last_write_s = write_s
         self._write_times_s.append(write_s)
+        if quality > 0:
+            self._last_trusted_write_s = write_s
         if self.output_log is not None:
-            self.output_log.append((pose.t_s, pose.T_map_vehicle, self.output.last_sent["quality"]))
+            self.output_log.append((pose.t_s, pose.T_map_vehicle, quality))
 
     async def _status_task(self) -> None:
         while True:
@@ -721,6 +514,7 @@ class Daemon:
             "link": dict(self.link.counters) if self.link else {},
             "resets": dict(self.propagator.resets),
             "restarts": dict(self.restarts),
+            "sources": dict(self.inputs.counters),
         }
 
     def write_rate_hz(self, now_s: float, window_s: float = STATUS_RATE_WINDOW_S) -> float:
@@ -750,6 +544,12 @@ class Daemon:
         return " ".join(parts)
 
 
+def _stop_unwanted_worker(making: asyncio.Future) -> None:
+    """A worker finished starting after the daemon was told to stop: stop it too."""
+    if not making.cancelled() and making.exception() is None:
+        making.result().stop()
+
+
 # ----- CLI ----------------------------------------------------------------------------------------
 
 
@@ -760,14 +560,6 @@ def add_arguments(parser) -> None:
     source.add_argument(
         "--sim", metavar="PRESET", help="simulate a preset mission (rendered first, then replayed at real time)"
     )
-
-
-def get_inputs(config: Config, replay: Path | None = None, sim: str | None = None) -> Inputs:
-    if replay is not None:
-        return replay_inputs(replay, config)
-    if sim is not None:
-        return sim_inputs(sim, config)
-    return live_inputs(config)
 
 
 def run(args) -> int:

@@ -23,7 +23,8 @@ from pathlib import Path
 import numpy as np
 
 from companion.config import Config
-from companion.daemon import Daemon, Inputs, sim_inputs
+from companion.daemon import Daemon
+from companion.inputs import Inputs, sim_inputs
 from companion.frames import GeodeticOrigin, LocalFrame
 from companion.sitl.emulator import AutopilotEmulator, AutopilotRules, Truth
 

@@ -19,7 +19,9 @@ import numpy as np
 import pytest
 
 from companion.config import Config
-from companion.daemon import Daemon, Inputs, SdNotify, iterate_in_thread
+from companion.daemon import Daemon
+from companion.health import SdNotify
+from companion.inputs import Inputs, iterate_in_thread
 from companion.frames import GeodeticOrigin, LocalFrame, ardupilot_ne_m
 from companion.sitl.emulator import AutopilotEmulator, AutopilotRules
 from companion.sitl.synthetic import T_VEHICLE_IMU, Arc, TruthEstimator
@@ -311,7 +313,7 @@ class _AttitudeCounting(TruthEstimator):
 
 def test_replays_a_simulated_recording_through_the_output(tmp_path):
     """drivers.recording -> daemon (the simulated IMU drives the propagation) -> ODOMETRY on the truth."""
-    from companion.daemon import replay_inputs
+    from companion.inputs import replay_inputs
     from companion.sim.config import load_sim_config
     from companion.sim.recording import write_recording
 

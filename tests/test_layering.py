@@ -12,7 +12,14 @@ from companion.recording_map import builtin_map, recording_coastline_map
 from drivers.recording import Recording, RecordingMeta
 
 ROOT = pathlib.Path(__file__).resolve().parents[1]
-FORBIDDEN_IN_DRIVERS = ("companion.sim", "companion.lidar", "companion.vision", "companion.daemon")
+FORBIDDEN_IN_DRIVERS = (
+    "companion.sim",
+    "companion.lidar",
+    "companion.vision",
+    "companion.daemon",
+    "companion.inputs",
+    "companion.workers",
+)
 SEGMENT = ROOT / "companion" / "vision" / "segment"
 
 

@@ -61,7 +61,9 @@ os.environ.setdefault("MAVLINK20", "1")
 from pymavlink import mavutil
 
 from companion.config import Config
-from companion.daemon import Daemon, Inputs, SdNotify
+from companion.daemon import Daemon
+from companion.health import SdNotify
+from companion.inputs import Inputs
 from companion.sitl.dataflash import autopilot_view
 from companion.frames import GeodeticOrigin, LocalFrame, wrap_angle_rad, yaw_enu_to_heading_ned
 from companion.sitl.live_lidar import LidarRenderProcess, TruthSample, truth_from_sim_state

@@ -22,7 +22,7 @@ from companion.config import (
 )
 
 log = logging.getLogger(__name__)
-IMPLEMENTED_ESTIMATORS = ("coastal-kiss",)  # companion.daemon.get_estimator; there is no visual estimator yet
+IMPLEMENTED_ESTIMATORS = ("coastal-kiss",)  # companion.workers.get_estimator; there is no visual estimator yet
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:

@@ -1,0 +1,195 @@
+"""Faults a boat meets, injected into the daemon: each must be survived, said once and counted, and
+never turn into a hang or a position the estimator does not trust (issue #19)."""
+
+from __future__ import annotations
+
+import asyncio
+import contextlib
+import logging
+import os
+import signal
+import socket
+import time
+
+import pytest
+
+import companion.inputs as inputs_module
+from companion.config import Config
+from companion.daemon import Daemon
+from companion.frames import GeodeticOrigin, LocalFrame
+from companion.health import SdNotify
+from companion.inputs import Inputs, retrying
+from companion.sitl.emulator import AutopilotEmulator, AutopilotRules
+from companion.sitl.synthetic import T_VEHICLE_IMU, Arc, TruthEstimator
+from companion.types import ImuSample
+
+HOME = GeodeticOrigin(21.5975, -158.104, 0.0)
+ARC = Arc()
+
+
+async def _aiter(it):
+    for item in it:
+        yield item
+
+
+def _arc_inputs(duration_s: float, keep=lambda m: True) -> Inputs:
+    return Inputs(
+        measurements=lambda: _aiter(m for m in ARC.measurements(duration_s) if keep(m)),
+        paced=True,
+        finite=True,
+        T_vehicle_imu=T_VEHICLE_IMU,
+        origin=HOME,
+    )
+
+
+def _config_without_gps(endpoint: str) -> Config:
+    config = Config()
+    config.mavlink.endpoint = endpoint
+    init = config.mavlink.initial_pose
+    init.source = "config"
+    init.lat_deg, init.lon_deg, _ = LocalFrame(HOME).enu_to_geodetic(ARC.T_map_vehicle(0.0)[:3, 3])
+    init.heading_deg = 90.0
+    return config
+
+
+class _Datagrams:
+    """A NOTIFY_SOCKET stand-in: collects what the daemon tells systemd, with arrival times."""
+
+    def __init__(self, path: str):
+        self.sock = socket.socket(socket.AF_UNIX, socket.SOCK_DGRAM)
+        self.sock.bind(path)
+        self.sock.setblocking(False)
+        self.items: list[tuple[float, str]] = []
+
+    def drain(self) -> list[tuple[float, str]]:
+        with contextlib.suppress(BlockingIOError):
+            while True:
+                self.items.append((time.monotonic(), self.sock.recv(4096).decode()))
+        return self.items
+
+
+# ----- sources ------------------------------------------------------------------------------------
+
+
+def test_a_failing_live_source_is_retried_until_it_is_back_and_said_once(monkeypatch, caplog):
+    monkeypatch.setattr(inputs_module, "SOURCE_RETRY_S", (0.01, 0.04))
+    attempts = {"n": 0}
+
+    async def lidar():
+        attempts["n"] += 1
+        if attempts["n"] <= 6:
+            raise OSError("No route to host (os-122.local)")
+        for k in range(3):
+            yield k
+
+    async def take(n):
+        counters, got = __import__("collections").Counter(), []
+        async with contextlib.aclosing(retrying("lidar", lidar, counters)) as items:
+            async for item in items:
+                got.append(item)
+                if len(got) == n:
+                    break
+        return got, counters
+
+    with caplog.at_level(logging.DEBUG, logger="companion.daemon"):
+        got, counters = asyncio.run(asyncio.wait_for(take(5), 10))
+    assert got == [0, 1, 2, 0, 1]  # back after 6 failures; when it ends it is made again too
+    assert counters["lidar_retries"] == 7
+    warnings = [r.getMessage() for r in caplog.records if r.levelno >= logging.WARNING]
+    assert len(warnings) == 4, warnings  # down, back, ended, back: one line each, not one per attempt
+    assert "No route to host" in warnings[0] and "retrying every" in warnings[0] and "back after" in warnings[1]
+
+
+def test_ready_waits_for_the_lidar_and_the_watchdog_starves_without_a_position(tmp_path, caplog):
+    """The IMU alone arrives (the LiDAR is unreachable): no READY=1. Then with the LiDAR but an
+    estimator that never trusts itself: READY=1, WATCHDOG=1 for watchdog_no_position_s, then none."""
+    rules = AutopilotRules(home=HOME, truth=None, ekf_init_s=0.3, gps_enabled=False)
+    with AutopilotEmulator(rules) as emu:
+        results = {}
+        for case, keep in (("imu only", lambda m: isinstance(m, ImuSample)), ("untrusted", None)):
+            listener = _Datagrams(str(tmp_path / f"{case[:3]}.sock"))
+            config = _config_without_gps(emu.endpoint)
+            config.daemon.watchdog_no_position_s = 2.0
+            estimator = TruthEstimator(ARC.T_map_vehicle, lost_from_s=0.0, lost_to_s=1e9)
+            daemon = Daemon(
+                config,
+                _arc_inputs(6.0, keep or (lambda m: True)),
+                estimator_factory=lambda name, e=estimator: e,
+                notifier=SdNotify(listener.sock.getsockname()),
+            )
+            with caplog.at_level(logging.WARNING, logger="companion.daemon"):
+                asyncio.run(asyncio.wait_for(daemon.run(), 20))
+            results[case] = (listener.drain(), daemon)
+    datagrams, _ = results["imu only"]
+    assert not any("READY=1" in d or "WATCHDOG=1" in d for _, d in datagrams)
+    datagrams, daemon = results["untrusted"]
+    ready_s = next(t for t, d in datagrams if "READY=1" in d)
+    fed = [t - ready_s for t, d in datagrams if "WATCHDOG=1" in d]
+    assert fed and max(fed) < 2.6 and len(fed) >= 3  # fed for 2 s after READY (every 0.5 s), then starved
+    assert daemon.counters["watchdog_starved"] == 1
+    assert sum("no longer feeding the systemd watchdog" in r.getMessage() for r in caplog.records) == 1
+
+
+# ----- the estimator process ----------------------------------------------------------------------
+
+
+def test_a_killed_estimator_process_is_restarted_and_reinitialised(caplog):
+    """SIGKILL the estimator's process mid-run: one error line, a restart with backoff, and the new
+    process is initialised again (here from the config pose: no GPS) and gets the scans."""
+    config = _config_without_gps("udpout:127.0.0.1:9")
+    config.estimator.coastal_kiss.mode = "kiss-icp"  # no map needed: the process is what is tested
+    config.daemon.estimator_process = True
+    config.daemon.status_interval_s = 60.0
+
+    async def main():
+        daemon = Daemon(config, _arc_inputs(40.0), notifier=SdNotify(""))
+        run = asyncio.create_task(daemon.run())
+        deadline = time.monotonic() + 60
+        while not (w := daemon.workers.get("coastal-kiss")) or not w.compute_s:
+            assert time.monotonic() < deadline, "the estimator never ran"
+            await asyncio.sleep(0.1)
+        os.kill(w._process.pid, signal.SIGKILL)
+        while daemon.workers.get("coastal-kiss") in (None, w) or len(daemon.workers["coastal-kiss"].compute_s) < 3:
+            assert time.monotonic() < deadline + 60, f"not restarted: {daemon.restarts}"
+            await asyncio.sleep(0.1)
+        daemon._stop.set()
+        await run
+        return daemon, w
+
+    with caplog.at_level(logging.WARNING, logger="companion.daemon"):
+        daemon, dead = asyncio.run(asyncio.wait_for(main(), 150))
+    assert daemon.restarts["estimator-coastal-kiss"] == 1
+    new = daemon.workers["coastal-kiss"]
+    assert new is not dead and new.initialized and len(new.compute_s) >= 3  # initialize + scans
+    errors = [r.getMessage() for r in caplog.records if r.levelno >= logging.ERROR]
+    assert len(errors) == 1 and "died (exit code -9)" in errors[0], errors
+    assert any("restarted" in r.getMessage() for r in caplog.records)
+
+
+@pytest.mark.parametrize("limit_s", [None])
+def test_the_watchdog_limit_can_be_switched_off(limit_s):
+    config = Config()
+    config.daemon.watchdog_no_position_s = limit_s
+    daemon = Daemon(config, _arc_inputs(1.0), notifier=SdNotify(""))
+    daemon._ready_s = time.monotonic() - 1e6
+    assert daemon.navigating(time.monotonic())
+
+
+def test_stop_during_the_estimator_process_start_up_returns_within_two_seconds():
+    config = _config_without_gps("udpout:127.0.0.1:9")
+    config.estimator.coastal_kiss.mode = "kiss-icp"
+    config.daemon.estimator_process = True
+
+    async def main():
+        stop = asyncio.Event()
+        daemon = Daemon(config, _arc_inputs(30.0), notifier=SdNotify(""))
+        run = asyncio.create_task(daemon.run(stop))
+        await asyncio.sleep(0.3)  # the spawned process is still importing kiss-icp and gtsam
+        assert not daemon.workers
+        t0 = time.monotonic()
+        stop.set()
+        code = await asyncio.wait_for(run, 5)
+        return code, time.monotonic() - t0
+
+    code, took_s = asyncio.run(main())
+    assert code == 0 and took_s < 2.0
