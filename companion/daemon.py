@@ -554,7 +554,13 @@ def _stop_unwanted_worker(making: asyncio.Future) -> None:
 
 
 def add_arguments(parser) -> None:
-    parser.add_argument("--config", type=Path, default=None, help="config.yaml (defaults when omitted)")
+    parser.add_argument(
+        "--config",
+        type=Path,
+        default=None,
+        help="config.yaml (defaults when omitted); the autopilot link is its mavlink.endpoint "
+        "(default udpout:127.0.0.1:14550), e.g. serial:/dev/ttyAMA0:921600 on a boat",
+    )
     source = parser.add_mutually_exclusive_group()
     source.add_argument("--replay", type=Path, metavar="DIR", help="replay a recording directory at real time")
     source.add_argument(

@@ -37,7 +37,8 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         "--duration",
         type=float,
         default=30.0,
-        help="mission length [s] (default 30; the simulator renders it first, ~5x real time)",
+        help="mission length [s] (default 30: about 2 min on 2 cores, the simulator rendering it first, "
+        "then the mission at real time; demo-output/ holds about 5.5 MB of recording per second)",
     )
     parser.add_argument("--out", type=Path, default=Path("demo-output"), help="where the results go")
     parser.add_argument("--gps-off-at", type=float, default=0.5, help="fraction of the mission when GPS is lost")
@@ -112,11 +113,41 @@ async def _mission(config: Config, inputs: Inputs, estimator, gps_off_s: float) 
     return daemon, rules
 
 
-def _report(daemon: Daemon, rules: AutopilotRules, inputs: Inputs, out: Path, label: str) -> int:
+def _save_figure(path: Path, cmap, ref, est, gps_off_t_s: float, title: str) -> None:
+    """The tracks over the coastline (framed on them, GPS loss marked) beside the error over time."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    from companion.tools.map import plot_map
+
+    fig, (ax_map, ax_err) = plt.subplots(1, 2, figsize=(14, 6), dpi=110, gridspec_kw={"width_ratios": [1, 1.3]})
+    plot_map(ax_map, cmap, {"truth": ref.positions_m, "companion (sent to the autopilot)": est.positions_m})
+    off = np.interp(gps_off_t_s, ref.t_s, ref.positions_m[:, 0]), np.interp(gps_off_t_s, ref.t_s, ref.positions_m[:, 1])
+    ax_map.plot(*off, "kx", ms=9, mew=2)
+    ax_map.annotate("GPS off", off, textcoords="offset points", xytext=(6, 6), fontsize=9)
+    t0 = ref.t_s[0]
+    err_m = np.linalg.norm(
+        est.positions_m[:, :2] - np.column_stack([np.interp(est.t_s, ref.t_s, ref.positions_m[:, k]) for k in (0, 1)]),
+        axis=1,
+    )
+    ax_err.plot(est.t_s - t0, err_m, lw=1.0)
+    ax_err.axvline(gps_off_t_s - t0, color="k", ls="--", lw=1.0)
+    ax_err.text(gps_off_t_s - t0, ax_err.get_ylim()[1] * 0.95, " GPS off", va="top", fontsize=9)
+    ax_err.set_xlabel("mission time [s]")
+    ax_err.set_ylabel("horizontal error of the output [m]")
+    ax_err.grid(alpha=0.3)
+    fig.suptitle(title)
+    fig.tight_layout()
+    fig.savefig(path)
+    plt.close(fig)
+
+
+def _report(daemon: Daemon, rules: AutopilotRules, inputs: Inputs, out: Path, label: str, gps_off_s: float) -> int:
     from companion.eval.metrics import evaluate
     from companion.eval.trajectory import Trajectory, write_tum
     from companion.tools.eval import HEADER, table_row
-    from companion.tools.map import save_map_figure
 
     rows = [(t, T) for t, T, q in daemon.output_log or [] if q > 0]
     if len(rows) < 10 or inputs.truth is None:
@@ -130,11 +161,13 @@ def _report(daemon: Daemon, rules: AutopilotRules, inputs: Inputs, out: Path, la
     write_tum(out / "truth.tum", ref)
     result = evaluate(est, ref)
     stats = daemon.stats()
-    save_map_figure(
+    _save_figure(
         out / "trajectory.png",
         inputs.coastline_map,
-        {"truth": ref.positions_m, "companion (sent to the autopilot)": est.positions_m},
-        title=f"{label}\nT_xy {result['T_xy_m']:.2f} m ATE RMSE over {result['n']} poses",
+        ref,
+        est,
+        (daemon.t_first_s or ref.t_s[0]) + gps_off_s,
+        f"{label}: T_xy {result['T_xy_m']:.2f} m ATE RMSE over {result['n']} poses",
     )
     print()
     print(HEADER)
@@ -162,4 +195,4 @@ def run(args: argparse.Namespace) -> int:
     inputs, estimator, label = _inputs(args, config)
     log.info("demo: %s, %.0f s, GPS off at %.0f s", label, args.duration, args.gps_off_at * args.duration)
     daemon, rules = asyncio.run(_mission(config, inputs, estimator, args.gps_off_at * args.duration))
-    return _report(daemon, rules, inputs, args.out, label)
+    return _report(daemon, rules, inputs, args.out, label, args.gps_off_at * args.duration)

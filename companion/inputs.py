@@ -106,7 +106,10 @@ def sim_inputs(preset: str, config: Config, out_dir: Path | None = None, **overr
     """A simulated preset mission (companion.sim; `overrides` of its SimConfig, e.g. duration_s),
     rendered into out_dir (a temporary directory when None) ahead of the run, then replayed at real
     time like a recording."""
+    import sys
+
     from companion.sim.config import load_sim_config
+    from companion.sim.progress import SimProgress, warn_camera_cost
     from companion.sim.recording import write_recording
 
     sim_config = load_sim_config(preset, **overrides)
@@ -115,7 +118,9 @@ def sim_inputs(preset: str, config: Config, out_dir: Path | None = None, **overr
 
         out_dir = Path(tempfile.mkdtemp(prefix=f"companion-sim-{preset}-"))
     log.info("simulating %s (%.0f s) into %s", preset, sim_config.duration_s, out_dir)
-    write_recording(sim_config, out_dir)
+    warn_camera_cost(sim_config)
+    with SimProgress(sim_config, enabled=sys.stderr.isatty()) as progress:
+        write_recording(sim_config, out_dir, progress=progress)
     return replay_inputs(out_dir, config)
 
 

@@ -145,7 +145,13 @@ def run_estimators(
     rows = {name: [] for name in estimators}
     t_first = None
     total = rec.meta.duration_s if duration_s is None else min(duration_s, rec.meta.duration_s)
-    bar = tqdm(total=round(total, 1), unit="s", disable=not progress, desc="+".join(estimators))
+    bar = tqdm(
+        total=total,
+        unit="s",
+        disable=not progress,
+        desc="+".join(estimators),
+        bar_format="{l_bar}{bar}| {n:.1f}/{total:.1f} s of data [{elapsed}<{remaining}]",
+    )
     wall0 = time.perf_counter()
     for scan, imu in scans_with_imu(rec, bool(imu_for)):
         if t_first is None:
@@ -169,7 +175,7 @@ def run_estimators(
                     **{f"{s}_cpu_ms": round(cpu.get(s, 0.0), 3) for s in STAGES},
                 }
             )
-        bar.update(round(min(scan.t_s - t_first, total) - bar.n, 1))
+        bar.update(min(scan.t_s - t_first, total) - bar.n)
     bar.close()
     wall_s = time.perf_counter() - wall0
     results = {}

@@ -171,8 +171,9 @@ def test_cli_writes_results_and_plots(tmp_path, ref, capsys):
     results = json.loads((out / "results.json").read_text())
     assert results["label"] == "shifted" and results["T_xy_m"] == pytest.approx(1.0, abs=1e-5)
     assert results["T_z_m"] == pytest.approx(0.1, abs=1e-5)
-    row = capsys.readouterr().out.splitlines()[-1].split()
-    assert row == ["shifted", "1.0", "0.10", "0.0"]
+    *_, row, wrote = capsys.readouterr().out.splitlines()
+    assert row.split() == ["shifted", "1.0", "0.10", "0.0"]
+    assert wrote == f"wrote {out / 'results.json'}, {out / 'trajectories.png'}, {out / 'error_over_time.png'}"
     for png in ("trajectories.png", "error_over_time.png"):
         assert (out / png).read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
 

@@ -6,9 +6,8 @@ import argparse
 import logging
 from pathlib import Path
 
-from tqdm import tqdm
-
 from companion.sim.config import load_sim_config, preset_names
+from companion.sim.progress import SimProgress, warn_camera_cost
 
 log = logging.getLogger(__name__)
 
@@ -19,7 +18,12 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--seed", type=int, default=None, help="random seed (default: the preset's)")
     parser.add_argument("--duration", type=float, default=None, help="mission length [s] (default: the preset's)")
     parser.add_argument("--lidar-format", choices=("pcap", "osf"), default=None, help="LiDAR file format")
-    parser.add_argument("--no-cameras", action="store_true", help="skip the camera renderer")
+    parser.add_argument(
+        "--no-cameras",
+        action="store_true",
+        help="skip the camera renderer (three cameras cost about 13 CPU-s per second of a mission up "
+        "to 300 s long, 0.8 beyond; the LiDAR 1-3 CPU-s per second)",
+    )
 
 
 def run(args: argparse.Namespace) -> int:
@@ -36,23 +40,9 @@ def run(args: argparse.Namespace) -> int:
     except (ValueError, OSError) as exc:
         log.error("%s", exc)
         return 2
-    total = int(config.duration_s * config.lidar.fps) if config.lidar.enabled else 0
-    bars: dict[str, tqdm] = {}
-    try:
-
-        def progress(n: int, stream: str) -> None:
-            if stream not in bars:
-                bars[stream] = tqdm(
-                    total=total if stream == "lidar" else None,
-                    unit="scan" if stream == "lidar" else "frame",
-                    desc=f"sim {config.preset} {stream}",
-                )
-            bars[stream].update(n)
-
+    warn_camera_cost(config)
+    with SimProgress(config) as progress:
         meta = write_recording(config, args.out, progress=progress)
-    finally:
-        for bar in bars.values():
-            bar.close()
     s = meta.stats
     log.info(
         "wrote %s: %.0f s, %.0f m at %.2f m/s, shore %.1f m mean / %.1f m max, roll %.1f deg, Hs %.2f m",

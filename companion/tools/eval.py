@@ -69,6 +69,7 @@ def run(args: argparse.Namespace) -> int:
     )
     print(HEADER)
     print(table_row(label, result))
+    print(f"wrote {out / 'results.json'}, {out / 'trajectories.png'}, {out / 'error_over_time.png'}")
     return 0
 
 
