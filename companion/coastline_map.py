@@ -41,6 +41,11 @@ log = logging.getLogger(__name__)
 
 MAX_CELLS = 100_000_000  # 100 km^2 at 1 m/px: land 100 MB, distance field 400 MB
 ORIGIN_ALT_TAG = "COASTAL_ORIGIN_ALT_M"
+EDGE_TAG = "COASTAL_MAP_EDGE"
+# What a map's land/water edge is: the waterline (vector shorelines: OpenStreetMap land polygons,
+# NOAA / national shoreline vectors), or what is seen from overhead (a satellite-labelled mask:
+# trees overhanging the water are land). The LiDAR's shoreline is extracted to match (satellite_view).
+MAP_EDGES = ("waterline", "overhead")
 _CHUNK_CELLS = 2_000_000  # reprojection batch size
 
 
@@ -82,9 +87,12 @@ class CoastlineMap:
     x0_m: float  # ENU x of the west edge
     y1_m: float  # ENU y of the north edge
     origin: GeodeticOrigin
+    edge: str = "overhead"  # one of MAP_EDGES
     _signed_distance_m: np.ndarray | None = field(default=None, repr=False, compare=False)
 
     def __post_init__(self) -> None:
+        if self.edge not in MAP_EDGES:
+            raise ValueError(f"map edge must be one of {', '.join(MAP_EDGES)}, got {self.edge!r}")
         self.land = (np.asarray(self.land) != 0).astype(np.uint8)
         if self.land.ndim != 2 or self.land.size == 0:
             raise ValueError(f"land mask must be a non-empty 2-D array, got shape {self.land.shape}")
@@ -125,7 +133,9 @@ class CoastlineMap:
         """
         land_enu = read_land_polygons_enu(path, LocalFrame(origin))
         bounds = bounds_enu if bounds_enu is not None else land_enu.bounds
-        return cls.from_polygons(land_enu, _expand(bounds, margin_m), resolution_m, origin)
+        cmap = cls.from_polygons(land_enu, _expand(bounds, margin_m), resolution_m, origin)
+        cmap.edge = "waterline"  # a vector coastline is drawn along the water's edge
+        return cmap
 
     @classmethod
     def from_geotiff(
@@ -147,8 +157,17 @@ class CoastlineMap:
                 land = (data != 0) if src.nodata is None else (data != 0) & (data != src.nodata)
                 crs, transform = CRS.from_wkt(src.crs.to_wkt()), src.transform
                 alt_m = float(src.tags().get(ORIGIN_ALT_TAG, origin.alt_m if origin else 0.0))
+                edge = src.tags().get(EDGE_TAG, "overhead")  # a labelled raster is an overhead view
         except RasterioError as exc:
             raise ValueError(f"{path}: not a readable GeoTIFF ({exc})") from None
+        if edge not in MAP_EDGES:
+            raise ValueError(f"{path}: tag {EDGE_TAG}={edge!r} is not one of {', '.join(MAP_EDGES)}")
+        cmap = cls._from_raster(land, crs, transform, alt_m, origin, resolution_m)
+        cmap.edge = edge
+        return cmap
+
+    @classmethod
+    def _from_raster(cls, land, crs, transform, alt_m: float, origin, resolution_m) -> CoastlineMap:
         native = _native_origin(crs, transform, alt_m)
         if (
             native is not None
@@ -176,7 +195,9 @@ class CoastlineMap:
             compress="deflate",
         ) as dst:
             dst.write(self.land, 1)
-            dst.update_tags(**{ORIGIN_ALT_TAG: repr(float(self.origin.alt_m))}, CLASSES="0=water,1=land")
+            dst.update_tags(
+                **{ORIGIN_ALT_TAG: repr(float(self.origin.alt_m)), EDGE_TAG: self.edge}, CLASSES="0=water,1=land"
+            )
 
     # ----- geometry of the grid ------------------------------------------------------------------
 
@@ -290,6 +311,7 @@ class CoastlineMap:
             self.x0_m + c0 * res,
             self.y1_m - r0 * res,
             self.origin,
+            self.edge,
             self.signed_distance_m[r0:r1, c0:c1].copy(),
         )
 
@@ -442,6 +464,14 @@ def get_coastline_map(config, bounds_enu=None) -> CoastlineMap | None:
     if config.map.path is None:
         return None
     o = config.origin
-    return load_coastline_map(
+    cmap = load_coastline_map(
         config.map.path, GeodeticOrigin(o.lat_deg, o.lon_deg, o.alt_m), config.map.resolution_m, bounds_enu
     )
+    return with_edge(cmap, config.map.edge)
+
+
+def with_edge(cmap: CoastlineMap | None, edge: str) -> CoastlineMap | None:
+    """The map with its edge as configured (`map.edge`); 'auto' keeps what the file says."""
+    if cmap is not None and edge != "auto":
+        cmap.edge = edge
+    return cmap

@@ -124,6 +124,10 @@ class Sensors(Section):
 
 class MapConfig(Section):
     path: Path | None = None  # GeoTIFF raster or GeoJSON / shapefile land polygons; None = sim's map
+    # what the map's land/water edge is: auto = what the file says (GeoJSON / shapefile: waterline;
+    # a GeoTIFF: its COASTAL_MAP_EDGE tag, written by `map build`, else overhead); waterline;
+    # overhead (a satellite-labelled mask, trees over the water as land)
+    edge: Literal["auto", "waterline", "overhead"] = "auto"
     resolution_m: float = Field(1.0, gt=0, le=1.0)
     registration_window_m: float = Field(200.0, gt=10)
 
@@ -243,6 +247,11 @@ class SatelliteViewConfig(Section):
     min_blob_cells: int = Field(4, ge=0)  # occupied components smaller than this are noise
     ray_bins: int = Field(720, ge=8)  # radial rays (0.5 deg)
     min_points: int = Field(30, ge=3)
+    # a waterline map (map.edge): the shore is where its LOW returns start (the bank's toe, trunks
+    # and roots under trees overhanging the water, a wall's foot), not the canopy's face
+    toe_min_height_m: float = Field(0.1, ge=0)  # the toe's returns: this high above the water ...
+    toe_max_height_m: float = Field(0.9, gt=0)  # ... to this (the canopy's underside starts about 1 m up)
+    toe_reach_m: float = Field(6.0, ge=0)  # a toe this far behind a ray's first (canopy) hit is its own
     # beach ramps: a first hit on a gently rising shore moves down the ground's ramp to z = 0
     ramp_max_shift_m: float = Field(12.0, ge=0)  # 0 turns it off
     ramp_band_m: tuple[float, float] = (-0.05, 1.2)  # heights [m] above the water that form the ramp

@@ -14,8 +14,10 @@ def builtin_map(preset: str, seed: int | None, duration_s: float):
     from companion.sim.config import load_sim_config
     from companion.sim.mission import build_mission
 
+    from companion.sim.recording import shipped_map
+
     config = load_sim_config(preset, seed=seed, duration_s=duration_s)
-    return build_mission(config).world.map
+    return shipped_map(build_mission(config))
 
 
 def recording_coastline_map(rec):

@@ -94,6 +94,7 @@ class OriginMeta(_Model):
 class MapMeta(_Model):
     path: str  # relative to the recording, or 'builtin:<preset>'
     resolution_m: float = Field(gt=0)
+    edge: Literal["waterline", "overhead"] | None = None  # None: what the map file says
 
 
 class RecordingMeta(_Model):
@@ -165,7 +166,8 @@ class Recording:
     def coastline_map(
         self, resolve_builtin: Callable[[str, int | None, float], CoastlineMap] | None = None
     ) -> CoastlineMap:
-        """The recording's coastline map (overhead view) from its GeoTIFF.
+        """The recording's coastline map from its GeoTIFF, its edge (waterline / overhead) as
+        recording.yaml's map.edge says, else as the file says.
 
         A `builtin:<preset>` map (a simulator preset's world, not a file) is resolved above this
         driver: `resolve_builtin(preset, seed, duration_s)` builds it, and
@@ -179,9 +181,13 @@ class Recording:
                     f"{self.dir}: map {ref!r} is a simulator preset's built-in map, not a file; "
                     "open it with companion.recording_map.recording_coastline_map"
                 )
-            return resolve_builtin(ref.split(":", 1)[1], self.meta.seed, self.meta.duration_s)
-        origin = GeodeticOrigin(self.meta.origin.lat_deg, self.meta.origin.lon_deg, self.meta.origin.alt_m)
-        return CoastlineMap.from_geotiff(self.dir / ref, origin)
+            cmap = resolve_builtin(ref.split(":", 1)[1], self.meta.seed, self.meta.duration_s)
+        else:
+            origin = GeodeticOrigin(self.meta.origin.lat_deg, self.meta.origin.lon_deg, self.meta.origin.alt_m)
+            cmap = CoastlineMap.from_geotiff(self.dir / ref, origin)
+        if self.meta.map.edge is not None:
+            cmap.edge = self.meta.map.edge
+        return cmap
 
     def measurements(self) -> Iterator:
         """All streams merged in host-time order (LidarScan by its first column time)."""

@@ -56,6 +56,7 @@ class CoastalKiss:
         self.water_plane = WaterPlaneEstimator(config.water_plane, self.T_vehicle_lidar)
         self.satellite_view = SatelliteView(config.satellite_view, self.T_vehicle_lidar)
         self.matcher = None
+        self.map_edge = getattr(coastline_map, "edge", "overhead")  # which shoreline the map draws
         if config.mode == "coastal-kiss":
             if coastline_map is None:
                 raise ValueError("mode 'coastal-kiss' needs a coastline map")
@@ -283,7 +284,7 @@ class CoastalKiss:
     ) -> Registration | None:
         """Shoreline registration of the scan's (opened) returns, levelled by (roll, pitch, height)."""
         with self._timed("satellite_view"):
-            shore = self.satellite_view.shoreline_level_m(xyz_lidar_m, *level)
+            shore = self.satellite_view.shoreline_level_m(xyz_lidar_m, *level, edge=self.map_edge)
         with self._timed("registration"):
             reg = self.matcher.register(shore, se2_from_T(T_pred))
         self.stats["registrations"] += 1

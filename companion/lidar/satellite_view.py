@@ -6,13 +6,19 @@ x along the vehicle's heading), collapsed to a 1 m occupancy grid, the wake is g
 gaps in sparse canopy are closed (dilate then erode) and specks removed by connected-component area
 (an erosion of a 1 m grid would delete the one-cell-thick trace of a distant shore), the exterior
 contours are traced (cv2.findContours) and along radial rays from the sensor only the first contour
-cell is kept. On a flat beach that first cell lies min_height_m / slope inland of the waterline (4 m
+cell is kept. Against a waterline map (a vector shoreline) the first cell must be the water's edge,
+not trees overhanging it by metres: each ray then takes its first LOW cell (toe_max_height_m: the
+bank's toe, roots and trunks under the canopy, a wall's foot) within toe_reach_m behind its first hit
+of any height, and rays where only the canopy is seen are left out (all rays are kept when too few
+low ones remain). On a flat beach that first cell lies min_height_m / slope inland of the waterline (4 m
 for 0.3 m on a 1:14 beach, more where the beams are metres apart), so a hit on a ramp of low returns
 is moved down the ramp's line fit to z = 0. Output: (N,2) shoreline points in the level frame [m].
 """
 
 from __future__ import annotations
 
+
+import collections
 
 import cv2
 import numpy as np
@@ -35,26 +41,54 @@ class SatelliteView:
         self.T_vehicle_lidar = np.asarray(T_vehicle_lidar, dtype=float)
         self._half_cells = int(np.ceil(params.max_range_m / params.cell_m))
         self._close_kernel = np.ones((params.close_px, params.close_px), np.uint8)
+        self.counters: collections.Counter = collections.Counter()  # waterline rays: toe / canopy only
 
     def shoreline_level_m(
-        self, xyz_lidar_m: np.ndarray, roll_rad: float, pitch_rad: float, height_m: float
+        self, xyz_lidar_m: np.ndarray, roll_rad: float, pitch_rad: float, height_m: float, edge: str = "overhead"
     ) -> np.ndarray:
         """(N,2) first-hit shoreline points [m] in the level frame from sensor-frame returns (..., 3)
-        (best the water-plane stage's opened returns mask: isolated crest and spray hits removed)."""
+        (best the water-plane stage's opened returns mask: isolated crest and spray hits removed),
+        matching a map whose edge is `edge` (coastline_map.MAP_EDGES)."""
         pts = np.asarray(xyz_lidar_m, dtype=float).reshape(-1, 3)
         pts = pts[(pts[:, 0] != 0.0) | (pts[:, 1] != 0.0) | (pts[:, 2] != 0.0)]
         level = transform_points(T_level_vehicle(roll_rad, pitch_rad, height_m) @ self.T_vehicle_lidar, pts)
         hits = self.first_hits_m(self.contour_cells(self.occupancy(level)))
+        if edge == "waterline":
+            hits = self.toe_hits_m(hits, level)
         return self.down_the_ramp_m(hits, level)
 
-    def occupancy(self, level_m: np.ndarray) -> np.ndarray:
-        """Square uint8 grid centred on the vehicle, row = +x cells, col = +y cells (index half = 0)."""
+    def toe_hits_m(self, first_hits_m: np.ndarray, level_m: np.ndarray) -> np.ndarray:
+        """Per ray, the first low-return cell within toe_reach_m behind the ray's first hit (the
+        water's edge under overhanging trees); first_hits_m itself when fewer than min_points rays
+        have one."""
+        p = self.params
+        low = self.first_hits_m(self.contour_cells(self.occupancy(level_m, p.toe_max_height_m, p.toe_min_height_m)))
+        if len(first_hits_m) == 0 or len(low) == 0:
+            self.counters["scans_toe_hidden"] += 1
+            return first_hits_m
+        nearest_r = np.full(p.ray_bins, np.inf)
+        np.minimum.at(nearest_r, self._ray_bin(first_hits_m), np.hypot(first_hits_m[:, 0], first_hits_m[:, 1]))
+        behind_m = np.hypot(low[:, 0], low[:, 1]) - nearest_r[self._ray_bin(low)]
+        toe = low[behind_m <= p.toe_reach_m + p.cell_m]
+        self.counters["toe_points"] += len(toe)
+        self.counters["first_hit_points"] += len(first_hits_m)
+        if len(toe) < p.min_points:
+            self.counters["scans_toe_hidden"] += 1
+            return first_hits_m
+        return toe
+
+    def occupancy(
+        self, level_m: np.ndarray, max_height_m: float | None = None, min_height_m: float | None = None
+    ) -> np.ndarray:
+        """Square uint8 grid centred on the vehicle, row = +x cells, col = +y cells (index half = 0), of
+        the returns between min_height_m and max_height_m (default: params') above the water."""
         p = self.params
         x, y, z = level_m[:, 0], level_m[:, 1], level_m[:, 2]
         r = np.hypot(x, y)
         astern = -x > r * np.cos(np.radians(p.wake_rear_half_angle_deg))  # within the half angle of -x
         keep = (r > p.wake_radius_m) & (r < p.max_range_m) & ~(astern & (r < p.wake_rear_radius_m))
-        keep &= (z > p.min_height_m) & (z < p.max_height_m)
+        lo_m = p.min_height_m if min_height_m is None else min_height_m
+        keep &= (z > lo_m) & (z < (p.max_height_m if max_height_m is None else max_height_m))
         n = 2 * self._half_cells + 1
         # r < max_range_m <= half_cells * cell_m keeps every index in [0, n)
         i = np.floor(x[keep] / p.cell_m + 0.5).astype(np.intp) + self._half_cells

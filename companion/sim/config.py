@@ -72,6 +72,9 @@ class MapSource(Section):
     resolution_m: float = Field(1.0, gt=0.0, le=2.0)
     start_xy_m: tuple[float, float] = (0.0, 0.0)  # kind=file: where the route starts (ENU)
     direction: Literal[1, -1] = 1  # kind=file: which way along the shore
+    # the map the recording ships: the overhead view (canopy over the water is land, as a satellite
+    # mask) or the waterline (as a user's vector shoreline: OpenStreetMap, NOAA)
+    edge: Literal["overhead", "waterline"] = "overhead"
 
 
 class RouteConfig(Section):

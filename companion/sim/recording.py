@@ -52,7 +52,7 @@ def write_recording(
         mission = build_mission(config)
         clock.lap("world")
         world, vessel, t0 = mission.world, mission.vessel, config.t0_s
-        world.map.to_geotiff(out / "map.tif")
+        shipped_map(mission).to_geotiff(out / "map.tif")
         t_truth = t0 + np.arange(0.0, config.duration_s + 1e-9, 1.0 / TRUTH_RATE_HZ)
         write_tum(out / "truth.tum", Trajectory(t_truth, vessel.pose_at(t_truth)))
         streams: dict = {"cameras": []}
@@ -81,7 +81,7 @@ def write_recording(
         seed=config.seed,
         preset=config.preset,
         origin=config.origin.model_dump(),
-        map={"path": "map.tif", "resolution_m": world.map.resolution_m},
+        map={"path": "map.tif", "resolution_m": world.map.resolution_m, "edge": config.map.edge},
         duration_s=config.duration_s,
         t0_s=t0,
         streams=streams,
@@ -89,6 +89,12 @@ def write_recording(
     )
     meta.save(out)
     return meta
+
+
+def shipped_map(mission: Mission):
+    """The map a recording of the mission carries: the overhead view or the waterline (map.edge)."""
+    world = mission.world
+    return world.waterline_map if mission.config.map.edge == "waterline" else world.map
 
 
 class _StageClock:

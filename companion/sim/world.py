@@ -227,6 +227,7 @@ def build_world(
     ground_material = np.where(ground <= 0, WATER, lut[dominant]).astype(np.uint8)
     material = np.where(np.isfinite(top), VEGETATION, ground_material).astype(np.uint8)
     overhead = _map_like(waterline_map, (ground > 0) | np.isfinite(top))
+    waterline_map = _map_like(waterline_map, waterline_map.land, edge="waterline")
     return World(
         map=overhead,
         waterline_map=waterline_map,
@@ -291,6 +292,8 @@ def _canopy(s, ground, weights, terrain: TerrainConfig, res: float, rng):
     return np.where(present, bottom, np.nan), np.where(present, top, np.nan)
 
 
-def _map_like(template: CoastlineMap, land: np.ndarray) -> CoastlineMap:
+def _map_like(template: CoastlineMap, land: np.ndarray, edge: str = "overhead") -> CoastlineMap:
     """A CoastlineMap on the template's grid with another land mask."""
-    return CoastlineMap(land.astype(np.uint8), template.resolution_m, template.x0_m, template.y1_m, template.origin)
+    return CoastlineMap(
+        land.astype(np.uint8), template.resolution_m, template.x0_m, template.y1_m, template.origin, edge
+    )

@@ -8,7 +8,7 @@ import time
 
 import numpy as np
 
-from companion.coastline_map import CoastlineMap
+from companion.coastline_map import MAP_EDGES, CoastlineMap
 from companion.config import user_file
 from companion.frames import GeodeticOrigin
 
@@ -45,6 +45,13 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         help="XMIN,YMIN,XMAX,YMAX region in ENU metres (default: the polygons' extent)",
     )
     build.add_argument("--margin", type=float, default=200.0, help="grow the region by this [m] (default 200)")
+    build.add_argument(
+        "--edge",
+        choices=MAP_EDGES,
+        default="waterline",
+        help="what the polygons' edge is: waterline (OpenStreetMap, NOAA and national shoreline vectors; "
+        "the default) or overhead (polygons traced from aerial imagery, trees over the water as land)",
+    )
     show = sub.add_parser("show", help="render a map (and trajectories) to PNG")
     show.add_argument("map", help="GeoTIFF land mask")
     show.add_argument("--out", required=True, help="output PNG")
@@ -67,10 +74,11 @@ def _build(args: argparse.Namespace) -> int:
         cmap = CoastlineMap.from_vector(
             args.vector, GeodeticOrigin(*args.origin), args.resolution, args.bounds, args.margin
         )
+    cmap.edge = args.edge
     cmap.to_geotiff(args.out)
     rows, cols = cmap.shape
     print(
-        f"{args.out}: {cols} x {rows} cells at {cmap.resolution_m} m, ENU bounds "
+        f"{args.out}: {cols} x {rows} cells at {cmap.resolution_m} m, edge {cmap.edge}, ENU bounds "
         f"{tuple(round(b, 1) for b in cmap.bounds_enu)}, land {100 * cmap.land.mean():.1f} %, "
         f"{time.perf_counter() - start:.1f} s"
     )
