@@ -80,15 +80,16 @@ def summarise(report: dict) -> dict:
     return out
 
 
-def run_mission(name: str, options: list[str], timeout_s: float) -> dict:
+def run_mission(name: str, options: list[str], timeout_s: float, reports: Path) -> dict:
+    """One mission; the harness's full report (traces, logs' paths) is kept as reports/NAME.json."""
     sitl = find_sitl()
-    with tempfile.TemporaryDirectory(prefix=f"bench-sitl-{name}-") as tmp:
-        out = Path(tmp) / "report.json"
-        t0 = time.monotonic()
-        proc = run_harness(sitl, out, options, timeout_s)
-        if proc.returncode != 0 or not out.is_file():
-            return {"error": f"harness exit {proc.returncode}", "stderr_tail": proc.stderr[-2000:]}
-        row = summarise(json.loads(out.read_text()))
+    out = reports / f"{name}.json"
+    t0 = time.monotonic()
+    proc = run_harness(sitl, out, options, timeout_s)
+    (reports / f"{name}.log").write_text(proc.stderr)
+    if proc.returncode != 0 or not out.is_file():
+        return {"error": f"harness exit {proc.returncode}", "stderr_tail": proc.stderr[-2000:]}
+    row = summarise(json.loads(out.read_text()))
     row["wall_s"] = time.monotonic() - t0
     return row
 
@@ -122,18 +123,24 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--missions", nargs="+", choices=list(MISSIONS), default=list(MISSIONS))
     parser.add_argument("--out", type=Path, default=ROOT / "bench" / "results" / "sitl.json")
     parser.add_argument("--timeout", type=float, default=1500.0, help="per mission [s]")
+    parser.add_argument(
+        "--reports", type=Path, default=None, help="where the harness's full reports and logs go (default: a temp dir)"
+    )
     args = parser.parse_args(argv)
     try:
         find_sitl()
     except SitlUnavailable as why:
         print(f"bench_sitl: {why}", file=sys.stderr)
         return 2
+    reports = args.reports or Path(tempfile.mkdtemp(prefix="bench-sitl-"))
+    reports.mkdir(parents=True, exist_ok=True)
+    print(f"full reports and logs in {reports}", flush=True)
     previous = json.loads(args.out.read_text()).get("missions", {}) if args.out.is_file() else {}
     missions = dict(previous)
     for name in args.missions:
         title, options = MISSIONS[name]
         print(f"{name}: {title} ...", flush=True)
-        missions[name] = {"title": title, "options": options, **run_mission(name, options, args.timeout)}
+        missions[name] = {"title": title, "options": options, **run_mission(name, options, args.timeout, reports)}
         print_row(name, missions[name])
     result = {
         "commit": git_commit(),
