@@ -6,6 +6,11 @@ to each scan's last column reach the estimator before the scan, as the daemon ha
 estimator is initialised from the recording's first truth pose at the first scan (a real user gives
 the initial pose from GPS at the start). Writes the trajectory as TUM, a per-scan timing log
 `<out>.timing.csv` and a summary `<out>.summary.json`.
+
+Before it runs, the streams' time spans are compared (companion.clocks, each stream's clock map
+applied): an IMU replay whose IMU samples do not overlap the LiDAR's scans in time is refused (it would
+feed no sample), and a truth that does not overlap the LiDAR is warned about (the initial pose would
+be the truth's first pose, wherever that is).
 """
 
 from __future__ import annotations
@@ -22,10 +27,11 @@ import numpy as np
 from scipy.spatial.transform import Rotation, Slerp
 from tqdm import tqdm
 
+from companion.clocks import FIX_HINT, Span, imu_span, lidar_clock_warning, lidar_times, span_warning, truth_span
 from companion.config import CoastalKissConfig, InputError, load_config, user_file
 from companion.eval.trajectory import Trajectory, write_tum
 from companion.lidar.coastal_kiss import get_estimator
-from companion.types import ImuSample, PoseEstimate, feed_inertial
+from companion.types import PoseEstimate, feed_inertial
 
 log = logging.getLogger(__name__)
 
@@ -73,8 +79,7 @@ def replay(
 
     with user_file(Path(recording_dir) / META_FILE):
         rec = open_recording(recording_dir)
-    if imu:
-        check_imu(rec)
+    check_clocks(rec, imu)
     cmap = None
     if config.mode == "coastal-kiss":
         from companion.recording_map import recording_coastline_map  # a builtin: map needs companion.sim
@@ -87,17 +92,39 @@ def replay(
     ]
 
 
-def check_imu(rec) -> None:
-    """Refuse an IMU replay without IMU samples (no stream, an empty or undecodable file) rather
-    than run LiDAR only."""
+def check_imu(rec, lidar: Span | None = None) -> Span:
+    """Refuse an IMU replay without IMU samples (no stream, an empty or undecodable file), or whose
+    samples do not overlap the LiDAR span `lidar` [host s] in time, rather than run LiDAR only.
+    Returns the IMU's span in host seconds."""
     stream = rec.meta.streams.imu
     if stream is None:
         raise InputError(f"{rec.dir}: the recording has no IMU stream; replay without --imu for LiDAR only")
     path = rec.dir / stream.file
     with user_file(path):
-        usable = any(isinstance(m, ImuSample) for m in rec.imu_samples())
-    if not usable:
+        span = imu_span(rec)
+    if span is None:
         raise InputError(f"{path}: 0 usable IMU samples; replay without --imu for LiDAR only")
+    if lidar is not None and span.overlap_s(lidar) <= 0:
+        raise InputError(
+            f"{rec.dir}: the LiDAR spans {lidar} and the IMU (after its clock map) {span}: their clocks do not "
+            f"overlap, so --imu would feed 0 IMU samples; {FIX_HINT}"
+        )
+    return span
+
+
+def check_clocks(rec, imu: bool) -> None:
+    """Warn (log) about a LiDAR clock that contradicts its pcap's capture times and about a truth or
+    IMU that covers too little of the LiDAR's span; with `imu`, refuse what check_imu refuses."""
+    lidar = lidar_times(rec)
+    p = lidar.packets
+    problems = [p and lidar_clock_warning(lidar.kind, p.first_column_s, p.capture_lag_min_s, p.first_capture_s)]
+    problems.append(span_warning("truth", truth_span(rec), lidar.span))
+    for problem in filter(None, problems):
+        log.warning("%s: %s", rec.dir, problem)
+    if imu:
+        partial = span_warning("IMU (after its clock map)", check_imu(rec, lidar.span), lidar.span)
+        if partial:
+            log.warning("%s: %s", rec.dir, partial)
 
 
 def load_truth(rec) -> Trajectory:

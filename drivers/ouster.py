@@ -27,6 +27,7 @@ import math
 import threading
 import time
 from collections.abc import AsyncIterator, Iterator
+from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
@@ -134,9 +135,14 @@ class _ClockMap:
     def __init__(self, window_scans: int = 50):
         self._offsets_s: collections.deque[float] = collections.deque(maxlen=window_scans)
         self._scan_min_s = math.inf
+        self.lag_min_s = math.inf  # lowest (host - sensor) over everything observed
+        self.first_host_s = math.nan
 
     def observe(self, host_s: float, sensor_s: float) -> None:
         self._scan_min_s = min(self._scan_min_s, host_s - sensor_s)
+        self.lag_min_s = min(self.lag_min_s, self._scan_min_s)
+        if math.isnan(self.first_host_s):
+            self.first_host_s = host_s
 
     def end_scan(self) -> float:
         """Close the scan's observations and return the offset to add to sensor seconds."""
@@ -294,16 +300,27 @@ class ScanReader:
     `counters` (collections.Counter): scans, partial_scans, cut_off_scans, empty_frames,
     lidar_packets, dropped_packets, dropped_frames, frame_gaps, bad_packets, crc_errors, open_errors,
     read_errors, metadata_mismatch. `healthy` is False after a problem that lost data.
-    `clock="sensor"` gives times from the column timestamps (the simulator writes the recording's
-    clock there); `clock="capture"` maps them onto the pcap capture (host) clock.
+    `clock="sensor"` gives times from the column timestamps plus `offset_s` [s] (the simulator writes
+    the recording's clock there, offset 0; a recording.yaml's streams.lidar.clock gives the offset of
+    a sensor-clock capture); `clock="capture"` maps them onto the pcap capture (host) clock.
+    After a pcap is read, `capture_lag_min_s` holds min (capture time - column time) [s] over its
+    packets and `first_capture_s` the first capture time (NaN for an OSF file or before reading).
     """
 
-    def __init__(self, path: str | Path, metadata_path: str | Path | None = None, clock: str = "sensor"):
+    def __init__(
+        self,
+        path: str | Path,
+        metadata_path: str | Path | None = None,
+        clock: str = "sensor",
+        offset_s: float = 0.0,
+    ):
         self.path = Path(path)
         self.metadata_path = Path(metadata_path) if metadata_path else self.path.with_suffix(".json")
         if clock not in ("sensor", "capture"):
             raise ValueError(f"clock must be 'sensor' or 'capture', got {clock!r}")
         self.clock = clock
+        self.offset_s = float(offset_s)
+        self.capture_lag_min_s = self.first_capture_s = math.nan
         self.counters: collections.Counter = collections.Counter()
         self.info: core.SensorInfo | None = None
         self.healthy = True
@@ -346,11 +363,12 @@ class ScanReader:
         frame = assembler.flush()
         if frame is not None:
             yield from self._emit(converter, frame, clock)
+        self.capture_lag_min_s, self.first_capture_s = clock.lag_min_s, clock.first_host_s
         self._check_match(source)
         source.close()
 
     def _emit(self, converter: ScanConverter, frame: core.LidarFrame, clock: _ClockMap) -> Iterator[LidarScan]:
-        offset_s = clock.end_scan() if self.clock == "capture" else 0.0
+        offset_s = clock.end_scan() if self.clock == "capture" else self.offset_s
         scan = converter.convert(frame, offset_s)
         if scan is not None:
             yield scan
@@ -391,7 +409,7 @@ class ScanReader:
                 if frame is None:
                     self.counters["empty_frames"] += 1
                     continue
-                scan = converter.convert(frame)
+                scan = converter.convert(frame, self.offset_s)
                 if scan is not None:
                     yield scan
         except RuntimeError as exc:
@@ -399,14 +417,67 @@ class ScanReader:
         source.close()
 
 
-def read_scans(path: str | Path, metadata_path: str | Path | None = None, clock: str = "sensor") -> Iterator[LidarScan]:
+def read_scans(
+    path: str | Path, metadata_path: str | Path | None = None, clock: str = "sensor", offset_s: float = 0.0
+) -> Iterator[LidarScan]:
     """The LidarScans of a pcap (metadata defaults to PATH.json) or an OSF file; see ScanReader."""
-    return iter(ScanReader(path, metadata_path, clock))
+    return iter(ScanReader(path, metadata_path, clock, offset_s))
 
 
 def _last_column_time_ns(packet: core.LidarPacket) -> int:
     stamps = packet.format.packet_header(core.ColHeader.TIMESTAMP, packet.buf)
     return int(stamps.max())
+
+
+@dataclass(frozen=True)
+class PacketTimes:
+    """The clocks of a pcap's lidar packets, in seconds: column timestamps as the sensor wrote them
+    (columns that never fired, stamped 0, left out) and the capture times the recording computer gave.
+
+    `capture_lag_min_s` = min over packets of (capture time - the packet's last column time): the
+    offset that puts the column timestamps on the capture clock (the network latency floor).
+    """
+
+    packets: int
+    first_column_s: float
+    last_column_s: float
+    first_capture_s: float
+    last_capture_s: float
+    capture_lag_min_s: float
+
+
+def packet_times(path: str | Path, metadata_path: str | Path | None = None) -> PacketTimes | None:
+    """PacketTimes of a pcap from its packet headers alone (no scan is decoded); None when it cannot
+    be opened or holds no lidar packet with a column timestamp. Raises nothing on bad data."""
+    path = Path(path)
+    metadata_path = Path(metadata_path) if metadata_path else path.with_suffix(".json")
+    try:
+        source = pcap.PcapPacketSource(str(path), meta=[str(metadata_path)])
+    except (RuntimeError, OSError, ValueError):
+        return None
+    n, first_col, last_col, first_cap, last_cap, lag = 0, math.inf, -math.inf, math.inf, -math.inf, math.inf
+    try:
+        for _, packet in source:
+            if not isinstance(packet, core.LidarPacket):
+                continue
+            stamps_ns = packet.format.packet_header(core.ColHeader.TIMESTAMP, packet.buf)
+            stamps_ns = stamps_ns[stamps_ns > 0]
+            if not stamps_ns.size:
+                continue
+            capture_s, low_s, high_s = (
+                packet.host_timestamp * 1e-9,
+                int(stamps_ns.min()) * 1e-9,
+                int(stamps_ns.max()) * 1e-9,
+            )
+            n += 1
+            first_col, last_col = min(first_col, low_s), max(last_col, high_s)
+            first_cap, last_cap = min(first_cap, capture_s), max(last_cap, capture_s)
+            lag = min(lag, capture_s - high_s)
+    except RuntimeError:
+        pass  # a truncated capture: the packets before the damage count
+    finally:
+        source.close()
+    return PacketTimes(n, first_col, last_col, first_cap, last_cap, lag) if n else None
 
 
 # ----- writer (simulator) -------------------------------------------------------------------------

@@ -2,7 +2,9 @@
 
 ```
 recording.yaml   RecordingMeta
-lidar.pcap + lidar.json (or lidar.osf)   Ouster packets, column timestamps on the host clock
+lidar.pcap + lidar.json (or lidar.osf)   Ouster packets; host_s = column timestamp * 1e-9 + clock.offset_s
+                 (clock.kind: host = already host time, offset 0; sensor = since the LiDAR's
+                 power-up; ptp = an epoch clock other than the host's, e.g. PTP in TAI)
 imu.sbg          sbgECom byte stream; host_s = offset_s + scale * unwrapped(device_us) * 1e-6
 camN.mp4 + camN_times.txt, camchain.yaml, camN_labels/
 truth.tum        reference T_map_vehicle, host seconds (simulations)
@@ -22,7 +24,7 @@ from collections.abc import Callable, Iterator
 import cv2
 import numpy as np
 import yaml
-from pydantic import AfterValidator, BaseModel, ConfigDict, Field
+from pydantic import AfterValidator, BaseModel, ConfigDict, Field, model_validator
 
 from companion.frames import GeodeticOrigin
 from companion.types import CameraFrame
@@ -56,11 +58,35 @@ class ClockMap(_Model):
     scale: float = Field(1.0, gt=0.5, lt=1.5)
 
 
+class LidarClock(_Model):
+    """host_s = column timestamp [ns] * 1e-9 + offset_s.
+
+    kind: `host` = the column timestamps are already host seconds (the simulator and `companion
+    record` write them so; offset_s must be 0); `sensor` = seconds since the LiDAR's power-up (its
+    internal oscillator, what Ouster's own tools record by default); `ptp` = an epoch clock other than
+    the host's (PTP, GPS sync pulse; PTP counts TAI, 37 s ahead of UTC)."""
+
+    kind: Literal["host", "sensor", "ptp"] = "host"
+    offset_s: float = 0.0
+
+    @model_validator(mode="after")
+    def _host_has_no_offset(self) -> LidarClock:
+        if not np.isfinite(self.offset_s):
+            raise ValueError(f"offset_s must be finite, got {self.offset_s}")
+        if self.kind == "host" and self.offset_s != 0.0:
+            raise ValueError(
+                f"offset_s is {self.offset_s} but kind host means the timestamps are already host time: "
+                "set kind sensor or ptp"
+            )
+        return self
+
+
 class LidarStream(_Model):
     file: str
     metadata: str | None = None
     format: Literal["pcap", "osf"] = "pcap"
     T_vehicle_sensor: Matrix4
+    clock: LidarClock = LidarClock()  # absent in older recordings: host clock
 
 
 class ImuStream(_Model):
@@ -121,13 +147,14 @@ class Recording:
         self.dir, self.meta = Path(directory), meta
 
     def lidar_scans(self):
+        """LidarScans in host time (the stream's clock applied), in file order."""
         from drivers.ouster import read_scans
 
         lidar = self.meta.streams.lidar
         if lidar is None:
             return iter(())
         metadata = self.dir / lidar.metadata if lidar.metadata else None
-        return read_scans(self.dir / lidar.file, metadata)
+        return read_scans(self.dir / lidar.file, metadata, offset_s=lidar.clock.offset_s)
 
     def imu_samples(self):
         """ImuSample / MagSample / AttitudeSample in host time, in file order."""
