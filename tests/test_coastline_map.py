@@ -270,17 +270,38 @@ def test_load_by_suffix(tmp_path):
         load_coastline_map(tmp_path / "land.kml", ORIGIN)
 
 
-def test_cli_build_and_show(tmp_path, shared_data):
+def write_island_geojson(path, origin: GeodeticOrigin, centre_enu_m, radius_m: float) -> None:
+    """A round island in lon/lat degrees (GeoJSON's WGS84), centred centre_enu_m east/north of origin."""
+    ring_enu = np.array(shapely.Point(*centre_enu_m).buffer(radius_m, quad_segs=64).exterior.coords)
+    ring_lla = LocalFrame(origin).enu_to_geodetic(np.column_stack([ring_enu, np.zeros(len(ring_enu))]))
+    geometry = {"type": "Polygon", "coordinates": [ring_lla[:, [1, 0]].tolist()]}
+    path.write_text(json.dumps({"type": "Feature", "properties": {}, "geometry": geometry}))
+
+
+# island (made here): 80 m radius, 100 m east and 50 m north of the origin, its coast 31.8 m away;
+# haleiwa (../shared): the real north shore, the origin in the harbour 39 m from the coast, land 240 m
+# inland at 300 m east, 300 m south
+@pytest.mark.parametrize(
+    "coast, land_enu_m, coast_distance_m, abs_m",
+    [("island", (100.0, 50.0), float(np.hypot(100.0, 50.0) - 80.0), 0.6), ("haleiwa", (300.0, -300.0), 39.0, 2.0)],
+    ids=["island", "haleiwa"],
+)
+def test_cli_build_and_show(tmp_path, request, coast, land_enu_m, coast_distance_m, abs_m):
     from companion.cli import main
 
-    tif, png, tum = tmp_path / "haleiwa.tif", tmp_path / "haleiwa.png", tmp_path / "track.tum"
+    if coast == "island":
+        vector = tmp_path / "island.geojson"
+        write_island_geojson(vector, GeodeticOrigin(21.5975, -158.1040, 0.0), (100.0, 50.0), 80.0)
+    else:
+        vector = request.getfixturevalue("shared_data") / OAHU
+    tif, png, tum = tmp_path / f"{coast}.tif", tmp_path / f"{coast}.png", tmp_path / "track.tum"
     tum.write_text("0 0 0 0 0 0 0 1\n10 -50 100 0 0 0 0 1\n")
     assert (
         main(
             [
                 "map",
                 "build",
-                str(shared_data / OAHU),
+                str(vector),
                 "--out",
                 str(tif),
                 "--origin",
@@ -294,7 +315,8 @@ def test_cli_build_and_show(tmp_path, shared_data):
     )
     m = CoastlineMap.from_geotiff(tif)
     assert m.bounds_enu == (-400.0, -400.0, 400.0, 400.0) and m.resolution_m == 1.0
-    assert m.distance_to_coast_m([[0.0, 0.0]])[0] == pytest.approx(39.0, abs=2.0)
+    assert m.distance_to_coast_m([[0.0, 0.0]])[0] == pytest.approx(coast_distance_m, abs=abs_m)
+    assert not m.is_land([[0.0, 0.0]])[0] and m.is_land([land_enu_m])[0]
     assert main(["map", "show", str(tif), "--out", str(png), "--trajectory", str(tum)]) == 0
     assert png.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
 

@@ -1,4 +1,5 @@
-"""`companion inspect` on real captures, a damaged pcap, a generated recording and an sbgECom file."""
+"""`companion inspect` on the simulator's capture and a real one (../shared, skipped where absent), a
+damaged pcap, a generated recording and an sbgECom file."""
 
 from __future__ import annotations
 
@@ -13,8 +14,7 @@ from companion.cli import main
 from companion.tools.inspect import inspect_path, timing
 from drivers import sbgecom
 from drivers.ouster import ScanWriter, simulated_sensor_info, write_metadata
-
-OS128 = ("OS-1-128_v2.3.0_1024x10_lb_n3.pcap", "OS-1-128_v2.3.0_1024x10.json")
+from pcap_files import PACKETS_PER_SWEEP, SIM_SWEEPS, cut_inside_record
 
 
 def test_timing_counts_gaps():
@@ -24,26 +24,39 @@ def test_timing_counts_gaps():
     assert out["median_period_s"] == pytest.approx(0.1) and out["span_s"] == pytest.approx(1.6)
 
 
-def test_inspect_real_pcap_json(shared_data, capsys):
-    pcap_path, meta_path = (shared_data / "ouster" / n for n in OS128)
+# lidar packets and IMU packets of each capture: the simulator writes none of the sensor's own IMU packets
+@pytest.mark.parametrize(
+    "capture, n_scans, imu_packets", [("sim", SIM_SWEEPS, 0), ("os128", 3, 30)], ids=["sim", "os128"]
+)
+def test_inspect_pcap_json(ouster_capture, capture, n_scans, imu_packets, capsys):
+    pcap_path, meta_path = ouster_capture(capture)
     assert main(["inspect", str(pcap_path), "--metadata", str(meta_path), "--json"]) == 0
     summary = json.loads(capsys.readouterr().out)
     (stream,) = summary["streams"].values()
-    assert stream["messages"]["scan"]["count"] == 3 and stream["messages"]["lidar_packets"] == 192
-    assert stream["messages"]["imu_packets"] == 30
+    assert stream["messages"]["scan"]["count"] == n_scans and stream["messages"]["complete_scans"] == n_scans
+    assert stream["messages"]["lidar_packets"] == n_scans * PACKETS_PER_SWEEP
+    assert stream["messages"]["imu_packets"] == imu_packets
     assert stream["messages"]["scan"]["rate_hz"] == pytest.approx(10.0, abs=0.05)
-    assert stream["errors"] == {} and "128x1024" in stream["sensor"]
+    assert stream["messages"]["scan"]["gaps"] == 0
+    assert stream["errors"] == {} and "RNG15_RFL8_NIR8 128x1024" in stream["sensor"]
 
 
-def test_inspect_truncated_pcap_reports_partial_scan(shared_data, tmp_path, capsys):
-    pcap_path, meta_path = (shared_data / "ouster" / n for n in OS128)
-    (tmp_path / "cut.pcap").write_bytes(pcap_path.read_bytes()[:1_000_000])
+# sim: cut inside its record 94, 30 of the second sweep's 64 packets whole; os128: at 1 MB
+@pytest.mark.parametrize("capture, dropped", [("sim", PACKETS_PER_SWEEP - 30), ("os128", 11)])
+def test_inspect_truncated_pcap_reports_partial_scan(ouster_capture, capture, dropped, tmp_path, capsys):
+    pcap_path, meta_path = ouster_capture(capture)
+    if capture == "sim":
+        cut_inside_record(pcap_path, tmp_path / "cut.pcap", 2 * PACKETS_PER_SWEEP - dropped)
+    else:
+        (tmp_path / "cut.pcap").write_bytes(pcap_path.read_bytes()[:1_000_000])
     (tmp_path / "cut.json").write_bytes(meta_path.read_bytes())
     assert main(["inspect", str(tmp_path / "cut.pcap")]) == 1
     table = capsys.readouterr().out
-    assert "partial_scans=1" in table and "dropped_packets=11" in table
+    assert "partial_scans=1" in table and f"dropped_packets={dropped}" in table
     row = next(line for line in table.splitlines() if line.startswith("cut "))
     assert row.split()[1:3] == ["scan", "2"]
+    assert main(["inspect", str(pcap_path), "--metadata", str(meta_path)]) == 0  # the whole capture is clean
+    assert "partial_scans=" not in capsys.readouterr().out
 
 
 def _write_recording(directory, with_imu, truth="truth.tum"):

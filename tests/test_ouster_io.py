@@ -1,4 +1,5 @@
-"""Ouster reader on real captures, bad input, and the simulator's writer round trip."""
+"""Ouster reader on the simulator's capture and the real ones in ../shared (extra cases, skipped where
+absent), bad input made here from them, and the simulator's writer round trip."""
 
 from __future__ import annotations
 
@@ -17,6 +18,7 @@ import pytest
 from ouster.sdk import core, open_source, pcap
 
 from companion.config import LidarSensor
+from pcap_files import PACKETS_PER_SWEEP, SIM_SWEEPS, capture_times_s, cut_inside_record, shift_capture_times
 from udp_replay import capture_packets, free_udp_ports, send_packets
 from drivers.ouster import (
     FrameAssembler,
@@ -31,29 +33,25 @@ from drivers.ouster import (
     write_metadata,
 )
 
-OS128 = ("OS-1-128_v2.3.0_1024x10_lb_n3.pcap", "OS-1-128_v2.3.0_1024x10.json")
-OS64 = ("OS-1-64_1024x10_fw20.pcap", "OS-1-64_sensor_config_reduced.json")
-OS32 = ("OS-1-32-G_v2.1.1_1024x10.pcap", "OS-1-32-G_v2.1.1_1024x10.json")
 
-
-def _paths(shared_data, capture):
-    return [shared_data / "ouster" / name for name in capture]
-
-
-# Valid-return counts measured on these captures (see the report): 107k, 16.7k, 27.3k.
+# Valid-return counts measured on the real captures (see the report): 107k, 16.7k, 27.3k. The simulator's
+# capture (1 s of kaneohe-short) sees a shore 15-67 m off over some 500 of the 1024 columns.
 @pytest.mark.parametrize(
     "capture, beams, n_scans, min_valid, median_range_m",
     [
-        (OS128, 128, 3, 100_000, (5.0, 20.0)),  # low-bandwidth RNG15_RFL8_NIR8, fw 2.3
-        (OS64, 64, 1, 15_000, (1.0, 5.0)),  # legacy profile, fw 2.0, indoor
-        (OS32, 32, 1, 25_000, (5.0, 25.0)),  # legacy profile, fw 2.1
+        ("sim", 128, SIM_SWEEPS, 10_000, (10.0, 70.0)),  # low-bandwidth RNG15_RFL8_NIR8, as written by the simulator
+        ("os128", 128, 3, 100_000, (5.0, 20.0)),  # low-bandwidth RNG15_RFL8_NIR8, fw 2.3
+        ("os64", 64, 1, 15_000, (1.0, 5.0)),  # legacy profile, fw 2.0, indoor
+        ("os32", 32, 1, 25_000, (5.0, 25.0)),  # legacy profile, fw 2.1
     ],
+    ids=["sim", "os128", "os64", "os32"],
 )
-def test_real_captures(shared_data, capture, beams, n_scans, min_valid, median_range_m):
-    reader = ScanReader(*_paths(shared_data, capture))
+def test_captures(ouster_capture, capture, beams, n_scans, min_valid, median_range_m):
+    reader = ScanReader(*ouster_capture(capture))
     scans = list(reader)
     assert len(scans) == n_scans and reader.healthy
     assert reader.counters["partial_scans"] == 0 and reader.counters["bad_packets"] == 0
+    assert reader.counters["lidar_packets"] == n_scans * PACKETS_PER_SWEEP
     for scan in scans:
         assert scan.range_m.shape == (beams, 1024) and scan.range_m.dtype == np.float32
         assert scan.xyz_lidar_m.shape == (beams, 1024, 3) and scan.complete
@@ -73,43 +71,86 @@ def test_real_captures(shared_data, capture, beams, n_scans, min_valid, median_r
     assert np.all(np.diff([s.t_s for s in scans]) == pytest.approx(0.1, abs=2e-3))
 
 
-def test_truncated_pcap_flags_partial_scan(shared_data, tmp_path):
-    pcap_path, meta_path = _paths(shared_data, OS128)
+def _received_pixels(info, n_columns: int, first_column: int = 0) -> np.ndarray:
+    """(H, W) mask, destaggered like a scan, of the pixels of measurement columns [first, first + n)."""
+    staggered = np.zeros((info.h, info.w), bool)
+    staggered[:, first_column : first_column + n_columns] = True
+    return core.destagger(info, staggered)
+
+
+# where each cut ends: sim inside its record 94 (sweep 2 has 30 whole packets); os128 at 1 MB, inside the
+# second sweep after 53 of its lidar packets (the capture interleaves IMU packets). The real scene has
+# returns all round, the simulator's mostly where the shore is (in the columns that arrived).
+@pytest.mark.parametrize("capture, packets_of_cut_sweep, returns_left", [("sim", 30, 1.0), ("os128", 53, 0.9)])
+def test_truncated_pcap_flags_partial_scan(ouster_capture, capture, packets_of_cut_sweep, returns_left, tmp_path):
+    pcap_path, meta_path = ouster_capture(capture)
     cut = tmp_path / "cut.pcap"
-    cut.write_bytes(pcap_path.read_bytes()[:1_000_000])  # ends inside the second sweep
+    if capture == "sim":
+        cut_inside_record(pcap_path, cut, PACKETS_PER_SWEEP + packets_of_cut_sweep)
+    else:
+        cut.write_bytes(pcap_path.read_bytes()[:1_000_000])  # ends inside the second sweep
     reader = ScanReader(cut, meta_path)
     scans = list(reader)
     assert [s.complete for s in scans] == [True, False]
     assert reader.counters["partial_scans"] == 1 and reader.counters["cut_off_scans"] == 1
+    assert reader.counters["dropped_packets"] == PACKETS_PER_SWEEP - packets_of_cut_sweep
+    whole = list(ScanReader(pcap_path, meta_path))[:2]
+    assert np.array_equal(scans[0].range_m, whole[0].range_m)
     last = scans[-1]
-    assert 0 < (last.range_m > 0).sum() < 0.9 * (scans[0].range_m > 0).sum()
+    assert 0 < (last.range_m > 0).sum() < returns_left * (whole[1].range_m > 0).sum()
+    # the packets that arrived, exactly; nothing where the cut-off ones would have been
+    received = _received_pixels(reader.info, 16 * packets_of_cut_sweep)
+    assert np.array_equal(last.range_m, np.where(received, whole[1].range_m, 0))
     assert np.all(np.diff(last.column_t_s) > 0)  # missing columns' times interpolated
+    assert np.allclose(last.column_t_s, whole[1].column_t_s, atol=1e-6)
 
 
-def test_dropped_packets_make_partial_scan(shared_data):
-    pcap_path, meta_path = _paths(shared_data, OS128)
+@pytest.mark.parametrize("capture, empty_columns", [("sim", None), ("os128", 32 - 24)])
+def test_dropped_packets_make_partial_scan(ouster_capture, capture, empty_columns):
+    """Packets 10, 11 (first sweep) and 100 (second) of the first three sweeps lost."""
+    pcap_path, meta_path = ouster_capture(capture)
     source = pcap.PcapPacketSource(str(pcap_path), meta=[str(meta_path)])
     info = source.sensor_info[0]
     counters: collections.Counter = collections.Counter()
     assembler, converter = FrameAssembler(info, counters), ScanConverter(info, counters)
-    lidar = [p for _, p in source if isinstance(p, core.LidarPacket)]
+    lidar = [p for _, p in source if isinstance(p, core.LidarPacket)][: 3 * PACKETS_PER_SWEEP]
     frames = [assembler.add(p) for i, p in enumerate(lidar) if i not in (10, 11, 100)]
     scans = [converter.convert(f) for f in frames if f is not None]
     assert [s.complete for s in scans] == [False, False, True]
     assert counters["partial_scans"] == 2 and counters["dropped_packets"] == 3
-    empty_columns = ~np.any(scans[0].range_m > 0, axis=0)
-    assert empty_columns.sum() == 32 - 24  # 2 packets x 16 columns, minus the 24-column row shifts
+    whole = list(ScanReader(pcap_path, meta_path))[:3]
+    assert np.array_equal(scans[0].range_m, np.where(_received_pixels(info, 32, 160), 0, whole[0].range_m))
+    assert np.array_equal(scans[1].range_m, np.where(_received_pixels(info, 16, 36 * 16), 0, whole[1].range_m))
+    assert np.array_equal(scans[2].range_m, whole[2].range_m)
+    if empty_columns is not None:  # every column of the real capture has returns
+        empty = ~np.any(scans[0].range_m > 0, axis=0)
+        assert empty.sum() == empty_columns  # 2 packets x 16 columns, minus the 24-column row shifts
 
 
-def test_mismatched_metadata_is_reported(shared_data, caplog):
-    pcap_path, _ = _paths(shared_data, OS64)
-    _, wrong_meta = _paths(shared_data, OS128)
+@pytest.mark.parametrize(
+    "capture, wrong, expects, n_bad",
+    [
+        ("sim", "sim-rng19", "RNG19_RFL8_SIG16_NIR16 128x1024", SIM_SWEEPS * PACKETS_PER_SWEEP),
+        ("os64", "os128", "RNG15_RFL8_NIR8 128x1024", 64),
+    ],
+    ids=["sim", "os64"],
+)
+def test_mismatched_metadata_is_reported(ouster_capture, capture, wrong, expects, n_bad, tmp_path, caplog):
+    """Metadata of another profile: the packets have the wrong size, every one is counted and the log
+    names what the metadata expects."""
+    pcap_path, _ = ouster_capture(capture)
+    if wrong == "sim-rng19":  # the simulator's sensor in its full-bandwidth profile
+        wrong_meta = tmp_path / "rng19.json"
+        write_metadata(simulated_sensor_info(profile="RNG19_RFL8_SIG16_NIR16"), wrong_meta)
+    else:
+        _, wrong_meta = ouster_capture(wrong)
     reader = ScanReader(pcap_path, wrong_meta)
     with caplog.at_level(logging.ERROR):
         scans = list(reader)
     assert scans == [] and not reader.healthy
-    assert reader.counters["metadata_mismatch"] == 1 and reader.counters["bad_packets"] == 64
-    assert "does not match the packets" in caplog.text and "RNG15_RFL8_NIR8 128x1024" in caplog.text
+    assert reader.counters["metadata_mismatch"] == 1 and reader.counters["bad_packets"] == n_bad
+    assert "does not match the packets" in caplog.text and expects in caplog.text
+    assert f"{n_bad} of wrong size" in caplog.text
 
 
 def test_metadata_of_another_sensor_is_reported(tmp_path):
@@ -125,13 +166,43 @@ def test_metadata_of_another_sensor_is_reported(tmp_path):
     assert reader.counters["bad_packets"] == 128  # every lidar packet, by init_id
 
 
-@pytest.mark.parametrize("meta_name", ["missing.json", "LICENSE.ouster-sdk"])
-def test_missing_or_corrupt_metadata_ends_cleanly(shared_data, meta_name, caplog):
-    pcap_path, _ = _paths(shared_data, OS32)
-    reader = ScanReader(pcap_path, shared_data / "ouster" / meta_name)
+def _bad_metadata(kind: str, good: Path, directory: Path) -> Path:
+    """A metadata file that is not one: absent, not JSON, cut short, empty, or without the beam angles."""
+    path = directory / "lidar.json"
+    if kind == "not-json":
+        path.write_text("BSD 3-Clause License\n\nCopyright (c) 2018, Ouster, Inc.\n")
+    elif kind == "truncated":
+        path.write_bytes(good.read_bytes()[: good.stat().st_size // 2])
+    elif kind == "empty":
+        path.write_bytes(b"")
+    elif kind == "no-beam-intrinsics":
+        meta = json.loads(good.read_text())
+        del meta["beam_intrinsics"]
+        path.write_text(json.dumps(meta))
+    else:
+        assert kind == "missing"
+    return path
+
+
+@pytest.mark.parametrize(
+    "capture, metadata",
+    [
+        *(("sim", kind) for kind in ("missing", "not-json", "truncated", "empty", "no-beam-intrinsics")),
+        ("os32", "missing.json"),
+        ("os32", "LICENSE.ouster-sdk"),  # a real file that is not JSON
+    ],
+)
+def test_missing_or_corrupt_metadata_ends_cleanly(ouster_capture, capture, metadata, tmp_path, caplog):
+    pcap_path, meta_path = ouster_capture(capture)
+    if capture == "sim":
+        bad_meta = _bad_metadata(metadata, meta_path, tmp_path)
+    else:
+        bad_meta = meta_path.parent / metadata
+    reader = ScanReader(pcap_path, bad_meta)
     with caplog.at_level(logging.ERROR):
         assert list(reader) == []
-    assert reader.counters["open_errors"] == 1 and "cannot open" in caplog.text
+    assert reader.counters["open_errors"] == 1 and not reader.healthy and reader.counters["lidar_packets"] == 0
+    assert "cannot open" in caplog.text and str(bad_meta) in caplog.text
 
 
 def test_missing_pcap_ends_cleanly(tmp_path):
@@ -139,21 +210,37 @@ def test_missing_pcap_ends_cleanly(tmp_path):
     assert list(reader) == [] and reader.counters["open_errors"] == 1 and not reader.healthy
 
 
-def test_capture_clock_maps_scans_onto_pcap_time(shared_data):
-    pcap_path, meta_path = _paths(shared_data, OS128)
+# the simulator's pcap records each packet at its last column's time (capture = sensor clock): its case
+# moves the capture times 1000.25 s on, so the two clocks disagree as a host's and a sensor's do
+@pytest.mark.parametrize("capture", ["sim", "os128"])
+def test_capture_clock_maps_scans_onto_pcap_time(ouster_capture, capture, tmp_path):
+    pcap_path, meta_path = ouster_capture(capture)
+    if capture == "sim":
+        shift_capture_times(pcap_path, tmp_path / "host.pcap", 1000.25)
+        pcap_path = tmp_path / "host.pcap"
+        first_capture_s = capture_times_s(pcap_path)[0]
+    else:
+        first_capture_s = 1650410295.350216  # pcap record time of the first packet
     sensor = list(ScanReader(pcap_path, meta_path))
-    capture = list(ScanReader(pcap_path, meta_path, clock="capture"))
-    first_capture_s = 1650410295.350216  # pcap record time of the first packet
-    assert capture[0].t_s == pytest.approx(first_capture_s, abs=0.01)
-    assert np.allclose(np.diff([s.t_s for s in capture]), np.diff([s.t_s for s in sensor]), atol=2e-3)
-    assert [s.t_source_ns for s in capture] == [s.t_source_ns for s in sensor]
+    capture_clock = list(ScanReader(pcap_path, meta_path, clock="capture"))
+    assert len(capture_clock) == len(sensor) > 1
+    assert capture_clock[0].t_s == pytest.approx(first_capture_s, abs=0.01)
+    assert np.allclose(np.diff([s.t_s for s in capture_clock]), np.diff([s.t_s for s in sensor]), atol=2e-3)
+    assert [s.t_source_ns for s in capture_clock] == [s.t_source_ns for s in sensor]
+    if capture == "sim":
+        offset_s = np.array([c.t_s - s.t_s for c, s in zip(capture_clock, sensor)])
+        assert np.allclose(offset_s, 1000.25, atol=2e-3)
 
 
-def test_default_metadata_path_beside_pcap(shared_data, tmp_path):
-    pcap_path, meta_path = _paths(shared_data, OS32)
-    shutil.copy(pcap_path, tmp_path / "lidar.pcap")
-    shutil.copy(meta_path, tmp_path / "lidar.json")
-    assert len(list(read_scans(tmp_path / "lidar.pcap"))) == 1
+@pytest.mark.parametrize("capture, n_scans", [("sim", SIM_SWEEPS), ("os32", 1)])
+def test_default_metadata_path_beside_pcap(ouster_capture, capture, n_scans, tmp_path):
+    pcap_path, meta_path = ouster_capture(capture)
+    shutil.copy(pcap_path, tmp_path / "capture.pcap")
+    shutil.copy(meta_path, tmp_path / "capture.json")
+    assert len(list(read_scans(tmp_path / "capture.pcap"))) == n_scans
+    (tmp_path / "capture.json").unlink()  # and without one there, it says so
+    reader = ScanReader(tmp_path / "capture.pcap")
+    assert list(reader) == [] and reader.counters["open_errors"] == 1
 
 
 # ----- simulator writer --------------------------------------------------------------------------
@@ -251,9 +338,12 @@ def test_low_bandwidth_profile_quantises_to_8_mm(tmp_path):
 # ----- live UDP source (loopback replay of a real capture) ---------------------------------------
 
 
-def test_udp_source_replays_capture_over_loopback(shared_data):
-    pcap_path, meta_path = _paths(shared_data, OS128)
+@pytest.mark.parametrize("capture, first_sweep_returns", [("sim", None), ("os128", 107_647)])
+def test_udp_source_replays_capture_over_loopback(ouster_capture, capture, first_sweep_returns):
+    pcap_path, meta_path = ouster_capture(capture)
     packets = capture_packets(pcap_path, meta_path)
+    if capture == "sim":  # its first three sweeps, as many as the real capture has (it has no IMU packets)
+        packets = packets[: 3 * PACKETS_PER_SWEEP]
     lidar_port, imu_port = free_udp_ports()
     config = LidarSensor(hostname="127.0.0.1", udp_port_lidar=lidar_port, udp_port_imu=imu_port, metadata=meta_path)
     lidar_index = [i for i, (_, is_lidar) in enumerate(packets) if is_lidar]
@@ -285,7 +375,13 @@ def test_udp_source_replays_capture_over_loopback(shared_data):
     assert healthy_while_streaming and not source.healthy and source.counters["silences"] == 2
     assert [s.complete for s in scans] == [True, False, True]
     assert [s.range_m.shape for s in scans] == [(128, 1024)] * 3
-    assert (scans[0].range_m > 0).sum() == 107_647  # the same sweep as read from the pcap
+    from_pcap = list(ScanReader(pcap_path, meta_path))[:3]
+    if first_sweep_returns is not None:
+        assert (scans[0].range_m > 0).sum() == first_sweep_returns  # the same sweep as read from the pcap
+    assert np.array_equal(scans[0].range_m, from_pcap[0].range_m)
+    assert np.array_equal(scans[2].range_m, from_pcap[2].range_m)
+    lost = _received_pixels(load_sensor_info(meta_path), 32, 16 * 6)  # packets 6 and 7 of the second sweep
+    assert np.array_equal(scans[1].range_m, np.where(lost, 0, from_pcap[1].range_m))
     assert source.counters["partial_scans"] == 1 and source.counters["dropped_packets"] == 2
     assert np.all(np.diff([s.t_s for s in scans]) > 0)
     assert 0 < source.latency_s < 0.5
@@ -303,9 +399,10 @@ def test_udp_source_with_unreadable_metadata_ends(tmp_path, caplog):
     assert "cannot open the sensor source" in caplog.text
 
 
-def test_exit_without_close_does_not_abort(shared_data, tmp_path):
+def test_exit_without_close_does_not_abort(tmp_path):
     """A reader thread left inside the SDK at interpreter exit used to abort Python (SIGABRT)."""
-    _, meta_path = _paths(shared_data, OS128)
+    meta_path = tmp_path / "lidar.json"
+    write_metadata(simulated_sensor_info(), meta_path)
     lidar_port, imu_port = free_udp_ports()
     script = tmp_path / "forget_close.py"
     script.write_text(f"""

@@ -1,7 +1,8 @@
 """drivers.clock (inter-stream skew) and `companion record` on loopback sources.
 
 The SBG byte stream is SYNTHETIC (drivers.sbgecom's encoder into a pty); the LiDAR stream is the
-real OS-1-128 capture in ../shared/data/ouster replayed over UDP to 127.0.0.1.
+simulator's capture (real Ouster packets) and, where ../shared/data/ouster is present, the real OS-1-128
+capture, replayed over UDP to 127.0.0.1.
 """
 
 from __future__ import annotations
@@ -68,10 +69,12 @@ from companion.config import Config, ImuSensor, LidarSensor, Sensors  # noqa: E4
 from companion.types import AttitudeSample, ImuSample  # noqa: E402
 from companion.tools import record as rec  # noqa: E402
 from drivers import sbgecom as s  # noqa: E402
+from drivers.ouster import load_sensor_info  # noqa: E402
 from drivers.recording import open_recording  # noqa: E402
+from ouster.sdk import core  # noqa: E402
+from pcap_files import PACKETS_PER_SWEEP  # noqa: E402
 from udp_replay import capture_packets, free_udp_ports, send_packets  # noqa: E402
 
-OS128 = ("OS-1-128_v2.3.0_1024x10_lb_n3.pcap", "OS-1-128_v2.3.0_1024x10.json")
 DEVICE_T0_US = 4_000_000_000  # 4.9 min before the u32 wrap: the recording crosses no wrap
 
 
@@ -124,9 +127,26 @@ async def until(condition, timeout_s: float = 5.0) -> None:
     raise TimeoutError(f"condition not reached: {condition.__doc__ or ''}")
 
 
-def test_record_sbg_pty_and_ouster_udp_replays_through_open_recording(shared_data, tmp_path):
-    pcap_path, meta_path = (shared_data / "ouster" / name for name in OS128)
+def three_sweeps(ouster_capture, capture: str):
+    """(pcap, metadata, packets): the first three sweeps of a capture (all of the real OS-1-128 one, its
+    IMU packets among them; the simulator's has no IMU packets)."""
+    pcap_path, meta_path = ouster_capture(capture)
     packets = capture_packets(pcap_path, meta_path)
+    if capture == "sim":
+        packets = packets[: 3 * PACKETS_PER_SWEEP]
+    assert sum(is_lidar for _, is_lidar in packets) == 3 * PACKETS_PER_SWEEP
+    return pcap_path, meta_path, packets
+
+
+# the simulator's column times are UTC (1.755e9 s): read back as float64 seconds they step by 2.4e-7 s;
+# the real capture's sensor clock counts from its boot (992 s), where float64 keeps the nanoseconds
+@pytest.mark.parametrize(
+    "capture, first_sweep_returns, column_atol_s", [("sim", None, 5e-7), ("os128", 107_647, 1e-9)], ids=["sim", "os128"]
+)
+def test_record_sbg_pty_and_ouster_udp_replays_through_open_recording(
+    ouster_capture, capture, first_sweep_returns, column_atol_s, tmp_path
+):
+    pcap_path, meta_path, packets = three_sweeps(ouster_capture, capture)
     lidar_port, imu_port = free_udp_ports()
     pty = Pty()
     config = Config(
@@ -181,7 +201,9 @@ def test_record_sbg_pty_and_ouster_udp_replays_through_open_recording(shared_dat
     # LiDAR: the same three sweeps as the capture, now on the host clock
     scans = list(recording.lidar_scans())
     assert [sc.complete for sc in scans] == [True, True, True]
-    assert (scans[0].range_m > 0).sum() == 107_647  # as read from the original pcap
+    original = list(read_original(pcap_path, meta_path))[:3]
+    if first_sweep_returns is not None:
+        assert (scans[0].range_m > 0).sum() == first_sweep_returns  # as read from the original pcap
     assert all(-0.01 < sc.t_s - sent_lidar_s < 1.0 for sc in scans)  # first columns fire before a packet leaves
     # the replayed times are the live ones up to the packet latency jitter: the first sweep is mapped with
     # its first packet's offset, later sweeps with the live source's offset after the sweep before
@@ -190,10 +212,9 @@ def test_record_sbg_pty_and_ouster_udp_replays_through_open_recording(shared_dat
         live.last_s, abs=0.01
     )
     assert np.diff([sc.t_s for sc in scans]) == pytest.approx(0.1, abs=0.01)
-    original = list(read_original(pcap_path, meta_path))
-    for mine, theirs in zip(scans, original):
+    for mine, theirs in zip(scans, original, strict=True):
         assert np.array_equal(mine.range_m, theirs.range_m)
-        assert np.allclose(np.diff(mine.column_t_s), np.diff(theirs.column_t_s), atol=1e-9)
+        assert np.allclose(np.diff(mine.column_t_s), np.diff(theirs.column_t_s), atol=column_atol_s)
     # recording.yaml: both streams, the skew between them measured
     meta = recording.meta
     assert meta.streams.imu.clock.scale == 1.0 and meta.truth is None
@@ -270,9 +291,11 @@ def test_disk_full_stops_cleanly_with_a_readable_partial_recording(tmp_path, mon
     assert recording.meta.streams.lidar is None and recording.meta.duration_s < 2.0
 
 
-def test_lidar_write_error_stops_cleanly_and_the_partial_pcap_reads(shared_data, tmp_path, monkeypatch):
-    pcap_path, meta_path = (shared_data / "ouster" / name for name in OS128)
-    packets = capture_packets(pcap_path, meta_path)
+@pytest.mark.parametrize("capture, first_sweep_returns", [("sim", None), ("os128", 107_647)], ids=["sim", "os128"])
+def test_lidar_write_error_stops_cleanly_and_the_partial_pcap_reads(
+    ouster_capture, capture, first_sweep_returns, tmp_path, monkeypatch
+):
+    pcap_path, meta_path, packets = three_sweeps(ouster_capture, capture)
     record_packet = rec.LidarPcapWriter._record
     written = []
 
@@ -310,7 +333,16 @@ def test_lidar_write_error_stops_cleanly_and_the_partial_pcap_reads(shared_data,
     assert recording.meta.streams.lidar is not None and 64 < written.count(lidar_port) < 128
     scans = list(recording.lidar_scans())  # 64 packets a sweep: one whole sweep, then the cut-off one
     assert [sc.complete for sc in scans] == [True, False]
-    assert (scans[0].range_m > 0).sum() == 107_647
+    original = list(read_original(pcap_path, meta_path))[:2]
+    if first_sweep_returns is not None:
+        assert (scans[0].range_m > 0).sum() == first_sweep_returns
+    assert np.array_equal(scans[0].range_m, original[0].range_m)
+    # the second sweep's packets up to the full disk, exactly; nothing of those never written
+    cut = 16 * (written.count(lidar_port) - PACKETS_PER_SWEEP)
+    staggered = np.zeros(original[1].range_m.shape, bool)
+    staggered[:, :cut] = True
+    received = core.destagger(load_sensor_info(meta_path), staggered)
+    assert np.array_equal(scans[1].range_m, np.where(received, original[1].range_m, 0))
 
 
 def test_sigterm_stops_cleanly(tmp_path):
