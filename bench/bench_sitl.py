@@ -5,7 +5,7 @@ reported by what the autopilot made of it: the EKF's error while the GPS was off
 it measured in the autopilot's own time (its dataflash log), the estimator's own error on the host
 clock, failsafes, and whether every waypoint was reached.
 
-    python bench/bench_sitl.py                      # every mission, about 35 min, bench/results/sitl.json
+    python bench/bench_sitl.py                      # every mission, about 45 min, bench/results/sitl.json
     python bench/bench_sitl.py --missions ci-stand-in ci-coastal-kiss
 
 The long missions go out along kaneohe's route and back (turns both ways, the shore on both sides),
@@ -27,7 +27,7 @@ from pathlib import Path
 from companion.sitl.launch import SitlUnavailable, find_sitl, run_harness
 
 ROOT = Path(__file__).resolve().parents[1]
-LONG = ["--estimator", "coastal-kiss", "--preset", "kaneohe", "--render-every", "2", "--out-and-back"]
+LONG = ["--estimator", "coastal-kiss", "--preset", "kaneohe", "--out-and-back"]
 LONG_GPS = ["--gps-off-after", "2", "--gps-off-delay", "8", "--gps-cycle", "240,60", "--timeout", "900"]
 MISSIONS: dict[str, tuple[str, list[str]]] = {
     "ci-stand-in": ("noisy-truth stand-in (0.5 m), the CI mission", ["--estimator", "noisy-truth"]),
@@ -36,12 +36,16 @@ MISSIONS: dict[str, tuple[str, list[str]]] = {
         ["--estimator", "coastal-kiss", "--preset", "kaneohe-short", "--gps-off-delay", "8", "--render-every", "2"],
     ),
     "long-1.8": (
-        "Coastal-KISS, kaneohe, 10 min out and back at 1.8 m/s, GPS lost / back / lost",
-        [*LONG, "--legs", "26", "--speed", "1.8", *LONG_GPS],
+        "Coastal-KISS, kaneohe, 10 min out and back at 1.8 m/s, GPS lost / back / lost, LiDAR at 5 Hz",
+        [*LONG, "--render-every", "2", "--legs", "26", "--speed", "1.8", *LONG_GPS],
+    ),
+    "long-4.0-5hz": (
+        "as long-1.8 at 4 m/s, LiDAR at 5 Hz (every 2nd sweep rendered)",
+        [*LONG, "--render-every", "2", "--legs", "58", "--speed", "4.0", *LONG_GPS],
     ),
     "long-4.0": (
-        "Coastal-KISS, kaneohe, 10 min out and back at 4 m/s, GPS lost / back / lost",
-        [*LONG, "--legs", "58", "--speed", "4.0", *LONG_GPS],
+        "as long-1.8 at 4 m/s, LiDAR at its real 10 Hz",
+        [*LONG, "--render-every", "1", "--legs", "58", "--speed", "4.0", *LONG_GPS],
     ),
 }
 SUMMARY_KEYS = (
