@@ -133,7 +133,8 @@ def render_sim(
     """Render `frames` instants (all cameras) of a preset, start_s + k * span_s / frames after the
     mission start (span clipped to end 5 s before the mission does), into out/images|labels; returns
     per image the truth needed for attitude and range: camera model, T_map_optical, hit range image."""
-    from companion.sim.camera import CameraRig, default_cameras, get_render_style
+    from companion.sim.camera import CameraRig
+    from companion.sim.camera_model import default_cameras, get_render_style
     from companion.sim.config import load_sim_config
     from companion.sim.mission import build_mission
     from drivers.camera import CameraModel

@@ -10,14 +10,10 @@ import yaml
 from camera_scenes import make_world, river_chop, sine_waves
 from companion.frames import T_from_xyz_rpy, invert_T
 from companion.sim import camera as sim_camera
-from companion.sim.camera import (
-    BACKGROUND,
+from companion.sim.camera import BACKGROUND, LAND, SKY, WATER, CameraRig, record_cameras
+from companion.sim.camera_model import (
     EARTH_RADIUS_M,
-    LAND,
-    SKY,
-    WATER,
     Box,
-    CameraRig,
     PinholeRadtan,
     SimCamera,
     default_cameras,
@@ -25,7 +21,6 @@ from companion.sim.camera import (
     get_render_style,
     horizon_dip_rad,
     horizon_pixels,
-    record_cameras,
 )
 from companion.config import Extrinsics
 

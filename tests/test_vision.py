@@ -225,15 +225,14 @@ def test_cpu_finds_a_hazy_sea_horizon_far_below_its_layer_split():
     above the horizon in the middle columns; a search reaching only 3 % below it missed the horizon
     there (p95 242 px, 62 % of the columns)."""
     from companion.sim import camera as sim_camera
+    from companion.sim.camera_model import default_cameras, get_render_style
     from companion.sim.config import load_sim_config
     from companion.sim.mission import build_mission
     from companion.vision.seg_metrics import shoreline_errors_px
 
     config = load_sim_config("makalii-short")
     mission = build_mission(config)
-    rig = sim_camera.CameraRig(
-        mission.world, sim_camera.default_cameras(3), sim_camera.get_render_style(config.preset), seed=config.seed
-    )
+    rig = sim_camera.CameraRig(mission.world, default_cameras(3), get_render_style(config.preset), seed=config.seed)
     t_s = config.t0_s + 62.5
     frame = rig.render(t_s, mission.vessel.pose_at(t_s))[2]
     assert (extract_boundary(frame.labels).kind == HORIZON).mean() > 0.99  # sky on water only

@@ -291,7 +291,8 @@ def test_waterline_under_a_calm_banks_mirror_image():
     """On the river the bank's foot continues below the waterline as its darkened mirror image; the
     full-res mirror term puts the waterline at the symmetry axis, not at the bottom of the image."""
     from companion.config import CpuSegmenterConfig
-    from companion.sim.camera import CameraRig, default_cameras, get_render_style
+    from companion.sim.camera import CameraRig
+    from companion.sim.camera_model import default_cameras, get_render_style
     from companion.sim.config import load_sim_config
     from companion.sim.mission import build_mission
     from companion.vision.seg_metrics import shoreline_errors_px
@@ -315,7 +316,8 @@ def test_a_dark_cliff_filling_the_top_of_the_view_is_land_not_sky():
     from camera_scenes import make_world
     from companion.config import CpuSegmenterConfig
     from companion.frames import T_from_xyz_rpy
-    from companion.sim.camera import CameraRig, PinholeRadtan, SimCamera, get_render_style
+    from companion.sim.camera import CameraRig
+    from companion.sim.camera_model import PinholeRadtan, SimCamera, get_render_style
 
     world = make_world(lambda X, Y: np.clip((X - 14.0) * 6.0, -6.0, 80.0))
     world.material = np.where(world.ground_m > 0, 4, 0).astype(np.uint8)  # cliff rock

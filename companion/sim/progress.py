@@ -20,7 +20,7 @@ def camera_frames(config: SimConfig) -> tuple[int, float]:
     """(frames, CPU seconds to render them) of the mission's camera rig; (0, 0) without cameras."""
     if not config.cameras:
         return 0, 0.0
-    from companion.sim.camera import get_cameras
+    from companion.sim.camera_model import get_cameras
 
     cameras = get_cameras(config.duration_s)
     frames = [math.floor(config.duration_s * c.fps) for c in cameras]

@@ -143,12 +143,13 @@ def _write_lidar(mission: Mission, out: Path, progress, clock: _StageClock, came
 
 def _write_cameras(mission: Mission, out: Path, progress) -> list[dict]:
     from companion.sim import camera
+    from companion.sim.camera_model import LONG_MISSION_S, get_cameras, get_render_style
 
     config = mission.config
     rig = camera.CameraRig(
-        mission.world, camera.get_cameras(config.duration_s), camera.get_render_style(config.preset), seed=config.seed
+        mission.world, get_cameras(config.duration_s), get_render_style(config.preset), seed=config.seed
     )
-    long_mission = config.duration_s > camera.LONG_MISSION_S
+    long_mission = config.duration_s > LONG_MISSION_S
     return camera.record_cameras(
         rig,
         mission.vessel.pose_at,
