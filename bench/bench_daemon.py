@@ -19,6 +19,7 @@ import os
 import platform
 import resource
 import time
+from provenance import stamped  # bench/provenance.py
 from pathlib import Path
 
 import numpy as np
@@ -170,7 +171,7 @@ def main() -> int:
         "autopilot_emulator": autopilot,
     }
     args.out.parent.mkdir(parents=True, exist_ok=True)
-    args.out.write_text(json.dumps(report, indent=2))
+    args.out.write_text(json.dumps(stamped(report), indent=2))
     lat, age, iv = (
         daemon[k]
         for k in ("latency_newest_input_to_write_ms", "latency_estimate_capture_to_write_ms", "write_interval_ms")

@@ -26,6 +26,7 @@ import sys
 import tempfile
 import time
 import tty
+from provenance import stamped  # bench/provenance.py
 from pathlib import Path
 
 import numpy as np
@@ -299,7 +300,7 @@ def main() -> int:
             print(f"{name:42s} {result['cpu_percent_of_one_core']:16.1f} {result['rate_per_s']:9.1f}")
     results["load_average_1min_at_end"] = os.getloadavg()[0]
     Path(args.out).parent.mkdir(parents=True, exist_ok=True)
-    Path(args.out).write_text(json.dumps(results, indent=2) + "\n")
+    Path(args.out).write_text(json.dumps(stamped(results), indent=2) + "\n")
     print(f"wrote {args.out}")
     return 0
 

@@ -22,6 +22,7 @@ import os
 import platform
 import subprocess
 import sys
+from provenance import stamped  # bench/provenance.py
 from pathlib import Path
 
 import numpy as np
@@ -244,7 +245,7 @@ def main(argv: list[str] | None = None) -> int:
     args.out.parent.mkdir(parents=True, exist_ok=True)
     if args.out.is_file():  # presets benchmarked by earlier (or parallel) invocations are kept
         results = {**json.loads(args.out.read_text()).get("results", {}), **results}
-    args.out.write_text(json.dumps({"conditions": conditions, "results": results}, indent=2, default=str))
+    args.out.write_text(json.dumps(stamped({"conditions": conditions, "results": results}), indent=2, default=str))
     print(f"\nwrote {args.out}")
     return 0
 

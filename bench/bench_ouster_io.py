@@ -19,6 +19,7 @@ import os
 import sys
 import tempfile
 import time
+from provenance import stamped  # bench/provenance.py
 from pathlib import Path
 
 import numpy as np
@@ -159,7 +160,7 @@ def main() -> int:
                 f"{r['batch_us_per_packet_median']:.1f} us/packet"
             )
     Path(args.out).parent.mkdir(parents=True, exist_ok=True)
-    Path(args.out).write_text(json.dumps(results, indent=2))
+    Path(args.out).write_text(json.dumps(stamped(results), indent=2))
     print(f"wrote {args.out}")
     return 0
 

@@ -24,6 +24,7 @@ import sys
 import tempfile
 import time
 import tty
+from provenance import stamped  # bench/provenance.py
 from pathlib import Path
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
@@ -320,7 +321,7 @@ def main(argv: list[str] | None = None) -> int:
         "seed": args.seed,
     }
     args.out.parent.mkdir(parents=True, exist_ok=True)
-    args.out.write_text(json.dumps(result, indent=2) + "\n")
+    args.out.write_text(json.dumps(stamped(result), indent=2) + "\n")
     print(f"wrote {args.out}")
     ok = f["exceptions"] == 0 and f["accounting_violations"] == 0 and f["persistent_decoder_accounting_ok"]
     return 0 if ok else 1

@@ -14,6 +14,7 @@ import json
 import shutil
 import tempfile
 import time
+from provenance import stamped  # bench/provenance.py
 from pathlib import Path
 
 from companion.sim.config import load_sim_config
@@ -98,7 +99,7 @@ def main() -> None:
                 flush=True,
             )
     RESULTS.parent.mkdir(parents=True, exist_ok=True)
-    RESULTS.write_text(json.dumps({"machine": "2 shared cores (other helpers running)", "runs": rows}, indent=1))
+    RESULTS.write_text(json.dumps(stamped({"runs": rows}), indent=1))
     print(f"wrote {RESULTS}")
 
 

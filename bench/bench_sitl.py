@@ -16,15 +16,13 @@ from __future__ import annotations
 
 import argparse
 import json
-import os
-import platform
-import subprocess
 import sys
 import tempfile
 import time
 from pathlib import Path
 
 from companion.sitl.launch import SitlUnavailable, find_sitl, run_harness
+from provenance import stamped  # bench/provenance.py
 
 ROOT = Path(__file__).resolve().parents[1]
 LONG = ["--estimator", "coastal-kiss", "--preset", "kaneohe", "--out-and-back"]
@@ -117,11 +115,6 @@ def print_row(name: str, row: dict) -> None:
     )
 
 
-def git_commit() -> str | None:
-    proc = subprocess.run(["git", "rev-parse", "--short", "HEAD"], cwd=ROOT, capture_output=True, text=True)
-    return proc.stdout.strip() or None
-
-
 def main(argv: list[str] | None = None) -> int:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--missions", nargs="+", choices=list(MISSIONS), default=list(MISSIONS))
@@ -146,12 +139,7 @@ def main(argv: list[str] | None = None) -> int:
         print(f"{name}: {title} ...", flush=True)
         missions[name] = {"title": title, "options": options, **run_mission(name, options, args.timeout, reports)}
         print_row(name, missions[name])
-    result = {
-        "commit": git_commit(),
-        "date": time.strftime("%Y-%m-%d", time.gmtime()),
-        "machine": f"{platform.machine()}, {os.cpu_count()} cores",
-        "missions": {name: missions[name] for name in MISSIONS if name in missions},
-    }
+    result = stamped({"missions": {name: missions[name] for name in MISSIONS if name in missions}})
     args.out.parent.mkdir(parents=True, exist_ok=True)
     args.out.write_text(json.dumps(result, indent=2, default=str) + "\n")
     print(f"wrote {args.out}")

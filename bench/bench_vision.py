@@ -33,6 +33,7 @@ os.environ.setdefault("OPENBLAS_NUM_THREADS", "1")
 import argparse
 import json
 import time
+from provenance import stamped  # bench/provenance.py
 from pathlib import Path
 
 import cv2
@@ -303,7 +304,7 @@ def main() -> int:
     for row in results["shoreline_range"]:
         print("  " + ", ".join(f"{k}={v:.3g}" if isinstance(v, float) else f"{k}={v}" for k, v in row.items()))
     args.out.parent.mkdir(parents=True, exist_ok=True)
-    args.out.write_text(json.dumps(results, indent=2))
+    args.out.write_text(json.dumps(stamped(results), indent=2))
     print(f"wrote {args.out}")
     return 0
 
