@@ -29,7 +29,7 @@ def _log(lead_s: float, port_m: float, delay_s: float = 0.0) -> AutopilotLog:
 
 @pytest.mark.parametrize(("lead_s", "port_m"), [(0.0, 0.0), (0.13, 0.0), (-0.08, 0.25), (0.0, -0.3)])
 def test_fed_error_finds_a_time_shift_and_a_lateral_offset(lead_s, port_m):
-    r = fed_error_report(_log(lead_s, port_m), after_s=105.0)
+    r = fed_error_report(_log(lead_s, port_m), windows_s=[(105.0, np.inf)])
     assert r["best_shift_s"] == pytest.approx(lead_s, abs=0.006)
     assert r["along_track_mean_m"] == pytest.approx(SPEED_MPS * lead_s, abs=0.01)
     assert r["to_port_mean_m"] == pytest.approx(port_m, abs=0.01)
@@ -39,7 +39,7 @@ def test_fed_error_finds_a_time_shift_and_a_lateral_offset(lead_s, port_m):
 
 
 def test_viso_delay_moves_the_fusion_time():
-    r = fed_error_report(_log(0.0, 0.0, delay_s=0.05), after_s=105.0)
+    r = fed_error_report(_log(0.0, 0.0, delay_s=0.05), windows_s=[(105.0, np.inf)])
     assert r["best_shift_s"] == pytest.approx(0.0, abs=0.006)
     assert r["fused_before_handled_ms"]["median"] == pytest.approx(20.0 + 50.0, abs=6.0)
 
@@ -49,5 +49,18 @@ def test_host_to_autopilot_offset_is_the_fastest_sample():
 
 
 def test_too_few_samples_after_gps_off_give_a_count_not_a_figure():
-    r = fed_error_report(_log(0.0, 0.0), after_s=129.8)
+    r = fed_error_report(_log(0.0, 0.0), windows_s=[(129.8, np.inf)])
     assert set(r) == {"n"} and 0 < r["n"] < 10
+
+
+def test_only_the_windows_count():
+    """A time-base error outside the GPS-off windows does not reach the report."""
+    log = _log(0.0, 0.0)
+    bad = log.handled_s - 100.0 > 20.0  # the last 10 s: fed 0.5 m to the side
+    fed = log.fed_ne_m.copy()
+    fed[bad, 1] -= 0.5
+    log = AutopilotLog(
+        log.handled_s, log.remote_s, log.corrected_s, fed, log.truth_t_s, log.truth_ne_m, log.origin, 0.0
+    )
+    assert fed_error_report(log, windows_s=[(105.0, 119.0)])["rms_m"] == pytest.approx(0.0, abs=1e-6)
+    assert fed_error_report(log, windows_s=[(105.0, 119.0), (121.0, 130.0)])["rms_m"] > 0.3

@@ -80,12 +80,18 @@ def _rms(e: np.ndarray) -> float:
     return float(np.sqrt(np.mean(np.sum(np.square(e), axis=1)))) if len(e) else math.nan
 
 
-def fed_error_report(log: AutopilotLog, after_s: float) -> dict:
+def in_windows(t_s: np.ndarray, windows_s: list[tuple[float, float]]) -> np.ndarray:
+    """Which times lie in any (start, end] window."""
+    t = np.asarray(t_s, dtype=float)
+    return np.any([(t > a) & (t <= b) for a, b in windows_s], axis=0) if windows_s else np.zeros(t.shape, bool)
+
+
+def fed_error_report(log: AutopilotLog, windows_s: list[tuple[float, float]]) -> dict:
     """The fed position against the truth at the time EKF3 fuses it (corrected - delay - half step), for
-    samples handled after `after_s` (autopilot time); the time shift of the truth that fits it best
+    samples handled in the (start, end] windows_s (autopilot time); the time shift of the truth that fits it best
     (positive: the fed position is ahead of the time it is fused at); along/across-track means
     (positive across = to port); and how early the autopilot puts samples against their arrival."""
-    sel = log.handled_s > after_s
+    sel = in_windows(log.handled_s, windows_s)
     if sel.sum() < 10:
         return {"n": int(sel.sum())}
     t_fused = log.corrected_s[sel] - log.viso_delay_s - ROVER_HALF_STEP_S
@@ -144,26 +150,28 @@ def map_to_autopilot_ne(p_map_m: np.ndarray, map_origin: GeodeticOrigin, log: Au
 def autopilot_view(
     log_dir: Path,
     map_origin: GeodeticOrigin,
-    gps_off_host_s: float | None,
+    gps_off_host_s: list[tuple[float, float]],
     series: dict[str, tuple[np.ndarray, np.ndarray]],
 ) -> dict:
-    """The run seen in autopilot time, from the newest .BIN in log_dir: the fed error after GPS off (+2 s)
-    and, for each named host-clock series (t_s, map positions), its fit to the autopilot's truth."""
+    """The run seen in autopilot time, from the newest .BIN in log_dir: the fed error while the GPS
+    was off (host-clock (start, end) intervals, each from 2 s after its start; the whole run when
+    there were none) and, for each named host-clock series (t_s, map positions) over the same
+    windows, its fit to the autopilot's truth (the truth itself over the whole run)."""
     logs = sorted(Path(log_dir).glob("*.BIN"), key=lambda p: p.stat().st_mtime)
     log = read_dataflash(logs[-1]) if logs else None
     if log is None:
         return {"error": f"no dataflash log with VISP, SIM and ORGN in {log_dir}"}
     offset_s = host_to_autopilot_offset_s(log)
-    after_s = (gps_off_host_s + 2.0 + offset_s) if gps_off_host_s is not None else log.handled_s[0]
+    windows_s = [(a + 2.0 + offset_s, b + offset_s) for a, b in gps_off_host_s] or [(-np.inf, np.inf)]
     view = {
         "log": str(logs[-1]),
         "host_to_autopilot_s": offset_s,
         "viso_delay_s": log.viso_delay_s,
-        "fed_after_gps_off": fed_error_report(log, after_s),
+        "fed_after_gps_off": fed_error_report(log, windows_s),
     }
     for name, (t_s, p_map_m) in series.items():
         t_s = np.asarray(t_s, dtype=float)
-        keep = t_s + offset_s > (after_s if name != "truth" else -np.inf)
+        keep = in_windows(t_s + offset_s, windows_s if name != "truth" else [(-np.inf, np.inf)])
         if keep.sum() >= 10:
             view[f"{name}_vs_autopilot_truth"] = truth_clock_report(
                 log, t_s[keep], map_to_autopilot_ne(np.asarray(p_map_m)[keep], map_origin, log)

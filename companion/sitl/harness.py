@@ -452,7 +452,7 @@ async def run_loop(
     good = [e for e in getattr(daemon, "estimates", []) if e.quality > 0]
     if good:
         series["estimates"] = ([e.t_s for e in good], [e.position_map_m for e in good])
-    view = autopilot_view(workdir / "logs", scenario.map_origin, result["gps_off_s"], series)
+    view = autopilot_view(workdir / "logs", scenario.map_origin, denied, series)
     report["autopilot_time"] = view
     fed = view.get("fed_after_gps_off", {})
     report["fed_error_autopilot_time_after_gps_off_rms_m"] = fed.get("rms_m")
