@@ -37,8 +37,8 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         "--duration",
         type=float,
         default=30.0,
-        help="mission length [s] (default 30: about 2 min on 2 cores, the simulator rendering it first, "
-        "then the mission at real time; demo-output/ holds about 5.5 MB of recording per second)",
+        help="mission length [s] (default 30: about 50 s on 2 cores, the simulator rendering it first, "
+        "then the mission at real time; the output holds about 5.5 MB of recording per second)",
     )
     parser.add_argument("--out", type=Path, default=Path("demo-output"), help="where the results go")
     parser.add_argument("--gps-off-at", type=float, default=0.5, help="fraction of the mission when GPS is lost")
