@@ -22,6 +22,7 @@ import json
 import logging
 import math
 import pathlib
+import struct
 from dataclasses import dataclass, field
 
 import cv2
@@ -368,13 +369,17 @@ def _read_geojson(path) -> tuple[list[shapely.Geometry], str | None]:
 
 
 def _read_shapefile(path) -> tuple[list[shapely.Geometry], str | None]:
+    """The shapes of a shapefile and its .prj text; a file pyshp cannot read is a ValueError naming it."""
     prj = pathlib.Path(path).with_suffix(".prj")
-    with shapefile.Reader(str(path)) as reader:
-        geometries = [
-            shapely.geometry.shape(shape.__geo_interface__)
-            for shape in reader.iterShapes()
-            if shape.shapeType != shapefile.NULL
-        ]
+    try:
+        with shapefile.Reader(str(path)) as reader:
+            geometries = [
+                shapely.geometry.shape(shape.__geo_interface__)
+                for shape in reader.iterShapes()
+                if shape.shapeType != shapefile.NULL
+            ]
+    except (shapefile.ShapefileException, struct.error, ValueError, IndexError, TypeError) as exc:
+        raise ValueError(f"{path}: not a readable shapefile ({type(exc).__name__}: {exc})") from None
     return geometries, prj.read_text() if prj.is_file() else None
 
 

@@ -76,3 +76,10 @@ def test_vector_maps_are_waterline_rasters_overhead_and_the_tag_round_trips(tmp_
     assert with_edge(vector, "auto").edge == "waterline"
     with pytest.raises(ValueError, match="map edge must be one of waterline, overhead"):
         CoastlineMap(vector.land, 2.0, 0.0, 0.0, ORIGIN, edge="shoreline")
+
+
+@pytest.mark.parametrize("content", [b"", b"\x00" * 99, b"\x00\x00'\n" + b"\xff" * 200])
+def test_a_corrupt_shapefile_is_a_clear_error(tmp_path, content):
+    (tmp_path / "land.shp").write_bytes(content)
+    with pytest.raises(ValueError, match=r"land.shp: not a readable shapefile"):
+        CoastlineMap.from_vector(tmp_path / "land.shp", ORIGIN)
