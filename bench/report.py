@@ -602,6 +602,43 @@ def render_sitl(results: dict[str, dict]) -> str:
     )
 
 
+def render_soak(data: dict) -> str:
+    """The fault-injection soak (bench/bench_soak.py): one row per injected fault, then the run."""
+    rows = [
+        [
+            f"`{r['fault']}`",
+            num(r["start_s"], 0),
+            str(r["gaps_over_300ms"]),
+            num(r["longest_gap_s"], 2),
+            num(r["recovered_after_end_s"], 2),
+            str(r["untrusted_positions_sent"]),
+        ]
+        for r in data.get("faults", [])
+    ]
+    header = [
+        "fault",
+        "at [s]",
+        "output gaps > 300 ms",
+        "longest gap [s]",
+        "trusted again after end [s]",
+        "untrusted sent",
+    ]
+    summary = (
+        f"{num(data.get('duration_s'), 0)} s, {data.get('positions_sent')} positions sent, "
+        f"{data.get('untrusted_positions_sent')} untrusted, rule violations: {data.get('rule_violations') or 'none'}; "
+        f"RSS {num(data.get('rss_mb_start'), 0)} -> {num(data.get('rss_mb_end'), 0)} MB "
+        f"({num(data.get('rss_growth_mb_per_h'), 1)} MB/h after the first quarter), "
+        f"CPU {num(data.get('cpu_percent_of_one_core'), 0)} % of one core."
+    )
+    return "\n\n".join(
+        [
+            "## Faults injected into the daemon (soak)",
+            table(header, rows),
+            wrap(summary + " " + provenance(data, "soak")),
+        ]
+    )
+
+
 BLOCKS: dict[str, Callable[[dict[str, dict]], str]] = {
     "lidar": readme_lidar,
     "vision": readme_vision,
@@ -644,6 +681,8 @@ def render_docs(results: dict[str, dict]) -> str:
         parts.append(render_sim(results["sim"]))
     if "sitl" in results:
         parts.append("## ArduPilot SITL, closed loop\n\n" + render_sitl(results))
+    if "soak" in results:
+        parts.append(render_soak(results["soak"]))
     return "\n\n".join(parts) + "\n"
 
 
