@@ -17,9 +17,9 @@ import json
 import multiprocessing
 import os
 import platform
-import resource
 import time
 from provenance import stamped  # bench/provenance.py
+from usage import rss_mb, usage_summary  # bench/usage.py
 from pathlib import Path
 
 import numpy as np
@@ -34,13 +34,6 @@ from companion.sitl.synthetic import T_VEHICLE_IMU, Arc, TruthEstimator
 
 HOME = GeodeticOrigin(21.5975, -158.104, 0.0)
 ARC = Arc(speed_mps=2.0, yaw_rate_radps=0.01)
-
-
-def rss_mb() -> float:
-    for line in Path("/proc/self/status").read_text().splitlines():
-        if line.startswith("VmRSS:"):
-            return int(line.split()[1]) / 1024.0
-    return float("nan")
 
 
 def emulator_process(port_queue, result_queue, stop_event):
@@ -124,19 +117,12 @@ async def run_daemon(endpoint: str, duration_s: float, compute_s: float, window_
         k: np.concatenate(v + [np.asarray(dq, np.float32)]) * 1e3
         for (k, v), dq in zip(kept.items(), (daemon.latency_s, daemon.estimate_age_s, daemon.intervals_s))
     }
-    u = np.array(usage) if usage else np.zeros((0, 3))
-    warm = u[u[:, 0] > min(120.0, duration_s / 4)] if len(u) else u
-    growth = float(np.polyfit(warm[:, 0] / 3600.0, warm[:, 2], 1)[0]) if len(warm) >= 3 else None
     return {
         "exit_code": code,
         "latency_newest_input_to_write_ms": _pct(ms["latency"]),
         "latency_estimate_capture_to_write_ms": _pct(ms["age"]),
         "write_interval_ms": _pct(ms["interval"]),
-        "cpu_percent_of_one_core": float(100 * u[-1, 1] / u[-1, 0]) if len(u) else None,
-        "rss_mb_start": float(u[0, 2]) if len(u) else None,
-        "rss_mb_end": float(u[-1, 2]) if len(u) else None,
-        "rss_growth_mb_per_h": growth,
-        "max_rss_mb": resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024,
+        **usage_summary(usage, warm_after_s=min(120.0, duration_s / 4)),
         "counters": stats["counters"],
         "resets": stats["resets"],
         "estimator_compute": stats["estimator_compute"],

@@ -29,13 +29,13 @@ import argparse
 import asyncio
 import dataclasses
 import json
-import resource
 import time
 from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
 from provenance import stamped  # bench/provenance.py
+from usage import rss_mb, usage_summary  # bench/usage.py
 
 from companion.config import Config
 from companion.daemon import Daemon
@@ -118,13 +118,6 @@ class FaultyEstimator(TruthEstimator):
         return out
 
 
-def rss_mb() -> float:
-    for line in Path("/proc/self/status").read_text().splitlines():
-        if line.startswith("VmRSS:"):
-            return int(line.split()[1]) / 1024.0
-    return float("nan")
-
-
 async def _aiter(it):
     for item in it:
         yield item
@@ -198,23 +191,16 @@ def report(faults: list[Fault], rules: AutopilotRules, daemon: Daemon, config: C
                 "untrusted_positions_sent": untrusted,
             }
         )
-    u = np.array(usage)
-    warm = u[u[:, 0] > u[-1, 0] / 4] if len(u) else u
-    growth = float(np.polyfit(warm[:, 0] / 3600.0, warm[:, 2], 1)[0]) if len(warm) >= 3 else None
     stats = daemon.stats()
     return {
         "exit_code": code,
-        "duration_s": float(u[-1, 0]) if len(u) else None,
+        "duration_s": usage[-1][0] if usage else None,
         "faults": rows,
         "positions_sent": len(rules.samples),
         "untrusted_positions_sent": sum(r["untrusted_positions_sent"] for r in rows),
         "rule_violations": dict(rules.violations),
         "resets_accepted": rules.resets_accepted,
-        "cpu_percent_of_one_core": float(100 * u[-1, 1] / u[-1, 0]) if len(u) else None,
-        "rss_mb_start": float(u[0, 2]) if len(u) else None,
-        "rss_mb_end": float(u[-1, 2]) if len(u) else None,
-        "rss_growth_mb_per_h": growth,
-        "max_rss_mb": resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024,
+        **usage_summary(usage, warm_after_s=usage[-1][0] / 4 if usage else 0.0),
         "counters": stats["counters"],
         "resets": stats["resets"],
         "output": stats["output"],

@@ -11,7 +11,6 @@ import signal
 import socket
 import time
 
-import pytest
 
 import companion.inputs as inputs_module
 from companion.config import Config
@@ -166,10 +165,9 @@ def test_a_killed_estimator_process_is_restarted_and_reinitialised(caplog):
     assert any("restarted" in r.getMessage() for r in caplog.records)
 
 
-@pytest.mark.parametrize("limit_s", [None])
-def test_the_watchdog_limit_can_be_switched_off(limit_s):
+def test_the_watchdog_limit_can_be_switched_off():
     config = Config()
-    config.daemon.watchdog_no_position_s = limit_s
+    config.daemon.watchdog_no_position_s = None
     daemon = Daemon(config, _arc_inputs(1.0), notifier=SdNotify(""))
     daemon._ready_s = time.monotonic() - 1e6
     assert daemon.navigating(time.monotonic())
