@@ -6,12 +6,12 @@
 For each preset the recording is generated once with `companion sim` (kept under --recordings), then
 replayed once through companion.replay.run_estimators: Coastal-KISS, the water-plane mode beside it on
 the same odometry, that odometry alone (KISS-ICP with our averaged velocity prediction), and stock
-KISS-ICP (its own constant-velocity prediction: prediction_window 1; same voxel, range, point budget
-and speed cap; no IMU) as its own estimator, so all four and their latencies come from one pass on the
-same machine load. The paper's KISS-ICP column and the latency ratio are stock KISS-ICP's. Prints the
-tables, writes JSON. LiDAR only, as in the paper; with --imu, Coastal-KISS and the water-plane mode also
-get the recording's SBG stream (gyro prediction, inertial velocity, the EKF's roll/pitch levelling the
-satellite view) as the daemon hands it over, stock KISS-ICP still none.
+KISS-ICP (its own constant-velocity prediction: prediction_window 1, no degeneracy prediction; same
+voxel, range, point budget and speed cap; no IMU) as its own estimator, so all four and their latencies
+come from one pass on the same machine load. The paper's KISS-ICP column and the latency ratio are
+stock KISS-ICP's. Prints the tables, writes JSON. LiDAR only, as in the paper; with --imu, Coastal-KISS
+and the water-plane mode also get the recording's SBG stream (gyro prediction, inertial velocity, the
+EKF's roll/pitch levelling the satellite view) as the daemon hands it over, stock KISS-ICP still none.
 """
 
 from __future__ import annotations
@@ -109,6 +109,24 @@ def error_trend(est: Trajectory, truth: Trajectory) -> dict:
     }
 
 
+def honesty(result: ReplayResult, window_s: float = 60.0) -> dict:
+    """Is the reported covariance to be trusted: the worst window's RMS horizontal error, and the
+    positions sent as trusted (quality > 0) that are more than 3 of their own sigma_xy off."""
+    est = result.estimates
+    err = np.array([np.linalg.norm(e.T_map_vehicle[:2, 3] - interpolate_pose(result.truth, e.t_s)[:2, 3]) for e in est])
+    sigma = np.array([e.diagnostics["sigma_xy_m"] for e in est])
+    trusted = np.array([e.quality > 0 for e in est])
+    t = np.array([e.t_s for e in est]) - est[0].t_s
+    windows = [err[(t >= a) & (t < a + window_s)] for a in np.arange(0.0, t[-1] + 1e-9, window_s)]
+    return {
+        "window_s": window_s,
+        "window_rms_max_m": float(max(np.sqrt(np.mean(w**2)) for w in windows if len(w))),
+        "trusted_fraction": float(trusted.mean()),
+        "trusted_over_3_sigma": int(np.sum(trusted & (err > 3.0 * sigma))),
+        "sigma_xy_median_m": float(np.median(sigma)),
+    }
+
+
 def bench_preset(
     preset: str, recordings: Path, duration_s: float | None, trajectories_dir: Path | None = None, imu: bool = False
 ) -> dict:
@@ -123,7 +141,11 @@ def bench_preset(
     water = get_estimator(CoastalKissConfig(mode="water-plane"), None, T_vl, T_vi)
     water.odometry = SharedOdometry(full.odometry)
     stock = get_estimator(
-        CoastalKissConfig(mode="kiss-icp", odometry=LidarOdometryConfig(prediction_window=1)), None, T_vl
+        CoastalKissConfig(
+            mode="kiss-icp", odometry=LidarOdometryConfig(prediction_window=1, degeneracy_prediction=False)
+        ),
+        None,
+        T_vl,
     )
     results = run_estimators(
         rec,
@@ -159,6 +181,7 @@ def bench_preset(
             f"R {metrics['R_deg']:.2f} deg",
             flush=True,
         )
+    row["honesty"] = honesty(ck)
     row["latency"] = latency(ck, results["kiss-icp"], "_ms")
     row["cpu"] = latency(ck, results["kiss-icp"], "_cpu_ms")
     row["stats"] = {"coastal-kiss": ck.stats, "water-plane": results["water-plane"].stats}
@@ -180,6 +203,14 @@ def print_tables(results: dict) -> None:
             + " | ".join(f"{c:>20s}" for c in cells)
             + f" | {p.get('T_xy_sat')}/{p.get('T_xy_wp')}/{p.get('T_xy_kiss')} | {ratio:.2f}"
         )
+    print("\nCoastal-KISS: worst 60 s window RMS [m]; trusted positions > 3 sigma off / trusted share; median sigma_xy")
+    for preset, row in results.items():
+        h = row.get("honesty")
+        if h:
+            print(
+                f"{preset:10s} {h['window_rms_max_m']:6.2f} m; {h['trusted_over_3_sigma']} / "
+                f"{100 * h['trusted_fraction']:.0f} %; sigma {h['sigma_xy_median_m']:.2f} m"
+            )
     print("\nWater plane per scan (error mean +- std; accepted planes / scans)")
     for preset, row in results.items():
         w = row["water_plane"]

@@ -313,12 +313,30 @@ class LidarOdometryConfig(Section):
     # KISS-ICP predicts each sweep's translation with its last step; this many last steps are
     # averaged instead (1 = stock KISS-ICP): damps an along-shore oscillation of the prediction loop
     prediction_window: int = Field(10, ge=1)
+    # along a smooth shore (a seawall, a canopy face) ICP has no information along it and KISS-ICP's
+    # motion there is its prediction, pulled by the scan pattern (smooth-shore-short: 11-12 m after 120 s).
+    # The scan's horizontal point-to-plane information ratio lambda_min / lambda_max (companion/lidar/
+    # degeneracy.py; smooth shore 0.02-0.05, kaneohe's bay 0.06-0.15): at or below the first value the
+    # motion along the weak direction is the prediction's, at or above the second ICP's, blended between
+    degeneracy_prediction: bool = True
+    degenerate_ratio: tuple[float, float] = (0.03, 0.08)
+
+    @field_validator("degenerate_ratio")
+    @classmethod
+    def _ratio_band(cls, v: tuple[float, float]) -> tuple[float, float]:
+        if not 0.0 <= v[0] < v[1] <= 1.0:
+            raise ValueError(f"{list(v)}: must be [low, high] with 0 <= low < high <= 1")
+        return v
 
 
 class SmootherConfig(Section):
     lag_s: float = Field(3.0, gt=0)
     prior_sigmas: tuple[float, ...] = (0.01, 0.01, 0.01, 0.1, 0.1, 0.1)  # rot [rad], trans [m]
     odom_sigmas: tuple[float, ...] = (0.002, 0.002, 0.004, 0.03, 0.03, 0.03)  # per scan, rot [rad], trans [m]
+    # a degenerate sweep's motion along its weak direction is a constant-velocity prediction: its error
+    # is a velocity error that persists, so that direction's sigma grows as this speed sigma times the
+    # time spent degenerate (the boat's unseen changes of speed: surge, throttle, current)
+    degenerate_speed_sigma_mps: float = Field(0.3, gt=0)
     huber_k: float = Field(1.345, gt=0)
     relinearize_threshold: float = Field(0.01, gt=0)
 
@@ -342,6 +360,9 @@ class CoastalKissConfig(Section):
     mode: Literal["kiss-icp", "water-plane", "coastal-kiss"] = "coastal-kiss"
     pose_factor_every: int = Field(10, ge=1)  # scans between full SE(3) coastal pose factors
     registration_min_sigmas: tuple[float, float, float] = (0.5, 0.5, 0.005)  # floor on x, y [m], yaw [rad]
+    # a registration further than this many sigmas (Mahalanobis, x / y / yaw, the prediction's and its own
+    # covariance together) from the prediction is a false match and is dropped (registrations_gated)
+    registration_gate_sigma: float = Field(4.0, gt=0)
     water_min_sigmas: tuple[float, float, float] = (0.005, 0.005, 0.05)  # floor on roll, pitch [rad], z [m]
     # a registration without a water plane: the boat floats level (roll, pitch = 0) at its usual height
     # (the initial pose's, then the accepted planes' running mean) within these [rad, rad, m]

@@ -363,7 +363,9 @@ class Daemon:
             if T0 is None:
                 self.counters["scan_waiting_initial_pose"] += 1
                 return
-            worker.submit("initialize", scan.t_s, T0).add_done_callback(lambda f, w=worker: self._log_failure(f, w))
+            v0 = self._initial_velocity()
+            job = worker.submit("initialize", scan.t_s, T0, v0)
+            job.add_done_callback(lambda f, w=worker: self._log_failure(f, w))
             worker.initialized = True
             self._imu_pending[worker.name].clear()
             return
@@ -390,6 +392,14 @@ class Daemon:
         self.counters["reinit_from_last_estimate"] += 1
         log.warning("re-initialising from the last trusted estimate, %.1f s old, moved on at its velocity", age_s)
         return T
+
+    def _initial_velocity(self) -> np.ndarray | None:
+        """With the initial pose: the velocity [m/s, map ENU] of the last trusted output, else the
+        autopilot's while its GPS is good; None if neither (the estimator then starts from rest)."""
+        anchor = self.propagator.anchor
+        if anchor is not None and anchor.quality > 0:
+            return np.asarray(anchor.velocity_map_mps, dtype=float)
+        return self.output.initial_velocity_map_mps()
 
     def _log_failure(self, future: asyncio.Future, worker: EstimatorWorker) -> None:
         if future.cancelled() or future.exception() is None:

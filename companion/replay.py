@@ -69,6 +69,14 @@ def interpolate_pose(truth: Trajectory, t_s: float) -> np.ndarray:
     return T
 
 
+def interpolate_velocity(truth: Trajectory, t_s: float, half_window_s: float = 0.5) -> np.ndarray:
+    """Velocity [m/s, map frame] at t_s from the truth positions half_window_s either side (what a GPS
+    at start gives)."""
+    p0 = interpolate_pose(truth, t_s - half_window_s)[:3, 3]
+    p1 = interpolate_pose(truth, t_s + half_window_s)[:3, 3]
+    return (p1 - p0) / (2.0 * half_window_s)
+
+
 def replay(
     recording_dir, config: CoastalKissConfig, duration_s: float | None = None, progress: bool = True, imu: bool = False
 ) -> ReplayResult:
@@ -184,7 +192,7 @@ def run_estimators(
         if t_first is None:
             t_first, t_init = scan.t_s, float(scan.column_t_s[-1])
             for estimator in estimators.values():
-                estimator.initialize(t_init, interpolate_pose(truth, t_init))
+                estimator.initialize(t_init, interpolate_pose(truth, t_init), interpolate_velocity(truth, t_init))
         if duration_s is not None and scan.t_s - t_first > duration_s:
             break
         for name, estimator in estimators.items():
@@ -198,6 +206,7 @@ def run_estimators(
                     "t_s": scan.t_s,
                     "n_points": estimator.odometry.last_n_points,
                     "quality": out[-1].quality if out else 0,
+                    "sigma_xy_m": round(out[-1].diagnostics.get("sigma_xy_m", np.inf), 4) if out else np.inf,
                     **{f"{s}_ms": round(wall.get(s, 0.0), 3) for s in STAGES},
                     **{f"{s}_cpu_ms": round(cpu.get(s, 0.0), 3) for s in STAGES},
                 }
@@ -266,7 +275,7 @@ def run(args: argparse.Namespace) -> int:
         return 1
     write_outputs(result, args.out)
     log.info(
-        "%d poses -> %s (timing: %s); initialised from the first truth pose",
+        "%d poses -> %s (timing: %s); initialised from the first truth pose and velocity",
         len(result.estimates),
         args.out,
         args.out.with_suffix(".timing.csv"),

@@ -36,7 +36,7 @@ def get_estimator(name: str, config: Config, inputs: Inputs):
 
 
 def run_job(estimator, job: str, args: tuple):
-    """One estimator call: ("initialize", (t_s, T)) or ("scan", (imu_samples, scan)) -> estimates."""
+    """One estimator call: ("initialize", (t_s, T, velocity or None)) or ("scan", (imu_samples, scan)) -> estimates."""
     if job == "initialize":
         return estimator.initialize(*args)
     imu, scan = args

@@ -25,7 +25,7 @@ from contextlib import contextmanager
 import numpy as np
 
 from companion.config import CoastalKissConfig
-from companion.frames import invert_T, rpy_from_rot, se2_from_T
+from companion.frames import invert_T, rpy_from_rot, se2_from_T, wrap_angle_rad
 from companion.lidar.deskew import deskew_to_end
 from companion.lidar.inertial import ImuHistory
 from companion.lidar.odometry import LidarOdometry
@@ -77,6 +77,8 @@ class CoastalKiss:
             "registrations",
             "registrations_accepted",
             "registrations_degenerate",
+            "registrations_gated",
+            "odometry_degenerate",
             "velocity_imu",
             "attitude",
             "attitude_rejected",
@@ -99,13 +101,20 @@ class CoastalKiss:
         self._n_scan = 0
         self._water_misses = 0  # scans in a row without an accepted plane
         self._float_height_m = 0.0  # the vehicle origin's mean height above the water
+        self._degenerate_s = 0.0  # time the odometry has been degenerate (weighted), this spell
+        self._cov_prev = np.diag(np.square(np.array(config.smoother.prior_sigmas)[[3, 4, 5, 0, 1, 2]]))
 
     # ----- contract F -------------------------------------------------------------------------------
 
-    def initialize(self, t_s: float, T_map_vehicle: np.ndarray) -> None:
-        """Initial pose of the vehicle (e.g. GPS at start), taken as the pose at the next scan."""
+    def initialize(self, t_s: float, T_map_vehicle: np.ndarray, velocity_map_mps: np.ndarray | None = None) -> None:
+        """Initial pose of the vehicle (e.g. GPS at start), taken as the pose at the next scan, and its
+        velocity [m/s, map frame] where known: before the first scan, it seeds the odometry's
+        prediction (which a smooth shore leaves unconstrained, companion/lidar/degeneracy.py)."""
         if self._initial is not None or self._started:
             self.reset_counter += 1
+        elif velocity_map_mps is not None:
+            R_map_vehicle = np.asarray(T_map_vehicle, dtype=float)[:3, :3]
+            self.odometry.seed_velocity(R_map_vehicle.T @ np.asarray(velocity_map_mps, dtype=float))
         self._initial = (float(t_s), np.asarray(T_map_vehicle, dtype=float).copy())
         self._float_height_m = float(self._initial[1][2, 3])
 
@@ -143,6 +152,7 @@ class CoastalKiss:
             self.stats["gyro_fallbacks"] = self.odometry.gyro_fallbacks
             self.stats["odometry_speed_capped"] = self.odometry.speed_capped
             self.stats["odometry_thinned"] = self.odometry.thinned
+            self.stats["odometry_degenerate"] = self.odometry.degenerate
             self.stats["imu_rejected"] = self.imu.rejected
             if self._initial is not None:
                 self._T_map_odom = self._initial[1] @ invert_T(T_odom_vehicle)
@@ -185,7 +195,7 @@ class CoastalKiss:
                 self._step = None
             else:
                 T_prev_curr = invert_T(self._T_prev_odom) @ T_odom_vehicle
-                sm.add_odometry(t_s, T_prev_curr)
+                sm.add_odometry(t_s, T_prev_curr, self._weak_cov(t_s - self._t_prev_s))
                 self._step = (T_prev_curr, t_s - self._t_prev_s)
             self._T_prev_odom, self._t_prev_s = T_odom_vehicle, t_s
         T_pred = sm.latest_pose().matrix()
@@ -201,7 +211,23 @@ class CoastalKiss:
             elif plane is not None:
                 sm.add_water(np.array([plane.roll_rad, plane.pitch_rad, plane.height_m]), self._water_cov(plane))
             sm.update()
-            return sm.latest_pose().matrix(), sm.latest_cov_6x6()
+            self._cov_prev = sm.latest_cov_6x6()
+            return sm.latest_pose().matrix(), self._cov_prev
+
+    def _weak_cov(self, dt_s: float) -> np.ndarray | None:
+        """Translation covariance [m^2, vehicle frame] to add to a degenerate sweep's odometry factor:
+        along its weak direction, a persistent speed error of degenerate_speed_sigma_mps, so that the
+        sigma grows linearly with the time spent degenerate T: sigma_v^2 ((T)^2 - (T - dt)^2)."""
+        deg = self.odometry.degeneracy
+        g = 0.0 if deg is None else 1.0 - deg.icp_weight(self.config.odometry.degenerate_ratio)
+        if g <= 0.0 or dt_s <= 0.0:
+            self._degenerate_s = 0.0
+            return None
+        self._degenerate_s += g * dt_s
+        T = self._degenerate_s
+        var = g * self.config.smoother.degenerate_speed_sigma_mps**2 * dt_s * (2.0 * T - dt_s)
+        d = np.append(deg.weak_dir_vehicle, 0.0)
+        return var * np.outer(d, d)
 
     # ----- stages -----------------------------------------------------------------------------------
 
@@ -296,10 +322,33 @@ class CoastalKiss:
             "degenerate": reg.degenerate,
             "reason": reg.reason,
         }
-        if not reg.accepted:
+        if not reg.accepted or self._gated_registration(reg, T_pred):
             return None
         self.stats["registrations_accepted"] += 1
         return reg
+
+    def _gated_registration(self, reg: Registration, T_pred: np.ndarray) -> bool:
+        """True (counted, logged) when the registration is more than registration_gate_sigma from the
+        prediction, with the last fused covariance and the registration's own (floored) together."""
+        nu = reg.xy_yaw - se2_from_T(T_pred)
+        nu[2] = wrap_angle_rad(nu[2])
+        idx = [0, 1, 5]
+        S = self._cov_prev[np.ix_(idx, idx)] + reg.cov_3x3 + np.diag(np.square(self.config.registration_min_sigmas))
+        m = float(np.sqrt(nu @ np.linalg.solve(S, nu)))
+        self.stats["last_registration"]["mahalanobis"] = m
+        if m <= self.config.registration_gate_sigma:
+            return False
+        self.stats["registrations_gated"] += 1
+        n = self.stats["registrations_gated"]
+        if n == 1 or n % 100 == 0:
+            log.warning(
+                "registration dropped: %.1f sigma from the prediction (%.1f m, limit %.1f sigma; %d dropped so far)",
+                m,
+                float(np.hypot(*nu[:2])),
+                self.config.registration_gate_sigma,
+                n,
+            )
+        return True
 
     def _pose_measurement(self, reg: Registration, plane: WaterPlane | None):
         """(x, y, z, roll, pitch, yaw) and its 6x6 covariance from a registration and a plane."""

@@ -8,6 +8,12 @@ LidarOdometryConfig), and the pose is then stamped at the sweep's end all the sa
 Poses are turned from the sensor's odometry frame to the vehicle's: T_odom_vehicle(k) =
 T_vehicle_lidar T_lidar0_lidar(k) T_vehicle_lidar^-1, so the odometry frame is the vehicle frame at the
 first scan.
+
+Along a smooth shore ICP does not constrain the motion along it (companion/lidar/degeneracy.py):
+there, the registered motion along the scan's weakest horizontal direction is replaced by the
+prediction's (blended by the information ratio, degenerate_ratio), once the prediction knows the
+boat's velocity (seed_velocity at start, or a well-constrained sweep). The last sweep's verdict is
+kept in `degeneracy` / `icp_weight` for the fusion to inflate its odometry noise.
 """
 
 from __future__ import annotations
@@ -21,6 +27,7 @@ from kiss_icp.kiss_icp import KissICP
 
 from companion.config import LidarOdometryConfig
 from companion.frames import invert_T
+from companion.lidar.degeneracy import Degeneracy, horizontal_information
 from companion.lidar.deskew import deskew_to_end
 from companion.lidar.inertial import ImuHistory
 from companion.types import LidarScan
@@ -39,6 +46,10 @@ class LidarOdometry:
         self.gyro_fallbacks = 0  # sweeps with a gyro that did not cover the interval
         self.speed_capped = 0  # sweeps whose predicted motion was cut to max_speed_mps
         self.thinned = 0  # sweeps thinned to max_points
+        self.degenerate = 0  # sweeps whose weak direction was (partly) the prediction's
+        self.degeneracy: Degeneracy | None = None  # the last sweep's horizontal information
+        self.icp_weight = 1.0  # the share of ICP's motion kept along it in the last sweep
+        self._velocity_known = False  # a seed or a well-constrained sweep has set the prediction
         self._t_end_s: float | None = None  # end of the last registered sweep
         self._dt_last_s: float | None = None  # time KISS-ICP's last_delta spans
         self._recent_velocities: list[
@@ -50,18 +61,77 @@ class LidarOdometry:
         that covers the time since the last registered sweep, the predicted rotation is the gyro's."""
         t_end_s = float(scan.column_t_s[-1])
         self._smooth_translation()
-        delta_span_s = self._rescale_motion(t_end_s)
+        delta_span_s = self._rescale_motion(t_end_s) or self._seeded_motion(t_end_s)
         if delta_span_s:
             self._cap_speed(delta_span_s)
         if gyro is not None and gyro.has_samples and delta_span_s:
             self._predict_rotation(gyro.rotation(self._t_end_s, t_end_s))
         points = self.points(scan, delta_span_s if self.params.deskew else None)
         self.last_n_points = len(points)
-        self.kiss.register_frame(points, np.zeros(len(points)))
+        self._register_frame(points)
         self._dt_last_s = None if self._t_end_s is None else t_end_s - self._t_end_s
         self._t_end_s = t_end_s
         self._remember_velocity()
         return self.T_vehicle_lidar @ self.kiss.last_pose @ self._T_lidar_vehicle
+
+    def seed_velocity(self, v_vehicle_mps: np.ndarray) -> None:
+        """The vehicle's velocity [m/s, vehicle frame] at the first sweep (e.g. GPS at start): the
+        prediction of the second sweep, and of the weak direction from then on."""
+        v_lidar = self._T_lidar_vehicle[:3, :3] @ np.asarray(v_vehicle_mps, dtype=float)
+        self._recent_velocities = [v_lidar, v_lidar]
+        self._velocity_known = True
+
+    def _seeded_motion(self, t_end_s: float) -> float | None:
+        """The second sweep's predicted motion from the seeded velocity; the time it spans [s]."""
+        if self._t_end_s is None or self._dt_last_s is not None or not self._recent_velocities:
+            return None
+        gap_s = t_end_s - self._t_end_s
+        self.kiss.last_delta = np.eye(4)
+        self.kiss.last_delta[:3, 3] = np.mean(self._recent_velocities, axis=0) * gap_s
+        return gap_s
+
+    def _register_frame(self, points: np.ndarray) -> None:
+        """KISS-ICP's register_frame, with the motion along a degenerate direction taken from the
+        prediction before the scan enters the local map."""
+        kiss = self.kiss
+        frame = kiss.preprocessor.preprocess(points, np.zeros(len(points)), kiss.last_delta)
+        source, frame_downsample = kiss.voxelize(frame)
+        sigma = kiss.adaptive_threshold.get_threshold()
+        guess = kiss.last_pose @ kiss.last_delta
+        new_pose = kiss.registration.align_points_to_map(
+            points=source,
+            voxel_map=kiss.local_map,
+            initial_guess=guess,
+            max_correspondance_distance=3 * sigma,
+            kernel=sigma,
+        )
+        new_pose = self._predict_weak_direction(source, guess, new_pose)
+        kiss.adaptive_threshold.update_model_deviation(np.linalg.inv(guess) @ new_pose)
+        kiss.local_map.update(frame_downsample, new_pose)
+        kiss.last_delta = np.linalg.inv(kiss.last_pose) @ new_pose
+        kiss.last_pose = new_pose
+
+    def _predict_weak_direction(self, source: np.ndarray, guess: np.ndarray, new_pose: np.ndarray) -> np.ndarray:
+        """new_pose with (1 - icp_weight) of its translation from guess along the weak direction
+        undone; unchanged while the prediction's velocity is unknown or the option is off."""
+        p = self.params
+        self.icp_weight = 1.0
+        if not p.degeneracy_prediction or self._t_end_s is None:
+            self.degeneracy = None
+            return new_pose
+        self.degeneracy = horizontal_information(source, self.T_vehicle_lidar[:3, :3])
+        w = self.degeneracy.icp_weight(p.degenerate_ratio)
+        if w >= 1.0:
+            self._velocity_known = True
+        if w >= 1.0 or not self._velocity_known:
+            return new_pose
+        self.icp_weight = w
+        self.degenerate += 1
+        d_lidar = self._T_lidar_vehicle[:3, :3] @ np.append(self.degeneracy.weak_dir_vehicle, 0.0)
+        d_odom = new_pose[:3, :3] @ d_lidar
+        corrected = np.array(new_pose, dtype=float)
+        corrected[:3, 3] -= (1.0 - w) * float(d_odom @ (new_pose[:3, 3] - guess[:3, 3])) * d_odom
+        return corrected
 
     def _rescale_motion(self, t_end_s: float) -> float | None:
         """KISS-ICP predicts with the motion between its last two registered sweeps as if sweeps were

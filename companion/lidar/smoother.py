@@ -90,13 +90,20 @@ class PoseSmoother:
         self._new_key(t_s, gtsam.Pose3(T_map_vehicle))
         self._graph.add(gtsam.PriorFactorPose3(X(0), gtsam.Pose3(T_map_vehicle), noise))
 
-    def add_odometry(self, t_s: float, T_prev_curr: np.ndarray) -> None:
-        """A new pose key at t_s, linked to the previous by the odometry increment."""
+    def add_odometry(self, t_s: float, T_prev_curr: np.ndarray, weak_cov_3x3: np.ndarray | None = None) -> None:
+        """A new pose key at t_s, linked to the previous by the odometry increment; weak_cov_3x3 [m^2]
+        is added to its translation covariance (body frame): the unconstrained direction of a
+        degenerate sweep."""
         delta = gtsam.Pose3(T_prev_curr)
         guess = self.latest_pose().compose(delta)
         self.k += 1
         self._new_key(t_s, guess)
-        self._graph.add(gtsam.BetweenFactorPose3(X(self.k - 1), X(self.k), delta, self._odom_noise))
+        noise = self._odom_noise
+        if weak_cov_3x3 is not None:
+            cov = np.diag(np.square(self.params.odom_sigmas))
+            cov[3:, 3:] += weak_cov_3x3
+            noise = _huber(gtsam.noiseModel.Gaussian.Covariance(cov), self.params.huber_k)
+        self._graph.add(gtsam.BetweenFactorPose3(X(self.k - 1), X(self.k), delta, noise))
 
     def add_water(self, roll_pitch_z: np.ndarray, cov_3x3: np.ndarray) -> None:
         self._graph.add(water_factor(X(self.k), roll_pitch_z, cov_3x3, self.params.huber_k))

@@ -41,6 +41,7 @@ from companion.frames import (
     flu_to_frd,
     heading_ned_to_yaw_enu,
     make_T,
+    ned_to_enu,
     rot_from_rpy,
     rpy_from_rot,
 )
@@ -174,6 +175,7 @@ class MavlinkOutput:
         self.gps_good_since_s: float | None = None
         self.gps_lat_lon_deg: tuple[float, float] | None = None
         self.gps_heading_deg: float | None = None
+        self.gps_velocity_ned_mps: np.ndarray | None = None  # the autopilot's (GLOBAL_POSITION_INT)
         self.gps_error_m: float | None = None  # our horizontal error against GPS, while GPS is good
         self.source_set: int | None = None  # the set the autopilot acknowledged
         self.estimator_healthy = False
@@ -208,8 +210,10 @@ class MavlinkOutput:
             self._set_ekf_origin(GeodeticOrigin(msg.latitude * 1e-7, msg.longitude * 1e-7, msg.altitude * 1e-3))
         elif kind == "GPS_RAW_INT":
             self._on_gps(msg, now_s)
-        elif kind == "GLOBAL_POSITION_INT" and msg.hdg != 65535:
-            self.gps_heading_deg = msg.hdg * 0.01
+        elif kind == "GLOBAL_POSITION_INT":
+            self.gps_velocity_ned_mps = 0.01 * np.array([msg.vx, msg.vy, msg.vz], dtype=float)
+            if msg.hdg != 65535:
+                self.gps_heading_deg = msg.hdg * 0.01
         elif kind == "COMMAND_ACK" and msg.command in self._pending:
             self._on_ack(msg, now_s)
 
@@ -283,6 +287,12 @@ class MavlinkOutput:
         p_enu[2] = 0.0
         yaw = float(heading_ned_to_yaw_enu(math.radians(heading_deg)))
         return make_T(rot_from_rpy(0.0, 0.0, yaw), p_enu)
+
+    def initial_velocity_map_mps(self) -> np.ndarray | None:
+        """The autopilot's velocity [m/s, map ENU] while its GPS is good (with initial_T_map_vehicle)."""
+        if self.config.initial_pose.source == "config" or not self.gps_good or self.gps_velocity_ned_mps is None:
+            return None
+        return ned_to_enu(self.gps_velocity_ned_mps)
 
     def position_ned_m(self, p_map_enu_m: np.ndarray) -> np.ndarray:
         """Map ENU position -> NED metres from the EKF origin, in ArduPilot's own flat-earth frame

@@ -67,7 +67,7 @@ class TerrainConfig(Section):
 class MapSource(Section):
     """Procedural scene of a preset, or a real coastline (GeoJSON land polygons / GeoTIFF mask)."""
 
-    kind: Literal["coast", "bay", "river", "file"] = "coast"
+    kind: Literal["coast", "bay", "river", "straight", "file"] = "coast"
     path: Path | None = None  # for kind=file, relative to the working directory
     resolution_m: float = Field(1.0, gt=0.0, le=2.0)
     start_xy_m: tuple[float, float] = (0.0, 0.0)  # kind=file: where the route starts (ENU)

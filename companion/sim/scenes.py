@@ -4,6 +4,8 @@ a nominal route along them; or a real coastline file.
 - coast: an exposed shore with headlands and curves, land to the north (makalii).
 - bay: a sheltered, gently curved shore on one side, open water on the other (kaneohe).
 - river: a meandering channel 20-40 m wide with banks on both sides (anahulu).
+- straight: a long, nearly straight shore, land to the north (smooth-shore, seawall): nothing along
+  it for the odometry or the registration to hold on to.
 """
 
 from __future__ import annotations
@@ -36,7 +38,7 @@ def get_scene(config: SimConfig) -> Scene:
     rng = np.random.default_rng([config.seed, 0x5CE7])
     if config.map.kind == "file":
         return _file_scene(config, origin)
-    make = {"coast": _coast, "bay": _bay, "river": _river}[config.map.kind]
+    make = {"coast": _coast, "bay": _bay, "river": _river, "straight": _straight}[config.map.kind]
     length_m = min(config.route.length_m, config.route.speed_mps * config.duration_s) * 1.1 + 300.0
     land, route = make(length_m, rng)
     route = _trim_length(route, length_m)
@@ -79,6 +81,13 @@ def _bay(length_m: float, rng):
     x = np.arange(-3 * MARGIN_M, 1.3 * length_m + 3 * MARGIN_M, 2.0)
     arc = 160.0 * ((x - 0.5 * length_m) / length_m) ** 2  # the bay curves round the route
     f = arc + _sines(x, rng, (400.0, 150.0, 60.0), (15.0, 6.0, 2.0))
+    land, route = _shore_and_offset(x, f, 40.0)
+    return land, _trim_from(route, 0.0)
+
+
+def _straight(length_m: float, rng):
+    x = np.arange(-3 * MARGIN_M, 1.3 * length_m + 3 * MARGIN_M, 2.0)
+    f = _sines(x, rng, (4000.0, 1500.0), (8.0, 2.0))  # a few metres of bow over a kilometre
     land, route = _shore_and_offset(x, f, 40.0)
     return land, _trim_from(route, 0.0)
 

@@ -100,7 +100,7 @@ class NoisyTruth:
         self.errors_m: list[tuple[float, float]] = []
         self._last_t_s: float | None = None
 
-    def initialize(self, t_s, T_map_vehicle) -> None:
+    def initialize(self, t_s, T_map_vehicle, velocity_map_mps=None) -> None:
         pass
 
     def add_scan(self, scan: LidarScan) -> list[PoseEstimate]:

@@ -95,7 +95,7 @@ class TruthEstimator:
         self.initialized_at: tuple[float, np.ndarray] | None = None
         self.imu_seen = 0
 
-    def initialize(self, t_s: float, T_map_vehicle: np.ndarray) -> None:
+    def initialize(self, t_s: float, T_map_vehicle: np.ndarray, velocity_map_mps: np.ndarray | None = None) -> None:
         self.initialized_at = (t_s, T_map_vehicle)
 
     def add_imu(self, sample: ImuSample) -> None:

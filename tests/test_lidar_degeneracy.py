@@ -1,0 +1,125 @@
+"""Degeneracy along a smooth shore: seen (the scan's horizontal information), survived (the motion
+along the unconstrained direction predicted, its variance inflated) and gated (registrations far
+from the prediction dropped). On synthetic scans (tests/lidar_scenes.py)."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+from lidar_scenes import T_VEHICLE_LIDAR, make_scan, raster_coastline_points, shore_walls_curved, transform_walls
+
+from companion.config import CoastalKissConfig, LidarOdometryConfig, SmootherConfig
+from companion.frames import T2_from_se2, T_from_xyz_rpy
+from companion.lidar.coastal_kiss import get_estimator
+from companion.lidar.degeneracy import horizontal_information
+from companion.lidar.odometry import LidarOdometry
+from companion.lidar.smoother import PoseSmoother
+
+WALL = [((-400.0, 35.0), (400.0, 35.0), 10.0)]  # a seawall 35 m to port, 800 m long
+CORNER = WALL + [((60.0, -100.0), (60.0, 35.0), 10.0)]  # and a breakwater across the bow
+SPEED_MPS = 2.0
+
+
+def _scan(k: int, walls, speed_mps: float = SPEED_MPS):
+    return make_scan(0.0, 0.0, 0.0, walls, x_m=0.1 * k * speed_mps, t_s=0.1 * k, seed=k)
+
+
+def _points_sensor(scan):
+    return scan.xyz_lidar_m[scan.range_m > 5.0].astype(float)
+
+
+def test_a_seawall_leaves_the_direction_along_it_unconstrained():
+    deg = horizontal_information(_points_sensor(_scan(0, WALL)), T_VEHICLE_LIDAR[:3, :3])
+    assert deg.ratio < 0.01
+    assert abs(deg.weak_dir_vehicle[0]) > 0.99  # along the wall: the vehicle's x
+    corner = horizontal_information(_points_sensor(_scan(0, CORNER)), T_VEHICLE_LIDAR[:3, :3])
+    assert corner.ratio > 0.2
+    assert deg.icp_weight((0.03, 0.08)) == 0.0 and corner.icp_weight((0.03, 0.08)) == 1.0
+
+
+@pytest.mark.parametrize("prediction", [True, False])
+def test_odometry_along_a_seawall_keeps_the_boat_moving(prediction):
+    """KISS-ICP alone stops dead along a smooth wall (0.0 of 5.8 m); the prediction keeps the seeded speed."""
+    odometry = LidarOdometry(LidarOdometryConfig(degeneracy_prediction=prediction), T_VEHICLE_LIDAR)
+    odometry.seed_velocity(np.array([SPEED_MPS, 0.0, 0.0]))
+    for k in range(30):
+        T = odometry.register(_scan(k, WALL))
+    truth_x = 0.1 * 29 * SPEED_MPS
+    if prediction:
+        assert abs(T[0, 3] - truth_x) < 0.05 * truth_x
+        assert odometry.degenerate == 29 and odometry.icp_weight == 0.0
+    else:
+        assert T[0, 3] < 0.5 * truth_x
+    assert abs(T[1, 3]) < 0.1  # across the wall ICP holds either way
+
+
+def test_odometry_off_a_corner_is_icp_s_own():
+    """Where the scan constrains both directions nothing is predicted: a wrong seed is corrected."""
+    odometry = LidarOdometry(LidarOdometryConfig(), T_VEHICLE_LIDAR)
+    odometry.seed_velocity(np.array([1.0, 0.0, 0.0]))  # half the true speed
+    for k in range(15):
+        T = odometry.register(_scan(k, CORNER))
+    assert odometry.degenerate == 0
+    assert abs(T[0, 3] - 0.1 * 14 * SPEED_MPS) < 0.15
+
+
+def test_smoother_variance_grows_only_along_the_weak_direction():
+    sm = PoseSmoother(SmootherConfig())
+    sm.start(0.0, np.eye(4))
+    step = T_from_xyz_rpy(0.2, 0.0, 0.0, 0.0, 0.0, 0.0)
+    for k in range(1, 30):
+        sm.add_odometry(0.1 * k, step, np.diag([0.05**2, 0.0, 0.0]))
+        sm.update()
+    cov = sm.latest_cov_6x6()
+    assert np.sqrt(cov[0, 0]) > 0.25  # 29 steps of 5 cm: 0.27 m (plus the prior's 0.1)
+    assert np.sqrt(cov[1, 1]) < 0.25
+
+
+def test_coastal_kiss_along_a_seawall_says_it_is_unsure_along_it():
+    """Seeded with the true velocity: the estimate keeps up with the boat and its along-wall sigma
+    grows with the time spent degenerate, at least degenerate_speed_sigma_mps x t."""
+    config = CoastalKissConfig(mode="water-plane")
+    est = get_estimator(config, None, T_VEHICLE_LIDAR)
+    est.initialize(0.1 * 0.1 * 1023 / 1024, np.eye(4), np.array([SPEED_MPS, 0.0, 0.0]))
+    out = []
+    for k in range(30):
+        out += est.add_scan(_scan(k, WALL))
+    last = out[-1]
+    t_deg = last.t_s - out[1].t_s
+    assert abs(last.T_map_vehicle[0, 3] - 0.1 * 29 * SPEED_MPS) < 0.3
+    assert np.sqrt(last.cov_6x6[0, 0]) >= 0.9 * config.smoother.degenerate_speed_sigma_mps * t_deg
+    assert np.sqrt(last.cov_6x6[1, 1]) < 0.5 * np.sqrt(last.cov_6x6[0, 0])
+    assert est.stats["odometry_degenerate"] == 29
+
+
+class _MapOf:
+    def __init__(self, walls):
+        self._points = raster_coastline_points(walls)
+
+    def coastline_points_m(self):
+        return self._points
+
+
+def test_a_registration_far_from_the_prediction_is_dropped_and_counted(caplog):
+    """A map 4 m off the world (a misplaced map, a false match): with a tight prediction every
+    registration is > 4 sigma away; they are dropped, counted, logged once, and the estimate stays."""
+    curved = shore_walls_curved()
+    shifted = transform_walls(curved, T2_from_se2(0.0, 4.0, 0.0))
+    config = CoastalKissConfig(pose_factor_every=2)
+    est = get_estimator(config, _MapOf(shifted), T_VEHICLE_LIDAR)
+    T0 = T_from_xyz_rpy(-20.0, -10.0, 0.0, 0.0, 0.0, 0.3)
+    est.initialize(0.0999, T0)
+    out = []
+    with caplog.at_level("WARNING"):
+        for k in range(12):
+            scan = make_scan(0.0, 0.0, 0.0, curved, x_m=-20.0, y_m=-10.0, yaw_rad=0.3, seed=k, t_s=0.1 * k)
+            out += est.add_scan(scan)
+    assert est.stats["registrations_gated"] >= 4 and est.stats["registrations_accepted"] == 0
+    assert sum("registration dropped" in r.message for r in caplog.records) == 1
+    assert np.linalg.norm(out[-1].T_map_vehicle[:2, 3] - T0[:2, 3]) < 0.3
+    # the same map in the right place: nothing dropped
+    est = get_estimator(config, _MapOf(curved), T_VEHICLE_LIDAR)
+    est.initialize(0.0999, T0)
+    for k in range(12):
+        est.add_scan(make_scan(0.0, 0.0, 0.0, curved, x_m=-20.0, y_m=-10.0, yaw_rad=0.3, seed=k, t_s=0.1 * k))
+    assert est.stats["registrations_gated"] == 0 and est.stats["registrations_accepted"] >= 4
