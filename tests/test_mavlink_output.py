@@ -579,3 +579,16 @@ def test_silence_from_the_autopilot_is_said_once(caplog):
             out.poll(now)
     warnings = [r.getMessage() for r in caplog.records if r.levelname == "WARNING"]
     assert len(warnings) == 1 and "no autopilot HEARTBEAT on udpout:192.0.2.1:14550 after 10 s" in warnings[0]
+
+
+def test_the_autopilot_velocity_is_offered_with_the_initial_pose_while_its_gps_is_good():
+    """GLOBAL_POSITION_INT's vx, vy, vz [cm/s, NED] seed an estimator's velocity (map ENU) at start."""
+    out = MavlinkOutput(MavlinkConfig(), HOME, lambda t: None)
+    position = mavlink.MAVLink_global_position_int_message(0, int(21.6e7), int(-158.1e7), 0, 0, 100, 200, -10, 9000)
+    for m in _from(1, 1, _heartbeat(), position):
+        out.handle(m, 0.0)
+    assert out.initial_velocity_map_mps() is None  # no good GPS fix yet
+    for m in _from(1, 1, _gps(21.6, -158.1)):
+        out.handle(m, 0.1)
+    np.testing.assert_allclose(out.initial_velocity_map_mps(), [2.0, 1.0, 0.1])  # east, north, up
+    assert out.gps_heading_deg == pytest.approx(90.0)
