@@ -22,6 +22,7 @@ COMMANDS: dict[str, tuple[str, str]] = {
     "record": ("companion.tools.record", "record live sensors into a recording directory"),
     "inspect": ("companion.tools.inspect", "summarise a recording, pcap or sbgECom file"),
     "import": ("companion.tools.import_recording", "make a recording from an Ouster pcap, an sbgECom log, a reference"),
+    "batch": ("companion.batch.cli", "replay + eval over recordings x estimators x parameters (Ray or serial)"),
     "eval": ("companion.tools.eval", "evaluate a TUM trajectory against a reference"),
     "eval-seg": ("companion.vision.eval_seg", "evaluate water/sky/land segmentation on labelled images"),
     "map": ("companion.tools.map", "build or show coastline maps"),

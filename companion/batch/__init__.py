@@ -1,0 +1,1 @@
+"""Batch evaluation: recordings x estimators x parameter overrides, each cell a replay + eval."""
