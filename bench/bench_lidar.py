@@ -2,6 +2,7 @@
 
     PYTHONPATH=. python bench/bench_lidar.py --presets makalii kaneohe anahulu [--duration 300]
         [--recordings DIR] [--out bench/results/lidar.json] [--trajectories DIR] [--imu]
+        [--serial | --workers N | --address ray://HOST:PORT]
 
 For each preset the recording is generated once with `companion sim` (kept under --recordings), then
 replayed once through companion.replay.run_estimators: Coastal-KISS, the water-plane mode beside it on
@@ -12,6 +13,10 @@ same machine load. The paper's KISS-ICP column and the latency ratio are stock K
 tables, writes JSON. LiDAR only, as in the paper; with --imu, Coastal-KISS and the water-plane mode also
 get the recording's SBG stream (gyro prediction, inertial velocity, the EKF's roll/pitch levelling the
 satellite view) as the daemon hands it over, stock KISS-ICP still none.
+
+Each preset is one task of the batch engine (companion.batch.engine): on a local Ray the presets run
+side by side (one CPU each), so their latencies include each other's load; --serial (or --workers 1)
+runs them one at a time. A preset that fails is reported and the others are still written.
 """
 
 from __future__ import annotations
@@ -27,6 +32,7 @@ from pathlib import Path
 
 import numpy as np
 
+from companion.batch.engine import add_engine_arguments, get_engine, run_tasks
 from companion.config import CoastalKissConfig, LidarOdometryConfig
 from companion.eval.metrics import evaluate
 from companion.frames import rpy_from_rot
@@ -38,6 +44,7 @@ from companion.replay import STAGES, ReplayResult, T_vehicle_imu, T_vehicle_lida
 
 ROOT = Path(__file__).resolve().parents[1]
 MODES = ("coastal-kiss", "water-plane", "odometry", "kiss-icp")
+PRESETS = ["makalii", "kaneohe", "anahulu"]  # benchmarked by default: companion sim presets
 PAPER = {  # Coastal-KISS w/ satellite T_xy, water plane T_xy, KISS-ICP T_xy [m]; roll std [deg]; heave std [m]
     "makalii": {"T_xy_sat": 7.2, "T_xy_wp": 24.8, "T_xy_kiss": 40.3, "roll_std_deg": 0.86, "heave_std_m": 0.09},
     "kaneohe": {"T_xy_sat": 8.1, "T_xy_wp": 20.4, "T_xy_kiss": 22.4, "roll_std_deg": 0.56, "heave_std_m": 0.06},
@@ -110,7 +117,12 @@ def error_trend(est: Trajectory, truth: Trajectory) -> dict:
 
 
 def bench_preset(
-    preset: str, recordings: Path, duration_s: float | None, trajectories_dir: Path | None = None, imu: bool = False
+    preset: str,
+    recordings: Path,
+    duration_s: float | None,
+    trajectories_dir: Path | None = None,
+    imu: bool = False,
+    progress: bool = False,
 ) -> dict:
     """One pass over the recording: Coastal-KISS, beside it the water-plane mode on the same odometry
     (SharedOdometry) and that odometry composed onto the initial pose, and stock KISS-ICP; with imu the
@@ -129,7 +141,7 @@ def bench_preset(
         rec,
         {"coastal-kiss": full, "water-plane": water, "kiss-icp": stock},
         duration_s,
-        sys.stderr.isatty(),
+        progress,
         {"coastal-kiss", "water-plane"} if imu else (),
     )
     ck = results["coastal-kiss"]
@@ -212,7 +224,7 @@ def print_tables(results: dict) -> None:
 
 def main(argv: list[str] | None = None) -> int:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    parser.add_argument("--presets", nargs="+", default=["makalii", "kaneohe", "anahulu"])
+    parser.add_argument("--presets", nargs="+", default=PRESETS)
     parser.add_argument("--duration", type=float, default=None, help="seconds per preset (default: full length)")
     parser.add_argument(
         "--recordings",
@@ -230,24 +242,40 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument(
         "--imu", action="store_true", help="Coastal-KISS and the water-plane mode get the IMU stream too"
     )
+    add_engine_arguments(parser)
     args = parser.parse_args(argv)
-    results = {}
-    for preset in args.presets:
-        results[preset] = bench_preset(preset, args.recordings, args.duration, args.trajectories, args.imu)
+    engine = get_engine(args)
+    progress = engine.serial and sys.stderr.isatty()
+    tasks = [(p, args.recordings, args.duration, args.trajectories, args.imu, progress) for p in args.presets]
+    rows, failed = {}, []
+    for outcome in run_tasks(_bench_task, tasks, engine, desc="presets", progress=not progress):
+        preset = args.presets[outcome.index]
+        if outcome.ok:
+            rows[preset] = outcome.value
+        else:
+            failed.append(preset)
+            print(f"{preset} failed: {outcome.error}\n{outcome.detail}", file=sys.stderr, flush=True)
+    results = {preset: rows[preset] for preset in args.presets if preset in rows}  # in the order asked
     print_tables(results)
     conditions = {
         "machine": platform.platform(),
         "cpus": os.cpu_count(),
         "python": platform.python_version(),
         "note": "shared 2-core machine, other jobs running; timings are indicative",
+        "engine": engine.describe(),
         "config": CoastalKissConfig().model_dump(mode="json"),
     }
     args.out.parent.mkdir(parents=True, exist_ok=True)
     if args.out.is_file():  # presets benchmarked by earlier (or parallel) invocations are kept
         results = {**json.loads(args.out.read_text()).get("results", {}), **results}
     args.out.write_text(json.dumps(stamped({"conditions": conditions, "results": results}), indent=2, default=str))
-    print(f"\nwrote {args.out}")
-    return 0
+    print(f"\nwrote {args.out}" + (f"; failed: {' '.join(failed)}" if failed else ""))
+    return 1 if failed else 0
+
+
+def _bench_task(task: tuple) -> dict:
+    """bench_preset(*task): one engine task (a module-level function, so Ray can ship it)."""
+    return bench_preset(*task)
 
 
 if __name__ == "__main__":
