@@ -63,8 +63,8 @@ def get_engine(args: argparse.Namespace) -> Engine:
     an address asks for a cluster, which is an error."""
     if args.workers is not None and args.workers < 1:
         raise InputError(f"--workers {args.workers}: give 1 or more")
-    if args.serial and args.address:
-        raise InputError("--serial and --address: give one")
+    if args.address and (args.serial or args.workers is not None):
+        raise InputError(f"--address {args.address}: a cluster's workers are its own; not with --serial or --workers")
     if args.serial:
         return Engine(serial=True)
     try:
@@ -111,12 +111,7 @@ def _ray(fn: Callable, items: Sequence, engine: Engine, cpus_per_task: float) ->
         return
     started = not ray.is_initialized()
     if started:
-        ray.init(
-            address=engine.address,
-            num_cpus=None if engine.address else engine.workers,
-            include_dashboard=False,
-            logging_level=logging.WARNING,
-        )
+        _connect(ray, engine)
     try:
         task = ray.remote(num_cpus=cpus_per_task, max_retries=0)(guarded)
         pending = {task.remote(fn, item): index for index, item in enumerate(items)}
@@ -130,3 +125,12 @@ def _ray(fn: Callable, items: Sequence, engine: Engine, cpus_per_task: float) ->
     finally:
         if started:
             ray.shutdown()
+
+
+def _connect(ray, engine: Engine) -> None:
+    """ray.init for the engine: a cluster at its address, or a local Ray of its workers' CPUs."""
+    where = {"address": engine.address} if engine.address else {"num_cpus": engine.workers, "include_dashboard": False}
+    try:
+        ray.init(**where, logging_level=logging.WARNING)
+    except (ConnectionError, RuntimeError, ValueError) as exc:
+        raise InputError(f"cannot start Ray ({engine.describe()}): {' '.join(str(exc).split())}") from None
