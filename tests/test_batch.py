@@ -127,5 +127,6 @@ def test_a_bad_spec_names_the_key_before_anything_runs(recordings):
         load(cases=[{"estimator.coastal_kiss.pose_factor_every": 5}])
     spec, cells = load_spec(write_spec(recordings, grid={}, cases=[{"estimator.coastal_kiss.pose_factor_every": 5}]))
     assert [c.config.pose_factor_every for c in cells] == [5] * 4
+    assert all(Path(c.recording).is_absolute() for c in cells)  # as a cluster node must open it
     assert {c.config.mode for c in cells} == {"coastal-kiss", "kiss-icp"}
     assert {c.config.odometry.prediction_window for c in cells if c.estimator == "kiss-stock"} == {1}

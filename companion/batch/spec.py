@@ -21,6 +21,7 @@ from __future__ import annotations
 import glob
 import hashlib
 import itertools
+import os
 import json
 import re
 from dataclasses import dataclass, field
@@ -168,7 +169,7 @@ def expand_recordings(patterns: list[str], base_dir: Path, source: str) -> list[
     pattern that matches nothing is an error. A path that is not a recording fails its own cells."""
     found: list[str] = []
     for pattern in patterns:
-        full = pattern if Path(pattern).is_absolute() else str(base_dir / pattern)
+        full = os.path.abspath(base_dir / pattern)  # absolute: a cluster node opens it as given
         matches = sorted(glob.glob(full)) if glob.has_magic(full) else [full] if Path(full).exists() else []
         if not matches:
             raise InputError(f"{source}: recordings: {pattern!r} matches nothing (relative to {base_dir})")
