@@ -85,7 +85,7 @@ def test_a_failed_cell_is_reported_the_others_finish_and_a_rerun_skips_done_cell
     shutil.copytree(recordings / "recs", root / "recs")
     truth = (root / "recs" / "b" / "truth.tum").read_bytes()
     (root / "recs" / "b" / "truth.tum").unlink()  # b's cells cannot start: no initial pose
-    spec = write_spec(root, duration_s=0.5, grid={}, estimators=["kiss-icp", "water-plane"])
+    spec = write_spec(root, duration_s=0.5, grid={}, estimators=["kiss-icp", "water-plane"], metric="T_xyz_m")
     out = tmp_path / "out"
 
     assert batch(spec, out, "--serial") == 1
@@ -97,6 +97,7 @@ def test_a_failed_cell_is_reported_the_others_finish_and_a_rerun_skips_done_cell
         ("b", "water-plane"): "failed",
     }
     assert "truth.tum: no truth trajectory" in rows["b", "kiss-icp"]["error"]
+    assert 0 < float(rows["a", "kiss-icp"]["T_xyz_m"]) < 1.0 and rows["b", "kiss-icp"]["T_xyz_m"] == ""
     assert "cell b_kiss-icp" in caplog.text and "no truth trajectory" in caplog.text
     done = {p: p.stat().st_mtime_ns for p in (out / "cells").glob("a_*/eval.json")}
     assert len(done) == 2

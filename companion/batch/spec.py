@@ -21,12 +21,12 @@ from __future__ import annotations
 import glob
 import hashlib
 import itertools
-import os
 import json
+import os
 import re
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any, Literal, get_args
+from typing import Any, Literal
 
 import yaml
 from pydantic import BaseModel, ConfigDict, Field, model_validator
@@ -43,8 +43,9 @@ from companion.config import (
 
 PREFIX = "estimator.coastal_kiss."
 Mode = Literal["coastal-kiss", "kiss-icp", "water-plane"]  # companion.replay.MODES
-Metric = Literal["T_xy_m", "T_z_m", "T_xyz_m", "R_deg", "T_xy_max_m", "T_xy_mean_m", "rpe_trans_m", "rpe_rot_deg"]
-METRICS = get_args(Metric)  # companion.eval.metrics.evaluate's
+Metric = Literal[  # companion.eval.metrics.evaluate's
+    "T_xy_m", "T_z_m", "T_xyz_m", "R_deg", "T_xy_max_m", "T_xy_mean_m", "rpe_trans_m", "rpe_rot_deg"
+]
 
 
 class _Strict(BaseModel):

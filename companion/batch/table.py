@@ -14,13 +14,13 @@ METRIC_COLUMNS = ("T_xy_m", "T_z_m", "R_deg", "T_xy_max_m", "rpe_trans_m", "rpe_
 COST_COLUMNS = ("cell_wall_s", "cell_cpu_s")
 
 
-def cell_row(out: Path, cell: Cell, keys: list[str]) -> dict:
+def cell_row(out: Path, cell: Cell, keys: list[str], metrics: list[str]) -> dict:
     """A cell's row: status ok (with its metrics), failed (with the first line of error.txt) or missing."""
     row: dict = {"cell": cell.id, "recording": Path(cell.recording).name, "estimator": cell.estimator}
     row.update({key: cell.params.get(key) for key in keys})
     if is_done(out, cell):
-        metrics = read_eval(out, cell)
-        return {**row, "status": "ok", **{k: metrics.get(k) for k in METRIC_COLUMNS + COST_COLUMNS}, "error": ""}
+        found = read_eval(out, cell)
+        return {**row, "status": "ok", **{k: found.get(k) for k in [*metrics, *COST_COLUMNS]}, "error": ""}
     error_file = cell_dir(out, cell) / ERROR_FILE
     if error_file.is_file():
         return {**row, "status": "failed", "error": error_file.read_text().splitlines()[0]}
@@ -29,8 +29,9 @@ def cell_row(out: Path, cell: Cell, keys: list[str]) -> dict:
 
 def gather(out: Path, cells: list[Cell], swept: list[str], metric: str) -> list[dict]:
     """Every cell's row, written as results.csv, results.md and one plot per swept parameter."""
-    rows = [cell_row(out, cell, swept) for cell in cells]
-    columns = ["cell", "recording", "estimator", *swept, "status", *METRIC_COLUMNS, *COST_COLUMNS, "error"]
+    metrics = list(dict.fromkeys([metric, *METRIC_COLUMNS]))
+    rows = [cell_row(out, cell, swept, metrics) for cell in cells]
+    columns = ["cell", "recording", "estimator", *swept, "status", *metrics, *COST_COLUMNS, "error"]
     with (out / "results.csv").open("w", newline="") as f:
         writer = csv.DictWriter(f, fieldnames=columns, restval="")
         writer.writeheader()
