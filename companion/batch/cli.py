@@ -16,6 +16,7 @@ from companion.batch.cell import ERROR_FILE, is_done, run_cell, write_cell
 from companion.batch.engine import add_engine_arguments, get_engine, run_tasks
 from companion.batch.spec import load_spec, swept_keys
 from companion.batch.table import gather
+from companion.config import InputError, failure_reason
 
 log = logging.getLogger(__name__)
 
@@ -31,6 +32,10 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
 def run(args: argparse.Namespace) -> int:
     spec, cells = load_spec(args.spec)
     engine = get_engine(args)
+    try:
+        args.out.mkdir(parents=True, exist_ok=True)
+    except OSError as exc:
+        raise InputError(f"{args.out}: cannot write the outputs there: {failure_reason(exc, args.out)}") from None
     todo = [cell for cell in cells if args.force or not is_done(args.out, cell)]
     log.info(
         "%d cells: %d done already (skipped%s), %d to run (%s)",
@@ -49,7 +54,6 @@ def run(args: argparse.Namespace) -> int:
         failed += 1
         write_cell(args.out, cell, {ERROR_FILE: f"{outcome.error}\n\n{outcome.detail}"})
         log.error("cell %s failed: %s", cell.id, outcome.error)
-    args.out.mkdir(parents=True, exist_ok=True)
     rows = gather(args.out, cells, swept_keys(spec), spec.metric)
     ok = sum(row["status"] == "ok" for row in rows)
     log.info("%d/%d cells ok, %d failed in this run -> %s", ok, len(rows), failed, args.out / "results.md")
