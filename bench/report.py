@@ -4,8 +4,9 @@
     python bench/report.py --check    # exit 1 if either differs from what would be rendered (CI)
 
 Inputs: `bench/results/*.json`, as the `bench/bench_*.py` scripts write them. Outputs:
-`docs/results.md` (every table), and in `README.md` and `docs/sitl.md` the blocks between `<!-- results:NAME -->` and
-`<!-- /results:NAME -->` (one compact table each; NAME is a key of BLOCKS). A JSON file that
+`docs/results.md` (every table), and in `README.md`, `docs/sitl.md` and `docs/batch.md` the blocks
+between `<!-- results:NAME -->` and `<!-- /results:NAME -->` (one compact table each; NAME is a key
+of BLOCKS). A JSON file that
 is missing leaves its section out; a figure that is missing reads "n/a". Where a JSON records the
 commit, date or machine a bench ran at, the table says so; where it does not, it says "not recorded".
 """
@@ -639,12 +640,37 @@ def render_soak(data: dict) -> str:
     )
 
 
+def render_batch(results: dict[str, dict]) -> str:
+    """The batch engine (bench/bench_batch.py): the same cells serially and on a local Ray."""
+    data = results.get("batch")
+    if data is None:
+        return "No `bench/results/batch.json` yet: run `python bench/bench_batch.py`."
+    rows = [
+        [name, num(run["wall_s"], 1), num(run["cpu_s"], 1), num(run["cells_cpu_s"], 1), f"{run['cells_ok']}"]
+        for name, run in data["runs"].items()
+    ]
+    walls = [run["wall_s"] for run in data["runs"].values()]
+    summary = (
+        f"{data['cells']} cells: {len(data['presets'])} presets ({', '.join(data['presets'])}), the first "
+        f"{num(data['duration_s'], 0)} s of each, x {len(data['estimators'])} estimators "
+        f"({', '.join(data['estimators'])}), one replay + eval a cell. Wall time of the second run against "
+        f"the first: {num(walls[0] / walls[-1], 2)}x faster. CPU: this process and, for Ray, every process it "
+        f"started (GCS, raylet, workers); in the cells: the CPU time inside the cells' replay + eval. The "
+        f"per-cell metrics are {'the same' if data['same_results'] else 'NOT the same'} in both runs. "
+        + provenance(data, "batch")
+    )
+    header = ["run", "wall [s]", "CPU [s]", "of it in the cells [s]", "cells ok"]
+    return "\n\n".join([table(header, rows), wrap(summary)])
+
+
 BLOCKS: dict[str, Callable[[dict[str, dict]], str]] = {
     "lidar": readme_lidar,
     "vision": readme_vision,
     "sitl": render_sitl,
+    "batch": render_batch,
 }
 SITL_DOC_PATH = ROOT / "docs" / "sitl.md"
+BATCH_DOC_PATH = ROOT / "docs" / "batch.md"
 
 
 def load_results(results_dir: Path) -> dict[str, dict]:
@@ -683,6 +709,8 @@ def render_docs(results: dict[str, dict]) -> str:
         parts.append("## ArduPilot SITL, closed loop\n\n" + render_sitl(results))
     if "soak" in results:
         parts.append(render_soak(results["soak"]))
+    if "batch" in results:
+        parts.append("## Batch evaluation: serial and on Ray\n\n" + render_batch(results))
     return "\n\n".join(parts) + "\n"
 
 
@@ -700,11 +728,11 @@ def render_blocks(readme: str, results: dict[str, dict]) -> str:
     return readme
 
 
-def outputs(results_dir: Path, docs_path: Path, readme_path: Path, sitl_path: Path) -> dict[Path, str]:
-    """{path: the text it should hold}."""
+def outputs(results_dir: Path, docs_path: Path, pages: list[Path]) -> dict[Path, str]:
+    """{path: the text it should hold}: docs_path, and the marked blocks of the pages."""
     results = load_results(results_dir)
     out = {docs_path: render_docs(results)}
-    for page in (readme_path, sitl_path):
+    for page in pages:
         if page.is_file():
             out[page] = render_blocks(page.read_text(), results)
     return out
@@ -717,9 +745,10 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--docs", type=Path, default=DOCS_PATH, help="results page to write")
     parser.add_argument("--readme", type=Path, default=README_PATH, help="README with marked blocks")
     parser.add_argument("--sitl-doc", type=Path, default=SITL_DOC_PATH, help="SITL page with marked blocks")
+    parser.add_argument("--batch-doc", type=Path, default=BATCH_DOC_PATH, help="batch page with marked blocks")
     args = parser.parse_args(argv)
     stale = []
-    for path, text in outputs(args.results, args.docs, args.readme, args.sitl_doc).items():
+    for path, text in outputs(args.results, args.docs, [args.readme, args.sitl_doc, args.batch_doc]).items():
         current = path.read_text() if path.is_file() else ""
         if current == text:
             continue
