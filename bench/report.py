@@ -653,8 +653,8 @@ def render_batch(results: dict[str, dict]) -> str:
     summary = (
         f"{data['cells']} cells: {len(data['presets'])} presets ({', '.join(data['presets'])}), the first "
         f"{num(data['duration_s'], 0)} s of each, x {len(data['estimators'])} estimators "
-        f"({', '.join(data['estimators'])}), one replay + eval a cell. Wall time of the second run against "
-        f"the first: {num(walls[0] / walls[-1], 2)}x faster. CPU: this process and, for Ray, every process it "
+        f"({', '.join(data['estimators'])}), one replay + eval a cell. Speed-up (wall of the first run / "
+        f"wall of the last): {num(walls[0] / walls[-1], 2)}. CPU: this process and, for Ray, every process it "
         f"started (GCS, raylet, workers); in the cells: the CPU time inside the cells' replay + eval. The "
         f"per-cell metrics are {'the same' if data['same_results'] else 'NOT the same'} in both runs. "
         + provenance(data, "batch")
