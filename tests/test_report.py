@@ -42,7 +42,10 @@ def test_renders_a_fake_bench_json(report, tmp_path):
     sitl = tmp_path / "docs" / "sitl.md"
     sitl.parent.mkdir()
     sitl.write_text("# SITL\n<!-- results:sitl -->\nold\n<!-- /results:sitl -->\n")
+    batch = tmp_path / "docs" / "batch.md"
+    batch.write_text("# Batch\n<!-- results:batch -->\n<!-- /results:batch -->\n")
     args = ["--results", str(results), "--docs", str(docs), "--readme", str(readme), "--sitl-doc", str(sitl)]
+    args += ["--batch-doc", str(batch)]
 
     assert report.main(args + ["--check"]) == 1  # nothing rendered yet
     assert report.main(args) == 0
@@ -53,7 +56,18 @@ def test_renders_a_fake_bench_json(report, tmp_path):
     assert "12.35 / 0.05 / 0.70" in front and "stale" not in front and front.endswith("tail\n")
     assert "vision" not in page.lower()  # a section without its JSON is left out
     assert "No SITL results yet" in sitl.read_text()
+    assert "No `bench/results/batch.json` yet" in batch.read_text()
     assert report.main(args + ["--check"]) == 0
+
+    runs = {
+        name: {"wall_s": wall, "cpu_s": 60.0, "cells_cpu_s": 55.0, "cells_ok": 4}
+        for name, wall in (("serial", 100.0), ("Ray", 40.0))
+    }
+    fake = {"presets": ["kaneohe"], "duration_s": 30.0, "estimators": ["a", "b"], "cells": 4, "same_results": True}
+    (results / "batch.json").write_text(json.dumps({**fake, "runs": runs}))
+    assert report.main(args) == 0
+    assert "| Ray | 40.0 | 60.0 | 55.0 | 4 |" in batch.read_text() and "Speed-up" in batch.read_text()
+    assert "2.50. CPU" in docs.read_text().replace("\n", " ")  # 100 s / 40 s, in results.md too
 
     readme.write_text(front.replace("12.35", "12.34"))  # a figure typed by hand
     assert report.main(args + ["--check"]) == 1
