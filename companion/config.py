@@ -463,10 +463,25 @@ class GroundedSam2Config(Section):
     mask_threshold: float = 0.0  # SAM 2 logit threshold
 
 
+class CnnSegmenterConfig(Section):
+    """Compact encoder-decoder CNN trained on real photographs (`companion train-seg`), ONNX Runtime."""
+
+    model_path: Path | None = None  # ONNX model file; None: the model shipped with the package
+    threads: int = Field(1, ge=1, le=64)  # ONNX Runtime intra-op threads
+
+    @field_validator("model_path")
+    @classmethod
+    def _model_file_exists(cls, path: Path | None) -> Path | None:
+        if path is not None and not Path(path).expanduser().is_file():
+            raise ValueError(f"{path}: no such model file (an ONNX file written by `companion train-seg`)")
+        return path
+
+
 class SegmenterConfig(Section):
-    backend: Literal["cpu", "grounded-sam2"] = "cpu"
+    backend: Literal["cpu", "cnn", "grounded-sam2"] = "cpu"
     strip_max_px: int = Field(3, ge=0)  # unlabelled water/sky gaps up to this height stay background
     cpu: CpuSegmenterConfig = CpuSegmenterConfig()
+    cnn: CnnSegmenterConfig = CnnSegmenterConfig()
     grounded_sam2: GroundedSam2Config = GroundedSam2Config()
 
 

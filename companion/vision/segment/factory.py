@@ -12,11 +12,15 @@ from companion.vision.segment.base import Segmenter
 
 
 def get_segmenter(config: SegmenterConfig) -> Segmenter:
-    """The backend named by `config.backend`; grounded-sam2 imports torch lazily."""
+    """The backend named by `config.backend`; cnn imports onnxruntime, grounded-sam2 torch, lazily."""
     if config.backend == "cpu":
         from companion.vision.segment.cpu import CpuSegmenter
 
         return CpuSegmenter(config.cpu, strip_max_px=config.strip_max_px)
+    if config.backend == "cnn":
+        from companion.vision.segment.cnn import CnnSegmenter
+
+        return CnnSegmenter(config.cnn, strip_max_px=config.strip_max_px)
     if config.backend == "grounded-sam2":
         from companion.vision.segment.grounded_sam2 import GroundedSam2Segmenter
 
