@@ -24,6 +24,7 @@ COMMANDS: dict[str, tuple[str, str]] = {
     "import": ("companion.tools.import_recording", "make a recording from an Ouster pcap, an sbgECom log, a reference"),
     "eval": ("companion.tools.eval", "evaluate a TUM trajectory against a reference"),
     "eval-seg": ("companion.vision.eval_seg", "evaluate water/sky/land segmentation on labelled images"),
+    "train-seg": ("companion.tools.train_seg", "train the cnn segmenter on the real photographs and simulator frames"),
     "map": ("companion.tools.map", "build or show coastline maps"),
     "config": ("companion.tools.config_check", "validate a config file"),
     "service": ("companion.tools.service", "install the systemd service"),
