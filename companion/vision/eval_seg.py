@@ -33,9 +33,11 @@ COLUMNS = [
     ("land_iou", "land", "{:.3f}"),
     ("shoreline_p95_px", "shore p95 px", "{:.1f}"),
     ("shoreline_median_px", "shore med px", "{:.1f}"),
+    ("shoreline_p95_512w_px", "shore p95 @512w", "{:.1f}"),
     ("failure_rate", "fail %", "{:.0%}"),
     ("fps", "FPS", "{:.1f}"),
     ("horizon_row_p95_px", "hz row p95 px", "{:.1f}"),
+    ("horizon_roll_err_p95_deg", "hz roll p95 deg", "{:.2f}"),
     ("horizon_roll_err_max_deg", "hz roll max deg", "{:.2f}"),
     ("horizon_rejected", "hz rejected", "{}"),
 ]
@@ -108,7 +110,7 @@ def evaluate_dir(
 
 def source_items(root: Path, splits: dict | None, split: str | None) -> list[tuple[Path, tuple[str, ...]]]:
     """Images of every source folder root/SOURCE/images with their groups: 'all', the source and its
-    named subset (the split file's, e.g. 'oasis night'). With a split, a source the split file lists
+    named subset (the split file's, e.g. 'night' and 'oasis night'). With a split, a source the split file lists
     contributes that split's stems; a source it does not list (never trained on) all its images."""
     folders = sorted(p.parent for p in root.glob("*/images") if p.is_dir())
     if not folders:
@@ -120,9 +122,18 @@ def source_items(root: Path, splits: dict | None, split: str | None) -> list[tup
         for path in image_paths(folder):
             if stems is not None and path.stem not in stems:
                 continue
-            subset = subset_of(splits, folder.name, path.stem) if splits else None
-            items.append((path, ("all", folder.name) + ((f"{folder.name} {subset}",) if subset else ())))
+            items.append((path, ("all", folder.name) + subset_groups(splits or {}, folder.name, path.stem)))
     return items
+
+
+def subset_groups(splits: dict, source: str, stem: str) -> tuple[str, ...]:
+    """The groups of the stem's named subset: the subset over all sources ('night') and, where the
+    source has several subsets, the source's own ('oasis night')."""
+    subset = subset_of(splits, source, stem)
+    if subset is None:
+        return ()
+    several = len(set(splits.get("subsets", {}).get(source, {}).values())) > 1
+    return (f"{source} {subset}", subset) if several else (subset,)
 
 
 def write_overlay(path: Path, image: np.ndarray, pred: np.ndarray, truth: np.ndarray | None) -> None:

@@ -55,6 +55,7 @@ class SegScores:
 
     iou_counts: dict[str, list[int]] = field(default_factory=lambda: {k: [0, 0] for k in SCORED_CLASSES})
     shoreline_err_px: list[np.ndarray] = field(default_factory=list)
+    shoreline_err_512w_px: list[np.ndarray] = field(default_factory=list)  # scaled to a 512 px wide image
     shoreline_gt_columns: int = 0
     labelled_images: int = 0
     images: int = 0
@@ -86,6 +87,7 @@ class SegScores:
                 row[f"{name}_iou"] = i / u if u else None
             err, n_gt = shoreline_errors_px(pred, truth)
             self.shoreline_err_px.append(err)
+            self.shoreline_err_512w_px.append(err * (512.0 / pred.shape[1]))
             self.shoreline_gt_columns += n_gt
             row["shoreline_p95_px"] = float(np.percentile(err, 95)) if len(err) else None
         if horizon_mask is not None:
@@ -111,6 +113,7 @@ class SegScores:
         iou = {k: (i / u if u else None) for k, (i, u) in self.iou_counts.items()}
         scored = [v for v in iou.values() if v is not None]
         err = np.concatenate(self.shoreline_err_px) if self.shoreline_err_px else np.zeros(0)
+        err_512w = np.concatenate(self.shoreline_err_512w_px) if self.shoreline_err_512w_px else np.zeros(0)
         hz = np.concatenate(self.horizon_row_err_px) if self.horizon_row_err_px else np.zeros(0)
         out = {
             "images": self.images,
@@ -124,6 +127,8 @@ class SegScores:
                     **{f"{k}_iou": v for k, v in iou.items()},
                     "shoreline_p95_px": float(np.percentile(err, 95)) if len(err) else None,
                     "shoreline_median_px": float(np.median(err)) if len(err) else None,
+                    "shoreline_p95_512w_px": float(np.percentile(err_512w, 95)) if len(err) else None,
+                    "shoreline_median_512w_px": float(np.median(err_512w)) if len(err) else None,
                     "shoreline_coverage": len(err) / self.shoreline_gt_columns if self.shoreline_gt_columns else None,
                 }
             )
@@ -133,6 +138,9 @@ class SegScores:
                     "horizon_images": self.horizon_images,
                     "horizon_rejected": self.horizon_rejected,
                     "horizon_row_p95_px": float(np.percentile(hz, 95)) if len(hz) else None,
+                    "horizon_roll_err_p95_deg": float(np.percentile(self.horizon_roll_err_deg, 95))
+                    if self.horizon_roll_err_deg
+                    else None,
                     "horizon_roll_err_max_deg": max(self.horizon_roll_err_deg) if self.horizon_roll_err_deg else None,
                     "horizon_roll_err_mean_deg": float(np.mean(self.horizon_roll_err_deg))
                     if self.horizon_roll_err_deg
