@@ -9,14 +9,16 @@ seed, split hash, validation table, time, versions) in models/segnet.json.
 
 from __future__ import annotations
 
+import logging
 from pathlib import Path
 
 import cv2
 import numpy as np
 
 from companion.config import CnnSegmenterConfig, InputError
-from companion.vision.segment.base import SKY, WATER, Segmenter, labels_from_water_sky
+from companion.vision.segment.base import BACKGROUND, SKY, WATER, Segmenter, labels_from_water_sky
 
+log = logging.getLogger(__name__)
 DEFAULT_MODEL = Path(__file__).with_name("models") / "segnet.onnx"
 
 
@@ -51,6 +53,7 @@ class CnnSegmenter(Segmenter):
         self.input_name = model_input.name
         self.input_wh = (int(model_input.shape[3]), int(model_input.shape[2]))
         self.strip_max_px = strip_max_px
+        self.counters = {"frames": 0, "bad_input": 0}
 
     def logits(self, image_bgr: np.ndarray) -> np.ndarray:
         """(3, H, W) logits at the model's input size."""
@@ -59,7 +62,12 @@ class CnnSegmenter(Segmenter):
     def segment(self, image_bgr: np.ndarray) -> np.ndarray:
         if image_bgr.ndim != 3 or image_bgr.shape[2] != 3 or image_bgr.dtype != np.uint8:
             raise ValueError(f"expected (H, W, 3) uint8 BGR, got {image_bgr.shape} {image_bgr.dtype}")
+        self.counters["frames"] += 1
         height, width = image_bgr.shape[:2]
+        if height < 32 or width < 32:
+            self.counters["bad_input"] += 1
+            log.warning("image of %dx%d px is too small to segment; labelled background", width, height)
+            return np.full((height, width), BACKGROUND, np.uint8)
         full = cv2.resize(self.logits(image_bgr).transpose(1, 2, 0), (width, height), interpolation=cv2.INTER_LINEAR)
         labels = np.argmax(full, axis=2)
         return labels_from_water_sky(labels == WATER, labels == SKY, self.strip_max_px)
