@@ -3,7 +3,7 @@ simulator frames, export it to ONNX and write its provenance and validation tabl
 
   nice -n 19 companion train-seg [--data ../shared/data/maritime-real] [--steps N] [--seed S]
 
-Deterministic for a seed and thread count (--threads, default 2). The real photographs come from
+Deterministic for a seed and thread count (--threads, default 1). The real photographs come from
 the split file (segtrain/splits/maritime_real.json, train stems only); the simulator frames are
 rendered here for each preset at instants none of bench/bench_vision.py's tuning or held-out sets use
 (9 s + k * 15 s), plus analytic horizon scenes (vision.synthetic). Writes OUT/segnet.onnx and
@@ -34,7 +34,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--data", type=Path, default=DEFAULT_DATA, help="maritime-real folder (one folder per source)")
     parser.add_argument("--splits", type=Path, default=DEFAULT_SPLITS, help="split file (stems per source and split)")
     parser.add_argument("--out", type=Path, default=OUT, help="folder for segnet.onnx and segnet.json")
-    parser.add_argument("--steps", type=int, default=4000, help="optimiser steps")
+    parser.add_argument("--steps", type=int, default=1500, help="optimiser steps")
     parser.add_argument("--batch", type=int, default=8, help="images per step")
     parser.add_argument("--lr", type=float, default=4e-3, help="peak learning rate (one-cycle)")
     parser.add_argument("--seed", type=int, default=0)
@@ -42,7 +42,9 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--sim-instants", type=int, default=4, help="simulator instants per preset (3 cameras each)")
     parser.add_argument("--synthetic", type=int, default=24, help="analytic horizon scenes")
     parser.add_argument("--sim-share", type=float, default=0.25, help="share of simulator frames in a batch")
-    parser.add_argument("--threads", type=int, default=2, help="torch threads")
+    parser.add_argument(
+        "--threads", type=int, default=1, help="torch threads (2 were slower than 1 on a busy 2-core machine)"
+    )
 
 
 def shrink(image: np.ndarray, labels: np.ndarray) -> tuple[np.ndarray, np.ndarray]:

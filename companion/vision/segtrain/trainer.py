@@ -24,14 +24,14 @@ Pair = tuple[np.ndarray, np.ndarray]
 
 @dataclass
 class TrainConfig:
-    steps: int = 4000
+    steps: int = 1500
     batch: int = 8
     lr: float = 4e-3
     weight_decay: float = 1e-4
     seed: int = 0
     input_wh: tuple[int, int] = (256, 192)
     sim_share: float = 0.25  # share of simulator frames in a batch
-    threads: int = 2
+    threads: int = 1  # one thread: on a shared 2-core machine two ran at less than half the speed
     print_every: int = 100
     checkpoint_every: int = 500  # torch state dict beside the output, to salvage a cut-off run
 
