@@ -407,6 +407,89 @@ def readme_vision(results: dict[str, dict]) -> str:
     )
 
 
+# ----- segmentation on real photographs -----------------------------------------------------------
+
+SEG_REAL_HEADER = [
+    "set",
+    "images",
+    "mIoU",
+    "water / sky / land IoU",
+    "shoreline p95 / median [px at 512 w]",
+    "failure rate",
+    "horizon row p95 [px] / roll p95 [deg]",
+    "horizons rejected",
+]
+
+
+def _seg_real_row(name: str, s: dict) -> list[str]:
+    horizon = s.get("horizon_images")
+    return [
+        name,
+        num(s.get("images"), 0),
+        num(s.get("miou"), 3),
+        " / ".join(num(s.get(k), 3) for k in ("water_iou", "sky_iou", "land_iou")),
+        pair(s.get("shoreline_p95_512w_px"), s.get("shoreline_median_512w_px"), 1),
+        num(s.get("failure_rate"), 3),
+        pair(s.get("horizon_row_p95_px"), s.get("horizon_roll_err_p95_deg"), 1) if horizon else NA,
+        f"{num(s.get('horizon_rejected'), 0)} / {num(horizon, 0)}" if horizon else NA,
+    ]
+
+
+def _seg_real_fps(entry: dict) -> str:
+    fps = entry.get("fps_960x600_one_core") or {}
+    return (
+        f"cold {num(fps.get('cold_fps_cpu_time'), 1)}, warm {num(fps.get('warm_fps_cpu_time'), 1)} frames/s "
+        f"(first frame with the model load {num(fps.get('first_frame_with_load_ms'), 0)} ms)"
+    )
+
+
+def render_seg_real(data: dict) -> str:
+    parts = [
+        "## Segmentation on real photographs (test split)",
+        "The test split of `../shared/data/maritime-real` (`companion/vision/segtrain/splits/maritime_real.json`, "
+        "by source sequence; never trained or tuned on), infml-hdd-ir (infrared, horizon masks only, never "
+        "trained on) whole, and the three WaSR photographs of `../shared/data/maritime` (horizon). Shoreline "
+        "error scaled to a 512 px wide image. Frame rate: the full pipeline (segmentation, boundary, horizon) "
+        "at 960 x 600 on one core, by CPU time. `python bench/bench_seg_real.py`.",
+        provenance(data, "seg_real"),
+    ]
+    for backend, entry in (data.get("backends") or {}).items():
+        rows = [_seg_real_row(name, s) for name, s in (entry.get("test") or {}).items()]
+        if entry.get("maritime"):
+            rows.append(_seg_real_row("maritime (WaSR)", entry["maritime"]))
+        sim = [_seg_real_row(preset, s) for preset, s in (entry.get("sim") or {}).items()]
+        model = entry.get("model") or {}
+        parts += [f"### Backend `{backend}`", table(SEG_REAL_HEADER, rows), f"Frame rate: {_seg_real_fps(entry)}."]
+        if model:
+            parts.append(
+                f"Model: {model.get('file')}, {num(model.get('size_mb'), 2)} MB, {num(model.get('parameters'), 0)} "
+                f"parameters, trained {num(model.get('steps'), 0)} steps in {num(model.get('train_minutes'), 1)} min "
+                f"(seed {model.get('seed')}, {model.get('threads')} threads on this 2-core machine)."
+            )
+        if sim:
+            parts += ["Simulator frames, held-out instants:", table(SEG_REAL_HEADER, sim)]
+    return "\n\n".join(parts)
+
+
+def readme_seg_real(results: dict[str, dict]) -> str:
+    data = results.get("seg_real", {})
+    entry = get(data, "backends", "cnn") or {}
+    rows = [[r[0], r[2], r[3], r[4], r[5]] for r in (_seg_real_row(n, s) for n, s in (entry.get("test") or {}).items())]
+    return "\n".join(
+        [
+            table(
+                ["set", "mIoU", "water / sky / land IoU", "shoreline p95 / median [px at 512 w]", "failure rate"], rows
+            ),
+            "",
+            wrap(
+                f"Default `cnn` segmenter on the real test split; 960 x 600 on one core: {_seg_real_fps(entry)}. "
+                f"Measured on: {machine(data)}; commit and date: {commit_and_date(data)} "
+                "(`bench/results/seg_real.json`)."
+            ),
+        ]
+    )
+
+
 # ----- daemon, drivers, simulator -----------------------------------------------------------------
 
 
@@ -642,6 +725,7 @@ def render_soak(data: dict) -> str:
 BLOCKS: dict[str, Callable[[dict[str, dict]], str]] = {
     "lidar": readme_lidar,
     "vision": readme_vision,
+    "seg_real": readme_seg_real,
     "sitl": render_sitl,
 }
 SITL_DOC_PATH = ROOT / "docs" / "sitl.md"
@@ -673,6 +757,8 @@ def render_docs(results: dict[str, dict]) -> str:
         )
     if any(name in results for name in VISION_SETS):
         parts.append(render_vision(results))
+    if "seg_real" in results:
+        parts.append(render_seg_real(results["seg_real"]))
     if "daemon" in results:
         parts.append(render_daemon(results["daemon"]))
     if any(name in results for name in ("drivers", "sbg_decoder", "ouster_io")):
