@@ -74,15 +74,11 @@ def model_entry(path: Path) -> dict:
     }
 
 
-def bench_sim(vision, seg, frames: int) -> dict:
-    """mIoU etc. of the rendered frames of every preset (held-out instants)."""
-    out = {}
-    with tempfile.TemporaryDirectory() as tmp:
-        for preset in SIM_PRESETS:
-            folder = Path(tmp) / preset
-            render_sim(folder, preset, frames, start_s=12.5, span_s=10.0 * frames)
-            out[preset] = evaluate_dir(folder, seg, vision.horizon)[0]
-    return out
+def render_sim_folders(root: Path, frames: int) -> list[Path]:
+    """Rendered frames of every preset at held-out instants, one folder (images/, labels/) each."""
+    for preset in SIM_PRESETS:
+        render_sim(root / preset, preset, frames, start_s=12.5, span_s=10.0 * frames)
+    return [root / preset for preset in SIM_PRESETS]
 
 
 def main() -> int:
@@ -96,6 +92,8 @@ def main() -> int:
     splits = load_splits()
     items = source_items(args.data, splits, "test")
     results: dict = {"machine_load_1min": os.getloadavg()[0], "data": str(args.data), "backends": {}}
+    tmp = tempfile.TemporaryDirectory()
+    sim_folders = render_sim_folders(Path(tmp.name), args.sim_frames) if args.sim_frames > 0 else []
     for backend in args.backends:
         vision = load_config(args.config).vision
         vision.segmenter.backend = backend
@@ -111,12 +109,13 @@ def main() -> int:
         ]
         entry["fps_960x600_one_core"] = bench_fps(vision, photos[::4])
         print(f"{backend} 960x600 one core:", {k: round(v, 1) for k, v in entry["fps_960x600_one_core"].items()})
-        if args.sim_frames > 0:
-            entry["sim"] = bench_sim(vision, seg, args.sim_frames)
+        if sim_folders:
+            entry["sim"] = {folder.name: evaluate_dir(folder, seg, vision.horizon)[0] for folder in sim_folders}
             print(format_groups(f"{backend}: simulator frames (held-out instants)", entry["sim"]))
         if backend == "cnn":
             entry["model"] = model_entry(seg.path)
         results["backends"][backend] = entry
+    tmp.cleanup()
     args.out.parent.mkdir(parents=True, exist_ok=True)
     args.out.write_text(json.dumps(stamped(results), indent=2))
     print(f"wrote {args.out}")

@@ -61,7 +61,7 @@ def test_boundary_is_midpoint_and_labelled_coast_or_horizon():
 def test_horizon_gives_known_roll_and_pitch(roll_deg, pitch_deg):
     height_m = 2.5
     image, truth = render(CAMERA, np.radians(roll_deg), np.radians(pitch_deg), height_m)
-    labels = get_segmenter(SegmenterConfig()).segment(image)
+    labels = get_segmenter(SegmenterConfig(backend="cpu")).segment(image)
     assert np.mean(labels == truth) > 0.995
     est = HorizonEstimator(HorizonConfig(), CAMERA, height_m).estimate(extract_boundary(labels))
     assert est.valid, est.reason
@@ -134,7 +134,7 @@ def test_shoreline_range_of_exact_coast_pixels():
 def test_shoreline_pipeline_range_within_uncertainty_and_sigma_grows_with_range():
     height_m, wall_x_m = 2.0, 40.0
     image, _ = render(CAMERA, 0.0, np.radians(2.0), height_m, wall_x_m=wall_x_m)
-    labels = get_segmenter(SegmenterConfig()).segment(image)
+    labels = get_segmenter(SegmenterConfig(backend="cpu")).segment(image)
     coast = extract_boundary(labels).select(COASTLINE)
     # camera pitched 2 deg down on a level vehicle: the mount carries the pitch
     T_vehicle_camera = T_vehicle_optical_from_body(T_from_xyz_rpy(0.3, 0, height_m, 0, np.radians(2.0), 0))
@@ -162,7 +162,7 @@ def test_image_without_water_is_a_failure_not_a_crash():
     image = np.empty((600, 960, 3), np.uint8)
     image[:200] = SKY_BGR
     image[200:] = np.clip(LAND_BGR + rng.normal(0, 25, (400, 960, 3)) + np.array([0, 20, 40]), 0, 255)
-    segmenter = get_segmenter(SegmenterConfig())
+    segmenter = get_segmenter(SegmenterConfig(backend="cpu"))
     labels = segmenter.segment(image)
     assert not (labels == WATER).any()
     boundary = extract_boundary(labels)
@@ -176,7 +176,7 @@ def test_image_without_water_is_a_failure_not_a_crash():
 
 
 def test_wrong_input_is_a_clear_error_and_a_tiny_image_is_background():
-    segmenter = get_segmenter(SegmenterConfig())
+    segmenter = get_segmenter(SegmenterConfig(backend="cpu"))
     with pytest.raises(ValueError, match="uint8"):
         segmenter.segment(np.zeros((10, 10, 3), np.float32))
     labels = segmenter.segment(np.zeros((0, 960, 3), np.uint8))
@@ -212,7 +212,9 @@ def test_cpu_horizon_on_real_photographs(shared_data):
     distant straight shore (example_03) it must meet the targets (row p95 <= 5 px, roll <= 1 deg);
     the harbour front (example_01, jagged reflections, 13 px below the IMU horizon on the left) and
     the canal (example_05, walls) are not horizons and must be rejected, not reported wrong."""
-    summary, rows = eval_seg.evaluate_dir(shared_data / "maritime", get_segmenter(SegmenterConfig()), HorizonConfig())
+    summary, rows = eval_seg.evaluate_dir(
+        shared_data / "maritime", get_segmenter(SegmenterConfig(backend="cpu")), HorizonConfig()
+    )
     assert summary["failure_rate"] == 0.0
     assert rows["example_03.jpg"]["horizon_row_p95_px"] <= 5.0
     assert rows["example_03.jpg"]["horizon_roll_err_deg"] <= 1.0
@@ -236,7 +238,7 @@ def test_cpu_finds_a_hazy_sea_horizon_far_below_its_layer_split():
     t_s = config.t0_s + 62.5
     frame = rig.render(t_s, mission.vessel.pose_at(t_s))[2]
     assert (extract_boundary(frame.labels).kind == HORIZON).mean() > 0.99  # sky on water only
-    err, _ = shoreline_errors_px(get_segmenter(SegmenterConfig()).segment(frame.image_bgr), frame.labels)
+    err, _ = shoreline_errors_px(get_segmenter(SegmenterConfig(backend="cpu")).segment(frame.image_bgr), frame.labels)
     assert len(err) == frame.labels.shape[1] and np.percentile(err, 95) <= 3.0
 
 
@@ -252,7 +254,7 @@ def test_cpu_frame_rate_960x600():
     """Throughput on one core by the process's CPU time (other processes on a shared machine do not
     count); the >= 15 FPS target is measured in bench/bench_vision.py, here a floor with margin."""
     image, _ = render(CAMERA, 0.0, 0.0, 2.0, wall_x_m=100.0)
-    segmenter = get_segmenter(SegmenterConfig())
+    segmenter = get_segmenter(SegmenterConfig(backend="cpu"))
     segmenter.segment(image)
     threads = cv2.getNumThreads()
     cv2.setNumThreads(1)

@@ -41,7 +41,7 @@ def test_sea_horizon_on_the_step_not_inside_the_darkening_water():
     bias of -0.3..-0.5 deg on the simulator frames); the edge is where the smooth sky ends."""
     roll, pitch, height_m = np.radians(3.0), np.radians(-2.0), 2.0
     image, first_water = graded_sea(roll, pitch, height_m)
-    labels = get_segmenter(SegmenterConfig()).segment(image)
+    labels = get_segmenter(SegmenterConfig(backend="cpu")).segment(image)
     boundary = extract_boundary(labels)
     horizon = boundary.select(HORIZON)
     assert len(horizon.cols) > 900
@@ -124,7 +124,7 @@ def test_waterline_at_the_foot_of_rock_or_beach(foot_bgr, foot_top_m, water_bgr)
         image[water] = np.clip(np.array(water_bgr) + rng.normal(0, 8, (water.sum(), 1)), 0, 255).astype(np.uint8)
     image[foot] = np.clip(np.array(foot_bgr) + rng.normal(0, 6, (foot.sum(), 3)), 0, 255).astype(np.uint8)
     assert foot.sum() > 960 * 6  # a band 7-20 rows tall
-    labels = get_segmenter(SegmenterConfig()).segment(image)
+    labels = get_segmenter(SegmenterConfig(backend="cpu")).segment(image)
     err = np.abs(extract_boundary(labels).rows_by_column() - extract_boundary(truth).rows_by_column())
     assert np.nanmedian(err) <= 1.0 and np.nanpercentile(err, 95) <= 3.0
 
@@ -166,7 +166,7 @@ def test_waterline_above_the_calm_water_mirror_image_of_the_bank():
     (median 27 px, p95 37 px below the waterline); with it the bulk of the waterline is exact, while
     ripple-free stretches of the mirrored beach still pull single columns down (p95 about 14 px)."""
     image, truth = mirrored_bank(0.45)
-    labels = get_segmenter(SegmenterConfig()).segment(image)
+    labels = get_segmenter(SegmenterConfig(backend="cpu")).segment(image)
     err = extract_boundary(labels).rows_by_column() - extract_boundary(truth).rows_by_column()
     assert np.isfinite(err).mean() > 0.95
     assert np.nanmedian(np.abs(err)) <= 3.0 and np.nanpercentile(np.abs(err), 95) <= 16.0, np.nanpercentile(
@@ -226,11 +226,11 @@ def test_close_sunlit_beach_without_sky_stays_land():
     water-coloured pixels only (with the sand in, it bent towards the beach and took it whole:
     median 112 px above the waterline before)."""
     image, truth = close_sunlit_beach()
-    labels = get_segmenter(SegmenterConfig()).segment(image)
+    labels = get_segmenter(SegmenterConfig(backend="cpu")).segment(image)
     err = np.abs(extract_boundary(labels).rows_by_column() - extract_boundary(truth).rows_by_column())
     assert np.isfinite(err).mean() > 0.95
     assert np.nanmedian(err) <= 1.0 and np.nanpercentile(err, 95) <= 3.0, np.nanpercentile(err, [50, 95])
-    sand_fit = SegmenterConfig(cpu={"water_fit_max_b": 1e9})  # the old refit, for contrast
+    sand_fit = SegmenterConfig(backend="cpu", cpu={"water_fit_max_b": 1e9})  # the old refit, for contrast
     old = extract_boundary(get_segmenter(sand_fit).segment(image)).rows_by_column()
     assert np.nanmedian(np.abs(old - extract_boundary(truth).rows_by_column())) > 50
 
@@ -240,7 +240,7 @@ def test_land_warmth_prior_ignores_a_dropped_sky_layer():
     dropped (vegetation filling the top of a close view, Lab b* 24) must not make sand (b* 20) pay."""
     from companion.vision.segment.cpu import CpuSegmenter, Gaussian
 
-    seg = CpuSegmenter(SegmenterConfig().cpu)
+    seg = CpuSegmenter(SegmenterConfig(backend="cpu").cpu)
     model = lambda b: Gaussian(np.zeros((3, 4)), np.eye(4), np.array([50.0, 0.0, b, 2.0]))  # noqa: E731
     models = [model(24.0), model(20.0), model(5.0)]
     sand_b = np.array([20.0, 8.0])
@@ -256,13 +256,13 @@ def test_dark_wet_beach_band_above_the_waterline_stays_land():
     into the water: the class models alone put the boundary 9 px up inside the wet band (median)."""
     image, truth = close_sunlit_beach(wet_rows=24)
     gt = extract_boundary(truth).rows_by_column()
-    labels = get_segmenter(SegmenterConfig()).segment(image)
+    labels = get_segmenter(SegmenterConfig(backend="cpu")).segment(image)
     err = extract_boundary(labels).rows_by_column() - gt
     assert np.isfinite(err).mean() > 0.95
     assert np.nanmedian(np.abs(err)) <= 1.0 and np.nanpercentile(np.abs(err), 95) <= 3.0, np.nanpercentile(
         err, [5, 50, 95]
     )
-    no_step = SegmenterConfig(cpu={"waterline_step_ratio": 0.0})
+    no_step = SegmenterConfig(backend="cpu", cpu={"waterline_step_ratio": 0.0})
     err_no_step = extract_boundary(get_segmenter(no_step).segment(image)).rows_by_column() - gt
     assert np.nanmedian(err_no_step) < -5.0
 
@@ -304,7 +304,7 @@ def test_waterline_under_a_calm_banks_mirror_image():
     frame = rig.render(t_s, mission.vessel.pose_at(t_s))[0]
     p95 = {}
     for reach in (0, 10):
-        seg = get_segmenter(SegmenterConfig(cpu=CpuSegmenterConfig(reflection_refine_px=reach)))
+        seg = get_segmenter(SegmenterConfig(backend="cpu", cpu=CpuSegmenterConfig(reflection_refine_px=reach)))
         err, _ = shoreline_errors_px(seg.segment(frame.image_bgr), frame.labels)
         p95[reach] = float(np.percentile(err, 95))
     assert p95[10] <= 8.0 and p95[0] >= 2 * p95[10], p95  # 4 and 40 px
@@ -328,7 +328,7 @@ def test_a_dark_cliff_filling_the_top_of_the_view_is_land_not_sky():
     assert cliff.mean() > 0.4
 
     def sky_share(min_sky_lightness):
-        seg = get_segmenter(SegmenterConfig(cpu=CpuSegmenterConfig(min_sky_lightness=min_sky_lightness)))
+        seg = get_segmenter(SegmenterConfig(backend="cpu", cpu=CpuSegmenterConfig(min_sky_lightness=min_sky_lightness)))
         return float((seg.segment(frame.image_bgr)[cliff] == SKY).mean())
 
     assert sky_share(35.0) <= 0.01  # 0.0
