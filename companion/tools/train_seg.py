@@ -21,6 +21,7 @@ from pathlib import Path
 import cv2
 import numpy as np
 
+from companion.config import InputError
 from companion.vision.segment.base import BACKGROUND, IGNORE
 from companion.vision.segtrain.splits import DEFAULT_DATA, DEFAULT_SPLITS, load_pairs, load_splits, split_hash
 
@@ -88,7 +89,13 @@ def simulator_frames(instants: int, synthetic: int, seed: int) -> list[tuple[np.
 
 
 def run(args: argparse.Namespace) -> int:
-    from companion.vision.segtrain.trainer import TrainConfig, train
+    try:
+        import onnx  # noqa: F401  (the export)
+        from companion.vision.segtrain.trainer import TrainConfig, train
+    except ImportError as exc:
+        raise InputError(
+            f"train-seg needs torch and onnx, the 'models' extra: pip install -e '.[models]' ({exc})"
+        ) from None
 
     width, height = (int(v) for v in args.input.lower().split("x"))
     splits = load_splits(args.splits)
