@@ -28,7 +28,7 @@ from pathlib import Path
 
 import cv2
 from bench_vision import CAMERA, SIM_PRESETS, render_sim  # bench/bench_vision.py
-from provenance import stamped  # bench/provenance.py
+from provenance import write_stamped  # bench/provenance.py
 
 from companion.config import load_config
 from companion.vision.boundary import extract_boundary
@@ -116,9 +116,7 @@ def main() -> int:
             entry["model"] = model_entry(seg.path)
         results["backends"][backend] = entry
     tmp.cleanup()
-    args.out.parent.mkdir(parents=True, exist_ok=True)
-    args.out.write_text(json.dumps(stamped(results), indent=2))
-    print(f"wrote {args.out}")
+    write_stamped(args.out, results)
     return 0
 
 

@@ -31,9 +31,8 @@ os.environ.setdefault("OMP_NUM_THREADS", "1")
 os.environ.setdefault("OPENBLAS_NUM_THREADS", "1")
 
 import argparse
-import json
 import time
-from provenance import stamped  # bench/provenance.py
+from provenance import write_stamped  # bench/provenance.py
 from pathlib import Path
 
 import cv2
@@ -303,9 +302,7 @@ def main() -> int:
     print("shoreline range vs distance (rendered wall, h = 2 m):")
     for row in results["shoreline_range"]:
         print("  " + ", ".join(f"{k}={v:.3g}" if isinstance(v, float) else f"{k}={v}" for k, v in row.items()))
-    args.out.parent.mkdir(parents=True, exist_ok=True)
-    args.out.write_text(json.dumps(stamped(results), indent=2))
-    print(f"wrote {args.out}")
+    write_stamped(args.out, results)
     return 0
 
 

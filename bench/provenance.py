@@ -4,6 +4,7 @@ the UTC date and the machine, which bench/report.py prints beside the figures.""
 from __future__ import annotations
 
 import datetime
+import json
 import os
 import platform
 import subprocess
@@ -34,3 +35,10 @@ def provenance() -> dict:
 def stamped(result: dict) -> dict:
     """The bench's result with its provenance first (keys it already has are kept)."""
     return {**provenance(), **result}
+
+
+def write_stamped(path: Path, result: dict) -> None:
+    """Write the stamped result as JSON to path (folders made) and say so."""
+    path.parent.mkdir(parents=True, exist_ok=True)
+    path.write_text(json.dumps(stamped(result), indent=2))
+    print(f"wrote {path}")

@@ -2,9 +2,12 @@
 
 from __future__ import annotations
 
+import logging
 from abc import ABC, abstractmethod
 
 import numpy as np
+
+log = logging.getLogger(__name__)
 
 # Label values of every label image in the project (simulator labels, evaluation files, segmenters).
 WATER, SKY, LAND, BACKGROUND = 0, 1, 2, 3
@@ -26,6 +29,21 @@ class Segmenter(ABC):
 
     def reset(self) -> None:
         """Forget the state carried from earlier frames."""
+
+
+def reject_input(image_bgr: np.ndarray, counters: dict[str, int], min_side_px: int = 32) -> np.ndarray | None:
+    """Check a frame before segmenting it: ValueError unless (H, W, 3) uint8; counts it in
+    counters['frames']. Returns None for a frame to segment, or, for one under min_side_px on a side,
+    its all-BACKGROUND label image (counted in counters['bad_input'], with one log line)."""
+    if image_bgr.ndim != 3 or image_bgr.shape[2] != 3 or image_bgr.dtype != np.uint8:
+        raise ValueError(f"expected (H, W, 3) uint8 BGR, got {image_bgr.shape} {image_bgr.dtype}")
+    counters["frames"] += 1
+    height, width = image_bgr.shape[:2]
+    if height >= min_side_px and width >= min_side_px:
+        return None
+    counters["bad_input"] += 1
+    log.warning("image of %dx%d px is too small to segment; labelled background", width, height)
+    return np.full((height, width), BACKGROUND, np.uint8)
 
 
 def labels_from_water_sky(water: np.ndarray, sky: np.ndarray, strip_max_px: int) -> np.ndarray:

@@ -9,16 +9,14 @@ seed, split hash, validation table, time, versions) in models/segnet.json.
 
 from __future__ import annotations
 
-import logging
 from pathlib import Path
 
 import cv2
 import numpy as np
 
 from companion.config import CnnSegmenterConfig, InputError
-from companion.vision.segment.base import BACKGROUND, SKY, WATER, Segmenter, labels_from_water_sky
+from companion.vision.segment.base import SKY, WATER, Segmenter, labels_from_water_sky, reject_input
 
-log = logging.getLogger(__name__)
 DEFAULT_MODEL = Path(__file__).with_name("models") / "segnet.onnx"
 
 
@@ -60,14 +58,10 @@ class CnnSegmenter(Segmenter):
         return self.session.run(None, {self.input_name: to_input(image_bgr, self.input_wh)})[0][0]
 
     def segment(self, image_bgr: np.ndarray) -> np.ndarray:
-        if image_bgr.ndim != 3 or image_bgr.shape[2] != 3 or image_bgr.dtype != np.uint8:
-            raise ValueError(f"expected (H, W, 3) uint8 BGR, got {image_bgr.shape} {image_bgr.dtype}")
-        self.counters["frames"] += 1
+        rejected = reject_input(image_bgr, self.counters)
+        if rejected is not None:
+            return rejected
         height, width = image_bgr.shape[:2]
-        if height < 32 or width < 32:
-            self.counters["bad_input"] += 1
-            log.warning("image of %dx%d px is too small to segment; labelled background", width, height)
-            return np.full((height, width), BACKGROUND, np.uint8)
         full = cv2.resize(self.logits(image_bgr).transpose(1, 2, 0), (width, height), interpolation=cv2.INTER_LINEAR)
         labels = np.argmax(full, axis=2)
         return labels_from_water_sky(labels == WATER, labels == SKY, self.strip_max_px)

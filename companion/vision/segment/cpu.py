@@ -30,7 +30,6 @@ by a RANSAC quadratic and snapped onto the sky-water step, pooled along it.
 
 from __future__ import annotations
 
-import logging
 from dataclasses import dataclass
 
 import cv2
@@ -38,9 +37,8 @@ import numpy as np
 from scipy.ndimage import grey_closing, grey_opening, median_filter, uniform_filter1d
 
 from companion.config import CpuSegmenterConfig
-from companion.vision.segment.base import BACKGROUND, Segmenter, labels_from_water_sky
+from companion.vision.segment.base import Segmenter, labels_from_water_sky, reject_input
 
-log = logging.getLogger(__name__)
 
 # layer order in a column, top to bottom
 _SKY, _LAND, _WATER = 0, 1, 2
@@ -311,14 +309,10 @@ class CpuSegmenter(Segmenter):
         self.models = None
 
     def segment(self, image_bgr: np.ndarray) -> np.ndarray:
-        if image_bgr.ndim != 3 or image_bgr.shape[2] != 3 or image_bgr.dtype != np.uint8:
-            raise ValueError(f"expected (H, W, 3) uint8 BGR, got {image_bgr.shape} {image_bgr.dtype}")
-        self.counters["frames"] += 1
+        rejected = reject_input(image_bgr, self.counters)
+        if rejected is not None:
+            return rejected
         height, width = image_bgr.shape[:2]
-        if height < 32 or width < 32:
-            self.counters["bad_input"] += 1
-            log.warning("image of %dx%d px is too small to segment; labelled background", width, height)
-            return np.full((height, width), BACKGROUND, np.uint8)
         work_w = min(self.config.work_width_px, width)
         work_h = max(8, round(height * work_w / width))
         x = features(image_bgr, (work_w, work_h)).reshape(work_h * work_w, -1).astype(np.float64)
