@@ -13,8 +13,10 @@ OUT/segnet.json (config, seed, split hash, timings, versions, the validation tab
 from __future__ import annotations
 
 import argparse
+import datetime
 import json
 import logging
+import subprocess
 import time
 from pathlib import Path
 
@@ -88,6 +90,17 @@ def simulator_frames(instants: int, synthetic: int, seed: int) -> list[tuple[np.
     return [shrink(img, np.where(lab == BACKGROUND, IGNORE, lab).astype(np.uint8)) for img, lab in frames]
 
 
+def source_commit() -> str | None:
+    """The repository's commit (with '+dirty' for uncommitted changes to tracked files), if in a clone."""
+    root = Path(__file__).resolve().parents[2]
+
+    def git(*cmd: str) -> str:
+        return subprocess.run(["git", *cmd], cwd=root, capture_output=True, text=True, check=False).stdout.strip()
+
+    commit = git("rev-parse", "--short", "HEAD")
+    return (commit + ("+dirty" if git("status", "--porcelain", "--untracked-files=no") else "")) or None
+
+
 def run(args: argparse.Namespace) -> int:
     try:
         import onnx  # noqa: F401  (the export)
@@ -118,6 +131,8 @@ def run(args: argparse.Namespace) -> int:
     args.out.mkdir(parents=True, exist_ok=True)
     record = train(config, real, sim, val, args.out / "segnet.onnx")
     record.update(
+        commit=source_commit(),
+        date_utc=datetime.datetime.now(datetime.timezone.utc).strftime("%Y-%m-%d %H:%M"),
         data=str(args.data),
         split_file=args.splits.name,
         split_hash=split_hash(splits),
