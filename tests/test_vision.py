@@ -198,10 +198,40 @@ def test_eval_seg_on_rendered_frames(tmp_path, capsys):
         cv2.imwrite(str(tmp_path / "labels" / f"f{i}.png"), truth)
     parser = __import__("argparse").ArgumentParser()
     eval_seg.add_arguments(parser)
-    assert eval_seg.run(parser.parse_args([str(tmp_path), "--json"])) == 0
+    assert eval_seg.run(parser.parse_args([str(tmp_path), "--json", "--backend", "cpu"])) == 0
     summary = json.loads(capsys.readouterr().out)["summary"]
     assert summary["images"] == 2 and summary["failure_rate"] == 0.0
     assert summary["miou"] > 0.95 and summary["shoreline_p95_px"] < 3.0
+
+
+def test_eval_seg_per_source_split_and_overlays(tmp_path, capsys):
+    """A folder of sources: a table per source and subset, only the split's stems of a listed
+    source, every image of an unlisted one, and an overlay per image with the wrong pixels red."""
+    for source, stems in (("sea", ("d1", "d2", "n1")), ("lake", ("x",))):
+        for folder in ("images", "labels"):
+            (tmp_path / "data" / source / folder).mkdir(parents=True)
+        for i, stem in enumerate(stems):
+            image, truth = render(CAMERA, np.radians(2.0 * i), np.radians(1.0), 2.0, wall_x_m=60.0, seed=i)
+            truth[truth == BACKGROUND] = 255
+            truth[:40] = WATER  # a wrong label: the prediction disagrees there
+            cv2.imwrite(str(tmp_path / "data" / source / "images" / f"{stem}.png"), image)
+            cv2.imwrite(str(tmp_path / "data" / source / "labels" / f"{stem}.png"), truth)
+    splits = {"sources": {"sea": {"train": ["d1"], "test": ["d2", "n1"]}}}
+    splits["subsets"] = {"sea": {"d": "day", "n": "night"}}
+    (tmp_path / "splits.json").write_text(json.dumps(splits))
+    parser = __import__("argparse").ArgumentParser()
+    eval_seg.add_arguments(parser)
+    argv = [str(tmp_path / "data"), "--split", "test", "--splits", str(tmp_path / "splits.json"), "--backend", "cpu"]
+    assert eval_seg.run(parser.parse_args([*argv, "--json", "--overlays", str(tmp_path / "ov")])) == 0
+    out = json.loads(capsys.readouterr().out)
+    groups = {name: g["images"] for name, g in out["groups"].items()}
+    assert groups == {"all": 3, "sea": 2, "lake": 1, "sea day": 1, "day": 1, "sea night": 1, "night": 1}
+    assert sorted(out["images"]) == ["lake/x.png", "sea/d2.png", "sea/n1.png"]
+    assert out["groups"]["all"]["water_iou"] < 0.99  # the 40 wrong rows count
+    overlay = cv2.imread(str(tmp_path / "ov" / "sea_d2.jpg"))
+    assert overlay.shape == (400, 1280, 3)  # prediction | truth, each 640 wide
+    red = (overlay[..., 2] > 200) & (overlay[..., 1] < 60) & (overlay[..., 0] < 60)
+    assert red[:25, :640].mean() > 0.9 and red[100:, :640].mean() < 0.05
 
 
 # ----- real photographs ---------------------------------------------------------------------------
