@@ -14,6 +14,7 @@ from __future__ import annotations
 
 import argparse
 import datetime
+import hashlib
 import json
 import logging
 import subprocess
@@ -41,6 +42,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--batch", type=int, default=8, help="images per step")
     parser.add_argument("--lr", type=float, default=4e-3, help="peak learning rate (one-cycle)")
     parser.add_argument("--seed", type=int, default=0)
+    parser.add_argument("--init", type=Path, help="start from this checkpoint (OUT/segnet.ckpt.pt of an earlier run)")
     parser.add_argument("--input", default="256x192", help="model input WxH")
     parser.add_argument("--sim-instants", type=int, default=4, help="simulator instants per preset (3 cameras each)")
     parser.add_argument("--synthetic", type=int, default=24, help="analytic horizon scenes")
@@ -127,7 +129,10 @@ def run(args: argparse.Namespace) -> int:
         input_wh=(width, height),
         sim_share=args.sim_share,
         threads=args.threads,
+        init=str(args.init) if args.init else None,
     )
+    # hashed before this run's checkpoints may overwrite it
+    init_sha256 = hashlib.sha256(args.init.read_bytes()).hexdigest()[:16] if args.init else None
     args.out.mkdir(parents=True, exist_ok=True)
     record = train(config, real, sim, val, args.out / "segnet.onnx")
     record.update(
@@ -136,6 +141,7 @@ def run(args: argparse.Namespace) -> int:
         data=str(args.data),
         split_file=args.splits.name,
         split_hash=split_hash(splits),
+        init_sha256=init_sha256,
         train_images={"real": len(real), "simulator": len(sim)},
         simulator={"presets": list(SIM_PRESETS), "instants": args.sim_instants, "synthetic": args.synthetic},
     )

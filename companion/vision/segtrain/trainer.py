@@ -33,7 +33,8 @@ class TrainConfig:
     sim_share: float = 0.25  # share of simulator frames in a batch
     threads: int = 1  # one thread: on a shared 2-core machine two ran at less than half the speed
     print_every: int = 100
-    checkpoint_every: int = 500  # torch state dict beside the output, to salvage a cut-off run
+    checkpoint_every: int = 500  # torch state dict beside the output (OUT.ckpt.pt), to salvage or go on from
+    init: str | None = None  # start from this state dict (an earlier run's checkpoint) instead of at random
 
 
 def batch(rng: np.random.Generator, real: list[Pair], sim: list[Pair], config: TrainConfig):
@@ -70,6 +71,8 @@ def train(config: TrainConfig, real: list[Pair], sim: list[Pair], val, out: Path
     torch.manual_seed(config.seed)
     rng = np.random.default_rng(config.seed)
     model = SegNet()
+    if config.init:
+        model.load_state_dict(torch.load(config.init))
     optimiser = torch.optim.AdamW(model.parameters(), lr=config.lr, weight_decay=config.weight_decay)
     schedule = torch.optim.lr_scheduler.OneCycleLR(optimiser, max_lr=config.lr, total_steps=config.steps)
     start, running = time.perf_counter(), 0.0
