@@ -103,7 +103,8 @@ def evaluate_dir(
     overlays: Path | None = None,
 ) -> tuple[dict, dict]:
     """Segment every image of root/images and score it. Returns (summary, per-image rows)."""
-    items = [(p, ("all",)) for p in image_paths(Path(root))[:limit]]
+    groups: tuple[str, ...] = ("all",)
+    items = [(p, groups) for p in image_paths(Path(root))[:limit]]
     scores, rows = evaluate_images(items, segmenter, horizon_config, sequence, overlays)
     return scores.get("all", SegScores()).summary(), rows
 
