@@ -33,7 +33,7 @@ class TrainConfig:
     sim_share: float = 0.25  # share of simulator frames in a batch
     threads: int = 1  # one thread: on a shared 2-core machine two ran at less than half the speed
     print_every: int = 100
-    checkpoint_every: int = 500  # torch state dict beside the output (OUT.ckpt.pt), to salvage or go on from
+    checkpoint_every: int = 500  # torch state dict beside the output (OUT.ckpt.pt; also the final one)
     init: str | None = None  # start from this state dict (an earlier run's checkpoint) instead of at random
 
 
@@ -90,7 +90,7 @@ def train(config: TrainConfig, real: list[Pair], sim: list[Pair], val, out: Path
             elapsed = time.perf_counter() - start
             print(f"step {step}/{config.steps}: loss {running / n:.3f}, {elapsed:.0f} s", flush=True)
             running = 0.0
-        if step % config.checkpoint_every == 0:
+        if step % config.checkpoint_every == 0 or step == config.steps:
             torch.save(model.state_dict(), out.with_suffix(".ckpt.pt"))
     train_s = time.perf_counter() - start
     export_onnx(model, out, config.input_wh[::-1])
