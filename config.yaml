@@ -67,7 +67,10 @@ estimator:
 
 vision:
   segmenter:
-    backend: cpu               # cpu (no weights, real time on one core) | grounded-sam2 (models extra)
+    backend: cnn               # cnn (shipped ONNX model, one core) | cpu (no weights) | grounded-sam2 (models extra)
+    cnn:
+      model_path: null         # null: the shipped model; or an ONNX file `companion train-seg` wrote
+      threads: 1               # ONNX Runtime threads
     grounded_sam2:             # local save_pretrained() directories; nothing is ever downloaded
       grounding_dino_dir: null
       sam2_dir: null

@@ -478,7 +478,7 @@ class CnnSegmenterConfig(Section):
 
 
 class SegmenterConfig(Section):
-    backend: Literal["cpu", "cnn", "grounded-sam2"] = "cpu"
+    backend: Literal["cnn", "cpu", "grounded-sam2"] = "cnn"
     strip_max_px: int = Field(3, ge=0)  # unlabelled water/sky gaps up to this height stay background
     cpu: CpuSegmenterConfig = CpuSegmenterConfig()
     cnn: CnnSegmenterConfig = CnnSegmenterConfig()
