@@ -464,7 +464,7 @@ def render_seg_real(data: dict) -> str:
             parts.append(
                 f"Model: {model.get('file')}, {num(model.get('size_mb'), 2)} MB, {num(model.get('parameters'), 0)} "
                 f"parameters, trained {num(model.get('steps'), 0)} steps in {num(model.get('train_minutes'), 1)} min "
-                f"(seed {model.get('seed')}, {model.get('threads')} threads on this 2-core machine)."
+                f"(seed {model.get('seed')}, torch threads: {model.get('threads')}, on this 2-core machine)."
             )
         if sim:
             parts += ["Simulator frames, held-out instants:", table(SEG_REAL_HEADER, sim)]
@@ -474,7 +474,11 @@ def render_seg_real(data: dict) -> str:
 def readme_seg_real(results: dict[str, dict]) -> str:
     data = results.get("seg_real", {})
     entry = get(data, "backends", "cnn") or {}
-    rows = [[r[0], r[2], r[3], r[4], r[5]] for r in (_seg_real_row(n, s) for n, s in (entry.get("test") or {}).items())]
+    groups = entry.get("test") or {}
+    shown = {
+        n: s for n, s in groups.items() if s.get("miou") is not None and not any(n.startswith(g + " ") for g in groups)
+    }
+    rows = [[r[0], r[2], r[3], r[4], r[5]] for r in (_seg_real_row(n, s) for n, s in shown.items())]
     return "\n".join(
         [
             table(
@@ -482,7 +486,9 @@ def readme_seg_real(results: dict[str, dict]) -> str:
             ),
             "",
             wrap(
-                f"Default `cnn` segmenter on the real test split; 960 x 600 on one core: {_seg_real_fps(entry)}. "
+                "Default `cnn` segmenter on the real test split (per source and per subset of all sources; "
+                "'all' pools the pixels of every image, so the 1920 x 1080 intcatch photographs weigh most). "
+                f"960 x 600 on one core: {_seg_real_fps(entry)}. "
                 f"Measured on: {machine(data)}; commit and date: {commit_and_date(data)} "
                 "(`bench/results/seg_real.json`)."
             ),
