@@ -383,30 +383,6 @@ def render_vision(results: dict[str, dict]) -> str:
     return "\n\n".join(parts)
 
 
-def readme_vision(results: dict[str, dict]) -> str:
-    data = results.get("vision", {})
-    rows = [[r[0], r[2], r[4], r[6], r[7]] for r in _vision_rows(data)]
-    return "\n".join(
-        [
-            table(
-                [
-                    "preset",
-                    "mIoU",
-                    "shoreline p95 / median [px]",
-                    "horizons rejected",
-                    "horizon roll / pitch std [deg]",
-                ],
-                rows,
-            ),
-            "",
-            wrap(
-                f"Simulated frames at 960 x 600, tuning instants. Measured on: {machine(data)}; commit and "
-                f"date: {commit_and_date(data)} (`bench/results/vision.json`)."
-            ),
-        ]
-    )
-
-
 # ----- segmentation on real photographs -----------------------------------------------------------
 
 SEG_REAL_HEADER = [
@@ -730,7 +706,6 @@ def render_soak(data: dict) -> str:
 
 BLOCKS: dict[str, Callable[[dict[str, dict]], str]] = {
     "lidar": readme_lidar,
-    "vision": readme_vision,
     "seg_real": readme_seg_real,
     "sitl": render_sitl,
 }
