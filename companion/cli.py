@@ -25,6 +25,7 @@ COMMANDS: dict[str, tuple[str, str]] = {
     "batch": ("companion.batch.cli", "replay + eval over recordings x estimators x parameters (Ray or serial)"),
     "eval": ("companion.tools.eval", "evaluate a TUM trajectory against a reference"),
     "eval-seg": ("companion.vision.eval_seg", "evaluate water/sky/land segmentation on labelled images"),
+    "train-seg": ("companion.tools.train_seg", "train the cnn segmenter on the real photographs and simulator frames"),
     "map": ("companion.tools.map", "build or show coastline maps"),
     "config": ("companion.tools.config_check", "validate a config file"),
     "service": ("companion.tools.service", "install the systemd service"),
