@@ -363,6 +363,9 @@ class CoastalKissConfig(Section):
     # a registration further than this many sigmas (Mahalanobis, x / y / yaw, the prediction's and its own
     # covariance together) from the prediction is a false match and is dropped (registrations_gated)
     registration_gate_sigma: float = Field(4.0, gt=0)
+    # along the odometry's weak direction a degenerate scan's registration gets this sigma [m] (times how
+    # degenerate it is): the shoreline it sees is as straight as the surfaces the odometry sees
+    registration_weak_sigma_m: float = Field(50.0, ge=0)
     water_min_sigmas: tuple[float, float, float] = (0.005, 0.005, 0.05)  # floor on roll, pitch [rad], z [m]
     # a registration without a water plane: the boat floats level (roll, pitch = 0) at its usual height
     # (the initial pose's, then the accepted planes' running mean) within these [rad, rad, m]

@@ -102,6 +102,7 @@ class CoastalKiss:
         self._water_misses = 0  # scans in a row without an accepted plane
         self._float_height_m = 0.0  # the vehicle origin's mean height above the water
         self._degenerate_s = 0.0  # time the odometry has been degenerate (weighted), this spell
+        self._degenerate_g = 0.0  # how degenerate the last sweep was: 0 (ICP constrains it) to 1
         self._cov_prev = np.diag(np.square(np.array(config.smoother.prior_sigmas)[[3, 4, 5, 0, 1, 2]]))
 
     # ----- contract F -------------------------------------------------------------------------------
@@ -217,11 +218,16 @@ class CoastalKiss:
     def _weak_cov(self, dt_s: float) -> np.ndarray | None:
         """Translation covariance [m^2, vehicle frame] to add to a degenerate sweep's odometry factor:
         along its weak direction, a persistent speed error of degenerate_speed_sigma_mps, so that the
-        sigma grows linearly with the time spent degenerate T: sigma_v^2 ((T)^2 - (T - dt)^2)."""
+        sigma grows linearly with the time spent degenerate T: sigma_v^2 ((T)^2 - (T - dt)^2). A
+        well-constrained sweep takes dt off T: one such sweep among degenerate ones (the ratio is
+        noisy) does not make the speed known again (smooth-shore 600 s: resetting T to 0 there left
+        687 trusted positions beyond 3 sigma)."""
         deg = self.odometry.degeneracy
-        g = 0.0 if deg is None else 1.0 - deg.icp_weight(self.config.odometry.degenerate_ratio)
-        if g <= 0.0 or dt_s <= 0.0:
-            self._degenerate_s = 0.0
+        g = self._degenerate_g = 0.0 if deg is None else 1.0 - deg.icp_weight(self.config.odometry.degenerate_ratio)
+        if dt_s <= 0.0:
+            return None
+        if g <= 0.0:
+            self._degenerate_s = max(self._degenerate_s - dt_s, 0.0)
             return None
         self._degenerate_s += g * dt_s
         T = self._degenerate_s
@@ -333,7 +339,7 @@ class CoastalKiss:
         nu = reg.xy_yaw - se2_from_T(T_pred)
         nu[2] = wrap_angle_rad(nu[2])
         idx = [0, 1, 5]
-        S = self._cov_prev[np.ix_(idx, idx)] + reg.cov_3x3 + np.diag(np.square(self.config.registration_min_sigmas))
+        S = self._cov_prev[np.ix_(idx, idx)] + self._registration_cov(reg)
         m = float(np.sqrt(nu @ np.linalg.solve(S, nu)))
         self.stats["last_registration"]["mahalanobis"] = m
         if m <= self.config.registration_gate_sigma:
@@ -353,10 +359,9 @@ class CoastalKiss:
     def _pose_measurement(self, reg: Registration, plane: WaterPlane | None):
         """(x, y, z, roll, pitch, yaw) and its 6x6 covariance from a registration and a plane."""
         x, y, yaw = reg.xy_yaw
-        floor = np.array(self.config.registration_min_sigmas) ** 2
         cov = np.zeros((6, 6))
         idx = [0, 1, 5]
-        cov[np.ix_(idx, idx)] = reg.cov_3x3 + np.diag(floor)
+        cov[np.ix_(idx, idx)] = self._registration_cov(reg)
         if plane is not None:
             cov[np.ix_([3, 4, 2], [3, 4, 2])] = self._water_cov(plane)
             roll, pitch, z = plane.roll_rad, plane.pitch_rad, plane.height_m
@@ -364,6 +369,21 @@ class CoastalKiss:
             roll, pitch, z = 0.0, 0.0, self._float_height_m
             cov[np.ix_([3, 4, 2], [3, 4, 2])] = np.diag(np.array(self.config.level_sigmas) ** 2)
         return np.array([x, y, z, roll, pitch, yaw]), cov
+
+    def _registration_cov(self, reg: Registration) -> np.ndarray:
+        """(x, y, yaw) covariance of a registration: its own, floored, and loose along the odometry's
+        weak direction while the scan is degenerate. The shoreline seen from a smooth shore is as
+        straight as its surfaces, and half such registrations pass the registration's own degeneracy
+        test with an along-shore sigma it cannot stand behind (smooth-shore 600 s: the odometry's
+        honest along-shore variance let them drag the estimate 94 m RMS over a minute)."""
+        cov = reg.cov_3x3 + np.diag(np.square(self.config.registration_min_sigmas))
+        deg = self.odometry.degeneracy
+        if deg is not None and self._degenerate_g > 0.0:
+            c, s = np.cos(reg.xy_yaw[2]), np.sin(reg.xy_yaw[2])
+            d_map = np.array([[c, -s], [s, c]]) @ deg.weak_dir_vehicle
+            sigma_m = self._degenerate_g * self.config.registration_weak_sigma_m
+            cov[:2, :2] += sigma_m**2 * np.outer(d_map, d_map)
+        return cov
 
     def _water_cov(self, plane: WaterPlane) -> np.ndarray:
         """Covariance of a water measurement. The plane is the LOCAL surface: wave slopes tilt it and
