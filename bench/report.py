@@ -212,6 +212,17 @@ def render_lidar(data: dict, name: str, title: str) -> str:
         + [_mean_std(r.get("water_plane") or {}, q, d) for q, d in (("roll_deg", 2), ("pitch_deg", 2), ("heave_m", 3))]
         for p, r in presets
     ]
+    honesty_rows = [
+        [
+            p,
+            num(get(r, "honesty", "window_rms_max_m")),
+            num(get(r, "honesty", "sigma_xy_median_m")),
+            num(scaled(get(r, "honesty", "trusted_fraction"), 100), 0),
+            num(get(r, "honesty", "trusted_over_3_sigma"), 0),
+        ]
+        for p, r in presets
+        if r.get("honesty")
+    ]
     count_rows = [
         [p]
         + [
@@ -219,7 +230,9 @@ def render_lidar(data: dict, name: str, title: str) -> str:
             for k in (
                 "registrations",
                 "registrations_accepted",
+                "registrations_gated",
                 "registrations_degenerate",
+                "odometry_degenerate",
                 "water_fits",
                 "water_missing",
                 "odometry_thinned",
@@ -245,13 +258,28 @@ def render_lidar(data: dict, name: str, title: str) -> str:
             "Water plane per scan (water-plane mode), error against the truth at the sweep's end, "
             "mean ± std; accepted / scans:",
             table(["preset", "accepted", "roll [deg]", "pitch [deg]", "heave [m]"], plane_rows),
+            *(
+                [
+                    "Can its covariance be trusted (Coastal-KISS): the worst 60 s window's RMS horizontal "
+                    "error, the median reported sigma_xy, the share of positions sent as trusted "
+                    "(quality > 0) and how many of those were more than 3 sigma_xy off:",
+                    table(
+                        ["preset", "worst 60 s RMS [m]", "median sigma_xy [m]", "trusted [%]", "trusted > 3 sigma"],
+                        honesty_rows,
+                    ),
+                ]
+                if honesty_rows
+                else []
+            ),
             "Coastal-KISS counters:",
             table(
                 [
                     "preset",
                     "registrations",
                     "accepted",
+                    "gated",
                     "degenerate",
+                    "odometry degenerate",
                     "water fits",
                     "no water fit",
                     "scans thinned",
@@ -760,6 +788,15 @@ def render_docs(results: dict[str, dict]) -> str:
                 results["lidar_imu"],
                 "lidar_imu",
                 "LiDAR with the IMU, as on the boat (`bench_lidar.py --imu`; stock KISS-ICP still without)",
+            )
+        )
+    if "lidar_hard" in results:
+        parts.append(
+            render_lidar(
+                results["lidar_hard"],
+                "lidar_hard",
+                "LiDAR on the hard variants: a smooth vegetated shore, beam seas (`bench_lidar.py --presets "
+                "smooth-shore kaneohe-beam-short --out bench/results/lidar_hard.json`)",
             )
         )
     if any(name in results for name in VISION_SETS):
