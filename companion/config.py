@@ -14,7 +14,7 @@ from pathlib import Path
 from typing import Any, Literal
 
 import yaml
-from pydantic import BaseModel, ConfigDict, Field, ValidationError, field_validator
+from pydantic import BaseModel, ConfigDict, Field, ValidationError, field_validator, model_validator
 
 
 class Section(BaseModel):
@@ -378,11 +378,100 @@ class CoastalKissConfig(Section):
 # ----- end Coastal-KISS ---------------------------------------------------------------------------
 
 
+# ----- visual hierarchy estimator -----------------------------------------------------------------
+
+
+class VisualLocalConfig(Section):
+    """The local fixed-lag smoother (companion/visual/local_smoother.py) in the odometry frame."""
+
+    keyframe_rate_hz: float = Field(10.0, ge=10.0, le=100.0)
+    lag_s: float = Field(3.0, gt=0)  # keyframes older than this are marginalised (must span a global step)
+    accel_noise_mps2: float = Field(0.02, gt=0)  # accelerometer white noise per sample [m/s^2 / sqrt(Hz)]
+    gyro_noise_radps: float = Field(0.002, gt=0)  # gyro white noise [rad/s / sqrt(Hz)]
+    accel_bias_walk_mps2: float = Field(0.002, gt=0)  # bias random walk per keyframe step [m/s^2]
+    gyro_bias_walk_radps: float = Field(0.0002, gt=0)
+    prior_sigmas: tuple[float, float, float, float, float, float] = (0.01, 0.01, 0.02, 0.5, 0.5, 0.2)  # rot, trans
+    velocity_prior_sigma_mps: float = Field(1.0, gt=0)  # on the first keyframe's velocity (from the start pose)
+    bias_prior_sigmas: tuple[float, float] = (0.05, 0.005)  # accelerometer [m/s^2], gyro [rad/s]
+    heading_sigma_rad: float = Field(0.02, gt=0)  # floor on the attitude source's own yaw std
+    height_sigma_m: float = Field(0.5, gt=0)  # weak prior: the vehicle origin at its start height
+    # weak forward-velocity prior in the vehicle frame: the commanded speed, and a boat does not slip
+    forward_speed_mps: float = Field(2.0, ge=0)
+    forward_speed_sigma_mps: float = Field(2.0, gt=0)
+    lateral_speed_sigma_mps: float = Field(0.5, gt=0)
+    vertical_speed_sigma_mps: float = Field(0.3, gt=0)
+    huber_k: float = Field(1.345, gt=0)
+    relinearize_threshold: float = Field(0.01, gt=0)
+
+
+class VisualSubmapConfig(Section):
+    """Shoreline submaps (companion/visual/submap.py)."""
+
+    window_s: float = Field(10.0, gt=0)  # shoreline points of this long are accumulated
+    cell_m: float = Field(1.0, gt=0)  # histogram cell
+    density_percentile: float = Field(90.0, ge=0, lt=100)  # occupied cells below this density are dropped
+    max_point_sigma_m: float = Field(10.0, gt=0)  # points whose range is less certain than this are dropped
+    min_cells: int = Field(5, ge=2)  # fewer kept cells: no submap
+    points: Literal["line", "cells"] = "line"  # registered: the PCA line (sampled per cell), or the kept cells
+
+
+class VisualCorrelativeConfig(Section):
+    """Correlative XY matching of a submap against the coastline map (companion/visual/correlative.py)."""
+
+    window_m: float = Field(200.0, gt=10)  # map window around the current estimate
+    search_m: float = Field(40.0, gt=0)  # offsets searched, each axis, +-
+    coarse_factor: int = Field(4, ge=1, le=16)  # coarse level: this many fine cells per side, max-pooled
+    sigma_m: float = Field(2.0, gt=0)  # a point's distance to the map coast: Gaussian of this sigma ...
+    outlier_loglik: float = Field(-4.5, lt=0)  # ... floored at this log-likelihood (an outlier)
+    independent_points: int = Field(10, ge=1)  # the score counts at most this many independent points
+    region_loglik: float = Field(3.0, gt=0)  # the high-scoring region: offsets this close to the best
+    min_sigma_m: float = Field(0.5, gt=0)  # floor on each covariance axis
+    unbounded_sigma_m: float = Field(1000.0, gt=0)  # along a region that reaches the search edge
+    min_fitness: float = Field(0.5, ge=0, le=1)  # share of points within 2 sigma of the coast at the best offset
+
+
+class VisualGlobalConfig(Section):
+    """The sparse global pose graph (companion/visual/global_graph.py), hierarchy mode."""
+
+    keyframe_rate_hz: float = Field(1.0, gt=0, le=5.0)
+    register_every: int = Field(2, ge=1)  # global keyframes between submap registrations (all modes)
+    relative_sigma_floor: tuple[float, float] = (0.001, 0.02)  # per relative factor: rot [rad], trans [m]
+    roll_pitch_sigma_rad: float = Field(0.02, gt=0)  # floor on the unary roll / pitch
+    huber_k: float = Field(1.345, gt=0)
+    relinearize_threshold: float = Field(0.01, gt=0)
+
+
+class VisualConfig(Section):
+    """The visual hierarchy estimator (companion/visual): camera shoreline + IMU, no LiDAR.
+
+    Modes: odom-only (local smoother alone), fixed-lag (registrations into the local smoother),
+    hierarchy (the local smoother under a sparse global graph that takes the registrations),
+    full-history (the local smoother with nothing marginalised, registrations in it).
+    """
+
+    mode: Literal["odom-only", "fixed-lag", "hierarchy", "full-history"] = "hierarchy"
+    local: VisualLocalConfig = VisualLocalConfig()
+    submap: VisualSubmapConfig = VisualSubmapConfig()
+    correlative: VisualCorrelativeConfig = VisualCorrelativeConfig()
+    global_graph: VisualGlobalConfig = VisualGlobalConfig()
+
+    @model_validator(mode="after")
+    def _lag_spans_a_global_step(self) -> VisualConfig:
+        step_s = 1.0 / self.global_graph.keyframe_rate_hz + 2.0 / self.local.keyframe_rate_hz
+        if self.local.lag_s < step_s:
+            raise ValueError(
+                f"local.lag_s = {self.local.lag_s}: must be >= {step_s:.2f} s (one global keyframe step "
+                "and two local keyframes), the relative factors join two keyframes inside the lag"
+            )
+        return self
+
+
 class EstimatorConfig(Section):
     primary: Literal["coastal-kiss", "visual"] = "coastal-kiss"
     fallback: Literal["coastal-kiss", "visual", "none"] = "none"
     recover_s: float = Field(5.0, ge=0)  # the primary, healthy again this long, is taken back from the fallback
     coastal_kiss: CoastalKissConfig = CoastalKissConfig()
+    visual: VisualConfig = VisualConfig()
 
 
 # ----- vision front-end ---------------------------------------------------------------------------

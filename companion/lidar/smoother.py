@@ -19,7 +19,8 @@ from companion.frames import T_from_xyz_rpy
 X = gtsam.symbol_shorthand.X
 
 
-def _huber(base: gtsam.noiseModel.Base, k: float) -> gtsam.noiseModel.Robust:
+def huber(base: gtsam.noiseModel.Base, k: float) -> gtsam.noiseModel.Robust:
+    """The base noise model made robust with a Huber loss of threshold k (in sigmas)."""
     return gtsam.noiseModel.Robust.Create(gtsam.noiseModel.mEstimator.Huber.Create(k), base)
 
 
@@ -49,7 +50,7 @@ def water_factor(key: int, roll_pitch_z: np.ndarray, cov_3x3: np.ndarray, huber_
             H[0] = J
         return e
 
-    noise = _huber(gtsam.noiseModel.Gaussian.Covariance(np.asarray(cov_3x3, dtype=float)), huber_k)
+    noise = huber(gtsam.noiseModel.Gaussian.Covariance(np.asarray(cov_3x3, dtype=float)), huber_k)
     return gtsam.CustomFactor(noise, [key], error)
 
 
@@ -64,8 +65,17 @@ def pose_factor(key: int, xyz_rpy: np.ndarray, cov_xyz_rpy: np.ndarray, huber_k:
         d[i] = 1e-6
         J[:, i] = gtsam.Pose3.Logmap(pose0.between(gtsam.Pose3(T_from_xyz_rpy(*(xyz_rpy + d))))) / 1e-6
     cov = J @ cov_xyz_rpy @ J.T
-    noise = _huber(gtsam.noiseModel.Gaussian.Covariance(0.5 * (cov + cov.T)), huber_k)
+    noise = huber(gtsam.noiseModel.Gaussian.Covariance(0.5 * (cov + cov.T)), huber_k)
     return gtsam.PriorFactorPose3(key, pose0, noise)
+
+
+def cov_6x6_from_tangent(pose: gtsam.Pose3, cov_tangent: np.ndarray) -> np.ndarray:
+    """A Pose3 marginal (gtsam tangent: rotation, then translation in the body frame) in the
+    PoseEstimate ordering: (x_e, y_n, z_u) position in the map frame, then rotation (right perturbation)."""
+    A = np.zeros((6, 6))
+    A[:3, 3:] = pose.rotation().matrix()  # d p_map = R d v
+    A[3:, :3] = np.eye(3)
+    return A @ cov_tangent @ A.T
 
 
 class PoseSmoother:
@@ -78,7 +88,7 @@ class PoseSmoother:
         isam.relinearizeSkip = 1
         self.smoother = gtsam.IncrementalFixedLagSmoother(params.lag_s, isam)
         self.k = -1
-        self._odom_noise = _huber(gtsam.noiseModel.Diagonal.Sigmas(np.array(params.odom_sigmas)), params.huber_k)
+        self._odom_noise = huber(gtsam.noiseModel.Diagonal.Sigmas(np.array(params.odom_sigmas)), params.huber_k)
         self._graph = gtsam.NonlinearFactorGraph()
         self._values = gtsam.Values()
         self._stamps = gtsam.FixedLagSmootherKeyTimestampMap()
@@ -117,12 +127,7 @@ class PoseSmoother:
 
     def latest_cov_6x6(self) -> np.ndarray:
         """Contract ordering: (x_e, y_n, z_u) position in the map frame, then rotation (right perturbation)."""
-        cov_t = self.smoother.marginalCovariance(X(self.k))  # gtsam tangent (rot, trans), trans in body
-        R = self.latest_pose().rotation().matrix()
-        A = np.zeros((6, 6))
-        A[:3, 3:] = R  # d p_map = R d v
-        A[3:, :3] = np.eye(3)
-        return A @ cov_t @ A.T
+        return cov_6x6_from_tangent(self.latest_pose(), self.smoother.marginalCovariance(X(self.k)))
 
     def _new_key(self, t_s: float, guess: gtsam.Pose3) -> None:
         self._values.insert(X(self.k), guess)

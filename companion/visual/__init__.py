@@ -1,0 +1,1 @@
+"""The visual hierarchy estimator: camera shoreline points + IMU -> map pose, no LiDAR."""
