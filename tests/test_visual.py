@@ -6,9 +6,12 @@ import numpy as np
 import shapely
 
 from companion.coastline_map import CoastlineMap
-from companion.config import VisualCorrelativeConfig
-from companion.frames import GeodeticOrigin
+from companion.config import VisionConfig, VisualConfig, VisualCorrelativeConfig, VisualSubmapConfig
+from companion.frames import GeodeticOrigin, T_from_xyz_rpy
+from companion.types import AttitudeSample, ImuSample
 from companion.visual.correlative import CorrelativeMatcher
+from companion.visual.estimator import get_estimator
+from companion.visual.submap import SubmapBuilder
 
 ORIGIN = GeodeticOrigin(21.5975, -158.1040, 3.0)
 
@@ -57,3 +60,59 @@ def test_correlative_refuses_points_off_the_map_and_an_empty_scan():
     matcher = CorrelativeMatcher(VisualCorrelativeConfig(), coast_map(land))
     assert matcher.match(np.zeros((0, 2)), np.zeros(2)) is None
     assert matcher.match(np.array([[0.0, 20.0]]), np.array([5000.0, 0.0])) is None
+
+
+def test_submap_keeps_the_dense_shore_and_fits_its_line():
+    builder = SubmapBuilder(VisualSubmapConfig())
+    rng = np.random.default_rng(0)
+    for t in np.arange(0.0, 12.0, 0.5):  # the boat at (2 t, 0) heading east, a shore 30 m north of it
+        along = rng.uniform(-20.0, 20.0, 60)
+        shore = np.column_stack([along, np.full(60, 30.0) + rng.normal(0.0, 0.3, 60)])
+        clutter = rng.uniform(-40.0, 40.0, (6, 2))  # sparse false points
+        builder.add(t, np.vstack([shore, clutter]), np.full(66, 1.0))
+    submap = builder.build(11.5, lambda t: np.array([2.0 * t, 0.0, 0.0]))
+    assert submap is not None
+    assert abs(submap.direction_xy[1]) < 0.05  # the line runs east
+    assert abs(submap.centroid_xy_m[1] - 30.0) < 1.0
+    assert submap.width_m < 1.5
+    assert np.abs(submap.cells_xy_m[:, 1] - 30.0).max() < 1.5  # the clutter's cells were dropped
+    assert submap.length_m > 20.0  # the densest tenth of a 60 m shore, seen over the 10 s window
+    assert builder.oldest_s >= 1.5  # the observations older than the 10 s window were dropped
+
+
+def straight_run(mode: str, duration_s: float = 20.0, yaw_rad: float = 0.3):
+    """The estimator over a noiseless IMU and heading stream of a boat at 2 m/s on a straight line."""
+    est = get_estimator(VisualConfig(mode=mode), VisionConfig(), None, {}, None)
+    v = 2.0 * np.array([np.cos(yaw_rad), np.sin(yaw_rad), 0.0])
+    est.initialize(0.0, T_from_xyz_rpy(0, 0, 0, 0, 0, yaw_rad), v)
+    out = []
+    for j in range(1, int(duration_s * 200) + 1):
+        t = j / 200
+        if j % 4 == 0:
+            est.add_attitude(AttitudeSample(t, 0, 0.0, 0.0, np.pi / 2 - yaw_rad, np.full(3, 0.01)))
+        out += est.add_imu(ImuSample(t, 0, np.array([0.0, 0.0, -9.80665]), np.zeros(3)))
+    return est, out, v
+
+
+def test_odometry_follows_a_straight_run_with_a_growing_covariance():
+    est, out, v = straight_run("odom-only")
+    assert len(out) == 200  # 10 Hz keyframes
+    np.testing.assert_allclose(out[-1].T_map_vehicle[:3, 3], 20.0 * v, atol=0.05)
+    sigma = [np.sqrt(e.cov_6x6[0, 0]) for e in out]
+    assert sigma[-1] > 2.0 * sigma[10]
+
+
+def test_a_delayed_correction_moves_earlier_keyframes_in_hierarchy_mode_only():
+    """A registration of t = 12 s arrives at t = 20 s: past the local smoother's 3 s lag."""
+    for mode, moves in (("hierarchy", True), ("fixed-lag", False)):
+        est, _, _ = straight_run(mode)
+        t, before = est.keyframe_poses()
+        earlier = (t >= 9.0) & (t <= 12.0)
+        k12 = int(np.argmin(np.abs(t - 12.0)))
+        assert est.correct(12.0, before[k12, :2, 3] + [0.0, 3.0], np.eye(2)) is moves
+        _, after = est.keyframe_poses()
+        shift_m = after[: len(before)][earlier, 1, 3] - before[earlier, 1, 3]
+        if moves:
+            assert shift_m.min() > 0.5, shift_m  # spread back over the keyframes before it
+        else:
+            np.testing.assert_array_equal(shift_m, 0.0)
