@@ -11,7 +11,7 @@ import contextlib
 import logging
 from collections.abc import Iterator
 from pathlib import Path
-from typing import Any, Literal
+from typing import Any, Literal, get_args
 
 import yaml
 from pydantic import BaseModel, ConfigDict, Field, ValidationError, field_validator, model_validator
@@ -441,6 +441,10 @@ class VisualGlobalConfig(Section):
     relinearize_threshold: float = Field(0.01, gt=0)
 
 
+VisualMode = Literal["odom-only", "fixed-lag", "hierarchy", "full-history"]
+VISUAL_MODES: tuple[str, ...] = get_args(VisualMode)
+
+
 class VisualConfig(Section):
     """The visual hierarchy estimator (companion/visual): camera shoreline + IMU, no LiDAR.
 
@@ -449,7 +453,8 @@ class VisualConfig(Section):
     full-history (the local smoother with nothing marginalised, registrations in it).
     """
 
-    mode: Literal["odom-only", "fixed-lag", "hierarchy", "full-history"] = "hierarchy"
+    mode: VisualMode = "hierarchy"
+    frame_rate_hz: float = Field(3.75, gt=0)  # frames used per camera (segmentation is the hot path)
     local: VisualLocalConfig = VisualLocalConfig()
     submap: VisualSubmapConfig = VisualSubmapConfig()
     correlative: VisualCorrelativeConfig = VisualCorrelativeConfig()

@@ -1,4 +1,6 @@
-"""`companion replay RECORDING --estimator coastal-kiss|kiss-icp|water-plane --out est.tum [--imu]`.
+"""`companion replay RECORDING --estimator coastal-kiss|kiss-icp|water-plane|visual --out est.tum [--imu]`.
+
+(`--estimator visual [--mode M] [--labels]`: the camera estimator, companion/replay_visual.py.)
 
 Runs the Coastal-KISS estimator offline over a recording read through the real parsers
 (drivers/recording.py, ouster-sdk for the pcap; with --imu also the sbgECom stream, whose samples up
@@ -28,7 +30,7 @@ from scipy.spatial.transform import Rotation, Slerp
 from tqdm import tqdm
 
 from companion.clocks import FIX_HINT, Span, imu_span, lidar_clock_warning, lidar_times, span_warning, truth_span
-from companion.config import CoastalKissConfig, InputError, load_config, user_file
+from companion.config import VISUAL_MODES, CoastalKissConfig, InputError, load_config, user_file
 from companion.eval.trajectory import Trajectory, write_tum
 from companion.lidar.coastal_kiss import get_estimator
 from companion.types import PoseEstimate, feed_inertial
@@ -246,9 +248,15 @@ def write_outputs(result: ReplayResult, out: Path) -> None:
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("recording", type=Path, help="recording directory (recording.yaml inside)")
-    parser.add_argument("--estimator", choices=MODES, default="coastal-kiss")
+    parser.add_argument("--estimator", choices=(*MODES, "visual"), default="coastal-kiss")
+    parser.add_argument(
+        "--mode", choices=VISUAL_MODES, default=None, help="visual estimator mode (default: estimator.visual.mode)"
+    )
+    parser.add_argument(
+        "--labels", action="store_true", help="visual: the recording's ground-truth label images, not the segmenter"
+    )
     parser.add_argument("--out", type=Path, default=Path("est.tum"), help="TUM trajectory to write")
-    parser.add_argument("--config", type=Path, default=None, help="config.yaml (estimator.coastal_kiss)")
+    parser.add_argument("--config", type=Path, default=None, help="config.yaml (estimator.coastal_kiss / visual)")
     parser.add_argument("--duration", type=float, default=None, help="replay only the first N seconds")
     parser.add_argument(
         "--imu",
@@ -259,10 +267,19 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
 
 
 def run(args: argparse.Namespace) -> int:
-    config = load_config(args.config).estimator.coastal_kiss.model_copy(update={"mode": args.estimator})
-    result = replay(args.recording, config, args.duration, progress=not args.no_progress, imu=args.imu)
+    config = load_config(args.config)
+    if args.estimator == "visual":
+        from companion.replay_visual import replay_visual
+
+        mode = args.mode or config.estimator.visual.mode
+        result = replay_visual(args.recording, config, mode, args.labels, args.duration, not args.no_progress)
+        missing = "IMU samples"
+    else:
+        kiss = config.estimator.coastal_kiss.model_copy(update={"mode": args.estimator})
+        result = replay(args.recording, kiss, args.duration, progress=not args.no_progress, imu=args.imu)
+        missing = "LiDAR scans"
     if not result.estimates:
-        log.error("no pose estimates: the recording has no usable LiDAR scans")
+        log.error("no pose estimates: the recording has no usable %s", missing)
         return 1
     write_outputs(result, args.out)
     log.info(

@@ -165,10 +165,14 @@ class Recording:
             return iter(())
         return read_sbg_measurements(self.dir / imu.file, DeviceClock.fixed(imu.clock.offset_s, imu.clock.scale))
 
-    def camera_frames(self, name: str) -> Iterator[CameraFrame]:
+    def camera(self, name: str) -> CameraStream:
         cam = next((c for c in self.meta.streams.cameras if c.name == name), None)
         if cam is None:
             raise KeyError(f"no camera {name!r} in {self.dir}; cameras: {[c.name for c in self.meta.streams.cameras]}")
+        return cam
+
+    def camera_frames(self, name: str) -> Iterator[CameraFrame]:
+        cam = self.camera(name)
         times = _camera_times(self.dir, cam)
         capture = cv2.VideoCapture(str(self.dir / cam.file))
         try:
@@ -180,6 +184,17 @@ class Recording:
                 yield CameraFrame(float(t_s), float(t_s), name, image, index)
         finally:
             capture.release()
+
+    def camera_labels(self, name: str) -> Iterator[tuple[float, int, np.ndarray]]:
+        """(t_s, frame index, label image (H, W) uint8) of the frames that have a ground-truth label
+        image (the simulator writes one every label_every frames), in order."""
+        cam = self.camera(name)
+        if cam.labels_dir is None:
+            raise KeyError(f"camera {name!r} in {self.dir} has no labels_dir (ground-truth labels)")
+        for index, t_s in enumerate(_camera_times(self.dir, cam)):
+            path = self.dir / cam.labels_dir / f"{index:06d}.png"
+            if path.is_file():
+                yield float(t_s), index, cv2.imread(str(path), cv2.IMREAD_UNCHANGED)
 
     def truth(self) -> tuple[np.ndarray, np.ndarray]:
         """(t_s (N,), T_map_vehicle (N, 4, 4)) of the reference trajectory."""

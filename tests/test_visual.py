@@ -2,12 +2,23 @@
 
 from __future__ import annotations
 
+from pathlib import Path
+
 import numpy as np
+import pytest
 import shapely
 
+from companion.cli import main
 from companion.coastline_map import CoastlineMap
-from companion.config import VisionConfig, VisualConfig, VisualCorrelativeConfig, VisualSubmapConfig
+from companion.config import Config, VisionConfig, VisualConfig, VisualCorrelativeConfig, VisualSubmapConfig
+from companion.eval.metrics import evaluate
+from companion.eval.trajectory import Trajectory, read_tum
 from companion.frames import GeodeticOrigin, T_from_xyz_rpy
+from companion.replay import interpolate_pose
+from companion.replay_visual import replay_visual
+from companion.sim.camera_model import default_cameras
+from companion.sim.config import load_sim_config
+from companion.sim.recording import add_cameras, write_recording
 from companion.types import AttitudeSample, ImuSample
 from companion.visual.correlative import CorrelativeMatcher
 from companion.visual.estimator import get_estimator
@@ -116,3 +127,31 @@ def test_a_delayed_correction_moves_earlier_keyframes_in_hierarchy_mode_only():
             assert shift_m.min() > 0.5, shift_m  # spread back over the keyframes before it
         else:
             np.testing.assert_array_equal(shift_m, 0.0)
+
+
+@pytest.fixture(scope="module")
+def camera_recording(tmp_path_factory) -> Path:
+    """60 s of the kaneohe-short preset: IMU, truth, map and two cameras (forward, port; 240 x 150 at
+    1 Hz with ground-truth labels), no LiDAR. Rendering takes about 20 s."""
+    config = load_sim_config("kaneohe-short", duration_s=60.0, cameras=False)
+    config = config.model_copy(update={"lidar": config.lidar.model_copy(update={"enabled": False})})
+    out = tmp_path_factory.mktemp("visual") / "rec"
+    write_recording(config, out)
+    add_cameras(config, out, default_cameras(2, scale=0.25, fps=1.0))
+    return out
+
+
+def test_a_hierarchy_replay_beats_odometry_against_ground_truth(camera_recording, tmp_path):
+    out = tmp_path / "est.tum"
+    args = ["replay", str(camera_recording), "--estimator", "visual", "--mode", "hierarchy", "--labels"]
+    assert main([*args, "--out", str(out), "--no-progress"]) == 0
+    hierarchy = read_tum(out)
+    timing = out.with_suffix(".timing.csv").read_text().splitlines()
+    assert len(timing) == 1 + 2 * 60  # a row per frame of both cameras
+    odometry = replay_visual(camera_recording, Config(), "odom-only", labels=True, progress=False)
+    assert len(hierarchy) == len(odometry.estimates) > 500  # 10 Hz keyframes
+    truth = Trajectory(hierarchy.t_s, np.array([interpolate_pose(odometry.truth, t) for t in hierarchy.t_s]))
+    hierarchy_m = evaluate(hierarchy, truth)["T_xy_m"]
+    odometry_m = evaluate(odometry.trajectory, truth)["T_xy_m"]
+    assert odometry_m > 5.0  # the IMU alone drifts ...
+    assert hierarchy_m < 0.8 * odometry_m, (hierarchy_m, odometry_m)  # ... the shore registrations hold it

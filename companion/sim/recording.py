@@ -24,7 +24,7 @@ from companion.sim.imu import simulate_imu, write_sbg
 from companion.sim.lidar import LidarSimulator
 from companion.sim.mission import Mission, build_mission
 from drivers.ouster import ScanWriter, write_metadata
-from drivers.recording import RecordingMeta
+from drivers.recording import CameraStream, RecordingMeta, load_meta
 
 log = logging.getLogger(__name__)
 TRUTH_RATE_HZ = 50.0
@@ -87,6 +87,30 @@ def write_recording(
         streams=streams,
         stats=mission_stats(mission),
     )
+    meta.save(out)
+    return meta
+
+
+def add_cameras(config: SimConfig, out_dir: str | Path, cameras: list, label_every: int = 1) -> RecordingMeta:
+    """Render the rig `cameras` (camera_model.SimCamera) into a recording of `config` written without
+    cameras (a small or slow rig for tests and benchmarks); recording.yaml gets their streams."""
+    from companion.sim import camera
+    from companion.sim.camera_model import get_render_style
+
+    out = Path(out_dir)
+    mission = build_mission(config)
+    rig = camera.CameraRig(mission.world, cameras, get_render_style(config.preset), seed=config.seed)
+    entries = camera.record_cameras(
+        rig,
+        mission.vessel.pose_at,
+        config.t0_s,
+        config.duration_s,
+        out,
+        config.imu.T_vehicle_sensor.matrix(),
+        label_every=label_every,
+    )
+    meta = load_meta(out)
+    meta.streams.cameras = [CameraStream(**entry) for entry in entries]
     meta.save(out)
     return meta
 

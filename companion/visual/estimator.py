@@ -26,7 +26,6 @@ from companion.visual.global_graph import GlobalGraph
 from companion.visual.local_smoother import LocalSmoother
 from companion.visual.submap import SubmapBuilder
 
-MODES = ("odom-only", "fixed-lag", "hierarchy", "full-history")
 MAX_IMU_GAP_S = 0.5  # a longer gap between IMU samples is counted and integrated over 1 / rate only
 
 

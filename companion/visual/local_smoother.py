@@ -38,6 +38,7 @@ class LocalSmoother:
         isam = gtsam.ISAM2Params()
         isam.setRelinearizeThreshold(config.relinearize_threshold)
         isam.relinearizeSkip = 1
+        isam.setFactorization("QR")
         self.lag_s = NO_LAG_S if lag_s is None else float(lag_s)
         self.smoother = gtsam.IncrementalFixedLagSmoother(self.lag_s, isam)
         self.params = imu_params(config)
