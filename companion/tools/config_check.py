@@ -68,7 +68,11 @@ def _estimator_problems(config: Config) -> list[str]:
     for key, choices in allowed.items():
         value = getattr(config.estimator, key)
         if value not in choices:
-            problems.append(f"estimator.{key} = {value!r}: not implemented yet; allowed: {', '.join(choices)}")
+            offline = " (the daemon cannot run it yet; offline: companion replay REC --estimator visual)"
+            problems.append(
+                f"estimator.{key} = {value!r}: not implemented yet; allowed: {', '.join(choices)}"
+                + (offline if value == "visual" else "")
+            )
     return problems
 
 
