@@ -639,7 +639,89 @@ def render_soak(data: dict) -> str:
     )
 
 
+# ----- visual estimator ---------------------------------------------------------------------------
+
+VISUAL_MODES = ("odom-only", "fixed-lag", "hierarchy", "full-history")
+
+
+def _visual_rows(data: dict) -> list[list[str]]:
+    rows = []
+    for preset, entry in (data.get("presets") or {}).items():
+        for labels, runs in (entry.get("runs") or {}).items():
+            for mode in VISUAL_MODES:
+                r = runs.get(mode)
+                if r is None:
+                    continue
+                thirds = " / ".join(num(v, 1) for v in r.get("thirds_rms_xy_m") or [])
+                rows.append(
+                    [
+                        preset,
+                        labels,
+                        mode,
+                        num(r.get("T_xy_m")),
+                        num(r.get("R_deg")),
+                        thirds or NA,
+                        num(r.get("back_end_cpu_s"), 1),
+                        num(r.get("back_end_real_time_factor"), 1),
+                    ]
+                )
+    return rows
+
+
+VISUAL_HEADER = [
+    "preset",
+    "labels",
+    "mode",
+    "T_xy [m]",
+    "R [deg]",
+    "RMS xy by thirds [m]",
+    "back end CPU [s]",
+    "x real time",
+]
+
+
+def _visual_setup(data: dict) -> str:
+    setup = data.get("setup") or {}
+    return (
+        f"{num(setup.get('duration_s'), 0)} s of each short preset (not the full missions), "
+        f"{setup.get('cameras', NA)} cameras at {num(setup.get('camera_scale'), 2)} x 960 x 600 and "
+        f"{num(setup.get('fps'), 2)} frames/s, from the truth pose and velocity at the start, no alignment"
+    )
+
+
+def render_visual(data: dict) -> str:
+    seg = [f"{p}: {num(e.get('segment_cpu_ms_per_frame'), 0)} ms" for p, e in (data.get("presets") or {}).items()]
+    return "\n\n".join(
+        [
+            "## Visual estimator (cameras + IMU, no LiDAR)",
+            table(VISUAL_HEADER, _visual_rows(data)),
+            wrap(
+                f"{_visual_setup(data)}. `labels`: the simulator's ground-truth label images or the CPU "
+                "segmenter's; the back end is everything after segmentation (front-end, local smoother, "
+                f"submaps, matching, global graph). Segmenter CPU time per frame: {', '.join(seg) or NA}. "
+                f"{provenance(data, 'visual')}"
+            ),
+        ]
+    )
+
+
+def readme_visual(results: dict[str, dict]) -> str:
+    data = results.get("visual", {})
+    rows = [r[:5] + [r[6]] for r in _visual_rows(data) if r[1] == "truth"]
+    return "\n".join(
+        [
+            table(["preset", "labels", "mode", "T_xy [m]", "R [deg]", "back end CPU [s]"], rows),
+            "",
+            wrap(
+                f"{_visual_setup(data)}. Measured on: {machine(data)}; commit and date: {commit_and_date(data)} "
+                "(`bench/results/visual.json`; the segmenter's runs are in docs/results.md)."
+            ),
+        ]
+    )
+
+
 BLOCKS: dict[str, Callable[[dict[str, dict]], str]] = {
+    "visual": readme_visual,
     "lidar": readme_lidar,
     "vision": readme_vision,
     "sitl": render_sitl,
@@ -673,6 +755,8 @@ def render_docs(results: dict[str, dict]) -> str:
         )
     if any(name in results for name in VISION_SETS):
         parts.append(render_vision(results))
+    if "visual" in results:
+        parts.append(render_visual(results["visual"]))
     if "daemon" in results:
         parts.append(render_daemon(results["daemon"]))
     if any(name in results for name in ("drivers", "sbg_decoder", "ouster_io")):

@@ -19,7 +19,6 @@ from companion.lidar.smoother import cov_6x6_from_tangent, water_factor
 from companion.visual.factors import body_velocity_factor, heading_factor, position_factor
 
 G_MPS2 = 9.80665
-NO_LAG_S = 1e12  # full-history: nothing is ever marginalised
 
 
 def imu_params(config: VisualLocalConfig) -> gtsam.PreintegrationParams:
@@ -31,16 +30,17 @@ def imu_params(config: VisualLocalConfig) -> gtsam.PreintegrationParams:
 
 
 class LocalSmoother:
-    """One keyframe per `add_keyframe`; lag_s None keeps every keyframe (full-history)."""
+    """One keyframe per `add_keyframe`; lag_s None keeps every keyframe (full-history: a plain ISAM2,
+    as the fixed-lag smoother's ordering constraints re-eliminate its whole graph on every update)."""
 
     def __init__(self, config: VisualLocalConfig, lag_s: float | None):
         self.config = config
         isam = gtsam.ISAM2Params()
         isam.setRelinearizeThreshold(config.relinearize_threshold)
         isam.relinearizeSkip = 1
-        isam.setFactorization("QR")
-        self.lag_s = NO_LAG_S if lag_s is None else float(lag_s)
-        self.smoother = gtsam.IncrementalFixedLagSmoother(self.lag_s, isam)
+        isam.setFactorization("QR")  # Cholesky met an indeterminate system after ~30 s of real IMU data
+        self.lag_s = lag_s
+        self.smoother = gtsam.ISAM2(isam) if lag_s is None else gtsam.IncrementalFixedLagSmoother(lag_s, isam)
         self.params = imu_params(config)
         walk = np.r_[[config.accel_bias_walk_mps2] * 3, [config.gyro_bias_walk_radps] * 3]
         self._bias_walk = gtsam.noiseModel.Diagonal.Sigmas(walk)
@@ -113,7 +113,10 @@ class LocalSmoother:
         return True
 
     def update(self) -> None:
-        self.smoother.update(self._graph, self._values, self._stamps)
+        if self.lag_s is None:
+            self.smoother.update(self._graph, self._values)
+        else:
+            self.smoother.update(self._graph, self._values, self._stamps)
         self.estimate = self.smoother.calculateEstimate()
         self._new()
         k = self.k
