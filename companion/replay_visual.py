@@ -13,6 +13,7 @@ front-end, the back end's IMU / smoother / registration work since the previous 
 from __future__ import annotations
 
 import heapq
+import logging
 import time
 from collections.abc import Iterator
 from dataclasses import dataclass
@@ -24,6 +25,8 @@ from tqdm import tqdm
 from companion.config import Config, InputError, user_file
 from companion.replay import ReplayResult, T_vehicle_imu, check_imu, interpolate_pose, load_truth
 from companion.types import AttitudeSample, ImuSample
+
+log = logging.getLogger(__name__)
 
 
 @dataclass(frozen=True)
@@ -86,18 +89,30 @@ def replay_visual(
     with user_file(rec.dir / rec.meta.map.path, "the coastline map of the recording"):
         cmap = recording_coastline_map(rec)
     visual = config.estimator.visual.model_copy(update={"mode": mode})
-    estimator = get_estimator(visual, config.vision, cmap, camera_models(rec), T_vehicle_imu(rec))
+    cameras, T_imu = camera_models(rec), T_vehicle_imu(rec)
     segmenter = None if labels else get_segmenter(config.vision.segmenter)
     frames = [camera_stream(rec, c.name, labels, visual.frame_rate_hz) for c in rec.meta.streams.cameras]
     inputs = heapq.merge(rec.imu_samples(), *frames, key=lambda m: m.t_s)
-    return _run(estimator, segmenter, inputs, truth, rec, duration_s, progress, f"visual {mode}")
+    return _run(
+        lambda: get_estimator(visual, config.vision, cmap, cameras, T_imu),
+        segmenter,
+        inputs,
+        truth,
+        rec,
+        duration_s,
+        progress,
+        f"visual {mode}",
+    )
 
 
-def _run(estimator, segmenter, inputs, truth, rec, duration_s, progress, desc) -> ReplayResult:
+def _run(make_estimator, segmenter, inputs, truth, rec, duration_s, progress, desc) -> ReplayResult:
+    """An estimator whose solver fails (gtsam raises RuntimeError) is logged, counted and replaced by
+    a new one started from the last estimate."""
     total = rec.meta.duration_s if duration_s is None else min(duration_s, rec.meta.duration_s)
     bar = tqdm(total=total, unit="s", disable=not progress, desc=desc, bar_format="{l_bar}{bar}| {n:.1f}/{total:.1f} s")
     estimates, rows, back = [], [], np.zeros(2)  # back end (wall, cpu) [s] since the last frame
-    t_first, wall0 = None, time.perf_counter()
+    t_first, wall0, restarts = None, time.perf_counter(), 0
+    estimator = make_estimator()
     for item in inputs:
         if t_first is None:
             t_first = item.t_s
@@ -106,7 +121,12 @@ def _run(estimator, segmenter, inputs, truth, rec, duration_s, progress, desc) -
             break
         if isinstance(item, ImuSample):
             t0 = np.array([time.perf_counter(), time.process_time()])
-            estimates.extend(estimator.add_imu(item))
+            try:
+                estimates.extend(estimator.add_imu(item))
+            except RuntimeError as exc:
+                if not estimates:
+                    raise
+                estimator, restarts = _restarted(make_estimator, estimates[-1], item.t_s, exc), restarts + 1
             back += np.array([time.perf_counter(), time.process_time()]) - t0
         elif isinstance(item, AttitudeSample):
             estimator.add_attitude(item)
@@ -117,8 +137,22 @@ def _run(estimator, segmenter, inputs, truth, rec, duration_s, progress, desc) -
     bar.close()
     span_s = (estimates[-1].t_s - estimates[0].t_s) if estimates else 0.0
     return ReplayResult(
-        estimates, rows, dict(estimator.stats), truth, time.perf_counter() - wall0, span_s, {"preset": rec.meta.preset}
+        estimates,
+        rows,
+        {**estimator.stats, "restarts": restarts},
+        truth,
+        time.perf_counter() - wall0,
+        span_s,
+        {"preset": rec.meta.preset},
     )
+
+
+def _restarted(make_estimator, last, t_s: float, exc: RuntimeError):
+    first_line = (str(exc).strip().splitlines() or [type(exc).__name__])[0]
+    log.error("visual estimator failed at t = %.2f s (%s): restarted from its last estimate", t_s, first_line)
+    estimator = make_estimator()
+    estimator.initialize(t_s, last.T_map_vehicle, last.velocity_map_mps)
+    return estimator
 
 
 def _frame_row(estimator, segmenter, frame: Frame, back: np.ndarray) -> dict:

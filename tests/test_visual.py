@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 from pathlib import Path
+from types import SimpleNamespace
 
 import numpy as np
 import pytest
@@ -15,11 +16,11 @@ from companion.eval.metrics import evaluate
 from companion.eval.trajectory import Trajectory, read_tum
 from companion.frames import GeodeticOrigin, T_from_xyz_rpy
 from companion.replay import interpolate_pose
-from companion.replay_visual import replay_visual
+from companion.replay_visual import _run, replay_visual
 from companion.sim.camera_model import default_cameras
 from companion.sim.config import load_sim_config
 from companion.sim.recording import add_cameras, write_recording
-from companion.types import AttitudeSample, ImuSample
+from companion.types import AttitudeSample, ImuSample, PoseEstimate
 from companion.visual.correlative import CorrelativeMatcher
 from companion.visual.estimator import get_estimator
 from companion.visual.submap import SubmapBuilder
@@ -155,3 +156,34 @@ def test_a_hierarchy_replay_beats_odometry_against_ground_truth(camera_recording
     odometry_m = evaluate(odometry.trajectory, truth)["T_xy_m"]
     assert odometry_m > 5.0  # the IMU alone drifts ...
     assert hierarchy_m < 0.8 * odometry_m, (hierarchy_m, odometry_m)  # ... the shore registrations hold it
+
+
+class FailingOnce:
+    """An estimator stand-in whose solver fails at its third keyframe (each 10th IMU sample)."""
+
+    made = 0
+
+    def __init__(self):
+        FailingOnce.made += 1
+        self.stats, self.n = {}, 0
+
+    def initialize(self, t_s, T_map_vehicle, v_map_mps):
+        self.T = np.array(T_map_vehicle)
+
+    def add_imu(self, sample):
+        self.n += 1
+        if self.n % 10:
+            return []
+        if self.n == 30 and FailingOnce.made == 1:
+            raise RuntimeError("\nIndeterminate linear system detected while working near variable x3")
+        return [PoseEstimate(sample.t_s, self.T, np.zeros(3), np.eye(6), 50)]
+
+
+def test_a_failing_solver_is_restarted_from_the_last_estimate(caplog):
+    imu = [ImuSample(0.01 * i, 0, np.array([0.0, 0.0, -9.8]), np.zeros(3)) for i in range(100)]
+    truth = Trajectory(np.array([0.0, 1.0]), np.stack([np.eye(4)] * 2))
+    rec = SimpleNamespace(meta=SimpleNamespace(duration_s=1.0, preset="test"))
+    result = _run(FailingOnce, None, iter(imu), truth, rec, None, False, "test")
+    assert result.stats["restarts"] == 1 and FailingOnce.made == 2
+    assert len(result.estimates) == 2 + 7  # two before the failure, then seven from the new estimator
+    assert "visual estimator failed at t = 0.29 s (Indeterminate linear system" in caplog.text
