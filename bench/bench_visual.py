@@ -56,6 +56,9 @@ def segmented_copy(rec_dir: Path, config: Config) -> tuple[Path, float]:
     """A view of the recording (links to its files) whose label images are the CPU segmenter's on
     every video frame; returns it and the segmenter's mean CPU ms per frame."""
     out = rec_dir.with_name(rec_dir.name + "_segmented")
+    done = out / "segment_cpu_ms.txt"  # written last: a finished copy is reused
+    if done.is_file():
+        return out, float(done.read_text())
     out.mkdir(exist_ok=True)
     rec = open_recording(rec_dir)
     for path in rec_dir.iterdir():
@@ -74,7 +77,8 @@ def segmented_copy(rec_dir: Path, config: Config) -> tuple[Path, float]:
             cv2.imwrite(str(labels_dir / f"{frame.frame_index:06d}.png"), labels)
         cam["labels_dir"] = labels_dir.name
     (out / META_FILE).write_text(yaml.safe_dump(meta, sort_keys=False))
-    return out, 1e3 * cpu_s / max(frames, 1)
+    done.write_text(f"{1e3 * cpu_s / max(frames, 1)}")
+    return out, float(done.read_text())
 
 
 def run_mode(rec_dir: Path, config: Config, mode: str) -> dict:

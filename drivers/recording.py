@@ -193,8 +193,9 @@ class Recording:
             raise KeyError(f"camera {name!r} in {self.dir} has no labels_dir (ground-truth labels)")
         for index, t_s in enumerate(_camera_times(self.dir, cam)):
             path = self.dir / cam.labels_dir / f"{index:06d}.png"
-            if path.is_file():
-                yield float(t_s), index, cv2.imread(str(path), cv2.IMREAD_UNCHANGED)
+            labels = cv2.imread(str(path), cv2.IMREAD_UNCHANGED) if path.is_file() else None
+            if labels is not None:
+                yield float(t_s), index, labels
 
     def truth(self) -> tuple[np.ndarray, np.ndarray]:
         """(t_s (N,), T_map_vehicle (N, 4, 4)) of the reference trajectory."""

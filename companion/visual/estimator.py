@@ -71,7 +71,7 @@ class VisualEstimator:
         self._pim, self._t_imu_s, self._t_keyframe_s = self.local.preintegrator(), float(t_s), float(t_s)
         self.initialized = True
         if self.graph is not None:
-            self._add_global(0)
+            self._add_global(self.graph, 0)
 
     def add_attitude(self, sample: AttitudeSample) -> None:
         R = R_enu_vehicle_from_imu_euler(sample.roll_rad, sample.pitch_rad, sample.yaw_ned_rad, self.R_vehicle_imu)
@@ -113,7 +113,10 @@ class VisualEstimator:
         """An XY measurement of the vehicle at t_s (a registration): into the global graph at its
         keyframe (hierarchy), else into the local smoother while t_s is still inside its lag."""
         if self.graph is not None:
-            self.graph.add_xy(self.graph.keyframe_at(t_s), xy_map_m, cov_2x2)
+            i = self.graph.keyframe_at(t_s)
+            if i is None:
+                return False
+            self.graph.add_xy(i, xy_map_m, cov_2x2)
             self.graph.update()
             return True
         k = self.local.keyframe_at(t_s)
@@ -146,14 +149,14 @@ class VisualEstimator:
         self._pim, self._t_keyframe_s = self.local.preintegrator(), t_s
         self.stats["keyframes"] += 1
         if k % self.per_global == 0:
-            i = self._add_global(k) if self.graph is not None else k // self.per_global
+            i = self._add_global(self.graph, k) if self.graph is not None else k // self.per_global
             if self.matcher is not None and i % self.config.global_graph.register_every == 0:
-                self._register(k)
+                self._register(self.matcher, k)
         self.local.forget_before(t_s - self.config.submap.window_s - 1.0)
         return self._estimate(k)
 
-    def _add_global(self, k: int) -> int:
-        c, graph = self.config, self.graph
+    def _add_global(self, graph: GlobalGraph, k: int) -> int:
+        c = self.config
         pose = self.local.pose(k)
         if not graph:
             i = graph.add_keyframe(self.local.t_s[k], pose, None, np.diag(np.square(c.local.prior_sigmas)))
@@ -170,6 +173,7 @@ class VisualEstimator:
         graph.add_attitude(i, float(yaw), yaw_sigma, rpz, np.array([rp_sigma, rp_sigma, c.local.height_sigma_m]))
         graph.update()
         self._local_cov_at_global = self.local.latest_cov_6x6()
+        self.stats["relative_fallbacks"] = self.local.relative_fallbacks
         return i
 
     def _T_map_odom(self) -> gtsam.Pose3:
@@ -178,7 +182,7 @@ class VisualEstimator:
         i = len(self.graph) - 1
         return self.graph.pose(i).compose(self.local.pose(self._global_k[i]).inverse())
 
-    def _register(self, k: int) -> None:
+    def _register(self, matcher: CorrelativeMatcher, k: int) -> None:
         """Build the submap ending at keyframe k, match it against the map, correct at its time."""
         t_s = self.local.t_s[k]
         submap = self.submaps.build(t_s, self._planar_trajectory())
@@ -188,7 +192,7 @@ class VisualEstimator:
         T_map_odom = self._T_map_odom().matrix()
         R2, t2 = T_map_odom[:2, :2], T_map_odom[:2, 3]
         vehicle_xy = R2 @ np.asarray(self.local.pose(k).translation())[:2] + t2
-        match = self.matcher.match(submap.points_xy_m @ R2.T + t2, vehicle_xy)
+        match = matcher.match(submap.points_xy_m @ R2.T + t2, vehicle_xy)
         self.stats["registrations"] += 1
         if match is None or match.fitness < self.config.correlative.min_fitness:
             self.stats["matches_rejected"] += 1

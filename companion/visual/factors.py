@@ -28,7 +28,7 @@ def heading_factor(key: int, yaw_rad: float, sigma_rad: float, huber_k: float) -
             H[0] = J
         return e
 
-    return gtsam.CustomFactor(huber(gtsam.noiseModel.Isotropic.Sigma(1, sigma_rad), huber_k), [key], error)
+    return gtsam.CustomFactor(huber(gtsam.noiseModel.Isotropic.Sigma(1, sigma_rad), huber_k), [key], error)  # type: ignore[arg-type]  # stub: JacobianVector
 
 
 def position_factor(
@@ -47,7 +47,7 @@ def position_factor(
         return np.asarray(pose.translation())[idx] - measured
 
     noise = gtsam.noiseModel.Gaussian.Covariance(np.asarray(cov, dtype=float).reshape(len(idx), len(idx)))
-    return gtsam.CustomFactor(huber(noise, huber_k), [key], error)
+    return gtsam.CustomFactor(huber(noise, huber_k), [key], error)  # type: ignore[arg-type]  # stub: JacobianVector
 
 
 def body_velocity_factor(
@@ -68,4 +68,4 @@ def body_velocity_factor(
         return v_body - measured
 
     noise = gtsam.noiseModel.Diagonal.Sigmas(np.asarray(sigmas_mps, dtype=float))
-    return gtsam.CustomFactor(noise, [pose_key, velocity_key], error)
+    return gtsam.CustomFactor(noise, [pose_key, velocity_key], error)  # type: ignore[arg-type]  # stub: JacobianVector

@@ -10,6 +10,8 @@ one arrived; XY factors (correlative registrations) where the mode puts them her
 
 from __future__ import annotations
 
+from typing import Any
+
 import gtsam
 import numpy as np
 from gtsam.symbol_shorthand import B, V, X
@@ -40,7 +42,8 @@ class LocalSmoother:
         isam.relinearizeSkip = 1
         isam.setFactorization("QR")  # Cholesky met an indeterminate system after ~30 s of real IMU data
         self.lag_s = lag_s
-        self.smoother = gtsam.ISAM2(isam) if lag_s is None else gtsam.IncrementalFixedLagSmoother(lag_s, isam)
+        # both have calculateEstimate / marginalCovariance; update's arguments differ (see update)
+        self.smoother: Any = gtsam.ISAM2(isam) if lag_s is None else gtsam.IncrementalFixedLagSmoother(lag_s, isam)
         self.params = imu_params(config)
         walk = np.r_[[config.accel_bias_walk_mps2] * 3, [config.gyro_bias_walk_radps] * 3]
         self._bias_walk = gtsam.noiseModel.Diagonal.Sigmas(walk)
@@ -48,6 +51,7 @@ class LocalSmoother:
             [config.forward_speed_sigma_mps, config.lateral_speed_sigma_mps, config.vertical_speed_sigma_mps]
         )
         self.k = -1
+        self.relative_fallbacks = 0
         self.t_s: dict[int, float] = {}
         self.poses: dict[int, gtsam.Pose3] = {}  # each keyframe's latest estimate (frozen once marginalised)
         self.height_m = 0.0
@@ -146,10 +150,17 @@ class LocalSmoother:
 
     def relative(self, k0: int, k1: int, floor: tuple[float, float]) -> tuple[gtsam.Pose3, np.ndarray]:
         """T_k0_k1 and its 6x6 covariance (gtsam tangent) from the smoother's joint marginal of both
-        keyframes, floored per axis (rotation [rad], translation [m])."""
-        marginals = gtsam.Marginals(self.smoother.getFactors(), self.estimate)
-        keys = gtsam.KeyVector([X(k0), X(k1)])
-        joint = marginals.jointMarginalCovariance(keys).fullMatrix()
+        keyframes, floored per axis (rotation [rad], translation [m]). Where gtsam.Marginals (Cholesky)
+        finds the system indeterminate, the two marginals without their correlation (looser; counted
+        in relative_fallbacks)."""
+        try:
+            marginals = gtsam.Marginals(self.smoother.getFactors(), self.estimate)
+            joint = marginals.jointMarginalCovariance(gtsam.KeyVector([X(k0), X(k1)])).fullMatrix()
+        except RuntimeError:
+            self.relative_fallbacks += 1
+            joint = np.zeros((12, 12))
+            joint[:6, :6] = self.smoother.marginalCovariance(X(k0))
+            joint[6:, 6:] = self.smoother.marginalCovariance(X(k1))
         p0, p1 = self.estimate.atPose3(X(k0)), self.estimate.atPose3(X(k1))
         relative = p0.between(p1)
         J = np.hstack([-relative.inverse().AdjointMap(), np.eye(6)])  # d log(T01) / d (xi0, xi1)
