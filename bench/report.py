@@ -707,14 +707,17 @@ def render_visual(data: dict) -> str:
 
 def readme_visual(results: dict[str, dict]) -> str:
     data = results.get("visual", {})
-    rows = [r[:5] + [r[6]] for r in _visual_rows(data) if r[1] == "truth"]
+    rows = [
+        [preset] + [num(get(entry, "runs", "truth", mode, "T_xy_m")) for mode in VISUAL_MODES]
+        for preset, entry in (data.get("presets") or {}).items()
+    ]
     return "\n".join(
         [
-            table(["preset", "labels", "mode", "T_xy [m]", "R [deg]", "back end CPU [s]"], rows),
+            table(["preset", *(f"{mode} T_xy [m]" for mode in VISUAL_MODES)], rows),
             "",
             wrap(
-                f"{_visual_setup(data)}. Measured on: {machine(data)}; commit and date: {commit_and_date(data)} "
-                "(`bench/results/visual.json`; the segmenter's runs are in docs/results.md)."
+                f"Ground-truth labels; {num(get(data, 'setup', 'duration_s'), 0)} s of each short preset. "
+                f"{commit_and_date(data)}; the segmenter's runs, R and cost in docs/results.md."
             ),
         ]
     )
