@@ -94,21 +94,8 @@ def write_recording(
 def add_cameras(config: SimConfig, out_dir: str | Path, cameras: list, label_every: int = 1) -> RecordingMeta:
     """Render the rig `cameras` (camera_model.SimCamera) into a recording of `config` written without
     cameras (a small or slow rig for tests and benchmarks); recording.yaml gets their streams."""
-    from companion.sim import camera
-    from companion.sim.camera_model import get_render_style
-
     out = Path(out_dir)
-    mission = build_mission(config)
-    rig = camera.CameraRig(mission.world, cameras, get_render_style(config.preset), seed=config.seed)
-    entries = camera.record_cameras(
-        rig,
-        mission.vessel.pose_at,
-        config.t0_s,
-        config.duration_s,
-        out,
-        config.imu.T_vehicle_sensor.matrix(),
-        label_every=label_every,
-    )
+    entries = _render_cameras(build_mission(config), out, cameras, label_every)
     meta = load_meta(out)
     meta.streams.cameras = [CameraStream(**entry) for entry in entries]
     meta.save(out)
@@ -166,14 +153,19 @@ def _write_lidar(mission: Mission, out: Path, progress, clock: _StageClock, came
 
 
 def _write_cameras(mission: Mission, out: Path, progress) -> list[dict]:
+    from companion.sim.camera_model import LONG_MISSION_S, get_cameras
+
+    duration_s = mission.config.duration_s
+    label_every = 4 if duration_s > LONG_MISSION_S else 1
+    return _render_cameras(mission, out, get_cameras(duration_s), label_every, progress)
+
+
+def _render_cameras(mission: Mission, out: Path, cameras: list, label_every: int, progress=None) -> list[dict]:
     from companion.sim import camera
-    from companion.sim.camera_model import LONG_MISSION_S, get_cameras, get_render_style
+    from companion.sim.camera_model import get_render_style
 
     config = mission.config
-    rig = camera.CameraRig(
-        mission.world, get_cameras(config.duration_s), get_render_style(config.preset), seed=config.seed
-    )
-    long_mission = config.duration_s > LONG_MISSION_S
+    rig = camera.CameraRig(mission.world, cameras, get_render_style(config.preset), seed=config.seed)
     return camera.record_cameras(
         rig,
         mission.vessel.pose_at,
@@ -181,7 +173,7 @@ def _write_cameras(mission: Mission, out: Path, progress) -> list[dict]:
         config.duration_s,
         out,
         config.imu.T_vehicle_sensor.matrix(),
-        label_every=4 if long_mission else 1,
+        label_every=label_every,
         progress=(lambda n: progress(n, "camera")) if progress else None,
     )
 

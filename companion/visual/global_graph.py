@@ -16,16 +16,13 @@ from gtsam.symbol_shorthand import G
 
 from companion.config import VisualGlobalConfig
 from companion.lidar.smoother import cov_6x6_from_tangent, water_factor
-from companion.visual.factors import heading_factor, position_factor
+from companion.visual.factors import heading_factor, isam2_params, position_factor
 
 
 class GlobalGraph:
     def __init__(self, config: VisualGlobalConfig):
         self.config = config
-        params = gtsam.ISAM2Params()
-        params.setRelinearizeThreshold(config.relinearize_threshold)
-        params.relinearizeSkip = 1
-        self.isam = gtsam.ISAM2(params)
+        self.isam = gtsam.ISAM2(isam2_params(config.relinearize_threshold))
         self.t_s: list[float] = []  # of each keyframe, increasing
         self.estimate = gtsam.Values()
         self._graph = gtsam.NonlinearFactorGraph()

@@ -18,7 +18,7 @@ from gtsam.symbol_shorthand import B, V, X
 
 from companion.config import VisualLocalConfig
 from companion.lidar.smoother import cov_6x6_from_tangent, water_factor
-from companion.visual.factors import body_velocity_factor, heading_factor, position_factor
+from companion.visual.factors import body_velocity_factor, heading_factor, isam2_params, position_factor
 
 G_MPS2 = 9.80665
 
@@ -37,10 +37,7 @@ class LocalSmoother:
 
     def __init__(self, config: VisualLocalConfig, lag_s: float | None):
         self.config = config
-        isam = gtsam.ISAM2Params()
-        isam.setRelinearizeThreshold(config.relinearize_threshold)
-        isam.relinearizeSkip = 1
-        isam.setFactorization("QR")  # Cholesky met an indeterminate system after ~30 s of real IMU data
+        isam = isam2_params(config.relinearize_threshold, "QR")  # Cholesky: indeterminate after ~30 s of IMU data
         self.lag_s = lag_s
         # both have calculateEstimate / marginalCovariance; update's arguments differ (see update)
         self.smoother: Any = gtsam.ISAM2(isam) if lag_s is None else gtsam.IncrementalFixedLagSmoother(lag_s, isam)
