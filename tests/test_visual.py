@@ -1,0 +1,189 @@
+"""The visual hierarchy estimator (companion/visual): correlative matching, submaps, smoothers, replay."""
+
+from __future__ import annotations
+
+from pathlib import Path
+from types import SimpleNamespace
+
+import numpy as np
+import pytest
+import shapely
+
+from companion.cli import main
+from companion.coastline_map import CoastlineMap
+from companion.config import Config, VisionConfig, VisualConfig, VisualCorrelativeConfig, VisualSubmapConfig
+from companion.eval.metrics import evaluate
+from companion.eval.trajectory import Trajectory, read_tum
+from companion.frames import GeodeticOrigin, T_from_xyz_rpy
+from companion.replay import interpolate_pose
+from companion.replay_visual import _run, replay_visual
+from companion.sim.camera_model import default_cameras
+from companion.sim.config import load_sim_config
+from companion.sim.recording import add_cameras, write_recording
+from companion.types import AttitudeSample, ImuSample, PoseEstimate
+from companion.visual.correlative import CorrelativeMatcher
+from companion.visual.estimator import get_estimator
+from companion.visual.submap import SubmapBuilder
+
+ORIGIN = GeodeticOrigin(21.5975, -158.1040, 3.0)
+
+
+def coast_map(land) -> CoastlineMap:
+    return CoastlineMap.from_polygons(land, (-300, -300, 300, 300), 1.0, ORIGIN)
+
+
+def boundary_points(land, spacing_m: float, within) -> np.ndarray:
+    """Points every spacing_m along the land's boundary, those inside the `within` geometry."""
+    ring = shapely.intersection(land.boundary, within)
+    s = np.arange(0.0, ring.length, spacing_m)
+    return np.array([[p.x, p.y] for p in shapely.line_interpolate_point(ring, s)])
+
+
+def test_correlative_recovers_a_known_offset_on_a_curved_shore():
+    island = shapely.Point(0.0, 60.0).buffer(50.0, quad_segs=64)  # the boat south of a round island
+    seen = boundary_points(island, 1.0, shapely.box(-60, -10, 60, 45))  # its southern half, a 100 m arc
+    true_offset = np.array([7.3, -4.6])
+    matcher = CorrelativeMatcher(VisualCorrelativeConfig(), coast_map(island))
+    match = matcher.match(seen - true_offset, center_xy_m=np.array([0.0, -20.0]))
+    assert match is not None
+    np.testing.assert_allclose(match.offset_xy_m, true_offset, atol=0.8)
+    assert np.sqrt(np.linalg.eigvalsh(match.cov_xy_m2)).max() < 3.0  # a curve constrains both axes
+    assert match.fitness > 0.9
+    assert match.blocks_scored < match.blocks_total / 4  # the coarse level pruned most of the search
+
+
+def test_correlative_covariance_is_elongated_along_a_straight_shore():
+    land = shapely.box(-1e3, 20.0, 1e3, 1e3)  # a straight shore along x, 20 m north
+    seen = boundary_points(land, 1.0, shapely.box(-40, 0, 40, 40))
+    true_offset = np.array([5.0, 3.0])
+    matcher = CorrelativeMatcher(VisualCorrelativeConfig(), coast_map(land))
+    match = matcher.match(seen - true_offset, center_xy_m=np.zeros(2))
+    assert match is not None
+    assert abs(match.offset_xy_m[1] - true_offset[1]) < 0.8  # across the shore: recovered
+    eigval, eigvec = np.linalg.eigh(match.cov_xy_m2)
+    assert abs(eigvec[0, 1]) > 0.99  # the loose axis lies along the shore (x)
+    assert np.sqrt(eigval[1]) >= 100.0  # never a tight along-shore constraint
+    assert np.sqrt(eigval[0]) < 1.5  # tight across it
+    assert np.sqrt(match.cov_xy_m2[1, 1]) < 1.5
+
+
+def test_correlative_refuses_points_off_the_map_and_an_empty_scan():
+    land = shapely.box(-1e3, 20.0, 1e3, 1e3)
+    matcher = CorrelativeMatcher(VisualCorrelativeConfig(), coast_map(land))
+    assert matcher.match(np.zeros((0, 2)), np.zeros(2)) is None
+    assert matcher.match(np.array([[0.0, 20.0]]), np.array([5000.0, 0.0])) is None
+
+
+def test_submap_keeps_the_dense_shore_and_fits_its_line():
+    builder = SubmapBuilder(VisualSubmapConfig())
+    rng = np.random.default_rng(0)
+    for t in np.arange(0.0, 12.0, 0.5):  # the boat at (2 t, 0) heading east, a shore 30 m north of it
+        along = rng.uniform(-20.0, 20.0, 60)
+        shore = np.column_stack([along, np.full(60, 30.0) + rng.normal(0.0, 0.3, 60)])
+        clutter = rng.uniform(-40.0, 40.0, (6, 2))  # sparse false points
+        builder.add(t, np.vstack([shore, clutter]), np.full(66, 1.0))
+    submap = builder.build(11.5, lambda t: np.array([2.0 * t, 0.0, 0.0]))
+    assert submap is not None
+    assert abs(submap.direction_xy[1]) < 0.05  # the line runs east
+    assert abs(submap.centroid_xy_m[1] - 30.0) < 1.0
+    assert submap.width_m < 1.5
+    assert np.abs(submap.cells_xy_m[:, 1] - 30.0).max() < 1.5  # the clutter's cells were dropped
+    assert submap.length_m > 20.0  # the densest tenth of a 60 m shore, seen over the 10 s window
+    assert builder.oldest_s >= 1.5  # the observations older than the 10 s window were dropped
+
+
+def straight_run(mode: str, duration_s: float = 20.0, yaw_rad: float = 0.3):
+    """The estimator over a noiseless IMU and heading stream of a boat at 2 m/s on a straight line."""
+    est = get_estimator(VisualConfig(mode=mode), VisionConfig(), None, {}, None)
+    v = 2.0 * np.array([np.cos(yaw_rad), np.sin(yaw_rad), 0.0])
+    est.initialize(0.0, T_from_xyz_rpy(0, 0, 0, 0, 0, yaw_rad), v)
+    out = []
+    for j in range(1, int(duration_s * 200) + 1):
+        t = j / 200
+        if j % 4 == 0:
+            est.add_attitude(AttitudeSample(t, 0, 0.0, 0.0, np.pi / 2 - yaw_rad, np.full(3, 0.01)))
+        out += est.add_imu(ImuSample(t, 0, np.array([0.0, 0.0, -9.80665]), np.zeros(3)))
+    return est, out, v
+
+
+def test_odometry_follows_a_straight_run_with_a_growing_covariance():
+    est, out, v = straight_run("odom-only")
+    assert len(out) == 200  # 10 Hz keyframes
+    np.testing.assert_allclose(out[-1].T_map_vehicle[:3, 3], 20.0 * v, atol=0.05)
+    sigma = [np.sqrt(e.cov_6x6[0, 0]) for e in out]
+    assert sigma[-1] > 2.0 * sigma[10]
+
+
+def test_a_delayed_correction_moves_earlier_keyframes_in_hierarchy_mode_only():
+    """A registration of t = 12 s arrives at t = 20 s: past the local smoother's 3 s lag."""
+    for mode, moves in (("hierarchy", True), ("fixed-lag", False)):
+        est, _, _ = straight_run(mode)
+        t, before = est.keyframe_poses()
+        earlier = (t >= 9.0) & (t <= 12.0)
+        k12 = int(np.argmin(np.abs(t - 12.0)))
+        assert est.correct(12.0, before[k12, :2, 3] + [0.0, 3.0], np.eye(2)) is moves
+        _, after = est.keyframe_poses()
+        shift_m = after[: len(before)][earlier, 1, 3] - before[earlier, 1, 3]
+        if moves:
+            assert shift_m.min() > 0.5, shift_m  # spread back over the keyframes before it
+        else:
+            np.testing.assert_array_equal(shift_m, 0.0)
+
+
+@pytest.fixture(scope="module")
+def camera_recording(tmp_path_factory) -> Path:
+    """60 s of the kaneohe-short preset: IMU, truth, map and two cameras (forward, port; 240 x 150 at
+    1 Hz with ground-truth labels), no LiDAR. Rendering takes about 20 s."""
+    config = load_sim_config("kaneohe-short", duration_s=60.0, cameras=False)
+    config = config.model_copy(update={"lidar": config.lidar.model_copy(update={"enabled": False})})
+    out = tmp_path_factory.mktemp("visual") / "rec"
+    write_recording(config, out)
+    add_cameras(config, out, default_cameras(2, scale=0.25, fps=1.0))
+    return out
+
+
+def test_a_hierarchy_replay_beats_odometry_against_ground_truth(camera_recording, tmp_path):
+    out = tmp_path / "est.tum"
+    args = ["replay", str(camera_recording), "--estimator", "visual", "--mode", "hierarchy", "--labels"]
+    assert main([*args, "--out", str(out), "--no-progress"]) == 0
+    hierarchy = read_tum(out)
+    timing = out.with_suffix(".timing.csv").read_text().splitlines()
+    assert len(timing) == 1 + 2 * 60  # a row per frame of both cameras
+    odometry = replay_visual(camera_recording, Config(), "odom-only", labels=True, progress=False)
+    assert len(hierarchy) == len(odometry.estimates) > 500  # 10 Hz keyframes
+    truth = Trajectory(hierarchy.t_s, np.array([interpolate_pose(odometry.truth, t) for t in hierarchy.t_s]))
+    hierarchy_m = evaluate(hierarchy, truth)["T_xy_m"]
+    odometry_m = evaluate(odometry.trajectory, truth)["T_xy_m"]
+    assert odometry_m > 5.0  # the IMU alone drifts ...
+    assert hierarchy_m < 0.8 * odometry_m, (hierarchy_m, odometry_m)  # ... the shore registrations hold it
+
+
+class FailingOnce:
+    """An estimator stand-in whose solver fails at its third keyframe (each 10th IMU sample)."""
+
+    made = 0
+
+    def __init__(self):
+        FailingOnce.made += 1
+        self.stats, self.n = {}, 0
+
+    def initialize(self, t_s, T_map_vehicle, v_map_mps):
+        self.T = np.array(T_map_vehicle)
+
+    def add_imu(self, sample):
+        self.n += 1
+        if self.n % 10:
+            return []
+        if self.n == 30 and FailingOnce.made == 1:
+            raise RuntimeError("\nIndeterminate linear system detected while working near variable x3")
+        return [PoseEstimate(sample.t_s, self.T, np.zeros(3), np.eye(6), 50)]
+
+
+def test_a_failing_solver_is_restarted_from_the_last_estimate(caplog):
+    imu = [ImuSample(0.01 * i, 0, np.array([0.0, 0.0, -9.8]), np.zeros(3)) for i in range(100)]
+    truth = Trajectory(np.array([0.0, 1.0]), np.stack([np.eye(4)] * 2))
+    rec = SimpleNamespace(meta=SimpleNamespace(duration_s=1.0, preset="test"))
+    result = _run(FailingOnce, None, iter(imu), truth, rec, None, False, "test")
+    assert result.stats["restarts"] == 1 and FailingOnce.made == 2
+    assert len(result.estimates) == 2 + 7  # two before the failure, then seven from the new estimator
+    assert "visual estimator failed at t = 0.29 s (Indeterminate linear system" in caplog.text
