@@ -224,7 +224,7 @@ class CoastalKiss:
         687 trusted positions beyond 3 sigma)."""
         deg = self.odometry.degeneracy
         g = self._degenerate_g = 0.0 if deg is None else 1.0 - deg.icp_weight(self.config.odometry.degenerate_ratio)
-        if dt_s <= 0.0:
+        if deg is None or dt_s <= 0.0:
             return None
         if g <= 0.0:
             self._degenerate_s = max(self._degenerate_s - dt_s, 0.0)
