@@ -11,6 +11,8 @@ import signal
 import socket
 import time
 
+import numpy as np
+import pytest
 
 import companion.inputs as inputs_module
 from companion.config import Config
@@ -191,3 +193,93 @@ def test_stop_during_the_estimator_process_start_up_returns_within_two_seconds()
 
     code, took_s = asyncio.run(main())
     assert code == 0 and took_s < 2.0
+
+
+# ----- the autopilot link -------------------------------------------------------------------------
+
+
+async def _until(condition, timeout_s: float = 20.0) -> None:
+    deadline = time.monotonic() + timeout_s
+    while not condition():
+        assert time.monotonic() < deadline, "condition not reached"
+        await asyncio.sleep(0.02)
+
+
+def _fly(rules: AutopilotRules, duration_s: float, act) -> Daemon:
+    """The daemon on the arc (no GPS: origin and initial pose from the config) against the emulated
+    autopilot; `act(emu, daemon)` injects the fault while it runs. Returns the finished daemon."""
+    with AutopilotEmulator(rules) as emu:
+        config = _config_without_gps(emu.endpoint)
+        config.daemon.status_interval_s = 60.0
+        daemon = Daemon(
+            config,
+            _arc_inputs(duration_s),
+            estimator_factory=lambda name: TruthEstimator(ARC.T_map_vehicle),
+            notifier=SdNotify(""),
+        )
+
+        async def main():
+            run = asyncio.create_task(daemon.run())
+            await act(emu, daemon)
+            return await run
+
+        assert asyncio.run(asyncio.wait_for(main(), duration_s + 30)) == 0
+    return daemon
+
+
+def _tracking_for(rules: AutopilotRules, n: int):
+    return _until(lambda: len(rules.samples) >= n)
+
+
+def test_the_autopilot_link_down_for_2_s_is_one_gap_and_the_stream_goes_on_unchanged():
+    """A cable out for 2 s (scaled down from the issue's 10 s: the code path is the same, nothing in
+    the daemon times out on autopilot silence): the autopilot sees one 2 s gap, then the stream as
+    before: same reset_counter, time_usec on the same clock, nothing flagged."""
+    rules = AutopilotRules(home=HOME, truth=None, ekf_init_s=0.3, gps_enabled=False)
+    down = {}
+
+    async def act(emu, daemon):
+        await _tracking_for(rules, 40)
+        down["s"] = time.monotonic()
+        emu.link_down(2.0)
+
+    daemon = _fly(rules, 9.0, act)
+    gaps = rules.close_gaps()
+    assert len(gaps) == 1, gaps
+    start_s, end_s = gaps[0]
+    assert -0.1 < start_s - down["s"] < 0.06 and 2.0 <= end_s - down["s"] < 2.3  # back within 0.3 s
+    i = next(k for k, s in enumerate(rules.samples) if s.arrival_s == end_s)
+    before, after = rules.samples[i - 1], rules.samples[i]
+    assert (after.usec - before.usec) * 1e-6 == pytest.approx(end_s - start_s, abs=0.06)
+    assert {s.reset_counter for s in rules.samples} == {before.reset_counter}
+    assert min(s.quality for s in rules.samples) > 0 and not rules.violations
+    assert rules.counters["rx_while_down"] > 30 and len(rules.samples) > 100
+    assert not daemon.restarts and daemon.output.state.value == "tracking"
+
+
+def test_a_rebooted_autopilot_gets_the_origin_and_source_set_again():
+    """Power-cycled autopilot (1 s down, a new EKF without origin): the daemon notices, holds the
+    poses, sends the origin again once the new EKF is up, selects the source set again and goes on."""
+    rules = AutopilotRules(home=HOME, truth=None, ekf_init_s=0.3, gps_enabled=False)
+    down = {}
+
+    async def act(emu, daemon):
+        await _tracking_for(rules, 40)
+        down["s"] = time.monotonic()
+        emu.link_down(1.0, reboot=True)
+
+    daemon = _fly(rules, 10.0, act)
+    origins = [t for t, kind, by in rules.events if kind == "origin"]
+    assert [by for _, kind, by in rules.events if kind == "origin"] == ["companion", "companion"]
+    boot_s = next(t for t, kind, _ in rules.events if kind == "reboot")
+    assert 1.0 <= boot_s - down["s"] < 1.1
+    assert 0.3 <= origins[1] - boot_s < 2.0  # its EKF initialises 0.3 s after boot
+    assert any(kind == "source_set" and t > boot_s for t, kind, _ in rules.events)
+    assert daemon.output.counters["autopilot_restarts"] == 1
+    # until it has seen the uninitialised EKF (EKF_STATUS_REPORT every 0.5 s) at most 0.6 s of poses
+    # reach the new boot before its origin; then none until the origin is set
+    assert rules.counters["sample_without_origin"] <= 12
+    after = [s.arrival_s for s in rules.samples if s.arrival_s > origins[1]]
+    assert after and after[0] - origins[1] < 0.5 and after[-1] > boot_s + 5.0
+    assert np.all(np.diff(after) < 0.3) and not rules.violations
+

@@ -198,11 +198,15 @@ class MavlinkOutput:
         kind = msg.get_type()
         self.counters[f"rx_{kind}"] += 1
         if kind == "STATUSTEXT" and EKF3_READY_TEXT in str(msg.text):
+            if self.ekf_ready:
+                self._autopilot_restarted("its EKF initialised again")
             self._set_ekf_ready(now_s)
         elif kind == "EKF_STATUS_REPORT":
             self.ekf_flags = msg.flags
             if msg.flags & mavlink.EKF_ATTITUDE:
                 self._set_ekf_ready(now_s)
+            elif self.ekf_ready:
+                self._autopilot_restarted("its EKF reports no attitude")
             self._on_glitch_flag(bool(msg.flags & mavlink.EKF_GPS_GLITCHING), now_s)
         elif kind == "GPS_GLOBAL_ORIGIN" and (msg.latitude or msg.longitude):
             self._set_ekf_origin(GeodeticOrigin(msg.latitude * 1e-7, msg.longitude * 1e-7, msg.altitude * 1e-3))
@@ -334,6 +338,16 @@ class MavlinkOutput:
         if not self.ekf_ready:
             self.ekf_ready, self._ekf_ready_s = True, now_s
             log.info("autopilot EKF initialised")
+
+    def _autopilot_restarted(self, why: str) -> None:
+        """A rebooted autopilot (a new EKF) has lost its origin, source set and stream rates: forget
+        them, so the handshake runs again (poses wait for the new origin)."""
+        self.counters["autopilot_restarts"] += 1
+        log.warning("autopilot restarted (%s): sending the origin, source set and stream requests again", why)
+        self.ekf_ready, self._ekf_ready_s, self.ekf_origin, self.source_set = False, None, None, None
+        self._streams_requested, self._next_origin_s = False, -math.inf
+        self._gps_first_s = self._gps_fix_first_s = self._gps_set_since_s = None  # its GPS settles again
+        self._pending.clear()
 
     def _set_ekf_origin(self, origin: GeodeticOrigin) -> None:
         if origin != self.ekf_origin:

@@ -107,6 +107,15 @@ class AutopilotRules:
         self._next = collections.defaultdict(lambda: -math.inf)
         self._out: list = []
         self._gps_settle_from_s: float | None = None  # first fix, then each switch back to set 1
+        self._boot_first_sample = 0  # index in samples of this boot's first one
+
+    def reboot(self, now_s: float) -> None:
+        """A new boot: the EKF uninitialised for ekf_init_s, origin and source set lost. The record
+        (samples, gaps, counters) is kept; this boot's first sample is not compared with the last."""
+        self.start_s, self.ekf_ready_s, self.origin, self.origin_set_s, self.source_set = now_s, None, None, None, 1
+        self._next.clear()
+        self._gps_settle_from_s, self._boot_first_sample = None, len(self.samples)
+        self.events.append((now_s, "reboot", None))
 
     # ----- inputs ---------------------------------------------------------------------------------
 
@@ -263,7 +272,9 @@ class AutopilotRules:
         if s.quality < 0:
             self.counters["quality_failed_dropped"] += 1
             return
-        prev = self.samples[-1] if self.samples else None
+        if self.origin is None:
+            self.counters["sample_without_origin"] += 1  # the EKF cannot place it yet
+        prev = self.samples[-1] if len(self.samples) > self._boot_first_sample else None
         if prev is not None:
             if (s.usec - prev.usec) * 1e-6 < MIN_INTERVAL_S:
                 self.violations["sample_under_20ms"] += 1  # EKF3 drops it
@@ -356,6 +367,8 @@ class AutopilotEmulator:
             allow = None if require_signed else (lambda mav, msg_id: True)
             self.conn.setup_signing(signing_key, sign_outgoing=True, allow_unsigned_callback=allow, link_id=1)
         self.rejected = collections.Counter()
+        self._down_until_s = -math.inf  # link down (and then a reboot, if _reboot_after) until then
+        self._reboot_after = False
         self._lock = threading.Lock()
         self._stop = threading.Event()
         self._thread = threading.Thread(target=self._run, name="autopilot-emulator", daemon=True)
@@ -380,6 +393,12 @@ class AutopilotEmulator:
         with self._lock:
             self.rules.set_gps(enabled, time.monotonic())
 
+    def link_down(self, duration_s: float, reboot: bool = False) -> None:
+        """Drop everything both ways for duration_s (a cable out, a radio fade; a power cycle when
+        reboot: the autopilot then comes back with a new boot, see AutopilotRules.reboot)."""
+        with self._lock:
+            self._down_until_s, self._reboot_after = time.monotonic() + duration_s, reboot
+
     @property
     def signing(self):
         return self.conn.mav.signing
@@ -387,6 +406,8 @@ class AutopilotEmulator:
     def _run(self) -> None:
         while not self._stop.is_set():
             self.conn.select(0.005)
+            if self._is_down():
+                continue
             while (msg := self._recv()) is not None:
                 with self._lock:
                     if msg.get_type() == "BAD_DATA":
@@ -403,6 +424,19 @@ class AutopilotEmulator:
             for m in out:
                 if self.conn.clients:
                     self.conn.mav.send(m)
+
+    def _is_down(self) -> bool:
+        """While the link is down whatever arrives is dropped; at its end a pending reboot happens."""
+        with self._lock:
+            now_s = time.monotonic()
+            if now_s < self._down_until_s:
+                while self._recv() is not None:
+                    self.rules.counters["rx_while_down"] += 1
+                return True
+            if self._reboot_after:
+                self._reboot_after = False
+                self.rules.reboot(now_s)
+            return False
 
     def _recv(self):
         try:
