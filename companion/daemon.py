@@ -11,7 +11,8 @@ One event loop moves data between the sensors and the autopilot:
   and restarted (up to daemon.max_restarts, then the daemon degrades); sd_notify (companion/health.py)
   READY=1 once the primary estimator's sensor and the autopilot are up, WATCHDOG=1 only while the
   loop runs and a trusted position has gone out within daemon.watchdog_no_position_s (so systemd
-  restarts a daemon that cannot navigate); SIGTERM/SIGINT shut down within 2 s.
+  restarts a daemon that cannot navigate); SIGTERM/SIGINT shut down within 2 s; SIGHUP is ignored
+  with a warning (the config is read at start only).
 
 Clocks: every measurement's t_s is the data clock; companion monotonic = t_s + clock_offset_s
 (0 for live sensors; for replay and simulation the offset is fixed by the first measurement).
@@ -131,9 +132,10 @@ class Daemon:
         """Run until stop is set, SIGTERM/SIGINT, or the end of finite data; returns an exit status."""
         self._stop = stop or asyncio.Event()
         loop = asyncio.get_running_loop()
-        for sig in (signal.SIGTERM, signal.SIGINT):
+        handlers = {signal.SIGTERM: self._stop.set, signal.SIGINT: self._stop.set, signal.SIGHUP: self._on_sighup}
+        for sig, handler in handlers.items():
             with contextlib.suppress(NotImplementedError, RuntimeError, ValueError):
-                loop.add_signal_handler(sig, self._stop.set)
+                loop.add_signal_handler(sig, handler)
         self.link = MavlinkLink(self.config.mavlink)
         self.output.map_frame.geodetic_to_enu(self.map_origin.lat_deg, self.map_origin.lon_deg)  # PROJ set-up: ~0.4 s
         fallback = self.config.estimator.fallback
@@ -153,6 +155,12 @@ class Daemon:
         finally:
             await self._shutdown(tasks)
         return 1 if self.given_up - {"status"} else 0
+
+    def _on_sighup(self) -> None:
+        """SIGHUP (a closed terminal, `systemctl kill -s HUP`) is ignored: the config is read once, at
+        start; a reload mid-mission would re-initialise the estimator. Restart the daemon to apply one."""
+        self.counters["sighup_ignored"] += 1
+        log.warning("SIGHUP ignored: the config is read only at start (restart the daemon to apply a change)")
 
     async def _main_loop(self) -> None:
         """Supervision tick: health, estimator fallback, sd_notify."""

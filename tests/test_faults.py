@@ -283,3 +283,23 @@ def test_a_rebooted_autopilot_gets_the_origin_and_source_set_again():
     assert after and after[0] - origins[1] < 0.5 and after[-1] > boot_s + 5.0
     assert np.all(np.diff(after) < 0.3) and not rules.violations
 
+
+def test_sighup_is_ignored_said_and_counted_and_the_stream_goes_on(caplog):
+    rules = AutopilotRules(home=HOME, truth=None, ekf_init_s=0.3, gps_enabled=False)
+    died = []
+    previous = signal.signal(signal.SIGHUP, lambda *a: died.append("the daemon left SIGHUP to its default"))
+
+    async def act(emu, daemon):
+        await _tracking_for(rules, 20)
+        for _ in range(2):
+            os.kill(os.getpid(), signal.SIGHUP)
+            await asyncio.sleep(0.5)
+
+    try:
+        with caplog.at_level(logging.WARNING, logger="companion.daemon"):
+            daemon = _fly(rules, 5.0, act)
+    finally:
+        signal.signal(signal.SIGHUP, previous)
+    assert not died and daemon.counters["sighup_ignored"] == 2
+    assert sum("SIGHUP ignored" in r.getMessage() for r in caplog.records) == 2
+    assert not rules.close_gaps() and len(rules.samples) > 60
