@@ -1,7 +1,7 @@
 """Soak with faults: the daemon on a long synthetic mission against the emulated autopilot while
 faults are injected on a seeded schedule (one every 30-120 s), then, per fault, what the autopilot saw.
 
-    python bench/bench_soak.py --duration 600 --seed 1      # 10 minutes, bench/results/soak.json
+    nice -n 19 python bench/bench_soak.py --duration 1800 --seed 1   # 30 minutes, bench/results/soak.json
 
 Faults (data-time windows; the daemon, its propagator and the MAVLink output are the product's):
 - lidar_drop_1pct / lidar_drop_10pct: 20 s with 1 % / 10 % of the scans lost
@@ -10,14 +10,22 @@ Faults (data-time windows; the daemon, its propagator and the MAVLink output are
 - estimator_lost_3s: the estimator reports quality 0 for 3 s
 - estimator_stall_2s: one scan takes 2 s to compute
 - gps_loss_20s: the autopilot's GPS off for 20 s (source set switch and back)
+- autopilot_down_10s: the MAVLink link dropped both ways for 10 s
+- autopilot_reboot: the link down 1 s, then the autopilot back as a new boot (EKF uninitialised,
+  origin and source set lost): the daemon must send the origin again
+- sighup: SIGHUP sent to the daemon's process
+- clock_step_plus_1h / clock_step_minus_1h: the host wall clock (time.time) stepped by +-1 h for
+  the rest of the run (or until the opposite step); monotonic time is unchanged
 
-Per fault: gaps > 300 ms in the output that started in its window (or up to 3 s after), the time
-from the fault's end to the next trusted position, and positions the autopilot got with quality > 0
-more than daemon.estimator_timeout_s + mavlink.max_propagation_s into an estimator_lost window (an
-untrusted position sent). Over the run: RSS growth [MB/h] after the first quarter, CPU, counters.
-The emulated autopilot runs in this process and keeps every pose it receives (about 0.5 kB each),
-and the daemon's latency / interval records fill up to 100 000 entries each (83 min at 20 Hz), so
-the RSS slope of a run shorter than that is an upper bound on the daemon's own growth.
+Per fault: gaps > 300 ms in the output that started in its window (or up to 3 s after), the
+reset_counter steps the autopilot saw in that span, the time from the fault's end to the next trusted
+position, and positions the autopilot got with quality > 0 more than daemon.estimator_timeout_s +
+mavlink.max_propagation_s into an estimator_lost window (an untrusted position sent); over the run,
+positions that reached an autopilot without an origin. Over the run: RSS growth [MB/h] after the
+first quarter, CPU, open fds and threads at start and end, the output rate per minute, counters.
+The emulated autopilot runs in its own (spawned) process, so RSS, CPU, fds and threads are the
+daemon's alone (with this bench's small supervisor); the daemon's records are bounded
+(companion/daemon.py RECORD_LEN).
 The LiDAR / IMU here are the synthetic arc's measurement stream, not the drivers: driver-level
 faults (packets, pty unplug, byte corruption) are tested in tests/test_faults.py,
 tests/test_ouster_io.py and tests/test_sbg*.py.
@@ -29,6 +37,9 @@ import argparse
 import asyncio
 import dataclasses
 import json
+import multiprocessing
+import os
+import signal
 import time
 from dataclasses import dataclass
 from pathlib import Path
@@ -58,7 +69,14 @@ FAULT_S = {
     "estimator_lost_3s": 3.0,
     "estimator_stall_2s": 2.0,
     "gps_loss_20s": 20.0,
+    "autopilot_down_10s": 10.0,
+    "autopilot_reboot": 1.0,
+    "sighup": 0.0,
+    "clock_step_plus_1h": 0.0,
+    "clock_step_minus_1h": 0.0,
 }
+CLOCK_STEP_S = {"clock_step_plus_1h": 3600.0, "clock_step_minus_1h": -3600.0}
+ACTED = ("autopilot_down_10s", "autopilot_reboot", "sighup", *CLOCK_STEP_S)  # done once, at the fault's start
 
 
 @dataclass(frozen=True)
@@ -123,8 +141,8 @@ async def _aiter(it):
         yield item
 
 
-async def soak(duration_s: float, seed: int) -> dict:
-    faults = schedule(duration_s, seed)
+def _autopilot_main(conn, seed: int) -> None:
+    """The spawned autopilot process: AutopilotRules on loopback, driven over `conn`."""
     start = {"mono": None}
 
     def data_time(now_s: float) -> float:
@@ -132,51 +150,150 @@ async def soak(duration_s: float, seed: int) -> dict:
 
     rules = AutopilotRules(home=HOME, truth=ARC.gps(HOME, data_time), ekf_init_s=2.0)
     with AutopilotEmulator(rules) as emu:
-        config = Config()
-        config.mavlink.endpoint = emu.endpoint
-        config.mavlink.initial_pose.gps_settle_s = 0.0
-        config.daemon.status_interval_s = 60.0
-        inputs = Inputs(
-            measurements=lambda: _aiter(faulty_measurements(duration_s, faults, seed)),
-            paced=True,
-            finite=True,
-            T_vehicle_imu=T_VEHICLE_IMU,
-            truth=ARC.T_map_vehicle,
-            origin=HOME,
-        )
-        daemon = Daemon(config, inputs, estimator_factory=lambda name: FaultyEstimator(faults), notifier=SdNotify(""))
-        usage = []
-
-        async def supervise():
-            t0, cpu0 = time.monotonic(), time.process_time()
-            gps_on = True
-            while True:
-                await asyncio.sleep(0.1)
-                if daemon.clock_offset_s is not None and start["mono"] is None:
-                    start["mono"] = daemon.clock_offset_s + (daemon.t_first_s or 0.0)
-                t_data = daemon.data_now() if daemon.clock_offset_s is not None else -1.0
-                want_gps = not active(faults, "gps_loss_20s", t_data)
-                if want_gps != gps_on:
-                    emu.set_gps(want_gps)
-                    gps_on = want_gps
-                if not usage or time.monotonic() - t0 - usage[-1][0] >= 10.0:
-                    usage.append((time.monotonic() - t0, time.process_time() - cpu0, rss_mb()))
-
-        task = asyncio.create_task(supervise())
-        code = await daemon.run()
-        task.cancel()
-    return report(faults, rules, daemon, config, usage, code)
+        conn.send(emu.endpoint)
+        while (cmd := conn.recv())[0] != "report":
+            if cmd[0] == "start":
+                start["mono"] = cmd[1]
+            elif cmd[0] == "gps":
+                emu.set_gps(cmd[1])
+            elif cmd[0] == "down":
+                emu.link_down(cmd[1], reboot=cmd[2])
+        with emu._lock:
+            conn.send(_autopilot_record(rules))
 
 
-def report(faults: list[Fault], rules: AutopilotRules, daemon: Daemon, config: Config, usage, code: int) -> dict:
+def _autopilot_record(rules: AutopilotRules) -> dict:
+    return {
+        "usec": np.array([s.usec for s in rules.samples], dtype=np.int64),
+        "quality": np.array([s.quality for s in rules.samples], dtype=np.int16),
+        "reset_counter": np.array([s.reset_counter for s in rules.samples], dtype=np.int16),
+        "arrival_s": np.array([s.arrival_s for s in rules.samples]),
+        "gaps": rules.close_gaps(),
+        "violations": dict(rules.violations),
+        "counters": dict(rules.counters),
+        "resets_accepted": rules.resets_accepted,
+        "origins": [(t, by) for t, kind, by in rules.events if kind == "origin"],
+    }
+
+
+class AutopilotProcess:
+    """The emulated autopilot in a spawned process (so this one's RSS and CPU are the daemon's)."""
+
+    def __init__(self, seed: int):
+        ctx = multiprocessing.get_context("spawn")
+        self._conn, child = ctx.Pipe()
+        self._process = ctx.Process(target=_autopilot_main, args=(child, seed), name="autopilot", daemon=True)
+        self._process.start()
+        self.endpoint: str = self._conn.recv()
+
+    def send(self, *cmd) -> None:
+        self._conn.send(cmd)
+
+    def record(self) -> dict:
+        self.send("report")
+        out = self._conn.recv()
+        self._process.join(timeout=5.0)
+        return out
+
+
+def _step_wall_clock(step_s: float) -> None:
+    """Step this process's wall clock (time.time / time.time_ns) by step_s; monotonic is untouched."""
+    real, real_ns = time.time, time.time_ns
+    time.time = lambda: real() + step_s  # type: ignore[assignment]
+    time.time_ns = lambda: real_ns() + int(step_s * 1e9)  # type: ignore[assignment]
+
+
+def _process_counts() -> tuple[int, int]:
+    """(open file descriptors, threads) of this process."""
+    status = Path("/proc/self/status").read_text().splitlines()
+    threads = next(int(x.split()[1]) for x in status if x.startswith("Threads:"))
+    return len(os.listdir("/proc/self/fd")), threads
+
+
+async def soak(duration_s: float, seed: int) -> dict:
+    faults = schedule(duration_s, seed)
+    autopilot = AutopilotProcess(seed)
+    config = Config()
+    config.mavlink.endpoint = autopilot.endpoint
+    config.mavlink.initial_pose.gps_settle_s = 0.0
+    config.daemon.status_interval_s = 60.0
+    inputs = Inputs(
+        measurements=lambda: _aiter(faulty_measurements(duration_s, faults, seed)),
+        paced=True,
+        finite=True,
+        T_vehicle_imu=T_VEHICLE_IMU,
+        truth=ARC.T_map_vehicle,
+        origin=HOME,
+    )
+    daemon = Daemon(config, inputs, estimator_factory=lambda name: FaultyEstimator(faults), notifier=SdNotify(""))
+    usage, counts = [], []
+
+    def act(f: Fault) -> None:
+        if f.kind in ("autopilot_down_10s", "autopilot_reboot"):
+            autopilot.send("down", f.end_s - f.start_s, f.kind == "autopilot_reboot")
+        elif f.kind == "sighup":
+            os.kill(os.getpid(), signal.SIGHUP)
+        elif f.kind in CLOCK_STEP_S:
+            _step_wall_clock(CLOCK_STEP_S[f.kind])
+
+    async def supervise():
+        t0, cpu0 = time.monotonic(), time.process_time()
+        gps_on, started, done = True, False, set()
+        while True:
+            await asyncio.sleep(0.1)
+            if daemon.clock_offset_s is not None and not started:
+                autopilot.send("start", daemon.clock_offset_s + (daemon.t_first_s or 0.0))
+                started = True
+            t_data = daemon.data_now() if daemon.clock_offset_s is not None else -1.0
+            want_gps = not active(faults, "gps_loss_20s", t_data)
+            if want_gps != gps_on:
+                autopilot.send("gps", want_gps)
+                gps_on = want_gps
+            for f in faults:
+                if f.kind in ACTED and f not in done and t_data >= f.start_s:
+                    done.add(f)
+                    act(f)
+            if not usage or time.monotonic() - t0 - usage[-1][0] >= 10.0:
+                usage.append((time.monotonic() - t0, time.process_time() - cpu0, rss_mb()))
+                counts.append(_process_counts())
+
+    task = asyncio.create_task(supervise())
+    code = await daemon.run()
+    task.cancel()
+    return report(faults, autopilot.record(), daemon, config, usage, counts, code)
+
+
+def _counts_start_end(usage, counts, settled_s: float = 60.0) -> dict:
+    """Open fds and threads once the daemon has settled (the first sample after settled_s) and at the end."""
+    first = next((k for k, u in enumerate(usage) if u[0] >= settled_s), 0)
+    return {
+        "fds_start_end": [counts[first][0], counts[-1][0]] if counts else None,
+        "threads_start_end": [counts[first][1], counts[-1][1]] if counts else None,
+    }
+
+
+def _rate_per_minute(sent_t: np.ndarray) -> dict:
+    """Poses per second in each whole minute of the run (the first and last minute left out)."""
+    if sent_t.size < 2:
+        return {}
+    edges = np.arange(np.floor(sent_t[0] / 60.0) * 60.0 + 60.0, sent_t[-1] - 60.0, 60.0)
+    if edges.size < 2:
+        return {}
+    rate = np.histogram(sent_t, bins=edges)[0] / 60.0
+    return {"min": float(rate.min()), "median": float(np.median(rate)), "max": float(rate.max()), "minutes": rate.size}
+
+
+def report(faults: list[Fault], ap: dict, daemon: Daemon, config: Config, usage, counts, code: int) -> dict:
     offset = daemon.clock_offset_s or 0.0
-    sent_t = np.array([s.usec * 1e-6 - offset for s in rules.samples])  # data time of each pose
-    quality = np.array([s.quality for s in rules.samples])
-    gaps = [(a - offset, (b - offset) if b is not None else None) for a, b in rules.close_gaps()]
+    sent_t = ap["usec"] * 1e-6 - offset  # data time of each pose
+    arrival_t = ap["arrival_s"] - offset
+    quality, reset_counter = ap["quality"], ap["reset_counter"]
+    gaps = [(a - offset, (b - offset) if b is not None else None) for a, b in ap["gaps"]]
     untrusted_after_s = config.daemon.estimator_timeout_s + config.mavlink.max_propagation_s
     rows = []
     for f in faults:
         in_gaps = [(a, b) for a, b in gaps if f.start_s - 0.5 <= a <= f.end_s + 3.0]
+        span = (arrival_t >= f.start_s - 0.5) & (arrival_t <= f.end_s + 3.0)
         trusted_after = sent_t[(sent_t >= f.end_s) & (quality > 0)]
         untrusted = 0
         if f.kind == "estimator_lost_3s":
@@ -187,6 +304,7 @@ def report(faults: list[Fault], rules: AutopilotRules, daemon: Daemon, config: C
                 "start_s": round(f.start_s, 1),
                 "gaps_over_300ms": len(in_gaps),
                 "longest_gap_s": max(((b or np.inf) - a for a, b in in_gaps), default=0.0),
+                "reset_counter_steps": int(np.count_nonzero(np.diff(reset_counter[span]))) if span.sum() > 1 else 0,
                 "recovered_after_end_s": float(trusted_after[0] - f.end_s) if trusted_after.size else None,
                 "untrusted_positions_sent": untrusted,
             }
@@ -196,11 +314,15 @@ def report(faults: list[Fault], rules: AutopilotRules, daemon: Daemon, config: C
         "exit_code": code,
         "duration_s": usage[-1][0] if usage else None,
         "faults": rows,
-        "positions_sent": len(rules.samples),
+        "positions_sent": int(sent_t.size),
         "untrusted_positions_sent": sum(r["untrusted_positions_sent"] for r in rows),
-        "rule_violations": dict(rules.violations),
-        "resets_accepted": rules.resets_accepted,
+        "positions_without_origin": ap["counters"].get("sample_without_origin", 0),
+        "origins_set": [by for _, by in ap["origins"]],
+        "rule_violations": ap["violations"],
+        "resets_accepted": ap["resets_accepted"],
+        "output_rate_per_minute_hz": _rate_per_minute(sent_t),
         **usage_summary(usage, warm_after_s=usage[-1][0] / 4 if usage else 0.0),
+        **_counts_start_end(usage, counts),
         "counters": stats["counters"],
         "resets": stats["resets"],
         "output": stats["output"],
@@ -209,18 +331,22 @@ def report(faults: list[Fault], rules: AutopilotRules, daemon: Daemon, config: C
 
 def print_table(result: dict) -> None:
     print(
-        f"{'fault':20s} {'start [s]':>9s} {'gaps>300ms':>10s} {'longest gap [s]':>15s} {'recovered [s]':>13s} untrusted"
+        f"{'fault':20s} {'start [s]':>9s} {'gaps>300ms':>10s} {'longest gap [s]':>15s} {'resets':>6s} "
+        f"{'recovered [s]':>13s} untrusted"
     )
     for r in result["faults"]:
         rec = "n/a" if r["recovered_after_end_s"] is None else f"{r['recovered_after_end_s']:.2f}"
         print(
-            f"{r['fault']:20s} {r['start_s']:9.1f} {r['gaps_over_300ms']:10d} {r['longest_gap_s']:15.2f} {rec:>13s} "
-            f"{r['untrusted_positions_sent']}"
+            f"{r['fault']:20s} {r['start_s']:9.1f} {r['gaps_over_300ms']:10d} {r['longest_gap_s']:15.2f} "
+            f"{r['reset_counter_steps']:6d} {rec:>13s} {r['untrusted_positions_sent']}"
         )
     print(
-        f"positions sent {result['positions_sent']}, untrusted {result['untrusted_positions_sent']}, rule violations "
-        f"{result['rule_violations'] or 'none'}, RSS {result['rss_mb_start']:.0f} -> {result['rss_mb_end']:.0f} MB "
-        f"({result['rss_growth_mb_per_h']:+.1f} MB/h), CPU {result['cpu_percent_of_one_core']:.0f} % of a core"
+        f"positions sent {result['positions_sent']}, untrusted {result['untrusted_positions_sent']}, without origin "
+        f"{result['positions_without_origin']}, rule violations {result['rule_violations'] or 'none'}, "
+        f"RSS {result['rss_mb_start']:.0f} -> {result['rss_mb_end']:.0f} MB "
+        f"({result['rss_growth_mb_per_h']:+.1f} MB/h), "
+        f"CPU {result['cpu_percent_of_one_core']:.0f} % of a core, fds {result['fds_start_end']}, threads "
+        f"{result['threads_start_end']}, output rate per minute {result['output_rate_per_minute_hz']}"
     )
 
 

@@ -46,6 +46,7 @@ log = logging.getLogger("companion.daemon")
 STATUS_RATE_WINDOW_S = 5.0  # the status line's output rate is over this many seconds
 SENSOR_OF = {"coastal-kiss": "LidarScan"}  # the measurement an estimator cannot work without
 WORKER_RESTART_S = (1.0, 30.0)  # a dead estimator process is made again after 1 s, doubling to 30 s
+RECORD_LEN = 12_000  # latency / interval records kept for stats(): the newest 10 min at 20 Hz (bounded memory)
 
 
 # ----- the daemon ---------------------------------------------------------------------------------
@@ -88,9 +89,9 @@ class Daemon:
         self.output = MavlinkOutput(config.mavlink, o, self.propagator.sample, clock_offset_s=0.0)
         self.link: MavlinkLink | None = None
         self.counters: collections.Counter = collections.Counter()
-        self.latency_s: collections.deque = collections.deque(maxlen=100_000)  # newest input -> write
-        self.estimate_age_s: collections.deque = collections.deque(maxlen=100_000)  # estimate capture -> write
-        self.intervals_s: collections.deque = collections.deque(maxlen=100_000)  # between pose writes
+        self.latency_s: collections.deque = collections.deque(maxlen=RECORD_LEN)  # newest input -> write
+        self.estimate_age_s: collections.deque = collections.deque(maxlen=RECORD_LEN)  # estimate capture -> write
+        self.intervals_s: collections.deque = collections.deque(maxlen=RECORD_LEN)  # between pose writes
         self._write_times_s: collections.deque = collections.deque(maxlen=200)  # the newest pose writes
         self.output_log: list | None = [] if record_output else None  # (t_s, T_map_vehicle, quality)
         self.workers: dict[str, EstimatorWorker] = {}
