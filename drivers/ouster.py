@@ -45,6 +45,8 @@ OS1_LIDAR_ORIGIN_TO_BEAM_ORIGIN_MM = 15.806
 OS1_LIDAR_TO_SENSOR_Z_MM = 36.18
 _COLUMN_VALID = 0x1
 _FIRST_FW_WITH_CRC = 3  # packet footers of firmware 2.x hold no CRC
+CLOCK_RESTART_S = 1.0  # a scan this much later on the sensor->host map than the recent ones: a new clock
+HOST_STAMP_MAX_AGE_S = 2.0  # a live packet's SDK stamp older than this (or in the future) is a clock step
 
 
 # ----- metadata -----------------------------------------------------------------------------------
@@ -130,11 +132,14 @@ def ray_lut(info: core.SensorInfo) -> tuple[np.ndarray, np.ndarray]:
 
 
 class _ClockMap:
-    """Sensor clock -> host clock: offset = the lowest (host - sensor) seen over recent scans."""
+    """Sensor clock -> host clock: offset = the lowest (host - sensor) seen over recent scans. A scan
+    whose offset is over CLOCK_RESTART_S above that (the sensor rebooted: its clock started again) starts
+    the window anew, counted in `restarts`."""
 
     def __init__(self, window_scans: int = 50):
         self._offsets_s: collections.deque[float] = collections.deque(maxlen=window_scans)
         self._scan_min_s = math.inf
+        self.restarts = 0
         self.lag_min_s = math.inf  # lowest (host - sensor) over everything observed
         self.first_host_s = math.nan
 
@@ -147,13 +152,21 @@ class _ClockMap:
     def end_scan(self) -> float:
         """Close the scan's observations and return the offset to add to sensor seconds."""
         if math.isfinite(self._scan_min_s):
+            if self._offsets_s and self._scan_min_s - min(self._offsets_s) > CLOCK_RESTART_S:
+                self._offsets_s.clear()
+                self.restarts += 1
             self._offsets_s.append(self._scan_min_s)
         self._scan_min_s = math.inf
         return min(self._offsets_s) if self._offsets_s else 0.0
 
 
 class FrameAssembler:
-    """Lidar packets -> LidarFrames (ouster-sdk FrameBatcher), counting CRC errors and gaps."""
+    """Lidar packets -> LidarFrames (ouster-sdk FrameBatcher), counting CRC errors and gaps.
+
+    The SDK's batcher drops every frame whose id is below the last one, so a rebooted sensor (frame
+    ids from 0 again) would stay unseen until its ids pass the old ones: a frame id more than one
+    behind the last packet's (one behind is a late packet) starts a new batcher, counted in
+    sensor_restarts; the frame in progress then is lost."""
 
     def __init__(self, info: core.SensorInfo, counters: collections.Counter, name: str = "ouster"):
         self.info, self.counters, self.name = info, counters, name
@@ -161,7 +174,8 @@ class FrameAssembler:
         self._batcher = core.FrameBatcher(info)
         self._frame = core.LidarFrame(info)
         self._pending = 0  # packets batched into self._frame
-        self._last_frame_id: int | None = None
+        self._last_frame_id: int | None = None  # of the last finished frame
+        self._packet_frame_id: int | None = None  # of the last packet
         self._check_crc = core.Version.from_string(info.fw_rev).major >= _FIRST_FW_WITH_CRC
 
     def add(self, packet: core.LidarPacket) -> core.LidarFrame | None:
@@ -177,10 +191,21 @@ class FrameAssembler:
                 self.counters["crc_errors"],
             )
             return None
+        self._check_restart(self.packet_format.frame_id(packet.buf))
         self._pending += 1
         if not self._batcher.batch(packet, self._frame):
             return None
         return self._take()
+
+    def _check_restart(self, frame_id: int) -> None:
+        last, self._packet_frame_id = self._packet_frame_id, frame_id
+        ids = self.packet_format.max_frame_id + 1
+        if last is None or not 2 <= (last - frame_id) % ids < ids // 2:
+            return
+        self.counters["sensor_restarts"] += 1
+        log.warning("%s: frame id back from %d to %d (a sensor restart?): batching anew", self.name, last, frame_id)
+        self._batcher, self._frame, self._pending = core.FrameBatcher(self.info), core.LidarFrame(self.info), 0
+        self._last_frame_id = None
 
     def flush(self) -> core.LidarFrame | None:
         """The frame in progress at the end of the stream, if it holds any column."""
@@ -563,6 +588,25 @@ class ScanWriter:
 # ----- live sensor --------------------------------------------------------------------------------
 
 
+def arrival_monotonic_s(host_timestamp_ns: int, counters: collections.Counter, name: str) -> float:
+    """A live packet's arrival on the host-monotonic clock [s]. The SDK stamps it on the wall clock,
+    which can be stepped (NTP, an operator) between the stamp and now: a stamp more than
+    HOST_STAMP_MAX_AGE_S old or in the future is counted in host_clock_steps and taken as now."""
+    now_s = time.monotonic()
+    arrival_s = host_timestamp_ns * 1e-9 + (now_s - time.time())  # wall -> monotonic
+    if now_s - HOST_STAMP_MAX_AGE_S <= arrival_s <= now_s + 0.01:
+        return arrival_s
+    counters["host_clock_steps"] += 1
+    if counters["host_clock_steps"] == 1:
+        log.warning(
+            "%s: a packet's host stamp is %.1f s off the monotonic clock (the wall clock was stepped?): "
+            "arrival taken as now (counted in host_clock_steps)",
+            name,
+            arrival_s - now_s,
+        )
+    return now_s
+
+
 class OusterUdpSource:
     """Async iterator of LidarScans from a live sensor over UDP, through ouster-sdk's sensor source.
 
@@ -654,7 +698,7 @@ class OusterUdpSource:
             now_s = time.monotonic()
             packet = event.packet() if event.type == ClientEventType.Packet else None
             if isinstance(packet, core.LidarPacket):
-                arrival_s = packet.host_timestamp * 1e-9 + (now_s - time.time())  # wall -> monotonic
+                arrival_s = arrival_monotonic_s(packet.host_timestamp, self.counters, self.name)
                 last_packet_s = now_s
                 if not self.healthy:
                     log.info("%s: receiving lidar packets", self.name)
@@ -663,6 +707,9 @@ class OusterUdpSource:
                 frame = assembler.add(packet)
                 if frame is not None:
                     self.clock_offset_s = clock.end_scan()
+                    if clock.restarts > self.counters["sensor_clock_restarts"]:
+                        self.counters["sensor_clock_restarts"] = clock.restarts
+                        log.warning("%s: the sensor clock started again (a reboot?): host time map reset", self.name)
                 scan = converter.convert(frame, self.clock_offset_s) if frame is not None else None
                 if scan is not None:
                     self.latency_s = time.monotonic() - arrival_s

@@ -9,20 +9,25 @@ import logging
 import os
 import signal
 import socket
+import struct
 import time
 
 import numpy as np
 import pytest
+from ouster.sdk import core
 
 import companion.inputs as inputs_module
-from companion.config import Config
+from companion.config import Config, LidarSensor
 from companion.daemon import Daemon
 from companion.frames import GeodeticOrigin, LocalFrame
 from companion.health import SdNotify
 from companion.inputs import Inputs, retrying
 from companion.sitl.emulator import AutopilotEmulator, AutopilotRules
 from companion.sitl.synthetic import T_VEHICLE_IMU, Arc, TruthEstimator
-from companion.types import ImuSample
+from companion.types import ImuSample, LidarScan
+from drivers.ouster import OusterUdpSource, load_sensor_info
+from pcap_files import PACKETS_PER_SWEEP
+from udp_replay import capture_packets, free_udp_ports, send_packets
 
 HOME = GeodeticOrigin(21.5975, -158.104, 0.0)
 ARC = Arc()
@@ -303,3 +308,140 @@ def test_sighup_is_ignored_said_and_counted_and_the_stream_goes_on(caplog):
     assert not died and daemon.counters["sighup_ignored"] == 2
     assert sum("SIGHUP ignored" in r.getMessage() for r in caplog.records) == 2
     assert not rules.close_gaps() and len(rules.samples) > 60
+
+
+# ----- the Ouster UDP source ----------------------------------------------------------------------
+
+
+def _live_lidar(sim_recording, sweeps: int = 3):
+    """(the first sweeps' packets of the simulated capture, a LidarSensor on free loopback ports)."""
+    packets = capture_packets(sim_recording / "lidar.pcap", sim_recording / "lidar.json")[: sweeps * PACKETS_PER_SWEEP]
+    lidar_port, imu_port = free_udp_ports()
+    config = LidarSensor(
+        hostname="127.0.0.1", udp_port_lidar=lidar_port, udp_port_imu=imu_port, metadata=sim_recording / "lidar.json"
+    )
+    return packets, config
+
+
+def _with_frame_ids_from(packets, first_id: int, config: LidarSensor):
+    """The (lidar) packets renumbered: sweep k gets frame id first_id + k, and a CRC to match."""
+    pf = core.PacketFormat.from_info(load_sensor_info(config.metadata))
+    out = []
+    for buf, is_lidar in packets:
+        p = core.LidarPacket(pf)
+        p.buf[:] = np.frombuffer(buf, np.uint8)
+        pf.set_frame_id(p, first_id + pf.frame_id(p.buf))
+        p.buf[-8:] = np.frombuffer(struct.pack("<Q", p.calculate_crc()), np.uint8)
+        out.append((bytes(p.buf), is_lidar))
+    return out
+
+
+def _take_scans(config: LidarSensor, n: int, send, **kwargs) -> tuple[OusterUdpSource, list[tuple[float, LidarScan]]]:
+    """A live source on config and (time taken, scan) of its scans while `send()` runs, until n
+    complete ones have come in a row."""
+    source = OusterUdpSource(config, **kwargs)
+
+    async def main():
+        stream, got = source.__aiter__(), []
+        sender = asyncio.ensure_future(send())
+        try:
+            while len(got) < n or not all(scan.complete for _, scan in got[-n:]):
+                scan = await asyncio.wait_for(stream.__anext__(), 5)
+                got.append((time.monotonic(), scan))
+            await sender
+        finally:
+            source.close()
+        return got
+
+    return source, asyncio.run(main())
+
+
+def test_a_rebooted_ouster_restarts_its_frame_ids_and_clock_and_scan_times_go_on(sim_recording, caplog):
+    """The sensor reboots: 1.2 s of silence, then its frame ids start from 0 (they were at 30000)
+    and its clock from where the first boot started. The new frames are taken (the SDK's batcher
+    alone would drop them until the ids pass 30000), scan times stay on the host clock, increasing,
+    with the real pause between them; each said once and counted."""
+    packets, config = _live_lidar(sim_recording)
+
+    async def send():
+        await asyncio.sleep(0.3)  # the source's socket is bound
+        await send_packets(_with_frame_ids_from(packets, 30_000, config), config.udp_port_lidar, config.udp_port_imu)
+        await asyncio.sleep(1.2)
+        await send_packets(packets, config.udp_port_lidar, config.udp_port_imu)
+
+    with caplog.at_level(logging.WARNING):
+        source, got = _take_scans(config, 6, send, silence_timeout_s=0.3)
+    assert len(got) == 6
+    t_s = np.array([scan.t_s for _, scan in got])
+    taken_s = np.array([t for t, _ in got])
+    assert all(scan.complete for _, scan in got) and np.all(np.diff(t_s) > 0)
+    c = source.counters
+    assert c["sensor_restarts"] == 1 and c["sensor_clock_restarts"] == 1 and c["dropped_packets"] == 0
+    assert 1.2 < t_s[3] - t_s[2] < 1.6  # the reboot's pause, not the sensor clock's step back
+    assert np.all((taken_s - t_s > 0) & (taken_s - t_s < 0.3))  # each on the host clock, just before it came
+    messages = [r.getMessage() for r in caplog.records]
+    assert sum("sensor clock started again" in m for m in messages) == 1
+    assert sum("frame id back from 30002 to 0" in m for m in messages) == 1
+
+
+def test_the_ouster_source_closed_and_reopened_on_the_same_ports_reads_again(sim_recording):
+    """The daemon's retry makes a new source on the same UDP ports (the old socket closed): no
+    'address in use', the new one reads the sweeps sent after it opened."""
+    packets, config = _live_lidar(sim_recording)
+
+    async def send():
+        await asyncio.sleep(0.3)
+        await send_packets(packets, config.udp_port_lidar, config.udp_port_imu)
+
+    counts = []
+    for _ in range(2):
+        source, got = _take_scans(config, 3, send)
+        counts.append((len(got), source.counters["open_errors"], source.counters["dropped_packets"]))
+    assert counts == [(3, 0, 0), (3, 0, 0)]
+
+
+def test_real_udp_loss_is_counted_and_the_stream_goes_on(sim_recording):
+    """Packets sent faster than the source reads overflow the socket buffer (the kernel drops them):
+    the lost packets are counted as dropped, the scans that come are flagged partial, none is wrong."""
+    packets, config = _live_lidar(sim_recording, sweeps=6)
+    burst, clean = packets[: 3 * PACKETS_PER_SWEEP], packets[3 * PACKETS_PER_SWEEP :]
+
+    async def send():
+        await asyncio.sleep(0.3)
+        with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as sock:
+            for buf, _ in burst:  # 3 sweeps at once, 8 times what the socket buffer holds
+                sock.sendto(buf, ("127.0.0.1", config.udp_port_lidar))
+        await asyncio.sleep(0.2)
+        await send_packets(clean, config.udp_port_lidar, config.udp_port_imu)  # then 3 at the sensor's pace
+
+    source, got = _take_scans(config, 3, send)
+    scans = [scan for _, scan in got]
+    c = source.counters
+    lost = len(packets) - c["lidar_packets"]
+    assert lost > 20, c  # the kernel did drop
+    assert c["dropped_packets"] >= lost - PACKETS_PER_SWEEP  # all but a lost sweep tail are counted
+    assert c["partial_scans"] >= 1 and c["partial_scans"] == sum(not s.complete for s in scans)
+    assert np.all(np.diff([s.t_s for s in scans]) > 0)
+
+
+@pytest.mark.parametrize("step_s", [3600.0, -3600.0])
+def test_a_host_clock_step_moves_no_scan_time(sim_recording, monkeypatch, caplog, step_s):
+    """The wall clock (which the SDK stamps packets with) stepped by +-1 h mid-stream, monotonic
+    unchanged: scan times stay on the monotonic clock, the step is said once and counted."""
+    packets, config = _live_lidar(sim_recording, sweeps=6)
+    real_time = time.time
+
+    async def send():
+        await asyncio.sleep(0.3)
+        await send_packets(packets[: 3 * PACKETS_PER_SWEEP], config.udp_port_lidar, config.udp_port_imu)
+        monkeypatch.setattr(time, "time", lambda: real_time() + step_s)
+        await send_packets(packets[3 * PACKETS_PER_SWEEP :], config.udp_port_lidar, config.udp_port_imu)
+
+    with caplog.at_level(logging.WARNING):
+        source, got = _take_scans(config, 6, send)
+    t_s = np.array([scan.t_s for _, scan in got])
+    taken_s = np.array([t for t, _ in got])
+    assert len(got) == 6 and np.all(np.diff(t_s) > 0.05) and np.all(np.diff(t_s) < 0.2)
+    assert np.all((taken_s - t_s > 0) & (taken_s - t_s < 0.3))
+    assert source.counters["host_clock_steps"] > 0 and source.counters["sensor_clock_restarts"] == 0
+    assert sum("host stamp is" in r.getMessage() for r in caplog.records) == 1

@@ -45,7 +45,7 @@ from ouster.sdk._bindings.client import ClientEventType
 from companion.config import CameraSensor, Config, ConfigError, ImuSensor, LidarSensor, load_config
 from drivers.camera import get_camera_source
 from drivers.clock import SkewMonitor
-from drivers.ouster import OusterUdpSource, write_metadata
+from drivers.ouster import OusterUdpSource, arrival_monotonic_s, write_metadata
 from drivers.recording import RecordingMeta
 from drivers.sbg import DeviceClock, SbgSerialSource
 
@@ -220,7 +220,7 @@ class _PacketTap:
         event = self._source.get_packet(timeout_s)
         if event.type == ClientEventType.Packet:
             packet = event.packet()
-            arrival_s = packet.host_timestamp * 1e-9 + (time.monotonic() - time.time())  # wall -> monotonic
+            arrival_s = arrival_monotonic_s(packet.host_timestamp, self._writer.counters, "lidar recording")
             self._writer.write(packet, arrival_s, self._offset_s())
         return event
 
