@@ -369,6 +369,40 @@ def test_sigterm_stops_cleanly(tmp_path):
     assert [m.t_source_us for m in imu] == [DEVICE_T0_US + 5000 * i for i in range(40)]
 
 
+def test_sigterm_mid_stream_returns_within_2_s_with_every_sample_before_it(tmp_path):
+    """SIGTERM while the IMU stream flows (bytes arriving every 10 ms): the recorder returns within
+    2 s, and the file holds every sample from the first up to the signal, in order, none torn."""
+    import signal
+
+    pty = Pty()
+    config = Config(sensors=Sensors(lidar=LidarSensor(enabled=False), imu=ImuSensor(port=pty.port), cameras=[]))
+    recorder = rec.Recorder(config, tmp_path / "rec", sbg_options={"reconnect_s": 0.02})
+    stop = threading.Event()
+
+    async def scenario():
+        task = asyncio.ensure_future(recorder.run())
+        await until(lambda: recorder.imu is not None and recorder.imu.counters["opens"] == 1)
+        feeder = asyncio.ensure_future(asyncio.to_thread(feed_sbg, pty, 2000, stop))
+        await until(lambda: recorder.spans["imu"].n >= 200)
+        signalled_s, seen = time.monotonic(), recorder.spans["imu"].n
+        os.kill(os.getpid(), signal.SIGTERM)
+        result = await asyncio.wait_for(task, 5)
+        took_s = time.monotonic() - signalled_s
+        stop.set()
+        await feeder
+        return result, took_s, seen
+
+    try:
+        result, took_s, seen = asyncio.run(scenario())
+    finally:
+        stop.set()
+        pty.close()
+    assert result.stop_reason == "SIGTERM" and result.error is None and took_s < 2.0
+    imu = [m for m in open_recording(tmp_path / "rec").imu_samples() if isinstance(m, ImuSample)]
+    assert len(imu) >= seen * 4 // 5  # all seen before the signal: 4 of 5 are IMU (200 Hz; attitude 50 Hz)
+    assert [m.t_source_us for m in imu] == [DEVICE_T0_US + 5000 * i for i in range(len(imu))]
+
+
 def test_camera_recorded_as_video_times_and_camchain(tmp_path):
     import cv2
     import yaml
