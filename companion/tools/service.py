@@ -47,7 +47,7 @@ TimeoutStartSec=120
 WatchdogSec={watchdog_s}
 Restart=on-failure
 RestartSec=2
-# SIGTERM: the daemon closes its recordings and exits within 2 s.
+# SIGTERM: the daemon closes its recordings and exits within 2 s. SIGHUP is ignored (logged).
 KillSignal=SIGTERM
 TimeoutStopSec=5
 User={user}
