@@ -610,6 +610,7 @@ def render_soak(data: dict) -> str:
             num(r["start_s"], 0),
             str(r["gaps_over_300ms"]),
             num(r["longest_gap_s"], 2),
+            str(r.get("reset_counter_steps", NA)),
             num(r["recovered_after_end_s"], 2),
             str(r["untrusted_positions_sent"]),
         ]
@@ -620,23 +621,52 @@ def render_soak(data: dict) -> str:
         "at [s]",
         "output gaps > 300 ms",
         "longest gap [s]",
+        "reset_counter steps",
         "trusted again after end [s]",
         "untrusted sent",
     ]
+    rate = data.get("output_rate_per_minute_hz") or {}
+    counts = [
+        f"{what} {pair_list(data.get(key))}"
+        for what, key in (("open fds", "fds_start_end"), ("threads", "threads_start_end"))
+        if data.get(key)
+    ]
     summary = (
-        f"{num(data.get('duration_s'), 0)} s, {data.get('positions_sent')} positions sent, "
-        f"{data.get('untrusted_positions_sent')} untrusted, rule violations: {data.get('rule_violations') or 'none'}; "
-        f"RSS {num(data.get('rss_mb_start'), 0)} -> {num(data.get('rss_mb_end'), 0)} MB "
-        f"({num(data.get('rss_growth_mb_per_h'), 1)} MB/h after the first quarter), "
-        f"CPU {num(data.get('cpu_percent_of_one_core'), 0)} % of one core."
+        f"{num(data.get('duration_s'), 0)} s ({num((data.get('duration_s') or 0) / 60, 0)} min), "
+        f"{data.get('positions_sent')} positions sent, {data.get('untrusted_positions_sent')} untrusted, "
+        f"{data.get('positions_without_origin', NA)} to an autopilot without origin, rule violations: "
+        f"{data.get('rule_violations') or 'none'}; RSS {num(data.get('rss_mb_start'), 0)} -> "
+        f"{num(data.get('rss_mb_end'), 0)} MB ({num(data.get('rss_growth_mb_per_h'), 1)} MB/h after the first "
+        f"quarter), CPU {num(data.get('cpu_percent_of_one_core'), 0)} % of one core"
+        + (f"; {', '.join(counts)} (after 1 min -> end)" if counts else "")
+        + (
+            f"; output rate per minute {num(rate.get('min'), 1)} / {num(rate.get('median'), 1)} / "
+            f"{num(rate.get('max'), 1)} Hz (min / median / max of {rate.get('minutes')} minutes)"
+            if rate
+            else ""
+        )
+        + "."
     )
     return "\n\n".join(
         [
             "## Faults injected into the daemon (soak)",
             table(header, rows),
             wrap(summary + " " + provenance(data, "soak")),
+            wrap(
+                "Faults below the daemon are tested rather than soaked (the soak's sensors are the synthetic "
+                "arc's measurement stream, not the drivers): the Ouster rebooting, its source reopened, real "
+                "UDP loss and +-1 h wall-clock steps in `tests/test_faults.py`; the IMU's serial port unplugged "
+                "and replugged and sbgECom bytes corrupted in `tests/test_sbg_serial.py` and "
+                "`tests/test_sbgecom.py`; a full disk and SIGTERM while recording in `tests/test_record.py`; "
+                "the estimator process killed and SIGTERM during start-up in `tests/test_faults.py`."
+            ),
         ]
     )
+
+
+def pair_list(values: list | None) -> str:
+    """[a, b] as 'a -> b'."""
+    return " -> ".join(str(v) for v in values) if values else NA
 
 
 BLOCKS: dict[str, Callable[[dict[str, dict]], str]] = {
