@@ -86,7 +86,13 @@ class Daemon:
         self.propagator = PosePropagator(
             inputs.T_vehicle_imu, reset_jump_m=config.mavlink.reset_jump_m, max_age_s=config.mavlink.max_propagation_s
         )
-        self.output = MavlinkOutput(config.mavlink, o, self.propagator.sample, clock_offset_s=0.0)
+        self.output = MavlinkOutput(
+            config.mavlink,
+            o,
+            self.propagator.sample,
+            clock_offset_s=0.0,
+            on_autopilot_restart=lambda: self.propagator.force_reset("autopilot_restart"),
+        )
         self.link: MavlinkLink | None = None
         self.counters: collections.Counter = collections.Counter()
         self.latency_s: collections.deque = collections.deque(maxlen=RECORD_LEN)  # newest input -> write

@@ -286,6 +286,9 @@ def test_a_rebooted_autopilot_gets_the_origin_and_source_set_again():
     assert rules.counters["sample_without_origin"] <= 12
     after = [s.arrival_s for s in rules.samples if s.arrival_s > origins[1]]
     assert after and after[0] - origins[1] < 0.5 and after[-1] > boot_s + 5.0
+    counters = {s.reset_counter for s in rules.samples if s.arrival_s < down["s"]}
+    assert len(counters) == 1 and rules.samples[-1].reset_counter not in counters  # a new one after the boot
+    assert daemon.propagator.resets["autopilot_restart"] == 1
     assert np.all(np.diff(after) < 0.3) and not rules.violations
 
 

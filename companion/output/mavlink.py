@@ -153,8 +153,10 @@ class MavlinkOutput:
         map_origin: GeodeticOrigin,
         pose_at: Callable[[float], PropagatedPose | None],
         clock_offset_s: float = 0.0,
+        on_autopilot_restart: Callable[[], None] = lambda: None,
     ):
         self.config = config
+        self.on_autopilot_restart = on_autopilot_restart  # e.g. start a new reset_counter
         self.map_origin = map_origin
         self.map_frame = LocalFrame(map_origin)
         self.pose_at = pose_at
@@ -341,13 +343,15 @@ class MavlinkOutput:
 
     def _autopilot_restarted(self, why: str) -> None:
         """A rebooted autopilot (a new EKF) has lost its origin, source set and stream rates: forget
-        them, so the handshake runs again (poses wait for the new origin)."""
+        them, so the handshake runs again (poses wait for the new origin), and tell the owner: poses
+        that reached it before this was noticed are in no frame it knows, the next start a new one."""
         self.counters["autopilot_restarts"] += 1
         log.warning("autopilot restarted (%s): sending the origin, source set and stream requests again", why)
         self.ekf_ready, self._ekf_ready_s, self.ekf_origin, self.source_set = False, None, None, None
         self._streams_requested, self._next_origin_s = False, -math.inf
         self._gps_first_s = self._gps_fix_first_s = self._gps_set_since_s = None  # its GPS settles again
         self._pending.clear()
+        self.on_autopilot_restart()
 
     def _set_ekf_origin(self, origin: GeodeticOrigin) -> None:
         if origin != self.ekf_origin:
