@@ -247,8 +247,10 @@ def test_the_autopilot_link_down_for_2_s_is_one_gap_and_the_stream_goes_on_uncha
         await _tracking_for(rules, 40)
         down["s"] = time.monotonic()
         emu.link_down(2.0)
+        await asyncio.sleep(5.0)
+        daemon._stop.set()  # the mission is longer, so it cannot end while the link is down
 
-    daemon = _fly(rules, 12.0, act)
+    daemon = _fly(rules, 40.0, act)
     gaps = [g for g in rules.close_gaps() if g[1] is not None]  # not the one the mission's end opens
     assert len(gaps) == 1, gaps
     start_s, end_s = gaps[0]
@@ -258,7 +260,7 @@ def test_the_autopilot_link_down_for_2_s_is_one_gap_and_the_stream_goes_on_uncha
     assert (after.usec - before.usec) * 1e-6 == pytest.approx(end_s - start_s, abs=0.06)
     assert {s.reset_counter for s in rules.samples} == {before.reset_counter}
     assert min(s.quality for s in rules.samples) > 0 and not rules.violations
-    assert rules.counters["rx_while_down"] >= 10 and len(rules.samples) > 100  # 20 Hz poses lost while down
+    assert rules.counters["rx_while_down"] >= 10 and len(rules.samples) > 60  # 20 Hz poses lost while down
     assert not daemon.restarts and daemon.output.state.value == "tracking"
 
 
@@ -272,8 +274,10 @@ def test_a_rebooted_autopilot_gets_the_origin_and_source_set_again():
         await _tracking_for(rules, 40)
         down["s"] = time.monotonic()
         emu.link_down(1.0, reboot=True)
+        await asyncio.sleep(7.5)
+        daemon._stop.set()
 
-    daemon = _fly(rules, 13.0, act)
+    daemon = _fly(rules, 40.0, act)
     origins = [t for t, kind, by in rules.events if kind == "origin"]
     assert [by for _, kind, by in rules.events if kind == "origin"] == ["companion", "companion"]
     boot_s = next(t for t, kind, _ in rules.events if kind == "reboot")

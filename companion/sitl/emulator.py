@@ -432,6 +432,7 @@ class AutopilotEmulator:
             if now_s < self._down_until_s:
                 while self._recv() is not None:
                     self.rules.counters["rx_while_down"] += 1
+                self.rules._check_gap(now_s)  # tick() does not run while down: the gap is seen here
                 return True
             if self._reboot_after:
                 self._reboot_after = False
