@@ -11,7 +11,8 @@ One event loop moves data between the sensors and the autopilot:
   and restarted (up to daemon.max_restarts, then the daemon degrades); sd_notify (companion/health.py)
   READY=1 once the primary estimator's sensor and the autopilot are up, WATCHDOG=1 only while the
   loop runs and a trusted position has gone out within daemon.watchdog_no_position_s (so systemd
-  restarts a daemon that cannot navigate); SIGTERM/SIGINT shut down within 2 s.
+  restarts a daemon that cannot navigate); SIGTERM/SIGINT shut down within 2 s; SIGHUP is ignored
+  with a warning (the config is read at start only).
 
 Clocks: every measurement's t_s is the data clock; companion monotonic = t_s + clock_offset_s
 (0 for live sensors; for replay and simulation the offset is fixed by the first measurement).
@@ -45,6 +46,7 @@ log = logging.getLogger("companion.daemon")
 STATUS_RATE_WINDOW_S = 5.0  # the status line's output rate is over this many seconds
 SENSOR_OF = {"coastal-kiss": "LidarScan"}  # the measurement an estimator cannot work without
 WORKER_RESTART_S = (1.0, 30.0)  # a dead estimator process is made again after 1 s, doubling to 30 s
+RECORD_LEN = 12_000  # latency / interval records kept for stats(): the newest 10 min at 20 Hz (bounded memory)
 
 
 # ----- the daemon ---------------------------------------------------------------------------------
@@ -84,12 +86,18 @@ class Daemon:
         self.propagator = PosePropagator(
             inputs.T_vehicle_imu, reset_jump_m=config.mavlink.reset_jump_m, max_age_s=config.mavlink.max_propagation_s
         )
-        self.output = MavlinkOutput(config.mavlink, o, self.propagator.sample, clock_offset_s=0.0)
+        self.output = MavlinkOutput(
+            config.mavlink,
+            o,
+            self.propagator.sample,
+            clock_offset_s=0.0,
+            on_autopilot_restart=lambda: self.propagator.force_reset("autopilot_restart"),
+        )
         self.link: MavlinkLink | None = None
         self.counters: collections.Counter = collections.Counter()
-        self.latency_s: collections.deque = collections.deque(maxlen=100_000)  # newest input -> write
-        self.estimate_age_s: collections.deque = collections.deque(maxlen=100_000)  # estimate capture -> write
-        self.intervals_s: collections.deque = collections.deque(maxlen=100_000)  # between pose writes
+        self.latency_s: collections.deque = collections.deque(maxlen=RECORD_LEN)  # newest input -> write
+        self.estimate_age_s: collections.deque = collections.deque(maxlen=RECORD_LEN)  # estimate capture -> write
+        self.intervals_s: collections.deque = collections.deque(maxlen=RECORD_LEN)  # between pose writes
         self._write_times_s: collections.deque = collections.deque(maxlen=200)  # the newest pose writes
         self.output_log: list | None = [] if record_output else None  # (t_s, T_map_vehicle, quality)
         self.workers: dict[str, EstimatorWorker] = {}
@@ -131,9 +139,10 @@ class Daemon:
         """Run until stop is set, SIGTERM/SIGINT, or the end of finite data; returns an exit status."""
         self._stop = stop or asyncio.Event()
         loop = asyncio.get_running_loop()
-        for sig in (signal.SIGTERM, signal.SIGINT):
+        handlers = {signal.SIGTERM: self._stop.set, signal.SIGINT: self._stop.set, signal.SIGHUP: self._on_sighup}
+        for sig, handler in handlers.items():
             with contextlib.suppress(NotImplementedError, RuntimeError, ValueError):
-                loop.add_signal_handler(sig, self._stop.set)
+                loop.add_signal_handler(sig, handler)
         self.link = MavlinkLink(self.config.mavlink)
         self.output.map_frame.geodetic_to_enu(self.map_origin.lat_deg, self.map_origin.lon_deg)  # PROJ set-up: ~0.4 s
         fallback = self.config.estimator.fallback
@@ -153,6 +162,12 @@ class Daemon:
         finally:
             await self._shutdown(tasks)
         return 1 if self.given_up - {"status"} else 0
+
+    def _on_sighup(self) -> None:
+        """SIGHUP (a closed terminal, `systemctl kill -s HUP`) is ignored: the config is read once, at
+        start; a reload mid-mission would re-initialise the estimator. Restart the daemon to apply one."""
+        self.counters["sighup_ignored"] += 1
+        log.warning("SIGHUP ignored: the config is read only at start (restart the daemon to apply a change)")
 
     async def _main_loop(self) -> None:
         """Supervision tick: health, estimator fallback, sd_notify."""
