@@ -118,7 +118,7 @@ def main(argv: list[str] | None = None) -> int:
             "cpus": os.cpu_count(),
             "python": platform.python_version(),
             "load_average_1min_at_start": load,
-            "note": "shared 2-core machine, other agents' jobs running (nice 19); timings are indicative",
+            "note": "a shared 2-core machine (see the 1-min load at start); timings are indicative",
         },
         "presets": args.presets,
         "duration_s": args.duration,
