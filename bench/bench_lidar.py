@@ -105,9 +105,14 @@ def latency(result: ReplayResult, kiss: ReplayResult, suffix: str) -> dict:
     return out
 
 
+def horizontal_errors_m(t_s, T_map_vehicle, truth: Trajectory) -> np.ndarray:
+    """Horizontal distance [m] of each pose from the truth at its time."""
+    return np.array([np.linalg.norm(T[:2, 3] - interpolate_pose(truth, t)[:2, 3]) for t, T in zip(t_s, T_map_vehicle)])
+
+
 def error_trend(est: Trajectory, truth: Trajectory) -> dict:
     """Horizontal error in the first and last thirds of the run: bounded error shows no growth."""
-    err = np.array([np.linalg.norm(T[:2, 3] - interpolate_pose(truth, t)[:2, 3]) for t, T in zip(est.t_s, est.T)])
+    err = horizontal_errors_m(est.t_s, est.T, truth)
     n = max(len(err) // 3, 1)
     return {
         "first_third_rms_m": float(np.sqrt(np.mean(err[:n] ** 2))),
@@ -120,7 +125,7 @@ def honesty(result: ReplayResult, window_s: float = 60.0) -> dict:
     """Is the reported covariance to be trusted: the worst window's RMS horizontal error, and the
     positions sent as trusted (quality > 0) that are more than 3 of their own sigma_xy off."""
     est = result.estimates
-    err = np.array([np.linalg.norm(e.T_map_vehicle[:2, 3] - interpolate_pose(result.truth, e.t_s)[:2, 3]) for e in est])
+    err = horizontal_errors_m([e.t_s for e in est], [e.T_map_vehicle for e in est], result.truth)
     sigma = np.array([e.diagnostics["sigma_xy_m"] for e in est])
     trusted = np.array([e.quality > 0 for e in est])
     t = np.array([e.t_s for e in est]) - est[0].t_s

@@ -324,6 +324,15 @@ def readme_lidar(results: dict[str, dict]) -> str:
 # ----- vision -------------------------------------------------------------------------------------
 
 
+def _segmentation_cells(s: dict) -> list[str]:
+    """Images, mIoU and the water / sky / land IoUs of a segmentation summary."""
+    return [
+        num(s.get("images"), 0),
+        num(s.get("miou"), 3),
+        " / ".join(num(s.get(k), 3) for k in ("water_iou", "sky_iou", "land_iou")),
+    ]
+
+
 def _vision_rows(data: dict) -> list[list[str]]:
     rows = []
     for preset, entry in (data.get("sim_rendered") or {}).items():
@@ -336,9 +345,7 @@ def _vision_rows(data: dict) -> list[list[str]]:
         rows.append(
             [
                 preset,
-                num(s.get("images"), 0),
-                num(s.get("miou"), 3),
-                " / ".join(num(s.get(k), 3) for k in ("water_iou", "sky_iou", "land_iou")),
+                *_segmentation_cells(s),
                 pair(s.get("shoreline_p95_px"), s.get("shoreline_median_px"), 0),
                 num(s.get("failure_rate"), 2),
                 horizon,
@@ -430,9 +437,7 @@ def _seg_real_row(name: str, s: dict) -> list[str]:
     horizon = s.get("horizon_images")
     return [
         name,
-        num(s.get("images"), 0),
-        num(s.get("miou"), 3),
-        " / ".join(num(s.get(k), 3) for k in ("water_iou", "sky_iou", "land_iou")),
+        *_segmentation_cells(s),
         pair(s.get("shoreline_p95_512w_px"), s.get("shoreline_median_512w_px"), 1),
         num(s.get("failure_rate"), 3),
         pair(s.get("horizon_row_p95_px"), s.get("horizon_roll_err_p95_deg"), 1) if horizon else NA,

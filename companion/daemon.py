@@ -378,7 +378,7 @@ class Daemon:
             if T0 is None:
                 self.counters["scan_waiting_initial_pose"] += 1
                 return
-            v0 = self._initial_velocity()
+            v0 = self._initial_velocity(scan.t_s)
             job = worker.submit("initialize", scan.t_s, T0, v0)
             job.add_done_callback(lambda f, w=worker: self._log_failure(f, w))
             worker.initialized = True
@@ -408,13 +408,18 @@ class Daemon:
         log.warning("re-initialising from the last trusted estimate, %.1f s old, moved on at its velocity", age_s)
         return T
 
-    def _initial_velocity(self) -> np.ndarray | None:
-        """With the initial pose: the velocity [m/s, map ENU] of the last trusted output, else the
-        autopilot's while its GPS is good; None if neither (the estimator then starts from rest)."""
+    def _initial_velocity(self, t_s: float) -> np.ndarray | None:
+        """With the initial pose, from the same source (_initial_pose): the velocity [m/s, map ENU] of
+        the trusted output, else the autopilot's while its GPS is good, else the last trusted
+        estimate's; None if none (the estimator then starts from rest)."""
+        pose = self.propagator.sample(t_s)
+        if pose is not None and pose.quality > 0:
+            return np.asarray(pose.velocity_map_mps, dtype=float)
+        v = self.output.initial_velocity_map_mps()
         anchor = self.propagator.anchor
-        if anchor is not None and anchor.quality > 0:
-            return np.asarray(anchor.velocity_map_mps, dtype=float)
-        return self.output.initial_velocity_map_mps()
+        if v is not None or anchor is None or anchor.quality <= 0:
+            return v
+        return np.asarray(anchor.velocity_map_mps, dtype=float)
 
     def _log_failure(self, future: asyncio.Future, worker: EstimatorWorker) -> None:
         if future.cancelled() or future.exception() is None:

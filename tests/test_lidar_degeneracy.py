@@ -80,7 +80,7 @@ def test_coastal_kiss_along_a_seawall_says_it_is_unsure_along_it():
     grows with the time spent degenerate, at least degenerate_speed_sigma_mps x t."""
     config = CoastalKissConfig(mode="water-plane")
     est = get_estimator(config, None, T_VEHICLE_LIDAR)
-    est.initialize(0.1 * 0.1 * 1023 / 1024, np.eye(4), np.array([SPEED_MPS, 0.0, 0.0]))
+    est.initialize(float(_scan(0, WALL).column_t_s[-1]), np.eye(4), np.array([SPEED_MPS, 0.0, 0.0]))
     out = []
     for k in range(30):
         out += est.add_scan(_scan(k, WALL))

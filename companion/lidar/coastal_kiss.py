@@ -102,7 +102,6 @@ class CoastalKiss:
         self._water_misses = 0  # scans in a row without an accepted plane
         self._float_height_m = 0.0  # the vehicle origin's mean height above the water
         self._degenerate_s = 0.0  # time the odometry has been degenerate (weighted), this spell
-        self._degenerate_g = 0.0  # how degenerate the last sweep was: 0 (ICP constrains it) to 1
         self._cov_prev = np.diag(np.square(np.array(config.smoother.prior_sigmas)[[3, 4, 5, 0, 1, 2]]))
 
     # ----- contract F -------------------------------------------------------------------------------
@@ -215,6 +214,11 @@ class CoastalKiss:
             self._cov_prev = sm.latest_cov_6x6()
             return sm.latest_pose().matrix(), self._cov_prev
 
+    def _degenerate_amount(self) -> float:
+        """How degenerate the last sweep was: 0 (ICP constrains every direction) to 1."""
+        deg = self.odometry.degeneracy
+        return 0.0 if deg is None else 1.0 - deg.icp_weight(self.config.odometry.degenerate_ratio)
+
     def _weak_cov(self, dt_s: float) -> np.ndarray | None:
         """Translation covariance [m^2, vehicle frame] to add to a degenerate sweep's odometry factor:
         along its weak direction, a persistent speed error of degenerate_speed_sigma_mps, so that the
@@ -222,8 +226,7 @@ class CoastalKiss:
         well-constrained sweep takes dt off T: one such sweep among degenerate ones (the ratio is
         noisy) does not make the speed known again (smooth-shore 600 s: resetting T to 0 there left
         687 trusted positions beyond 3 sigma)."""
-        deg = self.odometry.degeneracy
-        g = self._degenerate_g = 0.0 if deg is None else 1.0 - deg.icp_weight(self.config.odometry.degenerate_ratio)
+        deg, g = self.odometry.degeneracy, self._degenerate_amount()
         if deg is None or dt_s <= 0.0:
             return None
         if g <= 0.0:
@@ -377,11 +380,11 @@ class CoastalKiss:
         test with an along-shore sigma it cannot stand behind (smooth-shore 600 s: the odometry's
         honest along-shore variance let them drag the estimate 94 m RMS over a minute)."""
         cov = reg.cov_3x3 + np.diag(np.square(self.config.registration_min_sigmas))
-        deg = self.odometry.degeneracy
-        if deg is not None and self._degenerate_g > 0.0:
+        deg, g = self.odometry.degeneracy, self._degenerate_amount()
+        if deg is not None and g > 0.0:
             c, s = np.cos(reg.xy_yaw[2]), np.sin(reg.xy_yaw[2])
             d_map = np.array([[c, -s], [s, c]]) @ deg.weak_dir_vehicle
-            sigma_m = self._degenerate_g * self.config.registration_weak_sigma_m
+            sigma_m = g * self.config.registration_weak_sigma_m
             cov[:2, :2] += sigma_m**2 * np.outer(d_map, d_map)
         return cov
 

@@ -13,7 +13,7 @@ Along a smooth shore ICP does not constrain the motion along it (companion/lidar
 there, the registered motion along the scan's weakest horizontal direction is replaced by the
 prediction's (blended by the information ratio, degenerate_ratio), once the prediction knows the
 boat's velocity (seed_velocity at start, or a well-constrained sweep). The last sweep's verdict is
-kept in `degeneracy` / `icp_weight` for the fusion to inflate its odometry noise.
+kept in `degeneracy` for the fusion to inflate its odometry noise (`icp_weight`: what was applied).
 """
 
 from __future__ import annotations
