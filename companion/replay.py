@@ -73,10 +73,15 @@ def interpolate_pose(truth: Trajectory, t_s: float) -> np.ndarray:
 
 def interpolate_velocity(truth: Trajectory, t_s: float, half_window_s: float = 0.5) -> np.ndarray:
     """Velocity [m/s, map frame] at t_s from the truth positions half_window_s either side (what a GPS
-    at start gives)."""
-    p0 = interpolate_pose(truth, t_s - half_window_s)[:3, 3]
-    p1 = interpolate_pose(truth, t_s + half_window_s)[:3, 3]
-    return (p1 - p0) / (2.0 * half_window_s)
+    at start gives); the window is cut to the truth's span, never averaged over a standstill that the
+    clamped ends would add (at a recording's first scan that read 0.6 of the speed)."""
+    t0_s = max(t_s - half_window_s, float(truth.t_s[0]))
+    t1_s = min(t_s + half_window_s, float(truth.t_s[-1]))
+    if t1_s <= t0_s:
+        return np.zeros(3)
+    p0 = interpolate_pose(truth, t0_s)[:3, 3]
+    p1 = interpolate_pose(truth, t1_s)[:3, 3]
+    return (p1 - p0) / (t1_s - t0_s)
 
 
 def replay(

@@ -563,3 +563,17 @@ def test_dense_scans_reach_kiss_icp_thinned_to_the_point_budget():
     assert len(dense) == 64 * 512 and set(dense[:, 0] % 2) == {0} and set(dense[:, 1] % 2) == {0}
     sparse = odometry.points(scan(30))
     assert odometry.thinning(scan(30).range_m) == 1 and len(sparse) == 40 * 1024
+
+
+def test_start_velocity_from_truth_is_the_speed_at_the_first_scan():
+    """The velocity that seeds a replay at its first scan (a GPS at start): a boat at 1.7 m/s from the
+    truth's first sample on reads 1.7 m/s there, not an average with the clamped end's standstill."""
+    from companion.eval.trajectory import Trajectory
+    from companion.replay import interpolate_velocity
+
+    t_s = np.arange(0.0, 10.0, 0.1)
+    T = np.tile(np.eye(4), (len(t_s), 1, 1))
+    T[:, 0, 3] = 1.7 * t_s
+    truth = Trajectory(t_s, T)
+    for t in (0.0, 0.1, 5.0, 9.9):
+        assert interpolate_velocity(truth, t) == pytest.approx([1.7, 0.0, 0.0], abs=1e-9)
