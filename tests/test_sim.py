@@ -223,6 +223,22 @@ def test_world_overhead_map_differs_from_the_waterline_by_the_canopy_overhang(ma
     assert np.all((w.ground_m > 0) == (w.waterline_map.land == 1))
 
 
+def test_a_high_tide_floods_the_beach_inland_of_the_maps(makalii):
+    """A 0.6 m tide against maps drawn at the datum: the maps are the same, the land under the water
+    is not; on makalii's beaches the true waterline moves several metres inland, as a chart's does."""
+    _, config, mission = makalii
+    high = config.model_copy(update={"terrain": config.terrain.model_copy(update={"tide_m": 0.6})})
+    w0, w = mission.world, build_mission(high).world
+    assert np.array_equal(w.map.land, w0.map.land) and np.array_equal(w.waterline_map.land, w0.waterline_map.land)
+    assert np.allclose(w.ground_m, w0.ground_m - 0.6)
+    flooded = (w.waterline_map.land == 1) & (w.ground_m <= 0)
+    shift_m = (
+        flooded.sum() * w.resolution_m**2 / (np.count_nonzero(np.diff(w0.waterline_map.land, axis=0)) * w.resolution_m)
+    )
+    assert shift_m > 3.0  # mean inland shift of the waterline [m] (sand 1:12, rock 1:2)
+    assert not np.any((w.ground_m > 0) & (w.waterline_map.land == 0))  # no land appears in the sea
+
+
 def test_damaged_recording_degrades_gracefully(makalii, tmp_path):
     out, config, _ = makalii
     for name in ("recording.yaml", "lidar.pcap", "lidar.json", "truth.tum", "map.tif"):

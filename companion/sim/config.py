@@ -62,6 +62,9 @@ class TerrainConfig(Section):
     max_depth_m: float = Field(15.0, gt=0.5)
     canopy_gap_fraction: float = Field(0.15, ge=0.0, le=0.9)
     inland_relief_m: float = Field(8.0, ge=0.0)  # low hills behind the shore
+    # the water level above the maps' datum (they are drawn at mean level): on a 1:12 beach a 0.6 m
+    # high tide moves the true waterline ~7 m inland of the map's
+    tide_m: float = Field(0.0, ge=-3.0, le=3.0)
 
 
 class MapSource(Section):

@@ -4,7 +4,9 @@ Heights are metres above the mean water level z = 0 of the map frame (local ENU)
 profile of the signed distance `s` to the TRUE waterline (positive inland): the sea floor slopes
 down, the shore rises as a beach, rock or cliff, and vegetation grows behind it; where a shore type
 says so its canopy overhangs the water by a few metres. `map` is the overhead (satellite) view,
-land or canopy, so it differs from `waterline_map` exactly as a satellite coastline does.
+land or canopy, so it differs from `waterline_map` exactly as a satellite coastline does. Both maps
+are drawn at the datum; a tide (terrain.tide_m) lowers the land under the water, so on a beach the
+true waterline then lies inland of the maps', as a chart's does at high water.
 """
 
 from __future__ import annotations
@@ -222,12 +224,13 @@ def build_world(
     relief = _smooth_noise(rng, land.shape, 150.0 / res) * 0.5 + 0.5
     ground = ground + terrain.inland_relief_m * relief * np.clip(s / 150.0, 0.0, 1.0)
     bottom, top = _canopy(s, ground, weights, terrain, res, rng)
+    overhead = _map_like(waterline_map, (ground > 0) | np.isfinite(top))  # both drawn at the datum
+    waterline_map = _map_like(waterline_map, waterline_map.land, edge="waterline")
+    ground, bottom, top = ground - terrain.tide_m, bottom - terrain.tide_m, top - terrain.tide_m
     dominant = np.argmax(np.stack(weights), axis=0)
     lut = np.array([_GROUND_MATERIAL[sh.name] for sh in terrain.shores], dtype=np.uint8)
     ground_material = np.where(ground <= 0, WATER, lut[dominant]).astype(np.uint8)
     material = np.where(np.isfinite(top), VEGETATION, ground_material).astype(np.uint8)
-    overhead = _map_like(waterline_map, (ground > 0) | np.isfinite(top))
-    waterline_map = _map_like(waterline_map, waterline_map.land, edge="waterline")
     return World(
         map=overhead,
         waterline_map=waterline_map,

@@ -1,0 +1,3 @@
+# makalii-tide, 180 s: for tests and quick looks.
+base: makalii-tide
+duration_s: 180
