@@ -53,6 +53,21 @@ def test_odometry_along_a_seawall_keeps_the_boat_moving(prediction):
     assert abs(T[1, 3]) < 0.1  # across the wall ICP holds either way
 
 
+def test_odometry_partly_constrained_along_a_seawall_keeps_its_speed():
+    """A ratio band that keeps part of ICP's stalled motion along the wall (a quarter here): each sweep
+    still advances by the predicted share of the seeded speed, sweep after sweep, instead of a
+    remembered blend that decays geometrically to the stall (0.09 m in the last second before the fix)."""
+    odometry = LidarOdometry(LidarOdometryConfig(degenerate_ratio=(0.0, 4e-5)), T_VEHICLE_LIDAR)
+    odometry.seed_velocity(np.array([SPEED_MPS, 0.0, 0.0]))
+    x_m, weights = [], []
+    for k in range(30):
+        x_m.append(odometry.register(_scan(k, WALL))[0, 3])
+        weights.append(odometry.icp_weight)
+    kept = 1.0 - np.mean(weights[20:])
+    assert 0.3 < kept < 0.9
+    assert x_m[-1] - x_m[19] > 0.8 * kept * SPEED_MPS * 1.0
+
+
 def test_odometry_off_a_corner_is_icp_s_own():
     """Where the scan constrains both directions nothing is predicted: a wrong seed is corrected."""
     odometry = LidarOdometry(LidarOdometryConfig(), T_VEHICLE_LIDAR)
@@ -123,3 +138,4 @@ def test_a_registration_far_from_the_prediction_is_dropped_and_counted(caplog):
     for k in range(12):
         est.add_scan(make_scan(0.0, 0.0, 0.0, curved, x_m=-20.0, y_m=-10.0, yaw_rad=0.3, seed=k, t_s=0.1 * k))
     assert est.stats["registrations_gated"] == 0 and est.stats["registrations_accepted"] >= 4
+

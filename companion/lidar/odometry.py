@@ -49,6 +49,7 @@ class LidarOdometry:
         self.degenerate = 0  # sweeps whose weak direction was (partly) the prediction's
         self.degeneracy: Degeneracy | None = None  # the last sweep's horizontal information
         self.icp_weight = 1.0  # the share of ICP's motion kept along it in the last sweep
+        self._held_dir_lidar: np.ndarray | None = None  # the last sweep's weak direction, while degenerate
         self._velocity_known = False  # a seed or a well-constrained sweep has set the prediction
         self._t_end_s: float | None = None  # end of the last registered sweep
         self._dt_last_s: float | None = None  # time KISS-ICP's last_delta spans
@@ -116,6 +117,7 @@ class LidarOdometry:
         undone; unchanged while the prediction's velocity is unknown or the option is off."""
         p = self.params
         self.icp_weight = 1.0
+        self._held_dir_lidar = None
         if not p.degeneracy_prediction or self._t_end_s is None:
             self.degeneracy = None
             return new_pose
@@ -127,7 +129,9 @@ class LidarOdometry:
             return new_pose
         self.icp_weight = w
         self.degenerate += 1
-        d_lidar = self._T_lidar_vehicle[:3, :3] @ np.append(self.degeneracy.weak_dir_vehicle, 0.0)
+        d_lidar = self._held_dir_lidar = self._T_lidar_vehicle[:3, :3] @ np.append(
+            self.degeneracy.weak_dir_vehicle, 0.0
+        )
         d_odom = new_pose[:3, :3] @ d_lidar
         corrected = np.array(new_pose, dtype=float)
         corrected[:3, 3] -= (1.0 - w) * float(d_odom @ (new_pose[:3, 3] - guess[:3, 3])) * d_odom
@@ -150,9 +154,16 @@ class LidarOdometry:
         return gap_s
 
     def _remember_velocity(self) -> None:
-        """Keep the last prediction_window registered translational velocities [m/s]."""
+        """Keep the last prediction_window registered translational velocities [m/s]; after a
+        degenerate sweep, with the prediction's velocity along its weak direction. ICP's motion along
+        a smooth wall is not noise but a stall (its correspondences follow the scan pattern, which moves
+        with the sensor): remembered, a blend of it decays the prediction sweep by sweep (smooth-shore:
+        1.7 -> 0.4 m/s within 2 s of the start)."""
         if self._dt_last_s and self._dt_last_s > 0:
             v_mps = np.array(self.kiss.last_delta[:3, 3], dtype=float) / self._dt_last_s
+            d = self._held_dir_lidar
+            if d is not None and self._recent_velocities:
+                v_mps += float(d @ (np.mean(self._recent_velocities, axis=0) - v_mps)) * d
             self._recent_velocities = (self._recent_velocities + [v_mps])[-self.params.prediction_window :]
 
     def _smooth_translation(self) -> None:
