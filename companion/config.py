@@ -278,6 +278,11 @@ class ShoreRegistrationConfig(Section):
     # 5 makes kaneohe's registrations consistent (150-450 s: median NEES 2.5, chi2(3) 2.4; 5.6 with
     # every ray); makalii's surf beach is still over-confident (20)
     independent_points: int = Field(5, ge=1)
+    # with a prior wider than the first gate / 3, ICP also starts this many gates either side along the
+    # prior's major axis (out to 2 sigma; 0: off), and solutions within this fitness of the best count
+    # as equally good (companion/lidar/registration.py)
+    ambiguity_max_starts: int = Field(4, ge=0)
+    ambiguity_fitness_margin: float = Field(0.05, gt=0, le=1)
 
 
 class LidarOdometryConfig(Section):

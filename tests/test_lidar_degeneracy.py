@@ -139,3 +139,76 @@ def test_a_registration_far_from_the_prediction_is_dropped_and_counted(caplog):
         est.add_scan(make_scan(0.0, 0.0, 0.0, curved, x_m=-20.0, y_m=-10.0, yaw_rad=0.3, seed=k, t_s=0.1 * k))
     assert est.stats["registrations_gated"] == 0 and est.stats["registrations_accepted"] >= 4
 
+
+def _smooth_noise(seed: int, n: int, amplitude_m: float, length: int) -> np.ndarray:
+    """(n,) Gaussian-smoothed noise of std amplitude_m, correlated over about `length` samples."""
+    w = np.random.default_rng(seed).normal(0.0, 1.0, n + 4 * length)
+    k = np.exp(-0.5 * (np.arange(-2 * length, 2 * length + 1) / (0.5 * length)) ** 2)
+    return amplitude_m * np.convolve(w, k / np.sqrt(np.sum(k**2)), "valid")[:n]
+
+
+def _arc_shore(headland: bool = False) -> tuple[np.ndarray, np.ndarray]:
+    """(map, seen) coastline points every 0.5 m of a gentle arc (radius 400 m, 40 m to port): the map's
+    waterline wanders 0.7 m; what the LiDAR sees is a canopy 1.5 m out over it whose overhang varies
+    by 1 m (std), so the two shapes differ a little everywhere, as a vector waterline and a vegetated
+    bank do. With a headland (20 m wide, 15 m out) at x = 0 when asked."""
+    a = np.arange(-0.6, 0.6, 0.5 / 400.0)
+    arc = np.column_stack([400.0 * np.sin(a), 400.0 * (1.0 - np.cos(a)) + 40.0])
+    normal = np.column_stack([np.sin(a), -np.cos(a)])  # towards the water
+    mapped = arc + normal * _smooth_noise(0, len(arc), 0.7, 40)[:, None]
+    seen = mapped + normal * (1.5 + _smooth_noise(1, len(arc), 1.0, 20))[:, None]
+    if not headland:
+        return mapped, seen
+    keep = np.abs(arc[:, 0]) > 10.0
+    y = np.arange(40.0, 25.0, -0.5)
+    cape = np.vstack(
+        [
+            np.column_stack([np.full_like(y, -10.0), y]),
+            np.column_stack([np.arange(-10.0, 10.0, 0.5), np.full(40, 25.0)]),
+            np.column_stack([np.full_like(y, 10.0), y]),
+        ]
+    )
+    return np.vstack([mapped[keep], cape]), np.vstack([seen[keep], cape])
+
+
+def _seen_from(shore_map: np.ndarray, x_m: float, seed: int = 0) -> np.ndarray:
+    """The shore within 70 m of a boat at (x_m, 0) heading +x, in its level frame, 0.1 m noise."""
+    rng = np.random.default_rng(seed)
+    local = shore_map - [x_m, 0.0]
+    local = local[np.hypot(*local.T) < 70.0]
+    return local + rng.normal(0.0, 0.1, local.shape)
+
+
+def test_a_registration_far_along_a_smooth_shore_does_not_claim_to_know_where_along_it_is():
+    """The prior 20 m behind the boat along a gentle arc, with the 12 m sigma a long smooth spell gives:
+    ICP from the prior alone locks onto the small differences between the map's waterline and the
+    canopy it sees, 15 m off, and is sure of it; from the starts that cover the prior, the equally good
+    solutions spread along the shore and the registration says so."""
+    from companion.config import ShoreRegistrationConfig
+    from companion.lidar.registration import CoastlineMatcher
+
+    mapped, seen_shore = _arc_shore()
+    matcher = CoastlineMatcher(ShoreRegistrationConfig(), mapped)
+    seen, prior = _seen_from(seen_shore, 0.0), np.array([-20.0, 0.0, 0.0])
+    alone = matcher.register(seen, prior)
+    assert alone.accepted and abs(alone.xy_yaw[0]) > 10.0
+    assert abs(alone.xy_yaw[0]) > 3.0 * np.sqrt(alone.cov_3x3[0, 0])  # more than 3 of its sigma off
+    covered = matcher.register(seen, prior, np.diag([12.0**2, 1.0]))
+    assert covered.ambiguity_m >= 8.0
+    assert abs(covered.xy_yaw[0]) < np.sqrt(covered.cov_3x3[0, 0])  # now within 1 sigma
+    assert np.sqrt(covered.cov_3x3[1, 1]) < 0.5  # across the shore it is as sure as before
+
+
+def test_a_registration_near_a_headland_finds_it_from_a_prior_that_has_drifted():
+    from companion.config import ShoreRegistrationConfig
+    from companion.lidar.registration import CoastlineMatcher
+
+    mapped, seen_shore = _arc_shore(headland=True)
+    matcher = CoastlineMatcher(ShoreRegistrationConfig(), mapped)
+    seen, prior = _seen_from(seen_shore, 0.0, seed=1), np.array([-9.0, 0.0, 0.0])
+    covered = matcher.register(seen, prior, np.diag([6.0**2, 1.0]))
+    assert covered.accepted and covered.relocalised
+    assert np.hypot(*covered.xy_yaw[:2]) < 1.5  # from 9 m off; the canopy stands 1.5 m out
+    assert covered.ambiguity_m < 1.0
+    tight = matcher.register(seen, np.array([-1.0, 0.0, 0.0]), np.diag([0.5**2, 0.5**2]))
+    assert tight.ambiguity_m == 0.0 and not tight.relocalised  # a narrow prior: one ICP, as before

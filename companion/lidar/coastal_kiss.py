@@ -78,6 +78,8 @@ class CoastalKiss:
             "registrations_accepted",
             "registrations_degenerate",
             "registrations_gated",
+            "registrations_ambiguous",
+            "registrations_relocalised",
             "odometry_degenerate",
             "velocity_imu",
             "attitude",
@@ -321,14 +323,17 @@ class CoastalKiss:
         with self._timed("satellite_view"):
             shore = self.satellite_view.shoreline_level_m(xyz_lidar_m, *level, edge=self.map_edge)
         with self._timed("registration"):
-            reg = self.matcher.register(shore, se2_from_T(T_pred))
+            reg = self.matcher.register(shore, se2_from_T(T_pred), self._cov_prev[:2, :2])
         self.stats["registrations"] += 1
         self.stats["registrations_degenerate"] += int(reg.degenerate)
+        self.stats["registrations_ambiguous"] += int(reg.ambiguity_m > 0.0)
+        self.stats["registrations_relocalised"] += int(reg.relocalised)
         self.stats["last_registration"] = {
             "fitness": reg.fitness,
             "rmse_m": reg.rmse_m,
             "n": reg.n_points,
             "degenerate": reg.degenerate,
+            "ambiguity_m": reg.ambiguity_m,
             "reason": reg.reason,
         }
         if not reg.accepted or self._gated_registration(reg, T_pred):

@@ -7,10 +7,18 @@ information along it) comes out with a large along-shore variance; the eigenvalu
 information matrix give the degeneracy verdict. The shoreline's errors are correlated along the shore
 (levelling, surf, the beach's height), so the covariance counts at most `independent_points`
 points, not every ray's: it is scaled by n / independent_points.
+
+ICP reaches only as far as its first correspondence gate. Where the prior is wider than that along its
+major axis (a long spell along a smooth shore), one solution from the prior says nothing about the
+rest of the prior's range: a smooth or repeating shore lets ICP converge where it starts. So with a
+prior covariance, ICP also starts from points spaced by the gate along that axis out to 2 sigma; the
+spread of the solutions that explain the scan as well as the best one is added to the variance along
+the axis, and a clearly better solution elsewhere is taken (a re-localisation).
 """
 
 from __future__ import annotations
 
+import dataclasses
 from dataclasses import dataclass
 
 import numpy as np
@@ -33,6 +41,8 @@ class Registration:
     degenerate: bool
     accepted: bool
     reason: str = ""
+    ambiguity_m: float = 0.0  # spread along the prior's major axis of equally good solutions
+    relocalised: bool = False  # taken from a start other than the prior
 
 
 class CoastlineMatcher:
@@ -52,11 +62,52 @@ class CoastlineMatcher:
         _, vecs = np.linalg.eigh(cov)
         return vecs[:, :, 0]  # direction of least spread: the shore normal
 
-    def register(self, shore_level_m: np.ndarray, prior_xy_yaw: np.ndarray) -> Registration:
-        """Align level-frame shoreline points (N,2) to the map starting from prior (x, y, yaw)."""
-        p = self.params
-        x = np.asarray(prior_xy_yaw, dtype=float).copy()
+    def register(
+        self, shore_level_m: np.ndarray, prior_xy_yaw: np.ndarray, prior_cov_xy_m2: np.ndarray | None = None
+    ) -> Registration:
+        """Align level-frame shoreline points (N,2) to the map starting from prior (x, y, yaw); with the
+        prior's (x, y) covariance [m^2], also from the starts that cover it (module docstring)."""
         pts = np.asarray(shore_level_m, dtype=float)
+        prior = np.asarray(prior_xy_yaw, dtype=float)
+        reg = self._solve(pts, prior, prior)
+        if prior_cov_xy_m2 is None or len(pts) < self.params.min_points:
+            return reg
+        vals, vecs = np.linalg.eigh(np.asarray(prior_cov_xy_m2, dtype=float))
+        return self._disambiguated(pts, prior, reg, float(np.sqrt(max(vals[-1], 0.0))), vecs[:, -1])
+
+    def _disambiguated(
+        self, pts: np.ndarray, prior: np.ndarray, reg: Registration, sigma_m: float, axis: np.ndarray
+    ) -> Registration:
+        """reg, or a clearly better solution from another start, with the spread of the equally good
+        solutions along axis (unit, map frame) added to its variance there."""
+        p = self.params
+        reach_m = p.max_correspondence_m[0]
+        n = min(p.ambiguity_max_starts, int(np.ceil(2.0 * sigma_m / reach_m)))
+        if sigma_m <= reach_m / 3.0 or n == 0:
+            return reg
+        starts = [prior + np.append(k * reach_m * axis, 0.0) for k in range(-n, n + 1) if k]
+        solutions = [reg] + [self._solve(pts, start, prior) for start in starts]
+        good = [r for r in solutions if r.fitness >= p.min_fitness]
+        if not good:
+            return reg
+        best = max(good, key=lambda r: (round(r.fitness / p.ambiguity_fitness_margin), -r.rmse_m))
+        peers = [r for r in good if _as_good(r, best, p.ambiguity_fitness_margin)]
+        chosen = reg if any(r is reg for r in peers) or not best.accepted else best
+        spread_m = max(abs(float((r.xy_yaw[:2] - chosen.xy_yaw[:2]) @ axis)) for r in peers)
+        if spread_m <= 0.0 and chosen is reg:
+            return reg
+        d = np.append(axis, 0.0)
+        return dataclasses.replace(
+            chosen,
+            cov_3x3=chosen.cov_3x3 + spread_m**2 * np.outer(d, d),
+            ambiguity_m=spread_m,
+            relocalised=chosen is not reg,
+        )
+
+    def _solve(self, pts: np.ndarray, start_xy_yaw: np.ndarray, prior_xy_yaw: np.ndarray) -> Registration:
+        """ICP from start; the correction limit counts from the prior."""
+        p = self.params
+        x = np.asarray(start_xy_yaw, dtype=float).copy()
         if len(pts) < p.min_points or len(self.map_xy) < p.normal_neighbours:
             return self._rejected(x, len(pts), "too few shoreline points")
         for gate in p.max_correspondence_m:
@@ -117,6 +168,11 @@ class CoastlineMatcher:
 
     def _rejected(self, x, n, reason) -> Registration:
         return Registration(x, np.diag([1e6, 1e6, 1e2]), 0.0, np.inf, n, np.zeros(3), True, False, reason)
+
+
+def _as_good(r: Registration, best: Registration, fitness_margin: float) -> bool:
+    """r explains the scan about as well as best: its fitness within the margin, its rmse within 25 %."""
+    return r.fitness >= best.fitness - fitness_margin and r.rmse_m <= 1.25 * best.rmse_m + 0.05
 
 
 def _safe_inverse(H: np.ndarray, eig_floor: float) -> np.ndarray:
