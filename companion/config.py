@@ -365,6 +365,10 @@ class CoastalKissConfig(Section):
     mode: Literal["kiss-icp", "water-plane", "coastal-kiss"] = "coastal-kiss"
     pose_factor_every: int = Field(10, ge=1)  # scans between full SE(3) coastal pose factors
     registration_min_sigmas: tuple[float, float, float] = (0.5, 0.5, 0.005)  # floor on x, y [m], yaw [rad]
+    # errors of the map and of the shoreline seen that do not average out over registrations (1 m map
+    # cells, the bank's toe under a canopy): added to the reported horizontal variance of a map-fused
+    # position [m] (kaneohe 300 s: errors up to 1.55 m under a fused sigma of 0.29 m without it)
+    systematic_sigma_m: float = Field(0.5, ge=0)
     # a registration further than this many sigmas (Mahalanobis, x / y / yaw, the prediction's and its own
     # covariance together) from the prediction is a false match and is dropped (registrations_gated)
     registration_gate_sigma: float = Field(4.0, gt=0)

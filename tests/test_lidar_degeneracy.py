@@ -140,6 +140,26 @@ def test_a_registration_far_from_the_prediction_is_dropped_and_counted(caplog):
     assert est.stats["registrations_gated"] == 0 and est.stats["registrations_accepted"] >= 4
 
 
+def test_a_map_fused_position_never_claims_more_than_the_map_can_give():
+    """Many registrations against one map average their noise down, not the map's own errors: the
+    reported horizontal sigma of a coastal-kiss position stays at or above systematic_sigma_m while
+    the smoother's alone drops below it; the water-plane mode (no map) adds nothing."""
+    curved = shore_walls_curved()
+    T0 = T_from_xyz_rpy(-20.0, -10.0, 0.0, 0.0, 0.0, 0.3)
+    sigmas = {}
+    for mode, floor in (("coastal-kiss", 0.5), ("coastal-kiss", 0.0), ("water-plane", 0.5)):
+        est = get_estimator(
+            CoastalKissConfig(mode=mode, pose_factor_every=2, systematic_sigma_m=floor), _MapOf(curved), T_VEHICLE_LIDAR
+        )
+        est.initialize(0.0999, T0)
+        for k in range(12):
+            out = est.add_scan(make_scan(0.0, 0.0, 0.0, curved, x_m=-20.0, y_m=-10.0, yaw_rad=0.3, seed=k, t_s=0.1 * k))
+        sigmas[mode, floor] = out[-1].diagnostics["sigma_xy_m"]
+    assert sigmas["coastal-kiss", 0.0] < 0.4
+    assert sigmas["coastal-kiss", 0.5] == pytest.approx(np.hypot(sigmas["coastal-kiss", 0.0], 0.5), rel=0.05)
+    assert sigmas["water-plane", 0.5] < 0.4
+
+
 def _smooth_noise(seed: int, n: int, amplitude_m: float, length: int) -> np.ndarray:
     """(n,) Gaussian-smoothed noise of std amplitude_m, correlated over about `length` samples."""
     w = np.random.default_rng(seed).normal(0.0, 1.0, n + 4 * length)

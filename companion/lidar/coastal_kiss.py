@@ -164,6 +164,7 @@ class CoastalKiss:
                 T, cov = T_odometry, self._odometry_cov(T_odometry)
             else:
                 T, cov = self._fused(t_s, scan, T_odom_vehicle)
+                cov = self._reported_cov(cov)
         self._n_scan += 1
         estimate = self._estimate(t_s, T, cov, self._velocity_map(t_s, T_odom_vehicle, T[:3, :3]))
         estimate.diagnostics["T_map_vehicle_odometry"] = T_odometry  # KISS-ICP alone, same run
@@ -215,6 +216,15 @@ class CoastalKiss:
             sm.update()
             self._cov_prev = sm.latest_cov_6x6()
             return sm.latest_pose().matrix(), self._cov_prev
+
+    def _reported_cov(self, cov: np.ndarray) -> np.ndarray:
+        """The smoother's covariance with the map's systematic horizontal variance added (coastal-kiss
+        mode): independent registrations average their noise down, not the map's own errors."""
+        if self.matcher is None:
+            return cov
+        out = np.array(cov, dtype=float)
+        out[:2, :2] += self.config.systematic_sigma_m**2 * np.eye(2)
+        return out
 
     def _degenerate_amount(self) -> float:
         """How degenerate the last sweep was: 0 (ICP constrains every direction) to 1."""
