@@ -232,3 +232,37 @@ def test_a_registration_near_a_headland_finds_it_from_a_prior_that_has_drifted()
     assert covered.ambiguity_m < 1.0
     tight = matcher.register(seen, np.array([-1.0, 0.0, 0.0]), np.diag([0.5**2, 0.5**2]))
     assert tight.ambiguity_m == 0.0 and not tight.relocalised  # a narrow prior: one ICP, as before
+
+
+def _yaw_after_rolling(odom_sigmas=None) -> float:
+    """Yaw [deg] after 180 s of a boat rolling 6 deg (std 4.2) and pitching 3 deg in phase, heading
+    fixed, whose odometry sees 60 % of the rolling while the water plane sees all of it."""
+    from companion.frames import invert_T, rpy_from_rot
+
+    config = SmootherConfig() if odom_sigmas is None else SmootherConfig(odom_sigmas=odom_sigmas)
+    smoother, rng = PoseSmoother(config), np.random.default_rng(0)
+
+    def attitude_rad(t_s: float) -> np.ndarray:
+        return np.radians([6.0, 3.0]) * np.sin(2.0 * np.pi * t_s / 6.0)
+
+    smoother.start(0.0, T_from_xyz_rpy(0.0, 0.0, 0.0, 0.0, 0.0, 0.0))
+    seen_prev = T_from_xyz_rpy(0.0, 0.0, 0.0, 0.0, 0.0, 0.0)
+    for k in range(1, 1800):
+        t_s = 0.1 * k
+        roll, pitch = attitude_rad(t_s)
+        seen = T_from_xyz_rpy(2.0 * t_s, 0.0, 0.0, 0.6 * roll, 0.6 * pitch, 0.0)
+        smoother.add_odometry(t_s, invert_T(seen_prev) @ seen)
+        seen_prev = seen
+        water = np.array([roll, pitch, 0.0]) + rng.normal(0.0, [0.002, 0.002, 0.02])
+        smoother.add_water(water, np.diag([0.005, 0.005, 0.05]) ** 2)
+        smoother.update()
+    return float(np.degrees(rpy_from_rot(smoother.latest_pose().matrix()[:3, :3])[2]))
+
+
+def test_water_plane_corrections_do_not_turn_the_heading_in_a_rolling_sea():
+    """Each roll/pitch correction the water plane makes is a rotation about a level axis; with a
+    looser yaw than roll/pitch in the odometry's noise, the cheapest such correction of a rolled
+    body leaks into its heading (kaneohe-beam-short, water-plane mode: +1.34 deg in 180 s against
+    KISS-ICP's own -0.74). With the odometry's rotation noise the same about every axis, none does."""
+    assert abs(_yaw_after_rolling((0.002, 0.002, 0.004, 0.03, 0.03, 0.03))) > 0.1  # the coupling
+    assert abs(_yaw_after_rolling()) < 0.05
