@@ -915,8 +915,9 @@ def render_docs(results: dict[str, dict]) -> str:
             render_lidar(
                 results["lidar_hard"],
                 "lidar_hard",
-                "LiDAR on the hard variants: a smooth vegetated shore, beam seas (`bench_lidar.py --presets "
-                "smooth-shore kaneohe-beam-short --out bench/results/lidar_hard.json`)",
+                "LiDAR on the hard variants: a smooth vegetated shore, beam seas, a seawall, a high tide "
+                "(`bench_lidar.py --presets smooth-shore kaneohe-beam-short seawall-short makalii-tide-short "
+                "--out bench/results/lidar_hard.json`)",
             )
         )
     if any(name in results for name in VISION_SETS):
