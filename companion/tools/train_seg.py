@@ -18,6 +18,7 @@ import hashlib
 import json
 import logging
 import subprocess
+import sys
 import time
 from pathlib import Path
 
@@ -47,6 +48,8 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--sim-instants", type=int, default=4, help="simulator instants per preset (3 cameras each)")
     parser.add_argument("--synthetic", type=int, default=24, help="analytic horizon scenes")
     parser.add_argument("--sim-share", type=float, default=0.25, help="share of simulator frames in a batch")
+    parser.add_argument("--class-weights", default="1,1,1", help="cross-entropy weights of water,sky,land")
+    parser.add_argument("--night-share", type=float, default=0.0, help="probability of the night augmentation")
     parser.add_argument(
         "--threads", type=int, default=1, help="torch threads (2 were slower than 1 on a busy 2-core machine)"
     )
@@ -103,6 +106,17 @@ def source_commit() -> str | None:
     return (commit + ("+dirty" if git("status", "--porcelain", "--untracked-files=no") else "")) or None
 
 
+def class_weights(text: str) -> tuple[float, float, float]:
+    """'W,S,L' -> three positive cross-entropy weights; InputError naming the value otherwise."""
+    try:
+        values = tuple(float(v) for v in text.split(","))
+    except ValueError:
+        values = ()
+    if len(values) != 3 or min(values) <= 0:
+        raise InputError(f"--class-weights {text!r}: expected three positive numbers water,sky,land")
+    return values[0], values[1], values[2]
+
+
 def run(args: argparse.Namespace) -> int:
     try:
         import onnx  # noqa: F401  (the export)
@@ -130,6 +144,8 @@ def run(args: argparse.Namespace) -> int:
         sim_share=args.sim_share,
         threads=args.threads,
         init=str(args.init) if args.init else None,
+        class_weights=class_weights(args.class_weights),
+        night_share=args.night_share,
     )
     # hashed before this run's checkpoints may overwrite it
     init_sha256 = hashlib.sha256(args.init.read_bytes()).hexdigest()[:16] if args.init else None
@@ -137,6 +153,7 @@ def run(args: argparse.Namespace) -> int:
     record = train(config, real, sim, val, args.out / "segnet.onnx")
     record.update(
         commit=source_commit(),
+        command=" ".join(["companion", *sys.argv[1:]]),
         date_utc=datetime.datetime.now(datetime.timezone.utc).strftime("%Y-%m-%d %H:%M"),
         data=str(args.data),
         split_file=args.splits.name,

@@ -3,8 +3,9 @@ the model's input size. Pure numpy/OpenCV, driven by a numpy Generator (reproduc
 
 Geometry is one remap: a random crop (scale, aspect, position), tilt (roll), radial lens distortion
 and a horizontal flip. Photometry: exposure and gamma, white balance, contrast and saturation, haze
-towards a bright airlight, a glare blob, blur, sensor noise, JPEG re-encoding and, rarely, grey
-(infrared-like) frames. Labels follow the geometry (nearest); pixels from outside the photo are IGNORE.
+towards a bright airlight, a glare blob, blur, sensor noise, JPEG re-encoding, rarely grey
+(infrared-like) frames and, with probability `night_p`, night frames (dark, tinted, lit spots).
+Labels follow the geometry (nearest); pixels from outside the photo are IGNORE.
 """
 
 from __future__ import annotations
@@ -38,8 +39,22 @@ def geometry_maps(
     return (x + cx * sw).astype(np.float32), (y + cy * sh).astype(np.float32)
 
 
-def photometric(rng: np.random.Generator, image_bgr: np.ndarray) -> np.ndarray:
-    """A random photometric variant of a BGR uint8 image."""
+def night(rng: np.random.Generator, img: np.ndarray) -> np.ndarray:
+    """A night variant of a float RGB image in [0, 1]: 5-30 % of the light, a sodium or blue tint,
+    a lifted black level and a few bright lamp spots (harbour lights and their reflections)."""
+    h, w = img.shape[:2]
+    tint = np.array([0.75, 0.95, 1.25]) if rng.random() < 0.5 else np.array([1.2, 0.95, 0.7])
+    img = img * rng.uniform(0.05, 0.3) * tint.astype(np.float32) + rng.uniform(0.0, 0.05)
+    yy, xx = np.ogrid[:h, :w]
+    for _ in range(int(rng.integers(0, 6))):
+        cy, cx, sigma = rng.uniform(0, h), rng.uniform(0, w), rng.uniform(0.003, 0.02) * w
+        img = img + rng.uniform(0.5, 1.0) * np.exp(-((yy - cy) ** 2 + (xx - cx) ** 2) / (2 * sigma**2))[..., None]
+    return img
+
+
+def photometric(rng: np.random.Generator, image_bgr: np.ndarray, night_p: float = 0.0) -> np.ndarray:
+    """A random photometric variant of a BGR uint8 image (night frames with probability night_p;
+    at 0 no random draw is spent on them, so earlier seeds give the same variants)."""
     img = image_bgr.astype(np.float32) / 255.0
     h, w = img.shape[:2]
     if rng.random() < 0.8:  # exposure, gamma
@@ -60,6 +75,8 @@ def photometric(rng: np.random.Generator, image_bgr: np.ndarray) -> np.ndarray:
         cy, cx, sigma = rng.uniform(0, h), rng.uniform(0, w), rng.uniform(0.03, 0.25) * w
         yy, xx = np.ogrid[:h, :w]
         img = img + rng.uniform(0.3, 1.0) * np.exp(-((yy - cy) ** 2 + (xx - cx) ** 2) / (2 * sigma**2))[..., None]
+    if night_p > 0 and rng.random() < night_p:
+        img = night(rng, img)
     if rng.random() < 0.1:  # grey, infrared-like
         img = np.repeat(img.mean(axis=2, keepdims=True), 3, axis=2)
     img = np.clip(img, 0, 1)
@@ -75,11 +92,15 @@ def photometric(rng: np.random.Generator, image_bgr: np.ndarray) -> np.ndarray:
 
 
 def augment(
-    rng: np.random.Generator, image_bgr: np.ndarray, labels: np.ndarray, out_wh: tuple[int, int]
+    rng: np.random.Generator,
+    image_bgr: np.ndarray,
+    labels: np.ndarray,
+    out_wh: tuple[int, int],
+    night_p: float = 0.0,
 ) -> tuple[np.ndarray, np.ndarray]:
     """A random variant of (image, labels) at out_wh = (width, height)."""
     h, w = labels.shape
     map_x, map_y = geometry_maps(rng, (w, h), out_wh)
     image = cv2.remap(image_bgr, map_x, map_y, cv2.INTER_LINEAR, borderMode=cv2.BORDER_REFLECT)
     out_labels = cv2.remap(labels, map_x, map_y, cv2.INTER_NEAREST, borderMode=cv2.BORDER_CONSTANT, borderValue=IGNORE)
-    return photometric(rng, image), out_labels
+    return photometric(rng, image, night_p), out_labels

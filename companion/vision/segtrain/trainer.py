@@ -35,6 +35,8 @@ class TrainConfig:
     print_every: int = 100
     checkpoint_every: int = 500  # torch state dict beside the output (OUT.ckpt.pt; also the final one)
     init: str | None = None  # start from this state dict (an earlier run's checkpoint) instead of at random
+    class_weights: tuple[float, float, float] = (1.0, 1.0, 1.0)  # cross-entropy weight of water, sky, land
+    night_share: float = 0.0  # probability of the night augmentation (segtrain.augment.night)
 
 
 def batch(rng: np.random.Generator, real: list[Pair], sim: list[Pair], config: TrainConfig):
@@ -43,7 +45,7 @@ def batch(rng: np.random.Generator, real: list[Pair], sim: list[Pair], config: T
     for _ in range(config.batch):
         pool = sim if sim and rng.random() < config.sim_share else real
         image, lab = pool[int(rng.integers(len(pool)))]
-        image, lab = augment(rng, image, lab, config.input_wh)
+        image, lab = augment(rng, image, lab, config.input_wh, config.night_share)
         images.append(to_input(image, config.input_wh)[0])
         labels.append(lab)
     return torch.from_numpy(np.stack(images)), torch.from_numpy(np.stack(labels).astype(np.int64))
@@ -75,11 +77,12 @@ def train(config: TrainConfig, real: list[Pair], sim: list[Pair], val, out: Path
         model.load_state_dict(torch.load(config.init))
     optimiser = torch.optim.AdamW(model.parameters(), lr=config.lr, weight_decay=config.weight_decay)
     schedule = torch.optim.lr_scheduler.OneCycleLR(optimiser, max_lr=config.lr, total_steps=config.steps)
+    weights = torch.tensor(config.class_weights, dtype=torch.float32)
     start, running = time.perf_counter(), 0.0
     model.train()
     for step in range(1, config.steps + 1):
         images, labels = batch(rng, real, sim, config)
-        loss = F.cross_entropy(model(images), labels, ignore_index=IGNORE)
+        loss = F.cross_entropy(model(images), labels, weight=weights, ignore_index=IGNORE)
         optimiser.zero_grad()
         loss.backward()
         optimiser.step()
