@@ -7,7 +7,7 @@ Sections (printed, all written to bench/results/seg_real.json):
   the test split (never trained or tuned on): mIoU, class IoU, shoreline p95 / median (native and
   scaled to a 512 px wide image), failure rate; infml-hdd-ir (infrared, horizon masks) whole;
 - maritime: the three WaSR photographs of ../shared/data/maritime, horizon row / roll error;
-- fps_960x600_one_core: the full pipeline (segmentation + boundary + horizon), test photographs
+- fps_960x600_one_core: the full pipeline (segmentation + sub-pixel boundary + horizon), test photographs
   resized to 960x600, OpenCV and ONNX Runtime on one thread, frames/s by the process's CPU time,
   cold (state reset every frame; and the first frame after loading) and warm;
 - sim: simulator frames at held-out instants (12.5 s + k * 10 s, none a training instant): mIoU.
@@ -47,14 +47,14 @@ def bench_fps(vision, images: list, frames: int = 30) -> dict:
     start_cpu = time.process_time()
     seg = get_segmenter(vision.segmenter)
     horizon = HorizonEstimator(vision.horizon, CAMERA, 2.0)
-    horizon.estimate(extract_boundary(seg.segment(images[0])))
+    horizon.estimate(extract_boundary(*seg.segment_with_margin(images[0])))
     out = {"first_frame_with_load_ms": 1e3 * (time.process_time() - start_cpu)}
     for mode in ("cold", "warm"):
         start_cpu = time.process_time()
         for i in range(frames):
             if mode == "cold":
                 seg.reset()
-            horizon.estimate(extract_boundary(seg.segment(images[i % len(images)])))
+            horizon.estimate(extract_boundary(*seg.segment_with_margin(images[i % len(images)])))
         out[f"{mode}_fps_cpu_time"] = frames / (time.process_time() - start_cpu)
     return out
 

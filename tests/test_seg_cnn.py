@@ -10,10 +10,12 @@ import numpy as np
 import pytest
 from pydantic import ValidationError
 
+from companion.vision.boundary import extract_boundary
 from companion.vision.camera_model import pinhole_camera
 from companion.config import CnnSegmenterConfig, InputError, SegmenterConfig
 from companion.vision.seg_metrics import SegScores
 from companion.vision.segment import get_segmenter
+from companion.vision.segment.base import WATER
 from companion.vision.segment.cnn import DEFAULT_MODEL, CnnSegmenter, load_session
 from companion.vision.segtrain.augment import augment
 from companion.vision.segtrain.splits import DEFAULT_DATA, SPLITS, image_path, load_splits
@@ -50,6 +52,14 @@ def test_shipped_model_finds_water_and_sky_on_a_rendered_scene(segmenter):
     scores = SegScores()
     scores.add(segmenter.segment(image), 0.0, truth)
     assert scores.summary()["water_iou"] > 0.9 and scores.summary()["sky_iou"] > 0.9
+
+
+def test_water_margin_is_positive_exactly_on_water_and_refines_the_boundary(segmenter):
+    image, truth = render_scene(CAMERA, 0.03, 0.01, 2.0)
+    labels, margin = segmenter.segment_with_margin(image)
+    assert margin.shape == labels.shape and np.array_equal(labels == WATER, margin >= 0)
+    coarse, fine = extract_boundary(labels).rows, extract_boundary(labels, margin).rows
+    assert np.abs(fine - coarse).max() <= 0.5 and np.mean(fine % 1 != 0.5) > 0.9
 
 
 def test_segmentation_is_deterministic(segmenter):

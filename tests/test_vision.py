@@ -54,6 +54,18 @@ def test_boundary_is_midpoint_and_labelled_coast_or_horizon():
     assert b.kind.tolist() == [HORIZON, COASTLINE, HORIZON]
 
 
+def test_water_margin_gives_sub_pixel_rows_where_the_edge_is_direct():
+    """Margin = row - edge: the crossing is the edge itself (not the half-pixel midpoint); the
+    column with a background strip keeps its midpoint."""
+    edges = np.array([3.2, 6.7, 4.0])
+    margin = (np.arange(10)[:, None] - edges[None, :]).astype(np.float32)
+    labels = np.where(margin > 0, WATER, SKY).astype(np.uint8)
+    labels[3:5, 2] = BACKGROUND  # strip above the water (top row 5) in column 2
+    b = extract_boundary(labels, margin)
+    assert b.rows == pytest.approx([3.2, 6.7, 3.5])
+    assert extract_boundary(labels).rows.tolist() == [3.5, 6.5, 3.5]
+
+
 # ----- horizon attitude ---------------------------------------------------------------------------
 
 

@@ -83,11 +83,11 @@ def evaluate_images(
         if not sequence:
             segmenter.reset()
         start = time.perf_counter()
-        pred = segmenter.segment(image)
+        pred, margin = segmenter.segment_with_margin(image)
         seconds = time.perf_counter() - start
         key = path.name if groups == ("all",) else f"{folder.name}/{path.name}"
         for group in groups:
-            row = scores.setdefault(group, SegScores()).add(pred, seconds, truth, horizon, horizon_config)
+            row = scores.setdefault(group, SegScores()).add(pred, seconds, truth, horizon, horizon_config, margin)
         rows[key] = row
         if overlays is not None:
             write_overlay(overlays / f"{key.replace('/', '_').rsplit('.', 1)[0]}.jpg", image, pred, truth)

@@ -24,11 +24,14 @@ def class_intersection_union(pred: np.ndarray, truth: np.ndarray) -> dict[str, t
     return out
 
 
-def shoreline_errors_px(pred: np.ndarray, truth: np.ndarray) -> tuple[np.ndarray, int]:
-    """|row difference| of the upper water boundary per column where both label images have one,
-    and the number of truth columns with a boundary (coverage denominator)."""
+def shoreline_errors_px(
+    pred: np.ndarray, truth: np.ndarray, water_margin: np.ndarray | None = None
+) -> tuple[np.ndarray, int]:
+    """|row difference| of the upper water boundary per column where both label images have one
+    (the prediction's sub-pixel with a water margin), and the number of truth columns with a
+    boundary (coverage denominator)."""
     gt_rows = extract_boundary(np.where(truth == IGNORE, 3, truth)).rows_by_column()
-    pred_rows = extract_boundary(pred).rows_by_column()
+    pred_rows = extract_boundary(pred, water_margin).rows_by_column()
     both = np.isfinite(gt_rows) & np.isfinite(pred_rows)
     return np.abs(pred_rows[both] - gt_rows[both]), int(np.isfinite(gt_rows).sum())
 
@@ -41,10 +44,12 @@ def horizon_rows_from_mask(mask: np.ndarray) -> np.ndarray:
     return first
 
 
-def image_horizon_line(pred: np.ndarray, config: HorizonConfig) -> tuple[LineFit | None, str]:
+def image_horizon_line(
+    pred: np.ndarray, config: HorizonConfig, water_margin: np.ndarray | None = None
+) -> tuple[LineFit | None, str]:
     """Image-space horizon line from all upper-water boundary points (water-sky and water-land):
     the evaluation proxy for the horizon on photographs, with the estimator's rejection rules."""
-    uv = extract_boundary(pred).uv
+    uv = extract_boundary(pred, water_margin).uv
     fit = fit_line_ransac(uv, config.ransac_threshold_px, config.ransac_iterations)
     return fit, check_fit(fit, len(uv), pred.shape[1], config)
 
@@ -73,8 +78,10 @@ class SegScores:
         truth: np.ndarray | None = None,
         horizon_mask: np.ndarray | None = None,
         horizon_config: HorizonConfig | None = None,
+        water_margin: np.ndarray | None = None,
     ) -> dict:
-        """Score one prediction; returns the per-image numbers."""
+        """Score one prediction (boundary rows sub-pixel with its water margin); returns the
+        per-image numbers."""
         self.images += 1
         self.seconds += seconds
         row: dict = {"failure": not (pred == WATER).any() or len(extract_boundary(pred).cols) == 0}
@@ -85,21 +92,21 @@ class SegScores:
                 self.iou_counts[name][0] += i
                 self.iou_counts[name][1] += u
                 row[f"{name}_iou"] = i / u if u else None
-            err, n_gt = shoreline_errors_px(pred, truth)
+            err, n_gt = shoreline_errors_px(pred, truth, water_margin)
             self.shoreline_err_px.append(err)
             self.shoreline_err_512w_px.append(err * (512.0 / pred.shape[1]))
             self.shoreline_gt_columns += n_gt
             row["shoreline_p95_px"] = float(np.percentile(err, 95)) if len(err) else None
         if horizon_mask is not None:
-            row.update(self._add_horizon(pred, horizon_mask, horizon_config or HorizonConfig()))
+            row.update(self._add_horizon(pred, horizon_mask, horizon_config or HorizonConfig(), water_margin))
         return row
 
-    def _add_horizon(self, pred, horizon_mask, config) -> dict:
+    def _add_horizon(self, pred, horizon_mask, config, water_margin) -> dict:
         self.horizon_images += 1
         gt = horizon_rows_from_mask(horizon_mask)
         cols = np.nonzero(np.isfinite(gt))[0]
         gt_fit = np.polyfit(cols, gt[cols], 1)
-        fit, reason = image_horizon_line(pred, config)
+        fit, reason = image_horizon_line(pred, config, water_margin)
         if reason:
             self.horizon_rejected += 1
             return {"horizon": f"rejected: {reason}"}

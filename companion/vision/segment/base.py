@@ -27,6 +27,12 @@ class Segmenter(ABC):
     @abstractmethod
     def segment(self, image_bgr: np.ndarray) -> np.ndarray: ...
 
+    def segment_with_margin(self, image_bgr: np.ndarray) -> tuple[np.ndarray, np.ndarray | None]:
+        """The label image and, for a backend with class scores, the water margin (H, W) float32:
+        water score minus the best other score, > 0 on water (None without scores). The boundary
+        uses it for sub-pixel rows (boundary.extract_boundary)."""
+        return self.segment(image_bgr), None
+
     def reset(self) -> None:
         """Forget the state carried from earlier frames."""
 

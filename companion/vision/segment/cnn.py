@@ -2,7 +2,8 @@
 simulator frames (`companion train-seg`), run by ONNX Runtime on the CPU.
 
 The image is resized to the model's input size, the logits are upsampled bilinearly to the image
-size and the label is their argmax; thin unlabelled strips between sky and water stay background as
+size and the label is their argmax (the water margin, water logit minus the best other, gives the
+boundary its sub-pixel rows); thin unlabelled strips between sky and water stay background as
 with the other backends. The shipped model is models/segnet.onnx, its provenance (training config,
 seed, split hash, validation table, time, versions) in models/segnet.json.
 """
@@ -15,7 +16,7 @@ import cv2
 import numpy as np
 
 from companion.config import CnnSegmenterConfig, InputError
-from companion.vision.segment.base import SKY, WATER, Segmenter, labels_from_water_sky, reject_input
+from companion.vision.segment.base import LAND, SKY, WATER, Segmenter, labels_from_water_sky, reject_input
 
 DEFAULT_MODEL = Path(__file__).with_name("models") / "segnet.onnx"
 
@@ -58,10 +59,14 @@ class CnnSegmenter(Segmenter):
         return self.session.run(None, {self.input_name: to_input(image_bgr, self.input_wh)})[0][0]
 
     def segment(self, image_bgr: np.ndarray) -> np.ndarray:
+        return self.segment_with_margin(image_bgr)[0]
+
+    def segment_with_margin(self, image_bgr: np.ndarray) -> tuple[np.ndarray, np.ndarray | None]:
         rejected = reject_input(image_bgr, self.counters)
         if rejected is not None:
-            return rejected
+            return rejected, None
         height, width = image_bgr.shape[:2]
         full = cv2.resize(self.logits(image_bgr).transpose(1, 2, 0), (width, height), interpolation=cv2.INTER_LINEAR)
         labels = np.argmax(full, axis=2)
-        return labels_from_water_sky(labels == WATER, labels == SKY, self.strip_max_px)
+        margin = full[..., WATER] - np.maximum(full[..., SKY], full[..., LAND])
+        return labels_from_water_sky(labels == WATER, labels == SKY, self.strip_max_px), margin

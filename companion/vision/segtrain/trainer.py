@@ -60,10 +60,10 @@ def validate(model_path: Path, pairs: list[tuple[np.ndarray, np.ndarray, str]]) 
     scores: dict[str, SegScores] = {"all": SegScores()}
     for image, labels, name in pairs:
         start = time.perf_counter()
-        pred = segmenter.segment(image)
+        pred, margin = segmenter.segment_with_margin(image)
         seconds = time.perf_counter() - start
         for key in ("all", name.split("/")[0]):
-            scores.setdefault(key, SegScores()).add(pred, seconds, labels)
+            scores.setdefault(key, SegScores()).add(pred, seconds, labels, water_margin=margin)
     return {key: s.summary() for key, s in scores.items()}
 
 
