@@ -51,6 +51,9 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--class-weights", default="1,1,1", help="cross-entropy weights of water,sky,land")
     parser.add_argument("--night-share", type=float, default=0.0, help="probability of the night augmentation")
     parser.add_argument(
+        "--invert-grey", type=float, default=0.0, help="probability that a grey (infrared-like) frame is inverted"
+    )
+    parser.add_argument(
         "--threads", type=int, default=1, help="torch threads (2 were slower than 1 on a busy 2-core machine)"
     )
 
@@ -146,6 +149,7 @@ def run(args: argparse.Namespace) -> int:
         init=str(args.init) if args.init else None,
         class_weights=class_weights(args.class_weights),
         night_share=args.night_share,
+        invert_grey=args.invert_grey,
     )
     # hashed before this run's checkpoints may overwrite it
     init_sha256 = hashlib.sha256(args.init.read_bytes()).hexdigest()[:16] if args.init else None

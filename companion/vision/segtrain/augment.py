@@ -4,7 +4,8 @@ the model's input size. Pure numpy/OpenCV, driven by a numpy Generator (reproduc
 Geometry is one remap: a random crop (scale, aspect, position), tilt (roll), radial lens distortion
 and a horizontal flip. Photometry: exposure and gamma, white balance, contrast and saturation, haze
 towards a bright airlight, a glare blob, blur, sensor noise, JPEG re-encoding, rarely grey
-(infrared-like) frames and, with probability `night_p`, night frames (dark, tinted, lit spots).
+(infrared-like) frames, inverted with probability `invert_p` (thermal cameras show either polarity)
+and, with probability `night_p`, night frames (dark, tinted, lit spots).
 Labels follow the geometry (nearest); pixels from outside the photo are IGNORE.
 """
 
@@ -52,9 +53,12 @@ def night(rng: np.random.Generator, img: np.ndarray) -> np.ndarray:
     return img
 
 
-def photometric(rng: np.random.Generator, image_bgr: np.ndarray, night_p: float = 0.0) -> np.ndarray:
-    """A random photometric variant of a BGR uint8 image (night frames with probability night_p;
-    at 0 no random draw is spent on them, so earlier seeds give the same variants)."""
+def photometric(
+    rng: np.random.Generator, image_bgr: np.ndarray, night_p: float = 0.0, invert_p: float = 0.0
+) -> np.ndarray:
+    """A random photometric variant of a BGR uint8 image (night frames with probability night_p,
+    grey ones inverted with probability invert_p; at 0 no random draw is spent on either, so
+    earlier seeds give the same variants)."""
     img = image_bgr.astype(np.float32) / 255.0
     h, w = img.shape[:2]
     if rng.random() < 0.8:  # exposure, gamma
@@ -79,6 +83,8 @@ def photometric(rng: np.random.Generator, image_bgr: np.ndarray, night_p: float 
         img = night(rng, img)
     if rng.random() < 0.1:  # grey, infrared-like
         img = np.repeat(img.mean(axis=2, keepdims=True), 3, axis=2)
+        if invert_p > 0 and rng.random() < invert_p:
+            img = 1.0 - np.clip(img, 0, 1)
     img = np.clip(img, 0, 1)
     if rng.random() < 0.3:
         img = cv2.GaussianBlur(img, (0, 0), rng.uniform(0.5, 1.8))
@@ -97,10 +103,11 @@ def augment(
     labels: np.ndarray,
     out_wh: tuple[int, int],
     night_p: float = 0.0,
+    invert_p: float = 0.0,
 ) -> tuple[np.ndarray, np.ndarray]:
     """A random variant of (image, labels) at out_wh = (width, height)."""
     h, w = labels.shape
     map_x, map_y = geometry_maps(rng, (w, h), out_wh)
     image = cv2.remap(image_bgr, map_x, map_y, cv2.INTER_LINEAR, borderMode=cv2.BORDER_REFLECT)
     out_labels = cv2.remap(labels, map_x, map_y, cv2.INTER_NEAREST, borderMode=cv2.BORDER_CONSTANT, borderValue=IGNORE)
-    return photometric(rng, image, night_p), out_labels
+    return photometric(rng, image, night_p, invert_p), out_labels

@@ -37,6 +37,7 @@ class TrainConfig:
     init: str | None = None  # start from this state dict (an earlier run's checkpoint) instead of at random
     class_weights: tuple[float, float, float] = (1.0, 1.0, 1.0)  # cross-entropy weight of water, sky, land
     night_share: float = 0.0  # probability of the night augmentation (segtrain.augment.night)
+    invert_grey: float = 0.0  # probability that a grey (infrared-like) frame is inverted
 
 
 def batch(rng: np.random.Generator, real: list[Pair], sim: list[Pair], config: TrainConfig):
@@ -45,7 +46,7 @@ def batch(rng: np.random.Generator, real: list[Pair], sim: list[Pair], config: T
     for _ in range(config.batch):
         pool = sim if sim and rng.random() < config.sim_share else real
         image, lab = pool[int(rng.integers(len(pool)))]
-        image, lab = augment(rng, image, lab, config.input_wh, config.night_share)
+        image, lab = augment(rng, image, lab, config.input_wh, config.night_share, config.invert_grey)
         images.append(to_input(image, config.input_wh)[0])
         labels.append(lab)
     return torch.from_numpy(np.stack(images)), torch.from_numpy(np.stack(labels).astype(np.int64))
