@@ -130,6 +130,7 @@ def run(args: argparse.Namespace) -> int:
         ) from None
 
     width, height = (int(v) for v in args.input.lower().split("x"))
+    commit = source_commit()  # at the start: commits made while it trains are not this run's code
     splits = load_splits(args.splits)
     start = time.perf_counter()
     real = [shrink(img, lab) for img, lab, _ in load_pairs(args.data, splits, "train")]
@@ -156,7 +157,7 @@ def run(args: argparse.Namespace) -> int:
     args.out.mkdir(parents=True, exist_ok=True)
     record = train(config, real, sim, val, args.out / "segnet.onnx")
     record.update(
-        commit=source_commit(),
+        commit=commit,
         command=" ".join(["companion", *sys.argv[1:]]),
         date_utc=datetime.datetime.now(datetime.timezone.utc).strftime("%Y-%m-%d %H:%M"),
         data=str(args.data),
