@@ -453,6 +453,16 @@ def _seg_real_fps(entry: dict) -> str:
     )
 
 
+def _seg_real_rejections(summaries: dict[str, dict]) -> str:
+    """'Horizons rejected, why: SET: KIND N, ...' over the sets that rejected any ('' if none)."""
+    cells = [
+        f"{name}: " + ", ".join(f"{kind} {n}" for kind, n in s["horizon_reject_reasons"].items())
+        for name, s in summaries.items()
+        if s.get("horizon_reject_reasons")
+    ]
+    return f"Horizons rejected, why: {'; '.join(cells)}." if cells else ""
+
+
 def render_seg_real(data: dict) -> str:
     parts = [
         "## Segmentation on real photographs (test split)",
@@ -470,6 +480,9 @@ def render_seg_real(data: dict) -> str:
         sim = [_seg_real_row(preset, s) for preset, s in (entry.get("sim") or {}).items()]
         model = entry.get("model") or {}
         parts += [f"### Backend `{backend}`", table(SEG_REAL_HEADER, rows), f"Frame rate: {_seg_real_fps(entry)}."]
+        rejections = _seg_real_rejections({**(entry.get("test") or {}), "maritime (WaSR)": entry.get("maritime") or {}})
+        if rejections:
+            parts.append(rejections)
         if model:
             parts.append(
                 f"Model: {model.get('file')}, {num(model.get('size_mb'), 2)} MB, {num(model.get('parameters'), 0)} "

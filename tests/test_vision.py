@@ -292,6 +292,22 @@ def test_horizon_mask_rows():
     assert rows[:4].tolist() == [5.5] * 4 and np.isnan(rows[4])
 
 
+def test_horizon_scores_count_every_rejection_by_its_reason():
+    mask = np.zeros((100, 200), np.uint8)
+    mask[40:] = 1  # horizon at the edge between rows 39 and 40
+    level = np.where(np.arange(100)[:, None] >= 40, WATER, SKY) * np.ones((1, 200), np.uint8)
+    scores = SegScores()
+    scores.add(level.astype(np.uint8), 0.01, horizon_mask=mask)
+    scores.add(np.full((100, 200), WATER, np.uint8), 0.01, horizon_mask=mask)  # no boundary
+    short = np.full((100, 200), LAND, np.uint8)
+    short[40:, :40] = WATER  # a boundary over a fifth of the width
+    row = scores.add(short, 0.01, horizon_mask=mask)
+    summary = scores.summary()
+    assert row["horizon"] == "rejected: inliers span 39 px < 0.40 of the width"
+    assert summary["horizon_rejected"] == 2 and summary["horizon_row_p95_px"] == pytest.approx(0.0, abs=1e-6)
+    assert summary["horizon_reject_reasons"] == {"inliers span": 1, "no line": 1}
+
+
 def test_cpu_frame_rate_960x600():
     """Throughput on one core by the process's CPU time (other processes on a shared machine do not
     count); the >= 15 FPS target is measured in bench/bench_vision.py, here a floor with margin."""

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import re
 from dataclasses import dataclass, field
 
 import numpy as np
@@ -54,6 +55,12 @@ def image_horizon_line(
     return fit, check_fit(fit, len(uv), pred.shape[1], config)
 
 
+def reason_kind(reason: str) -> str:
+    """The kind of a horizon rejection reason, its numbers left out ('inlier fraction 0.52 < 0.6'
+    -> 'inlier fraction')."""
+    return re.split(r"[\d(]", reason, maxsplit=1)[0].strip(" :")
+
+
 @dataclass
 class SegScores:
     """Accumulates per-image results; summary() gives the table row."""
@@ -67,6 +74,7 @@ class SegScores:
     failures: int = 0
     horizon_images: int = 0
     horizon_rejected: int = 0
+    horizon_reject_reasons: dict[str, int] = field(default_factory=dict)  # count per kind of reason
     horizon_row_err_px: list[np.ndarray] = field(default_factory=list)
     horizon_roll_err_deg: list[float] = field(default_factory=list)
     seconds: float = 0.0
@@ -109,6 +117,8 @@ class SegScores:
         fit, reason = image_horizon_line(pred, config, water_margin)
         if reason:
             self.horizon_rejected += 1
+            kind = reason_kind(reason)
+            self.horizon_reject_reasons[kind] = self.horizon_reject_reasons.get(kind, 0) + 1
             return {"horizon": f"rejected: {reason}"}
         row_err = np.abs(fit.row_at(cols) - gt[cols])
         roll_err = float(np.degrees(abs(fit.angle_rad - np.arctan(gt_fit[0]))))
@@ -144,6 +154,7 @@ class SegScores:
                 {
                     "horizon_images": self.horizon_images,
                     "horizon_rejected": self.horizon_rejected,
+                    "horizon_reject_reasons": dict(sorted(self.horizon_reject_reasons.items())),
                     "horizon_row_p95_px": float(np.percentile(hz, 95)) if len(hz) else None,
                     "horizon_roll_err_p95_deg": float(np.percentile(self.horizon_roll_err_deg, 95))
                     if self.horizon_roll_err_deg
