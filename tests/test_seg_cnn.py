@@ -110,6 +110,22 @@ def test_augmentation_is_seeded_and_keeps_labels_on_the_image():
         assert (sky_rows[both] < water_rows[both]).mean() > 0.9
 
 
+def test_night_augmentation_darkens_and_the_default_keeps_earlier_seeds():
+    image, labels = render_scene(CAMERA, 0.0, 0.0, 2.0, wall_x_m=100.0)
+    day = [augment(np.random.default_rng(s), image, labels, (128, 96))[0].mean() for s in range(8)]
+    night = [augment(np.random.default_rng(s), image, labels, (128, 96), night_p=1.0)[0].mean() for s in range(8)]
+    assert np.median(night) < 0.5 * np.median(day)
+    a = augment(np.random.default_rng(3), image, labels, (128, 96))
+    b = augment(np.random.default_rng(3), image, labels, (128, 96), night_p=0.0, invert_p=0.0)
+    assert np.array_equal(a[0], b[0])
+
+
+def test_bad_class_weights_are_refused_before_any_work(tmp_path):
+    from companion import cli
+
+    assert cli.main(["train-seg", "--class-weights", "1,0,2", "--data", str(tmp_path / "none")]) == 2
+
+
 def test_the_split_file_keeps_every_stem_in_one_split():
     splits = load_splits()
     for source, by_split in splits["sources"].items():
@@ -149,9 +165,12 @@ def test_train_seg_writes_a_model_equal_to_torch_and_its_provenance(tmp_path):
     (tmp_path / "splits.json").write_text(json.dumps({"sources": {"src": {"train": ["train"], "val": ["val"]}}}))
     argv = ["train-seg", "--data", str(tmp_path), "--splits", str(tmp_path / "splits.json"), "--out", str(tmp_path)]
     argv += ["--steps", "2", "--batch", "2", "--input", "64x48", "--sim-instants", "0", "--synthetic", "1"]
+    argv += ["--class-weights", "1,1,2", "--night-share", "0.5", "--invert-grey", "0.5"]
     assert cli.main(argv) == 0
     record = json.loads((tmp_path / "segnet.json").read_text())
     assert record["train_config"]["steps"] == 2 and record["train_images"] == {"real": 1, "simulator": 1}
+    assert record["train_config"]["class_weights"] == [1.0, 1.0, 2.0] and record["train_config"]["night_share"] == 0.5
+    assert record["command"].startswith("companion train-seg --data") and "--night-share 0.5" in record["command"]
     assert set(record["validation"]) == {"all", "src"} and record["validation"]["src"]["images"] == 1
     segmenter = CnnSegmenter(CnnSegmenterConfig(model_path=tmp_path / "segnet.onnx"))
     assert segmenter.input_wh == (64, 48) and segmenter.segment(np.zeros((60, 80, 3), np.uint8)).shape == (60, 80)

@@ -18,7 +18,6 @@ import hashlib
 import json
 import logging
 import subprocess
-import sys
 import time
 from pathlib import Path
 
@@ -109,6 +108,13 @@ def source_commit() -> str | None:
     return (commit + ("+dirty" if git("status", "--porcelain", "--untracked-files=no") else "")) or None
 
 
+def command_line(args: argparse.Namespace) -> str:
+    """The train-seg command with every option as this run resolved it (defaults included)."""
+    options = {k: v for k, v in vars(args).items() if not k.startswith("_") and k not in ("command", "verbose")}
+    words = [f"--{k.replace('_', '-')} {v}" for k, v in options.items() if v is not None]
+    return "companion train-seg " + " ".join(words)
+
+
 def class_weights(text: str) -> tuple[float, float, float]:
     """'W,S,L' -> three positive cross-entropy weights; InputError naming the value otherwise."""
     try:
@@ -130,6 +136,7 @@ def run(args: argparse.Namespace) -> int:
         ) from None
 
     width, height = (int(v) for v in args.input.lower().split("x"))
+    weights = class_weights(args.class_weights)
     commit = source_commit()  # at the start: commits made while it trains are not this run's code
     splits = load_splits(args.splits)
     start = time.perf_counter()
@@ -148,7 +155,7 @@ def run(args: argparse.Namespace) -> int:
         sim_share=args.sim_share,
         threads=args.threads,
         init=str(args.init) if args.init else None,
-        class_weights=class_weights(args.class_weights),
+        class_weights=weights,
         night_share=args.night_share,
         invert_grey=args.invert_grey,
     )
@@ -158,7 +165,7 @@ def run(args: argparse.Namespace) -> int:
     record = train(config, real, sim, val, args.out / "segnet.onnx")
     record.update(
         commit=commit,
-        command=" ".join(["companion", *sys.argv[1:]]),
+        command=command_line(args),
         date_utc=datetime.datetime.now(datetime.timezone.utc).strftime("%Y-%m-%d %H:%M"),
         data=str(args.data),
         split_file=args.splits.name,
