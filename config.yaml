@@ -71,6 +71,7 @@ vision:
     cnn:
       model_path: null         # null: the shipped model; or an ONNX file `companion train-seg` wrote
       threads: 1               # ONNX Runtime threads
+      flip_average: true       # average with the mirrored image: val mIoU +0.005, 15 % slower
     grounded_sam2:             # local save_pretrained() directories; nothing is ever downloaded
       grounding_dino_dir: null
       sam2_dir: null

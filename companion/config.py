@@ -586,6 +586,7 @@ class CnnSegmenterConfig(Section):
 
     model_path: Path | None = None  # ONNX model file; None: the model shipped with the package
     threads: int = Field(1, ge=1, le=64)  # ONNX Runtime intra-op threads
+    flip_average: bool = True  # average the logits of the image and its mirror (two inferences a frame)
 
     @field_validator("model_path")
     @classmethod

@@ -62,6 +62,15 @@ def test_water_margin_is_positive_exactly_on_water_and_refines_the_boundary(segm
     assert np.abs(fine - coarse).max() <= 0.5 and np.mean(fine % 1 != 0.5) > 0.9
 
 
+def test_flip_average_is_mirror_symmetric_and_differs_from_one_pass(segmenter):
+    image = np.random.default_rng(0).integers(0, 256, (120, 160, 3), dtype=np.uint8)
+    assert segmenter.flip_average  # the default
+    logits = segmenter.logits(image)
+    assert np.allclose(logits, segmenter.logits(np.ascontiguousarray(image[:, ::-1]))[..., ::-1], atol=1e-5)
+    one_pass = CnnSegmenter(CnnSegmenterConfig(flip_average=False))
+    assert np.abs(logits - one_pass.logits(image)).max() > 0.1
+
+
 def test_segmentation_is_deterministic(segmenter):
     image, _ = render_scene(CAMERA, -0.05, 0.0, 3.0, seed=4)
     first = segmenter.segment(image)

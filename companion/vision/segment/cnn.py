@@ -52,11 +52,18 @@ class CnnSegmenter(Segmenter):
         self.input_name = model_input.name
         self.input_wh = (int(model_input.shape[3]), int(model_input.shape[2]))
         self.strip_max_px = strip_max_px
+        self.flip_average = config.flip_average
         self.counters = {"frames": 0, "bad_input": 0}
 
     def logits(self, image_bgr: np.ndarray) -> np.ndarray:
-        """(3, H, W) logits at the model's input size."""
-        return self.session.run(None, {self.input_name: to_input(image_bgr, self.input_wh)})[0][0]
+        """(3, H, W) logits at the model's input size (with flip_average, the mean of the image's and
+        its mirror's, mirrored back)."""
+        x = to_input(image_bgr, self.input_wh)
+        logits = self.session.run(None, {self.input_name: x})[0][0]
+        if not self.flip_average:
+            return logits
+        mirrored = self.session.run(None, {self.input_name: np.ascontiguousarray(x[..., ::-1])})[0][0]
+        return 0.5 * (logits + mirrored[..., ::-1])
 
     def segment(self, image_bgr: np.ndarray) -> np.ndarray:
         return self.segment_with_margin(image_bgr)[0]
