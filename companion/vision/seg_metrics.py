@@ -132,7 +132,7 @@ class SegScores:
         err = np.concatenate(self.shoreline_err_px) if self.shoreline_err_px else np.zeros(0)
         err_512w = np.concatenate(self.shoreline_err_512w_px) if self.shoreline_err_512w_px else np.zeros(0)
         hz = np.concatenate(self.horizon_row_err_px) if self.horizon_row_err_px else np.zeros(0)
-        out = {
+        out: dict = {
             "images": self.images,
             "fps": self.images / self.seconds if self.seconds > 0 else None,
             "failure_rate": self.failures / self.images if self.images else None,
