@@ -10,10 +10,12 @@ import numpy as np
 import pytest
 from pydantic import ValidationError
 
+from companion.vision.boundary import extract_boundary
 from companion.vision.camera_model import pinhole_camera
 from companion.config import CnnSegmenterConfig, InputError, SegmenterConfig
 from companion.vision.seg_metrics import SegScores
 from companion.vision.segment import get_segmenter
+from companion.vision.segment.base import WATER
 from companion.vision.segment.cnn import DEFAULT_MODEL, CnnSegmenter, load_session
 from companion.vision.segtrain.augment import augment
 from companion.vision.segtrain.splits import DEFAULT_DATA, SPLITS, image_path, load_splits
@@ -50,6 +52,23 @@ def test_shipped_model_finds_water_and_sky_on_a_rendered_scene(segmenter):
     scores = SegScores()
     scores.add(segmenter.segment(image), 0.0, truth)
     assert scores.summary()["water_iou"] > 0.9 and scores.summary()["sky_iou"] > 0.9
+
+
+def test_water_margin_is_positive_exactly_on_water_and_refines_the_boundary(segmenter):
+    image, truth = render_scene(CAMERA, 0.03, 0.01, 2.0)
+    labels, margin = segmenter.segment_with_margin(image)
+    assert margin.shape == labels.shape and np.array_equal(labels == WATER, margin >= 0)
+    coarse, fine = extract_boundary(labels).rows, extract_boundary(labels, margin).rows
+    assert np.abs(fine - coarse).max() <= 0.5 and np.mean(fine % 1 != 0.5) > 0.9
+
+
+def test_flip_average_is_mirror_symmetric_and_differs_from_one_pass(segmenter):
+    image = np.random.default_rng(0).integers(0, 256, (120, 160, 3), dtype=np.uint8)
+    assert segmenter.flip_average  # the default
+    logits = segmenter.logits(image)
+    assert np.allclose(logits, segmenter.logits(np.ascontiguousarray(image[:, ::-1]))[..., ::-1], atol=1e-5)
+    one_pass = CnnSegmenter(CnnSegmenterConfig(flip_average=False))
+    assert np.abs(logits - one_pass.logits(image)).max() > 0.1
 
 
 def test_segmentation_is_deterministic(segmenter):
@@ -100,6 +119,22 @@ def test_augmentation_is_seeded_and_keeps_labels_on_the_image():
         assert (sky_rows[both] < water_rows[both]).mean() > 0.9
 
 
+def test_night_augmentation_darkens_and_the_default_keeps_earlier_seeds():
+    image, labels = render_scene(CAMERA, 0.0, 0.0, 2.0, wall_x_m=100.0)
+    day = [augment(np.random.default_rng(s), image, labels, (128, 96))[0].mean() for s in range(8)]
+    night = [augment(np.random.default_rng(s), image, labels, (128, 96), night_p=1.0)[0].mean() for s in range(8)]
+    assert np.median(night) < 0.5 * np.median(day)
+    a = augment(np.random.default_rng(3), image, labels, (128, 96))
+    b = augment(np.random.default_rng(3), image, labels, (128, 96), night_p=0.0, invert_p=0.0)
+    assert np.array_equal(a[0], b[0])
+
+
+def test_bad_class_weights_are_refused_before_any_work(tmp_path):
+    from companion import cli
+
+    assert cli.main(["train-seg", "--class-weights", "1,0,2", "--data", str(tmp_path / "none")]) == 2
+
+
 def test_the_split_file_keeps_every_stem_in_one_split():
     splits = load_splits()
     for source, by_split in splits["sources"].items():
@@ -139,9 +174,12 @@ def test_train_seg_writes_a_model_equal_to_torch_and_its_provenance(tmp_path):
     (tmp_path / "splits.json").write_text(json.dumps({"sources": {"src": {"train": ["train"], "val": ["val"]}}}))
     argv = ["train-seg", "--data", str(tmp_path), "--splits", str(tmp_path / "splits.json"), "--out", str(tmp_path)]
     argv += ["--steps", "2", "--batch", "2", "--input", "64x48", "--sim-instants", "0", "--synthetic", "1"]
+    argv += ["--class-weights", "1,1,2", "--night-share", "0.5", "--invert-grey", "0.5"]
     assert cli.main(argv) == 0
     record = json.loads((tmp_path / "segnet.json").read_text())
     assert record["train_config"]["steps"] == 2 and record["train_images"] == {"real": 1, "simulator": 1}
+    assert record["train_config"]["class_weights"] == [1.0, 1.0, 2.0] and record["train_config"]["night_share"] == 0.5
+    assert record["command"].startswith("companion train-seg --data") and "--night-share 0.5" in record["command"]
     assert set(record["validation"]) == {"all", "src"} and record["validation"]["src"]["images"] == 1
     segmenter = CnnSegmenter(CnnSegmenterConfig(model_path=tmp_path / "segnet.onnx"))
     assert segmenter.input_wh == (64, 48) and segmenter.segment(np.zeros((60, 80, 3), np.uint8)).shape == (60, 80)

@@ -54,6 +54,18 @@ def test_boundary_is_midpoint_and_labelled_coast_or_horizon():
     assert b.kind.tolist() == [HORIZON, COASTLINE, HORIZON]
 
 
+def test_water_margin_gives_sub_pixel_rows_where_the_edge_is_direct():
+    """Margin = row - edge: the crossing is the edge itself (not the half-pixel midpoint); the
+    column with a background strip keeps its midpoint."""
+    edges = np.array([3.2, 6.7, 4.0])
+    margin = (np.arange(10)[:, None] - edges[None, :]).astype(np.float32)
+    labels = np.where(margin > 0, WATER, SKY).astype(np.uint8)
+    labels[3:5, 2] = BACKGROUND  # strip above the water (top row 5) in column 2
+    b = extract_boundary(labels, margin)
+    assert b.rows == pytest.approx([3.2, 6.7, 3.5])
+    assert extract_boundary(labels).rows.tolist() == [3.5, 6.5, 3.5]
+
+
 # ----- horizon attitude ---------------------------------------------------------------------------
 
 
@@ -278,6 +290,22 @@ def test_horizon_mask_rows():
     mask[:, 4] = 0
     rows = horizon_rows_from_mask(mask)
     assert rows[:4].tolist() == [5.5] * 4 and np.isnan(rows[4])
+
+
+def test_horizon_scores_count_every_rejection_by_its_reason():
+    mask = np.zeros((100, 200), np.uint8)
+    mask[40:] = 1  # horizon at the edge between rows 39 and 40
+    level = np.where(np.arange(100)[:, None] >= 40, WATER, SKY) * np.ones((1, 200), np.uint8)
+    scores = SegScores()
+    scores.add(level.astype(np.uint8), 0.01, horizon_mask=mask)
+    scores.add(np.full((100, 200), WATER, np.uint8), 0.01, horizon_mask=mask)  # no boundary
+    short = np.full((100, 200), LAND, np.uint8)
+    short[40:, :40] = WATER  # a boundary over a fifth of the width
+    row = scores.add(short, 0.01, horizon_mask=mask)
+    summary = scores.summary()
+    assert row["horizon"] == "rejected: inliers span 39 px < 0.40 of the width"
+    assert summary["horizon_rejected"] == 2 and summary["horizon_row_p95_px"] == pytest.approx(0.0, abs=1e-6)
+    assert summary["horizon_reject_reasons"] == {"inliers span": 1, "no line": 1}
 
 
 def test_cpu_frame_rate_960x600():

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import re
 from dataclasses import dataclass, field
 
 import numpy as np
@@ -24,11 +25,14 @@ def class_intersection_union(pred: np.ndarray, truth: np.ndarray) -> dict[str, t
     return out
 
 
-def shoreline_errors_px(pred: np.ndarray, truth: np.ndarray) -> tuple[np.ndarray, int]:
-    """|row difference| of the upper water boundary per column where both label images have one,
-    and the number of truth columns with a boundary (coverage denominator)."""
+def shoreline_errors_px(
+    pred: np.ndarray, truth: np.ndarray, water_margin: np.ndarray | None = None
+) -> tuple[np.ndarray, int]:
+    """|row difference| of the upper water boundary per column where both label images have one
+    (the prediction's sub-pixel with a water margin), and the number of truth columns with a
+    boundary (coverage denominator)."""
     gt_rows = extract_boundary(np.where(truth == IGNORE, 3, truth)).rows_by_column()
-    pred_rows = extract_boundary(pred).rows_by_column()
+    pred_rows = extract_boundary(pred, water_margin).rows_by_column()
     both = np.isfinite(gt_rows) & np.isfinite(pred_rows)
     return np.abs(pred_rows[both] - gt_rows[both]), int(np.isfinite(gt_rows).sum())
 
@@ -41,12 +45,20 @@ def horizon_rows_from_mask(mask: np.ndarray) -> np.ndarray:
     return first
 
 
-def image_horizon_line(pred: np.ndarray, config: HorizonConfig) -> tuple[LineFit | None, str]:
+def image_horizon_line(
+    pred: np.ndarray, config: HorizonConfig, water_margin: np.ndarray | None = None
+) -> tuple[LineFit | None, str]:
     """Image-space horizon line from all upper-water boundary points (water-sky and water-land):
     the evaluation proxy for the horizon on photographs, with the estimator's rejection rules."""
-    uv = extract_boundary(pred).uv
+    uv = extract_boundary(pred, water_margin).uv
     fit = fit_line_ransac(uv, config.ransac_threshold_px, config.ransac_iterations)
     return fit, check_fit(fit, len(uv), pred.shape[1], config)
+
+
+def reason_kind(reason: str) -> str:
+    """The kind of a horizon rejection reason, its numbers left out ('inlier fraction 0.52 < 0.6'
+    -> 'inlier fraction')."""
+    return re.split(r"[\d(]", reason, maxsplit=1)[0].strip(" :")
 
 
 @dataclass
@@ -62,6 +74,7 @@ class SegScores:
     failures: int = 0
     horizon_images: int = 0
     horizon_rejected: int = 0
+    horizon_reject_reasons: dict[str, int] = field(default_factory=dict)  # count per kind of reason
     horizon_row_err_px: list[np.ndarray] = field(default_factory=list)
     horizon_roll_err_deg: list[float] = field(default_factory=list)
     seconds: float = 0.0
@@ -73,8 +86,10 @@ class SegScores:
         truth: np.ndarray | None = None,
         horizon_mask: np.ndarray | None = None,
         horizon_config: HorizonConfig | None = None,
+        water_margin: np.ndarray | None = None,
     ) -> dict:
-        """Score one prediction; returns the per-image numbers."""
+        """Score one prediction (boundary rows sub-pixel with its water margin); returns the
+        per-image numbers."""
         self.images += 1
         self.seconds += seconds
         row: dict = {"failure": not (pred == WATER).any() or len(extract_boundary(pred).cols) == 0}
@@ -85,23 +100,25 @@ class SegScores:
                 self.iou_counts[name][0] += i
                 self.iou_counts[name][1] += u
                 row[f"{name}_iou"] = i / u if u else None
-            err, n_gt = shoreline_errors_px(pred, truth)
+            err, n_gt = shoreline_errors_px(pred, truth, water_margin)
             self.shoreline_err_px.append(err)
             self.shoreline_err_512w_px.append(err * (512.0 / pred.shape[1]))
             self.shoreline_gt_columns += n_gt
             row["shoreline_p95_px"] = float(np.percentile(err, 95)) if len(err) else None
         if horizon_mask is not None:
-            row.update(self._add_horizon(pred, horizon_mask, horizon_config or HorizonConfig()))
+            row.update(self._add_horizon(pred, horizon_mask, horizon_config or HorizonConfig(), water_margin))
         return row
 
-    def _add_horizon(self, pred, horizon_mask, config) -> dict:
+    def _add_horizon(self, pred, horizon_mask, config, water_margin) -> dict:
         self.horizon_images += 1
         gt = horizon_rows_from_mask(horizon_mask)
         cols = np.nonzero(np.isfinite(gt))[0]
         gt_fit = np.polyfit(cols, gt[cols], 1)
-        fit, reason = image_horizon_line(pred, config)
+        fit, reason = image_horizon_line(pred, config, water_margin)
         if reason:
             self.horizon_rejected += 1
+            kind = reason_kind(reason)
+            self.horizon_reject_reasons[kind] = self.horizon_reject_reasons.get(kind, 0) + 1
             return {"horizon": f"rejected: {reason}"}
         row_err = np.abs(fit.row_at(cols) - gt[cols])
         roll_err = float(np.degrees(abs(fit.angle_rad - np.arctan(gt_fit[0]))))
@@ -115,7 +132,7 @@ class SegScores:
         err = np.concatenate(self.shoreline_err_px) if self.shoreline_err_px else np.zeros(0)
         err_512w = np.concatenate(self.shoreline_err_512w_px) if self.shoreline_err_512w_px else np.zeros(0)
         hz = np.concatenate(self.horizon_row_err_px) if self.horizon_row_err_px else np.zeros(0)
-        out = {
+        out: dict = {
             "images": self.images,
             "fps": self.images / self.seconds if self.seconds > 0 else None,
             "failure_rate": self.failures / self.images if self.images else None,
@@ -137,6 +154,7 @@ class SegScores:
                 {
                     "horizon_images": self.horizon_images,
                     "horizon_rejected": self.horizon_rejected,
+                    "horizon_reject_reasons": dict(sorted(self.horizon_reject_reasons.items())),
                     "horizon_row_p95_px": float(np.percentile(hz, 95)) if len(hz) else None,
                     "horizon_roll_err_p95_deg": float(np.percentile(self.horizon_roll_err_deg, 95))
                     if self.horizon_roll_err_deg
