@@ -35,6 +35,7 @@ ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 
 from companion.config import Config, ImuSensor, LidarSensor, Sensors  # noqa: E402
+from companion.sitl.fake_sensors import free_udp_ports  # noqa: E402
 from companion.tools.record import Recorder  # noqa: E402
 from drivers import sbgecom as s  # noqa: E402
 from drivers.ouster import OusterUdpSource, ScanWriter, simulated_sensor_info, write_metadata  # noqa: E402
@@ -134,16 +135,6 @@ def _run_fed(main, feeder: subprocess.Popen, counts: dict) -> dict:
     return result
 
 
-def _free_udp_ports() -> list[int]:
-    socks = [socket.socket(socket.AF_INET, socket.SOCK_DGRAM) for _ in range(2)]
-    for sock in socks:
-        sock.bind(("127.0.0.1", 0))
-    ports = [sock.getsockname()[1] for sock in socks]
-    for sock in socks:
-        sock.close()
-    return ports
-
-
 async def _measure(consume, seconds: float, count) -> dict:
     """Run consume(); once count() grows (data flows), the CPU share of this process and the
     rate of count() over `seconds`."""
@@ -162,7 +153,7 @@ async def _measure(consume, seconds: float, count) -> dict:
 
 
 def run_lidar_case(capture: tuple[Path, Path], record_dir: Path | None, seconds: float) -> dict:
-    lidar_port, imu_port = _free_udp_ports()
+    lidar_port, imu_port = free_udp_ports()
     config = LidarSensor(hostname="127.0.0.1", udp_port_lidar=lidar_port, udp_port_imu=imu_port, metadata=capture[1])
     feeder = subprocess.Popen(
         [

@@ -9,12 +9,10 @@ import logging
 import os
 import signal
 import socket
-import struct
 import time
 
 import numpy as np
 import pytest
-from ouster.sdk import core
 
 import companion.inputs as inputs_module
 from companion.config import Config, LidarSensor
@@ -25,9 +23,9 @@ from companion.inputs import Inputs, retrying
 from companion.sitl.emulator import AutopilotEmulator, AutopilotRules
 from companion.sitl.synthetic import T_VEHICLE_IMU, Arc, TruthEstimator
 from companion.types import ImuSample, LidarScan
-from drivers.ouster import OusterUdpSource, load_sensor_info
+from drivers.ouster import OusterUdpSource
 from pcap_files import PACKETS_PER_SWEEP
-from udp_replay import capture_packets, free_udp_ports, send_packets
+from companion.sitl.fake_sensors import capture_packets, free_udp_ports, send_packets, with_frame_ids_from
 
 HOME = GeodeticOrigin(21.5975, -158.104, 0.0)
 ARC = Arc()
@@ -330,19 +328,6 @@ def _live_lidar(sim_recording, sweeps: int = 3):
     return packets, config
 
 
-def _with_frame_ids_from(packets, first_id: int, config: LidarSensor):
-    """The (lidar) packets renumbered: sweep k gets frame id first_id + k, and a CRC to match."""
-    pf = core.PacketFormat.from_info(load_sensor_info(config.metadata))
-    out = []
-    for buf, is_lidar in packets:
-        p = core.LidarPacket(pf)
-        p.buf[:] = np.frombuffer(buf, np.uint8)
-        pf.set_frame_id(p, first_id + pf.frame_id(p.buf))
-        p.buf[-8:] = np.frombuffer(struct.pack("<Q", p.calculate_crc()), np.uint8)
-        out.append((bytes(p.buf), is_lidar))
-    return out
-
-
 def _take_scans(config: LidarSensor, n: int, send, **kwargs) -> tuple[OusterUdpSource, list[tuple[float, LidarScan]]]:
     """A live source on config and (time taken, scan) of its scans while `send()` runs, until n
     complete ones have come in a row."""
@@ -372,7 +357,9 @@ def test_a_rebooted_ouster_restarts_its_frame_ids_and_clock_and_scan_times_go_on
 
     async def send():
         await asyncio.sleep(0.3)  # the source's socket is bound
-        await send_packets(_with_frame_ids_from(packets, 30_000, config), config.udp_port_lidar, config.udp_port_imu)
+        await send_packets(
+            with_frame_ids_from(packets, 30_000, config.metadata), config.udp_port_lidar, config.udp_port_imu
+        )
         await asyncio.sleep(1.2)
         await send_packets(packets, config.udp_port_lidar, config.udp_port_imu)
 

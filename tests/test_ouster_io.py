@@ -19,7 +19,7 @@ from ouster.sdk import core, open_source, pcap
 
 from companion.config import LidarSensor
 from pcap_files import PACKETS_PER_SWEEP, SIM_SWEEPS, capture_times_s, cut_inside_record, shift_capture_times
-from udp_replay import capture_packets, free_udp_ports, send_packets
+from companion.sitl.fake_sensors import capture_packets, free_udp_ports, send_packets
 from drivers.ouster import (
     FrameAssembler,
     OusterUdpSource,

@@ -63,7 +63,6 @@ import errno  # noqa: E402
 import os  # noqa: E402
 import threading  # noqa: E402
 import time  # noqa: E402
-import tty  # noqa: E402
 
 from companion.config import Config, ImuSensor, LidarSensor, Sensors  # noqa: E402
 from companion.types import AttitudeSample, ImuSample  # noqa: E402
@@ -73,50 +72,16 @@ from drivers.ouster import load_sensor_info  # noqa: E402
 from drivers.recording import open_recording  # noqa: E402
 from ouster.sdk import core  # noqa: E402
 from pcap_files import PACKETS_PER_SWEEP  # noqa: E402
-from udp_replay import capture_packets, free_udp_ports, send_packets  # noqa: E402
-
-DEVICE_T0_US = 4_000_000_000  # 4.9 min before the u32 wrap: the recording crosses no wrap
-
-
-class Pty:
-    """A pseudo-terminal standing in for the Ellipse's serial port (SYNTHETIC bytes only)."""
-
-    def __init__(self):
-        self.master, self.slave = os.openpty()
-        tty.setraw(self.slave)
-        self.port = os.ttyname(self.slave)
-
-    def write(self, data: bytes) -> None:
-        view = memoryview(data)
-        while view:
-            view = view[os.write(self.master, view) :]
-
-    def close(self) -> None:
-        os.close(self.master)
-        os.close(self.slave)
-
-
-def sbg_logs(i: int) -> list:
-    """Sample i of a SYNTHETIC 200 Hz IMU_SHORT stream (values exact in fixed point), EKF_EULER at 50 Hz."""
-    t_us = DEVICE_T0_US + 5000 * i
-    logs = [s.ImuShort(t_us, 0x3FF, (i / 64, -9.8125, 0.5), (0.001953125 * (i % 100), -0.25, 0.125), 21.5)]
-    if i % 4 == 0:
-        logs.append(s.EkfEuler(t_us, (0.01, -0.02, 0.5 + i * 1e-4), (0.001, 0.001, 0.01), 0x4))
-    return logs
-
-
-def feed_sbg(pty: Pty, n: int, stop: threading.Event | None = None) -> list[float]:
-    """Write n samples in real time (two per 10 ms); returns each sample's host send time."""
-    sent_s, start_s = [], time.monotonic()
-    for i in range(0, n, 2):
-        if stop is not None and stop.is_set():
-            break
-        delay_s = start_s + i * 0.005 - time.monotonic()
-        if delay_s > 0:
-            time.sleep(delay_s)
-        pty.write(b"".join(s.encode_log(entry) for k in (i, i + 1) for entry in sbg_logs(k)))
-        sent_s += [time.monotonic()] * 2
-    return sent_s
+from companion.sitl.fake_sensors import (  # noqa: E402
+    DEVICE_T0_US,
+    FailingFile,
+    SerialPty,
+    capture_packets,
+    feed_sbg,
+    free_udp_ports,
+    sbg_logs,
+    send_packets,
+)
 
 
 async def until(condition, timeout_s: float = 5.0) -> None:
@@ -148,7 +113,7 @@ def test_record_sbg_pty_and_ouster_udp_replays_through_open_recording(
 ):
     pcap_path, meta_path, packets = three_sweeps(ouster_capture, capture)
     lidar_port, imu_port = free_udp_ports()
-    pty = Pty()
+    pty = SerialPty()
     config = Config(
         sensors=Sensors(
             lidar=LidarSensor(
@@ -178,7 +143,7 @@ def test_record_sbg_pty_and_ouster_udp_replays_through_open_recording(
     try:
         result, sent_imu_s, sent_lidar_s = asyncio.run(asyncio.wait_for(scenario(), 30))
     finally:
-        pty.close()
+        pty.unplug()
     assert result.error is None and result.stop_reason == "test done"
     recording = open_recording(tmp_path / "rec")
     # SBG: the byte stream exactly as written to the port
@@ -230,32 +195,10 @@ def read_original(pcap_path, meta_path):
     return read_scans(pcap_path, meta_path)
 
 
-class FailingFile:
-    """A file system that fills up: writes raise ENOSPC once `capacity` bytes are written."""
-
-    def __init__(self, path, capacity: int):
-        self._file, self.capacity = open(path, "wb"), capacity  # noqa: SIM115 (closed by close())
-        self.closed = False
-
-    def write(self, data: bytes) -> int:
-        room = self.capacity - self._file.tell()
-        if len(data) > room:
-            self._file.write(data[: max(room, 0)])
-            raise OSError(errno.ENOSPC, os.strerror(errno.ENOSPC))
-        return self._file.write(data)
-
-    def flush(self) -> None:
-        self._file.flush()
-
-    def close(self) -> None:
-        self._file.close()
-        self.closed = True
-
-
 def test_disk_full_stops_cleanly_with_a_readable_partial_recording(tmp_path, monkeypatch, capsys):
     capacity = 20_000  # about 1.9 s of the stream (10.6 kB/s)
     monkeypatch.setattr(rec, "open_output", lambda path: FailingFile(path, capacity))
-    pty = Pty()
+    pty = SerialPty()
     (tmp_path / "config.yaml").write_text(f"sensors:\n  lidar: {{enabled: false}}\n  imu: {{port: {pty.port}}}\n")
     stop = threading.Event()
     feeder = threading.Thread(target=feed_sbg, args=(pty, 1000, stop))
@@ -269,7 +212,7 @@ def test_disk_full_stops_cleanly_with_a_readable_partial_recording(tmp_path, mon
     finally:
         stop.set()
         feeder.join()
-        pty.close()
+        pty.unplug()
     err = capsys.readouterr().err
     assert status == 1
     assert f"cannot write {tmp_path / 'rec' / 'imu.sbg'}: [Errno 28] No space left on device" in err
@@ -348,7 +291,7 @@ def test_lidar_write_error_stops_cleanly_and_the_partial_pcap_reads(
 def test_sigterm_stops_cleanly(tmp_path):
     import signal
 
-    pty = Pty()
+    pty = SerialPty()
     config = Config(sensors=Sensors(lidar=LidarSensor(enabled=False), imu=ImuSensor(port=pty.port), cameras=[]))
     recorder = rec.Recorder(config, tmp_path / "rec", sbg_options={"reconnect_s": 0.02})
 
@@ -363,7 +306,7 @@ def test_sigterm_stops_cleanly(tmp_path):
     try:
         result = asyncio.run(scenario())
     finally:
-        pty.close()
+        pty.unplug()
     assert result.stop_reason == "SIGTERM" and result.error is None
     imu = [m for m in open_recording(tmp_path / "rec").imu_samples() if isinstance(m, ImuSample)]
     assert [m.t_source_us for m in imu] == [DEVICE_T0_US + 5000 * i for i in range(40)]
@@ -374,7 +317,7 @@ def test_sigterm_mid_stream_returns_within_2_s_with_every_sample_before_it(tmp_p
     2 s, and the file holds every sample from the first up to the signal, in order, none torn."""
     import signal
 
-    pty = Pty()
+    pty = SerialPty()
     config = Config(sensors=Sensors(lidar=LidarSensor(enabled=False), imu=ImuSensor(port=pty.port), cameras=[]))
     recorder = rec.Recorder(config, tmp_path / "rec", sbg_options={"reconnect_s": 0.02})
     stop = threading.Event()
@@ -396,7 +339,7 @@ def test_sigterm_mid_stream_returns_within_2_s_with_every_sample_before_it(tmp_p
         result, took_s, seen = asyncio.run(scenario())
     finally:
         stop.set()
-        pty.close()
+        pty.unplug()
     assert result.stop_reason == "SIGTERM" and result.error is None and took_s < 2.0
     imu = [m for m in open_recording(tmp_path / "rec").imu_samples() if isinstance(m, ImuSample)]
     assert len(imu) >= seen * 4 // 5  # all seen before the signal: 4 of 5 are IMU (200 Hz; attitude 50 Hz)

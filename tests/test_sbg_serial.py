@@ -8,14 +8,13 @@ from __future__ import annotations
 import asyncio
 import os
 import random
-import tty
-from pathlib import Path
 
 import gtsam
 import numpy as np
 import pytest
 
 from companion.config import ImuSensor
+from companion.sitl.fake_sensors import SerialPty
 from companion.types import AttitudeSample, ImuSample, MagSample
 from drivers import sbgecom as s
 from drivers.sbg import DeviceClock, SbgConverter, SbgSerialSource, read_sbg_measurements
@@ -23,44 +22,15 @@ from drivers.sbg import DeviceClock, SbgConverter, SbgSerialSource, read_sbg_mea
 WRAP = 1 << 32
 
 
-class FakeSbgPort:
-    """A pseudo-terminal standing in for the Ellipse's USB serial port, reached through a symlink.
-
-    unplug() closes the pty and removes the link (the device node disappears); plug() makes a new pty
-    at the same path.
-    """
-
-    def __init__(self, link: Path):
-        self.link = link
-        self.plug()
-
-    def plug(self) -> None:
-        self.master, self.slave = os.openpty()
-        tty.setraw(self.slave)
-        tmp = self.link.with_suffix(".new")
-        os.symlink(os.ttyname(self.slave), tmp)
-        os.replace(tmp, self.link)
-
-    def unplug(self) -> None:
-        os.remove(self.link)
-        os.close(self.master)
-        os.close(self.slave)
-
-    def write(self, data: bytes) -> None:
-        view = memoryview(data)
-        while view:
-            view = view[os.write(self.master, view) :]
-
-
 @pytest.fixture
 def port(tmp_path):
-    fake = FakeSbgPort(tmp_path / "ttySBG")
+    fake = SerialPty(tmp_path / "ttySBG")
     yield fake
     if os.path.lexists(fake.link):
         fake.unplug()
 
 
-def make_source(port: FakeSbgPort, clock: DeviceClock | None = None, **kwargs) -> SbgSerialSource:
+def make_source(port: SerialPty, clock: DeviceClock | None = None, **kwargs) -> SbgSerialSource:
     return SbgSerialSource(
         ImuSensor(port=str(port.link), baud=921600), clock or DeviceClock.fixed(), reconnect_s=0.02, **kwargs
     )
