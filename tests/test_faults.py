@@ -283,9 +283,10 @@ def test_a_rebooted_autopilot_gets_the_origin_and_source_set_again():
     assert 0.3 <= origins[1] - boot_s < 2.0  # its EKF initialises 0.3 s after boot
     assert any(kind == "source_set" and t > boot_s for t, kind, _ in rules.events)
     assert daemon.output.counters["autopilot_restarts"] == 1
-    # until it has seen the uninitialised EKF (EKF_STATUS_REPORT every 0.5 s) at most 0.6 s of poses
-    # reach the new boot before its origin; then none until the origin is set
-    assert rules.counters["sample_without_origin"] <= 12
+    # the silence holds the poses; back, its boot time (SYSTEM_TIME, asked for at its first message)
+    # says it is a new boot before its first EKF_STATUS_REPORT (0.5 s after boot): no pose reaches it
+    # before its new origin
+    assert rules.counters["sample_without_origin"] == 0 and daemon.output.counters["boot_checks"] == 1
     after = [s.arrival_s for s in rules.samples if s.arrival_s > origins[1]]
     assert after and after[0] - origins[1] < 0.5 and after[-1] > boot_s + 5.0
     counters = {s.reset_counter for s in rules.samples if s.arrival_s < down["s"]}

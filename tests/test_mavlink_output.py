@@ -20,6 +20,7 @@ from companion.frames import (
     rpy_from_rot,
 )
 from companion.output.mavlink import (
+    EKF3_READY_TEXT,
     LinkState,
     MavlinkLink,
     MavlinkOutput,
@@ -187,13 +188,24 @@ class Bus:
 
 
 def simulate(
-    output: MavlinkOutput, rules: AutopilotRules, until_s: float, t0_s: float = 0.0, on_step=None, dt_s: float = 0.005
+    output: MavlinkOutput,
+    rules: AutopilotRules,
+    until_s: float,
+    t0_s: float = 0.0,
+    on_step=None,
+    dt_s: float = 0.005,
+    down=lambda now_s: False,
 ):
+    """The output and the autopilot's rules in lockstep every dt_s; while down(now), the link loses
+    everything both ways (and the autopilot, powered off or cut off, sends nothing)."""
     bus = Bus()
     sent = []
     for now in np.arange(t0_s, until_s, dt_s):
         if on_step:
             on_step(now)
+        if down(now):
+            sent += [(now, m) for m in output.poll(now)]
+            continue
         for m in Bus.carry(rules.tick(now), bus.autopilot, bus.rx_companion):
             output.handle(m, now)
         out = output.poll(now)
@@ -592,3 +604,96 @@ def test_the_autopilot_velocity_is_offered_with_the_initial_pose_while_its_gps_i
         out.handle(m, 0.1)
     np.testing.assert_allclose(out.initial_velocity_map_mps(), [2.0, 1.0, 0.1])  # east, north, up
     assert out.gps_heading_deg == pytest.approx(90.0)
+
+
+# ----- a rebooted autopilot, and one whose EKF merely loses its attitude ---------------------------
+
+
+def _tracked(rules: AutopilotRules, until_s: float, down=lambda now_s: False, on_step=None):
+    """The output on a 10 Hz moving source against rules until until_s; returns (output, restarts)."""
+    prop, feed, _, _ = moving_source()
+    restarts = []
+    out = MavlinkOutput(MavlinkConfig(), HOME, prop.sample, on_autopilot_restart=lambda: restarts.append(1))
+    out.set_estimator_healthy(True)
+
+    def step(now):
+        feed(now)
+        if on_step:
+            on_step(now)
+
+    simulate(out, rules, until_s, on_step=step, down=down)
+    return out, restarts
+
+
+def test_a_rebooted_autopilot_gets_no_pose_before_its_new_origin():
+    """Power-cycled for 1.5 s at 6 s: its HEARTBEAT comes at once when it is back, its first
+    EKF_STATUS_REPORT 0.5 s later. The silence holds the poses; its boot time (SYSTEM_TIME, asked
+    for when it is heard again) says it is a new boot; poses go again only after the new origin."""
+    rules = AutopilotRules(home=HOME, truth=None, ekf_init_s=0.3, gps_enabled=False)
+    state = {"booted": False}
+
+    def reboot_at_7_5(now):
+        if now >= 7.5 and not state["booted"]:
+            rules.reboot(now)
+            state["booted"] = True
+
+    out, restarts = _tracked(rules, 12.0, down=lambda now: 6.0 <= now < 7.5, on_step=reboot_at_7_5)
+    origins = [t for t, kind, _ in rules.events if kind == "origin"]
+    assert len(origins) == 2 and 7.8 <= origins[1] < 8.3 and len(restarts) == 1
+    assert rules.counters["sample_without_origin"] == 0 and rules.violations == {}
+    after = [x.arrival_s for x in rules.samples if x.arrival_s > 7.5]
+    assert after[0] - origins[1] < 0.2 and len(after) > 60  # tracking again on the new origin
+    assert out.counters["boot_checks"] == 1 and out.counters["poses_held_boot_unknown"] > 0
+
+
+def test_an_ekf_that_loses_its_attitude_for_a_moment_is_the_same_boot(caplog):
+    """EKF_STATUS_REPORT without the attitude flag for 1.5 s (not uninitialised, the same boot):
+    said once and counted; nothing is forgotten, the origin is not sent again, poses go on."""
+    rules = AutopilotRules(home=HOME, truth=None, ekf_init_s=0.3, gps_enabled=False)
+
+    def lose_attitude(now):
+        rules.attitude_lost = 5.0 <= now < 6.5
+
+    with caplog.at_level("WARNING", logger="companion.output.mavlink"):
+        out, restarts = _tracked(rules, 9.0, on_step=lose_attitude)
+    assert not restarts and out.counters["autopilot_restarts"] == 0 and out.counters["ekf_attitude_lost"] == 1
+    assert [kind for _, kind, _ in rules.events if kind == "origin"] == ["origin"]
+    usec = np.array([x.usec for x in rules.samples]) * 1e-6
+    assert usec[-1] > 8.9 and np.diff(usec).max() < 0.3 and rules.violations == {}
+    assert sum("no attitude" in r.getMessage() for r in caplog.records) == 1
+
+
+def test_a_boot_time_that_goes_back_is_a_new_boot_without_any_silence():
+    out = MavlinkOutput(MavlinkConfig(), HOME, lambda t: None)
+    for k, boot_ms in enumerate([60_000, 60_100, 59_800, 60_300, 150]):  # jitter of 0.3 s, then a boot
+        for m in _from(1, 1, _heartbeat(), mavlink.MAVLink_system_time_message(0, boot_ms)):
+            out.handle(m, 10.0 + 0.1 * k)
+    assert out.counters["autopilot_restarts"] == 1 and out.counters["boot_checks"] == 0
+
+
+def test_an_autopilot_without_a_boot_time_is_taken_at_its_word_after_a_silence(caplog):
+    """An autopilot that sends HEARTBEAT only (1 Hz; no streams, no SYSTEM_TIME): poses go on
+    between its heartbeats; silent from 4 s to 7 s, the poses are held 1.5 s after its last one, and
+    when it is back, held for BOOT_CHECK_S more (no boot time comes), then go again, said once."""
+    prop, feed, _, _ = moving_source()
+    out = MavlinkOutput(MavlinkConfig(), HOME, prop.sample)
+    out.set_estimator_healthy(True)
+    ready = [
+        mavlink.MAVLink_statustext_message(mavlink.MAV_SEVERITY_INFO, EKF3_READY_TEXT.encode()),
+        mavlink.MAVLink_gps_global_origin_message(round(HOME.lat_deg * 1e7), round(HOME.lon_deg * 1e7), 0, 0),
+    ]
+    times = []
+    with caplog.at_level("WARNING", logger="companion.output.mavlink"):
+        for k, now in enumerate(np.arange(0.0, 10.0, 0.005)):
+            feed(now)
+            if k % 200 == 0 and not 4.5 < now < 6.5:
+                for m in _from(1, 1, _heartbeat(), *(ready if k == 0 else [])):
+                    out.handle(m, now)
+            if any(m.get_type() == "ODOMETRY" for m in out.poll(now)):
+                times.append(now)
+    times = np.array(times)
+    before, after = times[times < 6.0], times[times > 6.0]
+    assert np.diff(before).max() < 0.06 and 5.45 < before[-1] < 5.55  # held 1.5 s after the 4 s heartbeat
+    assert 8.0 <= after[0] < 8.06 and np.diff(after).max() < 0.06
+    assert out.counters["boot_check_unanswered"] == 1 and out.counters["autopilot_restarts"] == 0
+    assert sum("no boot time" in r.getMessage() for r in caplog.records) == 1

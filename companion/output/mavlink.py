@@ -64,6 +64,12 @@ GPS_TIMEOUT_S = 2.0
 # says nothing about the GPS
 GPS_GLITCH_SETTLE_S = 12.0
 COMMAND_RETRY_S = 1.0
+# a rebooted autopilot is silent while it boots: after a silence this many times its usual interval
+# between reads (the median of the last 32; within these bounds) no pose goes out until its boot
+# time says which boot it is
+SILENCE_INTERVALS, SILENCE_S = 5.0, (0.5, 1.5)
+BOOT_CHECK_S = 1.0  # no boot time this long after the request: taken as the same boot, and said
+BOOT_BACK_MS = 500  # time_boot_ms going back by more than this is a new boot
 UPPER_TRIANGLE = np.triu_indices(6)  # row-major upper triangle: diagonal at 0, 6, 11, 15, 18, 20
 
 
@@ -171,6 +177,12 @@ class MavlinkOutput:
         self._no_autopilot_warned = False
         self.ekf_ready = False
         self.ekf_flags = 0
+        self._last_rx_s: float | None = None  # the autopilot's newest message
+        self._rx_gaps_s: collections.deque = collections.deque(maxlen=32)  # between its newest messages
+        self._silence_limit_s = SILENCE_S[1]
+        self._boot_ms: int | None = None  # its newest time_boot_ms
+        self._boot_check_s: float | None = None  # since when its boot is in question (poses held)
+        self._attitude_lost = False
         self.ekf_origin: GeodeticOrigin | None = None
         self.gps_fix_type = 0
         self.gps_last_s = -math.inf
@@ -201,6 +213,7 @@ class MavlinkOutput:
             return
         kind = msg.get_type()
         self.counters[f"rx_{kind}"] += 1
+        self._on_arrival(msg, now_s)
         if kind == "STATUSTEXT" and EKF3_READY_TEXT in str(msg.text):
             if self.ekf_ready:
                 self._autopilot_restarted("its EKF initialised again")
@@ -209,8 +222,9 @@ class MavlinkOutput:
             self.ekf_flags = msg.flags
             if msg.flags & mavlink.EKF_ATTITUDE:
                 self._set_ekf_ready(now_s)
-            elif self.ekf_ready:
-                self._autopilot_restarted("its EKF reports no attitude")
+            elif self.ekf_ready and msg.flags & mavlink.EKF_UNINITIALIZED:
+                self._autopilot_restarted("its EKF reports uninitialised")
+            self._on_attitude_flag(bool(msg.flags & mavlink.EKF_ATTITUDE))
             self._on_glitch_flag(bool(msg.flags & mavlink.EKF_GPS_GLITCHING), now_s)
         elif kind == "GPS_GLOBAL_ORIGIN" and (msg.latitude or msg.longitude):
             self._set_ekf_origin(GeodeticOrigin(msg.latitude * 1e-7, msg.longitude * 1e-7, msg.altitude * 1e-3))
@@ -222,6 +236,55 @@ class MavlinkOutput:
                 self.gps_heading_deg = msg.hdg * 0.01
         elif kind == "COMMAND_ACK" and msg.command in self._pending:
             self._on_ack(msg, now_s)
+
+    def _on_arrival(self, msg, now_s: float) -> None:
+        """Every autopilot message: after a silence (a reboot looks like one) its boot is in question
+        until a time_boot_ms answers (SYSTEM_TIME is asked for); a time_boot_ms that goes back is a
+        new boot."""
+        if self._last_rx_s is not None:
+            gap_s = now_s - self._last_rx_s
+            if gap_s > self._silence_limit_s and self._boot_check_s is None:
+                self._boot_check_s = now_s
+                self.counters["boot_checks"] += 1
+                request = (mavlink.MAVLINK_MSG_ID_SYSTEM_TIME,)
+                self._outbox.append(self._command_long(mavlink.MAV_CMD_REQUEST_MESSAGE, request))
+            if gap_s > 1e-3:  # not the messages of one read
+                self._rx_gaps_s.append(gap_s)
+            if len(self._rx_gaps_s) >= 8:  # the longest limit until then
+                usual_s = float(np.median(self._rx_gaps_s))
+                self._silence_limit_s = min(max(SILENCE_INTERVALS * usual_s, SILENCE_S[0]), SILENCE_S[1])
+        self._last_rx_s = now_s
+        boot_ms = getattr(msg, "time_boot_ms", None)
+        if boot_ms is None:
+            return
+        previous_ms, self._boot_ms, self._boot_check_s = self._boot_ms, int(boot_ms), None
+        if previous_ms is not None and boot_ms < previous_ms - BOOT_BACK_MS:
+            self._autopilot_restarted(
+                f"its boot time went back from {previous_ms / 1e3:.1f} s to {boot_ms / 1e3:.1f} s"
+            )
+
+    def _boot_in_question(self, now_s: float) -> bool:
+        """Silent for longer than _silence_limit_s, or back from a silence with no boot time yet (given
+        up after BOOT_CHECK_S: an autopilot that never sends one is taken at its word)."""
+        if self._last_rx_s is not None and now_s - self._last_rx_s > self._silence_limit_s:
+            return True
+        if self._boot_check_s is not None and now_s - self._boot_check_s > BOOT_CHECK_S:
+            self._boot_check_s = None
+            self.counters["boot_check_unanswered"] += 1
+            log.warning(
+                "no boot time (SYSTEM_TIME) from the autopilot %.0f s after a silence: taken as the same boot",
+                BOOT_CHECK_S,
+            )
+        return self._boot_check_s is not None
+
+    def _on_attitude_flag(self, attitude: bool) -> None:
+        """An EKF that loses its attitude for a while is the same boot, origin and all: said, counted."""
+        if self.ekf_ready and not attitude and not self._attitude_lost:
+            self.counters["ekf_attitude_lost"] += 1
+            log.warning("autopilot EKF reports no attitude (the same boot: origin and source set kept)")
+        elif attitude and self._attitude_lost:
+            log.info("autopilot EKF attitude back")
+        self._attitude_lost = self.ekf_ready and not attitude
 
     def _warn_if_no_autopilot(self, now_s: float) -> None:
         """Say, once, when no autopilot HEARTBEAT has come NO_AUTOPILOT_WARN_S after the first poll."""
@@ -359,6 +422,7 @@ class MavlinkOutput:
         log.warning("autopilot restarted (%s): sending the origin, source set and stream requests again", why)
         self.ekf_ready, self._ekf_ready_s, self.ekf_origin, self.source_set = False, None, None, None
         self._streams_requested, self._next_origin_s = False, -math.inf
+        self._boot_check_s, self._attitude_lost = None, False
         self._gps_first_s = self._gps_fix_first_s = self._gps_set_since_s = None  # its GPS settles again
         self._pending.clear()
         self.on_autopilot_restart()
@@ -440,6 +504,7 @@ class MavlinkOutput:
             mavlink.MAVLINK_MSG_ID_GLOBAL_POSITION_INT: 5.0,
             mavlink.MAVLINK_MSG_ID_EKF_STATUS_REPORT: 2.0,
             mavlink.MAVLINK_MSG_ID_GPS_GLOBAL_ORIGIN: 1.0,
+            mavlink.MAVLINK_MSG_ID_SYSTEM_TIME: 1.0,  # its time_boot_ms: a reboot
         }
         return [
             self._command_long(mavlink.MAV_CMD_SET_MESSAGE_INTERVAL, (msg_id, 1e6 / hz))
@@ -527,6 +592,9 @@ class MavlinkOutput:
             return []
         pose = self.pose_at(now_s - self.clock_offset_s)
         if self.state == LinkState.LOST and (self.config.lost_action == "stop" or pose is None):
+            return []
+        if self._boot_in_question(now_s):
+            self.counters["poses_held_boot_unknown"] += 1
             return []
         quality = max(1, min(100, pose.quality)) if self.state == LinkState.TRACKING else -1
         usec = int(round((pose.t_s + self.clock_offset_s) * 1e6))

@@ -10,7 +10,10 @@ breach instead of silently misbehaving like the real one:
 - a position jump over `jump_m` is accepted only with a new reset_counter, and flagged otherwise;
 - signatures are verified when a key is given, unsigned traffic refused when required;
 - GPS_RAW_INT / GLOBAL_POSITION_INT / EKF_STATUS_REPORT are emulated from a truth callable; the GPS
-  can be switched off and on (`set_gps`), and MAV_CMD_SET_EKF_SOURCE_SET selects the source set.
+  can be switched off and on (`set_gps`), and MAV_CMD_SET_EKF_SOURCE_SET selects the source set;
+- SYSTEM_TIME (1 Hz, and on MAV_CMD_REQUEST_MESSAGE) and GLOBAL_POSITION_INT carry the time since
+  boot; after a reboot its HEARTBEAT comes at once, every other stream one period later (the worst
+  phase: a new boot's first EKF_STATUS_REPORT is 0.5 s after it).
 
 `AutopilotRules` is the pure part (messages and times in, messages out); `AutopilotEmulator` runs it
 in a thread on a UDP socket.
@@ -45,6 +48,9 @@ from companion.output.mavlink import (
 )
 
 log = logging.getLogger(__name__)
+
+
+STREAM_PERIOD_S = {"heartbeat": 1.0, "ekf": 0.5, "gps": 0.2, "origin": 1.0, "system_time": 1.0}
 
 
 @dataclass(frozen=True)
@@ -87,6 +93,7 @@ class AutopilotRules:
     ekf_init_s: float = 2.0
     gps_enabled: bool = True
     gps_glitching: bool = False  # EKF_STATUS_REPORT's GPS glitch flag, set by tests
+    attitude_lost: bool = False  # EKF_STATUS_REPORT without the attitude flag (same boot), set by tests
     gps_settle_s: float = 10.0  # EKF3 also flags it this long after the first fix and each switch to set 1
     jump_m: float = 2.0
     system_id: int = 1
@@ -114,6 +121,7 @@ class AutopilotRules:
         (samples, gaps, counters) is kept; this boot's first sample is not compared with the last."""
         self.start_s, self.ekf_ready_s, self.origin, self.origin_set_s, self.source_set = now_s, None, None, None, 1
         self._next.clear()
+        self._next.update({name: now_s + period_s for name, period_s in STREAM_PERIOD_S.items() if name != "heartbeat"})
         self._gps_settle_from_s, self._boot_first_sample = None, len(self.samples)
         self.events.append((now_s, "reboot", None))
 
@@ -168,7 +176,7 @@ class AutopilotRules:
             if self.gps_enabled and truth is not None:
                 origin = GeodeticOrigin(float(truth.lat_deg), float(truth.lon_deg), float(truth.alt_m))
                 self._accept_origin(origin, now_s, "gps")
-        if self._every("heartbeat", now_s, 1.0):
+        if self._every("heartbeat", now_s):
             out.append(
                 mavlink.MAVLink_heartbeat_message(
                     mavlink.MAV_TYPE_SURFACE_BOAT,
@@ -179,22 +187,30 @@ class AutopilotRules:
                     3,
                 )
             )
-        if self._every("ekf", now_s, 0.5):
+        if self._every("ekf", now_s):
             out.append(self._ekf_status(now_s))
-        if self._every("gps", now_s, 0.2):
+        if self._every("gps", now_s):
             out += self._gps_messages(now_s)
-        if self.origin is not None and self._every("origin", now_s, 1.0):
+        if self.origin is not None and self._every("origin", now_s):
             out.append(self._origin_message())
+        if self._every("system_time", now_s):
+            out.append(self._system_time(now_s))
         self._check_gap(now_s)
         return out + self._out
 
     # ----- internals ------------------------------------------------------------------------------
 
-    def _every(self, name: str, now_s: float, period_s: float) -> bool:
+    def _every(self, name: str, now_s: float) -> bool:
         if now_s < self._next[name]:
             return False
-        self._next[name] = now_s + period_s
+        self._next[name] = now_s + STREAM_PERIOD_S[name]
         return True
+
+    def _system_time(self, now_s: float):
+        return mavlink.MAVLink_system_time_message(0, self._boot_ms(now_s))
+
+    def _boot_ms(self, now_s: float) -> int:
+        return int((now_s - self.start_s) * 1e3) & 0xFFFFFFFF
 
     def _ack(self, command: int, result: int) -> None:
         self._out.append(mavlink.MAVLink_command_ack_message(command, result))
@@ -209,6 +225,8 @@ class AutopilotRules:
         elif msg.command == mavlink.MAV_CMD_REQUEST_MESSAGE:
             if int(msg.param1) == mavlink.MAVLINK_MSG_ID_GPS_GLOBAL_ORIGIN and self.origin is not None:
                 self._out.append(self._origin_message())
+            elif int(msg.param1) == mavlink.MAVLINK_MSG_ID_SYSTEM_TIME:
+                self._out.append(self._system_time(now_s))
             self._ack(msg.command, mavlink.MAV_RESULT_ACCEPTED)
         else:
             self._ack(msg.command, mavlink.MAV_RESULT_ACCEPTED)
@@ -308,7 +326,8 @@ class AutopilotRules:
     def _ekf_status(self, now_s: float):
         flags = 0
         if self.ekf_ready:
-            flags |= mavlink.EKF_ATTITUDE | mavlink.EKF_VELOCITY_HORIZ | mavlink.EKF_POS_HORIZ_REL
+            flags |= mavlink.EKF_VELOCITY_HORIZ | mavlink.EKF_POS_HORIZ_REL
+            flags |= 0 if self.attitude_lost else mavlink.EKF_ATTITUDE
             if self.origin is not None and (self.gps_enabled or self._external_recent(now_s)):
                 flags |= mavlink.EKF_POS_HORIZ_ABS | mavlink.EKF_PRED_POS_HORIZ_ABS
         else:
@@ -338,7 +357,7 @@ class AutopilotRules:
                 int(now_s * 1e6), 3, lat, lon, round(t.alt_m * 1e3), 80, 120, round(t.speed_mps * 100), cdeg, 12
             ),
             mavlink.MAVLink_global_position_int_message(
-                int(now_s * 1e3) & 0xFFFFFFFF, lat, lon, round(t.alt_m * 1e3), 0, 0, 0, 0, cdeg
+                self._boot_ms(now_s), lat, lon, round(t.alt_m * 1e3), 0, 0, 0, 0, cdeg
             ),
         ]
 
