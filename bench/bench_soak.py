@@ -283,6 +283,21 @@ def _rate_per_minute(sent_t: np.ndarray) -> dict:
     return {"min": float(rate.min()), "median": float(np.median(rate)), "max": float(rate.max()), "minutes": rate.size}
 
 
+def autopilot_saw(f: Fault, sent_t, arrival_t, quality, reset_counter, gaps) -> dict:
+    """What the autopilot saw of one fault (every time on the fault's clock): the gaps over 300 ms
+    that started in it or up to 3 s after, the reset_counter steps in that span, and the time from
+    its end to the next trusted position sent (None: none came)."""
+    in_gaps = [(a, b) for a, b in gaps if f.start_s - 0.5 <= a <= f.end_s + 3.0]
+    span = (arrival_t >= f.start_s - 0.5) & (arrival_t <= f.end_s + 3.0)
+    trusted_after = sent_t[(sent_t >= f.end_s) & (quality > 0)]
+    return {
+        "gaps_over_300ms": len(in_gaps),
+        "longest_gap_s": max(((b or np.inf) - a for a, b in in_gaps), default=0.0),
+        "reset_counter_steps": int(np.count_nonzero(np.diff(reset_counter[span]))) if span.sum() > 1 else 0,
+        "recovered_after_end_s": float(trusted_after[0] - f.end_s) if trusted_after.size else None,
+    }
+
+
 def report(faults: list[Fault], ap: dict, daemon: Daemon, config: Config, usage, counts, code: int) -> dict:
     offset = daemon.clock_offset_s or 0.0
     sent_t = ap["usec"] * 1e-6 - offset  # data time of each pose
@@ -292,23 +307,11 @@ def report(faults: list[Fault], ap: dict, daemon: Daemon, config: Config, usage,
     untrusted_after_s = config.daemon.estimator_timeout_s + config.mavlink.max_propagation_s
     rows = []
     for f in faults:
-        in_gaps = [(a, b) for a, b in gaps if f.start_s - 0.5 <= a <= f.end_s + 3.0]
-        span = (arrival_t >= f.start_s - 0.5) & (arrival_t <= f.end_s + 3.0)
-        trusted_after = sent_t[(sent_t >= f.end_s) & (quality > 0)]
         untrusted = 0
         if f.kind == "estimator_lost_3s":
             untrusted = int(np.sum((sent_t >= f.start_s + untrusted_after_s) & (sent_t < f.end_s) & (quality > 0)))
-        rows.append(
-            {
-                "fault": f.kind,
-                "start_s": round(f.start_s, 1),
-                "gaps_over_300ms": len(in_gaps),
-                "longest_gap_s": max(((b or np.inf) - a for a, b in in_gaps), default=0.0),
-                "reset_counter_steps": int(np.count_nonzero(np.diff(reset_counter[span]))) if span.sum() > 1 else 0,
-                "recovered_after_end_s": float(trusted_after[0] - f.end_s) if trusted_after.size else None,
-                "untrusted_positions_sent": untrusted,
-            }
-        )
+        seen = autopilot_saw(f, sent_t, arrival_t, quality, reset_counter, gaps)
+        rows.append({"fault": f.kind, "start_s": round(f.start_s, 1), **seen, "untrusted_positions_sent": untrusted})
     stats = daemon.stats()
     return {
         "exit_code": code,

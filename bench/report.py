@@ -763,6 +763,74 @@ def render_soak(data: dict) -> str:
     )
 
 
+def render_faults(data: dict) -> str:
+    """Driver-level faults (bench/bench_faults.py): what the autopilot saw, and what a recording kept."""
+    live = [
+        [
+            f"`{r['fault']}`",
+            str(r["gaps_over_300ms"]),
+            num(r["longest_gap_s"], 2),
+            str(r["reset_counter_steps"]),
+            num(r["recovered_after_end_s"], 2),
+            num(r.get("sensor_back_after_end_s"), 2),
+            str(r["untrusted_positions_sent"]),
+        ]
+        for r in data.get("live", [])
+    ]
+    live_header = [
+        "fault",
+        "output gaps > 300 ms",
+        "longest gap [s]",
+        "reset_counter steps",
+        "trusted again after end [s]",
+        "sensor data again after end [s]",
+        "untrusted sent",
+    ]
+    recording = [
+        [
+            f"`{r['fault']}`",
+            f"{r['stop_reason']}, after {num(r['stopped_after_fault_s'], 2)} s",
+            f"{r['imu_samples_taken']} / {r['imu_samples_read_back']} / {r['imu_lost']}",
+            f"{r['lidar_scans_taken']} / {r['lidar_scans_read_back']} ({r['lidar_complete_read_back']} whole) / "
+            f"{r['lidar_lost']}",
+        ]
+        for r in data.get("recording", [])
+    ]
+    recording_header = [
+        "fault",
+        "the recorder stopped",
+        "IMU samples taken / read back / lost",
+        "scans taken / read back / lost",
+    ]
+    violations = sorted({k for r in data.get("live", []) for k in (r.get("violations") or {})})
+    return "\n\n".join(
+        [
+            "## Driver-level faults",
+            wrap(
+                "`bench/bench_faults.py`: the daemon on its real drivers (the SBG on a pseudo-terminal, "
+                "SYNTHETIC sbgECom bytes at 200 Hz; the Ouster over loopback UDP, the simulator's sweeps "
+                "at 10 Hz) against the emulated autopilot, one fault after the other; its estimator is the "
+                "truth stand-in (every scan answered), so the figures are the driver -> daemon -> autopilot "
+                "path's. `none_10s` is no fault: what the machine's load alone does to the same figures. "
+                "`estimator_killed`: SIGKILL to the real estimator process; its recovery is counted from the "
+                "kill. Times on a shared, loaded machine are the load's as much as the fault's."
+            ),
+            table(live_header, live),
+            wrap(
+                "`companion record` (which sends nothing to an autopilot) of both live streams: `disk_full` "
+                "is imu.sbg hitting ENOSPC after 40 kB, `sigterm_mid_write` SIGTERM while both streams flow; "
+                "taken = what the recorder had read when the fault came, read back = what the recording "
+                "gives, lost = taken and not read back."
+            ),
+            table(recording_header, recording),
+            wrap(
+                f"Autopilot rule violations: {', '.join(violations) or 'none'}; 1-min load at the end "
+                f"{num(data.get('load_average_1min_at_end'), 1)}. " + provenance(data, "faults")
+            ),
+        ]
+    )
+
+
 def render_batch(results: dict[str, dict]) -> str:
     """The batch engine (bench/bench_batch.py): the same cells serially and on a local Ray."""
     data = results.get("batch")
@@ -935,6 +1003,8 @@ def render_docs(results: dict[str, dict]) -> str:
         parts.append("## ArduPilot SITL, closed loop\n\n" + render_sitl(results))
     if "soak" in results:
         parts.append(render_soak(results["soak"]))
+    if "faults" in results:
+        parts.append(render_faults(results["faults"]))
     if "batch" in results:
         parts.append("## Batch evaluation: serial and on Ray\n\n" + render_batch(results))
     return "\n\n".join(parts) + "\n"

@@ -379,6 +379,24 @@ def test_a_rebooted_ouster_restarts_its_frame_ids_and_clock_and_scan_times_go_on
     assert sum("frame id back from 30002 to 0" in m for m in messages) == 1
 
 
+def test_a_capture_repeated_with_frame_ids_and_clock_going_on_reads_as_one_stream(sim_recording, caplog):
+    """bench_faults' LiDAR stand-in: the capture sent again renumbered (frame ids and column times
+    moved on by its length) is one continuous stream to the source: no restart seen, 0.1 s apart."""
+    packets, config = _live_lidar(sim_recording)
+    again = with_frame_ids_from(packets, 3, config.metadata, shift_ns=300_000_000)
+
+    async def send():
+        await asyncio.sleep(0.3)
+        await send_packets(packets + again, config.udp_port_lidar, config.udp_port_imu, pace_s=0.1 / PACKETS_PER_SWEEP)
+
+    with caplog.at_level(logging.WARNING):
+        source, got = _take_scans(config, 6, send)
+    t_s = np.array([scan.t_s for _, scan in got])
+    assert len(got) == 6 and all(scan.complete for _, scan in got)
+    assert np.diff(t_s) == pytest.approx(0.1, abs=1e-3)
+    assert source.counters["sensor_restarts"] == 0 and source.counters["sensor_clock_restarts"] == 0
+
+
 def test_the_ouster_source_closed_and_reopened_on_the_same_ports_reads_again(sim_recording):
     """The daemon's retry makes a new source on the same UDP ports (the old socket closed): no
     'address in use', the new one reads the sweeps sent after it opened."""

@@ -82,3 +82,32 @@ def test_a_recorded_commit_and_date_are_shown(report, tmp_path):
 def test_missing_figures_read_na(report):
     assert report.num(None) == report.NA and report.num(float("nan")) == report.NA
     assert report.num(-0.001) == "0.00" and report.num(1234.5, 0) == "1,234"
+
+
+def test_the_driver_fault_tables_are_the_json(report):
+    live = {
+        "fault": "imu_unplug_2s",
+        "gaps_over_300ms": 1,
+        "longest_gap_s": None,  # still open at the end
+        "reset_counter_steps": 2,
+        "recovered_after_end_s": 0.1234,
+        "sensor_back_after_end_s": None,
+        "untrusted_positions_sent": 0,
+        "violations": {"jump_without_reset": 1},
+    }
+    recording = {
+        "fault": "disk_full",
+        "stop_reason": "write error",
+        "stopped_after_fault_s": 0.456,
+        "imu_samples_taken": 900,
+        "imu_samples_read_back": 901,
+        "imu_lost": 0,
+        "lidar_scans_taken": 40,
+        "lidar_scans_read_back": 41,
+        "lidar_complete_read_back": 40,
+        "lidar_lost": 0,
+    }
+    text = report.render_faults({"live": [live], "recording": [recording], "load_average_1min_at_end": 3.25})
+    assert "| `imu_unplug_2s` | 1 | n/a | 2 | 0.12 | n/a | 0 |" in text
+    assert "| `disk_full` | write error, after 0.46 s | 900 / 901 / 0 | 40 / 41 (40 whole) / 0 |" in text
+    assert "violations: jump_without_reset; 1-min load at the end 3.2" in text.replace("\n", " ")

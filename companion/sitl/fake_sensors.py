@@ -73,9 +73,9 @@ def sbg_logs(i: int) -> list:
     return logs
 
 
-def feed_sbg(pty: SerialPty, n: int, stop: threading.Event | None = None, write=None) -> list[float]:
-    """Write sbg_logs 0..n-1 in real time (two per 10 ms) through `write` (pty.write by default,
-    e.g. one that corrupts or drops bytes); returns each sample's host send time."""
+def feed_sbg(pty: SerialPty, n: int, stop: threading.Event | None = None, write=None, logs=sbg_logs) -> list[float]:
+    """Write logs(0..n-1) (sbg_logs by default) in real time, two samples per 10 ms, through
+    `write` (pty.write by default; e.g. one that corrupts bytes); returns each sample's send time."""
     write = write or pty.write
     sent_s, start_s = [], time.monotonic()
     for i in range(0, n, 2):
@@ -84,7 +84,7 @@ def feed_sbg(pty: SerialPty, n: int, stop: threading.Event | None = None, write=
         delay_s = start_s + i * 0.005 - time.monotonic()
         if delay_s > 0:
             time.sleep(delay_s)
-        write(b"".join(s.encode_log(entry) for k in (i, i + 1) for entry in sbg_logs(k)))
+        write(b"".join(s.encode_log(entry) for k in (i, i + 1) for entry in logs(k)))
         sent_s += [time.monotonic()] * 2
     return sent_s
 
@@ -125,14 +125,20 @@ async def send_packets(
             await asyncio.sleep(pace_s)
 
 
-def with_frame_ids_from(packets: list[tuple[bytes, bool]], first_id: int, metadata: Path) -> list[tuple[bytes, bool]]:
-    """The (lidar) packets renumbered: sweep k gets frame id first_id + k, and a CRC to match."""
+def with_frame_ids_from(
+    packets: list[tuple[bytes, bool]], first_id: int, metadata: Path, shift_ns: int = 0
+) -> list[tuple[bytes, bool]]:
+    """The (lidar) packets renumbered: sweep k gets frame id first_id + k (mod 2^16), column
+    timestamps moved by shift_ns, and a CRC to match."""
     pf = core.PacketFormat.from_info(load_sensor_info(metadata))
     out = []
     for buf, is_lidar in packets:
         p = core.LidarPacket(pf)
         p.buf[:] = np.frombuffer(buf, np.uint8)
         pf.set_frame_id(p, (first_id + pf.frame_id(p.buf)) & 0xFFFF)
+        if shift_ns:
+            for col, t_ns in enumerate(pf.packet_header(core.ColHeader.TIMESTAMP, p.buf)):
+                pf.set_col_timestamp(p, col, int(t_ns) + shift_ns)
         p.buf[-8:] = np.frombuffer(struct.pack("<Q", p.calculate_crc()), np.uint8)
         out.append((bytes(p.buf), is_lidar))
     return out
@@ -148,11 +154,13 @@ class FailingFile:
         self._file: BinaryIO = open(path, "wb")  # noqa: SIM115 (closed by close())
         self.capacity = capacity
         self.closed = False
+        self.full_s: float | None = None  # host monotonic time of the first ENOSPC
 
     def write(self, data: bytes) -> int:
         room = self.capacity - self._file.tell()
         if len(data) > room:
             self._file.write(data[: max(room, 0)])
+            self.full_s = self.full_s or time.monotonic()
             raise OSError(errno.ENOSPC, os.strerror(errno.ENOSPC))
         return self._file.write(data)
 
