@@ -14,7 +14,8 @@ answering every scan, so what is measured is the driver -> daemon -> autopilot p
 - lidar_burst_1s: no packet for 1 s
 - ouster_restart: 1.2 s without packets, then frame ids and the sensor clock from the start again
 The estimator process (estimator_killed): SIGKILL to the real estimator process (coastal-kiss in
-kiss-icp mode on the synthetic arc's marker scans), the daemon restarts it with backoff.
+kiss-icp mode on the synthetic arc's marker scans), the daemon restarts it with backoff; the
+fault lasts until the new process is ready (restart_after_kill_s).
 Recording (no autopilot involved: `companion record` only writes): disk_full (imu.sbg hits ENOSPC
 after 40 kB) and sigterm_mid_write (SIGTERM while both streams flow).
 
@@ -293,7 +294,7 @@ async def _aiter(it):
 
 async def estimator_killed(wait_s: float = 90.0) -> dict:
     """SIGKILL the estimator's process once the autopilot tracks; run until trusted positions have
-    come again for 3 s (or wait_s)."""
+    come again for 3 s (or wait_s). The fault lasts until the restarted process is ready."""
     rules = AutopilotRules(home=HOME, truth=None, ekf_init_s=0.3, gps_enabled=False)
     with AutopilotEmulator(rules) as emu:
         config = _config(emu.endpoint)
@@ -310,8 +311,10 @@ async def estimator_killed(wait_s: float = 90.0) -> dict:
         run = asyncio.ensure_future(daemon.run())
         try:
             await _until(lambda: len(rules.samples) >= 40, 180.0)
-            killed_s = time.monotonic()
-            os.kill(daemon.workers["coastal-kiss"]._process.pid, signal.SIGKILL)
+            dead, killed_s = daemon.workers["coastal-kiss"], time.monotonic()
+            os.kill(dead._process.pid, signal.SIGKILL)
+            await _until(lambda: daemon.workers.get("coastal-kiss") not in (None, dead), wait_s)
+            restarted_s = time.monotonic()
 
             def back_for_3_s() -> bool:
                 after = [x.arrival_s for x in rules.samples if x.arrival_s > killed_s + 1.5 and x.quality > 0]
@@ -322,7 +325,7 @@ async def estimator_killed(wait_s: float = 90.0) -> dict:
             daemon._stop.set()
             await run
         ap = _autopilot_arrays(rules)
-    f = Fault("estimator_killed", killed_s, killed_s)
+    f = Fault("estimator_killed", killed_s, restarted_s)  # until the new process is ready
     return {
         "fault": f.kind,
         **_saw(f, ap),
@@ -330,8 +333,7 @@ async def estimator_killed(wait_s: float = 90.0) -> dict:
         "sensor_back_after_end_s": None,
         "violations": dict(rules.violations),
         "restarts": dict(daemon.restarts),
-        "note": "recovered_after_end_s: from the kill to the next trusted position (restart backoff 1 s + "
-        "the new process's start-up on this machine)",
+        "restart_after_kill_s": restarted_s - killed_s,  # backoff 1 s + the new process's start-up
     }
 
 

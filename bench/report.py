@@ -803,6 +803,8 @@ def render_faults(data: dict) -> str:
         "scans taken / read back / lost",
     ]
     violations = sorted({k for r in data.get("live", []) for k in (r.get("violations") or {})})
+    killed = next((r for r in data.get("live", []) if r["fault"] == "estimator_killed"), {})
+    restart = f"{num(killed.get('restart_after_kill_s'), 1)} s after the kill here"
     return "\n\n".join(
         [
             "## Driver-level faults",
@@ -812,8 +814,9 @@ def render_faults(data: dict) -> str:
                 "at 10 Hz) against the emulated autopilot, one fault after the other; its estimator is the "
                 "truth stand-in (every scan answered), so the figures are the driver -> daemon -> autopilot "
                 "path's. `none_10s` is no fault: what the machine's load alone does to the same figures. "
-                "`estimator_killed`: SIGKILL to the real estimator process; its recovery is counted from the "
-                "kill. Times on a shared, loaded machine are the load's as much as the fault's."
+                "`estimator_killed`: SIGKILL to the real estimator process; the fault lasts until the daemon "
+                "has started a new one (" + restart + "). Times on a shared, loaded machine are the load's "
+                "as much as the fault's; n/a: not seen again before the end of its run."
             ),
             table(live_header, live),
             wrap(
