@@ -5,8 +5,9 @@ full disk and SIGTERM. Then, per fault, what the autopilot saw and what the reco
 
     nice -n 19 python bench/bench_faults.py   # about 4 minutes, bench/results/faults.json
 
-Live faults (one mission, one after the other, 6 s apart; the estimator is the truth stand-in
-answering every scan, so what is measured is the driver -> daemon -> autopilot path):
+Live faults (one mission, one after the other, 6 s apart; the sensor stand-ins run in their own
+process; the estimator is the truth stand-in answering every scan, so what is measured is the
+driver -> daemon -> autopilot path):
 - none_10s: no fault, the same figures over 10 s (the baseline: a loaded machine alone gives gaps)
 - imu_unplug_2s: the SBG's pty closed and its device node removed for 2 s, then a new one there
 - sbg_corrupt_1s: 2 % of the sbgECom bytes replaced by random ones for 1 s
@@ -31,6 +32,7 @@ from __future__ import annotations
 import argparse
 import asyncio
 import math
+import multiprocessing
 import os
 import signal
 import socket
@@ -174,6 +176,43 @@ class LiveSensors:
                     packets, loop_k = self.packets, 0
 
 
+def _sensors_main(conn, folder: Path, capture: Path, seed: int) -> None:
+    """The spawned sensor stand-ins: LiveSensors, told its faults over conn until "stop"."""
+    sensors = LiveSensors(folder, capture, seed)
+    conn.send(sensors.sensors())
+    sensors.start()
+
+    def listen() -> None:
+        while (cmd := conn.recv()) != "stop":
+            sensors.set_fault(cmd)
+        sensors.stop.set()
+
+    threading.Thread(target=listen, name="faults", daemon=True).start()
+    asyncio.run(sensors.send_lidar())
+    sensors.close()
+    conn.send("closed")
+
+
+class SensorProcess:
+    """LiveSensors in their own (spawned) process: real sensors are other devices, which the
+    daemon's load (its event loop, its GIL) does not slow down."""
+
+    def __init__(self, folder: Path, capture: Path, seed: int):
+        ctx = multiprocessing.get_context("spawn")
+        self._conn, child = ctx.Pipe()
+        self._process = ctx.Process(target=_sensors_main, args=(child, folder, capture, seed), daemon=True)
+        self._process.start()
+        self.config: Sensors = self._conn.recv()
+
+    def set_fault(self, kind: str | None) -> None:
+        self._conn.send(kind)
+
+    def close(self) -> None:
+        self._conn.send("stop")
+        self._conn.recv()
+        self._process.join(timeout=5.0)
+
+
 def _config(endpoint: str, sensors: Sensors | None = None) -> Config:
     """The daemon's config: no GPS, the origin and the initial pose (the arc's start) from it."""
     config = Config() if sensors is None else Config(sensors=sensors)
@@ -203,16 +242,24 @@ def _saw(f: Fault, ap: dict) -> dict:
     return {k: None if isinstance(v, float) and not math.isfinite(v) else v for k, v in seen.items()}
 
 
-def _untrusted(daemon: Daemon, f: Fault) -> int:
-    """Writes in the fault's span with quality > 0 on an estimate older than max_propagation_s."""
-    max_age_s = daemon.config.mavlink.max_propagation_s + 0.05  # one 20 Hz tick of slack
-    offset_s = daemon.clock_offset_s or 0.0  # data time -> monotonic
-    writes = zip(daemon.output_log or [], daemon.estimate_age_s, strict=False)
-    return sum(
-        1
-        for (t_s, _, q), age in writes
-        if f.start_s - 0.5 <= t_s + offset_s <= f.end_s + 3.0 and q > 0 and age > max_age_s
-    )
+def _record_sent(daemon: Daemon) -> list:
+    """(monotonic time, age of its estimate [s], quality) of every pose message the daemon sends."""
+    sent, record = [], daemon._record_write
+
+    def record_write(write_s: float) -> None:
+        if (last := daemon.output.last_sent) is not None:
+            pose, offset_s = last["pose"], daemon.clock_offset_s or 0.0
+            sent.append((pose.t_s + offset_s, pose.t_s - pose.anchor_t_s, last["quality"]))
+        record(write_s)
+
+    daemon._record_write = record_write  # type: ignore[method-assign]
+    return sent
+
+
+def _untrusted(daemon: Daemon, sent: list, f: Fault) -> int:
+    """Poses in the fault's span sent with quality > 0 on an estimate older than max_propagation_s."""
+    max_age_s = daemon.config.mavlink.max_propagation_s
+    return sum(1 for t, age, q in sent if f.start_s - 0.5 <= t <= f.end_s + 3.0 and q > 0 and age > max_age_s)
 
 
 def _back_after(samples: list, kind: str, end_s: float) -> float | None:
@@ -224,21 +271,19 @@ def _back_after(samples: list, kind: str, end_s: float) -> float | None:
 
 async def live_mission(capture: Path, folder: Path, seed: int) -> list[dict]:
     rules = AutopilotRules(home=HOME, truth=None, ekf_init_s=0.3, gps_enabled=False)
-    sensors = LiveSensors(folder, capture, seed)
+    sensors = SensorProcess(folder, capture, seed)
     faults: list[Fault] = []
     counts: list = []  # (monotonic, the daemon's measurement counters)
     with AutopilotEmulator(rules) as emu:
-        config = _config(emu.endpoint, sensors.sensors())
+        config = _config(emu.endpoint, sensors.config)
         t0 = time.monotonic()
         daemon = Daemon(
             config,
             live_inputs(config),
             estimator_factory=lambda name: TruthEstimator(lambda t: ARC.T_map_vehicle(max(t - t0, 0.0))),
             notifier=SdNotify(""),
-            record_output=True,
         )
-        sensors.start()
-        lidar = asyncio.ensure_future(sensors.send_lidar())
+        sent = _record_sent(daemon)
         run = asyncio.ensure_future(daemon.run())
 
         async def watch():
@@ -262,7 +307,6 @@ async def live_mission(capture: Path, folder: Path, seed: int) -> list[dict]:
             await run
             watcher.cancel()
             sensors.close()
-            await lidar
         ap = _autopilot_arrays(rules)
     rows = []
     for f in faults:
@@ -270,7 +314,7 @@ async def live_mission(capture: Path, folder: Path, seed: int) -> list[dict]:
             {
                 "fault": f.kind,
                 **_saw(f, ap),
-                "untrusted_positions_sent": _untrusted(daemon, f),
+                "untrusted_positions_sent": _untrusted(daemon, sent, f),
                 "sensor_back_after_end_s": _back_after(counts, SENSOR_OF.get(f.kind, "LidarScan"), f.end_s),
                 "violations": dict(rules.violations),
             }
@@ -307,7 +351,8 @@ async def estimator_killed(wait_s: float = 90.0) -> dict:
             T_vehicle_imu=T_VEHICLE_IMU,
             origin=HOME,
         )
-        daemon = Daemon(config, inputs, notifier=SdNotify(""), record_output=True)
+        daemon = Daemon(config, inputs, notifier=SdNotify(""))
+        sent = _record_sent(daemon)
         run = asyncio.ensure_future(daemon.run())
         try:
             await _until(lambda: len(rules.samples) >= 40, 180.0)
@@ -329,7 +374,7 @@ async def estimator_killed(wait_s: float = 90.0) -> dict:
     return {
         "fault": f.kind,
         **_saw(f, ap),
-        "untrusted_positions_sent": _untrusted(daemon, f),
+        "untrusted_positions_sent": _untrusted(daemon, sent, f),
         "sensor_back_after_end_s": None,
         "violations": dict(rules.violations),
         "restarts": dict(daemon.restarts),
@@ -340,7 +385,7 @@ async def estimator_killed(wait_s: float = 90.0) -> dict:
 async def recording_fault(kind: str, capture: Path, folder: Path, seed: int) -> dict:
     """`companion record` of both live streams; disk_full: imu.sbg fills after 40 kB; sigterm_mid_write:
     SIGTERM 4 s in. Returns when the recorder stopped, and what the recording gives back."""
-    sensors = LiveSensors(folder, capture, seed)
+    sensors = SensorProcess(folder, capture, seed)
     out = folder / f"rec-{kind}"
     files: list[FailingFile] = []
     real_open = rec.open_output
@@ -351,10 +396,8 @@ async def recording_fault(kind: str, capture: Path, folder: Path, seed: int) -> 
 
     if kind == "disk_full":
         rec.open_output = full_disk
-    config = Config(sensors=sensors.sensors())
+    config = Config(sensors=sensors.config)
     recorder = rec.Recorder(config, out, sbg_options={"reconnect_s": 0.02}, lidar_options={"silence_timeout_s": 0.3})
-    sensors.start()
-    lidar = asyncio.ensure_future(sensors.send_lidar())
     try:
         task = asyncio.ensure_future(recorder.run(duration_s=30.0))
         fault_s, taken = None, {}
@@ -368,7 +411,6 @@ async def recording_fault(kind: str, capture: Path, folder: Path, seed: int) -> 
     finally:
         rec.open_output = real_open
         sensors.close()
-        await lidar
     if kind == "disk_full":
         fault_s = files[0].full_s
         taken = {k: recorder.spans[k].n for k in ("imu", "lidar")}

@@ -27,8 +27,8 @@ The emulated autopilot runs in its own (spawned) process, so RSS, CPU, fds and t
 daemon's alone (with this bench's small supervisor); the daemon's records are bounded
 (companion/daemon.py RECORD_LEN).
 The LiDAR / IMU here are the synthetic arc's measurement stream, not the drivers: driver-level
-faults (packets, pty unplug, byte corruption) are tested in tests/test_faults.py,
-tests/test_ouster_io.py and tests/test_sbg*.py.
+faults (packets, pty unplug, byte corruption) are measured by bench/bench_faults.py and tested in
+tests/test_faults.py, tests/test_ouster_io.py and tests/test_sbg*.py.
 """
 
 from __future__ import annotations

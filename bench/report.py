@@ -757,7 +757,8 @@ def render_soak(data: dict) -> str:
                 "UDP loss and +-1 h wall-clock steps in `tests/test_faults.py`; the IMU's serial port unplugged "
                 "and replugged and sbgECom bytes corrupted in `tests/test_sbg_serial.py` and "
                 "`tests/test_sbgecom.py`; a full disk and SIGTERM while recording in `tests/test_record.py`; "
-                "the estimator process killed and SIGTERM during start-up in `tests/test_faults.py`."
+                "the estimator process killed and SIGTERM during start-up in `tests/test_faults.py`; the "
+                "figures of those on the real drivers are in the next section (`bench/bench_faults.py`)."
             ),
         ]
     )
