@@ -269,7 +269,15 @@ def _back_after(samples: list, kind: str, end_s: float) -> float | None:
     return later[0] - end_s if later else None
 
 
-async def live_mission(capture: Path, folder: Path, seed: int) -> list[dict]:
+def _gaps_between_faults(faults: list[Fault], ap: dict) -> dict:
+    """The output gaps over 300 ms that no fault's span holds: what the machine's load alone did."""
+    spans = [(f.start_s - 0.5, f.end_s + 3.0) for f in faults]
+    end_s = float(ap["arrival_t"][-1]) if ap["arrival_t"].size else 0.0
+    out = [(b or end_s) - a for a, b in ap["gaps"] if not any(lo <= a <= hi for lo, hi in spans)]
+    return {"gaps_over_300ms": len(out), "total_s": float(sum(out)), "longest_s": float(max(out, default=0.0))}
+
+
+async def live_mission(capture: Path, folder: Path, seed: int) -> tuple[list[dict], dict]:
     rules = AutopilotRules(home=HOME, truth=None, ekf_init_s=0.3, gps_enabled=False)
     sensors = SensorProcess(folder, capture, seed)
     faults: list[Fault] = []
@@ -319,8 +327,13 @@ async def live_mission(capture: Path, folder: Path, seed: int) -> list[dict]:
                 "violations": dict(rules.violations),
             }
         )
-    rows[-1]["daemon"] = {"sources": dict(daemon.inputs.counters), "restarts": dict(daemon.restarts)}
-    return rows
+    mission = {
+        "duration_s": float(ap["arrival_t"][-1] - ap["arrival_t"][0]) if ap["arrival_t"].size else 0.0,
+        "between_faults": _gaps_between_faults(faults, ap),
+        "sources": dict(daemon.inputs.counters),
+        "restarts": dict(daemon.restarts),
+    }
+    return rows, mission
 
 
 async def _until(condition, timeout_s: float) -> None:
@@ -449,11 +462,12 @@ async def run_all(seed: int) -> dict:
     with tempfile.TemporaryDirectory(prefix="bench-faults-") as tmp:
         folder = Path(tmp)
         capture = await asyncio.to_thread(_simulated_capture, folder)
-        live = await live_mission(capture, folder, seed)
+        live, mission = await live_mission(capture, folder, seed)
         killed = await estimator_killed()
         recording = [await recording_fault(k, capture, folder, seed) for k in ("disk_full", "sigterm_mid_write")]
     return {
         "live": live + [killed],
+        "live_mission": mission,
         "recording": recording,
         "load_average_1min_at_start": load,
         "load_average_1min_at_end": os.getloadavg()[0],

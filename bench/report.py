@@ -806,6 +806,12 @@ def render_faults(data: dict) -> str:
     violations = sorted({k for r in data.get("live", []) for k in (r.get("violations") or {})})
     killed = next((r for r in data.get("live", []) if r["fault"] == "estimator_killed"), {})
     restart = f"{num(killed.get('restart_after_kill_s'), 1)} s after the kill here"
+    between = get(data, "live_mission", "between_faults", default={})
+    load_alone = (
+        f"Between the faults (no fault injected) the autopilot saw {between.get('gaps_over_300ms', NA)} gaps "
+        f"over 300 ms, {num(between.get('total_s'), 1)} s in all (longest {num(between.get('longest_s'), 1)} s) "
+        f"of a {num(get(data, 'live_mission', 'duration_s'), 0)} s mission: the machine's load alone."
+    )
     return "\n\n".join(
         [
             "## Driver-level faults",
@@ -820,6 +826,7 @@ def render_faults(data: dict) -> str:
                 "as much as the fault's; n/a: not seen again before the end of its run."
             ),
             table(live_header, live),
+            wrap(load_alone),
             wrap(
                 "`companion record` (which sends nothing to an autopilot) of both live streams: `disk_full` "
                 "is imu.sbg hitting ENOSPC after 40 kB, `sigterm_mid_write` SIGTERM while both streams flow; "
