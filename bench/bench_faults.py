@@ -270,10 +270,10 @@ def _back_after(samples: list, kind: str, end_s: float) -> float | None:
 
 
 def _gaps_between_faults(faults: list[Fault], ap: dict) -> dict:
-    """The output gaps over 300 ms that no fault's span holds: what the machine's load alone did."""
+    """The output gaps over 300 ms that no fault's span holds (not the one the mission's end opens):
+    what the machine's load alone did."""
     spans = [(f.start_s - 0.5, f.end_s + 3.0) for f in faults]
-    end_s = float(ap["arrival_t"][-1]) if ap["arrival_t"].size else 0.0
-    out = [(b or end_s) - a for a, b in ap["gaps"] if not any(lo <= a <= hi for lo, hi in spans)]
+    out = [b - a for a, b in ap["gaps"] if b is not None and not any(lo <= a <= hi for lo, hi in spans)]
     return {"gaps_over_300ms": len(out), "total_s": float(sum(out)), "longest_s": float(max(out, default=0.0))}
 
 
