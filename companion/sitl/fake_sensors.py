@@ -67,7 +67,7 @@ class SerialPty:
 def sbg_logs(i: int) -> list:
     """Sample i of a SYNTHETIC 200 Hz IMU_SHORT stream (values exact in fixed point), EKF_EULER at 50 Hz."""
     t_us = DEVICE_T0_US + 5000 * i
-    logs = [s.ImuShort(t_us, 0x3FF, (i / 64, -9.8125, 0.5), (0.001953125 * (i % 100), -0.25, 0.125), 21.5)]
+    logs: list = [s.ImuShort(t_us, 0x3FF, (i / 64, -9.8125, 0.5), (0.001953125 * (i % 100), -0.25, 0.125), 21.5)]
     if i % 4 == 0:
         logs.append(s.EkfEuler(t_us, (0.01, -0.02, 0.5 + i * 1e-4), (0.001, 0.001, 0.01), 0x4))
     return logs
@@ -114,7 +114,7 @@ async def send_packets(
     packets: list[tuple[bytes, bool]],
     lidar_port: int,
     imu_port: int,
-    dropped: set[int] = frozenset(),
+    dropped: frozenset[int] | set[int] = frozenset(),
     pace_s: float = 0.001,
 ) -> None:
     """Send them to 127.0.0.1, one every pace_s (the loopback socket buffer holds ~25 packets)."""
