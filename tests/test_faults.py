@@ -9,12 +9,10 @@ import logging
 import os
 import signal
 import socket
-import struct
 import time
 
 import numpy as np
 import pytest
-from ouster.sdk import core
 
 import companion.inputs as inputs_module
 from companion.config import Config, LidarSensor
@@ -25,9 +23,9 @@ from companion.inputs import Inputs, retrying
 from companion.sitl.emulator import AutopilotEmulator, AutopilotRules
 from companion.sitl.synthetic import T_VEHICLE_IMU, Arc, TruthEstimator
 from companion.types import ImuSample, LidarScan
-from drivers.ouster import OusterUdpSource, load_sensor_info
+from drivers.ouster import OusterUdpSource
 from pcap_files import PACKETS_PER_SWEEP
-from udp_replay import capture_packets, free_udp_ports, send_packets
+from companion.sitl.fake_sensors import capture_packets, free_udp_ports, send_packets, with_frame_ids_from
 
 HOME = GeodeticOrigin(21.5975, -158.104, 0.0)
 ARC = Arc()
@@ -285,9 +283,10 @@ def test_a_rebooted_autopilot_gets_the_origin_and_source_set_again():
     assert 0.3 <= origins[1] - boot_s < 2.0  # its EKF initialises 0.3 s after boot
     assert any(kind == "source_set" and t > boot_s for t, kind, _ in rules.events)
     assert daemon.output.counters["autopilot_restarts"] == 1
-    # until it has seen the uninitialised EKF (EKF_STATUS_REPORT every 0.5 s) at most 0.6 s of poses
-    # reach the new boot before its origin; then none until the origin is set
-    assert rules.counters["sample_without_origin"] <= 12
+    # the silence holds the poses; back, its boot time (SYSTEM_TIME, asked for at its first message)
+    # says it is a new boot before its first EKF_STATUS_REPORT (0.5 s after boot): no pose reaches it
+    # before its new origin
+    assert rules.counters["sample_without_origin"] == 0 and daemon.output.counters["boot_checks"] == 1
     after = [s.arrival_s for s in rules.samples if s.arrival_s > origins[1]]
     assert after and after[0] - origins[1] < 0.5 and after[-1] > boot_s + 5.0
     counters = {s.reset_counter for s in rules.samples if s.arrival_s < down["s"]}
@@ -330,19 +329,6 @@ def _live_lidar(sim_recording, sweeps: int = 3):
     return packets, config
 
 
-def _with_frame_ids_from(packets, first_id: int, config: LidarSensor):
-    """The (lidar) packets renumbered: sweep k gets frame id first_id + k, and a CRC to match."""
-    pf = core.PacketFormat.from_info(load_sensor_info(config.metadata))
-    out = []
-    for buf, is_lidar in packets:
-        p = core.LidarPacket(pf)
-        p.buf[:] = np.frombuffer(buf, np.uint8)
-        pf.set_frame_id(p, first_id + pf.frame_id(p.buf))
-        p.buf[-8:] = np.frombuffer(struct.pack("<Q", p.calculate_crc()), np.uint8)
-        out.append((bytes(p.buf), is_lidar))
-    return out
-
-
 def _take_scans(config: LidarSensor, n: int, send, **kwargs) -> tuple[OusterUdpSource, list[tuple[float, LidarScan]]]:
     """A live source on config and (time taken, scan) of its scans while `send()` runs, until n
     complete ones have come in a row."""
@@ -372,7 +358,9 @@ def test_a_rebooted_ouster_restarts_its_frame_ids_and_clock_and_scan_times_go_on
 
     async def send():
         await asyncio.sleep(0.3)  # the source's socket is bound
-        await send_packets(_with_frame_ids_from(packets, 30_000, config), config.udp_port_lidar, config.udp_port_imu)
+        await send_packets(
+            with_frame_ids_from(packets, 30_000, config.metadata), config.udp_port_lidar, config.udp_port_imu
+        )
         await asyncio.sleep(1.2)
         await send_packets(packets, config.udp_port_lidar, config.udp_port_imu)
 
@@ -389,6 +377,24 @@ def test_a_rebooted_ouster_restarts_its_frame_ids_and_clock_and_scan_times_go_on
     messages = [r.getMessage() for r in caplog.records]
     assert sum("sensor clock started again" in m for m in messages) == 1
     assert sum("frame id back from 30002 to 0" in m for m in messages) == 1
+
+
+def test_a_capture_repeated_with_frame_ids_and_clock_going_on_reads_as_one_stream(sim_recording, caplog):
+    """bench_faults' LiDAR stand-in: the capture sent again renumbered (frame ids and column times
+    moved on by its length) is one continuous stream to the source: no restart seen, 0.1 s apart."""
+    packets, config = _live_lidar(sim_recording)
+    again = with_frame_ids_from(packets, 3, config.metadata, shift_ns=300_000_000)
+
+    async def send():
+        await asyncio.sleep(0.3)
+        await send_packets(packets + again, config.udp_port_lidar, config.udp_port_imu, pace_s=0.1 / PACKETS_PER_SWEEP)
+
+    with caplog.at_level(logging.WARNING):
+        source, got = _take_scans(config, 6, send)
+    t_s = np.array([scan.t_s for _, scan in got])
+    assert len(got) == 6 and all(scan.complete for _, scan in got)
+    assert np.diff(t_s) == pytest.approx(0.1, abs=1e-3)
+    assert source.counters["sensor_restarts"] == 0 and source.counters["sensor_clock_restarts"] == 0
 
 
 def test_the_ouster_source_closed_and_reopened_on_the_same_ports_reads_again(sim_recording):
