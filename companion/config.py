@@ -339,8 +339,10 @@ class SmootherConfig(Section):
     prior_sigmas: tuple[float, ...] = (0.01, 0.01, 0.01, 0.1, 0.1, 0.1)  # rot [rad], trans [m]
     # per scan, rot [rad], trans [m]. The rotation's sigma is the same about every axis: a looser yaw made
     # each water-plane roll/pitch correction of a rolled boat turn its heading too (kaneohe-beam-short,
-    # water-plane mode: +1.34 deg in 180 s with 0.004 on yaw, -0.73 deg with 0.002, KISS-ICP's own -0.74)
-    odom_sigmas: tuple[float, ...] = (0.002, 0.002, 0.002, 0.03, 0.03, 0.03)
+    # water-plane mode: +1.34 deg in 180 s with (0.002, 0.002, 0.004), -0.71 deg with 0.004 on all,
+    # KISS-ICP's own -0.74). A yaw as loose as 0.004 lets the registrations turn the heading along a
+    # smooth shore (smooth-shore 600 s: 8.6 m RMS; 14.3 m with 0.003, 23.5 m with 0.002 on all)
+    odom_sigmas: tuple[float, ...] = (0.004, 0.004, 0.004, 0.03, 0.03, 0.03)
     # a degenerate sweep's motion along its weak direction is a constant-velocity prediction: its error
     # is a velocity error that persists, so that direction's sigma grows as this speed sigma times the
     # time spent degenerate (the boat's unseen changes of speed: surge, throttle, current)
