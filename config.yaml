@@ -37,8 +37,9 @@ sensors:
   cameras: []                  # e.g. - {name: cam0, device: /dev/video0, camchain: camchain.yaml}
 
 estimator:
-  primary: coastal-kiss        # coastal-kiss | visual
-  fallback: none               # used while the primary is unhealthy: coastal-kiss | visual | none
+  primary: auto                # coastal-kiss with a LiDAR, else visual (cameras only) | coastal-kiss | visual
+  fallback: auto               # visual behind coastal-kiss with cameras, else none | coastal-kiss | visual | none
+  handover_s: 0.5              # the active estimator untrusted this long: the other one takes over
   recover_s: 5.0               # the primary, healthy again this long, takes over back from the fallback
   coastal_kiss:                # LiDAR estimator; every stage's parameters: `companion config check`
     mode: coastal-kiss         # kiss-icp (odometry only) | water-plane | coastal-kiss (full)

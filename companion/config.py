@@ -496,8 +496,13 @@ class VisualConfig(Section):
 
 
 class EstimatorConfig(Section):
-    primary: Literal["coastal-kiss", "visual"] = "coastal-kiss"
-    fallback: Literal["coastal-kiss", "visual", "none"] = "none"
+    # auto: coastal-kiss with a LiDAR, else visual (cameras only); fallback auto: visual when the
+    # primary is coastal-kiss and there are cameras, else none. Both run all the time.
+    primary: Literal["auto", "coastal-kiss", "visual"] = "auto"
+    fallback: Literal["auto", "coastal-kiss", "visual", "none"] = "auto"
+    # the active estimator without a trusted estimate this long hands over to the other one if that
+    # has one as fresh (with a reset); below mavlink.max_propagation_s the output never pauses
+    handover_s: float = Field(0.5, gt=0)
     recover_s: float = Field(5.0, ge=0)  # the primary, healthy again this long, is taken back from the fallback
     coastal_kiss: CoastalKissConfig = CoastalKissConfig()
     visual: VisualConfig = VisualConfig()

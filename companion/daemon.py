@@ -3,9 +3,13 @@
 One event loop moves data between the sensors and the autopilot:
 - the source task (companion/inputs.py): live drivers, each retried while it fails, a recording
   replayed at real time (--replay DIR), or a simulated mission (--sim PRESET);
-- the estimator in its own process or a thread (companion/workers.py): a slow scan never blocks
-  MAVLink I/O, a scan arriving while it is busy is dropped and counted, a dead estimator process is
-  restarted with backoff and re-initialised; a primary and a fallback from config.estimator;
+- the estimators, each in its own process or a thread (companion/workers.py): a slow scan or frame
+  never blocks MAVLink I/O, one arriving while its estimator is busy is dropped and counted, a dead
+  estimator process is restarted with backoff and re-initialised. A primary and a fallback from
+  config.estimator (auto: Coastal-KISS on the LiDAR's scans, the visual estimator on the camera
+  frames behind it) run side by side on their own sensors and the IMU; the output follows the
+  active one, hands over to the other (one reset_counter step) when the active one has had no
+  trusted estimate for estimator.handover_s, and goes back once the primary is trusted again;
 - the MAVLink task: PosePropagator -> MavlinkOutput -> MavlinkLink at the configured steady rate;
 - a status line every daemon.status_interval_s, and the supervision loop: crashed tasks are logged
   and restarted (up to daemon.max_restarts, then the daemon degrades); sd_notify (companion/health.py)
@@ -39,12 +43,19 @@ from companion.health import SdNotify
 from companion.inputs import Inputs, get_inputs
 from companion.output.mavlink import MavlinkLink, MavlinkOutput, exchange
 from companion.output.propagate import PosePropagator
-from companion.types import AttitudeSample, ImuSample, LidarScan
-from companion.workers import EstimatorDied, EstimatorWorker, ProcessEstimatorWorker, get_estimator
+from companion.types import AttitudeSample, CameraFrame, ImuSample
+from companion.workers import (
+    EstimatorDied,
+    EstimatorWorker,
+    ProcessEstimatorWorker,
+    choose_estimators,
+    get_estimator,
+)
 
 log = logging.getLogger("companion.daemon")
 STATUS_RATE_WINDOW_S = 5.0  # the status line's output rate is over this many seconds
-SENSOR_OF = {"coastal-kiss": "LidarScan"}  # the measurement an estimator cannot work without
+JOB_OF = {"LidarScan": "scan", "CameraFrame": "frame"}  # the worker job of each sensor's measurement
+INERTIAL_BATCH_S = 0.05  # a camera-driven estimator gets the IMU at least this often (its estimates)
 WORKER_RESTART_S = (1.0, 30.0)  # a dead estimator process is made again after 1 s, doubling to 30 s
 RECORD_LEN = 12_000  # latency / interval records kept for stats(): the newest 10 min at 20 Hz (bounded memory)
 
@@ -71,13 +82,15 @@ class Daemon:
         self,
         config: Config,
         inputs: Inputs,
-        estimator_factory: Callable[[str], object] | None = None,
+        estimator_factory: Callable[[str], object | None] | None = None,
         notifier: SdNotify | None = None,
         record_output: bool = False,
     ):
         self.config = config
         self.inputs = inputs
-        self.estimator_factory = estimator_factory  # None: get_estimator(config) in a process or thread
+        self.primary, self.fallback = choose_estimators(config.estimator, inputs.lidar, bool(inputs.cameras))
+        # name -> estimator (run in a thread), or None: get_estimator(config) in a process or thread
+        self.estimator_factory = estimator_factory
         self.notifier = notifier or SdNotify()
         o = inputs.origin or GeodeticOrigin(config.origin.lat_deg, config.origin.lon_deg, config.origin.alt_m)
         self.map_origin = o
@@ -108,6 +121,8 @@ class Daemon:
         self.finished = asyncio.Event()
         self._stop: asyncio.Event | None = None
         self._imu_pending: collections.defaultdict = collections.defaultdict(lambda: collections.deque(maxlen=2000))
+        self._t_first_data_s: float | None = None
+        self._last_frame_s: dict[str, float] = {}  # per camera: the last frame given to an estimator
         self._last_good_estimate_s: float | None = None  # of the active estimator
         self._good_since_s: dict[str, float | None] = {}  # per estimator: start of its run of good estimates
         self._last_good_s: dict[str, float] = {}  # per estimator
@@ -145,13 +160,13 @@ class Daemon:
                 loop.add_signal_handler(sig, handler)
         self.link = MavlinkLink(self.config.mavlink)
         self.output.map_frame.geodetic_to_enu(self.map_origin.lat_deg, self.map_origin.lon_deg)  # PROJ set-up: ~0.4 s
-        fallback = self.config.estimator.fallback
-        for name in sorted({self.config.estimator.primary, fallback} - {"none"}):  # seconds each: before the tasks
+        log.info("estimators: primary %s, fallback %s", self.primary, self.fallback)
+        for name in sorted({self.primary, self.fallback} - {"none"}):  # seconds each: before the tasks
             await self._add_worker(name)
             if self._stop.is_set():  # SIGTERM during start-up
                 self._close_workers()
                 return 0
-        self._start_estimator(self.config.estimator.primary)
+        self._start_estimator(self.primary)
         tasks = {
             "source": asyncio.create_task(self._supervise("source", self._source_task)),
             "mavlink": asyncio.create_task(self._supervise("mavlink", self._mavlink_task)),
@@ -216,8 +231,8 @@ class Daemon:
 
     def _sensors_up(self) -> bool:
         """The primary estimator's own sensor (any data for one without) delivered in the last 2 s."""
-        kind = SENSOR_OF.get(self.config.estimator.primary)
-        last = self._last_data_mono_s if kind is None else self._last_kind_mono_s.get(kind, -np.inf)
+        worker = self.workers.get(self.primary)
+        last = self._last_data_mono_s if worker is None else self._last_kind_mono_s.get(worker.sensor, -np.inf)
         return time.monotonic() - last < 2.0
 
     def healthy(self) -> bool:
@@ -255,6 +270,7 @@ class Daemon:
 
     def _update_health(self) -> None:
         self._take_back_primary()
+        self._hand_over()
         healthy = self.estimator_healthy()
         self.output.set_estimator_healthy(healthy)
         now = time.monotonic()
@@ -262,7 +278,7 @@ class Daemon:
             self._unhealthy_since_s = None
             return
         self._unhealthy_since_s = self._unhealthy_since_s or now
-        fallback = self.config.estimator.fallback
+        fallback = self.fallback
         if fallback not in ("none", self.active) and now - self._unhealthy_since_s > 1.0:
             log.warning("estimator %s unhealthy: falling back to %s", self.active, fallback)
             self._start_estimator(fallback)
@@ -272,11 +288,11 @@ class Daemon:
         """Back to the primary once it has delivered good estimates for estimator.recover_s on end. It
         kept running on the scans meanwhile, so it is not re-initialised; the propagator counts the
         change of estimator as a reset."""
-        primary, now = self.config.estimator.primary, self.data_now()
+        primary, now = self.primary, self.data_now()
         since = self._good_since_s.get(primary)
         if self.active == primary or since is None or primary not in self.workers:
             return
-        fresh = now - self._last_good_s[primary] < self.config.daemon.estimator_timeout_s
+        fresh = now - self._last_good_s[primary] < self.config.estimator.handover_s  # else it is handed over again
         if fresh and now - since >= self.config.estimator.recover_s:
             log.warning(
                 "estimator %s healthy again for %.1f s: switching back from %s", primary, now - since, self.active
@@ -284,18 +300,42 @@ class Daemon:
             self.active = primary
             self.counters["estimator_taken_back"] += 1
 
+    def _hand_over(self) -> None:
+        """The active estimator without a trusted estimate for estimator.handover_s: the other one
+        takes over if it has had a newer one, within daemon.estimator_timeout_s. It has been running all
+        along, so it is not re-initialised; the propagator counts the change as a reset. One never
+        trusted yet is given daemon.estimator_timeout_s from the first measurement to start."""
+        now, timeout_s = self.data_now(), self.config.daemon.estimator_timeout_s
+        if self.active is None or self._t_first_data_s is None:
+            return
+        active_last = self._last_good_s.get(self.active, self._t_first_data_s + timeout_s)
+        untrusted_s = now - active_last
+        if untrusted_s < self.config.estimator.handover_s:
+            return
+        for name in (self.fallback, self.primary):
+            last = self._last_good_s.get(name, -np.inf)
+            if name != self.active and name in self.workers and now - last < timeout_s and last > active_last:
+                log.warning(
+                    "estimator %s: no trusted estimate for %.1f s: handing over to %s", self.active, untrusted_s, name
+                )
+                self.active, self._last_good_estimate_s = name, last
+                self.counters["estimator_handovers"] += 1
+                return
+
     def _track_health(self, name: str, t_s: float, good: bool) -> None:
         if not good:
             self._good_since_s[name] = None
             return
         gap_s = t_s - self._last_good_s.get(name, -np.inf)
-        if self._good_since_s.get(name) is None or gap_s > self.config.daemon.estimator_timeout_s:
+        if self._good_since_s.get(name) is None or gap_s > self.config.estimator.handover_s:
             self._good_since_s[name] = t_s
         self._last_good_s[name] = t_s
 
     def _make_worker(self, name: str) -> EstimatorWorker:
-        if self.estimator_factory is not None:
-            return EstimatorWorker(name, self.estimator_factory(name))
+        """The factory's estimator in a thread, else (the factory gives None) the configured one."""
+        estimator = None if self.estimator_factory is None else self.estimator_factory(name)
+        if estimator is not None:
+            return EstimatorWorker(name, estimator)
         if self.config.daemon.estimator_process:
             return ProcessEstimatorWorker(name, self.config, self.inputs)
         return EstimatorWorker(name, get_estimator(name, self.config, self.inputs))
@@ -346,6 +386,7 @@ class Daemon:
 
     def _dispatch(self, m) -> None:
         self._last_data_mono_s = time.monotonic()
+        self._t_first_data_s = m.t_s if self._t_first_data_s is None else self._t_first_data_s
         kind = type(m).__name__
         self._last_kind_mono_s[kind] = self._last_data_mono_s
         self.counters[kind] += 1
@@ -354,38 +395,53 @@ class Daemon:
         if isinstance(m, (ImuSample, AttitudeSample)):  # the IMU's own attitude levels the satellite view
             for name in self.workers:
                 self._imu_pending[name].append(m)
-        elif isinstance(m, LidarScan):
-            self._on_scan(m)
-        # camera frames are counted; no estimator here consumes them yet
+            if isinstance(m, ImuSample):
+                self._on_imu(m)
+        elif kind in JOB_OF and (not isinstance(m, CameraFrame) or self._frame_wanted(m)):
+            self._on_measurement(m, kind)
 
-    def _on_scan(self, scan: LidarScan) -> None:
-        worker = self.workers.get(self.active)
-        if worker is None:
-            self.counters["scan_no_estimator"] += 1
-            return
-        self._feed(worker, scan)
-        primary = self.workers.get(self.config.estimator.primary)
-        if primary is not None and primary is not worker:
-            self._feed(primary, scan)  # it keeps running behind the fallback (or starts again after a
-            # restart), to be taken back when it recovers
+    def _on_measurement(self, m, kind: str) -> None:
+        """A scan or frame to every estimator that takes it (each keeps running, whether it is the
+        active one or not, to be handed over to)."""
+        workers = [w for w in self.workers.values() if w.sensor == kind]
+        if not workers:
+            self.counters[f"{JOB_OF[kind]}_no_estimator"] += 1
+        for worker in workers:
+            self._feed(worker, JOB_OF[kind], m)
 
-    def _feed(self, worker: EstimatorWorker, scan: LidarScan) -> None:
+    def _frame_wanted(self, frame: CameraFrame) -> bool:
+        """Each camera thinned to estimator.visual.frame_rate_hz."""
+        period_s = 1.0 / self.config.estimator.visual.frame_rate_hz
+        return frame.t_s - self._last_frame_s.get(frame.camera, -np.inf) >= period_s - 1e-6
+
+    def _on_imu(self, sample: ImuSample) -> None:
+        """A camera-driven estimator's estimates come with the IMU: it gets the IMU every
+        INERTIAL_BATCH_S it is not busy with a frame."""
+        for worker in self.workers.values():
+            pending = self._imu_pending[worker.name]
+            if worker.sensor == "CameraFrame" and sample.t_s - pending[0].t_s >= INERTIAL_BATCH_S:
+                self._feed(worker, "inertial", sample, count_drops=False)
+
+    def _feed(self, worker: EstimatorWorker, job: str, m, count_drops: bool = True) -> None:
         if worker.busy:
-            self.counters["scan_dropped_busy"] += 1
+            if count_drops:
+                self.counters[f"{job}_dropped_busy"] += 1
             return
         if not worker.initialized:
-            T0 = self._initial_pose(scan.t_s)
+            T0 = self._initial_pose(m.t_s)
             if T0 is None:
-                self.counters["scan_waiting_initial_pose"] += 1
+                self.counters[f"{job}_waiting_initial_pose"] += 1
                 return
-            v0 = self._initial_velocity(scan.t_s)
-            job = worker.submit("initialize", scan.t_s, T0, v0)
-            job.add_done_callback(lambda f, w=worker: self._log_failure(f, w))
+            v0 = self._initial_velocity(m.t_s)
+            init = worker.submit("initialize", m.t_s, T0, v0)
+            init.add_done_callback(lambda f, w=worker: self._log_failure(f, w))
             worker.initialized = True
             self._imu_pending[worker.name].clear()
             return
         imu = list(self._imu_pending.pop(worker.name, ()))
-        future = worker.submit("scan", imu, scan)
+        if isinstance(m, CameraFrame):
+            self._last_frame_s[m.camera] = m.t_s
+        future = worker.submit(job, imu) if job == "inertial" else worker.submit(job, imu, m)
         future.add_done_callback(lambda f, w=worker: self._on_estimates(w, f))
 
     def _initial_pose(self, t_s: float) -> np.ndarray | None:
@@ -470,10 +526,13 @@ class Daemon:
             log.error("estimator %s failed on a scan: %r", worker.name, future.exception())
             self._good_since_s[worker.name] = None
             return
-        for estimate in future.result() or []:
+        estimates = future.result() or []
+        for estimate in estimates:
             self._track_health(worker.name, estimate.t_s, estimate.quality > 0)
-            if worker.name != self.active:
-                continue
+        self._hand_over()
+        if worker.name != self.active:
+            return
+        for estimate in estimates:
             if estimate.quality <= 0:
                 self.counters["estimate_untrusted"] += 1
                 continue
@@ -610,7 +669,21 @@ def run(args) -> int:
     except (ImportError, OSError, ValueError) as exc:
         log.error("cannot open the inputs: %s", exc)
         return 2
+    if problems := sensor_problems(config, inputs):
+        log.error("%s", "; ".join(problems))
+        return 2
     exit_now(asyncio.run(Daemon(config, inputs).run()))
+
+
+def sensor_problems(config: Config, inputs: Inputs) -> list[str]:
+    """The chosen estimators' sensors missing from the inputs (a recording without them)."""
+    needs = {"coastal-kiss": (inputs.lidar, "a LiDAR stream"), "visual": (bool(inputs.cameras), "a camera stream")}
+    chosen = choose_estimators(config.estimator, inputs.lidar, bool(inputs.cameras))
+    return [
+        f"estimator.{key} = {getattr(config.estimator, key)!r}: the inputs have no {needs[name][1]}"
+        for key, name in zip(("primary", "fallback"), chosen, strict=True)
+        if name in needs and not needs[name][0]
+    ]
 
 
 def exit_now(code: int) -> None:

@@ -7,6 +7,7 @@ from __future__ import annotations
 import asyncio
 import collections
 import contextlib
+import functools
 import logging
 import threading
 import time
@@ -33,6 +34,8 @@ class Inputs:
     coastline_map: object | None = None
     T_vehicle_lidar: np.ndarray = field(default_factory=lambda: np.eye(4))
     T_vehicle_imu: np.ndarray | None = None
+    lidar: bool = True  # a LiDAR delivers scans
+    cameras: dict = field(default_factory=dict)  # name -> (drivers.camera.CameraModel, T_vehicle_optical)
     truth: Callable[[float], np.ndarray | None] | None = None  # data time -> T_map_vehicle (sim/replay)
     origin: GeodeticOrigin | None = None  # map origin when the data brings its own
     counters: collections.Counter = field(default_factory=collections.Counter)  # source retries
@@ -85,6 +88,7 @@ async def iterate_in_thread(iterable: Iterable, maxsize: int = 64) -> AsyncItera
 def replay_inputs(path: Path, config: Config) -> Inputs:
     """A recording directory (contract E) replayed at real time."""
     from companion.recording_map import recording_coastline_map
+    from companion.replay_visual import camera_models
     from drivers.recording import open_recording
 
     rec = open_recording(path)
@@ -97,6 +101,8 @@ def replay_inputs(path: Path, config: Config) -> Inputs:
         coastline_map=recording_coastline_map(rec),
         T_vehicle_lidar=np.array(streams.lidar.T_vehicle_sensor) if streams.lidar else np.eye(4),
         T_vehicle_imu=np.array(streams.imu.T_vehicle_sensor) if streams.imu else None,
+        lidar=streams.lidar is not None,
+        cameras=camera_models(rec),
         truth=truth,
         origin=GeodeticOrigin(float(o.lat_deg), float(o.lon_deg), float(o.alt_m)),
     )
@@ -125,8 +131,10 @@ def sim_inputs(preset: str, config: Config, out_dir: Path | None = None, **overr
 
 
 def live_inputs(config: Config) -> Inputs:
-    """Live sensors: the SBG IMU (drivers.sbg) and the Ouster over UDP (drivers.ouster)."""
+    """Live sensors: the SBG IMU (drivers.sbg), the Ouster over UDP (drivers.ouster) and the
+    cameras (drivers.camera; those with a camchain are calibrated for the visual estimator)."""
     from companion.coastline_map import get_coastline_map
+    from drivers.camera import get_camera_source, load_camchain
 
     sources: dict[str, Callable[[], AsyncIterable]] = {}
     if config.sensors.imu.enabled:
@@ -137,6 +145,8 @@ def live_inputs(config: Config) -> Inputs:
         from drivers.ouster import OusterUdpSource
 
         sources["lidar"] = lambda: OusterUdpSource(config.sensors.lidar)
+    for cam in config.sensors.cameras:
+        sources[cam.name] = functools.partial(get_camera_source, cam)
     counters: collections.Counter = collections.Counter()
     return Inputs(
         measurements=lambda: merge_async([retrying(name, make, counters) for name, make in sources.items()]),
@@ -146,6 +156,12 @@ def live_inputs(config: Config) -> Inputs:
         coastline_map=get_coastline_map(config),
         T_vehicle_lidar=config.sensors.lidar.T_vehicle_sensor.matrix(),
         T_vehicle_imu=config.sensors.imu.T_vehicle_sensor.matrix(),
+        lidar=config.sensors.lidar.enabled,
+        cameras={
+            c.name: (load_camchain(c.camchain)[c.camchain_key], c.T_vehicle_sensor.matrix())
+            for c in config.sensors.cameras
+            if c.camchain is not None
+        },
     )
 
 

@@ -73,6 +73,7 @@ class CameraFrame:
     camera: str
     image_bgr: np.ndarray  # (H, W, 3) uint8
     frame_index: int = 0
+    labels: np.ndarray | None = None  # (H, W) uint8 ground-truth label image (simulation), else None
 
 
 @dataclass(frozen=True)
@@ -101,10 +102,13 @@ class PoseEstimate:
 _INERTIAL_METHODS = {ImuSample: "add_imu", AttitudeSample: "add_attitude"}
 
 
-def feed_inertial(estimator, samples) -> None:
+def feed_inertial(estimator, samples) -> list[PoseEstimate]:
     """Hand an estimator the IMU's samples it takes: ImuSample to add_imu, AttitudeSample to
-    add_attitude (an estimator without the method ignores them; MagSample is not used)."""
+    add_attitude (an estimator without the method ignores them; MagSample is not used). Returns the
+    estimates they gave (an IMU-rate estimator's, e.g. the visual one's keyframes)."""
+    estimates: list[PoseEstimate] = []
     for sample in samples:
         method = _INERTIAL_METHODS.get(type(sample))
         if method and hasattr(estimator, method):
-            getattr(estimator, method)(sample)
+            estimates += getattr(estimator, method)(sample) or []
+    return estimates

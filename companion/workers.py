@@ -12,12 +12,13 @@ import signal
 import threading
 import time
 
-from companion.config import Config
+from companion.config import Config, EstimatorConfig
 from companion.inputs import Inputs
 from companion.types import feed_inertial
 
 
 PROCESS_START_TIMEOUT_S = 120.0  # building the estimator (imports, map) in its process
+SENSOR_OF = {"coastal-kiss": "LidarScan", "visual": "CameraFrame"}  # what an estimator cannot work without
 
 
 def get_estimator(name: str, config: Config, inputs: Inputs):
@@ -29,19 +30,36 @@ def get_estimator(name: str, config: Config, inputs: Inputs):
             config.estimator.coastal_kiss, inputs.coastline_map, inputs.T_vehicle_lidar, inputs.T_vehicle_imu
         )
     if name == "visual":
-        from companion.vision import get_estimator as get_visual
+        from companion.visual_pipeline import get_visual_pipeline
 
-        return get_visual(config, inputs.coastline_map)
+        return get_visual_pipeline(config, inputs.coastline_map, inputs.cameras, inputs.T_vehicle_imu)
     raise ValueError(f"unknown estimator {name!r}")
 
 
+def choose_estimators(config: EstimatorConfig, lidar: bool, cameras: bool) -> tuple[str, str]:
+    """(primary, fallback) of config.estimator for a vehicle with / without a LiDAR and cameras: auto
+    is Coastal-KISS with the visual estimator as its fallback when there are both, the one there is
+    sensors for otherwise."""
+    primary = config.primary
+    if primary == "auto":
+        primary = "visual" if cameras and not lidar else "coastal-kiss"
+    fallback = config.fallback
+    if fallback == "auto":
+        fallback = "visual" if cameras and primary == "coastal-kiss" else "none"
+    return primary, "none" if fallback == primary else fallback
+
+
 def run_job(estimator, job: str, args: tuple):
-    """One estimator call: ("initialize", (t_s, T, velocity or None)) or ("scan", (imu_samples, scan)) -> estimates."""
+    """One estimator call -> estimates: ("initialize", (t_s, T, velocity or None)), ("scan",
+    (imu_samples, scan)), ("frame", (imu_samples, camera_frame)) or ("inertial", (imu_samples,))."""
     if job == "initialize":
         return estimator.initialize(*args)
-    imu, scan = args
-    feed_inertial(estimator, imu)
-    return estimator.add_scan(scan)
+    estimates = feed_inertial(estimator, args[0])
+    if job == "scan":
+        estimates += estimator.add_scan(args[1]) or []
+    elif job == "frame":
+        estimates += estimator.add_frame(args[1]) or []
+    return estimates
 
 
 class EstimatorWorker:
@@ -50,6 +68,8 @@ class EstimatorWorker:
 
     def __init__(self, name: str, estimator):
         self.name, self.estimator = name, estimator
+        # the measurement it runs on (its `sensor` attribute, else by name): LidarScan or CameraFrame
+        self.sensor: str = getattr(estimator, "sensor", None) or SENSOR_OF.get(name, "LidarScan")
         self.busy = False
         self.initialized = False
         self.compute_s: collections.deque = collections.deque(maxlen=2000)
@@ -92,16 +112,10 @@ class EstimatorWorker:
             future.set_result(result)
 
 
-def _estimator_process(conn, name: str, config: Config, coastline_map, T_vehicle_lidar) -> None:
+def _estimator_process(conn, name: str, config: Config, vehicle: dict) -> None:
     """Child process: build the estimator, then answer (job, args) requests until None."""
     signal.signal(signal.SIGINT, signal.SIG_IGN)  # the parent decides when to stop
-    inputs = Inputs(
-        measurements=lambda: None,
-        paced=False,
-        finite=False,
-        coastline_map=coastline_map,
-        T_vehicle_lidar=T_vehicle_lidar,
-    )
+    inputs = Inputs(measurements=lambda: None, paced=False, finite=False, **vehicle)
     estimator = get_estimator(name, config, inputs)
     conn.send(("ready", None))
     while (request := conn.recv()) is not None:
@@ -109,6 +123,12 @@ def _estimator_process(conn, name: str, config: Config, coastline_map, T_vehicle
             conn.send(("ok", run_job(estimator, *request)))
         except Exception as exc:
             conn.send(("error", exc))
+
+
+def vehicle_of(inputs: Inputs) -> dict:
+    """What an estimator's process needs to know of the inputs (the map, the sensors' mounts)."""
+    names = ("coastline_map", "T_vehicle_lidar", "T_vehicle_imu", "lidar", "cameras")
+    return {name: getattr(inputs, name) for name in names}
 
 
 class EstimatorDied(RuntimeError):
@@ -128,7 +148,7 @@ class ProcessEstimatorWorker(EstimatorWorker):
             target=_estimator_process,
             name=f"estimator-{name}",
             daemon=True,
-            args=(child, name, config, inputs.coastline_map, inputs.T_vehicle_lidar),
+            args=(child, name, config, vehicle_of(inputs)),
         )
         self._process.start()
         try:  # its start-up (imports, map) takes seconds: the daemon makes workers off its event loop

@@ -10,8 +10,9 @@ import yaml
 
 from companion.cli import main
 from companion.coastline_map import CoastlineMap
-from companion.config import Config, ConfigError, config_from_dict, load_config
+from companion.config import Config, ConfigError, EstimatorConfig, config_from_dict, load_config
 from companion.frames import GeodeticOrigin
+from companion.workers import choose_estimators
 
 ROOT = Path(__file__).resolve().parents[1]
 
@@ -139,18 +140,51 @@ def test_coastal_kiss_without_a_map_is_refused_on_live_sensors(tmp_path, capsys)
     )
 
 
+CAMCHAIN = "cam0: {camera_model: pinhole, intrinsics: [380, 380, 480, 300], distortion_model: none, \
+distortion_coeffs: [], resolution: [960, 600]}\n"
+
+
+def test_auto_estimators_follow_the_sensors():
+    both, lidar_only = Config().estimator, (True, False)
+    assert choose_estimators(both, True, True) == ("coastal-kiss", "visual")
+    assert choose_estimators(both, *lidar_only) == ("coastal-kiss", "none")
+    assert choose_estimators(both, False, True) == ("visual", "none")  # cameras only: visual alone
+    explicit = EstimatorConfig(primary="visual", fallback="coastal-kiss")
+    assert choose_estimators(explicit, True, True) == ("visual", "coastal-kiss")
+
+
 @pytest.mark.parametrize("key", ["primary", "fallback"])
-def test_the_unimplemented_visual_estimator_is_refused(tmp_path, capsys, key):
-    code, err = _check(tmp_path, capsys, f"estimator: {{{key}: visual}}\n", "--offline")
+def test_the_visual_estimator_needs_calibrated_cameras_and_a_map(tmp_path, capsys, key):
+    code, err = _check(tmp_path, capsys, f"estimator: {{{key}: visual}}\n")
     assert code == 2 and "Traceback" not in err
-    assert f"estimator.{key} = 'visual': not implemented yet; allowed: coastal-kiss" in err
+    assert f"estimator.{key} = 'visual': needs cameras, and sensors.cameras is empty" in err
+    assert "map.path = None: estimator " in err and "'visual'" in err
+    uncalibrated = "sensors: {cameras: [{name: cam0, device: /dev/video0}]}\n"
+    code, err = _check(tmp_path, capsys, uncalibrated)  # auto: the cameras make visual the fallback
+    assert code == 2 and "sensors.cameras[0].camchain = None: estimator.fallback = 'auto' (here 'visual')" in err
+    (tmp_path / "camchain.yaml").write_text(CAMCHAIN)
+    ok = f"map: {{path: {_map_file(tmp_path)}}}\nsensors: {{imu: {{enabled: false}}, cameras: [{{name: cam0, "
+    ok += f"device: /dev/video0, camchain: {tmp_path / 'camchain.yaml'}, camchain_key: KEY}}]}}\n"
+    code, err = _check(tmp_path, capsys, ok.replace("KEY", "cam0"))
+    assert code == 2 and err.count("\n") == 1 and "sensors.imu.enabled = False: estimator.fallback" in err
+    code, err = _check(tmp_path, capsys, ok.replace("KEY", "cam7").replace("enabled: false", "enabled: true"))
+    assert code == 2 and "sensors.cameras[0].camchain = " in err and "no 'cam7' (camchain_key of camera 'cam0')" in err
+    assert _check(tmp_path, capsys, ok.replace("KEY", "cam0").replace("enabled: false", "enabled: true"))[0] == 0
+    assert _check(tmp_path, capsys, f"estimator: {{{key}: visual}}\n", "--offline")[0] == 0  # the recording's
+
+
+def test_coastal_kiss_without_the_lidar_is_refused(tmp_path, capsys):
+    code, err = _check(
+        tmp_path, capsys, "sensors: {lidar: {enabled: false}}\nestimator: {coastal_kiss: {mode: kiss-icp}}\n"
+    )
+    assert code == 2 and "estimator.primary = 'auto' (here 'coastal-kiss'): needs the LiDAR" in err
 
 
 @pytest.mark.parametrize(
     "config_text, message",
     [
         ("map: {path: null}\n", "map.path = None: estimator 'coastal-kiss'"),
-        ("estimator: {primary: visual}\n", "estimator.primary = 'visual': not implemented yet"),
+        ("estimator: {primary: visual}\n", "estimator.primary = 'visual': needs cameras"),
         ("mavlink: {signing: {key_file: KEY}}\n", "mavlink.signing.key_file = 'KEY': a signing key is 32 raw bytes"),
         ("mavlink: {endpoint: 'udp2:127.0.0.1:14550'}\n", "mavlink.endpoint = 'udp2:127.0.0.1:14550'"),
     ],

@@ -48,7 +48,18 @@ async def _aiter(it):
         yield item
 
 
-def run_daemon(duration_s, estimators, config_changes=None, gps=True, notify_address=None, ekf_init_s=0.5):
+def run_daemon(
+    duration_s,
+    estimators,
+    config_changes=None,
+    gps=True,
+    notify_address=None,
+    ekf_init_s=0.5,
+    sources=None,
+    start_s=10.0,
+):
+    """The daemon on `sources` (Inputs; default: the arc's IMU and scan markers) against the emulator;
+    start_s: time allowed to start the estimators (a process of its own: imports)."""
     config = Config()
     for section, changes in (config_changes or {}).items():
         for key, value in changes.items():
@@ -71,13 +82,13 @@ def run_daemon(duration_s, estimators, config_changes=None, gps=True, notify_add
         config.daemon.status_interval_s = 1.0
         daemon = Daemon(
             config,
-            inputs(duration_s),
+            sources or inputs(duration_s),
             estimator_factory=lambda name: estimators[name],
             notifier=SdNotify(notify_address or ""),
             record_output=True,
         )
         holder["d"] = daemon
-        code = asyncio.run(asyncio.wait_for(daemon.run(), duration_s + 10))
+        code = asyncio.run(asyncio.wait_for(daemon.run(), duration_s + start_s))
     return code, daemon, rules
 
 
@@ -131,7 +142,7 @@ def test_slow_estimator_never_blocks_the_output():
     assert daemon.stats()["latency_input_to_write"]["median_ms"] < 20
 
 
-def test_lost_estimator_stops_output_and_fallback_resets():
+def test_lost_estimator_hands_over_to_the_running_fallback_with_one_reset():
     primary = TruthEstimator(ARC.T_map_vehicle, lost_from_s=2.0)
     fallback = TruthEstimator(ARC.T_map_vehicle, name="visual", jump_at_s=0.0, jump_m=5.0)  # frame 5 m off
     code, daemon, rules = run_daemon(
@@ -140,14 +151,31 @@ def test_lost_estimator_stops_output_and_fallback_resets():
         config_changes={"estimator": {"fallback": "visual"}},
         gps=False,
     )
-    assert code == 0
+    assert code == 0 and rules.violations == {}
+    assert daemon.active == "visual" and daemon.counters["estimator_handovers"] == 1
+    assert fallback.initialized_at[0] < 1.0  # it ran behind the primary from the start
+    arrivals = np.array([s.arrival_s for s in rules.samples])
+    assert np.diff(arrivals).max() < 0.3 and "CC estimator lost" not in [t for _, t in rules.statustexts]
+    assert rules.resets_accepted == 1 and rules.samples[-1].reset_counter == 1  # the 5 m change: one reset
+    t_switch = next(t for t, T, q in daemon.output_log if abs(T[0, 3] - ARC.T_map_vehicle(t)[0, 3]) > 2.5)
+    assert 2.0 < t_switch <= 2.0 + daemon.config.estimator.handover_s + 0.3
+
+
+def test_lost_estimator_stops_output_until_the_fallback_is_trusted():
+    primary = TruthEstimator(ARC.T_map_vehicle, lost_from_s=2.0)
+    fallback = TruthEstimator(ARC.T_map_vehicle, name="visual", lost_from_s=0.0, lost_to_s=4.0, jump_m=5.0)
+    code, daemon, rules = run_daemon(
+        7.0,
+        {"coastal-kiss": primary, "visual": fallback},
+        config_changes={"estimator": {"fallback": "visual"}},
+        gps=False,
+    )
+    assert code == 0 and rules.violations == {}
     texts = [t for _, t in rules.statustexts]
-    assert "CC estimator lost" in texts and texts[-1] == "CC tracking"
+    assert "CC estimator lost" in texts and "CC tracking" in texts[texts.index("CC estimator lost") :]
     gaps = [(a, b) for a, b in rules.close_gaps() if b is not None]
     assert gaps, "output must pause while no estimator is trusted"
-    assert daemon.active == "visual" and fallback.initialized_at is not None
-    assert rules.resets_accepted >= 1 and rules.violations == {}  # the 5 m change came with a reset
-    assert rules.samples[-1].reset_counter >= 1
+    assert daemon.active == "visual" and rules.resets_accepted >= 1
 
 
 def test_recovered_primary_is_taken_back_from_the_fallback():
@@ -337,3 +365,79 @@ def test_replays_a_simulated_recording_through_the_output(tmp_path):
     assert estimator.attitude_seen > 100  # the EKF's own attitude reaches the estimator (50 Hz)
     errs = [np.linalg.norm(T[:2, 3] - inp.truth(t)[:2, 3]) for t, T, q in daemon.output_log if inp.truth(t) is not None]
     assert len(errs) > 20 and max(errs) < 0.3  # simulated IMU between exact 10 Hz estimates
+
+
+# ----- both estimators: the LiDAR goes silent, the cameras take over (issue 21) -------------------
+
+SILENT_S = (3.0, 7.0)  # the LiDAR delivers nothing in this window
+
+
+def camera_rig():
+    """One forward camera, 240 x 150 px, on a 1.9 m mast, and the label image it sees on open water
+    (sky over the sea horizon; made by companion.vision.synthetic, not by the camera simulator)."""
+    from companion.vision.camera_model import R_FLU_OPTICAL
+    from companion.vision.synthetic import render_scene
+    from drivers.camera import CameraModel
+
+    model = CameraModel("cam0", np.array([[190.0, 0, 120], [0, 190.0, 75], [0, 0, 1]]), np.zeros(4), (240, 150))
+    T_vehicle_optical = np.eye(4)
+    T_vehicle_optical[:3, :3], T_vehicle_optical[:3, 3] = R_FLU_OPTICAL, (1.2, 0.0, 1.9)
+    _, labels = render_scene(model, 0.0, 0.0, 1.9)
+    return {"cam0": (model, T_vehicle_optical)}, labels
+
+
+def silenced_lidar_with_cameras(duration_s: float, labels: np.ndarray, cameras: dict) -> Inputs:
+    """The arc's IMU and scans, no scan in SILENT_S, and 15 Hz label frames of the one camera."""
+    from companion.types import CameraFrame, LidarScan
+
+    def measurements():
+        k = 0
+        for m in ARC.measurements(duration_s):
+            if isinstance(m, LidarScan) and SILENT_S[0] <= m.t_s < SILENT_S[1]:
+                continue
+            while k / 15.0 <= m.t_s:
+                yield CameraFrame(k / 15.0, k / 15.0, "cam0", np.zeros((1, 1, 3), np.uint8), k, labels)
+                k += 1
+            yield m
+
+    return Inputs(
+        measurements=lambda: _aiter(measurements()),
+        paced=True,
+        finite=True,
+        T_vehicle_imu=T_VEHICLE_IMU,
+        cameras=cameras,
+        truth=ARC.T_map_vehicle,
+        origin=HOME,
+    )
+
+
+def test_a_silenced_lidar_hands_over_to_the_cameras_and_back():
+    """The real visual estimator in its own process (hierarchy mode; fed ground-truth label images,
+    no segmenter; no map here, so it runs on the IMU and the horizon) behind a Coastal-KISS stand-in:
+    the default choice on a boat with both sensors."""
+    cameras, labels = camera_rig()
+    lidar = TruthEstimator(ARC.T_map_vehicle)
+    code, daemon, rules = run_daemon(
+        10.0,
+        {"coastal-kiss": lidar, "visual": None},  # None: the daemon's own, as `companion run` makes it
+        config_changes={"estimator": {"recover_s": 1.0}},
+        gps=False,
+        sources=silenced_lidar_with_cameras(10.0, labels, cameras),
+        start_s=60.0,
+    )
+    assert (daemon.primary, daemon.fallback) == ("coastal-kiss", "visual")
+    assert code == 0 and rules.violations == {}  # no EKF failsafe, no rule broken
+    arrivals = np.array([s.arrival_s for s in rules.samples])
+    assert len(arrivals) > 150 and np.diff(arrivals).max() < 0.3  # never a gap over 300 ms
+    resets = [(s.usec * 1e-6 - daemon.clock_offset_s, s.reset_counter) for s in rules.samples]
+    steps = [t for (t, r), (_, r0) in zip(resets[1:], resets) if r != r0]
+    assert resets[-1][1] == 2 and len(steps) == 2  # one reset to the cameras, one back
+    assert SILENT_S[0] < steps[0] <= SILENT_S[0] + 1.0  # handed over within 1 s of the last scan
+    assert SILENT_S[1] + 1.0 <= steps[1] <= SILENT_S[1] + 2.0  # back after recover_s of good scans
+    assert daemon.counters["estimator_handovers"] == 1 and daemon.counters["estimator_taken_back"] == 1
+    assert daemon.active == "coastal-kiss" and daemon.propagator.resets == {"estimator_change": 2}
+    assert daemon.counters["CameraFrame"] > 140  # 15 Hz, thinned to 3.75 Hz for the estimator ...
+    assert daemon.stats()["estimator_compute"]["visual"]["n"] > 60  # ... with the IMU batches, in its process
+    on_cameras = [(t, T) for t, T, q in daemon.output_log if steps[0] < t < steps[1] - 0.2]
+    err_m = [np.linalg.norm(T[:2, 3] - ARC.T_map_vehicle(t)[:2, 3]) for t, T in on_cameras]
+    assert len(err_m) > 50 and max(err_m) < 1.0, max(err_m)  # the visual estimate, from the same start

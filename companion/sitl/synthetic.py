@@ -74,6 +74,8 @@ class TruthEstimator:
     time-correlated position noise of `noise_m` (AR(1), 5 s); quality 0 in [lost_from_s, lost_to_s);
     its frame is shifted by jump_m east from jump_at_s."""
 
+    sensor = "LidarScan"  # whatever its name, it answers scans
+
     def __init__(
         self,
         T_map_vehicle_at: Callable[[float], np.ndarray | None],

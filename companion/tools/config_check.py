@@ -1,8 +1,10 @@
 """`companion config check FILE`: validate a config and print it with every default filled in.
 
 The same checks run before `companion run` starts anything (`check_run`): a config the daemon
-cannot run (an estimator not implemented, no map for Coastal-KISS on live sensors, a missing or
-bad signing key or map file) is refused here with the key, its value and what is allowed.
+cannot run (an estimator without its sensors, no map for Coastal-KISS or the visual estimator on
+live sensors, a camera without its calibration, a missing or bad signing key or map file) is
+refused here with the key, its value and what is allowed. With --offline the recording brings its
+sensors and map (the daemon checks those when it opens it).
 """
 
 from __future__ import annotations
@@ -22,7 +24,6 @@ from companion.config import (
 )
 
 log = logging.getLogger(__name__)
-IMPLEMENTED_ESTIMATORS = ("coastal-kiss",)  # companion.workers.get_estimator; there is no visual estimator yet
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
@@ -53,39 +54,75 @@ def check_run(args: argparse.Namespace) -> None:
 def check_runnable(config: Config, source, live: bool = True) -> None:
     """Raise one ConfigError listing what `companion run` would reject; log what may be transient
     (a serial device that is not plugged in now)."""
-    problems = _estimator_problems(config) + _key_file_problems(config)
+    problems = _key_file_problems(config)
     if live:
-        problems += _map_problems(config) + _lidar_problems(config)
+        problems += _estimator_problems(config) + _map_problems(config) + _lidar_problems(config)
     if problems:
         raise config_error(str(source), problems)
     for warning in _serial_warnings(config, live):
         log.warning("%s: %s", source, warning)
 
 
+def chosen_estimators(config: Config) -> dict[str, str]:
+    """estimator.primary / fallback as the live sensors of the config resolve them (auto)."""
+    from companion.workers import choose_estimators
+
+    chosen = choose_estimators(config.estimator, config.sensors.lidar.enabled, bool(config.sensors.cameras))
+    return dict(zip(("primary", "fallback"), chosen, strict=True))
+
+
 def _estimator_problems(config: Config) -> list[str]:
-    allowed = {"primary": IMPLEMENTED_ESTIMATORS, "fallback": (*IMPLEMENTED_ESTIMATORS, "none")}
+    """Each chosen estimator's sensors on live sensors: the LiDAR for coastal-kiss; the IMU and
+    calibrated cameras for visual."""
     problems = []
-    for key, choices in allowed.items():
+    for key, name in chosen_estimators(config).items():
         value = getattr(config.estimator, key)
-        if value not in choices:
-            offline = " (the daemon cannot run it yet; offline: companion replay REC --estimator visual)"
+        said = f"estimator.{key} = {value!r}" + (f" (here {name!r})" if value != name else "")
+        if name == "coastal-kiss" and not config.sensors.lidar.enabled:
             problems.append(
-                f"estimator.{key} = {value!r}: not implemented yet; allowed: {', '.join(choices)}"
-                + (offline if value == "visual" else "")
+                f"{said}: needs the LiDAR, and sensors.lidar.enabled is false; allowed: visual "
+                "(with sensors.cameras) or enable the LiDAR"
             )
+        if name == "visual":
+            problems += _visual_problems(config, said)
     return problems
 
 
+def _visual_problems(config: Config, said: str) -> list[str]:
+    from drivers.camera import load_camchain
+
+    sensors = config.sensors
+    if not sensors.cameras:
+        return [f"{said}: needs cameras, and sensors.cameras is empty; allowed: coastal-kiss, none"]
+    problems = [] if sensors.imu.enabled else [f"sensors.imu.enabled = False: {said} needs the IMU"]
+    for i, cam in enumerate(sensors.cameras):
+        key = f"sensors.cameras[{i}].camchain"
+        if cam.camchain is None:
+            problems.append(f"{key} = None: {said} needs each camera's calibration (a Kalibr camchain YAML)")
+            continue
+        problems += _load_problems(key, cam.camchain, lambda path, cam=cam: _camchain_entry(load_camchain(path), cam))
+    return problems
+
+
+def _camchain_entry(chain: dict, cam) -> None:
+    if cam.camchain_key not in chain:
+        raise ValueError(f"no {cam.camchain_key!r} (camchain_key of camera {cam.name!r}); it holds {sorted(chain)}")
+
+
 def _map_problems(config: Config) -> list[str]:
-    """Coastal-KISS registers against the map: on live sensors map.path must name one that loads."""
+    """Coastal-KISS and the visual estimator register against the map: on live sensors map.path must
+    name one that loads."""
     from companion.coastline_map import get_coastline_map
 
-    uses_map = "coastal-kiss" in (config.estimator.primary, config.estimator.fallback)
+    kiss_registers = config.estimator.coastal_kiss.mode == "coastal-kiss"
+    chosen = set(chosen_estimators(config).values())
+    needs = [name for name in sorted(chosen) if name == "visual" or (name == "coastal-kiss" and kiss_registers)]
     if config.map.path is None:
-        if uses_map and config.estimator.coastal_kiss.mode == "coastal-kiss":
+        if needs:
+            kiss = " (estimator.coastal_kiss.mode 'coastal-kiss')" if "coastal-kiss" in needs else ""
             return [
                 (
-                    "map.path = None: estimator 'coastal-kiss' (estimator.coastal_kiss.mode 'coastal-kiss') needs a "
+                    f"map.path = None: estimator {' and '.join(map(repr, needs))}{kiss} needs a "
                     "coastline map on live sensors; allowed: a GeoTIFF, GeoJSON or shapefile path (or mode "
                     "kiss-icp / water-plane, or `run --replay / --sim`, whose recording brings its map)"
                 )
