@@ -113,6 +113,7 @@ class Daemon:
         self.intervals_s: collections.deque = collections.deque(maxlen=RECORD_LEN)  # between pose writes
         self._write_times_s: collections.deque = collections.deque(maxlen=200)  # the newest pose writes
         self.output_log: list | None = [] if record_output else None  # (t_s, T_map_vehicle, quality)
+        self.estimate_log: list | None = [] if record_output else None  # (name, t_s, T_map_vehicle, quality)
         self.workers: dict[str, EstimatorWorker] = {}
         self.active: str | None = None
         self.restarts: collections.Counter = collections.Counter()
@@ -302,19 +303,20 @@ class Daemon:
 
     def _hand_over(self) -> None:
         """The active estimator without a trusted estimate for estimator.handover_s: the other one
-        takes over if it has had a newer one, within daemon.estimator_timeout_s. It has been running all
-        along, so it is not re-initialised; the propagator counts the change as a reset. One never
-        trusted yet is given daemon.estimator_timeout_s from the first measurement to start."""
-        now, timeout_s = self.data_now(), self.config.daemon.estimator_timeout_s
+        takes over if it has had one within that time (so two late ones never trade places). It has
+        been running all along, so it is not re-initialised; the propagator counts the change as a
+        reset. One never trusted yet is given daemon.estimator_timeout_s from the first measurement."""
         if self.active is None or self._t_first_data_s is None:
             return
-        active_last = self._last_good_s.get(self.active, self._t_first_data_s + timeout_s)
-        untrusted_s = now - active_last
-        if untrusted_s < self.config.estimator.handover_s:
+        now, handover_s = self.data_now(), self.config.estimator.handover_s
+        untrusted_s = now - self._last_good_s.get(
+            self.active, self._t_first_data_s + self.config.daemon.estimator_timeout_s
+        )
+        if untrusted_s < handover_s:
             return
         for name in (self.fallback, self.primary):
             last = self._last_good_s.get(name, -np.inf)
-            if name != self.active and name in self.workers and now - last < timeout_s and last > active_last:
+            if name != self.active and name in self.workers and now - last < handover_s:
                 log.warning(
                     "estimator %s: no trusted estimate for %.1f s: handing over to %s", self.active, untrusted_s, name
                 )
@@ -441,6 +443,7 @@ class Daemon:
         imu = list(self._imu_pending.pop(worker.name, ()))
         if isinstance(m, CameraFrame):
             self._last_frame_s[m.camera] = m.t_s
+            self.counters[f"frame_to_{worker.name}_{m.camera}"] += 1
         future = worker.submit(job, imu) if job == "inertial" else worker.submit(job, imu, m)
         future.add_done_callback(lambda f, w=worker: self._on_estimates(w, f))
 
@@ -529,6 +532,8 @@ class Daemon:
         estimates = future.result() or []
         for estimate in estimates:
             self._track_health(worker.name, estimate.t_s, estimate.quality > 0)
+            if self.estimate_log is not None:
+                self.estimate_log.append((worker.name, estimate.t_s, estimate.T_map_vehicle, estimate.quality))
         self._hand_over()
         if worker.name != self.active:
             return
@@ -677,7 +682,7 @@ def run(args) -> int:
 
 def sensor_problems(config: Config, inputs: Inputs) -> list[str]:
     """The chosen estimators' sensors missing from the inputs (a recording without them)."""
-    needs = {"coastal-kiss": (inputs.lidar, "a LiDAR stream"), "visual": (bool(inputs.cameras), "a camera stream")}
+    needs = {"coastal-kiss": (inputs.lidar, "LiDAR stream"), "visual": (bool(inputs.cameras), "camera stream")}
     chosen = choose_estimators(config.estimator, inputs.lidar, bool(inputs.cameras))
     return [
         f"estimator.{key} = {getattr(config.estimator, key)!r}: the inputs have no {needs[name][1]}"

@@ -7,6 +7,11 @@ switched off halfway so the EKF source set goes to external navigation. A status
 estimate, its error against the truth and the message rate; at the end come the accuracy table
 (companion.eval) and a PNG of the trajectory over the coastline.
 
+`--lidar-dropout` also renders two small cameras (240 x 150 px, 3.75 Hz) and runs the visual
+estimator beside Coastal-KISS (the default on a boat with both sensors); the LiDAR goes silent over
+part of the mission, the output hands over to the cameras and back, and the table has each
+estimator's own error besides the output's.
+
 `--synthetic` runs a synthetic arc mission with a truth stand-in estimator instead: it exercises
 everything but the estimator (in seconds, no rendering), and says so.
 """
@@ -15,6 +20,7 @@ from __future__ import annotations
 
 import argparse
 import asyncio
+import dataclasses
 import logging
 import math
 import time
@@ -24,9 +30,10 @@ import numpy as np
 
 from companion.config import Config
 from companion.daemon import Daemon
-from companion.inputs import Inputs, sim_inputs
+from companion.inputs import Inputs, replay_inputs, sim_inputs
 from companion.frames import GeodeticOrigin, LocalFrame
 from companion.sitl.emulator import AutopilotEmulator, AutopilotRules, Truth
+from companion.types import LidarScan
 
 log = logging.getLogger("companion.demo")
 
@@ -43,15 +50,46 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--out", type=Path, default=Path("demo-output"), help="where the results go")
     parser.add_argument("--gps-off-at", type=float, default=0.5, help="fraction of the mission when GPS is lost")
     parser.add_argument("--synthetic", action="store_true", help="synthetic mission + truth stand-in estimator")
+    parser.add_argument(
+        "--lidar-dropout",
+        nargs="?",
+        const="0.6:0.85",
+        type=_window,
+        metavar="FROM:TO",
+        help="cameras too (the visual estimator behind Coastal-KISS), and the LiDAR silent from FROM to TO, "
+        "fractions of the mission (default 0.6:0.85)",
+    )
+
+
+def _window(text: str) -> tuple[float, float]:
+    """FROM:TO, two fractions of the mission, FROM < TO."""
+    try:
+        start, end = (float(v) for v in text.split(":"))
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"{text!r}: expected FROM:TO, e.g. 0.6:0.85") from None
+    if not 0.0 <= start < end <= 1.0:
+        raise argparse.ArgumentTypeError(f"{text!r}: expected 0 <= FROM < TO <= 1")
+    return start, end
 
 
 def _inputs(args, config: Config) -> tuple[Inputs, object | None, str]:
     """(inputs, estimator override or None for the configured one, description)."""
     if not args.synthetic:
-        inputs = sim_inputs(
-            args.preset, config, out_dir=args.out / "recording", duration_s=args.duration, cameras=False
-        )  # the demo runs the LiDAR estimator
-        return inputs, None, f"simulated '{args.preset}' with {config.estimator.primary}"
+        out = args.out / "recording"
+        inputs = sim_inputs(args.preset, config, out_dir=out, duration_s=args.duration, cameras=False)
+        if args.lidar_dropout is None:
+            return inputs, None, f"simulated '{args.preset}' with coastal-kiss"
+        from companion.sim.camera_model import default_cameras
+        from companion.sim.config import load_sim_config
+        from companion.sim.recording import add_cameras
+
+        log.info("demo: rendering two cameras (240 x 150 px, 3.75 Hz)")
+        add_cameras(
+            load_sim_config(args.preset, duration_s=args.duration, cameras=False), out, default_cameras(2, 0.25, 3.75)
+        )
+        start, end = (f * args.duration for f in args.lidar_dropout)
+        inputs = silence_lidar(replay_inputs(out, config), start, end)
+        return inputs, None, f"simulated '{args.preset}', coastal-kiss + visual, LiDAR silent {start:.0f}-{end:.0f} s"
     from companion.sitl.synthetic import T_VEHICLE_IMU, Arc, TruthEstimator
 
     arc = Arc()
@@ -70,6 +108,20 @@ def _inputs(args, config: Config) -> tuple[Inputs, object | None, str]:
         origin=GeodeticOrigin(o.lat_deg, o.lon_deg, o.alt_m),
     )
     return inputs, TruthEstimator(arc.T_map_vehicle), "synthetic arc with a truth stand-in estimator"
+
+
+def silence_lidar(inputs: Inputs, start_s: float, end_s: float) -> Inputs:
+    """The inputs without LiDAR scans from start_s to end_s after the first measurement."""
+    make = inputs.measurements
+
+    async def measurements():
+        t0 = None
+        async for m in make():
+            t0 = m.t_s if t0 is None else t0
+            if not (isinstance(m, LidarScan) and start_s <= m.t_s - t0 < end_s):
+                yield m
+
+    return dataclasses.replace(inputs, measurements=measurements)
 
 
 def _gps_truth(daemon_ref: dict, inputs: Inputs, origin: GeodeticOrigin):
@@ -97,7 +149,11 @@ async def _gps_switch(emu: AutopilotEmulator, daemon: Daemon, at_s: float) -> No
     emu.set_gps(False)
 
 
-async def _mission(config: Config, inputs: Inputs, estimator, gps_off_s: float) -> tuple[Daemon, AutopilotRules]:
+async def run_mission(
+    config: Config, inputs: Inputs, estimator, gps_off_s: float, observe=None
+) -> tuple[Daemon, AutopilotRules]:
+    """The daemon against the emulated autopilot until the data ends; observe(daemon), a coroutine
+    function, runs beside it (a bench's sampler) and is cancelled at the end."""
     ref: dict = {}
     origin = inputs.origin
     rules = AutopilotRules(home=origin, truth=_gps_truth(ref, inputs, origin), ekf_init_s=2.0)
@@ -107,9 +163,11 @@ async def _mission(config: Config, inputs: Inputs, estimator, gps_off_s: float) 
         factory = None if estimator is None else (lambda name: estimator)
         daemon = Daemon(config, inputs, estimator_factory=factory, record_output=True)
         ref["d"] = daemon
-        switch = asyncio.create_task(_gps_switch(emu, daemon, gps_off_s))
+        side = [asyncio.create_task(_gps_switch(emu, daemon, gps_off_s))]
+        side += [asyncio.create_task(observe(daemon))] if observe is not None else []
         await daemon.run()
-        switch.cancel()
+        for task in side:
+            task.cancel()
     return daemon, rules
 
 
@@ -172,6 +230,13 @@ def _report(daemon: Daemon, rules: AutopilotRules, inputs: Inputs, out: Path, la
     print()
     print(HEADER)
     print(table_row("demo (MAVLink output)", result))
+    for name, row in estimator_errors(daemon, inputs).items():
+        print(table_row(f"estimator {name}", row))
+    if daemon.counters["estimator_handovers"]:
+        print(
+            f"hand-overs: {daemon.counters['estimator_handovers']}, back to the primary "
+            f"{daemon.counters['estimator_taken_back']}; resets {dict(daemon.propagator.resets)}"
+        )
     lat, iv = stats["latency_input_to_write"], stats["interval"]
     print(
         f"MAVLink: {rules.counters['rx_ODOMETRY']} ODOMETRY at median interval {iv['median_ms']:.1f} ms "
@@ -179,14 +244,30 @@ def _report(daemon: Daemon, rules: AutopilotRules, inputs: Inputs, out: Path, la
         f"{lat['p99_ms']:.1f} ms; autopilot rule violations: {dict(rules.violations) or 'none'}; "
         f"source set now {rules.source_set}; resets accepted {rules.resets_accepted}"
     )
+    dropped = {"coastal-kiss": ("scans", "scan_dropped_busy"), "visual": ("frames", "frame_dropped_busy")}
     for name, c in stats["estimator_compute"].items():
+        what, counter = dropped.get(name, dropped["coastal-kiss"])
         if c["n"]:
             print(
-                f"estimator {name}: {c['n']} scans, compute median {c['median_ms']:.0f} ms / p99 {c['p99_ms']:.0f} ms, "
-                f"{daemon.counters['scan_dropped_busy']} scans dropped while it was busy"
+                f"estimator {name}: {c['n']} calls, compute median {c['median_ms']:.0f} ms / p99 {c['p99_ms']:.0f} ms, "
+                f"{daemon.counters[counter]} {what} dropped while it was busy"
             )
     print(f"wrote {out / 'trajectory.png'}, {out / 'companion.tum'}, {out / 'truth.tum'}")
     return 0
+
+
+def estimator_errors(daemon: Daemon, inputs: Inputs) -> dict[str, dict]:
+    """Each estimator's own trusted estimates (active or not) against the truth: evaluate()'s row."""
+    from companion.eval.metrics import evaluate
+    from companion.eval.trajectory import Trajectory
+
+    rows = {}
+    for name in sorted({n for n, *_ in daemon.estimate_log or []}):
+        poses = [(t, T) for n, t, T, q in daemon.estimate_log if n == name and q > 0 and inputs.truth(t) is not None]
+        if len(poses) >= 10:
+            est = Trajectory(np.array([t for t, _ in poses]), np.array([T for _, T in poses]))
+            rows[name] = evaluate(est, Trajectory(est.t_s, np.array([inputs.truth(t) for t in est.t_s])))
+    return rows
 
 
 def run(args: argparse.Namespace) -> int:
@@ -194,5 +275,5 @@ def run(args: argparse.Namespace) -> int:
     config.daemon.status_interval_s = 2.0
     inputs, estimator, label = _inputs(args, config)
     log.info("demo: %s, %.0f s, GPS off at %.0f s", label, args.duration, args.gps_off_at * args.duration)
-    daemon, rules = asyncio.run(_mission(config, inputs, estimator, args.gps_off_at * args.duration))
+    daemon, rules = asyncio.run(run_mission(config, inputs, estimator, args.gps_off_at * args.duration))
     return _report(daemon, rules, inputs, args.out, label, args.gps_off_at * args.duration)

@@ -126,7 +126,7 @@ def _run(make_estimator, segmenter, inputs, truth, rec, duration_s, progress, de
             except RuntimeError as exc:
                 if not estimates:
                     raise
-                estimator, restarts = _restarted(make_estimator, estimates[-1], item.t_s, exc), restarts + 1
+                estimator, restarts = restarted(make_estimator, estimates[-1], item.t_s, exc), restarts + 1
             back += np.array([time.perf_counter(), time.process_time()]) - t0
         elif isinstance(item, AttitudeSample):
             estimator.add_attitude(item)
@@ -147,11 +147,13 @@ def _run(make_estimator, segmenter, inputs, truth, rec, duration_s, progress, de
     )
 
 
-def _restarted(make_estimator, last, t_s: float, exc: RuntimeError):
+def restarted(make_estimator, last, t_s: float, exc: Exception):
     first_line = (str(exc).strip().splitlines() or [type(exc).__name__])[0]
     log.error("visual estimator failed at t = %.2f s (%s): restarted from its last estimate", t_s, first_line)
+    T = np.array(last.T_map_vehicle, dtype=float, copy=True)
+    T[:3, 3] += np.asarray(last.velocity_map_mps, dtype=float) * (t_s - last.t_s)  # moved on to t_s
     estimator = make_estimator()
-    estimator.initialize(t_s, last.T_map_vehicle, last.velocity_map_mps)
+    estimator.initialize(t_s, T, last.velocity_map_mps)
     return estimator
 
 

@@ -433,11 +433,51 @@ def test_a_silenced_lidar_hands_over_to_the_cameras_and_back():
     steps = [t for (t, r), (_, r0) in zip(resets[1:], resets) if r != r0]
     assert resets[-1][1] == 2 and len(steps) == 2  # one reset to the cameras, one back
     assert SILENT_S[0] < steps[0] <= SILENT_S[0] + 1.0  # handed over within 1 s of the last scan
-    assert SILENT_S[1] + 1.0 <= steps[1] <= SILENT_S[1] + 2.0  # back after recover_s of good scans
-    assert daemon.counters["estimator_handovers"] == 1 and daemon.counters["estimator_taken_back"] == 1
+    # back after recover_s of good scans, or sooner if the visual estimate is late meanwhile (a loaded
+    # machine): a hand-over to the primary, which is trusted again
+    assert SILENT_S[1] < steps[1] <= SILENT_S[1] + 2.0
+    back = daemon.counters["estimator_taken_back"] + daemon.counters["estimator_handovers"] - 1
+    assert back == 1 and (steps[1] >= SILENT_S[1] + 1.0) == (daemon.counters["estimator_taken_back"] == 1)
     assert daemon.active == "coastal-kiss" and daemon.propagator.resets == {"estimator_change": 2}
     assert daemon.counters["CameraFrame"] > 140  # 15 Hz, thinned to 3.75 Hz for the estimator ...
     assert daemon.stats()["estimator_compute"]["visual"]["n"] > 60  # ... with the IMU batches, in its process
     on_cameras = [(t, T) for t, T, q in daemon.output_log if steps[0] < t < steps[1] - 0.2]
     err_m = [np.linalg.norm(T[:2, 3] - ARC.T_map_vehicle(t)[:2, 3]) for t, T in on_cameras]
     assert len(err_m) > 50 and max(err_m) < 1.0, max(err_m)  # the visual estimate, from the same start
+
+
+def test_demo_lidar_dropout_silences_only_the_scans_in_its_window():
+    import argparse
+
+    from companion.demo import _window, silence_lidar
+    from companion.types import LidarScan
+
+    assert _window("0.6:0.85") == (0.6, 0.85)
+    for bad in ("0.8:0.6", "half", "0.2:1.5"):
+        with pytest.raises(argparse.ArgumentTypeError):
+            _window(bad)
+
+    async def collect():
+        return [m async for m in silence_lidar(inputs(3.0), 1.0, 2.0).measurements()]
+
+    kept = asyncio.run(collect())
+    scans = [m.t_s for m in kept if isinstance(m, LidarScan)]
+    assert len(scans) == 20 and not any(1.0 <= t < 2.0 for t in scans)  # 30 scans, 10 silenced
+    assert sum(not isinstance(m, LidarScan) for m in kept) == 300  # every IMU sample is kept
+
+
+def test_run_refuses_an_estimator_whose_sensor_the_recording_lacks():
+    from companion.daemon import sensor_problems
+
+    no_cameras = inputs(1.0)
+    visual = Config()
+    visual.estimator.primary = "visual"
+    assert sensor_problems(visual, no_cameras) == ["estimator.primary = 'visual': the inputs have no camera stream"]
+    assert sensor_problems(Config(), no_cameras) == []  # auto: Coastal-KISS alone
+    cameras_only = Inputs(measurements=lambda: None, paced=True, finite=True, lidar=False, cameras={"cam0": None})
+    assert sensor_problems(Config(), cameras_only) == []  # auto: the visual estimator alone
+    kiss = Config()
+    kiss.estimator.primary = "coastal-kiss"
+    assert sensor_problems(kiss, cameras_only) == [
+        "estimator.primary = 'coastal-kiss': the inputs have no LiDAR stream"
+    ]
