@@ -509,6 +509,54 @@ def readme_seg_real(results: dict[str, dict]) -> str:
 # ----- daemon, drivers, simulator -----------------------------------------------------------------
 
 
+def render_daemon_visual(data: dict) -> str:
+    """bench_daemon_visual.py: both estimators in the daemon, LiDAR rate kept, camera frames used."""
+    d = data.get("daemon") or {}
+    rates = d.get("frames_per_s_per_camera") or {}
+    cpu, rss = d.get("cpu_s") or {}, d.get("rss_mb_start_end") or {}
+    compute = d.get("estimator_compute_ms") or {}
+    px = data.get("camera_px") or [None, None]
+    rows = [
+        [
+            "mission",
+            f"{data.get('preset')}, {num(data.get('duration_s'), 0)} s at real time; {num(data.get('cameras'), 0)} "
+            f"cameras {num(px[0], 0)} x {num(px[1], 0)} px at 3.75 Hz; "
+            f"estimators {' + '.join(d.get('estimators') or [])}",
+        ],
+        [
+            "LiDAR scans dropped (Coastal-KISS busy)",
+            f"{num(d.get('scans_dropped_busy'), 0)} of {num(d.get('scans'), 0)} "
+            f"({num(d.get('scans_dropped_percent'), 1)} %)",
+        ],
+        [
+            "frames/s to the visual estimator, per camera",
+            ", ".join(f"{cam} {num(rate, 2)}" for cam, rate in sorted(rates.items())) or "n/a",
+        ],
+        ["frames dropped (visual estimator busy)", num(d.get("frames_dropped_busy"), 0)],
+        [
+            "compute per call, median / p99",
+            "; ".join(
+                f"{name} {num(c.get('median_ms'), 0)} / {num(c.get('p99_ms'), 0)} ms" for name, c in compute.items()
+            ),
+        ],
+        [
+            "CPU",
+            f"daemon {num(cpu.get('daemon'), 0)} s, estimator processes {num(cpu.get('estimator_processes'), 0)} s "
+            f"over {num(d.get('wall_s'), 0)} s; 1-min load {num((data.get('loadavg_before') or [None])[0], 1)} before",
+        ],
+        [
+            "RSS start -> end",
+            "; ".join(f"{name} {num(v[0], 0)} -> {num(v[1], 0)} MB" for name, v in rss.items() if isinstance(v, list)),
+        ],
+        [
+            "T_xy of each estimator's own estimates",
+            "; ".join(f"{name} {num(row.get('T_xy_m'), 2)} m" for name, row in (d.get("errors_m") or {}).items()),
+        ],
+    ]
+    title = "## Daemon with both estimators (`bench/bench_daemon_visual.py`)"
+    return "\n\n".join([title, provenance(data, "daemon_visual"), table(["what", "measured"], rows)])
+
+
 def render_daemon(data: dict) -> str:
     d, emu = data.get("daemon") or {}, data.get("autopilot_emulator") or {}
     lat, iv = d.get("latency_newest_input_to_write_ms") or {}, d.get("write_interval_ms") or {}
@@ -927,6 +975,8 @@ def render_docs(results: dict[str, dict]) -> str:
         parts.append(render_visual(results["visual"]))
     if "daemon" in results:
         parts.append(render_daemon(results["daemon"]))
+    if "daemon_visual" in results:
+        parts.append(render_daemon_visual(results["daemon_visual"]))
     if any(name in results for name in ("drivers", "sbg_decoder", "ouster_io")):
         parts.append(render_drivers(results))
     if "sim" in results:

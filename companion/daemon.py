@@ -302,17 +302,21 @@ class Daemon:
             self.counters["estimator_taken_back"] += 1
 
     def _hand_over(self) -> None:
-        """The active estimator without a trusted estimate for estimator.handover_s: the other one
-        takes over if it has had one within that time (so two late ones never trade places). It has
-        been running all along, so it is not re-initialised; the propagator counts the change as a
-        reset. One never trusted yet is given daemon.estimator_timeout_s from the first measurement."""
+        """The primary without a trusted estimate for estimator.handover_s (the fallback for
+        daemon.estimator_timeout_s: back to the primary is otherwise `_take_back_primary`'s, so
+        two late estimators do not trade places) gives way to the other one if that has had one
+        within handover_s. It has been running all along, so it is not re-initialised; the
+        propagator counts the change as a reset. One never trusted yet is given
+        daemon.estimator_timeout_s from the first measurement."""
         if self.active is None or self._t_first_data_s is None:
             return
-        now, handover_s = self.data_now(), self.config.estimator.handover_s
-        untrusted_s = now - self._last_good_s.get(
-            self.active, self._t_first_data_s + self.config.daemon.estimator_timeout_s
+        now, handover_s, timeout_s = (
+            self.data_now(),
+            self.config.estimator.handover_s,
+            self.config.daemon.estimator_timeout_s,
         )
-        if untrusted_s < handover_s:
+        untrusted_s = now - self._last_good_s.get(self.active, self._t_first_data_s + timeout_s)
+        if untrusted_s < (handover_s if self.active == self.primary else timeout_s):
             return
         for name in (self.fallback, self.primary):
             last = self._last_good_s.get(name, -np.inf)

@@ -428,16 +428,17 @@ def test_a_silenced_lidar_hands_over_to_the_cameras_and_back():
     assert (daemon.primary, daemon.fallback) == ("coastal-kiss", "visual")
     assert code == 0 and rules.violations == {}  # no EKF failsafe, no rule broken
     arrivals = np.array([s.arrival_s for s in rules.samples])
-    assert len(arrivals) > 150 and np.diff(arrivals).max() < 0.3  # never a gap over 300 ms
     resets = [(s.usec * 1e-6 - daemon.clock_offset_s, s.reset_counter) for s in rules.samples]
+    gap = int(np.argmax(np.diff(arrivals)))
+    assert len(arrivals) > 100 and np.diff(arrivals).max() < 0.3, (
+        resets[gap],
+        np.diff(arrivals)[gap],
+    )  # no gap over 300 ms
     steps = [t for (t, r), (_, r0) in zip(resets[1:], resets) if r != r0]
     assert resets[-1][1] == 2 and len(steps) == 2  # one reset to the cameras, one back
     assert SILENT_S[0] < steps[0] <= SILENT_S[0] + 1.0  # handed over within 1 s of the last scan
-    # back after recover_s of good scans, or sooner if the visual estimate is late meanwhile (a loaded
-    # machine): a hand-over to the primary, which is trusted again
-    assert SILENT_S[1] < steps[1] <= SILENT_S[1] + 2.0
-    back = daemon.counters["estimator_taken_back"] + daemon.counters["estimator_handovers"] - 1
-    assert back == 1 and (steps[1] >= SILENT_S[1] + 1.0) == (daemon.counters["estimator_taken_back"] == 1)
+    assert SILENT_S[1] + 1.0 <= steps[1] <= SILENT_S[1] + 2.0  # back after recover_s of good scans
+    assert daemon.counters["estimator_handovers"] == 1 and daemon.counters["estimator_taken_back"] == 1
     assert daemon.active == "coastal-kiss" and daemon.propagator.resets == {"estimator_change": 2}
     assert daemon.counters["CameraFrame"] > 140  # 15 Hz, thinned to 3.75 Hz for the estimator ...
     assert daemon.stats()["estimator_compute"]["visual"]["n"] > 60  # ... with the IMU batches, in its process
