@@ -261,12 +261,16 @@ def estimator_errors(daemon: Daemon, inputs: Inputs) -> dict[str, dict]:
     from companion.eval.metrics import evaluate
     from companion.eval.trajectory import Trajectory
 
-    rows = {}
-    for name in sorted({n for n, *_ in daemon.estimate_log or []}):
-        poses = [(t, T) for n, t, T, q in daemon.estimate_log if n == name and q > 0 and inputs.truth(t) is not None]
+    rows: dict[str, dict] = {}
+    records, truth = daemon.estimate_log or [], inputs.truth
+    if truth is None:
+        return rows
+    for name in sorted({n for n, *_ in records}):
+        poses = [(t, T, T_true) for n, t, T, q in records if n == name and q > 0 and (T_true := truth(t)) is not None]
         if len(poses) >= 10:
-            est = Trajectory(np.array([t for t, _ in poses]), np.array([T for _, T in poses]))
-            rows[name] = evaluate(est, Trajectory(est.t_s, np.array([inputs.truth(t) for t in est.t_s])))
+            t_s = np.array([t for t, _, _ in poses])
+            est, ref = (Trajectory(t_s, np.array([p[k] for p in poses])) for k in (1, 2))
+            rows[name] = evaluate(est, ref)
     return rows
 
 
