@@ -50,15 +50,27 @@ def render(preset: str, duration_s: float, cameras: int, scale: float, out: Path
     return time.perf_counter() - t0
 
 
-async def observe(daemon, rss: dict) -> None:
-    """RSS [MB] of the daemon and of each estimator process, first and latest sample."""
+def process_cpu_s(pid: int) -> float | None:
+    """User + system CPU [s] of a live process (/proc/PID/stat)."""
+    try:
+        fields = Path(f"/proc/{pid}/stat").read_text().rsplit(")", 1)[1].split()
+    except (OSError, IndexError):
+        return None
+    return (int(fields[11]) + int(fields[12])) / os.sysconf("SC_CLK_TCK")
+
+
+async def observe(daemon, rss: dict, cpu: dict) -> None:
+    """RSS [MB] of the daemon and of each estimator process, first and latest sample; the estimator
+    processes' CPU [s] at the latest sample (every 2 s)."""
     while True:
         pids = {"daemon": os.getpid()}
         pids |= {name: w._process.pid for name, w in daemon.workers.items() if hasattr(w, "_process")}
         for name, pid in pids.items():
             if (mb := process_rss_mb(pid)) is not None:
                 rss.setdefault(name, [mb, mb])[1] = mb
-        await asyncio.sleep(5.0)
+            if name != "daemon" and (cpu_s := process_cpu_s(pid)) is not None:
+                cpu[name] = cpu_s
+        await asyncio.sleep(2.0)
 
 
 def measure(recording: Path, gps_off_s: float) -> dict:
@@ -66,9 +78,10 @@ def measure(recording: Path, gps_off_s: float) -> dict:
     config.daemon.status_interval_s = 30.0
     inputs = replay_inputs(recording, config)
     rss: dict = {}
-    cpu0, children0, t0 = time.process_time(), resource.getrusage(resource.RUSAGE_CHILDREN), time.perf_counter()
-    daemon, rules = asyncio.run(run_mission(config, inputs, None, gps_off_s, lambda d: observe(d, rss)))
-    wall_s, children = time.perf_counter() - t0, resource.getrusage(resource.RUSAGE_CHILDREN)
+    cpu: dict = {}
+    cpu0, t0 = time.process_time(), time.perf_counter()
+    daemon, rules = asyncio.run(run_mission(config, inputs, None, gps_off_s, lambda d: observe(d, rss, cpu)))
+    wall_s = time.perf_counter() - t0
     c, stats = daemon.counters, daemon.stats()
     log = daemon.output_log or []
     span_s = log[-1][0] - log[0][0] if len(log) > 1 else wall_s
@@ -85,10 +98,7 @@ def measure(recording: Path, gps_off_s: float) -> dict:
         "frames_dropped_busy": c["frame_dropped_busy"],
         "frames_per_s_per_camera": {cam: n / span_s for cam, n in frames.items()},
         "estimator_compute_ms": stats["estimator_compute"],
-        "cpu_s": {
-            "daemon": time.process_time() - cpu0,
-            "estimator_processes": children.ru_utime + children.ru_stime - children0.ru_utime - children0.ru_stime,
-        },
+        "cpu_s": {"daemon": time.process_time() - cpu0, **cpu},  # estimators: their process, 2 s before the end
         "rss_mb_start_end": rss | {"daemon_max": resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024},
         "handovers": c["estimator_handovers"],
         "resets": stats["resets"],
@@ -134,11 +144,8 @@ def main() -> int:
         print(f"{'frames/s to the visual estimator, ' + cam:<46} {rate:.2f}")
     for name, comp in result["estimator_compute_ms"].items():
         print(f"{'compute per call, ' + name + ' [ms] median/p99':<46} {comp['median_ms']:.0f} / {comp['p99_ms']:.0f}")
-    cpu = result["cpu_s"]
-    print(
-        f"{'CPU [s] daemon / estimator processes':<46} {cpu['daemon']:.0f} / {cpu['estimator_processes']:.0f} "
-        f"over {result['wall_s']:.0f} s"
-    )
+    for name, cpu_s in result["cpu_s"].items():
+        print(f"{'CPU [s], ' + name:<46} {cpu_s:.0f} over {result['wall_s']:.0f} s")
     for name, (start, end) in ((k, v) for k, v in result["rss_mb_start_end"].items() if isinstance(v, list)):
         print(f"{'RSS [MB] start -> end, ' + name:<46} {start:.0f} -> {end:.0f}")
     for name, row in result["errors_m"].items():

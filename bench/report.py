@@ -541,8 +541,9 @@ def render_daemon_visual(data: dict) -> str:
         ],
         [
             "CPU",
-            f"daemon {num(cpu.get('daemon'), 0)} s, estimator processes {num(cpu.get('estimator_processes'), 0)} s "
-            f"over {num(d.get('wall_s'), 0)} s; 1-min load {num((data.get('loadavg_before') or [None])[0], 1)} before",
+            ", ".join(f"{name} {num(cpu_s, 0)} s" for name, cpu_s in cpu.items())
+            + f" over {num(d.get('wall_s'), 0)} s; "
+            + f"1-min load {num((data.get('loadavg_before') or [None])[0], 1)} before",
         ],
         [
             "RSS start -> end",

@@ -124,6 +124,7 @@ class Daemon:
         self._imu_pending: collections.defaultdict = collections.defaultdict(lambda: collections.deque(maxlen=2000))
         self._t_first_data_s: float | None = None
         self._last_frame_s: dict[str, float] = {}  # per camera: the last frame given to an estimator
+        self._waiting_frames: collections.defaultdict = collections.defaultdict(dict)  # estimator -> camera -> frame
         self._last_good_estimate_s: float | None = None  # of the active estimator
         self._good_since_s: dict[str, float | None] = {}  # per estimator: start of its run of good estimates
         self._last_good_s: dict[str, float] = {}  # per estimator
@@ -413,7 +414,19 @@ class Daemon:
         if not workers:
             self.counters[f"{JOB_OF[kind]}_no_estimator"] += 1
         for worker in workers:
-            self._feed(worker, JOB_OF[kind], m)
+            if kind == "CameraFrame" and worker.busy:
+                self._wait(worker, m)
+            else:
+                self._feed(worker, JOB_OF[kind], m)
+
+    def _wait(self, worker: EstimatorWorker, frame: CameraFrame) -> None:
+        """A frame for a busy estimator waits, the newest of each camera, its turn at the next IMU
+        sample the estimator is free (a synchronised rig's frames arrive together: without the wait
+        only the first camera's would ever be taken); the one it replaces is counted dropped."""
+        waiting = self._waiting_frames[worker.name]
+        if frame.camera in waiting:
+            self.counters["frame_dropped_busy"] += 1
+        waiting[frame.camera], self._last_frame_s[frame.camera] = frame, frame.t_s
 
     def _frame_wanted(self, frame: CameraFrame) -> bool:
         """Each camera thinned to estimator.visual.frame_rate_hz."""
@@ -421,17 +434,20 @@ class Daemon:
         return frame.t_s - self._last_frame_s.get(frame.camera, -np.inf) >= period_s - 1e-6
 
     def _on_imu(self, sample: ImuSample) -> None:
-        """A camera-driven estimator's estimates come with the IMU: it gets the IMU every
-        INERTIAL_BATCH_S it is not busy with a frame."""
+        """A camera-driven estimator's estimates come with the IMU: when it is free it gets the
+        longest-waiting frame, else the IMU every INERTIAL_BATCH_S."""
         for worker in self.workers.values():
-            pending = self._imu_pending[worker.name]
-            if worker.sensor == "CameraFrame" and sample.t_s - pending[0].t_s >= INERTIAL_BATCH_S:
-                self._feed(worker, "inertial", sample, count_drops=False)
+            if worker.sensor != "CameraFrame" or worker.busy:
+                continue
+            waiting = self._waiting_frames[worker.name]
+            if waiting and worker.initialized:
+                self._feed(worker, "frame", waiting.pop(min(waiting, key=lambda cam: waiting[cam].t_s)))
+            elif sample.t_s - self._imu_pending[worker.name][0].t_s >= INERTIAL_BATCH_S:
+                self._feed(worker, "inertial", sample)
 
-    def _feed(self, worker: EstimatorWorker, job: str, m, count_drops: bool = True) -> None:
+    def _feed(self, worker: EstimatorWorker, job: str, m) -> None:
         if worker.busy:
-            if count_drops:
-                self.counters[f"{job}_dropped_busy"] += 1
+            self.counters[f"{job}_dropped_busy"] += 1
             return
         if not worker.initialized:
             T0 = self._initial_pose(m.t_s)

@@ -4,6 +4,7 @@ estimator that reports the truth after a compute delay, the MAVLink output and t
 from __future__ import annotations
 
 import asyncio
+import collections
 import contextlib
 import os
 import signal
@@ -482,3 +483,59 @@ def test_run_refuses_an_estimator_whose_sensor_the_recording_lacks():
     assert sensor_problems(kiss, cameras_only) == [
         "estimator.primary = 'coastal-kiss': the inputs have no LiDAR stream"
     ]
+
+
+class SlowFrames(TruthEstimator):
+    """A camera-driven stand-in: 120 ms per frame, the truth at each 10th IMU sample (10 Hz)."""
+
+    sensor = "CameraFrame"
+
+    def __init__(self):
+        super().__init__(ARC.T_map_vehicle, name="visual")
+        self.frames: collections.Counter = collections.Counter()
+
+    def add_imu(self, sample):
+        self.imu_seen += 1
+        return self.add_scan(sample) if self.imu_seen % 10 == 0 else []
+
+    def add_scan(self, scan):
+        self.compute_s, compute_s = 0.0, self.compute_s
+        try:
+            return super().add_scan(scan)
+        finally:
+            self.compute_s = compute_s
+
+    def add_frame(self, frame):
+        time.sleep(0.12)
+        self.frames[frame.camera] += 1
+        return []
+
+
+def test_every_camera_of_a_synchronised_rig_gets_its_turn():
+    """Three cameras' frames arrive together at 3.75 Hz; the estimator takes 120 ms a frame, so
+    two of each three arrive while it is busy: they wait their turn rather than being dropped."""
+    from companion.types import CameraFrame
+
+    def measurements():
+        k = 0
+        for m in ARC.measurements(6.0):
+            while k / 3.75 <= m.t_s:
+                for cam in ("cam0", "cam1", "cam2"):
+                    yield CameraFrame(k / 3.75, k / 3.75, cam, np.zeros((1, 1, 3), np.uint8), k, np.zeros((2, 2)))
+                k += 1
+            yield m
+
+    sources = Inputs(
+        measurements=lambda: _aiter(measurements()),
+        paced=True,
+        finite=True,
+        lidar=False,
+        cameras=dict.fromkeys(("cam0", "cam1", "cam2")),
+        truth=ARC.T_map_vehicle,
+        origin=HOME,
+    )
+    visual = SlowFrames()
+    code, daemon, rules = run_daemon(6.0, {"visual": visual}, sources=sources)
+    assert code == 0 and daemon.primary == "visual" and daemon.fallback == "none"  # cameras only: visual alone
+    assert all(visual.frames[cam] >= 5 for cam in ("cam0", "cam1", "cam2")), visual.frames  # >= 1 / s each
+    assert len(rules.samples) > 60 and rules.violations == {}  # its IMU-rate estimates reach the output
