@@ -73,30 +73,31 @@ async def observe(daemon, rss: dict, cpu: dict) -> None:
         await asyncio.sleep(2.0)
 
 
-def measure(recording: Path, gps_off_s: float) -> dict:
+def measure(recording: Path, duration_s: float) -> dict:
     config = Config()
     config.daemon.status_interval_s = 30.0
     inputs = replay_inputs(recording, config)
     rss: dict = {}
     cpu: dict = {}
     cpu0, t0 = time.process_time(), time.perf_counter()
-    daemon, rules = asyncio.run(run_mission(config, inputs, None, gps_off_s, lambda d: observe(d, rss, cpu)))
+    daemon, rules = asyncio.run(run_mission(config, inputs, None, duration_s / 2, lambda d: observe(d, rss, cpu)))
     wall_s = time.perf_counter() - t0
     c, stats = daemon.counters, daemon.stats()
     log = daemon.output_log or []
-    span_s = log[-1][0] - log[0][0] if len(log) > 1 else wall_s
+    output_s = log[-1][0] - log[0][0] if len(log) > 1 else 0.0  # from the first to the last pose sent
     frames = {k.removeprefix("frame_to_visual_"): n for k, n in c.items() if k.startswith("frame_to_visual_")}
     return {
         "estimators": [daemon.primary, daemon.fallback],
         "wall_s": wall_s,
-        "output_span_s": span_s,
+        "output_span_s": output_s,
+        "poses_sent": len(log),
         "scans": c["LidarScan"],
         "scans_dropped_busy": c["scan_dropped_busy"],
         "scans_dropped_percent": 100.0 * c["scan_dropped_busy"] / max(c["LidarScan"], 1),
         "camera_frames": c["CameraFrame"],
         "frames_to_visual": frames,
         "frames_dropped_busy": c["frame_dropped_busy"],
-        "frames_per_s_per_camera": {cam: n / span_s for cam, n in frames.items()},
+        "frames_per_s_per_camera": {cam: n / duration_s for cam, n in frames.items()},  # over the mission
         "estimator_compute_ms": stats["estimator_compute"],
         "cpu_s": {"daemon": time.process_time() - cpu0, **cpu},  # estimators: their process, 2 s before the end
         "rss_mb_start_end": rss | {"daemon_max": resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024},
@@ -122,7 +123,7 @@ def main() -> int:
     recording = args.recording or Path(tempfile.mkdtemp(prefix="bench-daemon-visual-")) / "rec"
     render_s = None if args.recording else render(args.preset, args.duration, args.cameras, args.scale, recording)
     load_before = os.getloadavg()
-    result = measure(recording, gps_off_s=args.duration / 2)
+    result = measure(recording, args.duration)
     report = {
         "preset": args.preset,
         "duration_s": args.duration,

@@ -534,6 +534,12 @@ def render_daemon_visual(data: dict) -> str:
         ],
         ["frames dropped (visual estimator busy)", num(d.get("frames_dropped_busy"), 0)],
         [
+            "poses sent to the autopilot",
+            f"{num(d.get('poses_sent'), 0)} over {num(d.get('output_span_s'), 0)} s; gaps over 300 ms: "
+            f"{num(get(d, 'autopilot', 'gaps_over_300ms'), 0)}; rule violations: "
+            f"{get(d, 'autopilot', 'violations') or 'none'}",
+        ],
+        [
             "compute per call, median / p99",
             "; ".join(
                 f"{name} {num(c.get('median_ms'), 0)} / {num(c.get('p99_ms'), 0)} ms" for name, c in compute.items()
