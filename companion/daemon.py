@@ -124,6 +124,7 @@ class Daemon:
         self._imu_pending: collections.defaultdict = collections.defaultdict(lambda: collections.deque(maxlen=2000))
         self._t_first_data_s: float | None = None
         self._last_frame_s: dict[str, float] = {}  # per camera: the last frame given to an estimator
+        self._last_fed_s: dict[str, float] = {}  # per estimator: data time of the last job it was given
         self._waiting_frames: collections.defaultdict = collections.defaultdict(dict)  # estimator -> camera -> frame
         self._last_good_estimate_s: float | None = None  # of the active estimator
         self._good_since_s: dict[str, float | None] = {}  # per estimator: start of its run of good estimates
@@ -449,6 +450,7 @@ class Daemon:
         if worker.busy:
             self.counters[f"{job}_dropped_busy"] += 1
             return
+        self._restart_after_silence(worker, m.t_s)
         if not worker.initialized:
             T0 = self._initial_pose(m.t_s)
             if T0 is None:
@@ -466,6 +468,17 @@ class Daemon:
             self.counters[f"frame_to_{worker.name}_{m.camera}"] += 1
         future = worker.submit(job, imu) if job == "inertial" else worker.submit(job, imu, m)
         future.add_done_callback(lambda f, w=worker: self._on_estimates(w, f))
+
+    def _restart_after_silence(self, worker: EstimatorWorker, t_s: float) -> None:
+        """An estimator that is not the active one and whose sensor was silent for more than
+        daemon.estimator_timeout_s (a LiDAR unplugged) is re-initialised from the output pose, not
+        left to resume across the gap (KISS-ICP loses its heading across 9 s)."""
+        gap_s = t_s - self._last_fed_s.get(worker.name, t_s)
+        self._last_fed_s[worker.name] = t_s
+        if worker.initialized and worker.name != self.active and gap_s > self.config.daemon.estimator_timeout_s:
+            log.warning("estimator %s: no data for %.1f s: re-initialised from the output", worker.name, gap_s)
+            worker.initialized = False
+            self.counters["reinit_after_silence"] += 1
 
     def _initial_pose(self, t_s: float) -> np.ndarray | None:
         """At (re)initialisation: the last trusted output pose, else the autopilot's GPS or config,

@@ -53,11 +53,11 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument(
         "--lidar-dropout",
         nargs="?",
-        const="0.6:0.85",
+        const="0.4:0.7",
         type=_window,
         metavar="FROM:TO",
         help="cameras too (the visual estimator behind Coastal-KISS), and the LiDAR silent from FROM to TO, "
-        "fractions of the mission (default 0.6:0.85)",
+        "fractions of the mission (default 0.4:0.7: the primary is back for recover_s before the end)",
     )
 
 
