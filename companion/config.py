@@ -419,6 +419,9 @@ class VisualLocalConfig(Section):
     bias_prior_sigmas: tuple[float, float] = (0.05, 0.005)  # accelerometer [m/s^2], gyro [rad/s]
     heading_sigma_rad: float = Field(0.02, gt=0)  # floor on the attitude source's own yaw std
     height_sigma_m: float = Field(0.5, gt=0)  # weak prior: the vehicle origin at its start height
+    # roll/pitch of a frame without a horizon at its instant (the smoother's, through the gyro) [rad]
+    attitude_sigma_rad: float = Field(0.005, gt=0)
+    heave_sigma_m: float = Field(0.25, ge=0)  # the boat's heave in waves: the cameras' height varies [m]
     # weak forward-velocity prior in the vehicle frame: the commanded speed, and a boat does not slip
     forward_speed_mps: float = Field(2.0, ge=0)
     forward_speed_sigma_mps: float = Field(2.0, gt=0)
@@ -436,7 +439,7 @@ class VisualSubmapConfig(Section):
     density_percentile: float = Field(90.0, ge=0, lt=100)  # occupied cells below this density are dropped
     max_point_sigma_m: float = Field(10.0, gt=0)  # points whose range is less certain than this are dropped
     min_cells: int = Field(5, ge=2)  # fewer kept cells: no submap
-    points: Literal["line", "cells"] = "line"  # registered: the PCA line (sampled per cell), or the kept cells
+    points: Literal["line", "cells"] = "cells"  # registered: the kept cells (each with its sigma), or the PCA line
 
 
 class VisualCorrelativeConfig(Section):
@@ -445,11 +448,15 @@ class VisualCorrelativeConfig(Section):
     window_m: float = Field(200.0, gt=10)  # map window around the current estimate
     search_m: float = Field(40.0, gt=0)  # offsets searched, each axis, +-
     coarse_factor: int = Field(4, ge=1, le=16)  # coarse level: this many fine cells per side, max-pooled
-    sigma_m: float = Field(2.0, gt=0)  # a point's distance to the map coast: Gaussian of this sigma ...
-    outlier_loglik: float = Field(-4.5, lt=0)  # ... floored at this log-likelihood (an outlier)
+    # a point's distance off the coast: Gaussian of the point's own sigma, floored at this [m] ...
+    min_point_sigma_m: float = Field(1.0, gt=0)
+    outlier_loglik: float = Field(-4.5, lt=0)  # ... its log-likelihood floored at this (an outlier)
+    # an overhead map's edge (map.edge) is the canopy's: the waterline the cameras see may lie up
+    # to this far inland of it (trees over the water), and scores as on the coast there [m]
+    overhang_m: float = Field(3.0, ge=0)
     independent_points: int = Field(10, ge=1)  # the score counts at most this many independent points
     region_loglik: float = Field(3.0, gt=0)  # the high-scoring region: offsets this close to the best
-    min_sigma_m: float = Field(0.5, gt=0)  # floor on each covariance axis
+    min_sigma_m: float = Field(1.5, gt=0)  # floor on each axis: the error a submap shares (waves, heave)
     unbounded_sigma_m: float = Field(1000.0, gt=0)  # along a region that reaches the search edge
     min_fitness: float = Field(0.5, ge=0, le=1)  # share of points within 2 sigma of the coast at the best offset
 

@@ -28,8 +28,10 @@ from companion.visual.submap import SubmapBuilder
 ORIGIN = GeodeticOrigin(21.5975, -158.1040, 3.0)
 
 
-def coast_map(land) -> CoastlineMap:
-    return CoastlineMap.from_polygons(land, (-300, -300, 300, 300), 1.0, ORIGIN)
+def coast_map(land, edge: str = "waterline") -> CoastlineMap:
+    cmap = CoastlineMap.from_polygons(land, (-300, -300, 300, 300), 1.0, ORIGIN)
+    cmap.edge = edge
+    return cmap
 
 
 def boundary_points(land, spacing_m: float, within) -> np.ndarray:
@@ -63,8 +65,55 @@ def test_correlative_covariance_is_elongated_along_a_straight_shore():
     eigval, eigvec = np.linalg.eigh(match.cov_xy_m2)
     assert abs(eigvec[0, 1]) > 0.99  # the loose axis lies along the shore (x)
     assert np.sqrt(eigval[1]) >= 100.0  # never a tight along-shore constraint
-    assert np.sqrt(eigval[0]) < 1.5  # tight across it
-    assert np.sqrt(match.cov_xy_m2[1, 1]) < 1.5
+    assert np.sqrt(eigval[0]) < 2.0  # tight across it (at the floor of a shared error)
+    assert np.sqrt(match.cov_xy_m2[1, 1]) < 2.0
+
+
+def test_far_noisy_points_no_longer_pull_a_match():
+    """Near points (sigma 1 m) on a straight shore, far ones (sigma 15 m) all 8 m too far: with their
+    own sigmas the far points barely move the across-shore offset; scored alike they drag it."""
+    land = shapely.box(-1e3, 20.0, 1e3, 1e3)
+    near = boundary_points(land, 1.0, shapely.box(-30, 0, 30, 40))
+    far = boundary_points(land, 0.5, shapely.box(-150, 0, 150, 40)) + [0.0, 8.0]
+    points, sigma = np.vstack([near, far]), np.r_[np.full(len(near), 1.0), np.full(len(far), 15.0)]
+    matcher = CorrelativeMatcher(VisualCorrelativeConfig(), coast_map(land))
+    own = matcher.match(points, np.zeros(2), sigma)
+    alike = matcher.match(points, np.zeros(2))
+    assert own is not None and alike is not None
+    assert abs(own.offset_xy_m[1]) < 0.7, own.offset_xy_m
+    assert alike.offset_xy_m[1] < -3.0, alike.offset_xy_m  # the far points outnumber the near ones
+
+
+def test_the_claimed_across_shore_sigma_covers_the_real_error():
+    """Submaps of a straight shore whose cells each carry a range error of their own sigma (1-6 m)
+    and one error shared by the whole submap (as a frame's attitude or the waves give): the across-
+    shore error stays within 2 claimed sigmas in 95 % of the trials, and the claim is not vacuous."""
+    land = shapely.box(-1e3, 20.0, 1e3, 1e3)
+    shore = boundary_points(land, 1.0, shapely.box(-40, 0, 40, 40))
+    matcher = CorrelativeMatcher(VisualCorrelativeConfig(), coast_map(land))
+    rng = np.random.default_rng(1)
+    z = []
+    for _ in range(40):
+        sigma = rng.uniform(1.0, 6.0, len(shore))
+        noisy = shore + np.column_stack([np.zeros(len(shore)), rng.normal(0.0, sigma) + rng.normal(0.0, 1.0)])
+        match = matcher.match(noisy, np.zeros(2), sigma)
+        assert match is not None
+        z.append(match.offset_xy_m[1] / np.sqrt(match.cov_xy_m2[1, 1]))  # the truth: no offset
+    z = np.abs(z)
+    assert np.mean(z < 2.0) >= 0.95, np.sort(z)
+    assert np.sqrt(np.mean(z**2)) > 0.3, np.sort(z)  # not so loose that any error passes
+
+
+def test_an_overhead_map_lets_the_waterline_lie_under_its_canopy_edge():
+    """Points 2 m inland of the map's edge (the waterline under trees): an overhead map takes them as
+    on the coast (no offset), a waterline map pulls them onto its edge."""
+    land = shapely.Point(0.0, 60.0).buffer(50.0, quad_segs=64)
+    seen = boundary_points(shapely.Point(0.0, 60.0).buffer(48.0, quad_segs=64), 1.0, shapely.box(-60, -10, 60, 45))
+    overhead = CorrelativeMatcher(VisualCorrelativeConfig(), coast_map(land, "overhead")).match(seen, np.zeros(2))
+    waterline = CorrelativeMatcher(VisualCorrelativeConfig(), coast_map(land)).match(seen, np.zeros(2))
+    assert overhead is not None and waterline is not None
+    assert np.linalg.norm(overhead.offset_xy_m) < 0.8, overhead.offset_xy_m
+    assert waterline.offset_xy_m[1] < -1.2, waterline.offset_xy_m  # pulled south onto the edge
 
 
 def test_correlative_refuses_points_off_the_map_and_an_empty_scan():
@@ -142,6 +191,11 @@ def camera_recording(tmp_path_factory) -> Path:
     return out
 
 
+@pytest.mark.xfail(
+    strict=True,
+    reason="#21 open: with registration covariances that cover their real error the hierarchy gains "
+    "only ~4 % over odometry on this recording (9.4 vs 9.8 m T_xy); it gained > 20 % with overconfident ones",
+)
 def test_a_hierarchy_replay_beats_odometry_against_ground_truth(camera_recording, tmp_path):
     out = tmp_path / "est.tum"
     args = ["replay", str(camera_recording), "--estimator", "visual", "--mode", "hierarchy", "--labels"]

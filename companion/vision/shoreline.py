@@ -63,10 +63,17 @@ class ShorelineProjector:
             raise ValueError(f"camera height above the water must be > 0, got {self.camera_height_m}")
 
     def project(
-        self, uv: np.ndarray, roll_rad: float, pitch_rad: float, attitude_sigma_rad: float = 0.0
+        self,
+        uv: np.ndarray,
+        roll_rad: float,
+        pitch_rad: float,
+        attitude_sigma_rad: float = 0.0,
+        heave_sigma_m: float = 0.0,
     ) -> ShorelinePoints:
         """Pixels (N, 2) with the vehicle's roll/pitch (frames.rot_from_rpy convention) -> water-plane
-        points; rays above the horizon, flatter than min_depression_deg or beyond max_range_m are dropped."""
+        points; rays above the horizon, flatter than min_depression_deg or beyond max_range_m are dropped.
+        The range sigma takes the attitude's sigma and the boat's heave (added to the camera's height
+        sigma) when given."""
         uv = np.asarray(uv, dtype=float).reshape(-1, 2)
         xy = undistort_normalized(self.camera, uv)
         rays_optical = np.column_stack([xy, np.ones(len(xy))])
@@ -84,7 +91,6 @@ class ShorelineProjector:
         p_vehicle = p_level3 @ R_level_vehicle  # R^T applied to each row
         f = 0.5 * (self.camera.K[0, 0] + self.camera.K[1, 1])
         var_eps = (self.config.pixel_sigma_px / f) ** 2 + attitude_sigma_rad**2
-        sigma = np.sqrt(
-            (h / np.sin(depression) ** 2) ** 2 * var_eps + (self.config.camera_height_sigma_m / np.tan(depression)) ** 2
-        )
+        var_h = self.config.camera_height_sigma_m**2 + heave_sigma_m**2
+        sigma = np.sqrt((h / np.sin(depression) ** 2) ** 2 * var_eps + var_h / np.tan(depression) ** 2)
         return ShorelinePoints(uv, p_vehicle, p_level3[:, :2], range_m, sigma)

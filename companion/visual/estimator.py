@@ -18,7 +18,7 @@ import gtsam
 import numpy as np
 
 from companion.config import VisionConfig, VisualConfig
-from companion.frames import R_enu_vehicle_from_imu_euler, rpy_from_rot
+from companion.frames import R_enu_vehicle_from_imu_euler, rot_from_rpy, rpy_from_rot
 from companion.types import AttitudeSample, ImuSample, PoseEstimate
 from companion.visual.correlative import CorrelativeMatcher
 from companion.visual.front_end import CameraFrontEnd
@@ -41,7 +41,8 @@ class VisualEstimator:
         """cameras: name -> (drivers.camera.CameraModel, T_vehicle_optical (4, 4))."""
         self.config = config
         self.mode = config.mode
-        self.front_ends = {name: CameraFrontEnd(vision, model, T) for name, (model, T) in cameras.items()}
+        heave_m = config.local.heave_sigma_m
+        self.front_ends = {name: CameraFrontEnd(vision, model, T, heave_m) for name, (model, T) in cameras.items()}
         self.R_vehicle_imu = np.diag([1.0, -1.0, -1.0]) if T_vehicle_imu is None else np.asarray(T_vehicle_imu)[:3, :3]
         self.local = LocalSmoother(config.local, None if self.mode == "full-history" else config.local.lag_s)
         self.submaps = SubmapBuilder(config.submap)
@@ -57,7 +58,8 @@ class VisualEstimator:
         self._global_k: list[int] = []  # the local keyframe of each global keyframe
         self._local_cov_at_global = np.zeros((6, 6))
         self._yaw: tuple[float, float] | None = None  # latest heading (ENU yaw, sigma) [rad]
-        self._roll_pitch: tuple[float, float, float] | None = None  # a horizon since the last keyframe
+        # R_odom_vehicle of the latest keyframe as a horizon since it measured it, and its roll/pitch sigma
+        self._horizon_attitude: tuple[np.ndarray, float] | None = None
 
     # ----- inputs -------------------------------------------------------------------------------
 
@@ -102,11 +104,19 @@ class VisualEstimator:
             self.stats["frames_before_initialize"] += 1
             return 0
         self.stats["frames"] += 1
-        roll, pitch, _ = rpy_from_rot(self.local.pose(self.local.k).rotation().matrix())
-        obs = self.front_ends[camera].observe(labels, float(roll), float(pitch))
+        since_keyframe = self._pim.deltaRij().matrix()  # the gyro's rotation since the latest keyframe
+        R_keyframe, sigma = self._horizon_attitude or (
+            self.local.pose(self.local.k).rotation().matrix(),
+            self.config.local.attitude_sigma_rad,
+        )
+        roll, pitch, yaw = rpy_from_rot(R_keyframe @ since_keyframe)
+        obs = self.front_ends[camera].observe(labels, float(roll), float(pitch), sigma)
         if obs.roll_pitch_rad is not None:
             self.stats["horizons"] += 1
-            self._roll_pitch = (*obs.roll_pitch_rad, obs.roll_pitch_sigma_rad)
+            R_keyframe = rot_from_rpy(*obs.roll_pitch_rad, yaw) @ since_keyframe.T
+            self._horizon_attitude = (R_keyframe, obs.roll_pitch_sigma_rad)
+            roll_k, pitch_k, _ = rpy_from_rot(R_keyframe)
+            self.local.add_roll_pitch(float(roll_k), float(pitch_k), obs.roll_pitch_sigma_rad)
         return self.submaps.add(t_s, obs.p_level_xy_m, obs.range_sigma_m)
 
     def correct(self, t_s: float, xy_map_m: np.ndarray, cov_2x2: np.ndarray) -> bool:
@@ -142,9 +152,7 @@ class VisualEstimator:
         k = self.local.add_keyframe(t_s, self._pim)
         if self._yaw is not None:
             self.local.add_heading(*self._yaw)
-        if self._roll_pitch is not None:
-            self.local.add_roll_pitch(*self._roll_pitch)
-            self._roll_pitch = None
+        self._horizon_attitude = None
         self.local.update()
         self._pim, self._t_keyframe_s = self.local.preintegrator(), t_s
         self.stats["keyframes"] += 1
@@ -192,7 +200,7 @@ class VisualEstimator:
         T_map_odom = self._T_map_odom().matrix()
         R2, t2 = T_map_odom[:2, :2], T_map_odom[:2, 3]
         vehicle_xy = R2 @ np.asarray(self.local.pose(k).translation())[:2] + t2
-        match = matcher.match(submap.points_xy_m @ R2.T + t2, vehicle_xy)
+        match = matcher.match(submap.points_xy_m @ R2.T + t2, vehicle_xy, submap.points_sigma_m)
         self.stats["registrations"] += 1
         if match is None or match.fitness < self.config.correlative.min_fitness:
             self.stats["matches_rejected"] += 1

@@ -27,12 +27,14 @@ class FrameObservation:
 
 
 class CameraFrontEnd:
-    def __init__(self, config: VisionConfig, camera: CameraModel, T_vehicle_optical: np.ndarray):
+    def __init__(self, config: VisionConfig, camera: CameraModel, T_vehicle_optical: np.ndarray, heave_sigma_m: float):
+        self.heave_sigma_m = heave_sigma_m  # of the boat in waves: the camera's height above the water varies
         self.projector = ShorelineProjector(config.shoreline, camera, T_vehicle_optical)
         self.horizon = HorizonEstimator(config.horizon, camera, self.projector.camera_height_m)
 
-    def observe(self, labels: np.ndarray, roll_rad: float, pitch_rad: float) -> FrameObservation:
-        """One label image, with the vehicle's current roll/pitch estimate for the shoreline rays."""
+    def observe(self, labels: np.ndarray, roll_rad: float, pitch_rad: float, sigma_rad: float) -> FrameObservation:
+        """One label image, with the vehicle's roll/pitch at its capture time (and their sigma) for the
+        shoreline rays, replaced by this frame's own horizon when it has one."""
         boundary = extract_boundary(np.asarray(labels))
         horizon = self.horizon.estimate(boundary)
         attitude, sigma = None, float("nan")
@@ -41,7 +43,7 @@ class CameraFrontEnd:
                 horizon.roll_rad, horizon.pitch_rad, self.projector.R_vehicle_optical
             )
             sigma = float(np.sqrt(np.max(np.linalg.eigvalsh(horizon.cov_rp_rad2))))
-            roll_rad, pitch_rad = attitude
+            roll_rad, pitch_rad, sigma_rad = *attitude, sigma
         coast = boundary.select(COASTLINE)
-        points = self.projector.project(coast.uv, roll_rad, pitch_rad)
+        points = self.projector.project(coast.uv, roll_rad, pitch_rad, sigma_rad, self.heave_sigma_m)
         return FrameObservation(points.p_level_m, points.range_sigma_m, attitude, sigma)

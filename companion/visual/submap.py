@@ -22,6 +22,7 @@ from companion.config import VisualSubmapConfig
 class Submap:
     t_s: float  # the reference time (the newest keyframe's)
     points_xy_m: np.ndarray  # (M, 2) the points to register, odometry frame
+    points_sigma_m: np.ndarray  # (M,) each one's sigma: its cell's points' (RMS-harmonic) range sigma
     cells_xy_m: np.ndarray  # (K, 2) centres of the kept cells
     centroid_xy_m: np.ndarray  # (2,) of the PCA line
     direction_xy: np.ndarray  # (2,) unit vector along it
@@ -78,6 +79,7 @@ def _filtered_line(t_s: float, xy: np.ndarray, weight: np.ndarray, c: VisualSubm
     if keep.sum() < c.min_cells:
         return None
     centres, w = (cells[keep] + 0.5) * c.cell_m, density[keep]
+    sigma = np.sqrt(np.bincount(inverse.reshape(-1))[keep] / w)
     centroid = np.average(centres, axis=0, weights=w)
     d = centres - centroid
     eigval, eigvec = np.linalg.eigh((d * w[:, None]).T @ d / w.sum())
@@ -86,6 +88,8 @@ def _filtered_line(t_s: float, xy: np.ndarray, weight: np.ndarray, c: VisualSubm
     if c.points == "line":
         s = np.arange(along.min(), along.max() + 0.5 * c.cell_m, c.cell_m)
         points = centroid + s[:, None] * direction
+        points_sigma = np.full(len(points), np.sqrt(len(w) / w.sum()))
     else:
-        points = centres
-    return Submap(t_s, points, centres, centroid, direction, float(np.ptp(along)), float(np.sqrt(max(eigval[0], 0.0))))
+        points, points_sigma = centres, sigma
+    width = float(np.sqrt(max(eigval[0], 0.0)))
+    return Submap(t_s, points, points_sigma, centres, centroid, direction, float(np.ptp(along)), width)
