@@ -102,7 +102,28 @@ def run_mode(rec_dir: Path, config: Config, mode: str) -> dict:
         "front_end_cpu_ms_per_frame": float(np.mean([r["front_end_cpu_ms"] for r in rows])),
         "back_end_cpu_ms_per_keyframe": sum(r["back_end_cpu_ms"] for r in rows) / len(est),
         "registrations": result.stats.get("registrations", 0),
+        "registration_z": registration_z(result),
         "wall_s": result.wall_s,
+    }
+
+
+def registration_z(result) -> dict | None:
+    """Each accepted registration's error across the shore (its covariance's minor axis) against the
+    truth, in metres and in its claimed sigmas."""
+    errors_m, z = [], []
+    for t_s, xy, cov in result.stats["registrations_log"]:
+        eigval, eigvec = np.linalg.eigh(np.asarray(cov))
+        across_m = (np.asarray(xy) - interpolate_pose(result.truth, t_s)[:2, 3]) @ eigvec[:, 0]
+        errors_m.append(float(across_m))
+        z.append(float(across_m / np.sqrt(eigval[0])))
+    if not z:
+        return None
+    return {
+        "n": len(z),
+        "rms_z": float(np.sqrt(np.mean(np.square(z)))),
+        "within_2_sigma": float(np.mean(np.abs(z) < 2.0)),
+        "rms_across_m": float(np.sqrt(np.mean(np.square(errors_m)))),
+        "median_claimed_sigma_m": float(np.median(np.abs(np.array(errors_m) / np.array(z)))),
     }
 
 
@@ -110,14 +131,15 @@ def table(preset: str, runs: dict) -> str:
     lines = [
         f"{preset}",
         f"{'labels':10} {'mode':13} {'T_xy m':>7} {'R deg':>6} {'final m':>8} {'thirds m':>18} {'cpu s':>7} "
-        f"{'x RT':>6}",
+        f"{'x RT':>6} {'z rms':>6}",
     ]
     for labels, by_mode in runs.items():
         for mode, r in by_mode.items():
             thirds = "/".join(f"{v:.1f}" for v in r["thirds_rms_xy_m"])
             lines.append(
                 f"{labels:10} {mode:13} {r['T_xy_m']:7.2f} {r['R_deg']:6.2f} {r['final_xy_m']:8.2f} {thirds:>18} "
-                f"{r['back_end_cpu_s']:7.1f} {r['back_end_real_time_factor']:6.1f}"
+                f"{r['back_end_cpu_s']:7.1f} {r['back_end_real_time_factor']:6.1f} "
+                f"{(r.get('registration_z') or {}).get('rms_z', float('nan')):6.2f}"
             )
     return "\n".join(lines)
 

@@ -800,6 +800,7 @@ def _visual_rows(data: dict) -> list[list[str]]:
                 if r is None:
                     continue
                 thirds = " / ".join(num(v, 1) for v in r.get("thirds_rms_xy_m") or [])
+                z = r.get("registration_z") or {}
                 rows.append(
                     [
                         preset,
@@ -810,6 +811,8 @@ def _visual_rows(data: dict) -> list[list[str]]:
                         thirds or NA,
                         num(r.get("back_end_cpu_s"), 1),
                         num(r.get("back_end_real_time_factor"), 1),
+                        f"{num(z.get('rms_across_m'), 1)} / {num(z.get('median_claimed_sigma_m'), 1)}" if z else NA,
+                        num(z.get("rms_z")),
                     ]
                 )
     return rows
@@ -824,6 +827,8 @@ VISUAL_HEADER = [
     "RMS xy by thirds [m]",
     "back end CPU [s]",
     "x real time",
+    "registrations: across-shore error RMS / claimed sigma [m]",
+    "their z RMS",
 ]
 
 
@@ -845,7 +850,9 @@ def render_visual(data: dict) -> str:
             wrap(
                 f"{_visual_setup(data)}. `labels`: the simulator's ground-truth label images or the CPU "
                 "segmenter's; the back end is everything after segmentation (front-end, local smoother, "
-                f"submaps, matching, global graph). Segmenter CPU time per frame: {', '.join(seg) or NA}. "
+                f"submaps, matching, global graph). Registrations: each accepted one's error across the shore "
+                "(its covariance's minor axis) against the truth, and in its own claimed sigmas (z; honest: "
+                f"about 1). Segmenter CPU time per frame: {', '.join(seg) or NA}. "
                 f"{provenance(data, 'visual')}"
             ),
         ]

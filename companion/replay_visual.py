@@ -139,7 +139,7 @@ def _run(make_estimator, segmenter, inputs, truth, rec, duration_s, progress, de
     return ReplayResult(
         estimates,
         rows,
-        {**estimator.stats, "restarts": restarts},
+        {**estimator.stats, "restarts": restarts, "registrations_log": estimator.registrations},
         truth,
         time.perf_counter() - wall0,
         span_s,

@@ -219,7 +219,7 @@ class FailingOnce:
 
     def __init__(self):
         FailingOnce.made += 1
-        self.stats, self.n = {}, 0
+        self.stats, self.n, self.registrations = {}, 0, []
 
     def initialize(self, t_s, T_map_vehicle, v_map_mps):
         self.T = np.array(T_map_vehicle)

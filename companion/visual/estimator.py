@@ -55,6 +55,7 @@ class VisualEstimator:
         )
         self.stats.update(dict.fromkeys(("keyframes", "registrations", "no_submap", "matches_rejected"), 0))
         self.initialized = False
+        self.registrations: list[tuple[float, list, list]] = []  # accepted: t_s, xy_map_m, cov (2x2)
         self._global_k: list[int] = []  # the local keyframe of each global keyframe
         self._local_cov_at_global = np.zeros((6, 6))
         self._yaw: tuple[float, float] | None = None  # latest heading (ENU yaw, sigma) [rad]
@@ -206,7 +207,9 @@ class VisualEstimator:
             self.stats["matches_rejected"] += 1
             return
         self.stats["last_match"] = {"offset_xy_m": match.offset_xy_m.round(2).tolist(), "fitness": match.fitness}
-        self.correct(t_s, vehicle_xy + match.offset_xy_m, match.cov_xy_m2)
+        xy = vehicle_xy + match.offset_xy_m
+        self.registrations.append((t_s, xy.tolist(), match.cov_xy_m2.tolist()))
+        self.correct(t_s, xy, match.cov_xy_m2)
 
     def _planar_trajectory(self):
         """pose_at(t) -> odometry-frame (x, y, yaw) interpolated between the kept keyframes."""
