@@ -14,7 +14,7 @@ from companion.coastline_map import CoastlineMap
 from companion.config import Config, VisionConfig, VisualConfig, VisualCorrelativeConfig, VisualSubmapConfig
 from companion.eval.metrics import evaluate
 from companion.eval.trajectory import Trajectory, read_tum
-from companion.frames import GeodeticOrigin, T_from_xyz_rpy
+from companion.frames import GeodeticOrigin, T_from_xyz_rpy, rpy_from_rot
 from companion.replay import interpolate_pose
 from companion.replay_visual import _run, replay_visual
 from companion.sim.camera_model import default_cameras
@@ -23,6 +23,7 @@ from companion.sim.recording import add_cameras, write_recording
 from companion.types import AttitudeSample, ImuSample, PoseEstimate
 from companion.visual.correlative import CorrelativeMatcher
 from companion.visual.estimator import get_estimator
+from companion.visual.front_end import FrameObservation
 from companion.visual.submap import SubmapBuilder
 
 ORIGIN = GeodeticOrigin(21.5975, -158.1040, 3.0)
@@ -177,6 +178,36 @@ def test_a_delayed_correction_moves_earlier_keyframes_in_hierarchy_mode_only():
             assert shift_m.min() > 0.5, shift_m  # spread back over the keyframes before it
         else:
             np.testing.assert_array_equal(shift_m, 0.0)
+
+
+class RecordingFrontEnd:
+    """A camera front-end stand-in: records the attitude it is given, reports a horizon if set."""
+
+    def __init__(self, horizon_rad: tuple[float, float] | None = None):
+        self.horizon_rad, self.given = horizon_rad, []
+
+    def observe(self, labels, roll_rad, pitch_rad, sigma_rad):
+        self.given.append((roll_rad, pitch_rad, sigma_rad))
+        return FrameObservation(np.zeros((0, 2)), np.zeros(0), self.horizon_rad, 1e-3)
+
+
+def test_a_frame_sees_the_attitude_of_its_own_instant():
+    """Rolling at 0.2 rad/s, a frame 80 ms after the latest keyframe is projected with the roll of
+    its own time (not the keyframe's); a camera without a horizon takes one measured at the same
+    instant by another camera, with that horizon's sigma."""
+    est = get_estimator(VisualConfig(mode="odom-only"), VisionConfig(), None, {}, None)
+    est.front_ends = {"a": RecordingFrontEnd(), "b": RecordingFrontEnd((0.3, -0.1)), "c": RecordingFrontEnd()}
+    est.initialize(0.0, np.eye(4), np.array([2.0, 0.0, 0.0]))
+    for j in range(1, 117):  # 200 Hz up to 0.58 s; keyframes every 0.1 s
+        est.add_imu(ImuSample(j / 200, 0, np.array([0.0, 0.0, -9.80665]), np.array([0.2, 0.0, 0.0])))
+    roll_keyframe = rpy_from_rot(est.local.pose(est.local.k).rotation().matrix())[0]
+    for camera in ("a", "b", "c"):
+        est.add_labels(0.58, camera, np.zeros((4, 4), np.uint8))
+    roll_a, _, sigma_a = est.front_ends["a"].given[0]
+    assert roll_a - roll_keyframe == pytest.approx(0.2 * 0.08, abs=0.002)
+    assert sigma_a == VisualConfig().local.attitude_sigma_rad
+    roll_c, pitch_c, sigma_c = est.front_ends["c"].given[0]
+    assert (roll_c, pitch_c) == pytest.approx((0.3, -0.1), abs=1e-6) and sigma_c == 1e-3
 
 
 @pytest.fixture(scope="module")
