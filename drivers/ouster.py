@@ -21,12 +21,13 @@ from __future__ import annotations
 import asyncio
 import atexit
 import collections
+import contextlib
 import json
 import logging
 import math
 import threading
 import time
-from collections.abc import AsyncIterator, Iterator
+from collections.abc import AsyncIterator, Callable, Iterator
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -660,7 +661,7 @@ class OusterUdpSource:
 
     def _start(self, loop: asyncio.AbstractEventLoop) -> None:
         self._queue = asyncio.Queue()
-        emit = lambda item: loop.call_soon_threadsafe(self._queue.put_nowait, item)  # noqa: E731
+        emit = loop_emitter(loop, self._queue)
         self._thread = threading.Thread(target=self._run, args=(emit,), name=self.name, daemon=True)
         self._thread.start()
         atexit.register(self.close)  # a daemon thread still inside the SDK at exit aborts the process
@@ -736,6 +737,17 @@ class OusterUdpSource:
             self._thread.join(timeout_s)
             if self._thread.is_alive():
                 log.error("%s: reader thread did not stop within %.0f s", self.name, timeout_s)
+
+
+def loop_emitter(loop: asyncio.AbstractEventLoop, queue: asyncio.Queue) -> Callable[[object], None]:
+    """put_nowait onto queue from another thread; nothing once the loop has closed (the daemon has
+    stopped while the reader was still closing the sensor: no traceback at exit)."""
+
+    def emit(item) -> None:
+        with contextlib.suppress(RuntimeError):
+            loop.call_soon_threadsafe(queue.put_nowait, item)
+
+    return emit
 
 
 def get_lidar_source(config) -> OusterUdpSource:

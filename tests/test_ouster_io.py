@@ -428,3 +428,20 @@ asyncio.run(main())
         timeout=60,
     )
     assert done.returncode == 0, done.stderr.decode()[-500:]
+
+
+def test_a_reader_that_outlives_the_event_loop_ends_without_a_traceback():
+    """The daemon's loop closes while the Ouster reader thread is still closing the sensor: its last
+    put (the end marker) goes nowhere instead of raising 'Event loop is closed' in the thread."""
+    import asyncio
+
+    from drivers.ouster import loop_emitter
+
+    loop = asyncio.new_event_loop()
+    queue: asyncio.Queue = asyncio.Queue()
+    emit = loop_emitter(loop, queue)
+    emit(1)
+    loop.run_until_complete(asyncio.sleep(0))
+    assert queue.get_nowait() == 1
+    loop.close()
+    emit(None)  # must not raise
