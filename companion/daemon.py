@@ -559,7 +559,7 @@ class Daemon:
             return
         if future.exception() is not None:
             self.counters["estimator_errors"] += 1
-            log.error("estimator %s failed on a scan: %r", worker.name, future.exception())
+            log.error("estimator %s failed on a job: %r", worker.name, future.exception())
             self._good_since_s[worker.name] = None
             return
         estimates = future.result() or []

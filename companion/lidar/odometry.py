@@ -49,7 +49,6 @@ class LidarOdometry:
         self.degenerate = 0  # sweeps whose weak direction was (partly) the prediction's
         self.degeneracy: Degeneracy | None = None  # the last sweep's horizontal information
         self.icp_weight = 1.0  # the share of ICP's motion kept along it in the last sweep
-        self._held_dir_lidar: np.ndarray | None = None  # the last sweep's weak direction, while degenerate
         self._velocity_known = False  # a seed or a well-constrained sweep has set the prediction
         self._t_end_s: float | None = None  # end of the last registered sweep
         self._dt_last_s: float | None = None  # time KISS-ICP's last_delta spans
@@ -117,7 +116,6 @@ class LidarOdometry:
         undone; unchanged while the prediction's velocity is unknown or the option is off."""
         p = self.params
         self.icp_weight = 1.0
-        self._held_dir_lidar = None
         if not p.degeneracy_prediction or self._t_end_s is None:
             self.degeneracy = None
             return new_pose
@@ -129,13 +127,15 @@ class LidarOdometry:
             return new_pose
         self.icp_weight = w
         self.degenerate += 1
-        d_lidar = self._held_dir_lidar = self._T_lidar_vehicle[:3, :3] @ np.append(
-            self.degeneracy.weak_dir_vehicle, 0.0
-        )
-        d_odom = new_pose[:3, :3] @ d_lidar
+        d_odom = new_pose[:3, :3] @ self._weak_dir_lidar()
         corrected = np.array(new_pose, dtype=float)
         corrected[:3, 3] -= (1.0 - w) * float(d_odom @ (new_pose[:3, 3] - guess[:3, 3])) * d_odom
         return corrected
+
+    def _weak_dir_lidar(self) -> np.ndarray:
+        """The last sweep's weak horizontal direction (unit, sensor frame)."""
+        assert self.degeneracy is not None  # set by the sweep's _predict_weak_direction
+        return self._T_lidar_vehicle[:3, :3] @ np.append(self.degeneracy.weak_dir_vehicle, 0.0)
 
     def _rescale_motion(self, t_end_s: float) -> float | None:
         """KISS-ICP predicts with the motion between its last two registered sweeps as if sweeps were
@@ -161,8 +161,8 @@ class LidarOdometry:
         1.7 -> 0.4 m/s within 2 s of the start)."""
         if self._dt_last_s and self._dt_last_s > 0:
             v_mps = np.array(self.kiss.last_delta[:3, 3], dtype=float) / self._dt_last_s
-            d = self._held_dir_lidar
-            if d is not None and self._recent_velocities:
+            if self.icp_weight < 1.0 and self._recent_velocities:
+                d = self._weak_dir_lidar()
                 v_mps += float(d @ (np.mean(self._recent_velocities, axis=0) - v_mps)) * d
             self._recent_velocities = (self._recent_velocities + [v_mps])[-self.params.prediction_window :]
 

@@ -24,6 +24,15 @@ def huber(base: gtsam.noiseModel.Base, k: float) -> gtsam.noiseModel.Robust:
     return gtsam.noiseModel.Robust.Create(gtsam.noiseModel.mEstimator.Huber.Create(k), base)
 
 
+def isam2_params(relinearize_threshold: float, factorization: str = "CHOLESKY") -> gtsam.ISAM2Params:
+    """iSAM2 settings: relinearise every update, past relinearize_threshold."""
+    params = gtsam.ISAM2Params()
+    params.setRelinearizeThreshold(relinearize_threshold)
+    params.relinearizeSkip = 1
+    params.setFactorization(factorization)
+    return params
+
+
 def water_error_and_jacobian(pose: gtsam.Pose3, measured: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     """e = (roll, pitch, z)(pose) - measured; J (3x6) wrt gtsam's Pose3 local coordinates (rot, trans)."""
     R = pose.rotation().matrix()
@@ -83,10 +92,7 @@ class PoseSmoother:
 
     def __init__(self, params: SmootherConfig):
         self.params = params
-        isam = gtsam.ISAM2Params()
-        isam.setRelinearizeThreshold(params.relinearize_threshold)
-        isam.relinearizeSkip = 1
-        self.smoother = gtsam.IncrementalFixedLagSmoother(params.lag_s, isam)
+        self.smoother = gtsam.IncrementalFixedLagSmoother(params.lag_s, isam2_params(params.relinearize_threshold))
         self.k = -1
         self._odom_noise = huber(gtsam.noiseModel.Diagonal.Sigmas(np.array(params.odom_sigmas)), params.huber_k)
         self._graph = gtsam.NonlinearFactorGraph()

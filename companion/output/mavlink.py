@@ -250,9 +250,9 @@ class MavlinkOutput:
                 self._outbox.append(self._command_long(mavlink.MAV_CMD_REQUEST_MESSAGE, request))
             if gap_s > 1e-3:  # not the messages of one read
                 self._rx_gaps_s.append(gap_s)
-            if len(self._rx_gaps_s) >= 8:  # the longest limit until then
-                usual_s = float(np.median(self._rx_gaps_s))
-                self._silence_limit_s = min(max(SILENCE_INTERVALS * usual_s, SILENCE_S[0]), SILENCE_S[1])
+                if len(self._rx_gaps_s) >= 8:  # the longest limit until then
+                    usual_s = float(np.median(self._rx_gaps_s))
+                    self._silence_limit_s = min(max(SILENCE_INTERVALS * usual_s, SILENCE_S[0]), SILENCE_S[1])
         self._last_rx_s = now_s
         boot_ms = getattr(msg, "time_boot_ms", None)
         if boot_ms is None:

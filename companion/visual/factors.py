@@ -69,11 +69,3 @@ def body_velocity_factor(
 
     noise = gtsam.noiseModel.Diagonal.Sigmas(np.asarray(sigmas_mps, dtype=float))
     return gtsam.CustomFactor(noise, [pose_key, velocity_key], error)  # type: ignore[arg-type]  # stub: JacobianVector
-
-
-def isam2_params(relinearize_threshold: float, factorization: str = "CHOLESKY") -> gtsam.ISAM2Params:
-    params = gtsam.ISAM2Params()
-    params.setRelinearizeThreshold(relinearize_threshold)
-    params.relinearizeSkip = 1
-    params.setFactorization(factorization)
-    return params

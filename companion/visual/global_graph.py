@@ -16,7 +16,8 @@ from gtsam.symbol_shorthand import G
 
 from companion.config import VisualGlobalConfig
 from companion.lidar.smoother import cov_6x6_from_tangent, water_factor
-from companion.visual.factors import heading_factor, isam2_params, position_factor
+from companion.lidar.smoother import isam2_params
+from companion.visual.factors import heading_factor, position_factor
 
 
 class GlobalGraph:

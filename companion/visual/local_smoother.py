@@ -18,7 +18,8 @@ from gtsam.symbol_shorthand import B, V, X
 
 from companion.config import VisualLocalConfig
 from companion.lidar.smoother import cov_6x6_from_tangent, water_factor
-from companion.visual.factors import body_velocity_factor, heading_factor, isam2_params, position_factor
+from companion.lidar.smoother import isam2_params
+from companion.visual.factors import body_velocity_factor, heading_factor, position_factor
 
 G_MPS2 = 9.80665
 

@@ -66,14 +66,18 @@ class CnnSegmenter(Segmenter):
         return 0.5 * (logits + mirrored[..., ::-1])
 
     def segment(self, image_bgr: np.ndarray) -> np.ndarray:
-        return self.segment_with_margin(image_bgr)[0]
+        return self._segment(image_bgr, with_margin=False)[0]
 
     def segment_with_margin(self, image_bgr: np.ndarray) -> tuple[np.ndarray, np.ndarray | None]:
+        return self._segment(image_bgr, with_margin=True)
+
+    def _segment(self, image_bgr: np.ndarray, with_margin: bool) -> tuple[np.ndarray, np.ndarray | None]:
+        """Labels and, when asked, the water margin (full resolution) of one image."""
         rejected = reject_input(image_bgr, self.counters)
         if rejected is not None:
             return rejected, None
         height, width = image_bgr.shape[:2]
         full = cv2.resize(self.logits(image_bgr).transpose(1, 2, 0), (width, height), interpolation=cv2.INTER_LINEAR)
         labels = np.argmax(full, axis=2)
-        margin = full[..., WATER] - np.maximum(full[..., SKY], full[..., LAND])
+        margin = full[..., WATER] - np.maximum(full[..., SKY], full[..., LAND]) if with_margin else None
         return labels_from_water_sky(labels == WATER, labels == SKY, self.strip_max_px), margin
