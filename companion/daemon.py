@@ -47,8 +47,10 @@ from companion.types import AttitudeSample, CameraFrame, ImuSample
 from companion.workers import (
     EstimatorDied,
     EstimatorWorker,
+    FALLBACK_NICENESS,
     ProcessEstimatorWorker,
     choose_estimators,
+    estimator_roles,
     get_estimator,
 )
 
@@ -344,8 +346,9 @@ class Daemon:
         estimator = None if self.estimator_factory is None else self.estimator_factory(name)
         if estimator is not None:
             return EstimatorWorker(name, estimator)
-        if self.config.daemon.estimator_process:
-            return ProcessEstimatorWorker(name, self.config, self.inputs)
+        if self.config.daemon.estimator_process:  # the primary first when both want the CPU
+            niceness = 0 if name == self.primary else FALLBACK_NICENESS
+            return ProcessEstimatorWorker(name, self.config, self.inputs, niceness)
         return EstimatorWorker(name, get_estimator(name, self.config, self.inputs))
 
     async def _add_worker(self, name: str) -> None:
@@ -452,12 +455,12 @@ class Daemon:
             return
         self._restart_after_silence(worker, m.t_s)
         if not worker.initialized:
-            T0 = self._initial_pose(m.t_s)
-            if T0 is None:
+            start = self._initial_pose(m.t_s)
+            if start is None:
                 self.counters[f"{job}_waiting_initial_pose"] += 1
                 return
-            v0 = self._initial_velocity(m.t_s)
-            init = worker.submit("initialize", m.t_s, T0, v0)
+            T0, cov0 = start
+            init = worker.submit("initialize", m.t_s, T0, self._initial_velocity(m.t_s), cov0)
             init.add_done_callback(lambda f, w=worker: self._log_failure(f, w))
             worker.initialized = True
             self._imu_pending[worker.name].clear()
@@ -480,25 +483,32 @@ class Daemon:
             worker.initialized = False
             self.counters["reinit_after_silence"] += 1
 
-    def _initial_pose(self, t_s: float) -> np.ndarray | None:
-        """At (re)initialisation: the last trusted output pose, else the autopilot's GPS or config,
-        else (a restarted estimator without GPS) the last trusted estimate moved on at its velocity,
-        if it is at most daemon.reinit_max_age_s old."""
+    def _initial_pose(self, t_s: float) -> tuple[np.ndarray, np.ndarray | None] | None:
+        """At (re)initialisation: the pose and its covariance (contract order; None: the estimator's
+        own start prior) from the last trusted output, else the autopilot's GPS or config, else (a
+        restarted estimator without GPS) the last trusted estimate moved on at its velocity, if it is
+        at most daemon.reinit_max_age_s old. An estimator taking over from another's output starts
+        as uncertain as that output (a Coastal-KISS restarted from the cameras' pose 8 m off gated
+        every registration at 10 sigma)."""
         pose = self.propagator.sample(t_s)
         if pose is not None and pose.quality > 0:
-            return pose.T_map_vehicle
+            return pose.T_map_vehicle, pose.cov_6x6
         T = self.output.initial_T_map_vehicle()
         anchor = self.propagator.anchor
-        if T is not None or anchor is None or anchor.quality <= 0:
-            return T
+        if T is not None:
+            return T, None
+        if anchor is None or anchor.quality <= 0:
+            return None
         age_s = t_s - anchor.t_s
         if not 0.0 <= age_s <= self.config.daemon.reinit_max_age_s:
             return None
         T = np.array(anchor.T_map_vehicle, dtype=float, copy=True)
         T[:3, 3] += np.asarray(anchor.velocity_map_mps, dtype=float) * age_s
+        cov = np.array(anchor.cov_6x6, dtype=float, copy=True)
+        cov[:3, :3] += np.eye(3) * (self.propagator.velocity_noise_mps * age_s) ** 2
         self.counters["reinit_from_last_estimate"] += 1
         log.warning("re-initialising from the last trusted estimate, %.1f s old, moved on at its velocity", age_s)
-        return T
+        return T, cov
 
     def _initial_velocity(self, t_s: float) -> np.ndarray | None:
         """With the initial pose, from the same source (_initial_pose): the velocity [m/s, map ENU] of
@@ -527,6 +537,9 @@ class Daemon:
         again with backoff; it is re-initialised like a new one (see _initial_pose)."""
         if self.workers.get(worker.name) is not worker:
             return  # already handled
+        if self._stop is not None and self._stop.is_set():  # stopped under a call in flight: not a death
+            log.debug("estimator %s stopped during a call", worker.name)
+            return
         del self.workers[worker.name]
         self._good_since_s[worker.name] = None
         self.restarts[f"estimator-{worker.name}"] += 1
@@ -716,10 +729,10 @@ def run(args) -> int:
 def sensor_problems(config: Config, inputs: Inputs) -> list[str]:
     """The chosen estimators' sensors missing from the inputs (a recording without them)."""
     needs = {"coastal-kiss": (inputs.lidar, "LiDAR stream"), "visual": (bool(inputs.cameras), "camera stream")}
-    chosen = choose_estimators(config.estimator, inputs.lidar, bool(inputs.cameras))
+    roles = estimator_roles(config.estimator, inputs.lidar, bool(inputs.cameras))
     return [
         f"estimator.{key} = {getattr(config.estimator, key)!r}: the inputs have no {needs[name][1]}"
-        for key, name in zip(("primary", "fallback"), chosen, strict=True)
+        for key, name in roles.items()
         if name in needs and not needs[name][0]
     ]
 

@@ -22,7 +22,8 @@ log = logging.getLogger(__name__)
 
 
 class VisualPipeline:
-    sensor = "CameraFrame"  # the measurement it cannot work without (the daemon routes these to it)
+    """The visual estimator behind the daemon (named "visual": it gets the camera frames): segments
+    each frame and restarts the estimator from its last estimate when gtsam fails."""
 
     def __init__(self, make_estimator, make_segmenter):
         """make_estimator() -> a companion.visual VisualEstimator; make_segmenter() -> a Segmenter."""
@@ -31,7 +32,11 @@ class VisualPipeline:
         self._last: PoseEstimate | None = None  # the latest estimate (or the initial pose), to restart from
         self.stats = {"frames_segmented": 0, "frames_labelled": 0, "frames_unknown_camera": 0, "restarts": 0}
 
-    def initialize(self, t_s: float, T_map_vehicle: np.ndarray, v_map_mps: np.ndarray | None = None) -> None:
+    def initialize(
+        self, t_s: float, T_map_vehicle: np.ndarray, v_map_mps: np.ndarray | None = None, cov_6x6=None
+    ) -> None:
+        """(Re)start at a map pose; the visual estimator keeps its configured start prior (cov_6x6, the
+        pose's own covariance, is part of the daemon's contract and not used here)."""
         if self.estimator.initialized:
             self.estimator = self._make_estimator()
         self.estimator.initialize(t_s, T_map_vehicle, v_map_mps)

@@ -7,6 +7,7 @@ from __future__ import annotations
 import asyncio
 import collections
 import contextlib
+import os
 import queue
 import signal
 import threading
@@ -18,6 +19,7 @@ from companion.types import feed_inertial
 
 
 PROCESS_START_TIMEOUT_S = 120.0  # building the estimator (imports, map) in its process
+FALLBACK_NICENESS = 10  # a fallback's process (CFS weight 110 against the primary's 1024)
 SENSOR_OF = {"coastal-kiss": "LidarScan", "visual": "CameraFrame"}  # what an estimator cannot work without
 
 
@@ -47,6 +49,11 @@ def choose_estimators(config: EstimatorConfig, lidar: bool, cameras: bool) -> tu
     if fallback == "auto":
         fallback = "visual" if cameras and primary == "coastal-kiss" else "none"
     return primary, "none" if fallback == primary else fallback
+
+
+def estimator_roles(config: EstimatorConfig, lidar: bool, cameras: bool) -> dict[str, str]:
+    """choose_estimators by config key: {"primary": name, "fallback": name}."""
+    return dict(zip(("primary", "fallback"), choose_estimators(config, lidar, cameras), strict=True))
 
 
 def run_job(estimator, job: str, args: tuple):
@@ -112,9 +119,12 @@ class EstimatorWorker:
             future.set_result(result)
 
 
-def _estimator_process(conn, name: str, config: Config, vehicle: dict) -> None:
-    """Child process: build the estimator, then answer (job, args) requests until None."""
+def _estimator_process(conn, name: str, config: Config, vehicle: dict, niceness: int) -> None:
+    """Child process: build the estimator, then answer (job, args) requests until None; niceness is
+    added to the process's own (a fallback yields the CPU to the primary)."""
     signal.signal(signal.SIGINT, signal.SIG_IGN)  # the parent decides when to stop
+    if niceness:
+        os.nice(niceness)
     inputs = Inputs(measurements=lambda: None, paced=False, finite=False, **vehicle)
     estimator = get_estimator(name, config, inputs)
     conn.send(("ready", None))
@@ -139,7 +149,7 @@ class ProcessEstimatorWorker(EstimatorWorker):
     """The estimator in its own process: the GIL it holds in C++ (gtsam, kiss-icp) or Python never
     delays the event loop. Scans go over a pipe (about 2 MB and 1 ms each for an OS1-128)."""
 
-    def __init__(self, name: str, config: Config, inputs: Inputs):
+    def __init__(self, name: str, config: Config, inputs: Inputs, niceness: int = 0):
         import multiprocessing
 
         ctx = multiprocessing.get_context("spawn")
@@ -148,7 +158,7 @@ class ProcessEstimatorWorker(EstimatorWorker):
             target=_estimator_process,
             name=f"estimator-{name}",
             daemon=True,
-            args=(child, name, config, vehicle_of(inputs)),
+            args=(child, name, config, vehicle_of(inputs), niceness),
         )
         self._process.start()
         try:  # its start-up (imports, map) takes seconds: the daemon makes workers off its event loop

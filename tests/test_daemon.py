@@ -442,6 +442,8 @@ def test_a_silenced_lidar_hands_over_to_the_cameras_and_back():
     assert daemon.counters["estimator_handovers"] == 1 and daemon.counters["estimator_taken_back"] == 1
     assert daemon.active == "coastal-kiss" and daemon.propagator.resets == {"estimator_change": 2}
     assert lidar.initialized_at[0] >= SILENT_S[1] and daemon.counters["reinit_after_silence"] == 1  # not resumed
+    cameras_sigma_m = np.sqrt(np.diag(lidar.initialized_cov)[:2])  # restarted as uncertain as the cameras' output
+    assert np.all(cameras_sigma_m > 0.5), cameras_sigma_m  # (Coastal-KISS's own start prior: 0.5 m)
     assert daemon.counters["CameraFrame"] > 140  # 15 Hz, thinned to 3.75 Hz for the estimator ...
     assert daemon.stats()["estimator_compute"]["visual"]["n"] > 60  # ... with the IMU batches, in its process
     on_cameras = [(t, T) for t, T, q in daemon.output_log if steps[0] < t < steps[1] - 0.2]

@@ -170,6 +170,21 @@ def test_a_killed_estimator_process_is_restarted_and_reinitialised(caplog):
     assert any("restarted" in r.getMessage() for r in caplog.records)
 
 
+def test_a_fallback_estimator_process_yields_the_cpu_to_the_primary():
+    """Both estimators on a 2-core boat: the fallback's process runs FALLBACK_NICENESS nicer, so the
+    primary's scans are not the ones dropped when segmentation wants the CPU."""
+    from companion.workers import FALLBACK_NICENESS, ProcessEstimatorWorker
+
+    config = Config()
+    config.estimator.coastal_kiss.mode = "kiss-icp"
+    worker = ProcessEstimatorWorker("coastal-kiss", config, _arc_inputs(1.0), niceness=FALLBACK_NICENESS)
+    try:
+        niceness = os.getpriority(os.PRIO_PROCESS, worker._process.pid)
+    finally:
+        worker.stop()
+    assert niceness == min(19, os.getpriority(os.PRIO_PROCESS, 0) + FALLBACK_NICENESS)
+
+
 def test_the_watchdog_limit_can_be_switched_off():
     config = Config()
     config.daemon.watchdog_no_position_s = None

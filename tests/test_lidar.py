@@ -577,3 +577,40 @@ def test_start_velocity_from_truth_is_the_speed_at_the_first_scan():
     truth = Trajectory(t_s, T)
     for t in (0.0, 0.1, 5.0, 9.9):
         assert interpolate_velocity(truth, t) == pytest.approx([1.7, 0.0, 0.0], abs=1e-9)
+
+
+def test_a_restart_from_an_uncertain_pose_is_pulled_onto_the_map(short_recording):
+    """The daemon restarts Coastal-KISS from the cameras' output when its LiDAR comes back: 6 m off,
+    the output claiming 5 m. Started with that covariance its registrations pull it onto the map;
+    with its own 0.5 m start prior it gates them (10 sigma in the daemon's demo) and stays off."""
+    from companion.config import CoastalKissConfig
+    from companion.eval.trajectory import Trajectory
+    from companion.frames import T_from_xyz_rpy
+    from companion.lidar.coastal_kiss import get_estimator
+    from companion.replay import T_vehicle_lidar, interpolate_pose
+    from drivers.recording import open_recording
+
+    rec = open_recording(short_recording)
+    truth = Trajectory(*rec.truth())
+    offset = T_from_xyz_rpy(4.8, -3.6, 0.0, 0.0, 0.0, 0.0)
+
+    def final_error_m(cov_6x6) -> tuple[float, dict]:
+        est = get_estimator(CoastalKissConfig(), rec.coastline_map(), T_vehicle_lidar(rec))
+        estimates = []
+        for i, scan in enumerate(rec.lidar_scans()):
+            t_s = float(scan.column_t_s[-1])
+            if i == 0:
+                est.initialize(t_s, interpolate_pose(truth, t_s))
+            elif i == 8:  # running on truth so far; now restarted from the other estimator's pose
+                est.initialize(t_s, offset @ interpolate_pose(truth, t_s), None, cov_6x6)
+            estimates.extend(est.add_scan(scan))
+        last = estimates[-1]
+        return float(np.linalg.norm(last.T_map_vehicle[:2, 3] - interpolate_pose(truth, last.t_s)[:2, 3])), est.stats
+
+    wide = np.diag([25.0, 25.0, 0.04, 1e-4, 1e-4, 4e-4])
+    error_wide_m, stats_wide = final_error_m(wide)
+    error_narrow_m, stats_narrow = final_error_m(None)
+    # measured: 0.34 m with the wide start (2 registrations accepted after it), 5.9 m without (1 gated)
+    assert stats_narrow["registrations_gated"] >= 1 and error_narrow_m > 4.0
+    assert stats_wide["registrations_accepted"] >= 3 and stats_wide["registrations_gated"] == 0
+    assert error_wide_m < 1.0

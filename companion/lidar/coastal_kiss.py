@@ -104,14 +104,22 @@ class CoastalKiss:
         self._water_misses = 0  # scans in a row without an accepted plane
         self._float_height_m = 0.0  # the vehicle origin's mean height above the water
         self._degenerate_s = 0.0  # time the odometry has been degenerate (weighted), this spell
-        self._cov_prev = np.diag(np.square(np.array(config.smoother.prior_sigmas)[[3, 4, 5, 0, 1, 2]]))
+        self._cov_prev = self._start_cov(None)
 
     # ----- contract F -------------------------------------------------------------------------------
 
-    def initialize(self, t_s: float, T_map_vehicle: np.ndarray, velocity_map_mps: np.ndarray | None = None) -> None:
+    def initialize(
+        self,
+        t_s: float,
+        T_map_vehicle: np.ndarray,
+        velocity_map_mps: np.ndarray | None = None,
+        cov_6x6: np.ndarray | None = None,
+    ) -> None:
         """Initial pose of the vehicle (e.g. GPS at start), taken as the pose at the next scan, and its
         velocity [m/s, map frame] where known: before the first scan, it seeds the odometry's
-        prediction (which a smooth shore leaves unconstrained, companion/lidar/degeneracy.py)."""
+        prediction (which a smooth shore leaves unconstrained, companion/lidar/degeneracy.py). cov_6x6
+        (contract order) widens the smoother's start prior where the pose is less certain than that
+        (a restart from the cameras' estimate): the registration's gate and search follow it."""
         if self._initial is not None or self._started:
             self.reset_counter += 1
         elif velocity_map_mps is not None:
@@ -119,6 +127,14 @@ class CoastalKiss:
             self.odometry.seed_velocity(R_map_vehicle.T @ np.asarray(velocity_map_mps, dtype=float))
         self._initial = (float(t_s), np.asarray(T_map_vehicle, dtype=float).copy())
         self._float_height_m = float(self._initial[1][2, 3])
+        self._cov_prev = self._start_cov(cov_6x6)
+
+    def _start_cov(self, cov_6x6: np.ndarray | None) -> np.ndarray:
+        """The smoother's start prior (contract order), each variance widened to cov_6x6's where larger."""
+        var = np.square(np.array(self.config.smoother.prior_sigmas)[[3, 4, 5, 0, 1, 2]])
+        if cov_6x6 is not None:
+            var = np.fmax(var, np.diag(np.asarray(cov_6x6, dtype=float)))  # fmax: a NaN never narrows it
+        return np.diag(var)
 
     def add_imu(self, sample: ImuSample) -> None:
         """The gyro predicts KISS-ICP's rotation between sweeps (odometry.gyro_prediction); gyro and
@@ -193,7 +209,7 @@ class CoastalKiss:
         with self._timed("smoother"):
             if self._initial is not None:
                 self.smoother = sm = PoseSmoother(self.config.smoother)
-                sm.start(t_s, self._initial[1])
+                sm.start(t_s, self._initial[1], np.sqrt(np.diag(self._cov_prev))[[3, 4, 5, 0, 1, 2]])
                 self._initial = None
                 self._step = None
             else:

@@ -100,9 +100,11 @@ class PoseSmoother:
         self._stamps = gtsam.FixedLagSmootherKeyTimestampMap()
         self.estimate = gtsam.Values()
 
-    def start(self, t_s: float, T_map_vehicle: np.ndarray) -> None:
+    def start(self, t_s: float, T_map_vehicle: np.ndarray, prior_sigmas: np.ndarray | None = None) -> None:
+        """The first pose key, with a prior of prior_sigmas (rot [rad], trans [m]; default the config's)."""
         self.k = 0
-        noise = gtsam.noiseModel.Diagonal.Sigmas(np.array(self.params.prior_sigmas))
+        sigmas = self.params.prior_sigmas if prior_sigmas is None else prior_sigmas
+        noise = gtsam.noiseModel.Diagonal.Sigmas(np.array(sigmas, dtype=float))
         self._new_key(t_s, gtsam.Pose3(T_map_vehicle))
         self._graph.add(gtsam.PriorFactorPose3(X(0), gtsam.Pose3(T_map_vehicle), noise))
 

@@ -100,7 +100,7 @@ class NoisyTruth:
         self.errors_m: list[tuple[float, float]] = []
         self._last_t_s: float | None = None
 
-    def initialize(self, t_s, T_map_vehicle, velocity_map_mps=None) -> None:
+    def initialize(self, t_s, T_map_vehicle, velocity_map_mps=None, cov_6x6=None) -> None:
         pass
 
     def add_scan(self, scan: LidarScan) -> list[PoseEstimate]:
@@ -205,10 +205,10 @@ class ObservedDaemon(Daemon):
         super()._on_estimates(worker, future)
 
     def _initial_pose(self, t_s: float):
-        T0 = super()._initial_pose(t_s)
-        if T0 is not None:
-            self.initial_poses.append((t_s, T0.copy()))
-        return T0
+        start = super()._initial_pose(t_s)
+        if start is not None:
+            self.initial_poses.append((t_s, start[0].copy()))
+        return start
 
 
 def cpu_s(pid: int) -> float | None:

@@ -95,10 +95,13 @@ class TruthEstimator:
         self.rng = np.random.default_rng(seed)
         self.noise = np.zeros(2)
         self.initialized_at: tuple[float, np.ndarray] | None = None
+        self.initialized_cov: np.ndarray | None = None  # the covariance the daemon started it with
         self.imu_seen = 0
 
-    def initialize(self, t_s: float, T_map_vehicle: np.ndarray, velocity_map_mps: np.ndarray | None = None) -> None:
-        self.initialized_at = (t_s, T_map_vehicle)
+    def initialize(
+        self, t_s: float, T_map_vehicle: np.ndarray, velocity_map_mps: np.ndarray | None = None, cov_6x6=None
+    ) -> None:
+        self.initialized_at, self.initialized_cov = (t_s, T_map_vehicle), cov_6x6
 
     def add_imu(self, sample: ImuSample) -> None:
         self.imu_seen += 1

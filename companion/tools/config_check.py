@@ -65,10 +65,9 @@ def check_runnable(config: Config, source, live: bool = True) -> None:
 
 def chosen_estimators(config: Config) -> dict[str, str]:
     """estimator.primary / fallback as the live sensors of the config resolve them (auto)."""
-    from companion.workers import choose_estimators
+    from companion.workers import estimator_roles
 
-    chosen = choose_estimators(config.estimator, config.sensors.lidar.enabled, bool(config.sensors.cameras))
-    return dict(zip(("primary", "fallback"), chosen, strict=True))
+    return estimator_roles(config.estimator, config.sensors.lidar.enabled, bool(config.sensors.cameras))
 
 
 def _estimator_problems(config: Config) -> list[str]:
