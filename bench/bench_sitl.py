@@ -33,6 +33,10 @@ MISSIONS: dict[str, tuple[str, list[str]]] = {
         "Coastal-KISS, kaneohe-short, 5 legs at 1.8 m/s, the CI mission",
         ["--estimator", "coastal-kiss", "--preset", "kaneohe-short", "--gps-off-delay", "8", "--render-every", "2"],
     ),
+    "camera-only": (
+        "visual alone (hierarchy; 3 cameras 480 x 300 at 1 Hz, label images), kaneohe-short, 5 legs, 1.8 m/s",
+        ["--estimator", "visual", "--preset", "kaneohe-short", "--gps-off-delay", "8", "--timeout", "300"],
+    ),
     "long-1.8": (
         "Coastal-KISS, kaneohe, 10 min out and back at 1.8 m/s, GPS lost / back / lost, LiDAR at 5 Hz",
         [*LONG, "--render-every", "2", "--legs", "26", "--speed", "1.8", *LONG_GPS],

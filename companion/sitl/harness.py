@@ -31,6 +31,13 @@ Two estimators (`--estimator`):
   with `--no-imu`). `--param NAME=VALUE` sets
   autopilot parameters at start, `--gps-off-delay` moves the GPS loss off the turn at the middle
   waypoint.
+- `visual` (a boat with cameras and no LiDAR): the same world and route, seen by three cameras on the
+  mast (forward, port, starboard; 480 x 300), each rendered once a second for where the SITL boat is
+  (companion/sitl/live_camera.py, its own process) with its ground-truth label image, which the
+  daemon's visual estimator uses instead of the segmenter (labels-only: perception is measured apart,
+  on real photographs). SIM_STATE's IMU (10 Hz) and attitude (its heading 1.5 deg off, as the
+  simulator's SBG model draws it) go to the daemon; the visual estimator runs in its own process,
+  initialised from the autopilot's GPS, with the preset's map.
 - `noisy-truth` (a stand-in of known error): the SITL truth plus time-correlated position noise and an
   odometry-like velocity error, on 10 Hz scan markers, off the O'ahu north shore.
 
@@ -53,6 +60,7 @@ import subprocess
 import tempfile
 import time
 from dataclasses import dataclass, field
+from typing import cast
 from pathlib import Path
 from collections.abc import AsyncIterator, Callable
 
@@ -61,22 +69,27 @@ import numpy as np
 os.environ.setdefault("MAVLINK20", "1")
 from pymavlink import mavutil
 
-from companion.config import Config
+from companion.config import VISUAL_MODES, Config, VisualMode
 from companion.daemon import Daemon
 from companion.health import SdNotify
 from companion.inputs import Inputs
 from companion.sitl.dataflash import autopilot_view
 from companion.frames import wrap_angle_rad
+from companion.sim.camera_model import default_cameras
+from companion.sim.config import SimConfig
+from companion.sitl.live_camera import CameraRenderProcess
 from companion.sitl.live_lidar import LidarRenderProcess
 from companion.sitl.mission import Gcs, GpsSchedule, SharedTruth, in_gps_off, mission
 from companion.sitl.scenario import STAND_IN, Scenario, preset_scenario
 from companion.sitl.synthetic import T_VEHICLE_IMU
-from companion.types import ImuSample, LidarScan, PoseEstimate
+from companion.types import AttitudeSample, CameraFrame, ImuSample, LidarScan, PoseEstimate
 
 log = logging.getLogger("companion.sitl")
 PARM = Path(__file__).with_name("external_nav.parm")
 LINK_PARM = Path(__file__).with_name("sitl_link.parm")
 IMU_POLL_S = 0.01  # how often the LiDAR stream passes on new SIM_STATE IMU samples
+CAMERAS = default_cameras(3, scale=0.5)  # visual: forward, port, starboard, 480 x 300 (as bench_visual)
+CAMERA_PERIOD_S = 1.0  # visual: one frame per camera per second (the rate bench_visual measures at)
 
 
 class NoisyTruth:
@@ -191,6 +204,45 @@ async def rendered_scans(
             yield scan
 
 
+async def rendered_frames(
+    renderer: CameraRenderProcess,
+    truth: SharedTruth,
+    counters: collections.Counter,
+    period_s: float,
+    start: Callable[[], bool] = lambda: True,
+) -> AsyncIterator[CameraFrame | ImuSample | AttitudeSample]:
+    """Every camera's frame every period_s from when start() is first true, rendered (in its own
+    process, while the IMU flows on) from the newest truth sample; a frame time that passes while a
+    render is still running is skipped (counters["frames_dropped_render_busy"]). SIM_STATE's IMU and
+    attitude go out as they arrive, as the SBG's would."""
+    loop = asyncio.get_running_loop()
+    while not start():
+        await asyncio.sleep(0.1)
+    truth.imu.clear()
+    truth.attitude.clear()
+    next_s, rendering = time.monotonic(), None
+    while True:
+        while truth.imu or truth.attitude:
+            queue = truth.imu if truth.imu else truth.attitude
+            yield queue.popleft()
+        if rendering is not None and rendering.done():
+            for frame in rendering.result() or []:
+                counters["frames_rendered"] += 1
+                yield frame
+            rendering = None
+        now = time.monotonic()
+        if rendering is None and now >= next_s:
+            missed = int((now - next_s) // period_s)
+            counters["frames_dropped_render_busy"] += missed
+            next_s += (missed + 1) * period_s
+            sample = truth.nearest(now)
+            if sample is None:
+                counters["frames_without_truth"] += 1
+            else:
+                rendering = loop.run_in_executor(None, renderer.render, sample)
+        await asyncio.sleep(IMU_POLL_S)
+
+
 class ObservedDaemon(Daemon):
     """The daemon, keeping every estimate of its active estimator (t_s, position, quality) for the report."""
 
@@ -283,8 +335,9 @@ class Loop:
 
     daemon: Daemon
     estimator_errors: Callable[[], list[tuple[float, float]]]  # the estimator's own (t_s, horizontal error)
-    renderer: LidarRenderProcess | None = None
+    renderer: LidarRenderProcess | CameraRenderProcess | None = None
     counters: collections.Counter = field(default_factory=collections.Counter)
+    start_state: str = "tracking"  # the daemon's link state the mission starts in
 
 
 def build_loop(
@@ -296,6 +349,7 @@ def build_loop(
     kiss_deskew: bool = True,
     imu: bool = True,
     settle_s: float = 8.0,
+    visual_mode: VisualMode = "hierarchy",
 ) -> Loop:
     """The daemon and its inputs. coastal-kiss: the LiDAR starts settle_s after the GPS's first 3D fix,
     so the daemon initialises Coastal-KISS from a heading with the magnetic declination applied (at the
@@ -311,12 +365,15 @@ def build_loop(
             config, inputs, estimator_factory=lambda name: stand_in, notifier=SdNotify(""), record_output=True
         )
         return Loop(daemon, lambda: stand_in.errors_m)
-    config.estimator.primary, config.estimator.fallback = "coastal-kiss", "none"
-    config.estimator.coastal_kiss.odometry.deskew = kiss_deskew
     sim = scenario.sim_config
-    renderer = LidarRenderProcess(sim, t0_s=time.monotonic())
     counters: collections.Counter = collections.Counter()
     settled = lambda: gcs.gps_fix_s is not None and time.monotonic() - gcs.gps_fix_s > settle_s  # noqa: E731
+    if estimator == "visual":
+        config.estimator.visual.mode = visual_mode
+        return _visual_loop(config, scenario, gcs, counters, settled)
+    config.estimator.primary, config.estimator.fallback = "coastal-kiss", "none"
+    config.estimator.coastal_kiss.odometry.deskew = kiss_deskew
+    renderer = LidarRenderProcess(sim, t0_s=time.monotonic())
     inputs = Inputs(
         measurements=lambda: rendered_scans(renderer, truth, counters, render_every, settled, imu),
         paced=False,
@@ -336,19 +393,68 @@ def build_loop(
     )
 
 
+def _visual_loop(config: Config, scenario: Scenario, gcs: Gcs, counters, settled) -> Loop:
+    """The visual estimator alone (a boat with cameras and no LiDAR): CAMERAS on the mast, rendered
+    every CAMERA_PERIOD_S with their label images (the segmenter bypassed), the SITL IMU and
+    attitude, the preset's map; initialised from the autopilot's GPS like Coastal-KISS, once the boat
+    is under way (the mission starts without waiting for an estimate): the local smoother's
+    forward-speed prior (the preset's speed) would carry a boat that waits at rest away at that speed."""
+    config.estimator.primary, config.estimator.fallback = "visual", "none"
+    sim = cast(SimConfig, scenario.sim_config)
+    speed_mps = sim.route.speed_mps
+    config.estimator.visual.local.forward_speed_mps = speed_mps  # as a user sets the cruise speed
+    truth = gcs.truth
+    under_way = lambda: bool(settled() and np.linalg.norm(truth.v_map_mps[:2]) > 0.5 * speed_mps)  # noqa: E731
+    renderer = CameraRenderProcess(sim, CAMERAS, t0_s=time.monotonic())
+    inputs = Inputs(
+        measurements=lambda: rendered_frames(renderer, truth, counters, CAMERA_PERIOD_S, under_way),
+        paced=False,
+        finite=False,
+        coastline_map=scenario.coastline_map,
+        T_vehicle_imu=T_VEHICLE_IMU,
+        cameras=renderer.cameras,
+        truth=truth.T_at,
+        origin=scenario.map_origin,
+    )
+    daemon = ObservedDaemon(config, inputs, notifier=SdNotify(""), record_output=True)
+    return Loop(
+        daemon,
+        lambda: _errors([(e.t_s, e.position_map_m) for e in daemon.estimates if e.quality > 0], truth),
+        renderer,
+        counters,
+        start_state="waiting for estimate",
+    )
+
+
 def _cpu_report(loop: Loop, sitl_pid: int, wall_s: float) -> dict:
-    worker = loop.daemon.workers.get("coastal-kiss")
+    worker = loop.daemon.workers.get(loop.daemon.primary)
     process = getattr(worker, "_process", None)
     usage = resource.getrusage(resource.RUSAGE_SELF)
     cpu = {"sitl_s": cpu_s(sitl_pid), "harness_and_daemon_s": usage.ru_utime + usage.ru_stime, "wall_s": wall_s}
     if process is not None:
         cpu["estimator_process_s"] = cpu_s(process.pid)
     if loop.renderer is not None:
-        cpu["lidar_render_s"], cpu["lidar_render_startup_s"] = loop.renderer.cpu_s, loop.renderer.startup_cpu_s
+        what = loop.renderer.what
+        cpu[f"{what}_render_s"], cpu[f"{what}_render_startup_s"] = loop.renderer.cpu_s, loop.renderer.startup_cpu_s
     return cpu
 
 
+def _frame_report(loop: Loop, renderer: CameraRenderProcess) -> dict:
+    counters = loop.daemon.counters
+    return {
+        "rendered": loop.counters["frames_rendered"],
+        "render_errors": renderer.counters["errors"],
+        "dropped_render_busy": loop.counters["frames_dropped_render_busy"],
+        "without_truth": loop.counters["frames_without_truth"],
+        "to_estimator": sum(n for k, n in counters.items() if k.startswith("frame_to_visual_")),
+        "dropped_estimator_busy": counters["frame_dropped_busy"],
+        "estimates": len(getattr(loop.daemon, "estimates", [])),
+    }
+
+
 def _scan_report(loop: Loop) -> dict:
+    if isinstance(loop.renderer, CameraRenderProcess):
+        return _frame_report(loop, loop.renderer)
     counters = loop.daemon.counters
     out = {
         "to_estimator": counters["LidarScan"],
@@ -381,6 +487,7 @@ async def run_loop(
     imu: bool = True,
     legs: int = 5,
     out_and_back: bool = False,
+    visual_mode: VisualMode = "hierarchy",
 ) -> dict:
     gps = gps or GpsSchedule()
     scenario = (
@@ -393,7 +500,7 @@ async def run_loop(
     workdir = Path(tempfile.mkdtemp(prefix="companion-sitl-"))
     truth = SharedTruth(scenario.map_origin)
     gcs = Gcs(truth)
-    loop = build_loop(estimator, scenario, gcs, sigma_m, render_every, kiss_deskew, imu)
+    loop = build_loop(estimator, scenario, gcs, sigma_m, render_every, kiss_deskew, imu, visual_mode=visual_mode)
     sitl = start_sitl(binary, defaults, workdir, scenario)
     wall0 = time.monotonic()
     try:
@@ -407,7 +514,7 @@ async def run_loop(
         stop = asyncio.Event()
         pump = asyncio.create_task(gcs.pump())
         daemon_task = asyncio.create_task(daemon.run(stop))
-        result = await mission(gcs, daemon, scenario.waypoints_enu, timeout_s, gps)
+        result = await mission(gcs, daemon, scenario.waypoints_enu, timeout_s, gps, loop.start_state)
         cpu = _cpu_report(loop, sitl.pid, time.monotonic() - wall0)
         stop.set()
         await daemon_task
@@ -467,6 +574,9 @@ async def run_loop(
         report["estimator_after_gps_off"] = _velocity_yaw_errors(
             [e for e in daemon.estimates if e.quality > 0 and in_gps_off(e.t_s, denied)], truth
         )
+        report["estimator_before_gps_off"] = _velocity_yaw_errors(
+            [e for e in daemon.estimates if e.quality > 0 and e.t_s <= off], truth
+        )
     if daemon.output_log is not None:  # what the EKF was fed: the propagated 20 Hz output stream
         sent = [(t, T[:3, 3]) for t, T, q in daemon.output_log if q > 0]
         report["output_error_after_gps_off_rms_m"], report["output_error_after_gps_off_max_m"] = _rms_max(
@@ -489,7 +599,7 @@ def main() -> int:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--ardurover", required=True)
     parser.add_argument("--defaults", default="", help="comma-separated default parameter files")
-    parser.add_argument("--estimator", choices=("noisy-truth", "coastal-kiss"), default="noisy-truth")
+    parser.add_argument("--estimator", choices=("noisy-truth", "coastal-kiss", "visual"), default="noisy-truth")
     parser.add_argument("--preset", default="kaneohe-short", help="coastal-kiss: the simulated world")
     parser.add_argument("--render-every", type=int, default=1, help="coastal-kiss: render every n-th 10 Hz sweep")
     parser.add_argument(
@@ -544,6 +654,7 @@ def main() -> int:
         action="store_true",
         help="coastal-kiss: half the legs along the route, the rest back (turns both ways, shore on both sides)",
     )
+    parser.add_argument("--visual-mode", choices=VISUAL_MODES, default="hierarchy", help="visual: the estimator's mode")
     parser.add_argument("--timeout", type=float, default=400.0, help="mission time limit [s]")
     parser.add_argument("--sigma", type=float, default=0.5, help="noisy-truth: stand-in estimator error [m]")
     parser.add_argument("--out", type=Path, required=True)
@@ -567,6 +678,7 @@ def main() -> int:
             args.imu,
             args.legs,
             args.out_and_back,
+            args.visual_mode,
         )
     )
     args.out.write_text(json.dumps(result, indent=2, default=str))

@@ -12,6 +12,7 @@ per OS1-128 sweep), so the event loop of the harness and daemon never waits for 
 
 from __future__ import annotations
 
+import functools
 import logging
 import math
 import multiprocessing
@@ -147,66 +148,60 @@ class LiveLidar:
         return scan_from_frame(self.simulator.scan(frame_id), self.simulator)
 
 
-def _render_child(conn, sim_config: SimConfig, t0_s: float, threads: int) -> None:
-    """Child process: build the world, then answer (truth, frame_id) with (scan, cpu_s) until None."""
+def _render_child(conn, make, threads: int) -> None:
+    """Child process: build the renderer (make()), then answer each request's arguments with
+    (renderer.render(*request), cpu_s) until None."""
     import numba
 
     signal.signal(signal.SIGINT, signal.SIG_IGN)
     numba.set_num_threads(max(1, min(threads, numba.config.NUMBA_NUM_THREADS)))
-    lidar = LiveLidar(sim_config, t0_s)
+    renderer = make()
     conn.send(("ready", time.process_time()))
     while (request := conn.recv()) is not None:
         c0 = time.process_time()
         try:
-            scan = lidar.render(*request)
-            conn.send(("ok", (scan, time.process_time() - c0)))
+            result = renderer.render(*request)
+            conn.send(("ok", (result, time.process_time() - c0)))
         except Exception as exc:
             conn.send(("error", repr(exc)))
 
 
-class LidarRenderProcess:
-    """LiveLidar in a spawned child process. Sweep k of the sensor covers [t0_s + k / fps, + 1 / fps);
-    `render(truth, k)` (blocking; call it from a thread) returns its LidarScan or None on a render error;
-    counters: rendered, errors; cpu_s: the child's CPU time spent rendering (start-up in startup_cpu_s)."""
+class RenderProcess:
+    """A live renderer (built by the picklable make()) in a spawned child process: `render(*request)`
+    (blocking; call it from a thread) returns its result or None on a render error; counters:
+    rendered, errors; cpu_s: the child's CPU time spent rendering (start-up in startup_cpu_s)."""
 
-    def __init__(self, sim_config: SimConfig, t0_s: float, threads: int = 1, start_timeout_s: float = 120.0):
+    def __init__(self, make, what: str, threads: int = 1, start_timeout_s: float = 120.0):
         ctx = multiprocessing.get_context("spawn")
-        self.fps, self.t0_s = sim_config.lidar.fps, t0_s
+        self.what = what
         self._conn, child = ctx.Pipe()
         self._process = ctx.Process(
-            target=_render_child, args=(child, sim_config, t0_s, threads), name="companion-sitl-lidar", daemon=True
+            target=_render_child, args=(child, make, threads), name=f"companion-sitl-{what}", daemon=True
         )
         self._process.start()
         self._lock = threading.Lock()
         status, value = self._recv(start_timeout_s)
         if status != "ready":
             self.close()
-            raise RuntimeError(f"LiDAR render process failed to start: {value}")
+            raise RuntimeError(f"{what} render process failed to start: {value}")
         self.startup_cpu_s, self.cpu_s = float(value), 0.0
         self.counters = {"rendered": 0, "errors": 0}
 
-    def sweep_end_s(self, frame_id: int) -> float:
-        return self.t0_s + (frame_id + 1) / self.fps
-
-    def frame_at(self, t_s: float) -> int:
-        """The sweep that is under way at t_s."""
-        return int(math.floor((t_s - self.t0_s) * self.fps))
-
-    def render(self, truth: TruthSample, frame_id: int) -> LidarScan | None:
+    def render(self, *request):
         with self._lock:
             try:
-                self._conn.send((truth, frame_id))
+                self._conn.send(request)
                 status, value = self._recv(RENDER_TIMEOUT_S)
             except OSError as exc:
                 status, value = "error", repr(exc)
         if status != "ok":
-            log.warning("LiDAR sweep %d not rendered: %s", frame_id, value)
+            log.warning("%s not rendered: %s", self.what, value)
             self.counters["errors"] += 1
             return None
-        scan, cpu_s = value
+        result, cpu_s = value
         self.counters["rendered"] += 1
         self.cpu_s += cpu_s
-        return scan
+        return result
 
     def _recv(self, timeout_s: float) -> tuple[str, object]:
         """The child's next answer; ("error", why) when it died or stayed silent for timeout_s."""
@@ -229,3 +224,19 @@ class LidarRenderProcess:
         self._process.join(timeout=1.0)
         if self._process.is_alive():
             self._process.kill()
+
+
+class LidarRenderProcess(RenderProcess):
+    """LiveLidar in its process. Sweep k of the sensor covers [t0_s + k / fps, + 1 / fps);
+    `render(truth, k)` returns its LidarScan or None."""
+
+    def __init__(self, sim_config: SimConfig, t0_s: float, threads: int = 1, start_timeout_s: float = 120.0):
+        self.fps, self.t0_s = sim_config.lidar.fps, t0_s
+        super().__init__(functools.partial(LiveLidar, sim_config, t0_s), "lidar", threads, start_timeout_s)
+
+    def sweep_end_s(self, frame_id: int) -> float:
+        return self.t0_s + (frame_id + 1) / self.fps
+
+    def frame_at(self, t_s: float) -> int:
+        """The sweep that is under way at t_s."""
+        return int(math.floor((t_s - self.t0_s) * self.fps))

@@ -18,13 +18,17 @@ from companion.daemon import Daemon
 from companion.frames import GeodeticOrigin, LocalFrame
 from companion.sitl.live_lidar import TruthSample, truth_from_sim_state
 from companion.sitl.scenario import HOME
-from companion.types import ImuSample
+from companion.types import AttitudeSample, ImuSample
 
 log = logging.getLogger("companion.sitl")
 
 ROVER_GUIDED, ROVER_HOLD = 15, 4
 
 
+# the IMU's own attitude (an SBG EKF_EULER) from SIM_STATE: its heading one sigma off, as the
+# simulator's ImuModel draws it (ekf_heading_error_deg 1.5, roll/pitch 0.1 deg)
+EKF_ATTITUDE_STD_RAD = np.radians([0.1, 0.1, 1.5])
+EKF_HEADING_OFFSET_RAD = float(EKF_ATTITUDE_STD_RAD[2])
 HOLD_GIVE_UP_S = 20.0  # the mission has failed once the boat sits in HOLD this long after GPS off
 
 
@@ -36,6 +40,7 @@ class SharedTruth:
         self.samples: list[TruthSample] = []
         self._times: list[float] = []
         self.imu: collections.deque[ImuSample] = collections.deque(maxlen=1000)  # not yet taken by the daemon
+        self.attitude: collections.deque[AttitudeSample] = collections.deque(maxlen=1000)  # likewise
 
     def update(self, msg, now_s: float) -> None:
         self.samples.append(truth_from_sim_state(msg, self.frame, now_s))
@@ -46,6 +51,11 @@ class SharedTruth:
                 int(now_s * 1e6),
                 np.array([msg.xacc, msg.yacc, msg.zacc]),
                 np.array([msg.xgyro, msg.ygyro, msg.zgyro]),
+            )
+        )
+        self.attitude.append(
+            AttitudeSample(
+                now_s, int(now_s * 1e6), msg.roll, msg.pitch, msg.yaw + EKF_HEADING_OFFSET_RAD, EKF_ATTITUDE_STD_RAD
             )
         )
 
@@ -202,9 +212,13 @@ def in_gps_off(t_s: float, intervals: list[tuple[float, float]], settle_s: float
     return any(a + settle_s < t_s <= b for a, b in intervals)
 
 
-async def mission(gcs: Gcs, daemon: Daemon, waypoints: list, timeout_s: float, gps: GpsSchedule) -> dict:
+async def mission(
+    gcs: Gcs, daemon: Daemon, waypoints: list, timeout_s: float, gps: GpsSchedule, start_state: str = "tracking"
+) -> dict:
+    """Drive the waypoints once the daemon's link is in start_state (tracking: an estimate is fed;
+    "waiting for estimate": the estimator starts under way), switching the GPS as `gps` plans."""
     t0 = time.monotonic()
-    while daemon.output.state.value != "tracking" and time.monotonic() - t0 < 120:
+    while daemon.output.state.value != start_state and time.monotonic() - t0 < 120:
         await asyncio.sleep(0.1)
     reached, gps_off_s, switched_s, held, next_arm_s, external_s = 0, None, None, False, 0.0, 0.0
     pending: list[tuple[float, bool]] = []
