@@ -255,3 +255,20 @@ def test_damaged_recording_degrades_gracefully(makalii, tmp_path):
     )
     with pytest.raises(ValueError, match="format"):
         open_recording(tmp_path)
+
+
+def test_moored_boats_and_piers_stand_in_the_water_outside_both_maps(makalii):
+    """terrain.unmapped_moorings_per_km: objects the LiDAR and cameras see that neither map has."""
+    _, config, mission = makalii
+    moored = config.model_copy(update={"terrain": config.terrain.model_copy(update={"unmapped_moorings_per_km": 20.0})})
+    w0, w = mission.world, build_mission(moored).world
+    assert np.array_equal(w.map.land, w0.map.land) and np.array_equal(w.waterline_map.land, w0.waterline_map.land)
+    raised = (w.ground_m > 0) & (w.waterline_map.land == 0) & (w.map.land == 0)  # out of the water, in no map
+    assert not np.any((w0.ground_m > 0) & (w0.waterline_map.land == 0))
+    waterline_km = np.count_nonzero(np.diff(w0.waterline_map.land, axis=0)) * w.resolution_m / 1000.0
+    per_km_m2 = raised.sum() * w.resolution_m**2 / waterline_km
+    assert 20 * 20 < per_km_m2 < 20 * 60  # 20 per km of boats (18-36 m^2) and piers (25-63 m^2, partly over land)
+    changed = w.ground_m != w0.ground_m
+    tops = w.ground_m[changed]
+    assert np.all(w.ground_m >= w0.ground_m) and np.all(np.isclose(tops, 1.2) | np.isclose(tops, 1.5))
+    assert np.all(w.shore_distance_m[raised] < 25.0)  # along the shore, not out at sea

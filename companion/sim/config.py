@@ -65,6 +65,9 @@ class TerrainConfig(Section):
     # the water level above the maps' datum (they are drawn at mean level): on a 1:12 beach a 0.6 m
     # high tide moves the true waterline ~7 m inland of the map's
     tide_m: float = Field(0.0, ge=-3.0, le=3.0)
+    # moored boats and piers along the waterline that neither map has (boats move; a user's vector
+    # shoreline has no piers): per km of waterline, half of each kind
+    unmapped_moorings_per_km: float = Field(0.0, ge=0.0, le=40.0)
 
 
 class MapSource(Section):

@@ -227,6 +227,7 @@ def build_world(
     overhead = _map_like(waterline_map, (ground > 0) | np.isfinite(top))  # both drawn at the datum
     waterline_map = _map_like(waterline_map, waterline_map.land, edge="waterline")
     ground, bottom, top = ground - terrain.tide_m, bottom - terrain.tide_m, top - terrain.tide_m
+    ground = np.maximum(ground, _moorings(s, res, terrain.unmapped_moorings_per_km, rng))
     dominant = np.argmax(np.stack(weights), axis=0)
     lut = np.array([_GROUND_MATERIAL[sh.name] for sh in terrain.shores], dtype=np.uint8)
     ground_material = np.where(ground <= 0, WATER, lut[dominant]).astype(np.uint8)
@@ -293,6 +294,39 @@ def _canopy(s, ground, weights, terrain: TerrainConfig, res: float, rng):
     bottom = np.where(s < trunk_line, underside, ground)
     present = (s >= start) & (height > 0.5) & (top > bottom + 0.5) & (start > -6.0)
     return np.where(present, bottom, np.nan), np.where(present, top, np.nan)
+
+
+PIER_WIDTH_M, PIER_LENGTH_M, PIER_DECK_M = 2.5, (10.0, 25.0), 1.2  # deck height above the water
+BOAT_BEAM_M, BOAT_LENGTH_M, BOAT_TOP_M, BOAT_OFF_M = 3.0, (6.0, 12.0), 1.5, (4.0, 15.0)
+
+
+def _moorings(s: np.ndarray, res: float, per_km: float, rng) -> np.ndarray:
+    """Heights [m above the water] of piers (from the waterline straight out to sea) and moored
+    boats (along the shore, BOAT_OFF_M off it), -inf elsewhere; `per_km` of waterline, half each."""
+    out = np.full(s.shape, -np.inf, np.float32)
+    waterline = np.argwhere((s < 0) & (s >= -res))  # the first water cells
+    count = int(rng.poisson(per_km * len(waterline) * res / 1000.0)) if per_km > 0 else 0
+    if not count:
+        return out
+    g_row, g_col = np.gradient(s)  # inland, per cell
+    rows, cols = np.indices(s.shape)
+    for k in rng.choice(len(waterline), size=count, replace=False):
+        r, c = waterline[k]
+        n = -np.array([g_col[r, c], -g_row[r, c]])  # seaward, (x east, y north) per cell
+        n /= max(np.linalg.norm(n), 1e-9)
+        if k % 2:  # a pier
+            length_m, width_m, top_m, off_m = rng.uniform(*PIER_LENGTH_M), PIER_WIDTH_M, PIER_DECK_M, 0.0
+            along = n
+        else:  # a boat, lying along the shore
+            length_m, width_m, top_m = rng.uniform(*BOAT_LENGTH_M), BOAT_BEAM_M, BOAT_TOP_M
+            off_m, along = rng.uniform(*BOAT_OFF_M), np.array([-n[1], n[0]])
+        centre = np.array([c, -r], float) + n * (off_m + (0.5 * length_m if k % 2 else 0.5 * width_m)) / res
+        reach = int(np.ceil((length_m + width_m) / res)) + 1
+        win = (slice(max(r - reach, 0), r + reach + 1), slice(max(c - reach, 0), c + reach + 1))
+        d = np.stack([cols[win] - centre[0], -rows[win] - centre[1]], axis=-1) * res
+        inside = (np.abs(d @ along) <= 0.5 * length_m) & (np.abs(d @ np.array([-along[1], along[0]])) <= 0.5 * width_m)
+        out[win] = np.where(inside, np.maximum(out[win], top_m), out[win])
+    return out
 
 
 def _map_like(template: CoastlineMap, land: np.ndarray, edge: str = "overhead") -> CoastlineMap:
