@@ -23,7 +23,7 @@ import numpy as np
 from tqdm import tqdm
 
 from companion.config import Config, InputError, user_file
-from companion.replay import ReplayResult, T_vehicle_imu, check_imu, interpolate_pose, load_truth
+from companion.replay import ReplayResult, T_vehicle_imu, check_imu, interpolate_pose, interpolate_velocity, load_truth
 from companion.types import AttitudeSample, ImuSample
 
 log = logging.getLogger(__name__)
@@ -65,10 +65,6 @@ def camera_stream(rec, name: str, labels: bool, rate_hz: float) -> Iterator[Fram
         if t_s - last_s >= 1.0 / rate_hz - 1e-6:
             last_s = t_s
             yield Frame(t_s, name, index, pixels, labels)
-
-
-def truth_velocity_mps(truth, t_s: float, dt_s: float = 0.1) -> np.ndarray:
-    return (interpolate_pose(truth, t_s + dt_s)[:3, 3] - interpolate_pose(truth, t_s - dt_s)[:3, 3]) / (2 * dt_s)
 
 
 def replay_visual(
@@ -116,7 +112,7 @@ def _run(make_estimator, segmenter, inputs, truth, rec, duration_s, progress, de
     for item in inputs:
         if t_first is None:
             t_first = item.t_s
-            estimator.initialize(t_first, interpolate_pose(truth, t_first), truth_velocity_mps(truth, t_first))
+            estimator.initialize(t_first, interpolate_pose(truth, t_first), interpolate_velocity(truth, t_first))
         if duration_s is not None and item.t_s - t_first > duration_s:
             break
         if isinstance(item, ImuSample):

@@ -272,3 +272,28 @@ def test_a_failing_solver_is_restarted_from_the_last_estimate(caplog):
     assert result.stats["restarts"] == 1 and FailingOnce.made == 2
     assert len(result.estimates) == 2 + 7  # two before the failure, then seven from the new estimator
     assert "visual estimator failed at t = 0.29 s (Indeterminate linear system" in caplog.text
+
+
+class StartRecorder:
+    """An estimator stand-in that keeps the velocity it is started with."""
+
+    stats: dict = {}
+    registrations: list = []
+
+    def initialize(self, t_s, T_map_vehicle, v_map_mps):
+        self.v_map_mps = np.asarray(v_map_mps)
+
+    def add_imu(self, sample):
+        return []
+
+
+def test_a_replay_starts_at_the_truth_speed_of_its_first_sample():
+    """At the truth's first sample the velocity is taken over the truth that exists (at the clamped
+    start a symmetric difference read half the speed, and the speed prior kept that half)."""
+    t = np.linspace(0.0, 2.0, 101)
+    T = np.stack([T_from_xyz_rpy(1.5 * ti, 0, 0, 0, 0, 0) for ti in t])
+    recorder = StartRecorder()
+    imu = [ImuSample(0.01 * i, 0, np.array([0.0, 0.0, -9.8]), np.zeros(3)) for i in range(10)]
+    rec = SimpleNamespace(meta=SimpleNamespace(duration_s=1.0, preset="test"))
+    _run(lambda: recorder, None, iter(imu), Trajectory(t, T), rec, None, False, "test")
+    np.testing.assert_allclose(recorder.v_map_mps, [1.5, 0.0, 0.0], atol=1e-6)
