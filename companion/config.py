@@ -436,8 +436,11 @@ class VisualLocalConfig(Section):
     # roll/pitch of a frame without a horizon at its instant (the smoother's, through the gyro) [rad]
     attitude_sigma_rad: float = Field(0.005, gt=0)
     heave_sigma_m: float = Field(0.25, ge=0)  # the boat's heave in waves: the cameras' height varies [m]
-    # weak forward-velocity prior in the vehicle frame: the commanded speed, and a boat does not slip
+    # weak forward-velocity prior in the vehicle frame: the cruise speed, and a boat does not slip;
+    # its centre is the forward speed given at the start (the GPS fix's or the estimator handing over)
+    # when the boat is moving then (forward_speed_source: start), else forward_speed_mps (config)
     forward_speed_mps: float = Field(2.0, ge=0)
+    forward_speed_source: Literal["start", "config"] = "start"
     forward_speed_sigma_mps: float = Field(2.0, gt=0)
     lateral_speed_sigma_mps: float = Field(0.5, gt=0)
     vertical_speed_sigma_mps: float = Field(0.3, gt=0)

@@ -11,7 +11,14 @@ import shapely
 
 from companion.cli import main
 from companion.coastline_map import CoastlineMap
-from companion.config import Config, VisionConfig, VisualConfig, VisualCorrelativeConfig, VisualSubmapConfig
+from companion.config import (
+    Config,
+    VisionConfig,
+    VisualConfig,
+    VisualCorrelativeConfig,
+    VisualLocalConfig,
+    VisualSubmapConfig,
+)
 from companion.eval.metrics import evaluate
 from companion.eval.trajectory import Trajectory, read_tum
 from companion.frames import GeodeticOrigin, T_from_xyz_rpy, rpy_from_rot
@@ -24,6 +31,7 @@ from companion.types import AttitudeSample, ImuSample, PoseEstimate
 from companion.visual.correlative import CorrelativeMatcher
 from companion.visual.estimator import get_estimator
 from companion.visual.front_end import FrameObservation
+from companion.visual.local_smoother import start_forward_speed_mps
 from companion.visual.submap import SubmapBuilder
 
 ORIGIN = GeodeticOrigin(21.5975, -158.1040, 3.0)
@@ -142,10 +150,12 @@ def test_submap_keeps_the_dense_shore_and_fits_its_line():
     assert builder.oldest_s >= 1.5  # the observations older than the 10 s window were dropped
 
 
-def straight_run(mode: str, duration_s: float = 20.0, yaw_rad: float = 0.3):
-    """The estimator over a noiseless IMU and heading stream of a boat at 2 m/s on a straight line."""
-    est = get_estimator(VisualConfig(mode=mode), VisionConfig(), None, {}, None)
-    v = 2.0 * np.array([np.cos(yaw_rad), np.sin(yaw_rad), 0.0])
+def straight_run(mode: str, duration_s: float = 20.0, yaw_rad: float = 0.3, speed_mps: float = 2.0, **local):
+    """The estimator (local: VisualLocalConfig settings) over a noiseless IMU and heading stream of a
+    boat at speed_mps on a straight line, started with its true velocity."""
+    config = VisualConfig(mode=mode, local=VisualLocalConfig(**local))
+    est = get_estimator(config, VisionConfig(), None, {}, None)
+    v = speed_mps * np.array([np.cos(yaw_rad), np.sin(yaw_rad), 0.0])
     est.initialize(0.0, T_from_xyz_rpy(0, 0, 0, 0, 0, yaw_rad), v)
     out = []
     for j in range(1, int(duration_s * 200) + 1):
@@ -162,6 +172,19 @@ def test_odometry_follows_a_straight_run_with_a_growing_covariance():
     np.testing.assert_allclose(out[-1].T_map_vehicle[:3, 3], 20.0 * v, atol=0.05)
     sigma = [np.sqrt(e.cov_6x6[0, 0]) for e in out]
     assert sigma[-1] > 2.0 * sigma[10]
+
+
+def test_the_forward_velocity_prior_is_centred_on_the_start_speed():
+    """A boat at 1.2 m/s: the prior at the start's forward speed keeps the odometry on it; at the
+    configured 2 m/s (the old behaviour, or a start at rest) the prior drags it ahead."""
+    _, out, v = straight_run("odom-only", speed_mps=1.2)
+    np.testing.assert_allclose(out[-1].T_map_vehicle[:3, 3], 20.0 * v, atol=0.3)
+    _, dragged, _ = straight_run("odom-only", speed_mps=1.2, forward_speed_source="config")
+    assert np.linalg.norm(dragged[-1].T_map_vehicle[:3, 3] - 20.0 * v) > 5.0
+    at_rest = start_forward_speed_mps(VisualLocalConfig(), np.eye(3), np.zeros(3))
+    assert at_rest == VisualLocalConfig().forward_speed_mps == 2.0
+    backwards = start_forward_speed_mps(VisualLocalConfig(), np.eye(3), np.array([-1.0, 0.0, 0.0]))
+    assert backwards == 2.0
 
 
 def test_a_delayed_correction_moves_earlier_keyframes_in_hierarchy_mode_only():

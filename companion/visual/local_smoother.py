@@ -4,7 +4,7 @@ State per keyframe: X = T_odom_vehicle (Pose3), V = velocity in the odometry fra
 The odometry frame is z up (gravity along -z); the estimator starts it at the initial map pose.
 Factors: priors on the first keyframe; between keyframes a preintegrated IMU factor and a bias random
 walk; on every keyframe a weak height prior (with the horizon's roll/pitch when one was accepted),
-a weak body-frame velocity prior (the commanded speed forward, no side slip) and the heading when
+a weak body-frame velocity prior (the cruise speed forward, no side slip) and the heading when
 one arrived; XY factors (correlative registrations) where the mode puts them here.
 """
 
@@ -22,6 +22,7 @@ from companion.lidar.smoother import isam2_params
 from companion.visual.factors import body_velocity_factor, heading_factor, position_factor
 
 G_MPS2 = 9.80665
+MIN_MOVING_MPS = 0.3  # a slower start is taken as at rest
 
 
 def imu_params(config: VisualLocalConfig) -> gtsam.PreintegrationParams:
@@ -30,6 +31,16 @@ def imu_params(config: VisualLocalConfig) -> gtsam.PreintegrationParams:
     params.setGyroscopeCovariance(np.eye(3) * config.gyro_noise_radps**2)
     params.setIntegrationCovariance(np.eye(3) * 1e-8)
     return params
+
+
+def start_forward_speed_mps(config: VisualLocalConfig, R_odom_vehicle: np.ndarray, v_odom_mps: np.ndarray) -> float:
+    """The forward-velocity prior's centre [m/s]: the start velocity's forward component when
+    forward_speed_source is start and the boat moves forward at least MIN_MOVING_MPS, else the
+    configured cruise speed (a start at rest says nothing of the speed to come)."""
+    forward_mps = float((np.asarray(R_odom_vehicle).T @ np.asarray(v_odom_mps, dtype=float))[0])
+    if config.forward_speed_source == "start" and forward_mps >= MIN_MOVING_MPS:
+        return forward_mps
+    return config.forward_speed_mps
 
 
 class LocalSmoother:
@@ -65,6 +76,7 @@ class LocalSmoother:
         c = self.config
         pose, v = gtsam.Pose3(np.asarray(T_odom_vehicle, dtype=float)), np.asarray(v_odom_mps, dtype=float)
         self.k, self.height_m = 0, float(pose.translation()[2])
+        self.forward_speed_mps = start_forward_speed_mps(c, pose.rotation().matrix(), v)
         self._insert(t_s, pose, v, gtsam.imuBias.ConstantBias())
         self._graph.add(gtsam.PriorFactorPose3(X(0), pose, gtsam.noiseModel.Diagonal.Sigmas(np.array(c.prior_sigmas))))
         self._graph.add(
@@ -172,7 +184,7 @@ class LocalSmoother:
         self._graph.add(
             position_factor(X(k), (2,), np.array([self.height_m]), np.array([[c.height_sigma_m**2]]), c.huber_k)
         )
-        v_body = np.array([c.forward_speed_mps, 0.0, 0.0])
+        v_body = np.array([self.forward_speed_mps, 0.0, 0.0])
         self._graph.add(body_velocity_factor(X(k), V(k), v_body, self._velocity_sigmas))
 
     def _insert(self, t_s: float, pose: gtsam.Pose3, v: np.ndarray, bias: gtsam.imuBias.ConstantBias) -> None:
