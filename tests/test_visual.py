@@ -187,6 +187,22 @@ def test_the_forward_velocity_prior_is_centred_on_the_start_speed():
     assert backwards == 2.0
 
 
+def test_a_registration_counts_its_points_once_over_the_overlapping_submaps():
+    """Registrations every 2 s of 10 s submaps: each frame's points are in 5 of them, so each
+    registration's covariance is 5 x the matcher's (as if the submaps did not overlap)."""
+    est, _, _ = straight_run("fixed-lag", duration_s=12.0)
+    cov = np.diag([4.0, 1e6])
+    match = SimpleNamespace(offset_xy_m=np.array([0.0, 1.0]), cov_xy_m2=cov, fitness=1.0)
+    est.matcher = SimpleNamespace(match=lambda *args: match)
+    est.submaps = SimpleNamespace(
+        build=lambda *args: SimpleNamespace(points_xy_m=np.zeros((3, 2)), points_sigma_m=None)
+    )
+    est._register(est.matcher, est.local.k)
+    np.testing.assert_allclose(est.registrations[-1][2], 5.0 * cov)
+    once_a_window = VisualConfig(global_graph={"register_every": 10})  # one per 10 s: no overlap
+    assert get_estimator(once_a_window, VisionConfig(), None, {}, None)._overlap == 1.0
+
+
 def test_a_delayed_correction_moves_earlier_keyframes_in_hierarchy_mode_only():
     """A registration of t = 12 s arrives at t = 20 s: past the local smoother's 3 s lag."""
     for mode, moves in (("hierarchy", True), ("fixed-lag", False)):

@@ -50,6 +50,10 @@ class VisualEstimator:
         self.matcher = CorrelativeMatcher(config.correlative, coastline_map) if register else None
         self.graph = GlobalGraph(config.global_graph) if self.mode == "hierarchy" else None
         self.per_global = max(1, round(config.local.keyframe_rate_hz / config.global_graph.keyframe_rate_hz))
+        # submaps overlap: each frame's points are in window_s / (registration period) of them, so each
+        # registration's covariance is scaled by that, not to count the same points that many times
+        period_s = config.global_graph.register_every / config.global_graph.keyframe_rate_hz
+        self._overlap = max(1.0, config.submap.window_s / period_s)
         self.stats: dict = dict.fromkeys(
             ("imu", "imu_out_of_order", "imu_gaps", "attitude", "frames", "frames_before_initialize", "horizons"), 0
         )
@@ -207,9 +211,9 @@ class VisualEstimator:
             self.stats["matches_rejected"] += 1
             return
         self.stats["last_match"] = {"offset_xy_m": match.offset_xy_m.round(2).tolist(), "fitness": match.fitness}
-        xy = vehicle_xy + match.offset_xy_m
-        self.registrations.append((t_s, xy.tolist(), match.cov_xy_m2.tolist()))
-        self.correct(t_s, xy, match.cov_xy_m2)
+        xy, cov = vehicle_xy + match.offset_xy_m, match.cov_xy_m2 * self._overlap
+        self.registrations.append((t_s, xy.tolist(), cov.tolist()))
+        self.correct(t_s, xy, cov)
 
     def _planar_trajectory(self):
         """pose_at(t) -> odometry-frame (x, y, yaw) interpolated between the kept keyframes."""
