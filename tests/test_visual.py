@@ -263,8 +263,8 @@ def camera_recording(tmp_path_factory) -> Path:
 
 @pytest.mark.xfail(
     strict=True,
-    reason="#21 open: with registration covariances that cover their real error the hierarchy gains "
-    "only ~4 % over odometry on this recording (9.4 vs 9.8 m T_xy); it gained > 20 % with overconfident ones",
+    reason="#21 open: with the speed prior at the start's speed the odometry no longer drifts 5 m here "
+    "(2.9 m T_xy), and the registrations, 2-5 m off across the shore at 30-55 m, do not beat it (hierarchy 3.3 m)",
 )
 def test_a_hierarchy_replay_beats_odometry_against_ground_truth(camera_recording, tmp_path):
     out = tmp_path / "est.tum"
