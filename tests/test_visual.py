@@ -5,6 +5,7 @@ from __future__ import annotations
 from pathlib import Path
 from types import SimpleNamespace
 
+import gtsam
 import numpy as np
 import pytest
 import shapely
@@ -201,6 +202,24 @@ def test_a_registration_counts_its_points_once_over_the_overlapping_submaps():
     np.testing.assert_allclose(est.registrations[-1][2], 5.0 * cov)
     once_a_window = VisualConfig(global_graph={"register_every": 10})  # one per 10 s: no overlap
     assert get_estimator(once_a_window, VisionConfig(), None, {}, None)._overlap == 1.0
+
+
+def test_an_indeterminate_joint_marginal_reuses_the_last_relative_covariance(monkeypatch):
+    """Where gtsam.Marginals fails, the relative factor takes the last joint-marginal covariance
+    per second (not the two absolute marginals, as loose as the whole drift of the odometry frame)."""
+    est, _, _ = straight_run("odom-only", duration_s=6.0)
+    local, k = est.local, est.local.k
+    _, good = local.relative(k - 10, k, (0.001, 0.02))  # 1 s apart
+    absolute_m = np.sqrt(local.smoother.marginalCovariance(gtsam.symbol_shorthand.X(k))[3, 3])
+
+    def indeterminate(*args):
+        raise RuntimeError("Indeterminate linear system detected")
+
+    monkeypatch.setattr(gtsam, "Marginals", indeterminate)
+    _, fallback = local.relative(k - 20, k, (0.001, 0.02))  # 2 s apart
+    np.testing.assert_allclose(fallback, 2.0 * good, rtol=1e-6)
+    assert local.relative_fallbacks == 1
+    assert np.sqrt(fallback[3, 3]) < 0.5 * absolute_m
 
 
 def test_a_delayed_correction_moves_earlier_keyframes_in_hierarchy_mode_only():

@@ -61,6 +61,7 @@ class LocalSmoother:
         )
         self.k = -1
         self.relative_fallbacks = 0
+        self._relative_cov_per_s: np.ndarray | None = None  # the latest joint-marginal relative cov / dt
         self.t_s: dict[int, float] = {}
         self.poses: dict[int, gtsam.Pose3] = {}  # each keyframe's latest estimate (frozen once marginalised)
         self.height_m = 0.0
@@ -161,22 +162,33 @@ class LocalSmoother:
     def relative(self, k0: int, k1: int, floor: tuple[float, float]) -> tuple[gtsam.Pose3, np.ndarray]:
         """T_k0_k1 and its 6x6 covariance (gtsam tangent) from the smoother's joint marginal of both
         keyframes, floored per axis (rotation [rad], translation [m]). Where gtsam.Marginals (Cholesky)
-        finds the system indeterminate, the two marginals without their correlation (looser; counted
-        in relative_fallbacks)."""
+        finds the system indeterminate, the last relative covariance computed, scaled by the time
+        between the keyframes; before any, the two marginals without their correlation (as loose as
+        the odometry frame's whole drift). Either is counted in relative_fallbacks."""
+        p0, p1 = self.estimate.atPose3(X(k0)), self.estimate.atPose3(X(k1))
+        relative = p0.between(p1)
+        dt_s = self.t_s[k1] - self.t_s[k0]
         try:
             marginals = gtsam.Marginals(self.smoother.getFactors(), self.estimate)
             joint = marginals.jointMarginalCovariance(gtsam.KeyVector([X(k0), X(k1)])).fullMatrix()
         except RuntimeError:
             self.relative_fallbacks += 1
+            if self._relative_cov_per_s is not None:
+                return relative, self._relative_cov_per_s * dt_s
             joint = np.zeros((12, 12))
             joint[:6, :6] = self.smoother.marginalCovariance(X(k0))
             joint[6:, 6:] = self.smoother.marginalCovariance(X(k1))
-        p0, p1 = self.estimate.atPose3(X(k0)), self.estimate.atPose3(X(k1))
-        relative = p0.between(p1)
+            return relative, self._tangent_cov(relative, joint, floor)
+        cov = self._tangent_cov(relative, joint, floor)
+        self._relative_cov_per_s = cov / max(dt_s, 1e-9)
+        return relative, cov
+
+    @staticmethod
+    def _tangent_cov(relative: gtsam.Pose3, joint: np.ndarray, floor: tuple[float, float]) -> np.ndarray:
+        """The 6x6 covariance of log(T01) from the 12x12 joint of both poses, floored per axis."""
         J = np.hstack([-relative.inverse().AdjointMap(), np.eye(6)])  # d log(T01) / d (xi0, xi1)
         cov = J @ joint @ J.T
-        cov = 0.5 * (cov + cov.T) + np.diag(np.r_[[floor[0] ** 2] * 3, [floor[1] ** 2] * 3])
-        return relative, cov
+        return 0.5 * (cov + cov.T) + np.diag(np.r_[[floor[0] ** 2] * 3, [floor[1] ** 2] * 3])
 
     def _add_priors(self) -> None:
         c = self.config
