@@ -5,13 +5,21 @@ from __future__ import annotations
 from pathlib import Path
 from types import SimpleNamespace
 
+import gtsam
 import numpy as np
 import pytest
 import shapely
 
 from companion.cli import main
 from companion.coastline_map import CoastlineMap
-from companion.config import Config, VisionConfig, VisualConfig, VisualCorrelativeConfig, VisualSubmapConfig
+from companion.config import (
+    Config,
+    VisionConfig,
+    VisualConfig,
+    VisualCorrelativeConfig,
+    VisualLocalConfig,
+    VisualSubmapConfig,
+)
 from companion.eval.metrics import evaluate
 from companion.eval.trajectory import Trajectory, read_tum
 from companion.frames import GeodeticOrigin, T_from_xyz_rpy, rpy_from_rot
@@ -24,6 +32,7 @@ from companion.types import AttitudeSample, ImuSample, PoseEstimate
 from companion.visual.correlative import CorrelativeMatcher
 from companion.visual.estimator import get_estimator
 from companion.visual.front_end import FrameObservation
+from companion.visual.local_smoother import start_forward_speed_mps
 from companion.visual.submap import SubmapBuilder
 
 ORIGIN = GeodeticOrigin(21.5975, -158.1040, 3.0)
@@ -142,10 +151,12 @@ def test_submap_keeps_the_dense_shore_and_fits_its_line():
     assert builder.oldest_s >= 1.5  # the observations older than the 10 s window were dropped
 
 
-def straight_run(mode: str, duration_s: float = 20.0, yaw_rad: float = 0.3):
-    """The estimator over a noiseless IMU and heading stream of a boat at 2 m/s on a straight line."""
-    est = get_estimator(VisualConfig(mode=mode), VisionConfig(), None, {}, None)
-    v = 2.0 * np.array([np.cos(yaw_rad), np.sin(yaw_rad), 0.0])
+def straight_run(mode: str, duration_s: float = 20.0, yaw_rad: float = 0.3, speed_mps: float = 2.0, **local):
+    """The estimator (local: VisualLocalConfig settings) over a noiseless IMU and heading stream of a
+    boat at speed_mps on a straight line, started with its true velocity."""
+    config = VisualConfig(mode=mode, local=VisualLocalConfig(**local))
+    est = get_estimator(config, VisionConfig(), None, {}, None)
+    v = speed_mps * np.array([np.cos(yaw_rad), np.sin(yaw_rad), 0.0])
     est.initialize(0.0, T_from_xyz_rpy(0, 0, 0, 0, 0, yaw_rad), v)
     out = []
     for j in range(1, int(duration_s * 200) + 1):
@@ -162,6 +173,53 @@ def test_odometry_follows_a_straight_run_with_a_growing_covariance():
     np.testing.assert_allclose(out[-1].T_map_vehicle[:3, 3], 20.0 * v, atol=0.05)
     sigma = [np.sqrt(e.cov_6x6[0, 0]) for e in out]
     assert sigma[-1] > 2.0 * sigma[10]
+
+
+def test_the_forward_velocity_prior_is_centred_on_the_start_speed():
+    """A boat at 1.2 m/s: the prior at the start's forward speed keeps the odometry on it; at the
+    configured 2 m/s (the old behaviour, or a start at rest) the prior drags it ahead."""
+    _, out, v = straight_run("odom-only", speed_mps=1.2)
+    np.testing.assert_allclose(out[-1].T_map_vehicle[:3, 3], 20.0 * v, atol=0.3)
+    _, dragged, _ = straight_run("odom-only", speed_mps=1.2, forward_speed_source="config")
+    assert np.linalg.norm(dragged[-1].T_map_vehicle[:3, 3] - 20.0 * v) > 5.0
+    at_rest = start_forward_speed_mps(VisualLocalConfig(), np.eye(3), np.zeros(3))
+    assert at_rest == VisualLocalConfig().forward_speed_mps == 2.0
+    backwards = start_forward_speed_mps(VisualLocalConfig(), np.eye(3), np.array([-1.0, 0.0, 0.0]))
+    assert backwards == 2.0
+
+
+def test_a_registration_counts_its_points_once_over_the_overlapping_submaps():
+    """Registrations every 2 s of 10 s submaps: each frame's points are in 5 of them, so each
+    registration's covariance is 5 x the matcher's (as if the submaps did not overlap)."""
+    est, _, _ = straight_run("fixed-lag", duration_s=12.0)
+    cov = np.diag([4.0, 1e6])
+    match = SimpleNamespace(offset_xy_m=np.array([0.0, 1.0]), cov_xy_m2=cov, fitness=1.0)
+    est.matcher = SimpleNamespace(match=lambda *args: match)
+    est.submaps = SimpleNamespace(
+        build=lambda *args: SimpleNamespace(points_xy_m=np.zeros((3, 2)), points_sigma_m=None)
+    )
+    est._register(est.matcher, est.local.k)
+    np.testing.assert_allclose(est.registrations[-1][2], 5.0 * cov)
+    once_a_window = VisualConfig(global_graph={"register_every": 10})  # one per 10 s: no overlap
+    assert get_estimator(once_a_window, VisionConfig(), None, {}, None)._overlap == 1.0
+
+
+def test_an_indeterminate_joint_marginal_reuses_the_last_relative_covariance(monkeypatch):
+    """Where gtsam.Marginals fails, the relative factor takes the last joint-marginal covariance
+    per second (not the two absolute marginals, as loose as the whole drift of the odometry frame)."""
+    est, _, _ = straight_run("odom-only", duration_s=6.0)
+    local, k = est.local, est.local.k
+    _, good = local.relative(k - 10, k, (0.001, 0.02))  # 1 s apart
+    absolute_m = np.sqrt(local.smoother.marginalCovariance(gtsam.symbol_shorthand.X(k))[3, 3])
+
+    def indeterminate(*args):
+        raise RuntimeError("Indeterminate linear system detected")
+
+    monkeypatch.setattr(gtsam, "Marginals", indeterminate)
+    _, fallback = local.relative(k - 20, k, (0.001, 0.02))  # 2 s apart
+    np.testing.assert_allclose(fallback, 2.0 * good, rtol=1e-6)
+    assert local.relative_fallbacks == 1
+    assert np.sqrt(fallback[3, 3]) < 0.5 * absolute_m
 
 
 def test_a_delayed_correction_moves_earlier_keyframes_in_hierarchy_mode_only():
@@ -224,8 +282,8 @@ def camera_recording(tmp_path_factory) -> Path:
 
 @pytest.mark.xfail(
     strict=True,
-    reason="#21 open: with registration covariances that cover their real error the hierarchy gains "
-    "only ~4 % over odometry on this recording (9.4 vs 9.8 m T_xy); it gained > 20 % with overconfident ones",
+    reason="#21 open: with the speed prior at the start's speed the odometry no longer drifts 5 m here "
+    "(2.9 m T_xy), and the registrations, 2-5 m off across the shore at 30-55 m, do not beat it (hierarchy 3.3 m)",
 )
 def test_a_hierarchy_replay_beats_odometry_against_ground_truth(camera_recording, tmp_path):
     out = tmp_path / "est.tum"
@@ -272,3 +330,28 @@ def test_a_failing_solver_is_restarted_from_the_last_estimate(caplog):
     assert result.stats["restarts"] == 1 and FailingOnce.made == 2
     assert len(result.estimates) == 2 + 7  # two before the failure, then seven from the new estimator
     assert "visual estimator failed at t = 0.29 s (Indeterminate linear system" in caplog.text
+
+
+class StartRecorder:
+    """An estimator stand-in that keeps the velocity it is started with."""
+
+    stats: dict = {}
+    registrations: list = []
+
+    def initialize(self, t_s, T_map_vehicle, v_map_mps):
+        self.v_map_mps = np.asarray(v_map_mps)
+
+    def add_imu(self, sample):
+        return []
+
+
+def test_a_replay_starts_at_the_truth_speed_of_its_first_sample():
+    """At the truth's first sample the velocity is taken over the truth that exists (at the clamped
+    start a symmetric difference read half the speed, and the speed prior kept that half)."""
+    t = np.linspace(0.0, 2.0, 101)
+    T = np.stack([T_from_xyz_rpy(1.5 * ti, 0, 0, 0, 0, 0) for ti in t])
+    recorder = StartRecorder()
+    imu = [ImuSample(0.01 * i, 0, np.array([0.0, 0.0, -9.8]), np.zeros(3)) for i in range(10)]
+    rec = SimpleNamespace(meta=SimpleNamespace(duration_s=1.0, preset="test"))
+    _run(lambda: recorder, None, iter(imu), Trajectory(t, T), rec, None, False, "test")
+    np.testing.assert_allclose(recorder.v_map_mps, [1.5, 0.0, 0.0], atol=1e-6)
