@@ -192,6 +192,22 @@ def test_registration_covariance_does_not_shrink_with_the_ray_count():
         assert ratio[0] < got < ratio[1], (independent, got)
 
 
+def test_registration_takes_the_shoreline_the_offset_inland_and_reports_its_gain():
+    """The bay seen at its true radius 70 m against a map drawn 5 m seaward (radius 65 m): taken as
+    it is, the map drags the pose metres off; with the points taken 4.5 m inland (the normal offset
+    of a 5 m radial one on the rippled shore) the pose comes back, and offset_gain predicts how the
+    solution moves with the offset."""
+    shore, _ = _register(CURVED, 3.0, 2.0, np.radians(3.0))
+    matcher = CoastlineMatcher(ShoreRegistrationConfig(), raster_coastline_points(shore_walls_curved(radius_m=65.0)))
+    prior = np.array([3.0, 2.0, np.radians(3.0)])
+    as_is, offset, nudged = (matcher.register(shore, prior, offset_m=b) for b in (0.0, 4.5, 4.7))
+    assert np.hypot(*(as_is.xy_yaw[:2] - prior[:2])) > 2.0
+    assert offset.accepted and np.hypot(*(offset.xy_yaw[:2] - prior[:2])) < 0.5
+    moved = (nudged.xy_yaw - offset.xy_yaw) / 0.2
+    assert np.linalg.norm(offset.offset_gain[:2]) > 0.5
+    assert np.linalg.norm(moved[:2] - offset.offset_gain[:2]) < 0.25 * np.linalg.norm(offset.offset_gain[:2])
+
+
 def test_registration_reports_degeneracy_on_straight_shore():
     _, reg = _register(STRAIGHT, 3.0, 2.0, np.radians(3.0))
     assert reg.degenerate
