@@ -60,6 +60,8 @@ estimator:
       enabled: false           # true in a long swell (makalii 1.20 -> 1.06 m); in chop the water plane levels better (kaneohe 0.45 vs 0.92 m)
     water_plane:
       half_step_correction: true  # first returns lowered by half their beam step (a shore on one side tilted the plane 0.13 deg)
+    shore_offset:              # cross-shore offset, map edge to the shoreline seen, estimated against the odometry
+      prior_sigma_m: 0.0       # 0: off (the map's edge as drawn); ~3 for a map known to be drawn off the water's edge
     satellite_view:
       wake_rear_radius_m: 25.0 # returns closer than this astern are wake, not shore
       ramp_max_shift_m: 12.0   # a first hit on a flat beach moves down its ramp to the waterline (0: off)

@@ -351,6 +351,25 @@ class SmootherConfig(Section):
     relinearize_threshold: float = Field(0.01, gt=0)
 
 
+class ShoreOffsetConfig(Section):
+    """The cross-shore offset between the map's edge and the shoreline seen (companion/lidar/
+    shore_offset.py): 0 within prior_sigma_m [m] (0: not estimated, the map's edge taken as it is),
+    relaxing back to 0 with time_constant_s [s] (the rate a tide or a map's error along the shore
+    changes), never beyond max_m [m] of the map; estimated against the odometry, whose horizontal
+    drift after 100 m travelled is odometry_drift_sigma_m [m] (1 sigma, growing as the root of the
+    distance). Off by default: for a map known to be drawn off the water's edge (a synthetic bay,
+    map 5 m seaward: 4.0 m recovered, every registration used instead of none). Along makalii's
+    shore the offset cannot tell the tide from KISS-ICP's drift (180 s, prior 3 m: makalii-tide-short
+    1.05 -> 0.96 m and 223 -> 0 trusted positions beyond 3 sigma, but makalii at mean level
+    0.29 -> 0.44 m, the odometry's drift taken for an offset; prior 1 m: 1.05 m, 2 beyond 3 sigma,
+    and 0.35 m)."""
+
+    prior_sigma_m: float = Field(0.0, ge=0, le=20)
+    time_constant_s: float = Field(600.0, gt=0)
+    max_m: float = Field(10.0, gt=0, le=30)
+    odometry_drift_sigma_m: float = Field(0.5, gt=0)
+
+
 class VerticalReferenceConfig(Section):
     """The IMU's own roll/pitch (SBG EKF attitude) levels the satellite view when it is fresh and valid.
     A beach rises 1:10-1:15, so a tilt error d moves a first hit at range r by r d / slope (0.1 deg at
@@ -409,6 +428,7 @@ class CoastalKissConfig(Section):
     vertical_reference: VerticalReferenceConfig = VerticalReferenceConfig()
     satellite_view: SatelliteViewConfig = SatelliteViewConfig()
     registration: ShoreRegistrationConfig = ShoreRegistrationConfig()
+    shore_offset: ShoreOffsetConfig = ShoreOffsetConfig()
     odometry: LidarOdometryConfig = LidarOdometryConfig()
     smoother: SmootherConfig = SmootherConfig()
 

@@ -296,6 +296,14 @@ def run(args: argparse.Namespace) -> int:
         log.error("no pose estimates: the recording has no usable %s", missing)
         return 1
     write_outputs(result, args.out)
+    offset = result.stats.get("shore_offset")
+    if offset is not None and args.estimator == "coastal-kiss":
+        log.info(
+            "cross-shore offset (shoreline seen inland of the map's edge): %.2f m +- %.2f m after %d registrations",
+            offset["offset_m"],
+            offset["sigma_m"],
+            offset["updates"],
+        )
     log.info(
         "%d poses -> %s (timing: %s); initialised from the first truth pose and velocity",
         len(result.estimates),

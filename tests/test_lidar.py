@@ -400,6 +400,45 @@ def test_coastal_kiss_estimates_with_bad_input(drive):
     assert set(est.stats["timing_ms"]) >= {"total", "odometry", "water_plane", "smoother"}
 
 
+def _drive_errors(drive, walls, **config):
+    from companion.config import CoastalKissConfig
+    from companion.lidar.coastal_kiss import get_estimator
+
+    scans, truth = drive
+    est = get_estimator(CoastalKissConfig(pose_factor_every=2, **config), _MapOf(walls), T_VEHICLE_LIDAR)
+    est.initialize(scans[0].t_s, truth[0])
+    err = [np.hypot(*(est.add_scan(s)[0].T_map_vehicle[:2, 3] - T[:2, 3])) for s, T in zip(scans, truth)]
+    return np.array(err), est
+
+
+def test_cross_shore_offset_of_a_map_drawn_seaward_is_recovered(drive):
+    """A map drawn 5 m seaward of the bay's shore: without the offset its registrations are all gated
+    (5 m, 8.8 sigma off the prediction); with it the offset is recovered from the start's
+    registrations, they are all used and the position error is lower than without."""
+    from companion.config import ShoreOffsetConfig
+
+    seaward = shore_walls_curved(radius_m=65.0)
+    err_off, est_off = _drive_errors(drive, seaward, shore_offset=ShoreOffsetConfig(prior_sigma_m=0.0))
+    assert est_off.stats["registrations_accepted"] == 0 and est_off.stats["registrations_gated"] == 6
+    err, est = _drive_errors(drive, seaward, shore_offset=ShoreOffsetConfig(prior_sigma_m=3.0))
+    offset = est.stats["shore_offset"]
+    assert 3.5 < offset["offset_m"] < 5.5 and offset["sigma_m"] < 0.5 and offset["updates"] == 6
+    assert est.stats["registrations_accepted"] == 6
+    assert err[-1] < err_off[-1] and err.max() < 0.35
+
+
+def test_cross_shore_offset_at_mean_level_stays_near_zero_and_costs_nothing(drive):
+    """The map drawn where the shore is: the offset stays within its own 2 sigma of 0 and the
+    position error is not worse than with the offset off."""
+    from companion.config import ShoreOffsetConfig
+
+    err_off, _ = _drive_errors(drive, CURVED, shore_offset=ShoreOffsetConfig(prior_sigma_m=0.0))
+    err, est = _drive_errors(drive, CURVED, shore_offset=ShoreOffsetConfig(prior_sigma_m=3.0))
+    offset = est.stats["shore_offset"]
+    assert abs(offset["offset_m"]) < max(2.0 * offset["sigma_m"], 0.3) and offset["updates"] == 6
+    assert err.max() <= err_off.max() + 0.02 and err[-1] <= err_off[-1] + 0.02
+
+
 def test_water_plane_is_reacquired_after_the_prediction_drifted():
     """A prediction 10 deg off in pitch flags returns as mirror images below it or gates the plane,
     scan after scan; from the water_reacquire_after-th miss on, fits without the mirror test and the
@@ -478,6 +517,7 @@ def test_replay_cli_writes_trajectory_and_timing_log(short_recording, tmp_path):
     stats = json.loads((tmp_path / "est.summary.json").read_text())["stats"]
     assert stats["imu"] >= 190 and stats["attitude"] >= 45  # the EKF's attitude arrives ...
     assert stats["levelled_by_imu"] == 0 and stats["registrations"] >= 1  # ... but levels only when enabled
+    assert stats["shore_offset"] == {"offset_m": 0.0, "sigma_m": 0.0, "updates": 0}  # off by default, reported
 
 
 def test_short_replay_beats_kiss_icp_against_truth(short_recording):

@@ -18,6 +18,7 @@ result depends on them.
 
 from __future__ import annotations
 
+import dataclasses
 import logging
 import time
 from contextlib import contextmanager
@@ -31,6 +32,7 @@ from companion.lidar.inertial import ImuHistory
 from companion.lidar.odometry import LidarOdometry
 from companion.lidar.registration import CoastlineMatcher, Registration
 from companion.lidar.satellite_view import SatelliteView
+from companion.lidar.shore_offset import get_shore_offset
 from companion.lidar.smoother import PoseSmoother
 from companion.lidar.vertical import VerticalReference
 from companion.lidar.velocity import InertialVelocity, WindowVelocity
@@ -62,6 +64,9 @@ class CoastalKiss:
                 raise ValueError("mode 'coastal-kiss' needs a coastline map")
             self.matcher = CoastlineMatcher(config.registration, coastline_map.coastline_points_m())
         self.smoother = PoseSmoother(config.smoother)
+        self.shore_offset = get_shore_offset(config.shore_offset)
+        self._offset_cov_xy = np.zeros((2, 2))  # the offset's variance in the last registration's x, y [m^2]
+        self._odometry_xy_m = np.zeros(2)  # KISS-ICP alone, this scan [m, map frame]
         self.imu = ImuHistory(T_vehicle_imu)
         self.vertical = VerticalReference(config.vertical_reference, T_vehicle_imu)
         self.stats: dict = {"timing_ms": {}, "cpu_ms": {}}
@@ -87,6 +92,7 @@ class CoastalKiss:
             "levelled_by_imu",
         )
         self.stats.update(dict.fromkeys(self._count_keys, 0))
+        self._offset_stats()
         self.reset_counter = 0
         self._initial: tuple[float, np.ndarray] | None = None
         self._started = False
@@ -159,6 +165,7 @@ class CoastalKiss:
             if self._initial is not None:
                 self._T_map_odom = self._initial[1] @ invert_T(T_odom_vehicle)
             T_odometry = self._T_map_odom @ T_odom_vehicle
+            self._odometry_xy_m = T_odometry[:2, 3]
             if self.config.mode == "kiss-icp":
                 self._initial = None
                 T, cov = T_odometry, self._odometry_cov(T_odometry)
@@ -194,6 +201,7 @@ class CoastalKiss:
             if self._initial is not None:
                 self.smoother = sm = PoseSmoother(self.config.smoother)
                 sm.start(t_s, self._initial[1])
+                self.shore_offset.restart()
                 self._initial = None
                 self._step = None
             else:
@@ -219,11 +227,12 @@ class CoastalKiss:
 
     def _reported_cov(self, cov: np.ndarray) -> np.ndarray:
         """The smoother's covariance with the map's systematic horizontal variance added (coastal-kiss
-        mode): independent registrations average their noise down, not the map's own errors."""
+        mode): independent registrations average their noise down, not the map's own errors, nor the
+        error of the cross-shore offset that every registration shares."""
         if self.matcher is None:
             return cov
         out = np.array(cov, dtype=float)
-        out[:2, :2] += self.config.systematic_sigma_m**2 * np.eye(2)
+        out[:2, :2] += self.config.systematic_sigma_m**2 * np.eye(2) + self._offset_cov_xy
         return out
 
     def _degenerate_amount(self) -> float:
@@ -329,11 +338,13 @@ class CoastalKiss:
     def _register(
         self, xyz_lidar_m: np.ndarray, level: tuple[float, float, float], T_pred: np.ndarray
     ) -> Registration | None:
-        """Shoreline registration of the scan's (opened) returns, levelled by (roll, pitch, height)."""
+        """Shoreline registration of the scan's (opened) returns, levelled by (roll, pitch, height),
+        the shoreline taken the estimated cross-shore offset inland of the map's edge."""
         with self._timed("satellite_view"):
             shore = self.satellite_view.shoreline_level_m(xyz_lidar_m, *level, edge=self.map_edge)
         with self._timed("registration"):
-            reg = self.matcher.register(shore, se2_from_T(T_pred), self._cov_prev[:2, :2])
+            offset_m = self.shore_offset.offset_m
+            reg = self.matcher.register(shore, se2_from_T(T_pred), self._cov_prev[:2, :2], offset_m)
         self.stats["registrations"] += 1
         self.stats["registrations_degenerate"] += int(reg.degenerate)
         self.stats["registrations_ambiguous"] += int(reg.ambiguity_m > 0.0)
@@ -349,15 +360,36 @@ class CoastalKiss:
         if not reg.accepted or self._gated_registration(reg, T_pred):
             return None
         self.stats["registrations_accepted"] += 1
-        return reg
+        return self._offset_updated(reg)
 
-    def _gated_registration(self, reg: Registration, T_pred: np.ndarray) -> bool:
-        """True (counted, logged) when the registration is more than registration_gate_sigma from the
-        prediction, with the last fused covariance and the registration's own (floored) together."""
+    def _innovation(self, reg: Registration, T_pred: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """The registration minus the prediction (x, y, yaw) and their covariances together."""
         nu = reg.xy_yaw - se2_from_T(T_pred)
         nu[2] = wrap_angle_rad(nu[2])
         idx = [0, 1, 5]
-        S = self._cov_prev[np.ix_(idx, idx)] + self._registration_cov(reg)
+        return nu, self._cov_prev[np.ix_(idx, idx)] + self._registration_cov(reg)
+
+    def _offset_updated(self, reg: Registration) -> Registration:
+        """The registration moved by the cross-shore offset's correction, its covariance grown by the
+        offset's variance (shore_offset.py); the offset in stats["shore_offset"]."""
+        so, g = self.shore_offset, reg.offset_gain
+        cov_xy = self._registration_cov(reg)[:2, :2]
+        delta_m = so.update(self._t_prev_s, self._odometry_xy_m, reg.xy_yaw[:2], cov_xy, g)
+        self._offset_cov_xy = so.var_m2 * np.outer(g[:2], g[:2])
+        reg = dataclasses.replace(reg, xy_yaw=reg.xy_yaw + delta_m * g, cov_3x3=so.innovation_cov(g, reg.cov_3x3))
+        self._offset_stats()
+        return reg
+
+    def _offset_stats(self) -> None:
+        so = self.shore_offset
+        self.stats["shore_offset"] = {"offset_m": so.offset_m, "sigma_m": so.sigma_m, "updates": so.updates}
+
+    def _gated_registration(self, reg: Registration, T_pred: np.ndarray) -> bool:
+        """True (counted, logged) when the registration is more than registration_gate_sigma from the
+        prediction, with the last fused covariance, the registration's own (floored) and what the
+        cross-shore offset's variance adds together."""
+        nu, S = self._innovation(reg, T_pred)
+        S = self.shore_offset.innovation_cov(reg.offset_gain, S)
         m = float(np.sqrt(nu @ np.linalg.solve(S, nu)))
         self.stats["last_registration"]["mahalanobis"] = m
         if m <= self.config.registration_gate_sigma:
