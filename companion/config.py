@@ -362,7 +362,7 @@ class ShoreOffsetConfig(Section):
     shore the offset cannot tell the tide from KISS-ICP's drift (180 s, prior 3 m: makalii-tide-short
     1.05 -> 0.96 m and 223 -> 0 trusted positions beyond 3 sigma, but makalii at mean level
     0.29 -> 0.44 m, the odometry's drift taken for an offset; prior 1 m: 1.05 m, 2 beyond 3 sigma,
-    and 0.35 m)."""
+    and 0.35 m; prior 3 m elsewhere: kaneohe-beam-short 0.36 -> 0.67 m, seawall-short 2.14 -> 2.16 m)."""
 
     prior_sigma_m: float = Field(0.0, ge=0, le=20)
     time_constant_s: float = Field(600.0, gt=0)
