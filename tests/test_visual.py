@@ -268,6 +268,25 @@ def test_a_frame_sees_the_attitude_of_its_own_instant():
     assert (roll_c, pitch_c) == pytest.approx((0.3, -0.1), abs=1e-6) and sigma_c == 1e-3
 
 
+def test_a_frame_that_arrives_late_is_seen_at_its_capture_time():
+    """Rolling at 0.2 rad/s, a frame captured at 0.40 s that reaches the estimator after the IMU of
+    0.58 s (a camera's latency) is projected with the roll of 0.40 s, not of its arrival; its horizon
+    corrects the latest keyframe through the gyro's rotation in between (measured in the daemon on
+    the SITL boat: frames 0.05-0.3 s late made the hierarchy 19 m off after 40 s instead of 8 m)."""
+    est = get_estimator(VisualConfig(mode="odom-only"), VisionConfig(), None, {}, None)
+    est.front_ends = {"a": RecordingFrontEnd(), "b": RecordingFrontEnd((0.3, -0.1)), "c": RecordingFrontEnd()}
+    est.initialize(0.0, np.eye(4), np.array([2.0, 0.0, 0.0]))
+    for j in range(1, 117):  # 200 Hz up to 0.58 s; keyframes every 0.1 s (the latest at 0.5 s)
+        est.add_imu(ImuSample(j / 200, 0, np.array([0.0, 0.0, -9.80665]), np.array([0.2, 0.0, 0.0])))
+    roll_keyframe = rpy_from_rot(est.local.pose(est.local.k).rotation().matrix())[0]
+    est.add_labels(0.40, "a", np.zeros((4, 4), np.uint8))
+    assert est.front_ends["a"].given[0][0] - roll_keyframe == pytest.approx(0.2 * (0.40 - 0.50), abs=0.002)
+    est.add_labels(0.40, "b", np.zeros((4, 4), np.uint8))  # a horizon at 0.40 s: roll 0.3 then
+    assert rpy_from_rot(est._horizon_attitude[0])[0] == pytest.approx(0.3 + 0.2 * (0.50 - 0.40), abs=0.002)
+    est.add_labels(0.40, "c", np.zeros((4, 4), np.uint8))  # another camera of the same instant
+    assert est.front_ends["c"].given[0][:2] == pytest.approx((0.3, -0.1), abs=1e-3)
+
+
 @pytest.fixture(scope="module")
 def camera_recording(tmp_path_factory) -> Path:
     """60 s of the kaneohe-short preset: IMU, truth, map and two cameras (forward, port; 240 x 150 at

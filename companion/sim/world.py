@@ -309,7 +309,6 @@ def _moorings(s: np.ndarray, res: float, per_km: float, rng) -> np.ndarray:
     if not count:
         return out
     g_row, g_col = np.gradient(s)  # inland, per cell
-    rows, cols = np.indices(s.shape)
     for k in rng.choice(len(waterline), size=count, replace=False):
         r, c = waterline[k]
         n = -np.array([g_col[r, c], -g_row[r, c]])  # seaward, (x east, y north) per cell
@@ -322,8 +321,10 @@ def _moorings(s: np.ndarray, res: float, per_km: float, rng) -> np.ndarray:
             off_m, along = rng.uniform(*BOAT_OFF_M), np.array([-n[1], n[0]])
         centre = np.array([c, -r], float) + n * (off_m + (0.5 * length_m if k % 2 else 0.5 * width_m)) / res
         reach = int(np.ceil((length_m + width_m) / res)) + 1
-        win = (slice(max(r - reach, 0), r + reach + 1), slice(max(c - reach, 0), c + reach + 1))
-        d = np.stack([cols[win] - centre[0], -rows[win] - centre[1]], axis=-1) * res
+        rows, cols = s.shape
+        win = (slice(max(r - reach, 0), min(r + reach + 1, rows)), slice(max(c - reach, 0), min(c + reach + 1, cols)))
+        win_rows, win_cols = np.mgrid[win]
+        d = np.stack([win_cols - centre[0], -win_rows - centre[1]], axis=-1) * res
         inside = (np.abs(d @ along) <= 0.5 * length_m) & (np.abs(d @ np.array([-along[1], along[0]])) <= 0.5 * width_m)
         out[win] = np.where(inside, np.maximum(out[win], top_m), out[win])
     return out

@@ -14,6 +14,9 @@ Modes (config.mode):
 
 from __future__ import annotations
 
+import bisect
+import collections
+
 import gtsam
 import numpy as np
 
@@ -27,6 +30,7 @@ from companion.visual.local_smoother import LocalSmoother
 from companion.visual.submap import SubmapBuilder
 
 MAX_IMU_GAP_S = 0.5  # a longer gap between IMU samples is counted and integrated over 1 / rate only
+GYRO_LOG_S = 2.0  # how late a camera frame may arrive and still be seen at its own attitude
 
 
 class VisualEstimator:
@@ -65,6 +69,10 @@ class VisualEstimator:
         self._yaw: tuple[float, float] | None = None  # latest heading (ENU yaw, sigma) [rad]
         # R_odom_vehicle of the latest keyframe as a horizon since it measured it, and its roll/pitch sigma
         self._horizon_attitude: tuple[np.ndarray, float] | None = None
+        # the gyro's rotation since the start at each IMU sample (t_s, G) over GYRO_LOG_S, and at the
+        # latest keyframe: a frame that arrives late is seen with the attitude of its capture time
+        self._gyro_log: collections.deque[tuple[float, np.ndarray]] = collections.deque()
+        self._G_keyframe = np.eye(3)
 
     # ----- inputs -------------------------------------------------------------------------------
 
@@ -99,9 +107,31 @@ class VisualEstimator:
         gyro = self.R_vehicle_imu @ np.asarray(sample.gyro_frd_radps, dtype=float)
         self._pim.integrateMeasurement(acc, gyro, dt)
         self._t_imu_s = float(sample.t_s)
+        self._log_gyro(self._t_imu_s, self._G_keyframe @ self._pim.deltaRij().matrix())
         if self._t_imu_s - self._t_keyframe_s < 1.0 / self.config.local.keyframe_rate_hz - 1e-9:
             return []
+        self._G_keyframe = self._gyro_log[-1][1]
         return [self._keyframe(self._t_imu_s)]
+
+    def _log_gyro(self, t_s: float, G: np.ndarray) -> None:
+        self._gyro_log.append((t_s, G))
+        while self._gyro_log[0][0] < t_s - GYRO_LOG_S:
+            self._gyro_log.popleft()
+
+    def _since_keyframe(self, t_s: float) -> np.ndarray:
+        """The gyro's rotation from the latest keyframe to t_s (before it, for a frame captured
+        earlier): interpolated in the log, the latest sample's for t_s beyond it."""
+        log = self._gyro_log
+        if not log or t_s >= log[-1][0]:
+            return self._pim.deltaRij().matrix()
+        i = bisect.bisect_left([t for t, _ in log], t_s)
+        if i == 0:
+            G = log[0][1]
+        else:
+            (t0, G0), (t1, G1) = log[i - 1], log[i]
+            w = (t_s - t0) / max(t1 - t0, 1e-9)
+            G = G0 @ gtsam.Rot3.Expmap(w * gtsam.Rot3.Logmap(gtsam.Rot3(G0.T @ G1))).matrix()
+        return self._G_keyframe.T @ G
 
     def add_labels(self, t_s: float, camera: str, labels: np.ndarray) -> int:
         """One camera's label image at its capture time; returns the shoreline points it kept."""
@@ -109,7 +139,7 @@ class VisualEstimator:
             self.stats["frames_before_initialize"] += 1
             return 0
         self.stats["frames"] += 1
-        since_keyframe = self._pim.deltaRij().matrix()  # the gyro's rotation since the latest keyframe
+        since_keyframe = self._since_keyframe(t_s)  # the gyro's rotation from the latest keyframe
         R_keyframe, sigma = self._horizon_attitude or (
             self.local.pose(self.local.k).rotation().matrix(),
             self.config.local.attitude_sigma_rad,
