@@ -23,6 +23,7 @@ from companion.sim.camera_model import (
     horizon_pixels,
 )
 from companion.config import Extrinsics
+from companion.sim.world import WaveField
 
 
 def open_sea():
@@ -200,6 +201,26 @@ def test_footprint_gradient_is_the_gaussian_average_of_the_slope_and_its_lost_va
             _mean_footprint_variance(waves, along[i], sigma_along[i], sigma_across[i], rng), rel=0.05
         )
     assert lost_sq[1] > 3 * lost_sq[0]  # the wider footprint averages more away
+
+
+def test_footprint_gradient_kernel_matches_the_closed_form_at_large_phases():
+    """The vectorised kernel (its own sin and exp) against numpy's, per component summed: points
+    kilometres out, an hour into the mission, ripples 0.3 m long, footprints from mm to 100 m."""
+    waves = WaveField.ripples(0.09, np.random.default_rng(1), t0_s=1_755_000_000.0)
+    rng = np.random.default_rng(2)
+    xy = rng.uniform(-1500.0, 1500.0, (5000, 2))
+    heading = rng.uniform(0.0, 2 * np.pi, 5000)
+    along = np.stack([np.cos(heading), np.sin(heading)], axis=1)
+    sigma_along, sigma_across = np.exp(rng.uniform(-7, 4.6, (2, 5000)))
+    t_s = waves.t0_s + 3600.0
+    slope, lost_sq = waves.footprint_gradient(xy, t_s, along, sigma_along, sigma_across)
+    k_along = along @ waves.k_radpm.T
+    k_across = along[:, :1] * waves.k_radpm[:, 1] - along[:, 1:] * waves.k_radpm[:, 0]
+    kept = np.exp(-0.5 * ((k_along * sigma_along[:, None]) ** 2 + (k_across * sigma_across[:, None]) ** 2))
+    s = -waves.amplitude_m * kept * np.sin(waves._phase(xy, t_s))
+    np.testing.assert_allclose(slope, s @ waves.k_radpm, rtol=0, atol=1e-9)
+    np.testing.assert_allclose(lost_sq, (0.5 * (waves.amplitude_m * k_along) ** 2 * (1 - kept**2)).sum(1), rtol=1e-9)
+    assert np.abs(slope).max() > 0.05 and (kept < 1e-6).any() and (kept > 0.99).any()  # both regimes met
 
 
 def _mean_footprint_variance(waves, along, sigma_along, sigma_across, rng, centres=400, n=2000):

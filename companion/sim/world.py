@@ -112,24 +112,52 @@ class WaveField:
         )
 
 
-@numba.njit(cache=True, parallel=True)
+@numba.njit(cache=True, fastmath=True, inline="always")
+def _sin(x):
+    """sin(x) for any float64 x, branch-free so loops of it vectorise: x = k pi + r, |r| <= pi / 2,
+    (-1)^k times a degree-15 Taylor polynomial of r (error < 1e-9 at |r| = pi / 2)."""
+    k = np.rint(x * (1.0 / np.pi))
+    r = x - np.pi * k
+    sign = 1.0 - 2.0 * (k - 2.0 * np.floor(0.5 * k))
+    r2 = r * r
+    p = -7.647163731819816e-13
+    for c in (1.6059043836821613e-10, -2.505210838544172e-08, 2.7557319223985893e-06, -1.984126984126984e-04):
+        p = p * r2 + c
+    p = (p * r2 + 8.333333333333333e-03) * r2 - 1.6666666666666666e-01
+    return sign * (r + r * r2 * p)
+
+
+@numba.njit(cache=True, fastmath=True, inline="always")
+def _exp_neg(e):
+    """exp(-e) for e >= 0 (clamped at 40: 4e-18), branch-free: a degree-10 Taylor polynomial of
+    exp(-e / 64), squared six times (relative error < 1e-10)."""
+    f = -min(e, 40.0) * (1.0 / 64.0)
+    p = 1.0 / 3628800.0
+    for c in (1.0 / 362880.0, 1.0 / 40320.0, 1.0 / 5040.0, 1.0 / 720.0, 1.0 / 120.0, 1.0 / 24.0, 1.0 / 6.0, 0.5):
+        p = p * f + c
+    p = (p * f + 1.0) * f + 1.0
+    for _ in range(6):
+        p = p * p
+    return p
+
+
+@numba.njit(cache=True, fastmath=True)
 def _footprint_gradient(xy, along, sigma_along, sigma_across, amp, k_xy, phase0):
-    """WaveField.footprint_gradient for one time: phase0 = phase - omega t per component."""
-    slope = np.zeros((len(xy), 2))
-    lost_sq = np.zeros(len(xy))
-    for n in numba.prange(len(xy)):
-        ax, ay = along[n, 0], along[n, 1]
-        for i in range(len(amp)):
-            kx, ky = k_xy[i, 0], k_xy[i, 1]
-            k_along, k_across = ax * kx + ay * ky, ax * ky - ay * kx
-            expo = 0.5 * ((k_along * sigma_along[n]) ** 2 + (k_across * sigma_across[n]) ** 2)
-            kept = np.exp(-expo) if expo < 20.0 else 0.0  # below 2e-9: averaged away
-            if kept > 0.0:
-                s = -amp[i] * kept * np.sin(kx * xy[n, 0] + ky * xy[n, 1] + phase0[i])
-                slope[n, 0] += s * kx
-                slope[n, 1] += s * ky
-            lost_sq[n] += 0.5 * (amp[i] * k_along) ** 2 * (1.0 - kept * kept)
-    return slope, lost_sq
+    """WaveField.footprint_gradient for one time: phase0 = phase - omega t per component. One core:
+    components outer, points inner (contiguous columns), so the inner loop vectorises."""
+    x, y = np.ascontiguousarray(xy[:, 0]), np.ascontiguousarray(xy[:, 1])
+    ax, ay = np.ascontiguousarray(along[:, 0]), np.ascontiguousarray(along[:, 1])
+    sx, sy, lost_sq = np.zeros(len(xy)), np.zeros(len(xy)), np.zeros(len(xy))
+    for i in range(len(amp)):
+        kx, ky, a = k_xy[i, 0], k_xy[i, 1], amp[i]
+        for n in range(len(xy)):
+            k_along, k_across = ax[n] * kx + ay[n] * ky, ax[n] * ky - ay[n] * kx
+            kept = _exp_neg(0.5 * ((k_along * sigma_along[n]) ** 2 + (k_across * sigma_across[n]) ** 2))
+            s = -a * kept * _sin(kx * x[n] + ky * y[n] + phase0[i])
+            sx[n] += s * kx
+            sy[n] += s * ky
+            lost_sq[n] += 0.5 * (a * k_along) ** 2 * (1.0 - kept * kept)
+    return np.stack((sx, sy), axis=1), lost_sq
 
 
 def _jonswap_components(sea, count: int, rng: np.random.Generator):
