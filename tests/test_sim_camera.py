@@ -10,6 +10,7 @@ import yaml
 from camera_scenes import make_world, river_chop, sine_waves
 from companion.frames import T_from_xyz_rpy, invert_T
 from companion.sim import camera as sim_camera
+from companion.sim import camera_sky
 from companion.sim.camera import BACKGROUND, LAND, SKY, WATER, CameraRig, record_cameras
 from companion.sim.camera_model import (
     EARTH_RADIUS_M,
@@ -221,6 +222,28 @@ def test_footprint_gradient_kernel_matches_the_closed_form_at_large_phases():
     np.testing.assert_allclose(slope, s @ waves.k_radpm, rtol=0, atol=1e-9)
     np.testing.assert_allclose(lost_sq, (0.5 * (waves.amplitude_m * k_along) ** 2 * (1 - kept**2)).sum(1), rtol=1e-9)
     assert np.abs(slope).max() > 0.05 and (kept < 1e-6).any() and (kept > 0.99).any()  # both regimes met
+
+
+def test_fused_sky_spread_is_the_weighted_mean_of_the_tilted_clear_sky():
+    """clear_sky_spread (one kernel) = sum_j w_j clear_sky(tilt_elevation(rays, x_j spread)); tilting
+    keeps the azimuth and unit length, raises the elevation by the offset, folds at the horizon."""
+    rng = np.random.default_rng(3)
+    az, el = rng.uniform(-np.pi, np.pi, 4000), rng.uniform(0.0, 0.6, 4000)
+    dirs = np.stack([np.cos(el) * np.cos(az), np.cos(el) * np.sin(az), np.sin(el)], 1).astype(np.float32)
+    dirs[:50] = np.array([np.cos(0.6) * np.cos(2.1), np.cos(0.6) * np.sin(2.1), np.sin(0.6)])  # the sun
+    spread = rng.uniform(0.0, 0.2, 4000)
+    sun = dirs[0].copy()
+    fused = camera_sky.clear_sky_spread(dirs, spread, sun, sim_camera.NORMAL_NODES, sim_camera.NORMAL_WEIGHTS)
+    mean = sum(
+        w * camera_sky.clear_sky(camera_sky.tilt_elevation(dirs, x * spread), sun)
+        for x, w in zip(sim_camera.NORMAL_NODES, sim_camera.NORMAL_WEIGHTS)
+    )
+    np.testing.assert_allclose(fused, mean, atol=1e-5)
+    assert fused[:50].max() > 1.0 and np.ptp(fused[50:, 0]) > 0.05  # sun glow and the gradient both there
+    tilted = camera_sky.tilt_elevation(dirs, np.full(4000, -0.1))
+    np.testing.assert_allclose(np.linalg.norm(tilted, axis=1), 1.0, atol=1e-6)
+    np.testing.assert_allclose(np.arctan2(tilted[:, 1], tilted[:, 0]), np.arctan2(dirs[:, 1], dirs[:, 0]), atol=1e-5)
+    np.testing.assert_allclose(np.arcsin(tilted[:, 2]), np.abs(np.arcsin(dirs[:, 2]) - 0.1), atol=1e-5)
 
 
 def _mean_footprint_variance(waves, along, sigma_along, sigma_across, rng, centres=400, n=2000):

@@ -37,6 +37,7 @@ from companion.sim.camera_model import (
     RenderStyle,
     SimCamera,
 )
+from companion.sim.camera_sky import HORIZON_BGR, clear_sky, clear_sky_spread, tilt_elevation
 from companion.sim.world import WaveField
 
 log = logging.getLogger(__name__)
@@ -49,8 +50,6 @@ MATERIAL_BGR = np.array(
 )
 CANOPY_BGR = np.array([0.12, 0.34, 0.16], dtype=np.float32)
 WATER_BGR = np.array([0.32, 0.24, 0.08], dtype=np.float32)
-HORIZON_BGR = np.array([0.93, 0.88, 0.82], dtype=np.float32)
-ZENITH_BGR = np.array([0.80, 0.52, 0.28], dtype=np.float32)
 BACKGROUND_BGR = np.array([0.30, 0.30, 0.32], dtype=np.float32)
 # a box pixel's footprint as a Gaussian: std = width / sqrt(12)
 BOX_SIGMA = 1.0 / np.sqrt(12.0)
@@ -116,8 +115,9 @@ def _pixel_footprint_m(d_m, h_m: float, intrinsics) -> tuple[np.ndarray, np.ndar
 def _mean_fresnel(cos_i: np.ndarray, cos_i_std: np.ndarray) -> np.ndarray:
     """Schlick reflectance averaged over unresolved slopes: cos(incidence) ~ N(cos_i, cos_i_std^2)
     (a slope change ds along the view changes it by ds cos(grazing))."""
-    c = np.clip(cos_i[None, :] + NORMAL_NODES[:, None] * cos_i_std[None, :], 0.02, 1.0)
-    return (NORMAL_WEIGHTS[:, None] * (0.02 + 0.98 * (1.0 - c) ** 5)).sum(axis=0)
+    q = 1.0 - np.clip(cos_i[None, :] + NORMAL_NODES[:, None] * cos_i_std[None, :], 0.02, 1.0)
+    q2 = q * q
+    return (NORMAL_WEIGHTS[:, None] * (0.02 + 0.98 * (q2 * q2 * q))).sum(axis=0)  # q^5 without pow
 
 
 def _with_slope(dirs: np.ndarray, slope: np.ndarray) -> np.ndarray:
@@ -140,16 +140,6 @@ def _average_rows(shape, labels, range_m, colour):
     k = labels.size // (H * W)
     middle = lambda x: x.reshape(H, k, W)[:, k // 2].ravel()  # noqa: E731
     return middle(labels), middle(range_m), colour.reshape(H, k, W, 3).mean(axis=1).reshape(-1, 3)
-
-
-def _tilt_elevation(dirs: np.ndarray, delta_rad: np.ndarray) -> np.ndarray:
-    """Upward unit rays (N, 3) raised by delta_rad (N,) in elevation, azimuth kept (folded at 0)."""
-    if not np.any(delta_rad):
-        return dirs
-    el = np.abs(np.arcsin(np.clip(dirs[:, 2], -1.0, 1.0)) + delta_rad)
-    rho = np.maximum(np.hypot(dirs[:, 0], dirs[:, 1]), 1e-9)
-    k = (np.cos(el) / rho)[:, None]
-    return np.concatenate([dirs[:, :2] * k, np.sin(el)[:, None]], axis=1).astype(dirs.dtype)
 
 
 def _from_nearest(hole: np.ndarray, *rasters: np.ndarray) -> tuple[np.ndarray, ...]:
@@ -517,17 +507,11 @@ class CameraRig:
         size = np.float32(src.shape[0])
         return _remap(src, np.mod(u, size), np.mod(v, size), border=cv2.BORDER_WRAP)
 
-    def _sky(self, dirs: np.ndarray, c: np.ndarray, t_s: float, clouds: bool = True) -> np.ndarray:
+    def _sky(self, dirs: np.ndarray, c: np.ndarray, t_s: float) -> np.ndarray:
         """Gradient from a pale horizon to a blue zenith, sun disc and halo, clouds on a 1 km deck
         drifting at 5 m/s."""
-        t = np.sqrt(np.clip(dirs[:, 2], 0, 1))[:, None]
-        col = HORIZON_BGR + (ZENITH_BGR - HORIZON_BGR) * t
-        cos_sun = dirs @ self.sun
-        near = np.nonzero(cos_sun > 0.9)[0]
-        if near.size:
-            cs = cos_sun[near]
-            col[near] += (0.35 * np.exp((cs - 1) * 100) + 2.0 * (cs > 0.99998))[:, None]
-        if clouds and self.style.cloud_cover > 0:
+        col = clear_sky(dirs, self.sun)
+        if self.style.cloud_cover > 0:
             up = np.maximum(dirs[:, 2], np.float32(0.02))
             reach = (np.float32(1000.0) - c[2]) / up
             n = self._tex(
@@ -609,14 +593,13 @@ class CameraRig:
     def _reflection(self, cam, c, h, idx, v, refl, d_water, lay, a, t_s, spread_rad) -> np.ndarray:
         """What the reflected rays see (sky, or in calm mode the shore), averaged over their
         elevation spread (std spread_rad; Gauss-Hermite nodes, each ray traced again)."""
-        shore = self._shore_tracer(cam, h, idx, v, d_water, lay, a) if self.style.calm_mirror else None
+        if not self.style.calm_mirror:  # the clear sky: one fused kernel
+            return clear_sky_spread(refl, spread_rad, self.sun, NORMAL_NODES, NORMAL_WEIGHTS)
+        shore = self._shore_tracer(cam, h, idx, v, d_water, lay, a)
         out = np.zeros_like(refl)
         for x, w in zip(NORMAL_NODES, NORMAL_WEIGHTS):
-            r = _tilt_elevation(refl, x * spread_rad)
-            col = self._sky(r, c, t_s, clouds=self.style.calm_mirror)
-            if shore is not None:
-                col = shore(c, r, col)
-            out += np.float32(w) * col
+            r = tilt_elevation(refl, x * spread_rad)
+            out += np.float32(w) * shore(c, r, self._sky(r, c, t_s))
         return out
 
     def _shore_tracer(self, cam, h, idx, v, d_water, lay, a):
