@@ -1,7 +1,7 @@
 """The simulated cameras' clear sky (companion/sim/camera.py adds the clouds): a gradient from a pale
 horizon to a blue zenith, the sun's disc and halo; and its average over reflected rays whose
 elevation the unresolved water slopes spread (Gauss-Hermite nodes). Map ENU unit rays, BGR in 0..1.
-Numba kernels, one core: one loop over the rays, no temporaries."""
+Numba kernels on one core, their inner loops branch-free so that they vectorise."""
 
 from __future__ import annotations
 
@@ -10,29 +10,44 @@ import math
 import numba
 import numpy as np
 
+from companion.sim.world import branchless_exp_neg, branchless_sin
+
 HORIZON_BGR = np.array([0.93, 0.88, 0.82], dtype=np.float32)
 ZENITH_BGR = np.array([0.80, 0.52, 0.28], dtype=np.float32)
 
 
+@numba.njit(cache=True, fastmath=True, inline="always")
+def _glow(cos_sun):
+    """The sun's halo and disc added to all channels at cos(angle to the sun); branch-free."""
+    halo = 0.35 * branchless_exp_neg((1.0 - cos_sun) * 100.0) + (2.0 if cos_sun > 0.99998 else 0.0)
+    return halo if cos_sun > 0.9 else 0.0
+
+
 @numba.njit(cache=True, inline="always")
-def _shade(out, p, w, x, y, z, sun):
-    """Adds w times the clear-sky colour of the unit ray (x, y, z) to out[p]."""
-    t = math.sqrt(min(max(z, 0.0), 1.0))
-    cos_sun = x * sun[0] + y * sun[1] + z * sun[2]
-    glow = 0.0
-    if cos_sun > 0.9:
-        glow = 0.35 * math.exp((cos_sun - 1.0) * 100.0) + (2.0 if cos_sun > 0.99998 else 0.0)
-    for c in range(3):
-        out[p, c] += w * (HORIZON_BGR[c] + (ZENITH_BGR[c] - HORIZON_BGR[c]) * t + glow)
+def _gradient(z):
+    """Horizon (0) to zenith (1) weight of a ray with vertical component z."""
+    return math.sqrt(min(max(z, 0.0), 1.0))
 
 
 @numba.njit(cache=True)
+def _colour(t, glow):
+    """(N, 3) float32 sky colour from the gradient weight t (N,) and the glow (N,), weighted sums
+    of them included (weights summing to 1)."""
+    out = np.empty((len(t), 3), np.float32)
+    for p in range(len(t)):
+        for c in range(3):
+            out[p, c] = HORIZON_BGR[c] + (ZENITH_BGR[c] - HORIZON_BGR[c]) * t[p] + glow[p]
+    return out
+
+
+@numba.njit(cache=True, fastmath=True)
 def clear_sky(dirs, sun):
     """(N, 3) float32 colour of the cloudless sky along unit rays dirs (N, 3); sun (3,) unit."""
-    out = np.zeros((len(dirs), 3), np.float32)
+    t, glow = np.empty(len(dirs)), np.empty(len(dirs))
     for p in range(len(dirs)):
-        _shade(out, p, 1.0, dirs[p, 0], dirs[p, 1], dirs[p, 2], sun)
-    return out
+        t[p] = _gradient(dirs[p, 2])
+        glow[p] = _glow(dirs[p, 0] * sun[0] + dirs[p, 1] * sun[1] + dirs[p, 2] * sun[2])
+    return _colour(t, glow)
 
 
 @numba.njit(cache=True, inline="always")
@@ -60,14 +75,21 @@ def tilt_elevation(dirs, delta_rad):
     return out
 
 
-@numba.njit(cache=True)
+@numba.njit(cache=True, fastmath=True)
 def clear_sky_spread(dirs, spread_rad, sun, nodes, weights):
     """(N, 3) float32 mean cloudless sky over the rays dirs (N, 3) raised in elevation by
-    nodes * spread_rad (N,), weighted by weights (what tilt_elevation and clear_sky give, fused)."""
-    out = np.zeros((len(dirs), 3), np.float32)
-    for p in range(len(dirs)):
-        ux, uy, el = _elevation(dirs[p, 0], dirs[p, 1], dirs[p, 2])
-        for j in range(len(nodes)):
-            x, y, z = _raised(ux, uy, el, nodes[j] * spread_rad[p])
-            _shade(out, p, weights[j], x, y, z, sun)
-    return out
+    nodes * spread_rad (N,), weighted by weights summing to 1 (what tilt_elevation and clear_sky
+    give, fused)."""
+    n = len(dirs)
+    ux, uy, el0 = np.empty(n), np.empty(n), np.empty(n)
+    for p in range(n):
+        ux[p], uy[p], el0[p] = _elevation(dirs[p, 0], dirs[p, 1], dirs[p, 2])
+    t, glow = np.zeros(n), np.zeros(n)
+    for j in range(len(nodes)):
+        for p in range(n):
+            el = abs(el0[p] + nodes[j] * spread_rad[p])
+            z = branchless_sin(el)
+            t[p] += weights[j] * _gradient(z)
+            cos_sun = (ux[p] * sun[0] + uy[p] * sun[1]) * branchless_sin(el + 0.5 * np.pi) + z * sun[2]
+            glow[p] += weights[j] * _glow(cos_sun)
+    return _colour(t, glow)

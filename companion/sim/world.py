@@ -113,7 +113,7 @@ class WaveField:
 
 
 @numba.njit(cache=True, fastmath=True, inline="always")
-def _sin(x):
+def branchless_sin(x):
     """sin(x) for any float64 x, branch-free so loops of it vectorise: x = k pi + r, |r| <= pi / 2,
     (-1)^k times a degree-15 Taylor polynomial of r (error < 1e-9 at |r| = pi / 2)."""
     k = np.rint(x * (1.0 / np.pi))
@@ -128,7 +128,7 @@ def _sin(x):
 
 
 @numba.njit(cache=True, fastmath=True, inline="always")
-def _exp_neg(e):
+def branchless_exp_neg(e):
     """exp(-e) for e >= 0 (clamped at 40: 4e-18), branch-free: a degree-10 Taylor polynomial of
     exp(-e / 64), squared six times (relative error < 1e-10)."""
     f = -min(e, 40.0) * (1.0 / 64.0)
@@ -152,8 +152,8 @@ def _footprint_gradient(xy, along, sigma_along, sigma_across, amp, k_xy, phase0)
         kx, ky, a = k_xy[i, 0], k_xy[i, 1], amp[i]
         for n in range(len(xy)):
             k_along, k_across = ax[n] * kx + ay[n] * ky, ax[n] * ky - ay[n] * kx
-            kept = _exp_neg(0.5 * ((k_along * sigma_along[n]) ** 2 + (k_across * sigma_across[n]) ** 2))
-            s = -a * kept * _sin(kx * x[n] + ky * y[n] + phase0[i])
+            kept = branchless_exp_neg(0.5 * ((k_along * sigma_along[n]) ** 2 + (k_across * sigma_across[n]) ** 2))
+            s = -a * kept * branchless_sin(kx * x[n] + ky * y[n] + phase0[i])
             sx[n] += s * kx
             sy[n] += s * ky
             lost_sq[n] += 0.5 * (a * k_along) ** 2 * (1.0 - kept * kept)
