@@ -40,6 +40,7 @@ from drivers.recording import META_FILE, open_recording
 
 RESULTS = Path(__file__).with_name("results") / "visual.json"
 PRESETS = ("makalii-short", "kaneohe-short", "anahulu-short")
+FPS, SCALE = 1.0, 0.5  # the cameras rendered: frames per second, and of the 960 x 600 lens
 
 
 def make_recording(preset: str, duration_s: float, fps: float, scale: float, out: Path) -> Path:
@@ -148,8 +149,8 @@ def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     parser.add_argument("--presets", nargs="+", default=list(PRESETS))
     parser.add_argument("--duration", type=float, default=60.0, help="seconds of each preset")
-    parser.add_argument("--fps", type=float, default=1.0, help="camera frames per second rendered")
-    parser.add_argument("--scale", type=float, default=0.5, help="of the 960 x 600 camera")
+    parser.add_argument("--fps", type=float, default=FPS, help="camera frames per second rendered")
+    parser.add_argument("--scale", type=float, default=SCALE, help="of the 960 x 600 camera")
     parser.add_argument("--modes", nargs="+", default=list(VISUAL_MODES), choices=VISUAL_MODES)
     parser.add_argument("--labels", nargs="+", default=["truth", "segmenter"], choices=("truth", "segmenter"))
     parser.add_argument("--work", type=Path, default=Path("/tmp/bench_visual"))

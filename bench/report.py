@@ -715,6 +715,44 @@ def render_sim(data: dict) -> str:
     return "\n\n".join(parts)
 
 
+def render_camsim(data: dict) -> str:
+    """bench_camsim.py: the camera renderer's stages per frame, and recordings timed end to end."""
+    parts = ["## Camera simulator speed", provenance(data, "camsim")]
+    prof = data.get("profile")
+    if prof:
+        stages = prof.get("cpu_ms_per_frame") or {}
+        parts += [
+            wrap(
+                f"Where a frame's time goes: {num(prof.get('seconds'), 0)} s of {prof.get('preset')}, "
+                f"{num(prof.get('frames'), 0)} frames of 3 cameras (commit {commit_and_date(prof)}); "
+                "cProfile, CPU ms per frame, cumulative (a stage's callees are in it):"
+            ),
+            table(["stage", "CPU ms / frame"], [[f"`{name}`", num(ms, 1)] for name, ms in stages.items()]),
+        ]
+    rows = [
+        [
+            str(name),
+            num(r.get("duration_s"), 0),
+            f"{num(r.get('cameras'), 0)} x {' x '.join(map(str, r.get('camera_px') or [NA]))} px, "
+            f"{num(r.get('fps'), 2)} Hz",
+            num(r.get("frames"), 0),
+            num(scaled(r.get("wall_s"), 1 / 60), 1),
+            num(scaled(r.get("cpu_s"), 1 / 60), 1),
+            num(r.get("cpu_ms_per_frame"), 0),
+            pair(*(r.get("load_average_1min") or [None, None]), 1),
+            commit_and_date(r),
+        ]
+        for name, r in (data.get("recordings") or {}).items()
+    ]
+    if rows:
+        header = ["preset", "mission [s]", "cameras", "frames", "wall [min]", "CPU [min]", "CPU ms / frame"]
+        parts += [
+            "Camera recordings as `bench_visual.py` makes them (world, truth, IMU, cameras; no LiDAR):",
+            table(header + ["1-min load start / end", "commit, date"], rows),
+        ]
+    return "\n\n".join(parts)
+
+
 # ----- pages --------------------------------------------------------------------------------------
 
 # ----- ArduPilot SITL -----------------------------------------------------------------------------
@@ -1088,6 +1126,8 @@ def render_docs(results: dict[str, dict]) -> str:
         parts.append(render_drivers(results))
     if "sim" in results:
         parts.append(render_sim(results["sim"]))
+    if "camsim" in results:
+        parts.append(render_camsim(results["camsim"]))
     if "sitl" in results:
         parts.append("## ArduPilot SITL, closed loop\n\n" + render_sitl(results))
     if "soak" in results:

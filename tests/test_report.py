@@ -111,3 +111,12 @@ def test_the_driver_fault_tables_are_the_json(report):
     assert "| `imu_unplug_2s` | 1 | n/a | 2 | 0.12 | n/a | 0 |" in text
     assert "| `disk_full` | write error, after 0.46 s | 900 / 901 / 0 | 40 / 41 (40 whole) / 0 |" in text
     assert "violations: jump_without_reset; 1-min load at the end 3.2" in text.replace("\n", " ")
+
+
+def test_the_camera_simulator_table_is_the_json(report):
+    rec = {"duration_s": 900.0, "cameras": 3, "camera_px": [480, 300], "fps": 1.0, "frames": 2700}
+    rec |= {"wall_s": 1500.0, "cpu_s": 270.0, "cpu_ms_per_frame": 100.0, "load_average_1min": [12.04, 9.96]}
+    prof = {"preset": "kaneohe-short", "seconds": 25.0, "frames": 75, "cpu_ms_per_frame": {"_water": 31.74}}
+    page = report.render_camsim({"profile": prof, "recordings": {"kaneohe": {**rec, "commit": "abc1234"}}})
+    assert "| kaneohe | 900 | 3 x 480 x 300 px, 1.00 Hz | 2,700 | 25.0 | 4.5 | 100 | 12.0 / 10.0 | abc1234," in page
+    assert "| `_water` | 31.7 |" in page and "25 s of kaneohe-short, 75 frames" in page
