@@ -27,7 +27,7 @@ import time
 from pathlib import Path
 
 from bench_visual import FPS, SCALE, make_recording  # bench/bench_visual.py
-from provenance import provenance, stamped  # bench/provenance.py
+from provenance import provenance  # bench/provenance.py
 
 from companion.sim import camera
 from companion.sim.camera_model import default_cameras, get_render_style
@@ -121,11 +121,12 @@ def main() -> None:
     args = parser.parse_args()
     result = json.loads(RESULTS.read_text()) if RESULTS.is_file() else {}  # a run adds to the last
     if args.profile_s > 0:
-        result["profile"] = stamped(profile(args.profile, args.profile_s, args.fps, args.scale))
+        result["profile"] = {**provenance(), **profile(args.profile, args.profile_s, args.fps, args.scale)}
         print(json.dumps(result["profile"], indent=1), flush=True)
     recordings = result.setdefault("recordings", {})
     for preset in args.presets:
-        recordings[preset] = stamped(record(preset, args.duration, args.fps, args.scale, args.work))
+        at_start = provenance()  # the commit the run starts at (one may land while it renders)
+        recordings[preset] = {**at_start, **record(preset, args.duration, args.fps, args.scale, args.work)}
         print(json.dumps(recordings[preset]), flush=True)
         RESULTS.write_text(json.dumps({**result, **provenance()}, indent=1))
     RESULTS.write_text(json.dumps({**result, **provenance()}, indent=1))
