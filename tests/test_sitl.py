@@ -87,3 +87,14 @@ def test_gps_denied_mission_on_coastal_kiss(tmp_path):
     assert r["initialisations"][0]["position_error_m"] < 1.0 and abs(r["initialisations"][0]["yaw_error_deg"]) < 2.0
     assert r["estimator_error_before_gps_off_rms_m"] < 1.5, r["estimator_error_trace_s_m"]
     _assert_gps_denied_mission_ok(r)
+
+
+def test_gps_denied_mission_on_the_cameras_alone(tmp_path):
+    """The visual estimator alone (hierarchy), on three cameras rendered live for the SITL boat in the
+    kaneohe-short world with their label images (the segmenter is measured apart, on photographs)."""
+    r = _run_harness(tmp_path, "--estimator", "visual", "--preset", "kaneohe-short", "--gps-off-delay", "8")
+    frames = r["scans"]
+    assert frames["render_errors"] == 0 and frames["to_estimator"] >= 0.9 * frames["rendered"] > 200, frames
+    assert r["estimator_error_before_gps_off_rms_m"] < 5.0, r["estimator_error_trace_s_m"]
+    _assert_gps_denied_mission_ok(r)
+    assert r["ekf_error_after_gps_off_rms_m"] <= 1.5 * r["estimator_error_after_gps_off_rms_m"]

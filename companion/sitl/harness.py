@@ -397,17 +397,17 @@ def _visual_loop(config: Config, scenario: Scenario, gcs: Gcs, counters, settled
     """The visual estimator alone (a boat with cameras and no LiDAR): CAMERAS on the mast, rendered
     every CAMERA_PERIOD_S with their label images (the segmenter bypassed), the SITL IMU and
     attitude, the preset's map; initialised from the autopilot's GPS like Coastal-KISS, once the boat
-    is under way (the mission starts without waiting for an estimate): the local smoother's
-    forward-speed prior (the preset's speed) would carry a boat that waits at rest away at that speed."""
+    is at its cruise speed (the mission starts without waiting for an estimate): the local smoother's
+    forward-speed prior is centred on the speed at its start (local.forward_speed_source), so a
+    start at rest or while accelerating would hold it at that speed."""
     config.estimator.primary, config.estimator.fallback = "visual", "none"
     sim = cast(SimConfig, scenario.sim_config)
     speed_mps = sim.route.speed_mps
-    config.estimator.visual.local.forward_speed_mps = speed_mps  # as a user sets the cruise speed
     truth = gcs.truth
-    under_way = lambda: bool(settled() and np.linalg.norm(truth.v_map_mps[:2]) > 0.5 * speed_mps)  # noqa: E731
+    at_cruise = lambda: bool(settled() and np.linalg.norm(truth.v_map_mps[:2]) > 0.95 * speed_mps)  # noqa: E731
     renderer = CameraRenderProcess(sim, CAMERAS, t0_s=time.monotonic())
     inputs = Inputs(
-        measurements=lambda: rendered_frames(renderer, truth, counters, CAMERA_PERIOD_S, under_way),
+        measurements=lambda: rendered_frames(renderer, truth, counters, CAMERA_PERIOD_S, at_cruise),
         paced=False,
         finite=False,
         coastline_map=scenario.coastline_map,
