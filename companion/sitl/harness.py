@@ -374,15 +374,23 @@ def build_loop(
     config.estimator.primary, config.estimator.fallback = "coastal-kiss", "none"
     config.estimator.coastal_kiss.odometry.deskew = kiss_deskew
     renderer = LidarRenderProcess(sim, t0_s=time.monotonic())
+    stream = lambda: rendered_scans(renderer, truth, counters, render_every, settled, imu)  # noqa: E731
+    return _rendered_loop(
+        config, scenario, truth, renderer, counters, stream, T_vehicle_lidar=sim.lidar.T_vehicle_sensor.matrix()
+    )
+
+
+def _rendered_loop(config, scenario, truth, renderer, counters, stream, start_state="tracking", **sensors) -> Loop:
+    """The daemon on a rendered sensor stream (its mounts in sensors), the preset's map and truth."""
     inputs = Inputs(
-        measurements=lambda: rendered_scans(renderer, truth, counters, render_every, settled, imu),
+        measurements=stream,
         paced=False,
         finite=False,
         coastline_map=scenario.coastline_map,
-        T_vehicle_lidar=sim.lidar.T_vehicle_sensor.matrix(),
         T_vehicle_imu=T_VEHICLE_IMU,
         truth=truth.T_at,
         origin=scenario.map_origin,
+        **sensors,
     )
     daemon = ObservedDaemon(config, inputs, notifier=SdNotify(""), record_output=True)
     return Loop(
@@ -390,6 +398,7 @@ def build_loop(
         lambda: _errors([(e.t_s, e.position_map_m) for e in daemon.estimates if e.quality > 0], truth),
         renderer,
         counters,
+        start_state,
     )
 
 
@@ -406,23 +415,9 @@ def _visual_loop(config: Config, scenario: Scenario, gcs: Gcs, counters, settled
     truth = gcs.truth
     at_cruise = lambda: bool(settled() and np.linalg.norm(truth.v_map_mps[:2]) > 0.95 * speed_mps)  # noqa: E731
     renderer = CameraRenderProcess(sim, CAMERAS, t0_s=time.monotonic())
-    inputs = Inputs(
-        measurements=lambda: rendered_frames(renderer, truth, counters, CAMERA_PERIOD_S, at_cruise),
-        paced=False,
-        finite=False,
-        coastline_map=scenario.coastline_map,
-        T_vehicle_imu=T_VEHICLE_IMU,
-        cameras=renderer.cameras,
-        truth=truth.T_at,
-        origin=scenario.map_origin,
-    )
-    daemon = ObservedDaemon(config, inputs, notifier=SdNotify(""), record_output=True)
-    return Loop(
-        daemon,
-        lambda: _errors([(e.t_s, e.position_map_m) for e in daemon.estimates if e.quality > 0], truth),
-        renderer,
-        counters,
-        start_state="waiting for estimate",
+    stream = lambda: rendered_frames(renderer, truth, counters, CAMERA_PERIOD_S, at_cruise)  # noqa: E731
+    return _rendered_loop(
+        config, scenario, truth, renderer, counters, stream, "waiting for estimate", cameras=renderer.cameras
     )
 
 
